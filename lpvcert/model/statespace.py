@@ -1,0 +1,532 @@
+"""State-space quasi-LPV models (Definition 2.18, (3.1)).
+
+    x(k+1) = A(rho_k) x_k + B(rho_k) u_k,   rho_k = varrho(x_k, u_k) in P,   rho_{k+1} - rho_k in V
+
+Continuous-time models  dx/dt = Ac(rho) x + Bc(rho) u  are discretized numerically, point by
+point, by Euler or by the order-k Taylor series of the matrix exponential (Section 3.5.1).
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import numpy as np
+import sympy as sp
+
+from .errors import ModelError
+from .expr import ExpressionError, MatrixFunction, parse_definitions, parse_expression
+
+SS_KEYS = {"name", "type", "time", "states", "inputs", "outputs", "parameters", "definitions",
+           "matrices", "scheduling", "parameter_set", "rate_set", "input_bounds", "state_bounds",
+           "cost", "synthesis", "discretization", "nonlinear", "description", "simulation"}
+
+
+def canonical_json(obj) -> str:
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
+
+
+def spec_sha256(spec: Mapping) -> str:
+    return hashlib.sha256(canonical_json(spec).encode()).hexdigest()
+
+
+# ------------------------------------------------------------------------------ small parsers
+def _names(spec, key, src, required=True):
+    v = spec.get(key)
+    if v is None:
+        if required:
+            raise ModelError(src, key, "missing (a list of names)")
+        return []
+    if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
+        raise ModelError(src, key, "must be a list of names (strings)")
+    for s in v:
+        if not s.isidentifier():
+            raise ModelError(src, key, f"'{s}' is not a valid name")
+    if len(set(v)) != len(v):
+        raise ModelError(src, key, "names must be unique")
+    return list(v)
+
+
+def _interval(v, src, where, allow_inf=False):
+    if not isinstance(v, list) or len(v) != 2:
+        raise ModelError(src, where, "must be an interval [lower, upper]")
+    try:
+        lo, hi = (float(parse_expression(e, {}, where)) for e in v)
+    except (ExpressionError, TypeError) as exc:
+        raise ModelError(src, where, str(exc)) from None
+    if not allow_inf and not (math.isfinite(lo) and math.isfinite(hi)):
+        raise ModelError(src, where, "bounds must be finite")
+    if not lo < hi:
+        raise ModelError(src, where, f"lower bound {lo} must be below upper bound {hi}")
+    return lo, hi
+
+
+def _box(spec, key, names, src, required=True, fill=None, what="parameter"):
+    tab = spec.get(key)
+    if tab is None:
+        if required:
+            raise ModelError(src, key, f"missing (an interval for each {what})")
+        tab = {}
+    if not isinstance(tab, dict):
+        raise ModelError(src, key, "must be a table of intervals")
+    for k in tab:
+        if k not in names:
+            raise ModelError(src, f"{key}.{k}", f"'{k}' is not a declared {what} ({', '.join(names)})")
+    out = np.empty((len(names), 2))
+    for i, n in enumerate(names):
+        if n in tab:
+            out[i] = _interval(tab[n], src, f"{key}.{n}")
+        elif fill is not None:
+            out[i] = fill
+        else:
+            raise ModelError(src, f"{key}.{n}", f"missing interval for {what} '{n}'")
+    return out
+
+
+def _numeric_matrix(v, src, where, shape=None, symmetric=False):
+    try:
+        if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
+            raise ValueError
+        M = np.array([[float(parse_expression(e, {}, where)) for e in row] for row in v], dtype=float)
+    except ExpressionError as exc:
+        raise ModelError(src, where, str(exc)) from None
+    except (ValueError, TypeError):
+        raise ModelError(src, where, "must be a matrix (a list of rows of numbers of equal length)") from None
+    if shape is not None and M.shape != shape:
+        raise ModelError(src, where, f"has shape {M.shape[0]}x{M.shape[1]}, expected {shape[0]}x{shape[1]}")
+    if not np.all(np.isfinite(M)):
+        raise ModelError(src, where, "entries must be finite")
+    if symmetric and not np.allclose(M, M.T, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(M).max())):
+        raise ModelError(src, where, "must be symmetric")
+    return M
+
+
+def _symbolic_matrix(v, names, src, where, shape):
+    if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
+        raise ModelError(src, where, "must be a matrix (a list of rows)")
+    rows = []
+    for i, row in enumerate(v):
+        if len(row) != shape[1]:
+            raise ModelError(src, where, f"row {i + 1} has {len(row)} entries, expected {shape[1]}")
+        try:
+            rows.append([parse_expression(e, names, f"{where}[{i + 1}][{j + 1}]") for j, e in enumerate(row)])
+        except ExpressionError as exc:
+            raise ModelError(src, where, str(exc)) from None
+    if len(rows) != shape[0]:
+        raise ModelError(src, where, f"has {len(rows)} rows, expected {shape[0]}")
+    return sp.Matrix(rows)
+
+
+# ------------------------------------------------------------------------------ the model
+@dataclass
+class StateSpaceModel:
+    """A state-space quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
+    :func:`ss_model`.  All numeric evaluations are vectorized over parameter points."""
+
+    name: str
+    states: list
+    inputs: list
+    parameters: list
+    outputs: list
+    time: str                       # "discrete" | "continuous"
+    A_expr: sp.Matrix               # A(rho) (continuous: Ac(rho))
+    B_expr: sp.Matrix
+    C_expr: sp.Matrix | None
+    scheduling: list                # varrho_i(x, u), sympy
+    parameter_set: np.ndarray       # (n_rho, 2)
+    rate_set: np.ndarray            # (n_rho, 2), +-inf where unbounded
+    input_bounds: np.ndarray        # (m, 2), +-inf where unbounded
+    state_bounds: np.ndarray        # (n, 2), +-inf where unbounded
+    Q: np.ndarray
+    R: np.ndarray
+    P_cost: np.ndarray | None
+    Ts: float | None
+    discretization: dict
+    nonlinear: list | None          # next state (discrete) or dx/dt (continuous), sympy in x, u
+    synthesis_defaults: dict
+    spec: dict
+    source: str = "<dict>"
+    _cache: dict = field(default_factory=dict, repr=False)
+
+    type = "state-space"
+
+    # ---- sizes and symbols
+    @property
+    def n(self):
+        return len(self.states)
+
+    @property
+    def m(self):
+        return len(self.inputs)
+
+    @property
+    def n_rho(self):
+        return len(self.parameters)
+
+    @property
+    def rho_symbols(self):
+        return [sp.Symbol(p) for p in self.parameters]
+
+    @property
+    def x_symbols(self):
+        return [sp.Symbol(s) for s in self.states]
+
+    @property
+    def u_symbols(self):
+        return [sp.Symbol(s) for s in self.inputs]
+
+    @property
+    def sha256(self):
+        return spec_sha256(self.spec)
+
+    # ---- construction
+    @classmethod
+    def from_dict(cls, spec: Mapping[str, Any], source: str = "<dict>") -> "StateSpaceModel":
+        src = source
+        spec = json.loads(canonical_json(spec))  # a private, JSON-clean copy
+        unknown = set(spec) - SS_KEYS
+        if unknown:
+            raise ModelError(src, sorted(unknown)[0], "unknown field")
+        name = spec.get("name")
+        if not isinstance(name, str) or not name:
+            raise ModelError(src, "name", "missing or not a string")
+        if spec.get("type", "state-space") != "state-space":
+            raise ModelError(src, "type", f"'{spec.get('type')}' is not 'state-space'")
+        time = spec.get("time", "discrete")
+        if time not in ("discrete", "continuous"):
+            raise ModelError(src, "time", f"'{time}' must be 'discrete' or 'continuous'")
+        states = _names(spec, "states", src)
+        inputs = _names(spec, "inputs", src)
+        params = _names(spec, "parameters", src)
+        outputs = _names(spec, "outputs", src, required=False)
+        allnames = states + inputs + params + outputs
+        if len(set(allnames)) != len(allnames):
+            raise ModelError(src, "states/inputs/parameters", "a name is declared twice")
+        n, m = len(states), len(inputs)
+        if n == 0 or m == 0:
+            raise ModelError(src, "states" if n == 0 else "inputs", "must not be empty")
+
+        rho_syms = {p: sp.Symbol(p) for p in params}
+        defs_tab = spec.get("definitions", {})
+        if not isinstance(defs_tab, dict):
+            raise ModelError(src, "definitions", "must be a table of expressions")
+        try:
+            defs = parse_definitions(defs_tab, rho_syms, "definitions")
+        except ExpressionError as exc:
+            raise ModelError(src, "definitions", str(exc)) from None
+        names = {**rho_syms, **defs}
+
+        mats = spec.get("matrices")
+        if not isinstance(mats, dict):
+            raise ModelError(src, "matrices", "missing (a table with A and B)")
+        for k in mats:
+            if k not in ("A", "B", "C"):
+                raise ModelError(src, f"matrices.{k}", "unknown matrix (state-space models take A, B, C)")
+        for k in ("A", "B"):
+            if k not in mats:
+                raise ModelError(src, f"matrices.{k}", "missing")
+        A = _symbolic_matrix(mats["A"], names, src, "matrices.A", (n, n))
+        B = _symbolic_matrix(mats["B"], names, src, "matrices.B", (n, m))
+        C = None
+        if "C" in mats:
+            rows = mats["C"]
+            ny = len(outputs) if outputs else (len(rows) if isinstance(rows, list) else 0)
+            C = _symbolic_matrix(rows, names, src, "matrices.C", (ny, n))
+
+        # scheduling map varrho(x, u)
+        xu = {s: sp.Symbol(s) for s in states + inputs}
+        sched_tab = spec.get("scheduling")
+        if params and not isinstance(sched_tab, dict):
+            raise ModelError(src, "scheduling", "missing (an expression in states/inputs for each parameter)")
+        sched = []
+        for p in params:
+            if p not in sched_tab:
+                raise ModelError(src, f"scheduling.{p}", f"missing: how is '{p}' computed from states and inputs?")
+            try:
+                sched.append(parse_expression(sched_tab[p], xu, f"scheduling.{p}"))
+            except ExpressionError as exc:
+                raise ModelError(src, f"scheduling.{p}", str(exc)) from None
+        for k in (sched_tab or {}):
+            if k not in params:
+                raise ModelError(src, f"scheduling.{k}", f"'{k}' is not a declared parameter")
+
+        pset = _box(spec, "parameter_set", params, src)
+        rset = _box(spec, "rate_set", params, src, required=False, fill=(-np.inf, np.inf))
+        for i, p in enumerate(params):
+            if np.isfinite(rset[i]).all() and not (rset[i, 0] <= 0 <= rset[i, 1]):
+                raise ModelError(src, f"rate_set.{p}", "must contain 0")
+        ubox = _box(spec, "input_bounds", inputs, src, required=False, fill=(-np.inf, np.inf), what="input")
+        xbox = _box(spec, "state_bounds", states, src, required=False, fill=(-np.inf, np.inf), what="state")
+
+        cost = spec.get("cost")
+        if not isinstance(cost, dict):
+            raise ModelError(src, "cost", "missing (a table with Q and R)")
+        for k in cost:
+            if k not in ("Q", "R", "P"):
+                raise ModelError(src, f"cost.{k}", "unknown weight (Q, R, P)")
+        for k in ("Q", "R"):
+            if k not in cost:
+                raise ModelError(src, f"cost.{k}", "missing")
+        Q = _numeric_matrix(cost["Q"], src, "cost.Q", (n, n), symmetric=True)
+        R = _numeric_matrix(cost["R"], src, "cost.R", (m, m), symmetric=True)
+        if np.linalg.eigvalsh(Q).min() < -1e-10 * max(1.0, np.abs(Q).max()):
+            raise ModelError(src, "cost.Q", f"must be positive semidefinite (smallest eigenvalue {np.linalg.eigvalsh(Q).min():.3g})")
+        if np.linalg.eigvalsh(R).min() <= 0:
+            raise ModelError(src, "cost.R", "must be positive definite")
+        Pc = None
+        if "P" in cost:
+            Pc = _numeric_matrix(cost["P"], src, "cost.P", (n, n), symmetric=True)
+            if np.linalg.eigvalsh(Pc).min() < -1e-10 * max(1.0, np.abs(Pc).max()):
+                raise ModelError(src, "cost.P", "must be positive semidefinite")
+
+        Ts, disc = None, {}
+        if time == "continuous":
+            disc = spec.get("discretization")
+            if not isinstance(disc, dict):
+                raise ModelError(src, "discretization", "continuous-time models need [discretization] with method and Ts")
+            for k in disc:
+                if k not in ("method", "order", "Ts"):
+                    raise ModelError(src, f"discretization.{k}", "unknown field (method, order, Ts)")
+            method = disc.get("method", "taylor")
+            if method not in ("euler", "taylor"):
+                raise ModelError(src, "discretization.method", f"'{method}' must be 'euler' or 'taylor'")
+            order = disc.get("order", 4 if method == "taylor" else 1)
+            if not isinstance(order, int) or isinstance(order, bool) or not 1 <= order <= 12:
+                raise ModelError(src, "discretization.order", "must be an integer from 1 to 12")
+            if method == "euler" and order != 1:
+                raise ModelError(src, "discretization.order", "Euler discretization has order 1")
+            Ts = disc.get("Ts")
+            if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not (Ts > 0 and math.isfinite(Ts)):
+                raise ModelError(src, "discretization.Ts", "must be a positive number (seconds)")
+            disc = {"method": method, "order": order, "Ts": float(Ts)}
+            Ts = float(Ts)
+        elif "discretization" in spec:
+            raise ModelError(src, "discretization", "only continuous-time models are discretized")
+        else:
+            sim = spec.get("simulation", {})
+            Ts = float(sim.get("Ts", 1.0)) if isinstance(sim, dict) else 1.0
+
+        nonlinear = None
+        if "nonlinear" in spec:
+            nl = spec["nonlinear"]
+            if not isinstance(nl, dict):
+                raise ModelError(src, "nonlinear", "must be a table: one expression per state")
+            nl = dict(nl)
+            ndefs_tab = nl.pop("definitions", {})
+            if not isinstance(ndefs_tab, dict):
+                raise ModelError(src, "nonlinear.definitions", "must be a table of expressions")
+            try:
+                ndefs = parse_definitions(ndefs_tab, xu, "nonlinear.definitions")
+            except ExpressionError as exc:
+                raise ModelError(src, "nonlinear.definitions", str(exc)) from None
+            nnames = {**xu, **ndefs}
+            for k in nl:
+                if k not in states:
+                    raise ModelError(src, f"nonlinear.{k}", f"'{k}' is not a state")
+            nonlinear = []
+            for s in states:
+                if s not in nl:
+                    raise ModelError(src, f"nonlinear.{s}", "missing (one equation per state)")
+                try:
+                    nonlinear.append(parse_expression(nl[s], nnames, f"nonlinear.{s}"))
+                except ExpressionError as exc:
+                    raise ModelError(src, f"nonlinear.{s}", str(exc)) from None
+
+        synth = spec.get("synthesis", {})
+        if not isinstance(synth, dict):
+            raise ModelError(src, "synthesis", "must be a table")
+
+        model = cls(name=name, states=states, inputs=inputs, parameters=params, outputs=outputs,
+                    time=time, A_expr=A, B_expr=B, C_expr=C, scheduling=sched, parameter_set=pset,
+                    rate_set=rset, input_bounds=ubox, state_bounds=xbox, Q=Q, R=R, P_cost=Pc, Ts=Ts,
+                    discretization=disc, nonlinear=nonlinear, synthesis_defaults=dict(synth),
+                    spec=spec, source=source)
+        model._check_numeric(src)
+        return model
+
+    def _check_numeric(self, src):
+        """Evaluate the matrices on the parameter box corners and centre: every entry finite."""
+        box = self.parameter_set
+        pts = np.array(np.meshgrid(*[np.linspace(lo, hi, 3) for lo, hi in box])).reshape(len(box), -1).T \
+            if self.n_rho else np.zeros((1, 0))
+        for nm, f in (("A", self._fA), ("B", self._fB)):
+            with np.errstate(all="ignore"):
+                try:
+                    val = f(pts)
+                except Exception as exc:  # a lambdified expression that cannot be evaluated
+                    raise ModelError(src, f"matrices.{nm}", f"cannot be evaluated numerically: {exc}") from None
+            if not np.all(np.isfinite(val)):
+                raise ModelError(src, f"matrices.{nm}", "is not finite somewhere on the parameter box "
+                                 "(division by zero? use sinc(x) for sin(x)/x)")
+
+    # ---- compiled numeric maps
+    def _compiled(self, key, builder):
+        if key not in self._cache:
+            self._cache[key] = builder()
+        return self._cache[key]
+
+    @property
+    def _fA(self):
+        return self._compiled("A", lambda: MatrixFunction(self.A_expr, self.rho_symbols))
+
+    @property
+    def _fB(self):
+        return self._compiled("B", lambda: MatrixFunction(self.B_expr, self.rho_symbols))
+
+    def Ac(self, rho):
+        """Continuous-time A_c(rho) (the matrix written in the model), vectorized."""
+        return self._fA(rho)
+
+    def Bc(self, rho):
+        return self._fB(rho)
+
+    def AB(self, rho):
+        """Discrete-time (A(rho), B(rho)); rho of shape (K, n_rho) gives (K, n, n), (K, n, m)."""
+        rho = np.asarray(rho, dtype=float)
+        A, B = self._fA(rho), self._fB(rho)
+        if self.time == "discrete":
+            return A, B
+        return discretize(A, B, self.Ts, self.discretization["method"], self.discretization["order"])
+
+    def A(self, rho):
+        return self.AB(rho)[0]
+
+    def B(self, rho):
+        return self.AB(rho)[1]
+
+    def C(self, rho=None):
+        if self.C_expr is None:
+            return None
+        f = self._compiled("C", lambda: MatrixFunction(self.C_expr, self.rho_symbols))
+        return f(np.zeros(self.n_rho) if rho is None else rho)
+
+    def schedule(self, x, u=None):
+        """rho = varrho(x, u); x (K, n) or (n,), u (K, m) or (m,)."""
+        f = self._compiled("sched", lambda: MatrixFunction(sp.Matrix(self.scheduling), self.x_symbols + self.u_symbols)
+                           if self.scheduling else None)
+        x = np.asarray(x, dtype=float)
+        single = x.ndim == 1
+        x2 = np.atleast_2d(x)
+        u2 = np.zeros((x2.shape[0], self.m)) if u is None else np.broadcast_to(np.atleast_2d(u), (x2.shape[0], self.m))
+        if not self.scheduling:
+            out = np.zeros((x2.shape[0], 0))
+        else:
+            out = f(np.hstack([x2, u2]))[..., 0]
+        return out[0] if single else out
+
+    def qlpv_rhs(self, x, u):
+        """A(rho) x + B(rho) u with rho = varrho(x, u) (continuous: Ac x + Bc u)."""
+        x2, u2 = np.atleast_2d(x), np.atleast_2d(u)
+        rho = self.schedule(x2, u2)
+        A, B = (self._fA(rho), self._fB(rho)) if self.time == "continuous" else self.AB(rho)
+        out = np.einsum("kij,kj->ki", A, x2) + np.einsum("kij,kj->ki", B, u2)
+        return out[0] if np.ndim(x) == 1 else out
+
+    def nonlinear_rhs(self, x, u):
+        """The [nonlinear] equations: next state (discrete) or dx/dt (continuous)."""
+        if self.nonlinear is None:
+            raise ModelError(self.source, "nonlinear", "the model has no [nonlinear] section")
+        f = self._compiled("nl", lambda: MatrixFunction(sp.Matrix(self.nonlinear), self.x_symbols + self.u_symbols))
+        x2, u2 = np.atleast_2d(x), np.atleast_2d(u)
+        out = f(np.hstack([x2, np.broadcast_to(u2, (x2.shape[0], self.m))]))[..., 0]
+        return out[0] if np.ndim(x) == 1 else out
+
+    def plant_step(self, x, u, substeps=10, use_nonlinear=None):
+        """One sample of the plant: the [nonlinear] equations if present (else the qLPV model
+        with its scheduling); continuous-time plants are integrated by RK4 sub-steps."""
+        use_nl = (self.nonlinear is not None) if use_nonlinear is None else use_nonlinear
+        rhs = self.nonlinear_rhs if use_nl else self.qlpv_rhs
+        if self.time == "discrete":
+            return rhs(x, u)
+        h = self.Ts / substeps
+        x = np.asarray(x, dtype=float)
+        for _ in range(substeps):
+            k1 = rhs(x, u)
+            k2 = rhs(x + 0.5 * h * k1, u)
+            k3 = rhs(x + 0.5 * h * k2, u)
+            k4 = rhs(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    # ---- derived bounds
+    def scheduled_state_bounds(self):
+        """xbar_j of (3.8) for each state that some parameter is an affine function of:
+        returns {state index: symmetric bound}; also includes finite [state_bounds]."""
+        out = {}
+        for i, e in enumerate(self.scheduling):
+            free = e.free_symbols
+            if len(free) != 1:
+                continue
+            (s,) = free
+            if s.name not in self.states:
+                continue
+            d = sp.diff(e, s)
+            if d.free_symbols or d == 0:
+                continue  # not affine: (3.8) needs the inverse map; give [state_bounds] instead
+            c0 = float(e.subs(s, 0))
+            d = float(d)
+            lo, hi = sorted(((self.parameter_set[i, 0] - c0) / d, (self.parameter_set[i, 1] - c0) / d))
+            j = self.states.index(s.name)
+            b = min(abs(lo), abs(hi)) if lo < 0 < hi else 0.0
+            out[j] = float(min(out.get(j, np.inf), b))
+        for j, (lo, hi) in enumerate(self.state_bounds):
+            if np.isfinite(lo) or np.isfinite(hi):
+                b = min(abs(lo), abs(hi)) if lo < 0 < hi else 0.0
+                out[j] = float(min(out.get(j, np.inf), b))
+        return out
+
+    def symmetric_input_bounds(self):
+        """u_max per input (Remark 3.6: the smaller of the two bounds), inf where unbounded."""
+        lo, hi = self.input_bounds[:, 0], self.input_bounds[:, 1]
+        return np.minimum(np.abs(lo), np.abs(hi))
+
+    def state_sampling_box(self):
+        """A box of states for sampling: scheduled/state bounds where known, else [-1, 1]."""
+        box = np.tile([-1.0, 1.0], (self.n, 1))
+        for j, b in self.scheduled_state_bounds().items():
+            box[j] = (-b, b)
+        return box
+
+    # ---- embedding check
+    def check_embedding(self, samples=2000, seed=0, box=None):
+        """Compare the [nonlinear] equations with the qLPV form at random states and inputs.
+
+        Returns {'max_abs_error', 'max_rel_error', 'worst_x', 'worst_u', 'samples'}."""
+        if self.nonlinear is None:
+            raise ModelError(self.source, "nonlinear", "the model has no [nonlinear] section to check against")
+        rng = np.random.default_rng(seed)
+        box = self.state_sampling_box() if box is None else np.asarray(box, float)
+        x = rng.uniform(box[:, 0], box[:, 1], size=(samples, self.n))
+        ub = np.where(np.isfinite(self.input_bounds), self.input_bounds, np.array([-1.0, 1.0]))
+        u = rng.uniform(ub[:, 0], ub[:, 1], size=(samples, self.m))
+        f_nl = self.nonlinear_rhs(x, u)
+        f_lpv = self.qlpv_rhs(x, u)
+        err = np.abs(f_nl - f_lpv).max(axis=1)
+        scale = np.maximum(np.abs(f_nl).max(axis=1), 1e-12)
+        k = int(np.argmax(err))
+        return {"samples": samples, "max_abs_error": float(err.max()),
+                "max_rel_error": float((err / scale).max()),
+                "worst_x": x[k].tolist(), "worst_u": u[k].tolist()}
+
+    def summary(self):
+        return (f"{self.name}: state-space qLPV, {self.time}-time, n={self.n}, m={self.m}, "
+                f"n_rho={self.n_rho} ({', '.join(self.parameters)})")
+
+
+def discretize(Ac, Bc, Ts, method="taylor", order=4):
+    """A = sum_{i<=k} (Ts Ac)^i / i!,  B = sum_{1<=i<=k} Ts^i Ac^{i-1} Bc / i!  (Section 3.5.1);
+    Euler is order 1.  Works on stacks (K, n, n)."""
+    if method == "euler":
+        order = 1
+    n = Ac.shape[-1]
+    eye = np.broadcast_to(np.eye(n), Ac.shape)
+    A = eye.copy()
+    B = np.zeros_like(Bc)
+    term = eye.copy()                  # (Ts Ac)^(i-1) / (i-1)!
+    for i in range(1, order + 1):
+        B = B + Ts / i * term @ Bc     # Ts^i Ac^{i-1} Bc / i!
+        term = Ts / i * term @ Ac      # (Ts Ac)^i / i!
+        A = A + term
+    return A, B

@@ -1,0 +1,186 @@
+"""Parameter box P, rate box V, grids, rate pairs (rho, rho + drho) and bases for
+parameter-dependent matrix variables (Remark 3.5: gridding)."""
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+import sympy as sp
+
+from ..model.expr import MatrixFunction, parse_expression
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box; rows are [lower, upper]."""
+
+    bounds: np.ndarray
+
+    @property
+    def dim(self):
+        return self.bounds.shape[0]
+
+    @property
+    def center(self):
+        return self.bounds.mean(axis=1)
+
+    @property
+    def halfwidth(self):
+        return 0.5 * (self.bounds[:, 1] - self.bounds[:, 0])
+
+    def vertices(self):
+        if self.dim == 0:
+            return np.zeros((1, 0))
+        return np.array(list(itertools.product(*self.bounds)), dtype=float)
+
+    def normalize(self, rho):
+        """Affine map of the box onto [-1, 1]^d."""
+        return (np.asarray(rho, float) - self.center) / self.halfwidth
+
+    def denormalize(self, z):
+        return self.center + np.asarray(z, float) * self.halfwidth
+
+    def contains(self, rho, tol=1e-12):
+        rho = np.atleast_2d(rho)
+        return np.all((rho >= self.bounds[:, 0] - tol) & (rho <= self.bounds[:, 1] + tol), axis=1)
+
+
+def grid(box: Box, k) -> np.ndarray:
+    """k points per axis (an int, or one per axis), vertices always included: (k^d, d)."""
+    if box.dim == 0:
+        return np.zeros((1, 0))
+    ks = [int(k)] * box.dim if np.ndim(k) == 0 else [int(v) for v in k]
+    if any(v < 2 for v in ks):
+        raise ValueError("a grid needs at least 2 points per axis (the vertices)")
+    axes = [np.linspace(lo, hi, kk) for (lo, hi), kk in zip(box.bounds, ks)]
+    return np.array(list(itertools.product(*axes)), dtype=float)
+
+
+def rate_offsets(rate_box: np.ndarray) -> np.ndarray:
+    """drho at the vertices of V, and 0.  Unbounded axes (inf) give +-inf offsets, which the
+    clipping into P below turns into the box's own bounds (any rho' in P)."""
+    rb = np.asarray(rate_box, float)
+    axes = []
+    for lo, hi in rb:
+        vals = {0.0, lo, hi}
+        axes.append(sorted(vals))
+    return np.array(list(itertools.product(*axes)), dtype=float) if len(rb) else np.zeros((1, 0))
+
+
+def rate_pairs(points: np.ndarray, box: Box, rate_box: np.ndarray, constant=False):
+    """Pairs (rho, rho + drho), drho at the vertices of V and 0, rho + drho clipped into P.
+
+    The clipped points are exactly the vertices of the box (rho + V) intersected with P, so for
+    a basis affine in rho checking them covers every admissible successor parameter.
+    Returns (rho (K, d), rho_next (K, d), index of rho in ``points`` (K,)).
+    Duplicates are removed.  With ``constant`` (a parameter-independent Y) only drho = 0.
+    """
+    points = np.atleast_2d(points)
+    if constant or box.dim == 0:
+        idx = np.arange(points.shape[0])
+        return points.copy(), points.copy(), idx
+    offs = rate_offsets(rate_box)
+    nxt = points[:, None, :] + offs[None, :, :]
+    with np.errstate(invalid="ignore"):
+        nxt = np.clip(nxt, box.bounds[:, 0], box.bounds[:, 1])
+    K, V, d = nxt.shape
+    rho = np.repeat(points, V, axis=0)
+    rho_next = nxt.reshape(K * V, d)
+    idx = np.repeat(np.arange(K), V)
+    key = np.round(np.hstack([rho, rho_next]), 12)
+    _, keep = np.unique(key, axis=0, return_index=True)
+    keep = np.sort(keep)
+    return rho[keep], rho_next[keep], idx[keep]
+
+
+# -------------------------------------------------------------------------------- bases
+@dataclass
+class Basis:
+    """Scalar basis functions b_i(rho) for a parameter-dependent matrix M(rho) = sum_i b_i M_i.
+
+    ``exprs`` are sympy expressions in the model's parameter names, already normalized so that
+    each non-constant function ranges over about [-1, 1] on the box (coefficients stay well
+    scaled).  The first function is always 1.
+    """
+
+    exprs: list
+    parameters: list
+
+    @property
+    def size(self):
+        return len(self.exprs)
+
+    @property
+    def is_constant(self):
+        return self.size == 1
+
+    @property
+    def strings(self):
+        return [sp.sstr(e, full_prec=True) for e in self.exprs]
+
+    def __call__(self, rho) -> np.ndarray:
+        """Evaluate at points rho (K, d) -> (K, size)."""
+        f = getattr(self, "_f", None)
+        if f is None:
+            f = self._f = MatrixFunction(sp.Matrix(self.exprs), [sp.Symbol(p) for p in self.parameters])
+        rho = np.atleast_2d(np.asarray(rho, float))
+        return f(rho)[..., 0]
+
+    @classmethod
+    def from_strings(cls, strings, parameters):
+        names = {p: sp.Symbol(p) for p in parameters}
+        return cls([parse_expression(s, names, f"basis[{i}]") for i, s in enumerate(strings)], list(parameters))
+
+
+def _num(v):
+    """A float as an exact-looking sympy number (keeps the basis strings short and exact)."""
+    return sp.nsimplify(v, rational=True) if abs(v - round(v, 12)) < 1e-15 else sp.Float(v, 17)
+
+
+def constant_basis(parameters):
+    return Basis([sp.Integer(1)], list(parameters))
+
+
+def affine_basis(parameters, box: Box):
+    """1 and the normalized parameters (rho_i - c_i)/h_i, i.e. affine in rho."""
+    syms = [sp.Symbol(p) for p in parameters]
+    exprs = [sp.Integer(1)]
+    for s, c, h in zip(syms, box.center, box.halfwidth):
+        exprs.append((s - _num(float(c))) / _num(float(h)))
+    return Basis(exprs, list(parameters))
+
+
+def user_basis(strings, parameters, box: Box, samples=9):
+    """User-given sympy expressions; each is normalized to [-1, 1] on the box (estimated on a
+    samples^d grid); a constant 1 is prepended when missing."""
+    names = {p: sp.Symbol(p) for p in parameters}
+    exprs = [parse_expression(s, names, f"basis '{s}'") for s in strings]
+    pts = grid(box, samples)
+    out = [sp.Integer(1)]
+    for e, s in zip(exprs, strings):
+        if e.free_symbols == set():
+            continue
+        vals = MatrixFunction(sp.Matrix([e]), list(names.values()))(pts)[:, 0, 0]
+        lo, hi = float(vals.min()), float(vals.max())
+        if not np.isfinite([lo, hi]).all():
+            raise ValueError(f"basis function '{s}' is not finite on the parameter box")
+        if hi - lo < 1e-12:
+            continue
+        out.append((e - _num((hi + lo) / 2)) / _num((hi - lo) / 2))
+    return Basis(out, list(parameters))
+
+
+def make_basis(kind, parameters, box: Box):
+    """'constant', 'affine', or a list of expression strings."""
+    if isinstance(kind, (list, tuple)):
+        return user_basis(kind, parameters, box)
+    if kind == "constant":
+        return constant_basis(parameters)
+    if kind == "affine":
+        return affine_basis(parameters, box)
+    raise ValueError(f"unknown basis '{kind}' (constant, affine, or a list of expressions)")
+
+
+def param_box(model) -> Box:
+    return Box(np.asarray(model.parameter_set, float))
