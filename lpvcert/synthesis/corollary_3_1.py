@@ -1,0 +1,213 @@
+"""Corollary 3.1: terminal ingredients by a single LMI problem (3.16a-e).
+
+Variables: Y(rho) = P(rho)^-1 and X(rho) = F(rho) Y(rho) on a basis, alpha_tilde = 1/alpha, t.
+Implemented, at every grid point rho and every rate pair (rho, rho + drho):
+
+  (3.16b)  [ Y            *          *   *  ]
+           [ A Y + B X    Y(rho+dr)  *   *  ]  >= eps I     with Q = L'L (never Q^-1) and the
+           [ L Y          0          I   *  ]               R^-1 block written as R^{1/2} X, I
+           [ R^{1/2} X    0          0   I  ]
+  (3.16c)  [ alpha_tilde u_i,max^2   e_i X ;  *  Y ] >= 0        every bounded input i
+  (3.16d)  e_j Y e_j' <= alpha_tilde xbar_j^2                    every scheduled state j (3.8)
+  (3.16e)  Y >= t I,  t >= eps_t
+
+Objective.  min alpha_tilde alone has no minimizer (scaling a feasible point down keeps it
+feasible: alpha_tilde -> 0, P -> infinity).  Two well-posed choices are offered:
+  * "remark-3.7": min a1*alpha_tilde - a2*t  (well posed only when a2/a1 exceeds
+    inf alpha_tilde / lambda_min(Y); below it the optimum is the degenerate point 0 and we say so);
+  * "pmax" (default): min alpha_tilde subject to lambda_max(P(rho)) <= p_max on the grid, i.e.
+    t >= 1/p_max, with p_max = 100 * lambda_max(P_LQR) at the box centre unless given.
+The problem is solved in scaled coordinates x = Tx x_s, u = Tu u_s (see _lmi.scaling).
+"""
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+from ..params import grid as make_grid, make_basis, param_box, rate_pairs
+from . import SynthesisError, SynthesisOutcome
+from ._conic import ConicProblem, Layout, diagnose_conic
+from ._lmi import chol_factor, lqr_at, scaling
+
+
+def _objective_spec(objective, model, pmax):
+    if objective == "max-t":   # the feasibility problem (3.12a): max t, no terminal-set bounds
+        return {"kind": "max-t"}
+    if objective is None or objective == "pmax":
+        if pmax is None:
+            c = param_box(model).center
+            A, B = model.AB(c)
+            lq = lqr_at(A, B, model.Q, model.R)
+            pmax = 100.0 * float(np.linalg.eigvalsh(lq[0]).max()) if lq is not None else 1e6
+        return {"kind": "pmax", "p_max": float(pmax)}
+    if isinstance(objective, str):
+        parts = [p for p in objective.replace(";", ",").split(",") if p.strip()]
+        objective = [float(p) for p in parts]
+    a1, a2 = (float(v) for v in objective)
+    if not (a1 > 0 and a2 > 0):
+        raise ValueError("objective weights a1, a2 must be positive")
+    return {"kind": "remark-3.7", "a1": a1, "a2": a2}
+
+
+def ellipsoid_volume(shape_matrix):
+    """Volume of {x : x' S^-1 x <= 1} = V_n sqrt(det S)."""
+    n = shape_matrix.shape[-1]
+    vn = math.pi ** (n / 2) / math.gamma(n / 2 + 1)
+    sign, logdet = np.linalg.slogdet(shape_matrix)
+    return vn * np.exp(0.5 * logdet) * (sign > 0)
+
+
+def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, points=None,
+               margin=1e-7, solver="CLARABEL", progress=None, use_rate_pairs=True, scale=True, **unused):
+    if unused:
+        raise TypeError(f"corollary-3.1: unknown option(s) {', '.join(unused)}")
+    t_start = time.perf_counter()
+    say = progress or (lambda s: None)
+    n, m = model.n, model.m
+    box = param_box(model)
+    pts = np.atleast_2d(np.asarray(points, float)) if points is not None else make_grid(box, grid)
+    bas = make_basis(basis, model.parameters, box)
+    obj = _objective_spec(objective, model, pmax)
+    rho, rho_next, idx = rate_pairs(pts, box, model.rate_set, constant=bas.is_constant or not use_rate_pairs)
+    if not bas.is_constant and not use_rate_pairs:
+        rho_next = rho.copy()
+
+    tx, tu = scaling(model, box.center) if scale else (np.ones(n), np.ones(m))
+    Tx, Tu = np.diag(tx), np.diag(tu)
+    A, B = model.AB(pts)
+    As = A / tx[None, :, None] * tx[None, None, :]            # Tx^-1 A Tx
+    Bs = B / tx[None, :, None] * tu[None, None, :]            # Tx^-1 B Tu
+    L = chol_factor(model.Q) @ Tx                              # Q_s = L'L
+    Rh = np.linalg.cholesky(model.R).T @ Tu                    # R_s = Rh'Rh
+    umax = model.symmetric_input_bounds() / tu
+    xbar = model.scheduled_state_bounds()
+    if any(v <= 0 for v in xbar.values()):
+        bad = [model.states[j] for j, v in xbar.items() if v <= 0]
+        raise SynthesisError(f"the admissible set does not contain the origin in state(s) {', '.join(bad)}")
+
+    nb = bas.size
+    lay = Layout()
+    for i in range(nb):
+        lay.sym(f"Y{i}", n)
+        lay.full(f"X{i}", (m, n))
+    lay.scalar("alpha_tilde")
+    lay.scalar("t")
+    bv, bn, r = bas(pts), bas(rho_next), L.shape[0]
+    Ak, Bk, bk = As[idx], Bs[idx], bv[idx]
+    stackY = lambda v: np.array([v[f"Y{i}"] for i in range(nb)])  # noqa: E731
+    stackX = lambda v: np.array([v[f"X{i}"] for i in range(nb)])  # noqa: E731
+
+    def decrease(v):  # (3.16b) at every rate pair
+        Yc_, Xc_ = stackY(v), stackX(v)
+        Y = np.einsum("pi,irc->prc", bk, Yc_)
+        Yn = np.einsum("pi,irc->prc", bn, Yc_)
+        X = np.einsum("pi,irc->prc", bk, Xc_)
+        AYBX = Ak @ Y + Bk @ X
+        LY, RX = L @ Y, Rh @ X
+        P = len(Y)
+        Z = lambda a, b: np.zeros((P, a, b))  # noqa: E731
+        I = lambda a: np.broadcast_to(np.eye(a), (P, a, a))  # noqa: E731
+        T = lambda M: np.swapaxes(M, 1, 2)  # noqa: E731
+        return np.block([[Y, T(AYBX), T(LY), T(RX)],
+                         [AYBX, Yn, Z(n, r), Z(n, m)],
+                         [LY, Z(r, n), I(r), Z(r, m)],
+                         [RX, Z(m, n), Z(m, r), I(m)]])
+
+    def input_bound(i):  # (3.16c) at every grid point
+        def f(v):
+            Y = np.einsum("pi,irc->prc", bv, stackY(v))
+            Xi = np.einsum("pi,irc->prc", bv, stackX(v))[:, i:i + 1, :]
+            a = np.broadcast_to(v["alpha_tilde"] * umax[i] ** 2, (len(Y), 1, 1))
+            return np.block([[a, Xi], [np.swapaxes(Xi, 1, 2), Y]])
+        return f
+
+    def state_bound(v):  # (3.16d): alpha_tilde xbar_j^2 - e_j Y e_j' >= 0
+        Y = np.einsum("pi,irc->prc", bv, stackY(v))
+        return np.concatenate([v["alpha_tilde"] * (xb / tx[j]) ** 2 - Y[:, j, j] for j, xb in xbar.items()])
+
+    def y_above_t(v):  # (3.16e) with Remark 3.7's t: Y >= t I (in the original coordinates)
+        Y = np.einsum("pi,irc->prc", bv, stackY(v))
+        return Tx @ Y @ Tx - v["t"] * np.eye(n)
+
+    say(f"corollary-3.1: {len(pts)} grid points, {len(rho)} rate pairs, basis {bas.strings}, "
+        f"{(2 * n + r + m)}x{(2 * n + r + m)} LMIs")
+    prob = ConicProblem(lay)
+    wp = [{"rho": rho[p].tolist(), "rho_next": rho_next[p].tolist()} for p in range(len(rho))]
+    wk = [{"rho": q.tolist()} for q in pts]
+    prob.add_psd("decrease (3.16b)", decrease, wp, margin=margin)
+    for i in range(m):
+        if np.isfinite(umax[i]) and obj["kind"] != "max-t":
+            prob.add_psd(f"input bound (3.16c) {model.inputs[i]}", input_bound(i), wk)
+    if xbar and obj["kind"] != "max-t":
+        prob.add_nonneg("state bound (3.16d)", state_bound,
+                        [{**w, "state": model.states[j]} for j in xbar for w in wk])
+    prob.add_psd("Y >= t I (3.16e)", y_above_t, wk)
+    eps_t = 1e-12
+    t_min = 1.0 / obj["p_max"] if obj["kind"] == "pmax" else eps_t
+    prob.add_nonneg("t bound", lambda v: np.atleast_1d(v["t"] - t_min), [{"t_min": t_min}])
+    prob.add_nonneg("alpha_tilde >= 0", lambda v: np.atleast_1d(v["alpha_tilde"]), [{}])
+    if obj["kind"] == "pmax":
+        prob.set_objective(lambda v: v["alpha_tilde"])
+    elif obj["kind"] == "max-t":
+        # any certified P dominates the LQR Riccati solution, so t = lambda_min(Y) <= 1/lambda_max(P_LQR):
+        # a valid, non-binding cap that keeps the solver away from huge numbers
+        lq = lqr_at(*model.AB(box.center), model.Q, model.R)
+        t_cap = 2.0 / float(np.linalg.eigvalsh(lq[0]).max()) if lq is not None else 1e6
+        prob.add_nonneg("t cap", lambda v: np.atleast_1d(t_cap - v["t"]), [{"t_cap": t_cap}])
+        prob.set_objective(lambda v: -v["t"])
+    else:
+        prob.set_objective(lambda v: obj["a1"] * v["alpha_tilde"] - obj["a2"] * v["t"])
+    t_build = time.perf_counter() - t_start
+    say(f"  solving ({prob.families[0].count} decrease LMIs, build {t_build:.1f} s)")
+    z, info = prob.solve(solver=solver)
+    info["build_time_s"] = t_build
+    if z is None:
+        say("  infeasible or failed: diagnosing with a slack-relaxed re-solve")
+        raise SynthesisError(f"corollary-3.1: the LMI problem (3.16) is {info['status']}",
+                             diagnosis=diagnose_conic(prob, solver))
+    vals = prob.values(z)
+    objective_value = float(prob.c @ z)
+    Yc = [Tx @ vals[f"Y{i}"] @ Tx for i in range(nb)]
+    Xc = [Tu @ vals[f"X{i}"] @ Tx for i in range(nb)]
+    alpha_tilde = float(vals["alpha_tilde"])
+    log = []
+    if obj["kind"] == "remark-3.7" and objective_value > -1e-9 * max(1.0, obj["a1"] * alpha_tilde):
+        log.append("warning: the Remark 3.7 objective a1*alpha_tilde - a2*t is not negative at the optimum: "
+                   "a2/a1 is below the threshold inf alpha_tilde/lambda_min(Y), the problem degenerates "
+                   "(alpha_tilde -> 0, P -> infinity); raise a2/a1 or use the default p_max objective")
+    result = _result(model, bas, Yc, Xc, alpha_tilde, float(vals["t"]), pts, tu, xbar, umax * tu)
+    result["objective_value"] = objective_value
+    result["rate_pairs"] = bool(not bas.is_constant and use_rate_pairs)
+    settings = {"grid": None if points is not None else int(grid), "grid_points": pts.tolist(),
+                "basis": basis if isinstance(basis, str) else list(basis), "objective": obj,
+                "margin": margin, "solver": solver, "scaling": {"Tx": tx.tolist(), "Tu": tu.tolist()},
+                "rate_set": model.rate_set.tolist(), "rate_pairs_count": int(len(rho))}
+    info["total_time_s"] = time.perf_counter() - t_start
+    summary = {k: result[k] for k in ("alpha", "sigma_max_P", "cond_P", "volume_min")}
+    summary.update({"objective_value": result["objective_value"], "time_s": info["total_time_s"],
+                    "points": len(pts), "pairs": len(rho)})
+    return SynthesisOutcome("corollary-3.1", settings, result, info, summary, log)
+
+
+def _result(model, bas, Yc, Xc, alpha_tilde, t, pts, tu, xbar, umax):
+    from ..certificate import encode_pd
+    bv = bas(pts)
+    Yp = np.einsum("ki,irc->krc", bv, np.array(Yc))
+    ev = np.linalg.eigvalsh(Yp)
+    alpha = 1.0 / alpha_tilde if alpha_tilde > 0 else float("inf")
+    vols = ellipsoid_volume(alpha * Yp) if np.isfinite(alpha) else np.full(len(pts), np.inf)
+    return {
+        "Y": encode_pd(bas.strings, Yc),
+        "X": encode_pd(bas.strings, Xc),
+        "alpha": alpha,
+        "alpha_tilde": alpha_tilde,
+        "t": t,
+        "u_max": umax.tolist(),
+        "xbar": {"states": sorted(xbar), "values": [xbar[j] for j in sorted(xbar)]},
+        "sigma_max_P": float((1.0 / ev[:, 0]).max()),
+        "cond_P": float((ev[:, -1] / ev[:, 0]).max()),
+        "volume_min": float(np.min(vols)),
+        "volume_at": pts[int(np.argmin(vols))].tolist(),
+    }
