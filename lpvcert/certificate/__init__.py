@@ -27,6 +27,15 @@ class CertificateError(ValueError):
     """A certificate file is malformed, has the wrong schema, or its model hash does not hold."""
 
 
+class ModelHashMismatch(CertificateError):
+    """The embedded model does not match its recorded sha256: it was changed after certification.
+    ``cert`` and ``model`` (rebuilt from the embedded spec as it is now) are attached."""
+
+    def __init__(self, message, cert=None, model=None):
+        super().__init__(message)
+        self.cert, self.model = cert, model
+
+
 def lpvcert_version():
     from .. import __version__
     return __version__
@@ -171,12 +180,12 @@ def check(cert, path="<certificate>"):
     if not isinstance(mod, dict) or not {"name", "sha256", "spec"} <= set(mod):
         raise CertificateError(f"{path}: model: needs name, sha256 and spec")
     digest = spec_sha256(mod["spec"])
-    if digest != mod["sha256"]:
-        raise CertificateError(f"{path}: model.sha256: the embedded model does not match its hash "
-                               f"(recorded {mod['sha256'][:12]}..., computed {digest[:12]}...): "
-                               "the model was changed after certification")
     try:
         model = model_from_dict(mod["spec"], source=f"{path}: model.spec")
     except ModelError as exc:
         raise CertificateError(str(exc)) from None
+    if digest != mod["sha256"]:
+        raise ModelHashMismatch(f"{path}: model.sha256: the embedded model does not match its hash "
+                                f"(recorded {str(mod['sha256'])[:12]}..., computed {digest[:12]}...): "
+                                "the model was changed after certification", cert=cert, model=model)
     return cert, model

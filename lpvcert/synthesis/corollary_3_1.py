@@ -60,7 +60,8 @@ def ellipsoid_volume(shape_matrix):
 
 
 def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, points=None,
-               margin=1e-7, solver="CLARABEL", progress=None, use_rate_pairs=True, scale=True, **unused):
+               margin=1e-7, bound_margin=1e-6, solver="CLARABEL", progress=None, use_rate_pairs=True,
+               scale=True, **unused):
     if unused:
         raise TypeError(f"corollary-3.1: unknown option(s) {', '.join(unused)}")
     t_start = time.perf_counter()
@@ -81,8 +82,10 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
     Bs = B / tx[None, :, None] * tu[None, None, :]            # Tx^-1 B Tu
     L = chol_factor(model.Q) @ Tx                              # Q_s = L'L
     Rh = np.linalg.cholesky(model.R).T @ Tu                    # R_s = Rh'Rh
-    umax = model.symmetric_input_bounds() / tu
-    xbar = model.scheduled_state_bounds()
+    # strictness by explicit margins: the bounds (3.16c)/(3.16d) are imposed with a relative
+    # shrink of bound_margin, so the certified margins are positive, not zero up to rounding
+    umax = model.symmetric_input_bounds() / tu * (1.0 - bound_margin)
+    xbar = {j: v * (1.0 - bound_margin) for j, v in model.scheduled_state_bounds().items()}
     if any(v <= 0 for v in xbar.values()):
         bad = [model.states[j] for j, v in xbar.items() if v <= 0]
         raise SynthesisError(f"the admissible set does not contain the origin in state(s) {', '.join(bad)}")
@@ -177,12 +180,13 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
         log.append("warning: the Remark 3.7 objective a1*alpha_tilde - a2*t is not negative at the optimum: "
                    "a2/a1 is below the threshold inf alpha_tilde/lambda_min(Y), the problem degenerates "
                    "(alpha_tilde -> 0, P -> infinity); raise a2/a1 or use the default p_max objective")
-    result = _result(model, bas, Yc, Xc, alpha_tilde, float(vals["t"]), pts, tu, xbar, umax * tu)
+    result = _result(model, bas, Yc, Xc, alpha_tilde, float(vals["t"]), pts, tu,
+                     model.scheduled_state_bounds(), model.symmetric_input_bounds())
     result["objective_value"] = objective_value
     result["rate_pairs"] = bool(not bas.is_constant and use_rate_pairs)
     settings = {"grid": None if points is not None else int(grid), "grid_points": pts.tolist(),
                 "basis": basis if isinstance(basis, str) else list(basis), "objective": obj,
-                "margin": margin, "solver": solver, "scaling": {"Tx": tx.tolist(), "Tu": tu.tolist()},
+                "margin": margin, "bound_margin": bound_margin, "solver": solver, "scaling": {"Tx": tx.tolist(), "Tu": tu.tolist()},
                 "rate_set": model.rate_set.tolist(), "rate_pairs_count": int(len(rho))}
     info["total_time_s"] = time.perf_counter() - t_start
     summary = {k: result[k] for k in ("alpha", "sigma_max_P", "cond_P", "volume_min")}
