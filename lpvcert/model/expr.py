@@ -137,12 +137,9 @@ def parse_definitions(defs: Mapping[str, object], base: Mapping[str, sp.Expr], w
 # ---------------------------------------------------------------------------------------------
 # Numeric evaluation
 
-def _np_sinc(x):
-    # sympy's sinc is sin(x)/x (unnormalized); numpy's is sin(pi x)/(pi x)
-    return np.sinc(np.asarray(x) / np.pi)
-
-
-_NUMPY_MODULE = [{"sinc": _np_sinc}, "numpy"]
+# sympy's sinc is sin(x)/x (unnormalized); its numpy printer already emits numpy.sinc(x/pi)
+# (numpy's sinc is normalized), so no override is needed (tests/test_model.py checks the values)
+_NUMPY_MODULE = ["numpy"]
 
 
 class MatrixFunction:

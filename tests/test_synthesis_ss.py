@@ -1,0 +1,93 @@
+"""State-space terminal ingredients: Corollary 3.1 and Theorem 3.2 (synthesis + independent
+verification)."""
+import numpy as np
+import pytest
+import scipy.linalg as sla
+
+from conftest import lti_spec
+from lpvcert import certificate as C
+from lpvcert.certificate.certify import certify
+from lpvcert.model import load_model, model_from_dict
+from lpvcert.synthesis import SynthesisError, synthesize
+from lpvcert.verify import verify_certificate
+
+
+def _P(result, rho=None):
+    _, Yc = C.decode_pd(result["Y"])
+    return np.linalg.inv(Yc[0])
+
+
+def test_example_3_2_corollary_constant_verifies(examples):
+    m = load_model(examples / "example_3_2.toml")
+    cert, out, rounds = certify(m, "corollary-3.1", grid=5, basis="constant")
+    assert cert["verification"]["status"] == "verified"
+    assert cert["verification"]["min_margin"] > 0
+    assert out.result["volume_min"] > 1e-3
+    # terminal set inside the admissible box |x_j| <= 0.2 (3.16d), checked from the numbers
+    Y = C.decode_pd(out.result["Y"])[1][0]
+    assert np.sqrt(out.result["alpha"] * np.diag(Y)).max() <= 0.2 * (1 + 1e-9)
+
+
+def test_example_3_2_theorem_3_2_refinement_not_smaller(examples):
+    m = load_model(examples / "example_3_2.toml")
+    cert, out, _ = certify(m, "theorem-3.2", grid=5, basis="constant")
+    assert cert["verification"]["status"] == "verified"
+    r = out.result
+    assert r["volume_min"] >= r["volume_sequential"] * (1 - 1e-9)
+    # on this example the alternating refinement enlarges the region a lot (measured ~47x)
+    assert r["volume_min"] > 5 * r["volume_sequential"]
+    vols = [h["volume"] for h in r["refinement"]]
+    assert all(b >= a * (1 - 1e-6) for a, b in zip(vols, vols[1:]))
+
+
+def test_lti_certified_P_dominates_riccati():
+    m = model_from_dict(lti_spec())
+    out = synthesize(m, "corollary-3.1", grid=2, basis="constant")
+    A, B = m.AB(np.zeros(0))
+    P_lqr = sla.solve_discrete_are(A, B, m.Q + 1e-12 * np.eye(2), m.R)
+    P = _P(out.result)
+    # condition 4 with equality is the Riccati equation: any certified P is above P_LQR
+    assert np.linalg.eigvalsh(P - P_lqr).min() >= -1e-6 * np.abs(P_lqr).max()
+
+
+def test_adip_constant_and_affine_objective_and_sigma(examples):
+    m = load_model(examples / "adip.toml")
+    const = synthesize(m, "corollary-3.1", grid=5, basis="constant", objective="5,1e4")
+    aff = synthesize(m, "corollary-3.1", grid=5, basis="affine", objective="5,1e4")
+    # the constant ingredients are a special case of the affine ones: objective no worse, up to
+    # the interior-point solver's accuracy on this badly scaled plant (relative 1e-4)
+    assert aff.result["objective_value"] <= const.result["objective_value"] + 1e-4 * abs(const.result["objective_value"])
+    thesis = synthesize(m, "corollary-3.1", grid=5, basis="constant", objective="0.5,1e4")
+    # the thesis reports sigma_max(P) of order 1e6 for both (Section 3.5.1)
+    for out in (thesis, aff):
+        assert 1e5 < out.result["sigma_max_P"] < 1e7
+
+
+def test_adip_constant_certificate_verifies_after_refinement(examples):
+    m = load_model(examples / "adip.toml")
+    cert, out, rounds = certify(m, "corollary-3.1", grid=9, basis="constant", objective="0.5,1e4")
+    assert cert["verification"]["status"] == "verified", rounds
+    assert 1e5 < out.result["sigma_max_P"] < 1e7
+
+
+@pytest.mark.slow
+def test_adip_affine_certificate_verifies_after_refinement(examples):
+    m = load_model(examples / "adip.toml")
+    cert, out, rounds = certify(m, "corollary-3.1", grid=9, basis="affine", objective="5,1e4")
+    assert cert["verification"]["status"] == "verified", rounds
+    assert cert["verification"]["conditions"]["rate_consistency"]["ok"]
+
+
+def test_infeasible_problem_gets_a_diagnosis():
+    # an unstable mode that the input cannot reach: (3.16b) cannot hold anywhere
+    spec = lti_spec(matrices={"A": [["1.2", "0"], ["0", "0.5"]], "B": [["0"], ["1"]]})
+    m = model_from_dict(spec)
+    with pytest.raises(SynthesisError) as err:
+        synthesize(m, "corollary-3.1", grid=2, basis="constant")
+    assert "decrease (3.16b)" in err.value.diagnosis
+
+
+def test_remark_3_7_degenerate_weights_are_reported(examples):
+    m = load_model(examples / "example_3_2.toml")
+    out = synthesize(m, "corollary-3.1", grid=3, basis="constant", objective="1,1e-6")
+    assert any("threshold" in line for line in out.log)
