@@ -115,8 +115,8 @@ def _volume(ctx, Zc_s):
     return float(np.min(ellipsoid_volume(Z)))
 
 
-def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, solver="CLARABEL",
-               progress=None, refine=True, max_passes=8, tol=1e-3, **unused):
+def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_margin=1e-6,
+               solver="CLARABEL", progress=None, refine=True, max_passes=8, tol=1e-3, **unused):
     if unused:
         raise TypeError(f"theorem-3.2: unknown option(s) {', '.join(unused)}")
     t0 = time.perf_counter()
@@ -141,8 +141,9 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, solver
            "bv": bas(pts), "bn": bas(rho_next), "tx": tx,
            "As": A / tx[None, :, None] * tx[None, None, :], "Bs": B / tx[None, :, None] * tu[None, None, :],
            "L": chol_factor(model.Q) @ Tx, "Rh": np.linalg.cholesky(model.R).T @ Tu,
-           "umax": umax / tu, "inputs": [i for i in range(m) if np.isfinite(umax[i])],
-           "xbar": {j: xb / tx[j] for j, xb in model.scheduled_state_bounds().items()}}
+           # bounds imposed with a relative shrink (strictness by explicit margins)
+           "umax": umax / tu * (1 - bound_margin), "inputs": [i for i in range(m) if np.isfinite(umax[i])],
+           "xbar": {j: xb / tx[j] * (1 - bound_margin) for j, xb in model.scheduled_state_bounds().items()}}
     Tx_inv, Tu_inv = np.diag(1 / tx), np.diag(1 / tu)
     Ys = [Tx_inv @ Y @ Tx_inv for Y in Yc]                    # scaled coordinates
     Xs = [Tu_inv @ X @ Tx_inv for X in Xc]
@@ -225,7 +226,7 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, solver
         result["F"] = F_field
     settings = {"grid": None if points is not None else int(grid), "grid_points": pts.tolist(),
                 "basis": basis if isinstance(basis, str) else list(basis), "margin": margin, "solver": solver,
-                "refine": refine, "max_passes": max_passes, "tol": tol, "rate_set": model.rate_set.tolist(),
+                "bound_margin": bound_margin, "refine": refine, "max_passes": max_passes, "tol": tol, "rate_set": model.rate_set.tolist(),
                 "scaling": {"Tx": tx.tolist(), "Tu": tu.tolist()}}
     total = time.perf_counter() - t0
     solver_info = {"name": solve_info[-1]["name"], "version": solve_info[-1].get("version"),

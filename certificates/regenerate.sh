@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Regenerate the example certificates:  bash certificates/regenerate.sh
+# Each command synthesizes, verifies independently (with adaptive grid refinement) and writes
+# the certificate only when it verifies.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+run() { echo "+ lpvcert synthesize $*"; python3 -m lpvcert synthesize "$@" --quiet; }
+run examples/example_3_2.toml --method corollary-3.1 --basis constant --grid 5 --out certificates/example_3_2.corollary-3.1.json
+run examples/example_3_2.toml --method theorem-3.2 --basis constant --grid 5 --out certificates/example_3_2.theorem-3.2.json
+run examples/adip.toml --method corollary-3.1 --basis constant --grid 9 --objective 0.5,1e4 --out certificates/adip.corollary-3.1.constant.json
+run examples/adip.toml --method corollary-3.1 --basis affine --grid 9 --objective 5,1e4 --out certificates/adip.corollary-3.1.affine.json
