@@ -1,0 +1,29 @@
+"""The online qLMPC runtime: load a certificate, re-verify it, and run only what is certified.
+
+numpy, scipy and a QP solver only (DAQP for the condensed QP with box constraints, Clarabel's
+native API for the exact terminal ellipsoid); never cvxpy or lpvcert.synthesis.  Importing
+this package is cheap: the controller, the model layer and the solvers load on first use.
+
+    from lpvcert.runtime import Controller, simulate
+    ctrl = Controller.from_certificate("certificates/adip.json", horizon=40, iterations=2)
+    run = simulate(ctrl, x0, steps=300)
+"""
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "Controller": "controller", "StepResult": "controller", "ControllerError": "controller",
+    "CertificateRefused": "controller", "Terminal": "terminal", "StateConstraint": "constraints",
+    "simulate": "closedloop", "write_run": "closedloop", "closed_loop_cost": "closedloop",
+    "write_csv": "closedloop", "horizon_scan": "closedloop", "run_csv_text": "closedloop", "steady_state": "target",
+    "lqr_terminal": "target",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(f".{_EXPORTS[name]}", __name__), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,0 +1,260 @@
+"""Unit tests of lpvcert.runtime: prediction, QP, safety, refusal, import cost, CLI."""
+from __future__ import annotations
+
+import copy
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from lpvcert.model import load_model
+from lpvcert.runtime import Controller, StateConstraint, Terminal, lqr_terminal
+from lpvcert.runtime import prediction as pred
+from lpvcert.runtime.controller import CertificateRefused, NumpyKernel
+from lpvcert.runtime._numba import numba_available
+
+EX32 = "examples/example_3_2.toml"
+ADIP = "examples/adip.toml"
+BACKENDS = ["numpy"] + (["numba"] if numba_available() else [])
+
+
+@pytest.fixture(scope="module")
+def ex32():
+    return load_model(EX32)
+
+
+@pytest.fixture(scope="module")
+def adip():
+    return load_model(ADIP)
+
+
+# ---------------------------------------------------------------- prediction (3.5), (3.7)
+@settings(max_examples=25, deadline=None)
+@given(N=st.integers(1, 17), n=st.integers(1, 4), m=st.integers(1, 2), seed=st.integers(0, 10_000))
+def test_condense_matches_block_by_block(N, n, m, seed):
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(N, n, n)) * 0.7
+    B = rng.normal(size=(N, n, m))
+    Phi, Gam = pred.condense(A, B)
+    Phi0, Gam0 = pred.condense_naive(A, B)
+    assert np.allclose(Phi, Phi0, atol=1e-12, rtol=1e-10)
+    assert np.allclose(Gam, Gam0, atol=1e-12, rtol=1e-10)
+
+
+def test_qp_objective_is_the_cost(adip):
+    rng = np.random.default_rng(3)
+    k = NumpyKernel(adip)
+    N = 12
+    rho = rng.uniform(-0.5, 0.5, (N, 2))
+    A, B = k.AB(rho)
+    x0, U = rng.normal(size=4), rng.normal(size=(N, 1))
+    P = np.diag([5.0, 6, 7, 8])
+    xs, us = rng.normal(size=4), rng.normal(size=1)
+    for ref in ((None, None), (xs, us)):
+        H, g, c, free, Gam = k.build(rho, x0, adip.Q, adip.R, P, *ref)
+        X = (free.ravel() + Gam @ U.ravel()).reshape(N, 4)
+        J = pred.cost(x0, X, U, adip.Q, adip.R, P, *ref)
+        assert np.isclose(0.5 * U.ravel() @ H @ U.ravel() + g @ U.ravel() + c, J, rtol=1e-10)
+        assert np.allclose(X, _rollout(A, B, x0, U))
+
+
+def _rollout(A, B, x, U):
+    out = []
+    for i in range(len(U)):
+        x = A[i] @ x + B[i] @ U[i]
+        out.append(x)
+    return np.array(out)
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("path", [EX32, ADIP])
+def test_numba_kernel_equals_numpy(path):
+    from lpvcert.runtime._numba import NumbaKernel
+    m = load_model(path)
+    nk, k = NumbaKernel(m), NumpyKernel(m)
+    assert nk.exact, getattr(nk, "error", "")
+    rng = np.random.default_rng(0)
+    box = m.parameter_set
+    rho = rng.uniform(box[:, 0], box[:, 1], (25, m.n_rho))
+    x0 = rng.normal(size=m.n) * 0.1
+    P = np.eye(m.n) * 50
+    xs, us = rng.normal(size=m.n) * 0.1, rng.normal(size=m.m) * 0.1
+    for ref in ((None, None), (xs, us)):
+        for a, b in zip(k.build(rho, x0, m.Q, m.R, P, *ref), nk.build(rho, x0, m.Q, m.R, P, *ref)):
+            a, b = np.asarray(a), np.asarray(b)
+            assert np.allclose(a, b, rtol=1e-9, atol=1e-9 * max(1.0, np.abs(a).max()))
+
+
+# ---------------------------------------------------------------- terminal set: exact SOC
+def test_terminal_ellipsoid_is_exact(adip):
+    """The SOC solve matches a reference conic solve and keeps x_N in the set."""
+    cp = pytest.importorskip("cvxpy")
+    x0 = np.array([0.25, 0.05, 0.0, 0.0])
+    P = lqr_terminal(adip).at(None)["P"]
+    free = Controller(adip, 40, terminal=lqr_terminal(adip), iterations=1, terminal_constraint=False).step(x0)
+    term = lqr_terminal(adip, alpha=0.25 * free.X[-1] @ P @ free.X[-1])   # active at the box solution
+    ctrl = Controller(adip, 40, terminal=term, iterations=1)
+    r = ctrl.step(x0)
+    assert not r.flag and r.terminal_active
+    d = term.at(None)
+    assert r.X[-1] @ d["W"] @ r.X[-1] <= 1.0
+    # reference: the same QP (fixed scheduling) by cvxpy
+    ctrl.reset()
+    U0, X0, uN0 = ctrl._candidate(x0, None, None)
+    rho, rho_N = ctrl._schedule(x0, X0, U0, uN0)
+    H, g, c, free, Gam = ctrl.kernel.build(rho, x0, ctrl.Q, ctrl.R, d["P"], None, None)
+    U = cp.Variable(40)
+    xN = free[-1] + Gam[-4:] @ U
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(U, cp.psd_wrap(H)) + g @ U),
+                      [U <= 0.5, U >= -0.5, cp.sum_squares(d["L"].T @ xN) <= 1])
+    prob.solve(solver="CLARABEL")
+    from lpvcert.runtime.qp import solve_clarabel
+    Ur, status = solve_clarabel(H, g, ctrl.lb, ctrl.ub, soc=(d["L"], free[-1], Gam[-4:]))
+    assert status == "optimal"
+    f = lambda v: 0.5 * v @ H @ v + g @ v  # noqa: E731
+    assert f(Ur) <= prob.value + 1e-6 * abs(prob.value) + 1e-6
+    xr = free[-1] + Gam[-4:] @ Ur
+    assert xr @ d["W"] @ xr <= 1.0
+
+
+# ---------------------------------------------------------------- safety
+@pytest.mark.parametrize("certified", [True, False])
+def test_failed_qp_applies_candidate(ex32, monkeypatch, certified):
+    term = lqr_terminal(ex32, alpha=0.01)
+    ctrl = Controller(ex32, 8, terminal=term, iterations=2,
+                      certificate={"sha256": "0" * 64, "method": "corollary-3.1", "path": "x"} if certified else None)
+    r0 = ctrl.step([-0.05, -0.1])
+    assert not r0.flag
+    monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: (None, "infeasible"))
+    x1 = ex32.plant_step(np.array([-0.05, -0.1]), r0.u)
+    r1 = ctrl.step(x1)
+    assert "qp failed" in r1.flag
+    assert ("certified feasible candidate" in r1.flag) == certified
+    assert np.allclose(r1.u, r0.U[1])                      # the shifted sequence
+    assert np.all(np.isfinite(r1.u)) and abs(r1.u[0]) <= 0.1
+
+
+def test_nan_solution_never_returned(ex32, monkeypatch):
+    ctrl = Controller.uncertified(ex32, 6)
+    monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: (np.full(6, np.nan), "optimal"))
+    r = ctrl.step([0.1, 0.1])
+    assert np.all(np.isfinite(r.u)) and abs(r.u[0]) <= 0.1 and r.flag
+    monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: (np.full(6, 7.0), "optimal"))
+    r = ctrl.step([0.1, 0.1])
+    assert abs(r.u[0]) <= 0.1
+
+
+def test_uncertified_status(ex32):
+    ctrl = Controller.uncertified(ex32, 5)
+    assert not ctrl.status["certified"] and "uncertified" in ctrl.status["message"]
+    ctrl = Controller(ex32, 5, terminal=lqr_terminal(ex32, alpha=1e-3))
+    assert not ctrl.status["certified"]
+
+
+def test_state_constraint_in_qlpv_form(ex32):
+    """x1 >= -0.03 on the predictions (3.21); a nonlinear one x1^2 + x2^2 <= 0.2^2 (3.22)."""
+    lin = StateConstraint.linear([[-1.0, 0.0]], [0.03])
+    circ = StateConstraint(lambda X: (X ** 2).sum(1, keepdims=True), lambda X: 2 * X[:, None, :], [0.04])
+    ctrl = Controller.uncertified(ex32, 10, iterations=5, state_constraints=[lin, circ])
+    r = ctrl.step([0.05, 0.02])
+    assert not r.flag
+    assert r.X[:, 0].min() >= -0.03 - 1e-7
+    assert r.info["constraint_violation"] <= 1e-6
+
+
+# ---------------------------------------------------------------- certificates: refusal
+@pytest.fixture(scope="module")
+def ex32_cert(tmp_path_factory, ex32):
+    from lpvcert import certificate as C
+    from lpvcert.synthesis import synthesize
+    from lpvcert.verify import verify_certificate
+    out = synthesize(ex32, "corollary-3.1", grid=5, basis="constant")
+    cert = C.build("corollary-3.1", ex32, out.settings, out.result, {"status": "pending"}, out.solver)
+    cert["verification"] = verify_certificate(cert, ex32)
+    assert cert["verification"]["status"] == "verified"
+    path = tmp_path_factory.mktemp("cert") / "ex32.json"
+    C.write(path, cert)
+    return path, cert
+
+
+def test_refuses_tampered_certificates(ex32_cert, tmp_path):
+    path, cert = ex32_cert
+    ok = Controller.from_certificate(path, horizon=5)
+    assert ok.status["certified"]
+    bad_hash = copy.deepcopy(cert)
+    bad_hash["model"]["spec"]["cost"]["R"] = [[0.01]]
+    bad_alpha = copy.deepcopy(cert)
+    bad_alpha["result"]["alpha"] = 100 * cert["result"]["alpha"]
+    failed = copy.deepcopy(cert)
+    failed["verification"]["status"] = "failed"
+    for name, c, why in (("hash", bad_hash, "sha256"), ("alpha", bad_alpha, "verification failed"),
+                         ("failed", failed, "recorded verification")):
+        p = tmp_path / f"{name}.json"
+        p.write_text(json.dumps(c))
+        with pytest.raises(CertificateRefused, match=why):
+            Controller.from_certificate(p, horizon=5)
+
+
+# ---------------------------------------------------------------- import cost
+def test_import_is_cheap():
+    code = ("import sys, lpvcert.runtime as r; from lpvcert.runtime import Controller; "
+            "bad = [m for m in ('cvxpy', 'lpvcert.synthesis', 'clarabel', 'daqp', 'numba') if m in sys.modules]; "
+            "print(','.join(bad))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == ""
+
+
+def test_no_cvxpy_when_running(ex32_cert):
+    path, _ = ex32_cert
+    code = ("import sys; from lpvcert.runtime import Controller, simulate; "
+            f"c = Controller.from_certificate({str(path)!r}, horizon=4); simulate(c, [-0.05, -0.1], 3); "
+            "print([m for m in ('cvxpy', 'lpvcert.synthesis') if m in sys.modules])")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+# ---------------------------------------------------------------- CLI
+def test_cli_simulate(ex32_cert, tmp_path, capsys):
+    from lpvcert.cli import main
+    path, _ = ex32_cert
+    out = tmp_path / "run.json"
+    csvp = tmp_path / "run.csv"
+    assert main(["simulate", str(path), "--x0", "-0.05", "-0.1", "--steps", "20", "--horizon", "6",
+                 "--out", str(out), "--csv", str(csvp)]) == 0
+    run = json.loads(out.read_text())
+    assert run["schema"] == "lpvcert.run/1" and run["certificate"] and run["horizon"] == 6
+    assert len(run["t"]) == 20 and len(run["x"]) == 21 and len(run["u"]) == 20
+    assert len(run["step_time_s"]) == len(run["step_cpu_s"]) == len(run["flags"]) == 20
+    assert {"cost", "cost_decrease_ok", "terminal_ok"} <= set(run["monitors"])
+    assert len(csvp.read_text().splitlines()) == 21
+    capsys.readouterr()
+    assert main(["simulate", str(path), "--x0", "-0.05", "-0.1", "--horizon-scan", "15", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["horizon_scan"]["horizon"] is not None
+
+
+def test_cli_bad_input(ex32_cert, tmp_path, capsys):
+    from lpvcert.cli import main
+    path, _ = ex32_cert
+    assert main(["simulate", str(path), "--x0", "1", "--steps", "3"]) == 2
+    assert main(["simulate", EX32, "--x0", "0.1", "0.1", "--steps", "3"]) == 2      # model needs the flag
+    assert main(["simulate", str(tmp_path / "nope.json"), "--x0", "0", "0"]) == 2
+    bad = tmp_path / "bad.json"
+    c = json.loads(path.read_text())
+    c["result"]["alpha"] *= 100
+    bad.write_text(json.dumps(c))
+    assert main(["simulate", str(bad), "--x0", "0", "0", "--steps", "2"]) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "refused" in err
+
+
+def test_cli_model_uncertified(tmp_path):
+    from lpvcert.cli import main
+    out = tmp_path / "run.json"
+    assert main(["simulate", EX32, "--no-terminal-constraint", "--x0", "-0.05", "-0.1", "--steps", "10",
+                 "--horizon", "8", "--out", str(out)]) == 0
+    run = json.loads(out.read_text())
+    assert run["certificate"] is None and run["certified"] is False
