@@ -1,0 +1,101 @@
+"""HTML and PDF reports of certificates and their closed-loop runs.
+
+    from lpvcert import report
+    doc = report.build(cert, model, runs=[...], cert_path="certificates/x.json")
+    report.write(doc, "reports/x.html")           # or .pdf / fmt="pdf"
+    report.make("certificates/x.json", runs=["run.json"], fmt="html", out=None) -> path
+
+The report is plain data (lpvcert.report.doc) rendered by lpvcert.report.html (one
+self-contained file: inline CSS, figures as base64 PNG, MathML for the equations, no scripts)
+and lpvcert.report.pdf (matplotlib's PdfPages: text pages and vector figures).
+"""
+from __future__ import annotations
+
+import os
+
+from ..certificate import file_sha256, read as read_certificate
+from . import content as CT
+from . import doc as D
+from . import ingredients as ingr
+from .runs import RunError, annotate, load_run, run_section
+
+FORMATS = ("html", "pdf")
+__all__ = ["build", "write", "make", "close", "RunError", "FORMATS", "default_out"]
+
+
+def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None):
+    """The report of a checked certificate (and run dicts) as a doc (plain data)."""
+    ing = ingr.Ingredients(cert, getattr(model, "parameters", []))
+    box, pts = ingr.report_grid(model, per_axis=grid, budget=1681)
+    ctx = CT.context_of(cert, model, ing, pts)
+    margins = CT.margins_of(cert, model, ing, pts)
+    runs = [annotate(dict(r), cert_sha, cert["model"]["sha256"]) for r in runs]
+    method = cert["method"]
+    title = CT.METHOD_INFO.get(method, (method,))[0].split(" — ")[0]
+    sections = [
+        D.section("verdict", "Verdict", [CT.verdict(cert, model, ing, ctx)]),
+        CT.model_section(model),
+        CT.method_section(cert),
+        CT.results_section(cert, model, ing, ctx),
+        CT.verification_section(cert, margins, ctx),
+    ]
+    figs = CT.certificate_figures(cert, model, ing, margins, ctx)
+    if figs:
+        sections.append(D.section("figures", "Figures", figs))
+    rs = run_section(runs, cert, model, ing, ctx)
+    if rs:
+        sections.append(rs)
+    sections.append(CT.provenance_section(cert, cert_path or "—", cert_sha or "—", model))
+    return {"title": f"lpvcert certificate report: {model.name}", "subtitle": f"{method} ({title})",
+            "status": CT.status_of(cert), "sections": [s for s in sections if s],
+            "created": cert.get("created")}
+
+
+def figures_of(doc):
+    return [b["figure"] for s in doc["sections"] for b in s["blocks"] if b.get("kind") == "figure"]
+
+
+def close(doc):
+    """Free the matplotlib figures of a doc."""
+    import matplotlib.pyplot as plt
+    for f in figures_of(doc):
+        plt.close(f)
+
+
+def write(doc, path, fmt=None):
+    fmt = fmt or os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "html"
+    if fmt == "html":
+        from .html import render
+        from ..certificate import atomic_write_text
+        atomic_write_text(path, render(doc))
+    elif fmt == "pdf":
+        from .pdf import render_pdf
+        render_pdf(doc, path)
+    else:
+        raise ValueError(f"unknown report format {fmt!r} (html or pdf)")
+    _readable(path)
+    return os.fspath(path)
+
+
+def _readable(path):
+    """Reports are for reading: rw-r--r-- (less the umask), not the 0600 of a temporary file."""
+    mask = os.umask(0)
+    os.umask(mask)
+    os.chmod(path, 0o644 & ~mask)
+
+
+def default_out(cert_path, fmt):
+    base = os.path.splitext(os.path.basename(os.fspath(cert_path)))[0]
+    return os.path.join(os.path.dirname(os.fspath(cert_path)), f"{base}.{fmt}")
+
+
+def make(cert_path, runs=(), fmt="html", out=None, grid=None):
+    """Read and check a certificate (and run files), write its report; returns the path."""
+    cert, model = read_certificate(cert_path)
+    run_dicts = [load_run(p) for p in runs]
+    doc = build(cert, model, run_dicts, cert_path=os.fspath(cert_path), cert_sha=file_sha256(cert_path), grid=grid)
+    try:
+        return write(doc, out or default_out(cert_path, fmt), fmt)
+    finally:
+        close(doc)
+

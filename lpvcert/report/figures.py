@@ -1,0 +1,476 @@
+"""The report's figures (matplotlib, Agg backend).  Each builder returns a matplotlib Figure
+(or None when the certificate has nothing to draw); the geometry each figure shows is kept on
+``fig.lpvcert`` (plain data) so tests can check it numerically."""
+from __future__ import annotations
+
+import itertools
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+from . import ingredients as ingr  # noqa: E402
+from .margins import MAPS, worst_point  # noqa: E402
+
+COLORS = ["#1f5fa8", "#c0392b", "#2e8b57", "#8e44ad", "#d4820f", "#17a2b8", "#6c757d", "#b5651d", "#e83e8c"]
+BOUND = dict(color="#444444", ls="--", lw=1.0)
+plt.rcParams.update({"font.size": 9, "axes.titlesize": 9, "axes.labelsize": 9, "legend.fontsize": 7.5,
+                     "figure.dpi": 100, "savefig.dpi": 130, "axes.grid": True, "grid.alpha": 0.3})
+
+
+def new_figure(rows, cols, width=7.2, cell=3.0, **kw):
+    fig, axes = plt.subplots(rows, cols, figsize=(width, cell * rows + 0.6), squeeze=False, **kw)
+    fig.lpvcert = {}
+    return fig, axes
+
+
+def _grid_shape(count):
+    cols = min(count, 3)
+    return (count + cols - 1) // cols, cols
+
+
+# ---------------------------------------------------------------- terminal sets
+def plot_planes(n, priority, limit=4):
+    """Planes (i, j) to project on: pairs of the first `limit` coordinates in priority order
+    (scheduled states first)."""
+    order = list(dict.fromkeys(list(priority) + list(range(n))))[:limit]
+    return [tuple(sorted(p)) for p in itertools.combinations(order, 2)]
+
+
+def _box_lines(ax, i, j, bounds, label):
+    """The admissible set's bounds on coordinates i, j (dashed); bounds {index: xbar}."""
+    drawn = False
+    for axis, k in ((0, i), (1, j)):
+        b = bounds.get(k)
+        if b is None or not np.isfinite(b):
+            continue
+        for s in (-b, b):
+            if axis == 0:
+                ln = ax.axvline(s, **BOUND)
+            else:
+                ln = ax.axhline(s, **BOUND)
+            ln.set_gid(f"bound:{k}")
+            if not drawn:
+                ln.set_label(label)
+                drawn = True
+
+
+def terminal_sets(ing, names, bounds, family, family_labels, planes, center=None, title=None):
+    """Projections of the terminal set(s) on each plane, with the admissible set's bounds.
+
+    family: parameter points (K, d) at which E(rho) is drawn; bounds: {state index: xbar}."""
+    if not planes:
+        return None
+    rows, cols = _grid_shape(len(planes))
+    fig, axes = new_figure(rows, cols, cell=2.6 if cols == 3 else 3.2)
+    E = ing.shape_matrix(family)
+    c = np.zeros(E.shape[-1]) if center is None else np.asarray(center, float)
+    data = {"planes": planes, "shape_matrices": E, "center": c, "family": family, "extents": {}}
+    for ax, (i, j) in zip(axes.flat, planes):
+        span = [0.0, 0.0]
+        for k, Ek in enumerate(E):
+            S = ingr.projection(Ek, i, j)
+            pts = ingr.ellipse_points(S, c[[i, j]])
+            lw, style = (1.8, "-") if k == len(E) - 1 else (1.0, "-")
+            ln, = ax.plot(pts[:, 0], pts[:, 1], style, lw=lw, color=COLORS[k % len(COLORS)],
+                          label=family_labels[k] if len(E) > 1 else "terminal set")
+            ln.set_gid(f"ellipse:{k}:{i}:{j}")
+            span = [max(span[0], abs(pts[:, 0] - 0).max()), max(span[1], abs(pts[:, 1]).max())]
+            data["extents"][(k, i, j)] = (ingr.extent(S, 0), ingr.extent(S, 1))
+        _box_lines(ax, i, j, bounds, "admissible set $\\mathcal{P}_x$")
+        bx = [bounds.get(i, np.nan), bounds.get(j, np.nan)]
+        lim = [np.nanmax([span[0], bx[0]]) * 1.12, np.nanmax([span[1], bx[1]]) * 1.12]
+        ax.set_xlim(-lim[0] + c[i], lim[0] + c[i]) if np.isfinite(lim[0]) and lim[0] > 0 else None
+        ax.set_ylim(-lim[1] + c[j], lim[1] + c[j]) if np.isfinite(lim[1]) and lim[1] > 0 else None
+        ax.plot([c[i]], [c[j]], "k+", ms=6)
+        _zoom_if_tiny(ax, E, c, i, j, lim)
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+        ax.ticklabel_format(style="sci", scilimits=(-3, 3))
+    for ax in list(axes.flat)[len(planes):]:
+        ax.set_visible(False)
+    rows = _shared_legend(fig, axes.flat[0])
+    if title:
+        fig.suptitle(title, fontsize=9.5)
+    fig.tight_layout(rect=(0, 0, 1, 1 - (0.15 + 0.17 * rows) / fig.get_size_inches()[1]))
+    fig.lpvcert = data
+    return fig
+
+
+def _zoom_if_tiny(ax, E, c, i, j, lim, ratio=0.08):
+    """An inset that magnifies the sets when they are tiny against the admissible set."""
+    ext = [max(np.sqrt(Ek[i, i]) for Ek in E), max(np.sqrt(Ek[j, j]) for Ek in E)]
+    if not all(np.isfinite(lim)) or (ext[0] > ratio * lim[0] and ext[1] > ratio * lim[1]):
+        return None
+    ins = ax.inset_axes([0.6, 0.6, 0.38, 0.38])
+    for k, Ek in enumerate(E):
+        pts = ingr.ellipse_points(ingr.projection(Ek, i, j), c[[i, j]])
+        ins.plot(pts[:, 0], pts[:, 1], lw=1.6 if k == len(E) - 1 else 0.9, color=COLORS[k % len(COLORS)])
+    ins.set_xlim(c[i] - 1.15 * ext[0], c[i] + 1.15 * ext[0])
+    ins.set_ylim(c[j] - 1.15 * ext[1], c[j] + 1.15 * ext[1])
+    ins.tick_params(labelsize=5.5)
+    ins.ticklabel_format(style="sci", scilimits=(-2, 2))
+    ins.xaxis.get_offset_text().set_fontsize(5.5)
+    ins.yaxis.get_offset_text().set_fontsize(5.5)
+    ins.set_title(f"zoom ×{min(lim[0] / ext[0], lim[1] / ext[1]):.0f}", fontsize=6, pad=2)
+    ins.set_facecolor("#fbfbfd")
+    return ins
+
+
+def translated_family(ing, names, plane, centers, ref_box, bounds):
+    """Figure 5.2 / 5.3b: the terminal set translated to set points r of R, projected on the
+    plane of two latent output coordinates, with the box R and the admissible bounds."""
+    i, j = plane
+    E = ing.shape_matrix(np.zeros((1, len(ing.parameters))))[0]
+    S = ingr.projection(E, i, j)
+    fig, axes = new_figure(1, 1, width=5.4, cell=4.2)
+    ax = axes[0, 0]
+    (a, b), (c, d) = ref_box
+    ax.fill([a, b, b, a], [c, c, d, d], color="#2e8b57", alpha=0.12, label="admissible set points R")
+    for k, r in enumerate(centers):
+        pts = ingr.ellipse_points(S, r)
+        ln, = ax.plot(pts[:, 0], pts[:, 1], color=COLORS[k % len(COLORS)], lw=1.3,
+                      label="terminal set translated to r" if k == 0 else None)
+        ln.set_gid(f"ellipse:{k}:{i}:{j}")
+        ax.plot(*r, "+", color=COLORS[k % len(COLORS)], ms=6)
+    _box_lines(ax, i, j, bounds, "admissible set Pᵧ")
+    ax.set_xlabel(names[i])
+    ax.set_ylabel(names[j])
+    _shared_legend(fig, ax)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.lpvcert = {"plane": plane, "centers": [np.asarray(r) for r in centers], "shape_matrix": S}
+    return fig
+
+
+def _shared_legend(fig, ax):
+    h, lab = ax.get_legend_handles_labels()
+    uniq = dict(zip(lab, h))
+    if not uniq:
+        return 0
+    ncol = min(len(uniq), 3 if len(uniq) > 4 else 5)
+    fig.legend(uniq.values(), uniq.keys(), loc="upper center", ncol=ncol, frameon=False, bbox_to_anchor=(0.5, 1.0))
+    return -(-len(uniq) // ncol)
+
+
+# ---------------------------------------------------------------- margin maps
+def margin_maps(margins, params, synth_points=None):
+    """Heat maps over the first two parameters (worst over the others) of each margin
+    (>= 0 holds): red where a condition fails, the zero level as a black line."""
+    kinds = [k for k in MAPS if k in margins]
+    pts = np.asarray(margins["points"], float)
+    d = pts.shape[1]
+    if not kinds or d == 0:
+        return None
+    rows, cols = (2, 2) if len(kinds) == 4 else _grid_shape(len(kinds))
+    fig, axes = new_figure(rows, cols, cell=2.9 if cols == 3 else 3.2)
+    fig.lpvcert = {"kinds": kinds, "worst": {}}
+    for ax, kind in zip(axes.flat, kinds):
+        vals = np.asarray(margins[kind], float)
+        w = worst_point(vals)
+        if d == 1:
+            order = np.argsort(pts[:, 0])
+            ax.plot(pts[order, 0], vals[order], color=COLORS[0])
+            ax.axhline(0.0, **BOUND)
+            ax.set_xlabel(params[0])
+            if w is not None:
+                ax.plot(pts[w, 0], vals[w], "kx", ms=7)
+        else:
+            xs, ys, Z = _reduce_2d(pts, vals)
+            mesh = ax.pcolormesh(xs, ys, Z.T, shading="nearest", **_colors(Z))
+            cb = fig.colorbar(mesh, ax=ax, fraction=0.046, pad=0.03, format="%.3g")
+            cb.ax.tick_params(labelsize=7)
+            if np.nanmin(Z) < 0.0 < np.nanmax(Z):
+                ax.contour(xs, ys, Z.T, levels=[0.0], colors="black", linewidths=1.2)
+            if synth_points is not None and len(synth_points):
+                sp = np.asarray(synth_points, float)
+                ax.plot(sp[:, 0], sp[:, 1], ".", color="white", ms=3.5, mec="black", mew=0.4)
+            if w is not None and np.ptp(vals[np.isfinite(vals)]) > 1e-9 * max(1.0, np.nanmax(np.abs(vals))):
+                ax.plot(pts[w, 0], pts[w, 1], "x", color="black", ms=8, mew=2)
+            ax.set_xlabel(params[0])
+            ax.set_ylabel(params[1])
+            ax.grid(False)
+        worst = None if w is None else float(vals[w])
+        fig.lpvcert["worst"][kind] = (worst, None if w is None else pts[w].tolist())
+        ax.set_title(f"{MAPS[kind]}\nsmallest {worst:.4g}" if worst is not None else MAPS[kind])
+    for ax in list(axes.flat)[len(kinds):]:
+        ax.set_visible(False)
+    fig.tight_layout()
+    return fig
+
+
+def _colors(Z):
+    """Red-yellow-green centred on 0 when the map has negative values, else greens."""
+    from matplotlib.colors import TwoSlopeNorm
+    lo, hi = np.nanmin(Z), np.nanmax(Z)
+    if lo < 0:
+        return {"cmap": "RdYlGn", "norm": TwoSlopeNorm(vmin=lo, vcenter=0.0, vmax=max(hi, 1e-12 + abs(lo) * 1e-3))}
+    return {"cmap": "YlGn", "vmin": 0.0, "vmax": hi if hi > 0 else 1.0}
+
+
+def _reduce_2d(pts, vals):
+    """Values on the grid of the first two parameters, the minimum over the others."""
+    xs = np.unique(np.round(pts[:, 0], 12))
+    ys = np.unique(np.round(pts[:, 1], 12))
+    Z = np.full((len(xs), len(ys)), np.inf)
+    ix = np.searchsorted(xs, np.round(pts[:, 0], 12))
+    iy = np.searchsorted(ys, np.round(pts[:, 1], 12))
+    np.minimum.at(Z, (ix, iy), vals)
+    Z[~np.isfinite(Z)] = np.nan
+    return xs, ys, Z
+
+
+# ---------------------------------------------------------------- closed loop
+def _steps(run):
+    x = np.asarray(run["x"], float)
+    u = np.asarray(run["u"], float)
+    if u.ndim == 1:
+        u = u[:, None]
+    if x.ndim == 1:
+        x = x[:, None]
+    t = np.asarray(run.get("t") or np.arange(len(u)) * float(run.get("Ts") or 1.0), float)
+    Ts = float(run.get("Ts") or (t[1] - t[0] if len(t) > 1 else 1.0))
+    tx = np.append(t, t[-1] + Ts) if len(x) == len(t) + 1 else t[:len(x)]
+    return t, tx, x, u
+
+
+def closed_loop_states(runs, labels, names, bounds):
+    """States over time, one panel per state (at most 8), bounds dashed."""
+    if not runs:
+        return None
+    n = np.asarray(runs[0]["x"]).shape[-1] if np.ndim(runs[0]["x"]) == 2 else 1
+    shown = list(range(min(n, 8)))
+    rows, cols = (len(shown) + 1) // 2, 2 if len(shown) > 1 else 1
+    fig, axes = new_figure(rows, cols, cell=2.0)
+    for r, (run, lab) in enumerate(zip(runs, labels)):
+        t, tx, x, u = _steps(run)
+        for ax, j in zip(axes.flat, shown):
+            ax.plot(tx, x[:, j], color=COLORS[r % len(COLORS)], lw=1.2, label=lab)
+    for ax, j in zip(axes.flat, shown):
+        b = bounds.get(j)
+        if b is not None and np.isfinite(b):
+            ax.axhline(b, **BOUND, label="bound")
+            ax.axhline(-b, **BOUND)
+        ax.set_ylabel(names[j] if j < len(names) else f"x{j + 1}")
+    for ax in list(axes.flat)[len(shown):]:
+        ax.set_visible(False)
+    for ax in axes[-1]:
+        ax.set_xlabel("t")
+    _shared_legend(fig, axes.flat[0])
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    return fig
+
+
+def closed_loop_inputs(runs, labels, input_names, input_bounds):
+    """Inputs (with their bounds), the cost monitor and the boolean monitors."""
+    if not runs:
+        return None
+    m = np.asarray(runs[0]["u"]).shape[-1] if np.ndim(runs[0]["u"]) == 2 else 1
+    fig, axes = new_figure(m + 2, 1, cell=1.7)
+    for r, (run, lab) in enumerate(zip(runs, labels)):
+        t, tx, x, u = _steps(run)
+        col = COLORS[r % len(COLORS)]
+        for i in range(m):
+            axes[i, 0].step(t, u[:, i], where="post", color=col, lw=1.2, label=lab)
+        mon = run.get("monitors") or {}
+        cost = np.asarray(mon.get("cost", []), float)
+        if cost.size:
+            ax = axes[m, 0]
+            ok = cost[np.isfinite(cost)]
+            ax.plot(t[:len(cost)], cost, color=col, lw=1.2)
+            if ok.size and ok.min() > 0:
+                ax.set_yscale("log")
+        _bool_monitors(axes[m + 1, 0], t, mon, run.get("flags"), r, len(runs))
+    for i in range(m):
+        lo, hi = input_bounds[i]
+        for v in (lo, hi):
+            if np.isfinite(v):
+                axes[i, 0].axhline(v, **BOUND)
+        axes[i, 0].set_ylabel(input_names[i] if i < len(input_names) else f"u{i + 1}")
+    axes[m, 0].set_ylabel("cost J(k)")
+    axes[-1, 0].set_xlabel("t")
+    _shared_legend(fig, axes[0, 0])
+    fig.tight_layout(rect=(0, 0, 1, 0.95))
+    return fig
+
+
+def is_check(name):
+    """A boolean monitor that must hold (…_ok, rho_in_P); others (e.g. terminal_active) only inform."""
+    return name.endswith("_ok") or "_in_" in name or name == "fallback flag"
+
+
+def _bool_monitors(ax, t, mon, flags, r, count):
+    """One row per boolean monitor (and the fallback flags): checks green when they hold and
+    red when violated; informative flags grey where true."""
+    names = [k for k, v in mon.items() if isinstance(v, list) and any(isinstance(e, bool) for e in v)
+             and all(isinstance(e, bool) or e is None for e in v)]
+    rows = names + (["fallback flag"] if flags else [])
+    for q, name in enumerate(rows):
+        vals = [not bool(f) for f in flags] if name == "fallback flag" else mon[name]
+        y = q + (r - (count - 1) / 2) * 0.8 / max(count, 1)
+        good = np.array([v is True for v in vals])
+        bad = np.array([v is False for v in vals])
+        tt = t[:len(vals)]
+        if is_check(name):
+            ax.plot(tt[good], np.full(good.sum(), y), "|", color="#2e8b57", ms=6)
+            ax.plot(tt[bad], np.full(bad.sum(), y), "x", color="#c0392b", ms=6)
+        else:
+            ax.plot(tt[good], np.full(good.sum(), y), ".", color="#6c757d", ms=4)
+    ax.set_yticks(range(len(rows)))
+    ax.set_yticklabels(rows)
+    ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
+    ax.grid(False)
+    ax.set_title("monitors (| holds, x violated; grey dot: flag true)", loc="left")
+
+
+def predicted_trajectory(ing, run, names, bounds, plane, rho_of):
+    """Figure 3.8b: the prediction at k = 0 and the terminal set it must reach, with the
+    closed-loop path, on one plane."""
+    pred = prediction_k0(run)
+    i, j = plane
+    t, tx, x, u = _steps(run)
+    fig, axes = new_figure(1, 1, width=5.2, cell=4.0)
+    ax = axes[0, 0]
+    ax.plot(x[:, i], x[:, j], "-", color="#6c757d", lw=1.0, label="closed loop")
+    ax.plot(x[0, i], x[0, j], "ko", ms=4, label="x(0)")
+    data = {"plane": plane}
+    if pred is not None:
+        ax.plot(pred[:, i], pred[:, j], "o-", color=COLORS[0], ms=2.5, lw=1.3, label="prediction at k = 0")
+        ax.plot(pred[-1, i], pred[-1, j], "s", color=COLORS[0], ms=5)
+        data["prediction"] = pred
+    if ing.has_set:
+        xN = pred[-1] if pred is not None else x[-1]
+        rho = rho_of(xN)
+        E = ing.shape_matrix(np.atleast_2d(rho))[0]
+        c = ing.center if ing.center is not None else np.zeros(E.shape[0])
+        pts = ingr.ellipse_points(ingr.projection(E, i, j), c[[i, j]])
+        ln, = ax.plot(pts[:, 0], pts[:, 1], color=COLORS[1], lw=1.8, label="terminal set at ρ(x_N)")
+        ln.set_gid(f"ellipse:0:{i}:{j}")
+        data["shape_matrix"] = E
+    _box_lines(ax, i, j, bounds, "admissible set")
+    ax.set_xlabel(names[i])
+    ax.set_ylabel(names[j])
+    _shared_legend(fig, ax)
+    fig.tight_layout(rect=(0, 0, 1, 0.88))
+    fig.lpvcert = data
+    return fig
+
+
+def prediction_k0(run):
+    """The predicted state sequence at k = 0 from a run file, if it carries one:
+    run["predictions"] as {"x": [K][N+1][n]} or a list [K][N+1][n], or run["prediction_k0"]."""
+    p = run.get("prediction_k0")
+    if p is None:
+        p = run.get("predictions")
+        if isinstance(p, dict):
+            p = p.get("X") or p.get("x") or p.get("states")
+        if isinstance(p, list) and p:
+            p = p[0]
+    try:
+        arr = np.asarray(p, float)
+    except (TypeError, ValueError):
+        return None
+    if arr.ndim != 2 or len(arr) < 1:
+        return None
+    x0 = np.asarray(run["x"][0], float)
+    if arr.shape[1] == x0.size and (len(arr) == run.get("horizon") or not np.allclose(arr[0], x0)):
+        arr = np.vstack([x0[None, :], arr])          # the runtime stores x(k+1..k+N): prepend x(k)
+    return arr if len(arr) > 1 else None
+
+
+def translated_sets(ing, run, names, plane, centers):
+    """Figure 5.3b: the terminal set translated to each set point, with the path on one plane."""
+    i, j = plane
+    t, tx, x, u = _steps(run)
+    fig, axes = new_figure(1, 1, width=5.2, cell=4.0)
+    ax = axes[0, 0]
+    ax.plot(x[:, i], x[:, j], "-", color="#6c757d", lw=1.0, label="closed loop")
+    E = ing.shape_matrix(np.zeros((1, len(ing.parameters))))[0]
+    data = {"plane": plane, "centers": [], "shape_matrix": E}
+    for k, c in enumerate(centers):
+        c = np.asarray(c, float)
+        pts = ingr.ellipse_points(ingr.projection(E, i, j), c[[i, j]])
+        ln, = ax.plot(pts[:, 0], pts[:, 1], color=COLORS[k % len(COLORS)], lw=1.4,
+                      label="translated terminal sets" if k == 0 else None)
+        ln.set_gid(f"ellipse:{k}:{i}:{j}")
+        ax.plot(c[i], c[j], "+", color=COLORS[k % len(COLORS)], ms=7)
+        data["centers"].append(c)
+    ax.set_xlabel(names[i])
+    ax.set_ylabel(names[j])
+    _shared_legend(fig, ax)
+    fig.tight_layout(rect=(0, 0, 1, 0.9))
+    fig.lpvcert = data
+    return fig
+
+
+# ---------------------------------------------------------------- Theorem 7.1
+def dissipation_region(P, names, bounds, planes):
+    """The region the certificate covers (the state box where rho lies in P) and the largest
+    level set {x'Px <= c} inside it, on each plane."""
+    if not planes:
+        return None
+    Pi = np.linalg.inv(P)
+    idx = [j for j in bounds if np.isfinite(bounds[j])]
+    c = min(bounds[j] ** 2 / Pi[j, j] for j in idx) if idx else None
+    rows, cols = _grid_shape(len(planes))
+    fig, axes = new_figure(rows, cols, cell=2.8 if cols == 3 else 3.4)
+    fig.lpvcert = {"level": c, "planes": planes}
+    for ax, (i, j) in zip(axes.flat, planes):
+        bi, bj = bounds.get(i, np.nan), bounds.get(j, np.nan)
+        if np.isfinite(bi) and np.isfinite(bj):
+            ax.fill([-bi, bi, bi, -bi], [-bj, -bj, bj, bj], color="#2e8b57", alpha=0.15,
+                    label="certified region (ρ ∈ P)")
+        _box_lines(ax, i, j, bounds, None)
+        if c is not None:
+            pts = ingr.ellipse_points(c * Pi[np.ix_([i, j], [i, j])])
+            ln, = ax.plot(pts[:, 0], pts[:, 1], color=COLORS[0], lw=1.6, label="largest level set of V inside")
+            ln.set_gid(f"ellipse:0:{i}:{j}")
+        ax.set_xlabel(names[i])
+        ax.set_ylabel(names[j])
+    for ax in list(axes.flat)[len(planes):]:
+        ax.set_visible(False)
+    _shared_legend(fig, axes.flat[0])
+    fig.tight_layout(rect=(0, 0, 1, 0.92))
+    return fig
+
+
+def horizon_scan(scan, alternative=None):
+    """The LMI's best level t* (feasible iff > 0) against the horizon N, or feasibility alone;
+    `alternative` another scan (e.g. the other plant-parameter option) drawn beside it."""
+    series = [("certificate", scan)] + ([("alternative", alternative)] if alternative else [])
+    fig, axes = new_figure(1, 1, width=6.0, cell=2.8)
+    ax = axes[0, 0]
+    data = {}
+    for s_i, (name, rows) in enumerate(series):
+        rows = [r for r in rows if isinstance(r, dict) and ("N" in r or "horizon" in r)]
+        if not rows:
+            continue
+        N = np.array([r.get("N", r.get("horizon")) for r in rows], float)
+        ok = np.array([bool(r.get("feasible", r.get("ok", False))) for r in rows])
+        t = [r.get("t") for r in rows]
+        numeric = all(isinstance(v, (int, float)) for v in t)
+        y = np.asarray(t, float) if numeric else ok.astype(float)
+        col = COLORS[s_i]
+        lab = f"{name}" + (f" ({rows[0].get('plant_parameter')})" if rows[0].get("plant_parameter") else "")
+        ax.plot(N, y, "-", color=col, lw=0.9, label=lab)
+        ax.plot(N[ok], y[ok], "o", color="#2e8b57", ms=5)
+        ax.plot(N[~ok], y[~ok], "x", color="#c0392b", ms=6)
+        if ok.any() and s_i == 0:
+            ax.axvline(N[ok].min(), color="#2e8b57", ls=":", lw=1, label=f"smallest certified N = {int(N[ok].min())}")
+        data[name] = {"N": N, "feasible": ok}
+        if numeric:
+            ax.axhline(0.0, **BOUND)
+            ax.set_ylabel("t* of (7.16) (feasible iff > 0)")
+            ax.set_yscale("symlog", linthresh=max(1e-9, np.min(np.abs(y[y != 0])) if np.any(y != 0) else 1e-9))
+        else:
+            ax.set_yticks([0, 1])
+            ax.set_yticklabels(["infeasible", "feasible"])
+    if not data:
+        plt.close(fig)
+        return None
+    ax.set_xlabel("horizon N")
+    ax.legend(loc="best")
+    fig.tight_layout()
+    fig.lpvcert = data
+    return fig

@@ -1,0 +1,186 @@
+"""Readable mathematics of a model: sympy matrices as MathML (for HTML), unicode pretty text
+(for PDF and as a fallback) and LaTeX (for copying).
+
+A "math" block is plain data: {"kind": "math", "label", "mathml", "text", "latex"}.
+"""
+from __future__ import annotations
+
+import html
+import re
+
+import numpy as np
+import sympy as sp
+
+from ..model.expr import parse_expression
+
+GREEK = {"alpha": "α", "beta": "β", "gamma": "γ", "delta": "δ", "epsilon": "ε", "zeta": "ζ",
+         "eta": "η", "theta": "θ", "iota": "ι", "kappa": "κ", "lambda": "λ", "mu": "μ", "nu": "ν",
+         "xi": "ξ", "pi": "π", "rho": "ρ", "sigma": "σ", "tau": "τ", "upsilon": "υ", "phi": "φ",
+         "chi": "χ", "psi": "ψ", "omega": "ω", "Gamma": "Γ", "Delta": "Δ", "Theta": "Θ",
+         "Lambda": "Λ", "Xi": "Ξ", "Pi": "Π", "Sigma": "Σ", "Phi": "Φ", "Psi": "Ψ", "Omega": "Ω"}
+_NAME = re.compile(r"([A-Za-z]+?)(\d*)(ddot|dot)?")
+_DOTS = {"dot": "\u0307", "ddot": "\u0308"}
+_SUB = str.maketrans("0123456789", "₀₁₂₃₄₅₆₇₈₉")
+
+
+def display_name(name):
+    """theta1dot -> θ̇_1, rho2 -> ρ_2, Mi11 -> Mi_11 (sympy splits on '_' into a subscript)."""
+    m = _NAME.fullmatch(name)
+    if not m:
+        return name
+    base, digits, dots = m.groups()
+    base = GREEK.get(base, base) + _DOTS.get(dots or "", "")
+    return base + ("_" + digits if digits else "")
+
+
+def plain_name(name):
+    """theta1dot -> θ̇₁ (unicode, for running text)."""
+    shown = display_name(name)
+    if "_" in shown:
+        base, sub = shown.split("_", 1)
+        return base + (sub.translate(_SUB) if sub.isdigit() else "_" + sub)
+    return shown
+
+
+def _pretty_symbols(expr):
+    subs = {s: sp.Symbol(display_name(s.name)) for s in expr.free_symbols if isinstance(s, sp.Symbol)}
+    return expr.xreplace(subs)
+
+
+def round_floats(expr, digits=4):
+    return expr.xreplace({f: sp.Float(f, digits) for f in expr.atoms(sp.Float)})
+
+
+_COMBINING = re.compile(r"<mi>([^<]*?)&#(775|776);</mi>")
+
+
+def _mathml(expr):
+    """Presentation MathML; a combining dot (θ̇) becomes an accent that browsers draw."""
+    out = sp.mathml(expr, printer="presentation")
+    return _COMBINING.sub(lambda m: f'<mover accent="true"><mi>{m.group(1)}</mi><mo>{"˙" if m.group(2) == "775" else "¨"}</mo></mover>', out)
+
+
+def number_mathml(v, digits=5):
+    """A number as MathML: 1.617·10⁵ as <mn>1.617</mn><mo>·</mo><msup>10 5</msup>."""
+    if v == 0:
+        return "<mn>0</mn>"
+    if v == int(v) and abs(v) < 1e6:
+        s = str(int(v))
+    elif 1e-3 <= abs(v) < 1e4:
+        s = f"{v:.{digits}g}"
+    else:
+        m, e = f"{v:.{digits - 1}e}".split("e")
+        m = m.rstrip("0").rstrip(".")
+        sign = "<mo>−</mo>" if m.startswith("-") else ""
+        return (f"<mrow>{sign}<mn>{m.lstrip('-')}</mn><mo>·</mo><msup><mn>10</mn><mn>{int(e)}</mn></msup></mrow>")
+    return ("<mrow><mo>−</mo><mn>" + s[1:] + "</mn></mrow>") if s.startswith("-") else f"<mn>{s}</mn>"
+
+
+def number_text(v, digits=5):
+    if v == int(v) and abs(v) < 1e6:
+        return str(int(v))
+    return f"{v:.{digits}g}"
+
+
+def numeric_matrix_block(label, lhs, M, digits=5):
+    """A numeric matrix, each entry to `digits` significant digits."""
+    M = np.atleast_2d(np.asarray(M, float))
+    rows = "".join("<mtr>" + "".join(f"<mtd>{number_mathml(v, digits)}</mtd>" for v in row) + "</mtr>" for row in M)
+    mathml = (f'<math display="block"><mrow><mi>{html.escape(lhs)}</mi><mo>=</mo><mrow><mo>[</mo>'
+              f'<mtable columnalign="right">{rows}</mtable><mo>]</mo></mrow></mrow></math>')
+    cells = [[number_text(v, digits) for v in row] for row in M]
+    w = max(len(c) for r in cells for c in r)
+    lines = ["[" + "  ".join(c.rjust(w) for c in r) + "]" for r in cells]
+    text = _prefix("\n".join(lines), f"{lhs} = ")
+    latex = f"{lhs} = " + r"\begin{bmatrix}" + r" \\ ".join(" & ".join(r) for r in cells) + r"\end{bmatrix}"
+    return {"kind": "math", "label": label, "mathml": mathml, "text": text, "latex": latex}
+
+
+def math_block(label, lhs, expr, digits=None):
+    """An equation `lhs = expr`; lhs is a display string (e.g. "A(ρ)")."""
+    e = _pretty_symbols(sp.sympify(expr))
+    if digits:
+        e = round_floats(e, digits)
+    lhs_ml = f"<mi>{html.escape(lhs)}</mi>" if lhs else ""
+    eq = "<mo>=</mo>" if lhs else ""
+    mathml = f'<math display="block"><mrow>{lhs_ml}{eq}{_mathml(e)}</mrow></math>'
+    text = sp.pretty(e, use_unicode=True, wrap_line=False)
+    if lhs:
+        text = _prefix(text, f"{lhs} = ")
+    return {"kind": "math", "label": label, "mathml": mathml, "text": text,
+            "latex": (f"{lhs} = " if lhs else "") + sp.latex(e)}
+
+
+def _prefix(text, prefix):
+    """Put `prefix` in front of a multi-line pretty block, on its middle line."""
+    lines = text.split("\n")
+    mid = (len(lines) - 1) // 2
+    pad = " " * len(prefix)
+    return "\n".join((prefix if i == mid else pad) + ln for i, ln in enumerate(lines))
+
+
+def equations_block(label, lines):
+    """Several short equations given as (lhs, sympy expr) pairs, one per row."""
+    rows, texts, latex = [], [], []
+    for lhs, expr in lines:
+        e = _pretty_symbols(sp.sympify(expr))
+        rows.append(f"<mtr><mtd><mi>{html.escape(lhs)}</mi></mtd><mtd><mo>=</mo></mtd>"
+                    f"<mtd>{_mathml(e)}</mtd></mtr>")
+        texts.append(_prefix(sp.pretty(e, use_unicode=True, wrap_line=False), f"{lhs} = "))
+        latex.append(f"{lhs} = {sp.latex(e)}")
+    mathml = f'<math display="block"><mtable columnalign="right center left">{"".join(rows)}</mtable></math>'
+    return {"kind": "math", "label": label, "mathml": mathml, "text": "\n".join(texts),
+            "latex": r" \\ ".join(latex)}
+
+
+def text_math(label, mathml_inner, text):
+    """A hand-written equation (MathML inner markup and its plain-text form)."""
+    return {"kind": "math", "label": label, "mathml": f'<math display="block">{mathml_inner}</math>',
+            "text": text, "latex": ""}
+
+
+# ---------------------------------------------------------------- the model as written
+def written_names(spec):
+    """Names usable in the spec's matrices: parameters (and outputs/inputs for IO models) and
+    the definitions, all kept as plain symbols (not expanded)."""
+    names = {}
+    for key in ("parameters", "states", "inputs", "outputs"):
+        for n in spec.get(key, []) or []:
+            names[n] = sp.Symbol(n)
+    for n in (spec.get("definitions") or {}):
+        names[n] = sp.Symbol(n)
+    return names
+
+
+def _identifiers(texts):
+    import ast
+    out = set()
+    for t in texts:
+        if isinstance(t, str):
+            try:
+                out |= {n.id for n in ast.walk(ast.parse(t.strip(), mode="eval")) if isinstance(n, ast.Name)}
+            except SyntaxError:
+                pass
+    return out
+
+
+def written_matrix(spec, key):
+    """The matrix `key` of spec["matrices"] as written, definitions kept as symbols (other
+    names a model type allows there, e.g. Ts, become symbols too)."""
+    from ..model.expr import CONSTANTS, FUNCTIONS
+    rows = spec["matrices"][key]
+    names = written_names(spec)
+    for n in _identifiers(e for row in rows for e in row) - set(names) - set(FUNCTIONS) - set(CONSTANTS):
+        names[n] = sp.Symbol(n)
+    return sp.Matrix([[parse_expression(e, names, f"matrices.{key}") for e in row] for row in rows])
+
+
+def written_definitions(spec):
+    from ..model.expr import CONSTANTS, FUNCTIONS
+    names = written_names(spec)
+    for n in _identifiers((spec.get("definitions") or {}).values()) - set(names) - set(FUNCTIONS) - set(CONSTANTS):
+        names[n] = sp.Symbol(n)
+    out = []
+    for k, v in (spec.get("definitions") or {}).items():
+        out.append((plain_name(k), parse_expression(v, names, f"definitions.{k}")))
+    return out

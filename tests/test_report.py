@@ -1,0 +1,283 @@
+"""lpvcert report: content, figure geometry, HTML self-containment, PDF, command line."""
+from __future__ import annotations
+
+import json
+import re
+
+import numpy as np
+import pytest
+
+from lpvcert import certificate as C
+from lpvcert import report
+from lpvcert.cli import main
+from lpvcert.report import figures as FG
+from lpvcert.report import ingredients as ingr
+from lpvcert.report import margins as MG
+
+try:
+    from . import test_report_data as data
+except ImportError:  # tests/ is not a package: rootdir-relative import
+    import test_report_data as data
+
+
+@pytest.fixture
+def c31(tmp_path):
+    cert, model, alpha = data.lti_certificate("corollary-3.1")
+    path = tmp_path / "c31.json"
+    C.write(path, cert)
+    return path, cert, model, alpha
+
+
+def figures_named(doc):
+    return {b["name"]: b["figure"] for s in doc["sections"] for b in s["blocks"] if b["kind"] == "figure"}
+
+
+def build(path, runs=()):
+    cert, model = C.read(path)
+    return report.build(cert, model, runs, cert_path=str(path), cert_sha=C.file_sha256(path))
+
+
+def ellipse_lines(fig):
+    return [ln for ax in fig.axes for ln in ax.lines if (ln.get_gid() or "").startswith("ellipse:")]
+
+
+# ---------------------------------------------------------------- geometry
+def test_projection_extent_is_sqrt_alpha_Y_jj(c31):
+    path, cert, model, alpha = c31
+    doc = build(path)
+    try:
+        fig = figures_named(doc)["terminal-sets"]
+        Y = np.array(cert["result"]["Y"]["coefficients"][0])
+        lines = ellipse_lines(fig)
+        assert lines
+        for ln in lines:
+            _, k, i, j = ln.get_gid().split(":")
+            x, y = ln.get_xdata(), ln.get_ydata()
+            for coord, axis in ((x, int(i)), (y, int(j))):
+                half = (coord.max() - coord.min()) / 2
+                assert half == pytest.approx(np.sqrt(alpha * Y[axis, axis]), rel=1e-4)
+    finally:
+        report.close(doc)
+
+
+def test_projection_matches_sampled_ellipsoid():
+    """The projection of {x : x' E^-1 x <= 1} on (i, j) has shape E[(i,j),(i,j)]: its support
+    function equals the maximum of c'x over points of the 4-D ellipsoid."""
+    rng = np.random.default_rng(1)
+    A = rng.normal(size=(4, 4))
+    E = A @ A.T + 0.1 * np.eye(4)
+    S = ingr.projection(E, 1, 3)
+    L = np.linalg.cholesky(E)
+    z = rng.normal(size=(20000, 4))
+    pts = (L @ (z / np.linalg.norm(z, axis=1, keepdims=True)).T).T      # boundary of the 4-D set
+    for th in np.linspace(0, np.pi, 7):
+        c = np.array([np.cos(th), np.sin(th)])
+        support = np.sqrt(c @ S @ c)
+        assert (pts[:, [1, 3]] @ c).max() == pytest.approx(support, rel=2e-2)
+        curve = ingr.ellipse_points(S)
+        assert (curve @ c).max() == pytest.approx(support, rel=1e-3)
+
+
+def test_parameter_dependent_family_drawn_at_each_rho():
+    cert, model, alpha = data.affine_certificate()
+    ing = ingr.Ingredients(cert, model.parameters)
+    fam = ingr.family_points(model)
+    fig = FG.terminal_sets(ing, ["x1", "x2"], {0: 0.2, 1: 0.2}, fam, [str(p) for p in fam], [(0, 1)])
+    lines = ellipse_lines(fig)
+    assert len(lines) == len(fam)
+    Y0 = np.array(cert["result"]["Y"]["coefficients"][0])
+    for ln, rho in zip(lines, fam):
+        E = alpha * Y0 * (1 + 0.2 * 5 * rho[0])          # Y(rho) = Y0 + 5 rho1 * 0.2 Y0
+        assert (ln.get_xdata().max() - ln.get_xdata().min()) / 2 == pytest.approx(np.sqrt(E[0, 0]), rel=1e-4)
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+
+
+def test_admissible_set_lines_at_xbar(c31):
+    path, cert, model, alpha = c31
+    doc = build(path)
+    try:
+        fig = figures_named(doc)["terminal-sets"]
+        bounds = [ln for ax in fig.axes for ln in ax.lines if (ln.get_gid() or "").startswith("bound:")]
+        xs = sorted({abs(float(v)) for ln in bounds for v in np.r_[ln.get_xdata(), ln.get_ydata()]
+                     if abs(float(v)) > 0.01 and abs(float(v)) < 1})
+        assert xs == [pytest.approx(0.2)]
+    finally:
+        report.close(doc)
+
+
+# ---------------------------------------------------------------- margins
+def test_margins_agree_with_the_verifier(tmp_path):
+    """The report's own numpy margins reproduce lpvcert.verify's minima on its grid."""
+    verify = pytest.importorskip("lpvcert.verify.terminal_ss")
+    cert, model, _ = data.lti_certificate("corollary-3.1")
+    rep = verify.verify(cert, model, grid=7, closed_loop=False)
+    ing = ingr.Ingredients(cert, model.parameters)
+    from lpvcert.params import grid, param_box
+    m = MG.state_space_margins(cert, model, ing, grid(param_box(model), 7))
+    for mine, theirs in (("decrease", "decrease"), ("invariance", "invariance"), ("input", "input_bound"),
+                         ("state", "state_bound")):
+        assert m[mine].min() == pytest.approx(rep["conditions"][theirs]["min_margin"], rel=1e-6, abs=1e-9)
+
+
+def test_margin_map_marks_the_binding_point():
+    cert, model, _ = data.lti_certificate("corollary-3.1")
+    ing = ingr.Ingredients(cert, model.parameters)
+    box, pts = ingr.report_grid(model, per_axis=9)
+    m = MG.state_space_margins(cert, model, ing, pts)
+    fig = FG.margin_maps(m, ["rho1", "rho2"])
+    worst, where = fig.lpvcert["worst"]["decrease"]
+    assert worst == pytest.approx(m["decrease"].min())
+    assert where == pts[np.argmin(m["decrease"])].tolist()
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------- content
+@pytest.mark.parametrize("method", ["corollary-3.1", "theorem-3.2"])
+def test_html_has_every_part(tmp_path, method):
+    cert, model, alpha = data.lti_certificate(method)
+    cert["result"]["future_field"] = {"a": 1, "b": [1.0, 2.0]}          # unknown fields render too
+    path = tmp_path / "c.json"
+    C.write(path, cert)
+    run = tmp_path / "run.json"
+    C.atomic_write_json(run, data.run_file(model, cert))
+    out = report.make(path, runs=[run], fmt="html", out=tmp_path / "r.html")
+    html = open(out).read()
+    for part in ("Verdict", "Certified (verified)", "Model", "Parameter box P", "Method and settings",
+                 "Results", "eigenvalues of P", "condition of P", "terminal-region volume", "Verification",
+                 "where it binds", "Rate-consistency", "Provenance", "sha256", "Closed loop", "future_field",
+                 "<math", "mtable"):
+        assert part in html, part
+    figs = re.findall(r'<img src="data:image/png;base64,', html)
+    assert len(figs) >= 5                       # sets, maps, states, inputs, prediction
+    if method == "corollary-3.1":
+        assert "α (terminal level)" in html
+    else:
+        assert "xᵀZ(ρ)⁻¹x ≤ 1" in html
+
+
+def test_html_is_self_contained(c31, tmp_path):
+    path, *_ = c31
+    html = open(report.make(path, out=tmp_path / "r.html")).read()
+    assert "<script" not in html.lower()
+    assert not re.search(r'(src|href)\s*=\s*"(?!data:|#)', html)       # only data: URIs and anchors
+    assert "http://" not in html and "https://" not in html
+    assert "@import" not in html and "url(" not in html
+    assert 'name="viewport"' in html and "@media print" in html
+    assert "Content-Security-Policy" in html
+
+
+def test_failed_certificate_says_so(tmp_path):
+    cert, model, _ = data.lti_certificate(status="failed")
+    path = tmp_path / "bad.json"
+    C.write(path, cert, allow_unverified=True)
+    html = open(report.make(path, out=tmp_path / "bad.html")).read()
+    assert "NOT certified" in html and "decrease" in html
+    assert 'class="verdict bad"' in html
+
+
+def test_report_grid_disagreement_is_flagged(c31):
+    """The LQR ingredients at rho = 0 do not decrease V everywhere in the box: the report's own
+    denser check must say so even though the (hand-made) verification says verified."""
+    path, *_ = c31
+    doc = build(path)
+    try:
+        notes = [b["text"] for s in doc["sections"] for b in s["blocks"] if b["kind"] == "note"]
+        assert any("disagrees" in t and "decrease" in t for t in notes)
+    finally:
+        report.close(doc)
+
+
+def test_pdf_is_written(c31, tmp_path):
+    path, *_ = c31
+    out = report.make(path, fmt="pdf", out=tmp_path / "r.pdf")
+    blob = open(out, "rb").read()
+    assert blob.startswith(b"%PDF") and len(blob) > 20000
+
+
+# ---------------------------------------------------------------- command line
+def test_cli_writes_html_and_pdf(c31, tmp_path, capsys):
+    path, *_ = c31
+    assert main(["report", str(path), "--out", str(tmp_path / "a.html")]) == 0
+    assert (tmp_path / "a.html").read_text().startswith("<!DOCTYPE html>")
+    assert main(["report", str(path), "--out", str(tmp_path / "a.pdf"), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["format"] == "pdf" and out["status"] == "verified"
+    assert (tmp_path / "a.pdf").read_bytes().startswith(b"%PDF")
+    assert main(["report", str(path)]) == 0                                   # default: beside the cert
+    assert path.with_suffix(".html").exists()
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--run", "missing.json"], "missing.json: no such file"),
+    (["--out", "x.pdf", "--format", "html"], "does not match"),
+    (["--grid", "1"], "--grid"),
+])
+def test_cli_bad_input(c31, tmp_path, capsys, argv, message, monkeypatch):
+    path, *_ = c31
+    monkeypatch.chdir(tmp_path)
+    assert main(["report", str(path)] + argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_cli_bad_certificate_and_run(tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    assert main(["report", str(bad)]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
+    cert, model, _ = data.lti_certificate()
+    good = tmp_path / "good.json"
+    C.write(good, cert)
+    run = tmp_path / "run.json"
+    run.write_text(json.dumps({"schema": "something-else"}))
+    assert main(["report", str(good), "--run", str(run)]) == 2
+    assert "schema" in capsys.readouterr().err
+    assert not (tmp_path / "good.html").exists()
+
+
+# ---------------------------------------------------------------- other certificate kinds
+def test_theorem_7_1_region_and_scan(tmp_path):
+    cert, model, P, level = data.dissipation_certificate()
+    path = tmp_path / "t71.json"
+    C.write(path, cert)
+    doc = build(path)
+    try:
+        figs = figures_named(doc)
+        region = figs["region"]
+        (ln,) = ellipse_lines(region)
+        Pi = np.linalg.inv(P)
+        for coord, j in ((ln.get_xdata(), 0), (ln.get_ydata(), 1)):
+            assert (coord.max() - coord.min()) / 2 == pytest.approx(np.sqrt(level * Pi[j, j]), rel=1e-4)
+        scan = figs["horizon-scan"].lpvcert["certificate"]
+        assert scan["N"].tolist() == [1, 2, 3, 4] and scan["feasible"].tolist() == [False, False, False, True]
+        html = report.html.render(doc)
+        assert "without terminal constraints" in html and "N = 4" in html
+    finally:
+        report.close(doc)
+
+
+@pytest.mark.parametrize("method", ["theorem-5.1", "theorem-5.1-tracking"])
+def test_input_output_certificates(tmp_path, method):
+    cert, model, alpha = data.io_certificate(method)
+    path = tmp_path / "io.json"
+    C.write(path, cert)
+    doc = build(path)
+    try:
+        figs = figures_named(doc)
+        Y = np.array(cert["result"]["Y"]["coefficients"][0])
+        for ln in ellipse_lines(figs["terminal-sets"]):
+            _, _, i, j = ln.get_gid().split(":")
+            half = (ln.get_xdata().max() - ln.get_xdata().min()) / 2
+            assert half == pytest.approx(np.sqrt(alpha * Y[int(i), int(i)]), rel=1e-4)
+        assert "margin-maps" in figs
+        if method == "theorem-5.1-tracking":
+            tr = figs["translated-sets"].lpvcert
+            assert len(tr["centers"]) == 5
+            for ln, c in zip(ellipse_lines(figs["translated-sets"]), tr["centers"]):
+                assert (ln.get_xdata().max() + ln.get_xdata().min()) / 2 == pytest.approx(c[0], abs=1e-9)
+        html = report.html.render(doc)
+        assert "θ₁(k−1)" in html and "Admissible set points R" in html
+    finally:
+        report.close(doc)
