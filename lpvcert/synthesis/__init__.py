@@ -14,6 +14,9 @@ from dataclasses import dataclass, field
 METHODS = {
     "corollary-3.1": "lpvcert.synthesis.corollary_3_1:synthesize",
     "theorem-3.2": "lpvcert.synthesis.theorem_3_2:synthesize",
+    "theorem-5.1": "lpvcert.synthesis.theorem_5_1:synthesize",
+    "theorem-5.1-tracking": "lpvcert.synthesis.theorem_5_1:synthesize_tracking",
+    "theorem-7.1": "lpvcert.synthesis.theorem_7_1:synthesize",
 }
 
 
