@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 
 COMMANDS = ["synthesize", "verify", "simulate", "report"]
@@ -46,6 +47,13 @@ def main(argv=None):
     except (CLIError, ModelError, CertificateError) as exc:
         print(f"lpvcert {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        # output piped into e.g. `head`: stop quietly
+        try:
+            sys.stdout = open(os.devnull, "w")
+        except OSError:
+            pass
+        return 0
     except KeyboardInterrupt:
         print(f"lpvcert {args.command}: interrupted", file=sys.stderr)
         return 130
