@@ -33,7 +33,11 @@ def add_parser(sub):
                    help="no adaptive grid refinement (default: add points where the verification fails, re-solve)")
     p.add_argument("--sequential-only", action="store_true", help="theorem-3.2: no alternating refinement of F and Z")
     p.add_argument("--max-rounds", type=int, default=6, help="adaptive refinement: at most this many rounds")
-    p.add_argument("--solver", default="CLARABEL", choices=["CLARABEL", "SCS"])
+    p.add_argument("--solver", choices=["CLARABEL", "SCS", "BARRIER"],
+                   help="LMI solver (default: Clarabel; theorem-7.1: its own log-barrier method)")
+    p.add_argument("--plant-parameter", choices=["shared", "independent"],
+                   help="theorem-7.1: the plant's rho_k is the first horizon parameter (shared, default) or lifted independently")
+    p.add_argument("--factorization", choices=["thesis", "trajectory"], help="theorem-7.1: factorization of the PDQC")
     p.add_argument("--verify-grid", type=int, help="verification grid per axis (default: 3x denser)")
     p.add_argument("--out", help="certificate path (default: MODEL-stem.METHOD.json beside the current folder)")
     p.add_argument("--allow-unverified", action="store_true", help="write the certificate even if it fails verification (marked failed)")
@@ -86,7 +90,15 @@ def _options(args, model):
         if args.min_horizon is not None:
             opts["min_horizon"] = args.min_horizon
             opts.pop("horizon", None)
-    opts["solver"] = args.solver
+        if "horizon" not in opts and "min_horizon" not in opts:
+            opts["min_horizon"] = 20
+        for key in ("plant_parameter", "factorization"):
+            if getattr(args, key, None):
+                opts[key] = getattr(args, key)
+    if args.solver:
+        if args.solver == "BARRIER" and method != "theorem-7.1":
+            raise CLIError("--solver: BARRIER is only for theorem-7.1")
+        opts["solver"] = args.solver
     return method, opts
 
 
