@@ -1,19 +1,28 @@
 """Per-step time of ADIP qLMPC (N = 40) against nonlinear MPC of the same problem with CasADi.
 
     python benchmarks/runtime_adip.py [--steps K] [--cert certificates/adip.corollary-3.1.constant.json]
-                                      [--x0 0.3 0 0 0] [--json OUT.json]
+                                      [--x0 0.3 0 0 0] [--plant compiled|python] [--json OUT.json]
 
 Controllers (each in closed loop with the full ADIP equations of motion, same x0, same K):
-  qLMPC exact-ellipsoid  certified terminal set (SOC, exact), 2 iterations      (numpy, numba kernels)
-  qLMPC no-terminal      terminal cost only, 1 iteration                         (numpy, numba kernels)
+  qLMPC exact-ellipsoid  certified terminal set (SOC, exact), 2 iterations      (numpy, numba engines)
+  qLMPC no-terminal      terminal cost only, 1 iteration                         (numpy, numba engines)
   IPOPT                  multiple shooting of the qLPV model, same cost / bounds / terminal set,
                          primal-dual warm start from the shifted solution
   CasADi SQP             Gauss-Newton SQP (the cost is quadratic: its Hessian is the GN Hessian),
                          multiple shooting, QPs by qrqp, warm-started, at most 3 SQP iterations
 
-Per-step times: thread CPU time and wall time of the controller call only (median, p95, max);
-closed-loop cost sum_k x_k' Q x_k + u_k' R u_k.  Needs casadi for the NMPC rows (pip install
-casadi, the `bench` extra); the numba rows need numba.  Never used as a timed test.
+Per-step times: thread CPU time and wall time of the controller call only (median, p95, max;
+the first step, with its setup, left out); closed-loop cost sum_k x_k' Q x_k + u_k' R u_k.
+Every controller runs the full monitors of lpvcert.runtime (no lean mode).
+
+The plant between two steps: ``compiled`` (default when numba is installed) integrates the
+model's [nonlinear] equations with the same RK4 sub-steps as ``model.plant_step`` in compiled
+code, checked against it at start-up (the trajectories are the same to rounding); ``python``
+uses ``model.plant_step`` itself, about 2 ms of interpreted numpy per sample, which evicts the
+caches between two controller steps and slows every controller (a simulation artefact, not part
+of a control loop).  The machine load (os.getloadavg) is printed with the numbers.  Needs casadi
+for the NMPC rows (pip install casadi, the `bench` extra); the numba rows need numba.  Never used
+as a timed test.
 """
 from __future__ import annotations
 
@@ -34,8 +43,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 CERT = os.path.join(HERE, "..", "certificates", "adip.corollary-3.1.constant.json")
 
 
-def closed_loop(step, model, x0, K):
-    """Run K samples; step(x) -> u.  Returns (X, U, cpu times, wall times)."""
+def closed_loop(step, plant, x0, K):
+    """Run K samples; step(x) -> u, plant(x, u) -> next x.  Returns (X, U, cpu, wall times)."""
     x = np.asarray(x0, float)
     X, U, cpu, wall = [x], [], [], []
     for _ in range(K):
@@ -44,10 +53,58 @@ def closed_loop(step, model, x0, K):
         w1, c1 = time.perf_counter(), time.thread_time()
         cpu.append(c1 - c0)
         wall.append(w1 - w0)
-        U.append(np.atleast_1d(u).astype(float))
-        x = model.plant_step(x, U[-1])
+        U.append(np.array(u, float).reshape(-1))
+        x = plant(x, U[-1])
         X.append(x)
     return np.array(X), np.array(U), np.array(cpu), np.array(wall)
+
+
+def make_plant(model, kind, substeps=10):
+    """plant(x, u) -> the next sample of the [nonlinear] plant (see the module docstring)."""
+    if kind == "python" or model.nonlinear is None or model.time != "continuous" or not numba_available():
+        if kind == "compiled":
+            print("compiled plant unavailable: using model.plant_step")
+        return (lambda x, u: model.plant_step(x, u, substeps=substeps)), "python"
+    from numba import njit
+
+    from lpvcert.runtime._numba import _compile_point
+
+    n, m = model.n, model.m
+    f1 = _compile_point("_plant_rhs", [("_x", [str(s) for s in model.x_symbols]),
+                                       ("_u", [str(s) for s in model.u_symbols])], list(model.nonlinear))
+    h = float(model.Ts) / substeps
+
+    @njit
+    def rk4(x, u):
+        k1, k2, k3, k4, y = np.empty(n), np.empty(n), np.empty(n), np.empty(n), np.empty(n)
+        x = x.copy()
+        for _ in range(substeps):
+            f1(x, u, k1)
+            for i in range(n):
+                y[i] = x[i] + 0.5 * h * k1[i]
+            f1(y, u, k2)
+            for i in range(n):
+                y[i] = x[i] + 0.5 * h * k2[i]
+            f1(y, u, k3)
+            for i in range(n):
+                y[i] = x[i] + h * k3[i]
+            f1(y, u, k4)
+            for i in range(n):
+                x[i] = x[i] + h / 6 * (k1[i] + 2 * k2[i] + 2 * k3[i] + k4[i])
+        return x
+
+    rng = np.random.default_rng(0)
+    err = 0.0
+    for _ in range(20):
+        x = rng.uniform(-0.5, 0.5, n)
+        u = rng.uniform(-0.5, 0.5, m)
+        ref = model.plant_step(x, u, substeps=substeps)
+        err = max(err, float(np.abs(rk4(x, u) - ref).max() / max(1.0, np.abs(ref).max())))
+    if not err <= 1e-12:
+        print(f"compiled plant disagrees with model.plant_step ({err:.3g}): using model.plant_step")
+        return (lambda x, u: model.plant_step(x, u, substeps=substeps)), "python"
+    return (lambda x, u: rk4(np.ascontiguousarray(x, dtype=float), np.ascontiguousarray(u, dtype=float))), \
+        f"compiled (max rel. deviation from model.plant_step {err:.1e})"
 
 
 def cl_cost(X, U, Q, R):
@@ -56,8 +113,9 @@ def cl_cost(X, U, Q, R):
 
 
 def stats(t):
-    t = np.asarray(t[1:]) * 1e6        # the first step (setup, JIT, cold start) is left out
-    return {"median_us": float(np.median(t)), "p95_us": float(np.percentile(t, 95)), "max_us": float(t.max())}
+    t = np.asarray(t[1:]) * 1e6        # the first step (setup, cold start) is left out
+    return {"median_us": float(np.median(t)), "p95_us": float(np.percentile(t, 95)), "max_us": float(t.max()),
+            "mean_us": float(t.mean())}
 
 
 # ------------------------------------------------------------------ CasADi models and solvers
@@ -234,16 +292,23 @@ def main(argv=None):
     ap.add_argument("--cert", default=CERT)
     ap.add_argument("--x0", type=float, nargs=4, default=[0.3, 0.0, 0.0, 0.0])
     ap.add_argument("--horizon", type=int, default=40)
+    ap.add_argument("--plant", choices=["compiled", "python"], default="compiled")
+    ap.add_argument("--backends", nargs="+", default=["numpy", "numba"], choices=["numpy", "numba"])
+    ap.add_argument("--no-nmpc", action="store_true", help="qLMPC rows only")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     x0, K, N = np.array(args.x0), args.steps, args.horizon
 
     base = Controller.from_certificate(args.cert, horizon=N, iterations=2)
     model = base.model
+    plant, plant_kind = make_plant(model, args.plant)
+    load0 = os.getloadavg()
+    print(f"ADIP, N = {N}, {K} steps from x0 = {x0.tolist()}; plant: {plant_kind}; "
+          f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} CPUs", flush=True)
     term = base.terminal.at(np.zeros(model.n_rho))
     P, W = term["P"], term["W"]
     rows = []
-    backends = ["numpy"] + (["numba"] if numba_available() else [])
+    backends = [b for b in args.backends if b == "numpy" or numba_available()]
     for be in backends:
         for name, opts in (("qLMPC exact ellipsoid, 2 it.", dict(iterations=2, terminal_constraint=True)),
                            ("qLMPC no terminal constr., 1 it.", dict(iterations=1, terminal_constraint=False))):
@@ -251,22 +316,33 @@ def main(argv=None):
             ctrl.reset()
             ctrl.step(x0)
             ctrl.reset()
-            flags = []
+            log = []
 
-            def step(x, ctrl=ctrl, flags=flags):
+            def step(x, ctrl=ctrl, log=log):
                 r = ctrl.step(x)
-                flags.append(r.flag)
+                log.append(r)
                 return r.u
 
-            X, U, cpu, wall = closed_loop(step, model, x0, K)
-            rows.append({"controller": f"{name} [{be}]", "kind": "tc" if opts["terminal_constraint"] else "free",
+            X, U, cpu, wall = closed_loop(step, plant, x0, K)
+            mon = {"fallbacks": sum(1 for r in log if r.flag),
+                   "terminal_active_steps": sum(1 for r in log if r.terminal_active),
+                   "terminal_violations": sum(1 for r in log if r.terminal_ok is False),
+                   "cost_decrease_violations": sum(1 for r in log if r.cost_decrease_ok is False),
+                   "rho_outside_P": sum(1 for r in log if not r.rho_in_P),
+                   "iterations": float(np.mean([r.iterations for r in log])),
+                   "build_median_us": float(np.median([r.build_s for r in log[1:]]) * 1e6),
+                   "solve_median_us": float(np.median([r.solve_s for r in log[1:]]) * 1e6)}
+            rows.append({"controller": f"{name} [{ctrl.kernel.name}]", "kind": "tc" if opts["terminal_constraint"] else "free",
                          "cpu": stats(cpu), "wall": stats(wall), "cost": cl_cost(X, U, model.Q, model.R),
-                         "fallbacks": sum(1 for f in flags if f), "max_abs_u": float(np.abs(U).max())})
+                         "fallbacks": mon["fallbacks"], "max_abs_u": float(np.abs(U).max()), "monitors": mon})
             print(_fmt(rows[-1]), flush=True)
     try:
+        if args.no_nmpc:
+            raise ImportError
         import casadi  # noqa: F401
     except ImportError:
-        print("casadi not installed: NMPC rows skipped (pip install casadi)")
+        if not args.no_nmpc:
+            print("casadi not installed: NMPC rows skipped (pip install casadi)")
     else:
         f = casadi_dynamics(model)
         for name, kind, make in (("IPOPT NMPC, ellipsoid", "tc", lambda: IpoptMPC(f, model, N, P, W)),
@@ -274,15 +350,18 @@ def main(argv=None):
                                  ("CasADi GN-SQP (qrqp), no terminal constr.", "free",
                                   lambda: GaussNewtonSQP(f, model, N, P))):
             ctl = make()
-            X, U, cpu, wall = closed_loop(ctl, model, x0, K)
+            X, U, cpu, wall = closed_loop(ctl, plant, x0, K)
             rows.append({"controller": name, "kind": kind, "cpu": stats(cpu), "wall": stats(wall),
                          "cost": cl_cost(X, U, model.Q, model.R), "fallbacks": 0,
                          "max_abs_u": float(np.abs(U).max())})
             print(_fmt(rows[-1]), flush=True)
+    load1 = os.getloadavg()
+    print(f"load average at the end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
     _compare(rows)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"steps": K, "horizon": N, "x0": x0.tolist(), "rows": rows}, fh, indent=1)
+            json.dump({"steps": K, "horizon": N, "x0": x0.tolist(), "plant": plant_kind,
+                       "loadavg_start": load0, "loadavg_end": load1, "rows": rows}, fh, indent=1)
     return rows
 
 
@@ -290,7 +369,7 @@ def _fmt(r):
     c, w = r["cpu"], r["wall"]
     return (f"{r['controller']:<48s} cpu med {c['median_us']:8.0f} p95 {c['p95_us']:8.0f} max {c['max_us']:8.0f} us | "
             f"wall med {w['median_us']:8.0f} p95 {w['p95_us']:8.0f} max {w['max_us']:8.0f} us | "
-            f"cost {r['cost']:.6g} fallbacks {r['fallbacks']}")
+            f"cost {r['cost']:.7g} fallbacks {r['fallbacks']}")
 
 
 def _compare(rows):
@@ -305,8 +384,8 @@ def _compare(rows):
         if ref:
             parts.append(f"{ref['cpu']['median_us'] / r['cpu']['median_us']:.0f}x faster than IPOPT (cpu median), "
                          f"cost {100 * (r['cost'] / ref['cost'] - 1):+.3f}% vs IPOPT")
-        if sqp and r["kind"] == "free":
-            parts.append(f"{sqp['cpu']['median_us'] / r['cpu']['median_us']:.1f}x faster than GN-SQP")
+        if sqp:
+            parts.append(f"{sqp['cpu']['median_us'] / r['cpu']['median_us']:.1f}x faster than GN-SQP (cpu median)")
         print(" | ".join(parts))
 
 

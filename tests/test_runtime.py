@@ -11,7 +11,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from lpvcert.model import load_model
-from lpvcert.runtime import Controller, StateConstraint, Terminal, lqr_terminal
+from lpvcert.runtime import Controller, StateConstraint, lqr_terminal
 from lpvcert.runtime import prediction as pred
 from lpvcert.runtime.controller import CertificateRefused, NumpyKernel
 from lpvcert.runtime._numba import numba_available
@@ -89,14 +89,16 @@ def test_numba_kernel_equals_numpy(path):
 
 
 # ---------------------------------------------------------------- terminal set: exact SOC
-def test_terminal_ellipsoid_is_exact(adip):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_terminal_ellipsoid_is_exact(adip, backend):
     """The SOC solve matches a reference conic solve and keeps x_N in the set."""
     cp = pytest.importorskip("cvxpy")
     x0 = np.array([0.25, 0.05, 0.0, 0.0])
     P = lqr_terminal(adip).at(None)["P"]
-    free = Controller(adip, 40, terminal=lqr_terminal(adip), iterations=1, terminal_constraint=False).step(x0)
+    free = Controller(adip, 40, terminal=lqr_terminal(adip), iterations=1, terminal_constraint=False,
+                      backend=backend).step(x0)
     term = lqr_terminal(adip, alpha=0.25 * free.X[-1] @ P @ free.X[-1])   # active at the box solution
-    ctrl = Controller(adip, 40, terminal=term, iterations=1)
+    ctrl = Controller(adip, 40, terminal=term, iterations=1, backend=backend)
     r = ctrl.step(x0)
     assert not r.flag and r.terminal_active
     d = term.at(None)
@@ -121,10 +123,11 @@ def test_terminal_ellipsoid_is_exact(adip):
 
 
 # ---------------------------------------------------------------- safety
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("certified", [True, False])
-def test_failed_qp_applies_candidate(ex32, monkeypatch, certified):
+def test_failed_qp_applies_candidate(ex32, monkeypatch, certified, backend):
     term = lqr_terminal(ex32, alpha=0.01)
-    ctrl = Controller(ex32, 8, terminal=term, iterations=2,
+    ctrl = Controller(ex32, 8, terminal=term, iterations=2, backend=backend, qp="daqp",
                       certificate={"sha256": "0" * 64, "method": "corollary-3.1", "path": "x"} if certified else None)
     r0 = ctrl.step([-0.05, -0.1])
     assert not r0.flag
@@ -137,8 +140,9 @@ def test_failed_qp_applies_candidate(ex32, monkeypatch, certified):
     assert np.all(np.isfinite(r1.u)) and abs(r1.u[0]) <= 0.1
 
 
-def test_nan_solution_never_returned(ex32, monkeypatch):
-    ctrl = Controller.uncertified(ex32, 6)
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_nan_solution_never_returned(ex32, monkeypatch, backend):
+    ctrl = Controller.uncertified(ex32, 6, backend=backend, qp="daqp")
     monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: (np.full(6, np.nan), "optimal"))
     r = ctrl.step([0.1, 0.1])
     assert np.all(np.isfinite(r.u)) and abs(r.u[0]) <= 0.1 and r.flag
@@ -154,11 +158,12 @@ def test_uncertified_status(ex32):
     assert not ctrl.status["certified"]
 
 
-def test_state_constraint_in_qlpv_form(ex32):
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_state_constraint_in_qlpv_form(ex32, backend):
     """x1 >= -0.03 on the predictions (3.21); a nonlinear one x1^2 + x2^2 <= 0.2^2 (3.22)."""
     lin = StateConstraint.linear([[-1.0, 0.0]], [0.03])
     circ = StateConstraint(lambda X: (X ** 2).sum(1, keepdims=True), lambda X: 2 * X[:, None, :], [0.04])
-    ctrl = Controller.uncertified(ex32, 10, iterations=5, state_constraints=[lin, circ])
+    ctrl = Controller.uncertified(ex32, 10, iterations=5, state_constraints=[lin, circ], backend=backend)
     r = ctrl.step([0.05, 0.02])
     assert not r.flag
     assert r.X[:, 0].min() >= -0.03 - 1e-7
@@ -258,3 +263,130 @@ def test_cli_model_uncertified(tmp_path):
                  "--horizon", "8", "--out", str(out)]) == 0
     run = json.loads(out.read_text())
     assert run["certificate"] is None and run["certified"] is False
+
+
+# ---------------------------------------------------------------- compiled engine: its own box QP
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@settings(max_examples=60, deadline=None)
+@given(nv=st.integers(1, 30), seed=st.integers(0, 10_000), cond=st.sampled_from([1e1, 1e4, 1e8]),
+       warm=st.sampled_from(["cold", "random", "optimal"]))
+def test_compiled_box_qp_matches_daqp(nv, seed, cond, warm):
+    """The compiled active-set solver gives DAQP's optimum (objective and KKT) from any start."""
+    import daqp
+    from lpvcert.runtime._numba import _box_qp
+    rng = np.random.default_rng(seed)
+    Qm, _ = np.linalg.qr(rng.normal(size=(nv, nv)))
+    H = (Qm * np.logspace(0, np.log10(cond), nv)) @ Qm.T
+    H = 0.5 * (H + H.T)
+    g = rng.normal(size=nv) * np.sqrt(cond)
+    lb, ub = -rng.uniform(0.1, 1.0, nv), rng.uniform(0.1, 1.0, nv)
+    ub[rng.random(nv) < 0.1] = np.inf
+    x_ref, _, flag, _ = daqp.solve(H.copy(), g.copy(), np.zeros((0, nv)), ub.copy(), lb.copy(), np.zeros(nv, np.int32))
+    assert flag == 1
+    u = np.clip(rng.normal(size=nv), lb, ub)
+    act = np.zeros(nv, np.int64)
+    if warm == "random":
+        act = rng.integers(-1, 2, nv).astype(np.int64)
+        act[(act > 0) & ~np.isfinite(ub)] = 0
+    elif warm == "optimal":
+        act = np.where(x_ref >= ub - 1e-9, 1, np.where(x_ref <= lb + 1e-9, -1, 0)).astype(np.int64)
+    status, its = _box_qp(H, g, lb, ub, u, act, 10 * nv + 50, np.zeros((nv, nv)), np.zeros(nv),
+                          np.zeros(nv, np.int64), np.zeros(nv, np.int64))
+    assert status == 0 and its >= 1
+    assert np.all(u >= lb) and np.all(u <= ub)
+    if cond <= 10:
+        assert np.allclose(u, x_ref, atol=1e-7)
+    f = lambda v: 0.5 * v @ H @ v + g @ v  # noqa: E731
+    assert f(u) <= f(x_ref) + 1e-9 * max(1.0, abs(f(x_ref)))
+    grad = H @ u + g                       # KKT: the gradient points out of the box at active bounds
+    scale = 1e-6 * (1 + np.abs(g).max())
+    free = (u > lb + 1e-9) & (u < ub - 1e-9)
+    assert np.all(np.abs(grad[free]) <= scale * cond ** 0.5)
+    assert np.all(grad[u <= lb + 1e-9] >= -scale) and np.all(grad[u >= ub - 1e-9] <= scale)
+    if warm == "optimal":
+        assert its == 1                    # the right working set: one solve
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_compiled_box_qp_refuses_indefinite():
+    from lpvcert.runtime._numba import _box_qp
+    H = np.diag([1.0, -1.0])
+    status, _ = _box_qp(H, np.ones(2), -np.ones(2), np.ones(2), np.zeros(2), np.zeros(2, np.int64), 50,
+                        np.zeros((2, 2)), np.zeros(2), np.zeros(2, np.int64), np.zeros(2, np.int64))
+    assert status == 1                     # not positive definite: the controller falls back to DAQP
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_compiled_qp_failure_falls_back_to_daqp(ex32, monkeypatch):
+    """When the compiled solver gives up (here: no iterations allowed) the step uses DAQP;
+    when DAQP fails as well the certified candidate is applied."""
+    from lpvcert.runtime import engine as E
+    x0 = [-0.05, -0.1]
+    ref = Controller(ex32, 8, terminal=lqr_terminal(ex32, alpha=0.01), backend="numba")
+    ctrl = Controller(ex32, 8, terminal=lqr_terminal(ex32, alpha=0.01), backend="numba")
+    ctrl.ws.iv[E.IV_QP_MAXIT] = 0
+    calls = []
+    solve = ctrl.box.solve
+    monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: calls.append(1) or solve(*a, **k))
+    r0, q0 = ctrl.step(x0), ref.step(x0)
+    assert calls and not r0.flag
+    assert np.allclose(r0.U, q0.U, atol=1e-7) and np.isclose(r0.cost, q0.cost, rtol=1e-9)
+    monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: (None, "infeasible"))
+    r1 = ctrl.step(ex32.plant_step(np.array(x0), r0.u))
+    assert "qp failed (infeasible)" in r1.flag and np.allclose(r1.u, r0.U[1])
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+@pytest.mark.parametrize("terminal_constraint", [True, False])
+def test_compiled_and_numpy_engines_agree(adip, terminal_constraint):
+    """Closed loop from a state where the terminal set is active at first: the same inputs,
+    predictions and monitors on both engines."""
+    x0 = np.array([0.25, 0.05, 0.0, 0.0])
+    P = lqr_terminal(adip).at(None)["P"]
+    free = Controller(adip, 30, terminal=lqr_terminal(adip), iterations=1, terminal_constraint=False).step(x0)
+    term = lqr_terminal(adip, alpha=0.3 * free.X[-1] @ P @ free.X[-1])
+    a, b = (Controller(adip, 30, terminal=term, iterations=2, terminal_constraint=terminal_constraint,
+                       backend=be) for be in ("numpy", "numba"))
+    assert a.kernel.name == "numpy" and b.kernel.name == "numba"
+    x, active = x0, 0
+    for k in range(25):
+        ra, rb = a.step(x), b.step(x)
+        assert not ra.flag and not rb.flag
+        assert np.allclose(ra.U, rb.U, atol=1e-6), k
+        assert np.allclose(ra.X, rb.X, atol=1e-6)
+        assert np.allclose(ra.rho, rb.rho, atol=1e-6) and np.allclose(ra.rho_N, rb.rho_N, atol=1e-6)
+        assert np.isclose(ra.cost, rb.cost, rtol=1e-6) and np.isclose(ra.stage_cost, rb.stage_cost, rtol=1e-9)
+        for key in ("iterations", "terminal_ok", "rho_in_P", "terminal_active", "cost_decrease_ok", "candidate_ok"):
+            assert getattr(ra, key) == getattr(rb, key), (k, key)
+        for key in ("terminal_value", "mismatch", "cost_decrease_margin", "delta"):
+            va, vb = getattr(ra, key), getattr(rb, key)
+            assert (va is None) == (vb is None)
+            if va is not None:
+                assert np.isclose(va, vb, rtol=1e-4, atol=1e-6), (k, key, va, vb)
+        assert rb.build_s > 0 and rb.solve_s > 0 and rb.info["elapsed_s"] > 0
+        active += ra.terminal_active
+        x = adip.plant_step(x, ra.u)
+    assert active >= (1 if terminal_constraint else 0)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_step_accepts_any_state_array(ex32, backend):
+    """Lists, integers, views: the same step (the compiled engine never recompiles online)."""
+    c1, c2, c3 = (Controller.uncertified(ex32, 6, backend=backend) for _ in range(3))
+    big = np.array([[0.05, 9.0], [0.0, 9.0]])
+    r1, r2, r3 = c1.step([0.05, 0.0]), c2.step(big[:, 0]), c3.step(np.array([0.05, 0.0], np.float32))
+    assert np.allclose(r1.U, r2.U) and np.allclose(r1.U, r3.U, atol=1e-7)
+    with pytest.raises(ValueError):
+        c1.step([0.1, 0.2, 0.3])
+
+
+def test_step_result_fields(ex32):
+    ctrl = Controller.uncertified(ex32, 6, terminal=lqr_terminal(ex32, alpha=0.01))
+    r0 = ctrl.step([0.05, 0.02])
+    r1 = ctrl.step(ex32.plant_step(np.array([0.05, 0.02]), r0.u))
+    assert r0.cost_decrease_ok is None and r0.mismatch is None and r0.candidate_ok is None
+    assert isinstance(r1.cost_decrease_ok, bool) and isinstance(r1.mismatch, float)
+    assert isinstance(r1.candidate_ok, bool) and isinstance(r1.terminal_ok, bool)
+    assert r1.U.shape == (6, 1) and r1.X.shape == (6, 2) and r1.rho.shape == (6, ex32.n_rho)
+    assert r0.U is not r1.U and not np.shares_memory(r0.U, r1.U)       # results are snapshots
+    assert "cost=" in repr(r1)

@@ -1,4 +1,5 @@
-"""Optional compiled kernel (numba): the model evaluation and the condensed QP in two calls.
+"""Optional compiled kernel (numba): the model evaluation, the condensed QP and a whole
+controller step in one compiled call.
 
 Same mathematics as the numpy path (lpvcert.runtime.kernel, lpvcert.runtime.prediction), by
 recursions that cost O(N^2 n^2 m) scalar operations and no large matrix product:
@@ -9,9 +10,24 @@ recursions that cost O(N^2 n^2 m) scalar operations and no large matrix product:
     lam_{N-1} = P d_{N-1},  lam_i = Q d_i + A_{i+1}' lam_{i+1},  g_i = 2 B_i' lam_i - 2 R u_s
 
 with d_i = (Phi x0)_i - x_s (since Gamma[t, i] = A_t ... A_{i+1} B_i, the sum over t of
-Gamma[t, i]' Q_t Gamma[t, j] collapses to B_i' M_i Gamma[i, j]).  The model's matrix entries are
-printed from sympy (common subexpressions eliminated) into a loop compiled by numba.  The
-kernel is compared with the model layer at construction and not used if they disagree.
+Gamma[t, i]' Q_t Gamma[t, j] collapses to B_i' M_i Gamma[i, j]).  In the step kernel Gamma is
+not stored: a backward pass gives M_i, lam_i, W_i = B_i' M_i and g; a forward pass keeps two
+rows of Gamma (row i = A_i row i-1, contiguous inner loops) and writes H[i, :i+1] = 2 W_i
+Gamma[i, :i+1]; the last row is G_N (x_N = free_N + G_N U, for the terminal set).  Costs are
+evaluated along rollouts (x_{i+1} = A_i x_i + B_i u_i), which is the QP objective plus its
+constant.  The state and input dimensions are compile-time constants of these cores (cached on
+disk per (n, m)).  The model's matrix entries and its scheduling map are printed from sympy
+(common subexpressions eliminated, sinc through a shared sin) into per-point functions; the
+Taylor discretization is written out entry by entry over the structurally nonzero entries of
+Ac, Bc.  The kernel is compared with the model layer at construction and not used if they
+disagree.
+
+The step kernel (:class:`CompiledEngine`) runs the state machine of lpvcert.runtime.engine in
+one call: warm start, per iteration schedule, A(rho), B(rho), H, g, the box QP by a primal
+active-set method warm-started from the shifted active set (Cholesky of the free block; exact
+to rounding), the terminal-set check of its x_N, the rollout, and the monitors.  It returns to
+Python only when the terminal set is active (exact SOC by Clarabel), when its QP fails or
+state constraints are present (DAQP), or for parameter-dependent terminal ingredients.
 Enable with ``Controller(..., backend="numba")`` or LPVCERT_KERNEL=numba.
 """
 from __future__ import annotations
@@ -30,51 +46,6 @@ def numba_available():
 
 
 if numba is not None:
-
-    @njit(cache=True)
-    def _discretize(ABc, n, m, cont, Ts, order):
-        """Horner form of the Taylor discretization (as lpvcert.runtime.kernel), no allocation
-        inside the loop."""
-        N = ABc.shape[0]
-        nn = n * n
-        A = np.empty((N, n, n))
-        B = np.empty((N, n, m))
-        S = np.empty((n, n))
-        T = np.empty((n, n))
-        for k in range(N):
-            if not cont:
-                for r in range(n):
-                    for c in range(n):
-                        A[k, r, c] = ABc[k, r * n + c]
-                    for j in range(m):
-                        B[k, r, j] = ABc[k, nn + r * m + j]
-                continue
-            for r in range(n):
-                for c in range(n):
-                    S[r, c] = (1.0 if r == c else 0.0) + (Ts / order * ABc[k, r * n + c] if order >= 2 else 0.0)
-            for i in range(order - 1, 1, -1):
-                h = Ts / i
-                for r in range(n):
-                    for c in range(n):
-                        s = 0.0
-                        for q in range(n):
-                            s += ABc[k, r * n + q] * S[q, c]
-                        T[r, c] = (1.0 if r == c else 0.0) + h * s
-                for r in range(n):
-                    for c in range(n):
-                        S[r, c] = T[r, c]
-            for r in range(n):
-                for c in range(n):
-                    s = 0.0
-                    for q in range(n):
-                        s += ABc[k, r * n + q] * S[q, c]
-                    A[k, r, c] = (1.0 if r == c else 0.0) + Ts * s
-                for j in range(m):
-                    s = 0.0
-                    for q in range(n):
-                        s += S[r, q] * ABc[k, nn + q * m + j]
-                    B[k, r, j] = Ts * s
-        return A, B
 
     @njit(cache=True)
     def _build(A, B, x0, Q, R, P, xs, us, track):
@@ -180,46 +151,894 @@ if numba is not None:
                     c0 += N * us[a] * R[a, b] * us[b]
         return H, g, c0, free, Gam
 
+    # ------------------------------------------------------------------ step kernel: cores
+    # (generic, cached on disk; the per-model runner below calls them)
 
-def _loop_source(name, args, entries, sympy):
-    """Source of ``name(V, out)``: out[k, j] = entries[j](V[k, :]) for every row k."""
-    from sympy.printing.numpy import NumPyPrinter
+    @njit(cache=True)
+    def _act_from(act, u, lb, ub, tol):
+        for i in range(u.shape[0]):
+            if u[i] <= lb[i] + tol:
+                act[i] = -1
+            elif u[i] >= ub[i] - tol:
+                act[i] = 1
+            else:
+                act[i] = 0
 
-    printer = NumPyPrinter({"fully_qualified_modules": True, "inline": True})
-    repl, reduced = sympy.cse(entries)
-    lines = [f"def {name}(V, out):", "    for k in range(V.shape[0]):"]
-    for i, a in enumerate(args):
-        lines.append(f"        {a} = V[k, {i}]")
+    @njit(cache=True)
+    def _terminal_input(uN, F, xN, xs, us, ulo, uhi, has_F):
+        """u_N = clip(F (x_N - x_s) + u_s)."""
+        m, n = F.shape
+        for a in range(m):
+            s = us[a]
+            if has_F:
+                for q in range(n):
+                    s += F[a, q] * (xN[q] - xs[q])
+            uN[a] = min(max(s, ulo[a]), uhi[a])
+
+    @njit(cache=True)
+    def _rollout_cost(A, B, x, U, xs, us, Q, R, P, xc, xn):
+        """J = sum_i l(x_i, u_i) + (x_N - x_s)' P (x_N - x_s) along the prediction of U (3.5):
+        the value of the QP objective (3.7) plus its constant, by a rollout."""
+        N, n, _ = A.shape
+        m = B.shape[2]
+        for r in range(n):
+            xc[r] = x[r]
+        J = 0.0
+        for i in range(N):
+            for r in range(n):
+                dr = xc[r] - xs[r]
+                s = 0.0
+                for q in range(n):
+                    s += Q[r, q] * (xc[q] - xs[q])
+                J += dr * s
+            for a in range(m):
+                da = U[i, a] - us[a]
+                s = 0.0
+                for b in range(m):
+                    s += R[a, b] * (U[i, b] - us[b])
+                J += da * s
+            for r in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += A[i, r, q] * xc[q]
+                for a in range(m):
+                    s += B[i, r, a] * U[i, a]
+                xn[r] = s
+            for r in range(n):
+                xc[r] = xn[r]
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += P[r, q] * (xc[q] - xs[q])
+            J += (xc[r] - xs[r]) * s
+        return J
+
+    @njit(cache=True)
+    def _core_start(iv, sc, x, xs, us, Up, Xp, uNp, xN1p, U, X, uN, Uc, Xc, uNc, Fc, ulo, uhi, lb, ub, act):
+        """Warm start (Remark 3.3): the shifted previous solution with the terminal controller
+        appended, or a constant guess at k = 0; the plant/model mismatch."""
+        N, m = U.shape
+        n = X.shape[1]
+        iv[0] = 0                       # IV_IT
+        iv[11] = 0                      # IV_USED
+        iv[12] = 0                      # IV_ACTIVE
+        iv[14] = 0                      # IV_HAS_JC
+        iv[15] = 0                      # IV_BAD_U
+        iv[10] = 0                      # IV_QP_ITERS
+        sc[3] = np.inf                  # SC_DELTA
+        sc[12] = 0.0                    # SC_BUILD
+        sc[13] = 0.0                    # SC_SOLVE
+        if iv[2]:                       # IV_HAVE_PREV
+            mm = 0.0
+            for r in range(n):
+                mm = max(mm, abs(x[r] - Xp[0, r]))
+            sc[7] = mm                  # SC_MISMATCH
+            for i in range(N - 1):
+                for a in range(m):
+                    U[i, a] = Up[i + 1, a]
+                for r in range(n):
+                    X[i, r] = Xp[i + 1, r]
+            for a in range(m):
+                U[N - 1, a] = uNp[a]
+            for r in range(n):
+                X[N - 1, r] = xN1p[r]
+            _terminal_input(uN, Fc, xN1p, xs, us, ulo, uhi, iv[6])
+        else:
+            sc[7] = np.nan
+            for a in range(m):
+                uN[a] = min(max(us[a], ulo[a]), uhi[a])
+            for i in range(N):
+                for a in range(m):
+                    U[i, a] = uN[a]
+                for r in range(n):
+                    X[i, r] = x[r]
+        for i in range(N):
+            for a in range(m):
+                Uc[i, a] = U[i, a]
+            for r in range(n):
+                Xc[i, r] = X[i, r]
+        for a in range(m):
+            uNc[a] = uN[a]
+        _act_from(act, U.reshape(N * m), lb, ub, sc[15])
+
+    @njit(cache=True)
+    def _chol_sub(H, idx, nf, Uf):
+        """Upper Cholesky factor (U'U = H[idx, idx], nf x nf) into Uf; False if H[idx, idx] is
+        not positive definite.  Right-looking, in panels of 4 rows: the trailing update is a
+        rank-4 update whose inner loop is contiguous (vectorized, no reassociation)."""
+        for a in range(nf):
+            ia = idx[a]
+            for b in range(a, nf):
+                Uf[a, b] = H[ia, idx[b]]
+        k = 0
+        while k < nf:
+            kb = min(4, nf - k)
+            k2 = k + kb
+            for t in range(k, k2):                   # the panel, unblocked
+                d = Uf[t, t]
+                if not (d > 0.0):
+                    return False
+                d = np.sqrt(d)
+                Uf[t, t] = d
+                inv = 1.0 / d
+                for j in range(t + 1, nf):
+                    Uf[t, j] *= inv
+                for j in range(t + 1, k2):
+                    utj = Uf[t, j]
+                    for c in range(j, nf):
+                        Uf[j, c] -= utj * Uf[t, c]
+            if kb == 4:                              # trailing rank-4 update
+                for j in range(k2, nf):
+                    a0, a1, a2, a3 = Uf[k, j], Uf[k + 1, j], Uf[k + 2, j], Uf[k + 3, j]
+                    for c in range(j, nf):
+                        Uf[j, c] -= (a0 * Uf[k, c] + a1 * Uf[k + 1, c]) + (a2 * Uf[k + 2, c] + a3 * Uf[k + 3, c])
+            else:
+                for t in range(k, k2):
+                    for j in range(k2, nf):
+                        utj = Uf[t, j]
+                        for c in range(j, nf):
+                            Uf[j, c] -= utj * Uf[t, c]
+            k = k2
+        return True
+
+    @njit(cache=True)
+    def _chol_solve(Uf, nf, z):
+        """z <- (U'U)^-1 z."""
+        for k in range(nf):
+            y = z[k] / Uf[k, k]
+            z[k] = y
+            if y != 0.0:
+                for c in range(k + 1, nf):
+                    z[c] -= Uf[k, c] * y
+        for a in range(nf - 1, -1, -1):
+            s = z[a]
+            for c in range(a + 1, nf):
+                s -= Uf[a, c] * z[c]
+            z[a] = s / Uf[a, a]
+
+    @njit(cache=True)
+    def _box_qp(H, g, lb, ub, u, act, maxit, Uf, z, idx, jdx):
+        """min 1/2 u'Hu + g'u s.t. lb <= u <= ub by a primal active-set method from the start u
+        with the working set act (-1 lower, 0 free, +1 upper bound): the warm start.  Each
+        iteration solves the equality-constrained problem on the free variables (Cholesky of
+        H_FF), then either steps to the first bound the step crosses (adding it) or, at a
+        feasible minimizer, releases the bound with the most negative multiplier (for a
+        strictly convex QP the released bound is not crossed again: finite termination
+        without degeneracy; the iteration limit guards the rest).  Returns (status,
+        iterations): 0 optimal, 1 H_FF not positive definite, 2 iteration limit."""
+        nv = g.shape[0]
+        gmax = 0.0
+        for i in range(nv):
+            gmax = max(gmax, abs(g[i]))
+            if act[i] < 0:
+                u[i] = lb[i]
+            elif act[i] > 0:
+                u[i] = ub[i]
+            else:
+                u[i] = min(max(u[i], lb[i]), ub[i])
+        dtol = 1e-10 * (1.0 + gmax)
+        for it in range(maxit):
+            nf = 0
+            na = 0
+            for i in range(nv):
+                if act[i] == 0:
+                    idx[nf] = i
+                    nf += 1
+                else:
+                    jdx[na] = i
+                    na += 1
+            for a in range(nf):
+                i = idx[a]
+                s = g[i]
+                for b in range(na):
+                    j = jdx[b]
+                    s += H[i, j] * u[j]
+                z[a] = -s
+            if nf > 0:
+                if not _chol_sub(H, idx, nf, Uf):
+                    return 1, it + 1
+                _chol_solve(Uf, nf, z)
+            # ratio test: the first bound the step u -> z crosses
+            alpha = 1.0
+            block = -1
+            side = 0
+            for a in range(nf):
+                i = idx[a]
+                p = z[a] - u[i]
+                if p > 0.0 and z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])):
+                    t = (ub[i] - u[i]) / p
+                    if t < alpha:
+                        alpha, block, side = t, i, 1
+                elif p < 0.0 and z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
+                    t = (lb[i] - u[i]) / p
+                    if t < alpha:
+                        alpha, block, side = t, i, -1
+            if block >= 0:
+                alpha = max(alpha, 0.0)
+                for a in range(nf):
+                    i = idx[a]
+                    u[i] = min(max(u[i] + alpha * (z[a] - u[i]), lb[i]), ub[i])
+                act[block] = side
+                u[block] = ub[block] if side > 0 else lb[block]
+                continue
+            for a in range(nf):
+                i = idx[a]
+                u[i] = min(max(z[a], lb[i]), ub[i])
+            # multipliers of the working set: grad_i >= 0 at a lower, <= 0 at an upper bound
+            worst = dtol
+            rel = -1
+            for b in range(na):
+                i = jdx[b]
+                s = g[i]
+                for j in range(nv):
+                    s += H[i, j] * u[j]
+                viol = -s if act[i] < 0 else s
+                if viol > worst:
+                    worst, rel = viol, i
+            if rel < 0:
+                return 0, it + 1
+            act[rel] = 0
+        return 2, maxit
+
+    @njit(cache=True)
+    def _terminal_value(free, GN, u, xs, W, d):
+        """(x_N - x_s)' W (x_N - x_s) with x_N = free_N + G_N u."""
+        n, nv = GN.shape
+        N = free.shape[0]
+        for r in range(n):
+            s = free[N - 1, r] - xs[r]
+            for j in range(nv):
+                s += GN[r, j] * u[j]
+            d[r] = s
+        t = 0.0
+        for r in range(n):
+            for q in range(n):
+                t += d[r] * W[r, q] * d[q]
+        return t
+
+    @njit(cache=True)
+    def _in_box(v, box, tol):
+        for j in range(v.shape[0]):
+            if not (v[j] >= box[j, 0] - tol and v[j] <= box[j, 1] + tol):
+                return False
+        return True
+
+    @njit(cache=True)
+    def _core_tail(AN, BN, xN, uN, xN1):
+        n = xN.shape[0]
+        m = uN.shape[0]
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += AN[r, q] * xN[q]
+            for a in range(m):
+                s += BN[r, a] * uN[a]
+            xN1[r] = s
+
+    @njit(cache=True)
+    def _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rhoN, rhoN1, pbox, Q, R,
+                     Up, Xp, uNp, xN1p, rN1p, ulo, uhi, d):
+        """Monitors and the solution kept for the next step (as lpvcert.runtime.engine.finish)."""
+        N, m = U.shape
+        n = X.shape[1]
+        ok = True
+        for a in range(m):
+            u[a] = min(max(U[0, a], ulo[a]), uhi[a])
+            ok = ok and np.isfinite(u[a])
+        if not ok:                                   # cannot happen; never return NaN anyway
+            for a in range(m):
+                u[a] = min(max(us[a], ulo[a]), uhi[a])
+            iv[15] = 1                               # IV_BAD_U
+        if iv[5]:                                    # IV_HAS_W
+            t = 0.0
+            for r in range(n):
+                d[r] = X[N - 1, r] - xs[r]
+            for r in range(n):
+                for q in range(n):
+                    t += d[r] * W[r, q] * d[q]
+            sc[4] = t                                # SC_TVAL
+        else:
+            sc[4] = np.nan
+        iv[13] = 1 if (_in_box(rhoN, pbox, 1e-9) and _in_box(rhoN1, pbox, 1e-9)) else 0
+        stage = 0.0
+        for r in range(n):
+            for q in range(n):
+                stage += (x[r] - xs[r]) * Q[r, q] * (x[q] - xs[q])
+        for a in range(m):
+            for b in range(m):
+                stage += (u[a] - us[a]) * R[a, b] * (u[b] - us[b])
+        sc[5] = stage                                # SC_STAGE
+        J = sc[1]
+        if iv[3]:                                    # IV_HAVE_J
+            margin = sc[8] - sc[9] - J
+            sc[6] = margin
+            iv[18] = 1 if margin >= -sc[11] * max(1.0, sc[8]) else 0
+        else:
+            sc[6] = np.nan
+            iv[18] = -1
+        for i in range(N):
+            for a in range(m):
+                Up[i, a] = U[i, a]
+            for r in range(n):
+                Xp[i, r] = X[i, r]
+        for a in range(m):
+            uNp[a] = uN[a]
+        for r in range(n):
+            xN1p[r] = xN1[r]
+        for j in range(rhoN1.shape[0]):
+            rN1p[j] = rhoN1[j]
+        sc[8] = J                                    # SC_JP
+        sc[9] = stage                                # SC_STAGEP
+        iv[2] = 1                                    # IV_HAVE_PREV
+        iv[3] = 1                                    # IV_HAVE_J
+
+    # ------------------------------------------------------------------ the clock
+    def _make_clock():
+        """Monotonic seconds inside compiled code (clock_gettime through ctypes), or None."""
+        import ctypes
+        import time as _time
+
+        try:
+            cg = ctypes.CDLL(None).clock_gettime
+        except (AttributeError, OSError):  # pragma: no cover - not a POSIX libc
+            return None
+        cg.argtypes = [ctypes.c_int, ctypes.c_void_p]
+        cg.restype = ctypes.c_int
+        if ctypes.sizeof(ctypes.c_long) != 8:  # pragma: no cover - struct timespec layout
+            return None
+        clk = int(getattr(_time, "CLOCK_MONOTONIC", 1))
+
+        @njit
+        def now(tk):
+            cg(clk, tk.ctypes)
+            return tk[0] + 1e-9 * tk[1]
+
+        probe = np.zeros(2, np.int64)
+        t = now(probe)
+        if not (abs(t - _time.monotonic()) < 1.0):  # pragma: no cover - wrong layout or clock
+            return None
+        return now
+
+    @njit
+    def _no_clock(tk):
+        return 0.0
+
+
+# consistency of the hard-coded workspace indices above with lpvcert.runtime.engine
+from . import engine as _E  # noqa: E402
+
+assert (_E.IV_IT, _E.IV_L, _E.IV_HAVE_PREV, _E.IV_HAVE_J, _E.IV_USE_SET, _E.IV_HAS_W, _E.IV_HAS_F,
+        _E.IV_CONST_TERM, _E.IV_EXTERNAL_QP, _E.IV_QP_MAXIT, _E.IV_QP_ITERS, _E.IV_USED, _E.IV_ACTIVE,
+        _E.IV_IN_P, _E.IV_HAS_JC, _E.IV_BAD_U, _E.IV_QP_STATUS, _E.IV_TIMED, _E.IV_COST_OK) == tuple(range(19))
+assert (_E.SC_C, _E.SC_J, _E.SC_JC, _E.SC_DELTA, _E.SC_TVAL, _E.SC_STAGE, _E.SC_MARGIN, _E.SC_MISMATCH,
+        _E.SC_JP, _E.SC_STAGEP, _E.SC_TOL, _E.SC_COST_TOL, _E.SC_BUILD, _E.SC_SOLVE, _E.SC_TBOX,
+        _E.SC_ACT_TOL) == tuple(range(16))
+assert (_E.START, _E.SCHED, _E.BUILD, _E.POST, _E.FINISH, _E.FINISH2) == tuple(range(6))
+assert (_E.DONE, _E.NEED_QP, _E.NEED_SOC, _E.FAIL, _E.NEED_TERM, _E.NEED_TERM_FINISH) == tuple(range(6))
+
+
+def _specialized(n, m):
+    """The hot cores with the state and input dimensions as compile-time constants (the small
+    loops unroll); cached on disk per (n, m)."""
+    key = ("spec", n, m)
+    if key in _CACHE:
+        return _CACHE[key]
+
+    @njit(cache=True)
+    def build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG, lam, lamn, M, MA, Ai, Wi):
+        """H, g of (3.7), free = Phi x0, G_N (Gamma too for state constraints), and the cost of
+        the candidate at iteration 0 (its constant c is not needed: costs are evaluated along
+        the rollouts).  Backward: M_i, lam_i, W_i = B_i' M_i, g; forward: the
+        rows of Gamma (two buffers), H[i, :i] = 2 W_i Gamma[i, :i], mirrored."""
+        N = A.shape[0]
+        Nm = N * m
+        for i in range(N):
+            for r in range(n):
+                s = 0.0
+                if i == 0:
+                    for q in range(n):
+                        s += A[0, r, q] * x[q]
+                else:
+                    for q in range(n):
+                        s += A[i, r, q] * free[i - 1, q]
+                free[i, r] = s
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                M[r, q] = P[r, q]
+                s += P[r, q] * (free[N - 1, q] - xs[q])
+            lam[r] = s
+        for i in range(N - 1, -1, -1):
+            for a in range(m):
+                for c in range(n):
+                    s = 0.0
+                    for q in range(n):
+                        s += B[i, q, a] * M[q, c]
+                    Wb[i, a, c] = s
+                s = 0.0
+                for q in range(n):
+                    s += B[i, q, a] * lam[q]
+                for b in range(m):
+                    s -= R[a, b] * us[b]
+                g[i * m + a] = 2.0 * s
+            if i > 0:
+                for r in range(n):
+                    for c in range(n):
+                        s = 0.0
+                        for q in range(n):
+                            s += M[r, q] * A[i, q, c]
+                        MA[r, c] = s
+                for r in range(n):
+                    for c in range(r, n):                # M_{i-1} = Q + A_i' M_i A_i (symmetric)
+                        s = Q[r, c]
+                        for q in range(n):
+                            s += A[i, q, r] * MA[q, c]
+                        M[r, c] = s
+                        M[c, r] = s
+                    s = 0.0
+                    for q in range(n):
+                        s += Q[r, q] * (free[i - 1, q] - xs[q]) + A[i, q, r] * lam[q]
+                    lamn[r] = s
+                for r in range(n):
+                    lam[r] = lamn[r]
+        gam = iv[8]                                  # IV_EXTERNAL_QP: Gamma for constraint rows
+        for i in range(N):
+            Gc = GG[i % 2]
+            Gp = GG[(i + 1) % 2]
+            w = i * m
+            for r in range(n):
+                for q in range(n):
+                    Ai[r, q] = A[i, r, q]
+            for a in range(m):
+                for r in range(n):
+                    Wi[a, r] = 2.0 * Wb[i, a, r]
+            for c in range(w):                       # Gamma row i = A_i Gamma row i-1
+                for r in range(n):
+                    s = 0.0
+                    for q in range(n):
+                        s += Ai[r, q] * Gp[q, c]
+                    Gc[r, c] = s
+            for r in range(n):
+                for a in range(m):
+                    Gc[r, w + a] = B[i, r, a]
+            for c in range(w + m):                   # H[i, :i+1] = 2 W_i Gamma[i, :i+1]
+                for a in range(m):
+                    s = 0.0
+                    for r in range(n):
+                        s += Wi[a, r] * Gc[r, c]
+                    H[w + a, c] = s
+            for a in range(m):
+                row = w + a
+                for b in range(m):
+                    H[row, w + b] += 2.0 * R[a, b]
+                for c in range(w):
+                    H[c, row] = H[row, c]
+            for a in range(m):                       # the diagonal block exactly symmetric
+                for b in range(a):
+                    h = 0.5 * (H[w + a, w + b] + H[w + b, w + a])
+                    H[w + a, w + b] = h
+                    H[w + b, w + a] = h
+            if gam:
+                for r in range(n):
+                    for c in range(w + m):
+                        Gam[i * n + r, c] = Gc[r, c]
+                    for c in range(w + m, Nm):
+                        Gam[i * n + r, c] = 0.0
+        Gl = GG[(N - 1) % 2]
+        for r in range(n):
+            for c in range(Nm):
+                GN[r, c] = Gl[r, c]
+        if iv[0] == 0 and iv[2]:                     # iteration 0 with a previous solution
+            sc[2] = _rollout_cost(A, B, x, Uc, xs, us, Q, R, P, lam, lamn)   # SC_JC: the candidate's cost
+            iv[14] = 1                               # IV_HAS_JC
+
+    @njit(cache=True)
+    def post(iv, sc, x, xs, us, A, B, Q, R, P, Un, U, X, uN, F, ulo, uhi, lb, ub, act, xc, xn):
+        """Accept Un as the iterate: clip, X by rollout, delta = max |X^l - X^{l-1}|, the cost
+        J along X, u_N, the active set.  False if Un (or the rollout) is not finite."""
+        N = A.shape[0]
+        Nm = N * m
+        for j in range(Nm):
+            if not np.isfinite(Un[j]):
+                return False
+            Un[j] = min(max(Un[j], lb[j]), ub[j])    # removes solver-tolerance excursions only
+        delta = 0.0
+        J = 0.0
+        for r in range(n):
+            xc[r] = x[r]
+        for i in range(N):
+            for r in range(n):
+                dr = xc[r] - xs[r]
+                s = 0.0
+                for q in range(n):
+                    s += Q[r, q] * (xc[q] - xs[q])
+                J += dr * s
+            for a in range(m):
+                da = Un[i * m + a] - us[a]
+                s = 0.0
+                for b in range(m):
+                    s += R[a, b] * (Un[i * m + b] - us[b])
+                J += da * s
+            for r in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += A[i, r, q] * xc[q]
+                for a in range(m):
+                    s += B[i, r, a] * Un[i * m + a]
+                xn[r] = s
+            for r in range(n):
+                delta = max(delta, abs(xn[r] - X[i, r]))
+                X[i, r] = xn[r]
+                xc[r] = xn[r]
+            for a in range(m):
+                U[i, a] = Un[i * m + a]
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += P[r, q] * (xc[q] - xs[q])
+            J += (xc[r] - xs[r]) * s
+        if not (np.isfinite(delta) and np.isfinite(J)):
+            return False
+        sc[3] = delta                                # SC_DELTA
+        sc[1] = J                                    # SC_J
+        _terminal_input(uN, F, X[N - 1], xs, us, ulo, uhi, iv[6])
+        _act_from(act, Un, lb, ub, sc[15])
+        iv[0] += 1                                   # IV_IT
+        iv[11] = iv[0]                               # IV_USED
+        return True
+
+    out = _CACHE[key] = (build, post)
+    return out
+
+
+def _make_runner(abd1, sched1, now, n, m, nr, cont, Ts, order):
+    """The per-model step kernel: the state machine of lpvcert.runtime.engine in one call
+    ``run(F, I, O, tk, entry, x) -> snapshot`` on the flat workspace buffers (few arguments: cheap to
+    call).  Compiled per process (it calls the model's generated functions); the cores it
+    calls are cached on disk."""
+    build, post = _specialized(n, m)
+    nn = n * n
+
+    @njit
+    def steps(F, I, O, tk, entry):
+        N = (O[_E.F_U + 1] - O[_E.F_U]) // m
+        Nm = N * m
+        iv = I[:_E.IV_SIZE]
+        act = I[_E.IV_SIZE:_E.IV_SIZE + Nm]
+        idx0 = I[_E.IV_SIZE + Nm:_E.IV_SIZE + 2 * Nm]
+        idx1 = I[_E.IV_SIZE + 2 * Nm:_E.IV_SIZE + 3 * Nm]
+        sc = F[O[_E.F_sc]:O[_E.F_sc] + _E.SC_SIZE]
+        u = F[O[_E.F_u]:O[_E.F_u] + m]
+        U = F[O[_E.F_U]:O[_E.F_U] + Nm].reshape((N, m))
+        X = F[O[_E.F_X]:O[_E.F_X] + N * n].reshape((N, n))
+        rho = F[O[_E.F_rho]:O[_E.F_rho] + (N + 1) * nr].reshape((N + 1, nr))
+        rhoN = F[O[_E.F_rhoN]:O[_E.F_rhoN] + nr]
+        x = F[O[_E.F_x]:O[_E.F_x] + n]
+        xs = F[O[_E.F_xs]:O[_E.F_xs] + n]
+        xN1p = F[O[_E.F_xN1p]:O[_E.F_xN1p] + n]
+        xN1 = F[O[_E.F_xN1]:O[_E.F_xN1] + n]
+        lam = F[O[_E.F_lam]:O[_E.F_lam] + n]
+        lamn = F[O[_E.F_lamn]:O[_E.F_lamn] + n]
+        t1 = F[O[_E.F_t1]:O[_E.F_t1] + n]
+        t2 = F[O[_E.F_t2]:O[_E.F_t2] + n]
+        us = F[O[_E.F_us]:O[_E.F_us] + m]
+        uNp = F[O[_E.F_uNp]:O[_E.F_uNp] + m]
+        uN = F[O[_E.F_uN]:O[_E.F_uN] + m]
+        uNc = F[O[_E.F_uNc]:O[_E.F_uNc] + m]
+        ulo = F[O[_E.F_ulo]:O[_E.F_ulo] + m]
+        uhi = F[O[_E.F_uhi]:O[_E.F_uhi] + m]
+        rhoN1 = F[O[_E.F_rhoN1]:O[_E.F_rhoN1] + nr]
+        rN1p = F[O[_E.F_rN1p]:O[_E.F_rN1p] + nr]
+        P = F[O[_E.F_P]:O[_E.F_P] + nn].reshape((n, n))
+        W = F[O[_E.F_W]:O[_E.F_W] + nn].reshape((n, n))
+        Q = F[O[_E.F_Q]:O[_E.F_Q] + nn].reshape((n, n))
+        AN = F[O[_E.F_AN]:O[_E.F_AN] + nn].reshape((n, n))
+        M = F[O[_E.F_M]:O[_E.F_M] + nn].reshape((n, n))
+        MA = F[O[_E.F_MA]:O[_E.F_MA] + nn].reshape((n, n))
+        Fk = F[O[_E.F_F]:O[_E.F_F] + m * n].reshape((m, n))
+        Ai = F[O[_E.F_Ai]:O[_E.F_Ai] + nn].reshape((n, n))
+        Wi = F[O[_E.F_Wi]:O[_E.F_Wi] + m * n].reshape((m, n))
+        Fc = F[O[_E.F_Fc]:O[_E.F_Fc] + m * n].reshape((m, n))
+        BN = F[O[_E.F_BN]:O[_E.F_BN] + n * m].reshape((n, m))
+        R = F[O[_E.F_R]:O[_E.F_R] + m * m].reshape((m, m))
+        pbox = F[O[_E.F_pbox]:O[_E.F_pbox] + 2 * nr].reshape((nr, 2))
+        g = F[O[_E.F_g]:O[_E.F_g] + Nm]
+        Unew = F[O[_E.F_Unew]:O[_E.F_Unew] + Nm]
+        lb = F[O[_E.F_lb]:O[_E.F_lb] + Nm]
+        ub = F[O[_E.F_ub]:O[_E.F_ub] + Nm]
+        z = F[O[_E.F_z]:O[_E.F_z] + Nm]
+        Up = F[O[_E.F_Up]:O[_E.F_Up] + Nm].reshape((N, m))
+        Uc = F[O[_E.F_Uc]:O[_E.F_Uc] + Nm].reshape((N, m))
+        Xp = F[O[_E.F_Xp]:O[_E.F_Xp] + N * n].reshape((N, n))
+        Xc = F[O[_E.F_Xc]:O[_E.F_Xc] + N * n].reshape((N, n))
+        free = F[O[_E.F_free]:O[_E.F_free] + N * n].reshape((N, n))
+        A = F[O[_E.F_A]:O[_E.F_A] + N * nn].reshape((N, n, n))
+        B = F[O[_E.F_B]:O[_E.F_B] + N * n * m].reshape((N, n, m))
+        Wb = F[O[_E.F_Wb]:O[_E.F_Wb] + N * m * n].reshape((N, m, n))
+        GG = F[O[_E.F_GG]:O[_E.F_GG] + 2 * n * Nm].reshape((2, n, Nm))
+        GN = F[O[_E.F_GN]:O[_E.F_GN] + n * Nm].reshape((n, Nm))
+        H = F[O[_E.F_H]:O[_E.F_H] + Nm * Nm].reshape((Nm, Nm))
+        Lf = F[O[_E.F_Lf]:O[_E.F_Lf] + Nm * Nm].reshape((Nm, Nm))
+        Gam = F[O[_E.F_Gam]:O[_E.F_Gam] + N * n * Nm].reshape((N * n, Nm))
+        if entry == 0:                                           # START
+            _core_start(iv, sc, x, xs, us, Up, Xp, uNp, xN1p, U, X, uN, Uc, Xc, uNc, Fc, ulo, uhi,
+                        lb, ub, act)
+            entry = 1
+        while True:
+            if entry == 1:                                       # SCHED
+                t0 = now(tk)
+                sched1(x, U[0], rho[0])
+                for i in range(1, N):
+                    sched1(X[i - 1], U[i], rho[i])
+                sched1(X[N - 1], uN, rho[N])
+                sc[12] += now(tk) - t0
+                if iv[7] == 0:                                   # terminal not constant
+                    return 4                                     # NEED_TERM
+                entry = 2
+            if entry == 2:                                       # BUILD (+ QP)
+                t0 = now(tk)
+                for i in range(N):
+                    abd1(rho[i], A[i], B[i])
+                build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG,
+                      lam, lamn, M, MA, Ai, Wi)
+                t3 = now(tk)
+                sc[12] += t3 - t0
+                iv[12] = 0                                       # IV_ACTIVE
+                if iv[8]:                                        # IV_EXTERNAL_QP
+                    return 1                                     # NEED_QP
+                for j in range(Nm):
+                    Unew[j] = U[j // m, j % m]
+                status, its = _box_qp(H, g, lb, ub, Unew, act, iv[9], Lf, z, idx0, idx1)
+                iv[10] += its
+                iv[16] = status
+                if status != 0:
+                    sc[13] += now(tk) - t3
+                    return 1                                     # NEED_QP (the external solver)
+                if iv[4]:                                        # IV_USE_SET: x_N in X(rho_N)?
+                    tv = _terminal_value(free, GN, Unew, xs, W, t1)
+                    sc[14] = tv
+                    if not (tv <= 1.0):
+                        sc[13] += now(tk) - t3
+                        return 2                                 # NEED_SOC
+                sc[13] += now(tk) - t3
+                entry = 3
+            if entry == 3:                                       # POST
+                if not post(iv, sc, x, xs, us, A, B, Q, R, P, Unew, U, X, uN, Fk, ulo, uhi, lb, ub,
+                            act, t1, t2):
+                    return 3                                     # FAIL
+                if sc[3] <= sc[10] or iv[0] >= iv[1]:
+                    entry = 4
+                else:
+                    entry = 1
+                    continue
+            if entry == 4:                                       # FINISH
+                sched1(X[N - 1], uN, rhoN)
+                if iv[7] == 0:
+                    return 5                                     # NEED_TERM_FINISH
+                entry = 5
+            if entry == 5:
+                abd1(rhoN, AN, BN)
+                _core_tail(AN, BN, X[N - 1], uN, xN1)
+                sched1(xN1, uN, rhoN1)
+                _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rhoN, rhoN1, pbox, Q, R,
+                             Up, Xp, uNp, xN1p, rN1p, ulo, uhi, t1)
+                return 0                                         # DONE
+            return 3
+
+    @njit
+    def run(F, I, O, tk, entry, x):
+        """One step from ``entry`` (x: the measured state, used at START); returns a new array:
+        the step's result (F[:O[N_RESULT]]), the integer state iv (as floats), the code."""
+        if entry == 0:
+            o = O[_E.F_x]
+            for r in range(n):
+                F[o + r] = x[r]
+        code = steps(F, I, O, tk, entry)
+        nres = O[_E.N_RESULT]
+        snap = np.empty(nres + _E.IV_SIZE + 1)
+        for j in range(nres):
+            snap[j] = F[j]
+        for j in range(_E.IV_SIZE):
+            snap[nres + j] = I[j]
+        snap[nres + _E.IV_SIZE] = code
+        return snap
+
+    return run
+
+
+# ---------------------------------------------------------------------- model functions
+def _point_source(name, groups, entries, sympy):
+    """Source of ``name(v_0, ..., out)``: out[j] = entries[j] at one point, the symbols read
+    from the argument arrays (groups = [(argument, [symbol names])])."""
+    printer, prepare = _printer_and_prepare(sympy)
+    repl, reduced = sympy.cse([prepare(e) for e in entries], symbols=sympy.numbered_symbols("_cse"))
+    args = [a for a, _ in groups]
+    lines = [f"def {name}({', '.join(args)}, _out):"]
+    for a, names in groups:
+        for i, s in enumerate(names):
+            lines.append(f"    {s} = {a}[{i}]")
     for sym, e in repl:
-        lines.append(f"        {sym} = {printer.doprint(e)}")
+        lines.append(f"    {sym} = {printer.doprint(e)}")
     for j, e in enumerate(reduced):
-        lines.append(f"        out[k, {j}] = {printer.doprint(e)}")
+        lines.append(f"    _out[{j}] = {printer.doprint(e)}")
+    lines.append("    return 0")
     return "\n".join(lines)
 
 
-def _sinc_convention():
-    """numba version of the model layer's sinc: the kernel must evaluate the model exactly as
-    the certificate's verifier does (model.AB), so the convention is probed, not assumed."""
+def _printer_and_prepare(sympy):
+    """A numpy printer for numba code (x**-1 as a division) and an expression rewrite that
+    writes sinc(a) = sin(a)/a through sin(a), so that common subexpression elimination shares
+    sin(a) with the other entries (one transcendental call less per point)."""
+    from sympy.printing.numpy import NumPyPrinter
+
+    class _Printer(NumPyPrinter):
+        def _print_Pow(self, expr, rational=False):
+            if expr.exp == -1:
+                return f"(1.0/({self._print(expr.base)}))"
+            if expr.exp == 2:
+                b = self._print(expr.base)
+                return f"(({b})*({b}))"
+            return super()._print_Pow(expr, rational=rational)
+
+        def _print_Function(self, expr):
+            if expr.func.__name__ == "_lpv_sincq":
+                return f"_lpv_sincq({', '.join(self._print(a) for a in expr.args)})"
+            return super()._print_Function(expr)
+
+    sincq = sympy.Function("_lpv_sincq")
+
+    def prepare(e):
+        return e.replace(sympy.sinc, lambda a: sincq(a, sympy.sin(a)))
+
+    return _Printer({"fully_qualified_modules": True, "inline": True}), prepare
+
+
+@(njit if numba is not None else (lambda f: f))
+def _lpv_sincq(a, s):
+    """sinc(a) = sin(a)/a given s = sin(a)."""
+    return s / a if a != 0.0 else 1.0
+
+
+def _discretized_source(name, rho_names, Ac, Bc, cont, Ts, order, sympy):
+    """Source of ``name(rho, A, B)``: the discretized A(rho), B(rho) of one point, the Taylor
+    series in Horner form (as lpvcert.runtime.kernel.taylor_discretize) written out entry by
+    entry over the structurally nonzero entries of Ac, Bc only (zeros skipped, unit entries
+    without a multiplication)."""
+    printer, prepare = _printer_and_prepare(sympy)
+    n, m = Ac.shape[0], Bc.shape[1]
+    entries = [prepare(e) for e in list(Ac) + list(Bc)]
+    nz = [not (e.is_Number and e == 0) for e in entries]
+    live = [e for e, z in zip(entries, nz) if z and not e.is_Number]
+    repl, reduced = sympy.cse(live, symbols=sympy.numbered_symbols("_cse"))
+    lines = [f"def {name}(_rho, _A, _B):"]
+    for i, s in enumerate(rho_names):
+        lines.append(f"    {s} = _rho[{i}]")
+    for sym, e in repl:
+        lines.append(f"    {sym} = {printer.doprint(e)}")
+    val, it = {}, iter(reduced)
+    for k, (e, z) in enumerate(zip(entries, nz)):
+        if not z:
+            continue
+        name_k = f"_a{k // n}_{k % n}" if k < n * n else f"_b{(k - n * n) // m}_{(k - n * n) % m}"
+        if e.is_Number:
+            val[k] = repr(float(e))
+        else:
+            lines.append(f"    {name_k} = {printer.doprint(next(it))}")
+            val[k] = name_k
+    a = {(r, c): val[r * n + c] for r in range(n) for c in range(n) if nz[r * n + c]}
+    b = {(r, j): val[n * n + r * m + j] for r in range(n) for j in range(m) if nz[n * n + r * m + j]}
+
+    def term(coef, v):
+        return v if coef == "1.0" else f"{coef} * {v}"
+
+    def product(S, h, tag):
+        """I + h * Ac S (S: dict of the nonzero entries) -> the new dict, lines emitted."""
+        out = {}
+        for r in range(n):
+            for c in range(n):
+                terms = [term(a[r, q], S[q, c]) for q in range(n) if (r, q) in a and (q, c) in S]
+                if not terms and r != c:
+                    continue
+                expr = " + ".join(terms)
+                rhs = (f"1.0 + {h!r} * ({expr})" if terms else "1.0") if r == c else f"{h!r} * ({expr})"
+                out[r, c] = f"_{tag}{r}_{c}"
+                lines.append(f"    {out[r, c]} = {rhs}")
+        return out
+
+    if not cont:
+        for r in range(n):
+            for c in range(n):
+                lines.append(f"    _A[{r}, {c}] = {a.get((r, c), '0.0')}")
+            for j in range(m):
+                lines.append(f"    _B[{r}, {j}] = {b.get((r, j), '0.0')}")
+        lines.append("    return 0")
+        return "\n".join(lines)
+    ident = {(r, r): "1.0" for r in range(n)}
+    if order >= 2:
+        S = {}
+        for r in range(n):
+            for c in range(n):
+                if (r, c) in a or r == c:
+                    S[r, c] = f"_s{r}_{c}"
+                    t = f"{Ts / order!r} * {a[r, c]}" if (r, c) in a else ""
+                    lines.append(f"    {S[r, c]} = " + ("1.0" + (f" + {t}" if t else "") if r == c else t))
+        for i, k in enumerate(range(order - 1, 1, -1)):
+            S = product(S, Ts / k, f"s{i}_")
+    else:
+        S = ident
+    A = product(S, Ts, "A")
+    for r in range(n):
+        for c in range(n):
+            lines.append(f"    _A[{r}, {c}] = {A.get((r, c), '0.0')}")
+        for j in range(m):
+            terms = [term(b[q, j], S[r, q]) for q in range(n) if (q, j) in b and (r, q) in S]
+            lines.append(f"    _B[{r}, {j}] = " + (f"{Ts!r} * ({' + '.join(terms)})" if terms else "0.0"))
+    lines.append("    return 0")
+    return "\n".join(lines)
+
+
+def _compile_point(name, groups, entries):
     import sympy
 
-    from ..model.expr import MatrixFunction
-
-    x = sympy.Symbol("x")
-    v = float(MatrixFunction(sympy.Matrix([[sympy.sinc(x)]]), [x])(np.array([[0.7]]))[0, 0, 0])
-    if abs(v - np.sinc(0.7 / np.pi ** 2)) < 1e-12:
-        return njit(lambda y: np.sinc(y / np.pi))      # the printed argument is divided twice
-    return njit(lambda y: np.sinc(y))
-
-
-def _compile(name, args, entries):
-    import sympy
-
-    src = _loop_source(name, args, entries, sympy).replace("numpy.sinc(", "_lpv_sinc(")
-    ns = {"numpy": np}
-    if "_lpv_sinc(" in src:
-        ns["_lpv_sinc"] = _sinc_convention()
+    src = _point_source(name, groups, entries, sympy)
+    ns = {"numpy": np, "_lpv_sincq": _lpv_sincq}
     exec(compile(src, f"<lpvcert-numba {name}>", "exec"), ns)
     return njit(ns[name])
+
+
+def _compile_discretized(model, cont, Ts, order):
+    import sympy
+
+    src = _discretized_source("_abd1", [str(s) for s in model.rho_symbols], model.A_expr, model.B_expr,
+                              cont, Ts, order, sympy)
+    ns = {"numpy": np, "_lpv_sincq": _lpv_sincq}
+    exec(compile(src, "<lpvcert-numba _abd1>", "exec"), ns)
+    return njit(ns["_abd1"])
+
+
+def _rows_ab(f1):
+    """Vectorized form of the one-point discretized model: rho (K, n_rho) -> A, B."""
+    @njit
+    def rows(V, A, B):
+        for k in range(V.shape[0]):
+            f1(V[k], A[k], B[k])
+    return rows
+
+
+def _rows2(f1):
+    @njit
+    def rows(X, U, out):
+        for k in range(X.shape[0]):
+            f1(X[k], U[k], out[k])
+    return rows
+
+
+@(njit if numba is not None else (lambda f: f))
+def _sched_none(x, u, out):  # pragma: no cover - models without scheduling
+    return 0
+
+
+_CACHE = {}
 
 
 def _c(a):
@@ -229,7 +1048,9 @@ def _c(a):
 
 
 class NumbaKernel:
-    """Drop-in for the numpy kernel: AB, schedule, and build (A, B, condensed QP) fused."""
+    """Drop-in for the numpy kernel: AB, schedule, build (A, B, condensed QP) fused; and the
+    compiled step engine (:meth:`engine`).  The compiled functions are kept per model (by its
+    hash), so a second controller of the same model compiles nothing."""
 
     name = "numba"
 
@@ -243,28 +1064,35 @@ class NumbaKernel:
         self.exact = False
         self._zn, self._zm = np.zeros(self.n), np.zeros(self.m)
         try:
-            rho_names = [str(s) for s in model.rho_symbols]
-            xu_names = [str(s) for s in model.x_symbols + model.u_symbols]
-            self._abc = _compile("_abc", rho_names, list(model.A_expr) + list(model.B_expr))
-            self._sched = _compile("_sched", xu_names, list(model.scheduling)) if model.scheduling else None
+            key = (model.sha256, self.order, self.Ts, self.continuous)
+            fns = _CACHE.get(key)
+            if fns is None:
+                x_names = [str(s) for s in model.x_symbols]
+                u_names = [str(s) for s in model.u_symbols]
+                abd1 = _compile_discretized(model, self.continuous, self.Ts, self.order)
+                sched1 = (_compile_point("_sched1", [("_x", x_names), ("_u", u_names)], list(model.scheduling))
+                          if model.scheduling else _sched_none)
+                fns = {"abd1": abd1, "sched1": sched1, "ab": _rows_ab(abd1), "sched": _rows2(sched1)}
+                _CACHE[key] = fns
+            self._fns = fns
+            self._ab, self._sched = fns["ab"], fns["sched"]
             self._check()
         except Exception as exc:  # any compile problem: the numpy kernel is used instead
             self.error = f"{type(exc).__name__}: {exc}"
             self.exact = False
 
-    def ABc_flat(self, rho):
-        rho = _c(rho)
-        out = np.empty((rho.shape[0], self.n * (self.n + self.m)))
-        self._abc(rho, out)
-        return out
-
     def AB(self, rho):
-        return _discretize(self.ABc_flat(np.atleast_2d(rho)), self.n, self.m, self.continuous, self.Ts, self.order)
+        """Discrete-time A(rho), B(rho) for rho (K, n_rho)."""
+        rho = _c(np.atleast_2d(rho))
+        A = np.empty((rho.shape[0], self.n, self.n))
+        B = np.empty((rho.shape[0], self.n, self.m))
+        self._ab(rho, A, B)
+        return A, B
 
     def schedule(self, x, u):
         out = np.empty((x.shape[0], self.n_rho))
-        if self._sched is not None:
-            self._sched(_c(np.hstack([x, u])), out)
+        if self.model.scheduling:
+            self._sched(_c(x), _c(u), out)
         return out
 
     def build(self, rho, x0, Q, R, P, xs, us, Rhat2=None):
@@ -274,6 +1102,18 @@ class NumbaKernel:
         us_ = self._zm if us is None else _c(us)
         H, g, c, free, Gam = _build(A, B, _c(x0), _c(Q), _c(R), _c(P), xs_, us_, track)
         return H, g, c, free, Gam.reshape(-1, Gam.shape[2])
+
+    def runner(self):
+        """The compiled step kernel of this model (compiled on first use, kept per model)."""
+        run = self._fns.get("run")
+        if run is None:
+            clock = _CACHE.get("clock")
+            if clock is None:
+                clock = _CACHE["clock"] = _make_clock() or _no_clock
+            run = self._fns["run"] = _make_runner(self._fns["abd1"], self._fns["sched1"], clock, self.n, self.m,
+                                                  self.n_rho, self.continuous, self.Ts, self.order)
+            self._fns["timed"] = clock is not _no_clock
+        return run, self._fns["timed"]
 
     def _check(self, samples=16, seed=0):
         rng = np.random.default_rng(seed)
@@ -292,3 +1132,57 @@ class NumbaKernel:
         self.exact = err <= 1e-10 * scale
         if not self.exact:
             self.error = f"disagrees with the model layer by {err:.3g}"
+
+
+class CompiledEngine:
+    """The step of lpvcert.runtime.engine in one compiled call (see the module docstring).
+    ``fast(x)`` is the bare compiled call from START at the state x; it returns the snapshot
+    array of the step (result, integer state, code as the last entry).  ``run(entry)``
+    resumes a step (after an external solve) and serves parameter-dependent terminal
+    ingredients; it returns the code."""
+
+    name = "numba"
+
+    def __init__(self, kernel, ws, terminal_at):
+        self.kernel = kernel
+        self.ws = ws
+        self.terminal_at = terminal_at
+        self._run, timed = kernel.runner()
+        ws.iv[_E.IV_TIMED] = int(timed)
+        self._a = (ws.fbuf, ws.ibuf, ws.offsets_array, ws.tk)
+        if ws.iv[_E.IV_CONST_TERM]:
+            import functools
+            self.fast = functools.partial(self._run, *self._a, _E.START)
+        else:
+            self.fast = self._fast_pd
+        # compile now (not at the first step) and never online: a call with other argument
+        # types raises instead of compiling (the controller passes C-contiguous float64 x)
+        if not self._run.signatures:
+            self._run(*self._a, _E.START, np.zeros(ws.n))
+            self._run.disable_compile()
+
+    def _fast_pd(self, x, entry=_E.START):
+        snap = self._run(*self._a, entry, x)
+        code = int(snap[-1])
+        if code in (_E.NEED_TERM, _E.NEED_TERM_FINISH) or (code == _E.DONE):
+            code = self._resolve(code)
+            return self.ws.snapshot(code)
+        return snap
+
+    def run(self, entry):
+        snap = self._run(*self._a, entry, self.ws.x)
+        return self._resolve(int(snap[-1]))
+
+    def _resolve(self, code):
+        ws = self.ws
+        while True:
+            if code == _E.NEED_TERM:                 # parameter-dependent terminal ingredients
+                self.terminal_at(ws.rho[-1])
+                code = int(self._run(*self._a, _E.BUILD, ws.x)[-1])
+            elif code == _E.NEED_TERM_FINISH:
+                self.terminal_at(ws.rhoN)
+                code = int(self._run(*self._a, _E.FINISH2, ws.x)[-1])
+            else:
+                if code == _E.DONE and not ws.iv[_E.IV_CONST_TERM]:
+                    self.terminal_at(ws.rhoN1, F_only=True)     # F(rho_{N+1}): next candidate
+                return code

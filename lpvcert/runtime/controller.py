@@ -15,22 +15,29 @@ One step at the measured state x (Sections 3.1, 3.1.1, 3.2):
 4. monitors: J(k) <= J(k-1) - l(x_{k-1}, u_{k-1}) (proof of Theorem 3.1), x_N in X(rho_N),
    rho_N and rho_{N+1} (terminal part) in P, iterations, build and solve times.
 
-The terminal constraint is solved exactly: first the box QP (DAQP); when its x_N lies in the
-terminal set the constraint is inactive and that solution is the optimum of the constrained
-problem too; otherwise the second-order cone QP is solved by Clarabel.
+The terminal constraint is solved exactly: first the box QP; when its x_N lies in the terminal
+set the constraint is inactive and that solution is the optimum of the constrained problem
+too; otherwise the second-order cone QP is solved by Clarabel.
+
+The work of a step is done by an engine on a preallocated workspace (lpvcert.runtime.engine):
+the pure-numpy engine (box QP by DAQP), or the compiled one (``backend="numba"``), which runs a
+whole step in one call with its own warm-started active-set box-QP solver and comes back here
+only for the conic solve of an active terminal set, DAQP (state constraints, or its own QP
+failing) and parameter-dependent terminal ingredients.  Both engines share everything done
+here: the external solves, the safety fallback and the monitors' assembly.
 """
 from __future__ import annotations
 
 import os
-import time
-from dataclasses import dataclass, field
+from time import perf_counter
 
 import numpy as np
 
+from . import engine as E
 from . import prediction as pred
 from .constraints import StateConstraint, stack_rows, violation
 from .kernel import ModelKernel
-from .qp import BoxQP, solve_clarabel
+from .qp import BoxQP, SOCSolver
 from .terminal import Terminal
 
 
@@ -42,29 +49,90 @@ class CertificateRefused(ControllerError):
     """The certificate does not hold: schema, model hash or its re-run verification failed."""
 
 
-@dataclass
 class StepResult:
-    u: np.ndarray                 # the applied input (m,)
-    U: np.ndarray                 # predicted inputs (N, m)
-    X: np.ndarray                 # predicted states x_{k+1..k+N} (N, n)
-    rho: np.ndarray               # scheduling used in the last QP (N, n_rho)
-    rho_N: np.ndarray             # scheduling of the terminal state
-    cost: float                   # J(k) of the applied prediction
-    stage_cost: float             # l(x_k, u_k)
-    iterations: int
-    delta: float                  # max |X^l - X^{l-1}| of the last iteration
-    flag: str                     # "" or why the step fell back
-    terminal_value: float | None  # x_N' W(rho_N) x_N (<= 1 inside the terminal set)
-    terminal_ok: bool | None
-    rho_in_P: bool
-    cost_decrease_ok: bool | None
-    cost_decrease_margin: float | None
-    terminal_active: bool
-    mismatch: float | None        # max |x_k - x_k predicted at k-1|: plant/model mismatch
-    candidate_ok: bool | None     # J(k) <= cost of the warm-start candidate (Remark 3.3)
-    build_s: float
-    solve_s: float
-    info: dict = field(default_factory=dict)
+    """The result of one step.  The numbers are computed during the step (in the engine) and
+    kept in one array copied at its end; the attributes are read from it on access.
+
+    u (m,) the applied input; U (N, m) predicted inputs; X (N, n) predicted states
+    x_{k+1..k+N}; rho (N, n_rho) the scheduling of the last QP; rho_N that of the terminal
+    state; cost J(k); stage_cost l(x_k, u_k); iterations; delta max |X^l - X^{l-1}| of the last
+    iteration; flag "" or why the step fell back; terminal_value x_N' W(rho_N) x_N (None
+    without a terminal set), terminal_ok; rho_in_P (rho_N and rho_{N+1} in P);
+    cost_decrease_ok, cost_decrease_margin J(k-1) - l(k-1) - J(k) (None at the first step);
+    terminal_active; mismatch max |x_k - x_k predicted at k-1| (plant/model); candidate_ok
+    J(k) <= cost of the warm-start candidate (Remark 3.3); build_s, solve_s; info."""
+
+    __slots__ = ("flag", "_s", "_io", "_lay", "_elapsed", "_info")
+
+    def __init__(self, snap, flag, lay, elapsed):
+        self._s, self._io, self._lay, self._elapsed, self._info = snap, lay["n_result"], lay, elapsed, None
+        self.flag = flag
+
+    def _v(self, name):
+        o, shape, size = self._lay[name]
+        return self._s[o:o + size].reshape(shape)
+
+    def _iv(self, k):
+        return int(self._s[self._io + k])
+
+    u = property(lambda self: self._v("u"), doc="the applied input (m,)")
+    U = property(lambda self: self._v("U"), doc="predicted inputs (N, m)")
+    X = property(lambda self: self._v("X"), doc="predicted states x_{k+1..k+N} (N, n)")
+    rho = property(lambda self: self._v("rho")[:-1], doc="scheduling used in the last QP (N, n_rho)")
+    rho_N = property(lambda self: self._v("rhoN"), doc="scheduling of the terminal state")
+    cost = property(lambda self: float(self._s[E.SC_J]))
+    stage_cost = property(lambda self: float(self._s[E.SC_STAGE]))
+    iterations = property(lambda self: self._iv(E.IV_USED))
+    delta = property(lambda self: float(self._s[E.SC_DELTA]))
+    rho_in_P = property(lambda self: bool(self._iv(E.IV_IN_P)))
+    terminal_active = property(lambda self: bool(self._iv(E.IV_ACTIVE)))
+    solve_s = property(lambda self: float(self._s[E.SC_SOLVE]))
+
+    @property
+    def terminal_value(self):
+        return float(self._s[E.SC_TVAL]) if self._iv(E.IV_HAS_W) else None
+
+    @property
+    def terminal_ok(self):
+        return bool(self._s[E.SC_TVAL] <= 1.0 + 1e-9) if self._iv(E.IV_HAS_W) else None
+
+    @property
+    def cost_decrease_ok(self):
+        ok = self._iv(E.IV_COST_OK)
+        return None if ok < 0 else bool(ok)
+
+    @property
+    def cost_decrease_margin(self):
+        return None if self._iv(E.IV_COST_OK) < 0 else float(self._s[E.SC_MARGIN])
+
+    @property
+    def mismatch(self):
+        v = float(self._s[E.SC_MISMATCH])
+        return None if v != v else v
+
+    @property
+    def candidate_ok(self):
+        if not self._iv(E.IV_HAS_JC) or self.flag:
+            return None
+        Jc = float(self._s[E.SC_JC])
+        return bool(self._s[E.SC_J] <= Jc + self._s[E.SC_COST_TOL] * max(1.0, abs(Jc)))
+
+    @property
+    def build_s(self):
+        if self._iv(E.IV_TIMED) or self._lay["kernel"] != "numba":
+            return float(self._s[E.SC_BUILD])
+        return self._elapsed - float(self._s[E.SC_SOLVE])       # no clock inside compiled code
+
+    @property
+    def info(self):
+        if self._info is None:
+            self._info = {"elapsed_s": self._elapsed, "constraint_violation": float(self._s[E.SC_CVIOL]),
+                          "qp_iterations": self._iv(E.IV_QP_ITERS)}
+        return self._info
+
+    def __repr__(self):
+        return (f"StepResult(u={self.u!r}, cost={self.cost:.6g}, iterations={self.iterations}, "
+                f"flag={self.flag!r})")
 
 
 class Controller:
@@ -73,21 +141,26 @@ class Controller:
     ``terminal``: a :class:`Terminal` (terminal weight, controller, set) or None (terminal
     weight ``P`` or the model's cost P / Q, no terminal set).  ``terminal_constraint`` False
     keeps the terminal cost and drops the set (Section 3.5.2).  A controller built without a
-    verified certificate runs uncertified and says so in :attr:`status`."""
+    verified certificate runs uncertified and says so in :attr:`status`.
+
+    ``backend``: "numpy" (default, or LPVCERT_KERNEL) or "numba" (the compiled engine).
+    ``qp``: "auto" (the compiled engine's own box-QP solver, DAQP for the numpy engine) or
+    "daqp" (DAQP always)."""
 
     def __init__(self, model, horizon, *, terminal=None, iterations=2, tol=1e-6,
                  terminal_constraint=True, P=None, state_constraints=(), use_state_bounds=True,
-                 certificate=None, soc_margin=1e-7, cost_tol=1e-6, backend=None):
+                 certificate=None, soc_margin=1e-7, cost_tol=1e-6, backend=None, qp="auto"):
         if getattr(model, "type", "state-space") != "state-space":
             raise ControllerError(f"the runtime runs state-space models; {model.name} is {model.type}")
         if not (isinstance(horizon, (int, np.integer)) and horizon >= 1):
             raise ControllerError(f"horizon must be a positive integer, got {horizon!r}")
         if not (isinstance(iterations, (int, np.integer)) and iterations >= 1):
             raise ControllerError(f"iterations must be a positive integer, got {iterations!r}")
+        if qp not in ("auto", "daqp"):
+            raise ControllerError(f"qp must be 'auto' or 'daqp', got {qp!r}")
         self.model = model
         self.N = int(horizon)
-        self.L = int(iterations)
-        self.tol = float(tol)
+        self._L, self._tol = int(iterations), float(tol)
         self.n, self.m, self.n_rho = model.n, model.m, model.n_rho
         self.Q = np.asarray(model.Q, float)
         self.R = np.asarray(model.R, float)
@@ -105,6 +178,7 @@ class Controller:
         self.lb = np.tile(self.u_lo, self.N)
         self.ub = np.tile(self.u_hi, self.N)
         self.box = BoxQP(self.N * self.m, self.lb, self.ub)
+        self.soc = SOCSolver(self.N * self.m, self.lb, self.ub, margin=self.soc_margin)
         self.Rhat2 = pred.block_diag_R(self.R, self.N)
         self.constraints = [c for c in state_constraints]
         if use_state_bounds:
@@ -114,10 +188,89 @@ class Controller:
         self._options = dict(terminal=terminal, iterations=iterations, tol=tol,
                              terminal_constraint=terminal_constraint, P=P, state_constraints=state_constraints,
                              use_state_bounds=use_state_bounds, certificate=certificate,
-                             soc_margin=soc_margin, cost_tol=cost_tol, backend=backend)
+                             soc_margin=soc_margin, cost_tol=cost_tol, backend=backend, qp=qp)
         self.kernel = _make_kernel(model, backend)
         self.pbox = np.asarray(model.parameter_set, float).reshape(-1, 2)
+        self._workspace(qp)
+        if self.kernel.name == "numba":
+            from ._numba import CompiledEngine
+            self.engine = CompiledEngine(self.kernel, self.ws, self._terminal_into)
+            self._fast = self.engine.fast
+        else:
+            self.engine = NumpyEngine(self.kernel, self.ws, self._terminal_into)
+            self._fast = self.engine.fast
+        ws = self.ws
+        self._lay = {name: (ws.offsets[name], getattr(ws, name).shape, getattr(ws, name).size)
+                     for name in E.FLOAT_FIELDS[:E.N_RESULT]}
+        self._lay["kernel"] = self.kernel.name
+        self._lay["n_result"] = ws.n_result
+        self._xshape = (self.n,)
         self.reset()
+
+    # iterations and tolerance (also changed temporarily by feasible_at) live in the workspace
+    @property
+    def L(self):
+        return self._L
+
+    @L.setter
+    def L(self, value):
+        self._L = int(value)
+        self.ws.iv[E.IV_L] = self._L
+
+    @property
+    def tol(self):
+        return self._tol
+
+    @tol.setter
+    def tol(self, value):
+        self._tol = float(value)
+        self.ws.sc[E.SC_TOL] = self._tol
+
+    def _workspace(self, qp):
+        ws = self.ws = E.Workspace(self.N, self.n, self.m, self.n_rho)
+        ws.Q[:] = self.Q
+        ws.R[:] = self.R
+        ws.ulo[:] = self.u_lo
+        ws.uhi[:] = self.u_hi
+        ws.lb[:] = self.lb
+        ws.ub[:] = self.ub
+        ws.pbox[:] = self.pbox
+        iv, sc = ws.iv, ws.sc
+        iv[E.IV_L] = self._L
+        sc[E.SC_TOL] = self._tol
+        term = self.terminal
+        iv[E.IV_CONST_TERM] = int(term is None or term._fixed is not None)
+        iv[E.IV_HAS_F] = int(term is not None)
+        iv[E.IV_HAS_W] = int(term is not None and term.has_set)
+        iv[E.IV_USE_SET] = int(self.use_terminal_set)
+        iv[E.IV_EXTERNAL_QP] = int(bool(self.constraints) or qp == "daqp" or self.kernel.name != "numba")
+        iv[E.IV_QP_MAXIT] = 10 * self.N * self.m + 50
+        sc[E.SC_COST_TOL] = self.cost_tol
+        sc[E.SC_ACT_TOL] = 1e-9 * max(1.0, float(np.max(np.abs(np.concatenate(
+            [self.lb[np.isfinite(self.lb)], self.ub[np.isfinite(self.ub)], [1.0]])))))
+        if term is None:
+            ws.P[:] = self.P_fixed
+        elif iv[E.IV_CONST_TERM]:
+            self._terminal_into(None)
+            ws.Fc[:] = ws.F
+        else:
+            self._terminal_into(np.zeros(self.n_rho))      # Fc for the first candidate: unused
+            ws.Fc[:] = ws.F
+        return ws
+
+    def _terminal_into(self, rho, F_only=False):
+        """P, F, W (and W's Cholesky factor) of the terminal ingredients at rho, into the
+        workspace; ``F_only``: F(rho) as the next candidate's terminal controller."""
+        d = self.terminal.at(rho)
+        ws = self.ws
+        if F_only:
+            ws.Fc[:] = d["F"]
+            return
+        ws.P[:] = d["P"]
+        ws.F[:] = d["F"]
+        if d["W"] is not None:
+            ws.W[:] = d["W"]
+            ws.Lw[:] = d["L"]
 
     # ------------------------------------------------------------------ construction
     @classmethod
@@ -188,14 +341,14 @@ class Controller:
 
     # ------------------------------------------------------------------ state
     def reset(self):
-        self._U = None            # previous predicted inputs (N, m)
-        self._X = None            # previous predicted states (N, n)
-        self._uN = None           # previous appended terminal input
-        self._J = None            # previous cost
-        self._stage = None        # previous l(x, u)
-        self._ref = None
+        ws = self.ws
+        ws.iv[E.IV_HAVE_PREV] = 0     # no previous solution: the next step starts cold
+        ws.iv[E.IV_HAVE_J] = 0        # no previous cost: the cost monitor restarts
+        self._ref = None              # the reference (xs, us) of the last step, or None
+        ws.xs[:] = 0.0
+        ws.us[:] = 0.0
 
-    # ------------------------------------------------------------------ pieces
+    # ------------------------------------------------------------------ pieces (analysis, tests)
     def _terminal_at(self, rho_N):
         if self.terminal is None:
             return {"P": self.P_fixed, "F": None, "W": None, "L": None}
@@ -218,139 +371,122 @@ class Controller:
 
     def _candidate(self, x, xs, us):
         """(U, X, u_N) of the warm start (Remark 3.3, (3.9)), or a constant guess at k = 0."""
-        if self._U is None:
+        ws = self.ws
+        if not ws.iv[E.IV_HAVE_PREV]:
             u0 = np.zeros(self.m) if us is None else np.clip(us, self.u_lo, self.u_hi)
-            U = np.tile(u0, (self.N, 1))
-            X = np.tile(x, (self.N, 1))             # P^0 = 1 (x) varrho(x(0), u(0))
-            return U, X, u0.copy()
-        U = np.vstack([self._U[1:], self._uN[None, :]])
-        xN1, rho_N1 = self._tail                    # x_{N+1} = (A + B F) x_N, from _finish
-        X = np.vstack([self._X[1:], xN1[None, :]])
-        uN = np.clip(self._terminal_input(xN1, self._terminal_at(rho_N1), xs, us), self.u_lo, self.u_hi)
+            return np.tile(u0, (self.N, 1)), np.tile(x, (self.N, 1)), u0.copy()
+        U = np.vstack([ws.Up[1:], ws.uNp[None, :]])
+        X = np.vstack([ws.Xp[1:], ws.xN1p[None, :]])
+        uN = np.clip(self._terminal_input(ws.xN1p, self._terminal_at(ws.rN1p), xs, us), self.u_lo, self.u_hi)
         return U, X, uN
-
-    def _solve(self, H, g, C, d, free_N, G_N, term):
-        """The QP of one iteration; returns (U, status, terminal_active)."""
-        U, status = self.box.solve(H, g, C, d)
-        if not self.use_terminal_set or U is None:
-            return U, status, False
-        xN = free_N + G_N @ U
-        if xN @ term["W"] @ xN <= 1.0:
-            return U, status, False                 # the terminal constraint is inactive
-        U, status = solve_clarabel(H, g, self.lb, self.ub, C, d, soc=(term["L"], free_N, G_N),
-                                   margin=self.soc_margin)
-        return U, status, True
 
     # ------------------------------------------------------------------ one step
     def step(self, x, xs=None, us=None):
         """One controller step at the measured state x; (xs, us) a steady state to track
         (3.20).  Returns a :class:`StepResult`; its ``u`` is finite and within the bounds."""
-        t_start = time.perf_counter()
-        x = np.asarray(x, float).reshape(self.n)
+        t_start = perf_counter()
+        x = np.ascontiguousarray(x, dtype=float)
+        if x.shape != self._xshape:
+            x = x.reshape(self.n)
+        if xs is not None or us is not None or self._ref is not None:
+            self._reference(xs, us)
+        snap = self._fast(x)                      # the whole step when nothing needs Python
+        code = snap[-1]
+        if code:
+            flag = self._complete(int(code))
+            snap = self.ws.snapshot()
+        else:
+            flag = ""
+        if snap[self.ws.n_result + E.IV_BAD_U]:
+            flag = (flag + "; " if flag else "") + "non-finite input replaced"
+        return StepResult(snap, flag, self._lay, perf_counter() - t_start)
+
+    def _reference(self, xs, us):
+        ws = self.ws
+        if xs is None and us is None:
+            self._ref = None
+            ws.xs[:] = 0.0
+            ws.us[:] = 0.0
+            return
         xs = None if xs is None else np.asarray(xs, float).reshape(self.n)
         us = None if us is None else np.asarray(us, float).reshape(self.m)
-        ref = None if xs is None and us is None else (xs, us)
-        if ref is not None and self._ref is not None and not _same_ref(ref, self._ref):
-            self._J = None                          # a new target: the cost monitor restarts
+        ref = (xs, us)
+        if self._ref is not None and not _same_ref(ref, self._ref):
+            ws.iv[E.IV_HAVE_J] = 0                   # a new target: the cost monitor restarts
         self._ref = ref
-        mismatch = None if self._X is None else float(np.max(np.abs(x - self._X[0])))
-        Uc, Xc, uNc = self._candidate(x, xs, us)
-        J_cand = None
-        U, X, uN = Uc, Xc, uNc
-        Nm = self.N * self.m
-        build = solve = 0.0
-        flag, delta, active, used = "", np.inf, False, 0
-        last = None
-        for it in range(self.L):
-            t0 = time.perf_counter()
-            rho, rho_N = self._schedule(x, X, U, uN)
-            term = self._terminal_at(rho_N)
-            H, g, c, free, Gamma = self.kernel.build(rho, x, self.Q, self.R, term["P"], xs, us, self.Rhat2)
-            C, d = stack_rows(self.constraints, X, free, Gamma)
-            G_N = np.ascontiguousarray(Gamma[-self.n:])
-            if it == 0 and self._U is not None:
-                Ucv = Uc.ravel()
-                J_cand = float(0.5 * Ucv @ H @ Ucv + g @ Ucv + c)
-            t1 = time.perf_counter()
-            Unew, status, active = self._solve(H, g, C, d, free[-1], G_N, term)
-            t2 = time.perf_counter()
-            build += t1 - t0
-            solve += t2 - t1
-            used = it + 1
-            if Unew is None or not np.isfinite(Unew).all():
-                flag = f"qp failed ({status if Unew is None else 'non-finite solution'})"
-                break
-            Unew = np.clip(Unew, self.lb, self.ub)     # removes solver-tolerance excursions only
-            Xnew = (free.ravel() + Gamma @ Unew).reshape(self.N, self.n)
-            delta = float(np.max(np.abs(Xnew - X)))
-            U, X = Unew.reshape(self.N, self.m), Xnew
-            last = (H, g, c, rho, term)
-            xN = X[-1]
-            uN = np.clip(self._terminal_input(xN, term, xs, us), self.u_lo, self.u_hi)
-            if delta <= self.tol:
-                break
-        if flag or last is None:
-            r = self._fallback(x, Uc, Xc, uNc, xs, us, flag or "no solution", used, build, solve, t_start)
-            r.mismatch = mismatch
-            return r
-        H, g, c, rho, term = last
-        Uv = U.ravel()
-        J = float(0.5 * Uv @ H @ Uv + g @ Uv + c)
-        r = self._finish(x, U, X, uN, rho, J, xs, us, used, delta, "", active, build, solve, t_start)
-        r.mismatch = mismatch
-        if J_cand is not None:
-            r.candidate_ok = bool(J <= J_cand + self.cost_tol * max(1.0, abs(J_cand)))
-        return r
+        ws.xs[:] = 0.0 if xs is None else xs
+        ws.us[:] = 0.0 if us is None else us
 
-    def _fallback(self, x, Uc, Xc, uNc, xs, us, why, used, build, solve, t_start):
-        if self._U is None:
+    def _complete(self, code):
+        """The parts of a step that run in Python: the external box QP (DAQP), the conic solve
+        of an active terminal set, and the safety fallback.  Returns the flag ("" or why)."""
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        run = self.engine.run
+        while True:
+            if code == E.DONE:
+                return ""
+            if code == E.FAIL:
+                return self._fallback("qp failed (non-finite solution)")
+            t0 = perf_counter()
+            C = d = None
+            if self.constraints:
+                C, d = stack_rows(self.constraints, ws.X, ws.free, ws.Gam)
+            if code == E.NEED_QP:
+                Unew, status = self.box.solve(ws.H, ws.g, C, d, warm=ws.act)
+                if Unew is None or not np.isfinite(Unew).all():
+                    return self._fallback(f"qp failed ({status if Unew is None else 'non-finite solution'})")
+                iv[E.IV_ACTIVE] = 0
+                if self.use_terminal_set:
+                    dN = ws.free[-1] + ws.GN @ Unew - ws.xs
+                    if not (dN @ ws.W @ dN <= 1.0):
+                        code = E.NEED_SOC
+            if code == E.NEED_SOC:                   # the terminal constraint is active
+                Unew, status = self.soc.solve(ws.H, ws.g, ws.Lw, ws.free[-1] - ws.xs, ws.GN, C, d)
+                if Unew is None:
+                    return self._fallback(f"qp failed ({status})")
+                iv[E.IV_ACTIVE] = 1
+            ws.Unew[:] = Unew
+            sc[E.SC_SOLVE] += perf_counter() - t0
+            code = run(E.POST)
+            if code == E.DONE and self.constraints:
+                sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
+
+    def _fallback(self, why):
+        """Apply the candidate (shifted sequence + terminal controller, Remark 3.3) and finish
+        the step with it (pure numpy; rare).  Returns the flag."""
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        if not iv[E.IV_HAVE_PREV]:
             what = "no previous solution at k = 0: applied the clipped steady-state input"
         elif self.certified:
             what = "applied the certified feasible candidate (shifted sequence + terminal controller)"
         else:
             what = "applied the shifted previous sequence (uncertified)"
-        U = np.clip(np.nan_to_num(Uc, nan=0.0), self.u_lo, self.u_hi)
-        rho, rho_N = self._schedule(x, Xc, U, uNc)
+        x = ws.x
+        U = np.clip(np.nan_to_num(ws.Uc, nan=0.0), self.u_lo, self.u_hi)
+        uN = np.clip(np.nan_to_num(ws.uNc, nan=0.0), self.u_lo, self.u_hi)
+        rho, rho_N = self._schedule(x, ws.Xc, U, uN)
         A, B = self.kernel.AB(rho)
-        X = _rollout(A, B, x, U)
-        term = self._terminal_at(rho_N)
-        J = pred.cost(x, X, U, self.Q, self.R, term["P"], xs, us)
-        return self._finish(x, U, X, uNc, rho, J, xs, us, used, np.nan, f"{why}; {what}", False,
-                            build, solve, t_start)
-
-    def _finish(self, x, U, X, uN, rho, J, xs, us, used, delta, flag, active, build, solve, t_start):
-        u = np.clip(U[0], self.u_lo, self.u_hi)
-        if not np.isfinite(u).all():                   # cannot happen; never return NaN anyway
-            u = np.clip(np.zeros(self.m) if us is None else us, self.u_lo, self.u_hi)
-            flag = (flag + "; " if flag else "") + "non-finite input replaced"
-        xN = X[-1]
-        rho_N = self.kernel.schedule(xN[None, :], uN[None, :])[0]
-        term = self._terminal_at(rho_N)
-        tval, tok = None, None
-        if self.terminal is not None and term["W"] is not None:
-            d = xN if xs is None else xN - xs
-            tval = float(d @ term["W"] @ d)
-            tok = bool(tval <= 1.0 + 1e-9)
-        A, B = self.kernel.AB(rho_N[None, :])
-        xN1 = A[0] @ xN + B[0] @ uN
-        rho_N1 = self.kernel.schedule(xN1[None, :], uN[None, :])[0]
-        in_P = _in_box(rho_N, self.pbox) and _in_box(rho_N1, self.pbox)
-        self._tail = (xN1, rho_N1)
-        dx = x if xs is None else x - xs
-        du = u if us is None else u - us
-        stage = float(dx @ self.Q @ dx + du @ self.R @ du)
-        ok = margin = None
-        if self._J is not None:
-            margin = float(self._J - self._stage - J)
-            ok = bool(margin >= -self.cost_tol * max(1.0, self._J))
-        cviol = violation(self.constraints, X) if self.constraints else 0.0
-        self._U, self._X, self._uN, self._J, self._stage = U.copy(), X.copy(), uN.copy(), J, stage
-        elapsed = time.perf_counter() - t_start
-        return StepResult(u=u, U=U, X=X, rho=rho, rho_N=rho_N, cost=J, stage_cost=stage, iterations=used,
-                          delta=delta, flag=flag, terminal_value=tval, terminal_ok=tok, rho_in_P=in_P,
-                          cost_decrease_ok=ok, cost_decrease_margin=margin, terminal_active=active,
-                          mismatch=None, candidate_ok=None, build_s=build, solve_s=solve,
-                          info={"elapsed_s": elapsed, "constraint_violation": cviol})
+        X = E.rollout(A, B, x, U)
+        P = self._terminal_at(rho_N)["P"]
+        sc[E.SC_J] = pred.cost(x, X, U, self.Q, self.R, P, ws.xs, ws.us)
+        sc[E.SC_DELTA] = np.nan
+        ws.U[:] = U
+        ws.X[:] = X
+        ws.uN[:] = uN
+        ws.rho[:-1] = rho
+        ws.rho[-1] = rho_N
+        iv[E.IV_ACTIVE] = 0
+        iv[E.IV_HAS_JC] = 0
+        ws.active_set(U.ravel(), sc[E.SC_ACT_TOL])
+        const = iv[E.IV_CONST_TERM]
+        E.finish(ws, self.kernel, None if const else self._terminal_into)
+        if not const:
+            self._terminal_into(ws.rhoN1, F_only=True)
+        if self.constraints:
+            sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
+        return f"{why}; {what}"
 
     # ------------------------------------------------------------------ analysis helpers
     def feasible_at(self, x0, iterations=20, tol=1e-9):
@@ -375,16 +511,8 @@ def _same_ref(a, b):
     return True
 
 
-def _in_box(v, box, tol=1e-9):
-    return bool((v >= box[:, 0] - tol).all() and (v <= box[:, 1] + tol).all())
-
-
 def _rollout(A, B, x, U):
-    X = np.empty((len(U), len(x)))
-    for i in range(len(U)):
-        x = A[i] @ x + B[i] @ U[i]
-        X[i] = x
-    return X
+    return E.rollout(A, B, x, U)
 
 
 def _make_kernel(model, backend):
@@ -412,3 +540,7 @@ class NumpyKernel(ModelKernel):
         Phi, Gamma = pred.condense(A, B)
         H, g, c, free = pred.qp_matrices(Phi, Gamma, x0, Q, R, P, xs, us, Rhat2)
         return H, g, c, free, Gamma
+
+
+class NumpyEngine(E.NumpyEngine):
+    pass

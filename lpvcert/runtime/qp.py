@@ -46,20 +46,27 @@ class BoxQP:
         self.primal_tol = primal_tol
         self.sense = None
         self.last_iterations = 0
+        self._A0 = np.zeros((0, nvar))
 
-    def solve(self, H, g, C=None, d=None):
+    def solve(self, H, g, C=None, d=None, warm=None):
+        """``warm``: the active set to start from (-1 lower, 0 free, +1 upper bound, per
+        variable), e.g. the shifted one of the previous step; else DAQP's own last one."""
         daqp = _daqp()
         if not daqp:
             return solve_clarabel(H, g, self.lb, self.ub, C, d)
         nc = 0 if C is None else C.shape[0]
-        A = np.zeros((nc, self.nvar)) if C is None else np.ascontiguousarray(C, float)
+        A = self._A0 if C is None else np.ascontiguousarray(C, float)
         bu = self.lb_ub_rows(d, upper=True)
         bl = self.lb_ub_rows(d, upper=False)
         nb = self.nvar + nc
-        sense = self.sense if self.sense is not None and len(self.sense) == nb else np.zeros(nb, np.int32)
+        prev = self.sense if self.sense is not None and len(self.sense) == nb else None
+        sense = np.zeros(nb, np.int32) if prev is None else prev.copy()
+        if warm is not None:
+            w = np.asarray(warm)[:self.nvar]
+            sense[:self.nvar] = np.where(w > 0, 1, np.where(w < 0, 3, 0))
         try:
-            U, _, flag, info = daqp.solve(np.ascontiguousarray(H), np.ascontiguousarray(g), A, bu, bl,
-                                          sense.copy(), primal_tol=self.primal_tol)
+            U, _, flag, info = daqp.solve(np.ascontiguousarray(H, float).copy(), np.array(g, float), A, bu, bl,
+                                          sense, primal_tol=self.primal_tol)
         except Exception as exc:  # a solver crash is a failed step, never an exception online
             self.sense = None
             return None, f"daqp error: {exc}"
@@ -123,3 +130,112 @@ def solve_clarabel(H, g, lb, ub, C=None, d=None, soc=None, margin=1e-7, tol=1e-9
         return None, f"clarabel: {status}"
     U = np.asarray(sol.x, float)
     return U, "optimal"
+
+
+class SOCSolver:
+    """The QP with the terminal ellipsoid, ||L'(c + G U)||_2 <= 1 - margin, by Clarabel's native
+    API; the same conic problem as :func:`solve_clarabel`, set up faster for repeated solves:
+    the sparse patterns are fixed once per number of linear rows (box rows, then C U <= d, then
+    the cone), only the data vectors are filled per call, and the Clarabel solver object is
+    kept and its data updated in place (no new setup of the KKT system).  Interior-point
+    methods have no useful primal warm start; this reuse is the warm part.  Every returned
+    point is re-checked against the ellipsoid."""
+
+    def __init__(self, nvar, lb, ub, margin=1e-7, tol=1e-9, reuse=True):
+        self.nvar = nvar
+        self.lb = np.asarray(lb, float)
+        self.ub = np.asarray(ub, float)
+        self.margin = float(margin)
+        self.tol = float(tol)
+        self.reuse = reuse
+        self._pattern = {}        # (nc, n) -> pattern data
+        self._solver = None
+        self._key = None
+        self.solves = 0
+
+    def _setup(self, nc, n):
+        key = (nc, n)
+        pat = self._pattern.get(key)
+        if pat is not None:
+            return pat
+        nv = self.nvar
+        fin_u, fin_l = np.isfinite(self.ub), np.isfinite(self.lb)
+        nu, nl = int(fin_u.sum()), int(fin_l.sum())
+        rows = nu + nl + nc + 1 + n
+        mask = np.zeros((rows, nv), bool)             # structural nonzeros of A
+        mask[np.arange(nu), np.flatnonzero(fin_u)] = True
+        mask[nu + np.arange(nl), np.flatnonzero(fin_l)] = True
+        mask[nu + nl:nu + nl + nc] = True
+        mask[nu + nl + nc + 1:] = True
+        maskT = mask.T
+        indptr = np.concatenate([[0], np.cumsum(maskT.sum(axis=1))]).astype(np.int64)
+        indices = np.nonzero(maskT)[1].astype(np.int64)   # per column, rows ascending
+        dense = np.zeros((rows, nv))
+        dense[np.arange(nu), np.flatnonzero(fin_u)] = 1.0
+        dense[nu + np.arange(nl), np.flatnonzero(fin_l)] = -1.0
+        b = np.zeros(rows)
+        b[:nu] = self.ub[fin_u]
+        b[nu:nu + nl] = -self.lb[fin_l]
+        b[nu + nl + nc] = 1.0 - self.margin
+        tril = np.tril_indices(nv)                     # row-major (i >= j) = CSC of the upper triangle
+        Pindptr = np.concatenate([[0], np.cumsum(np.arange(1, nv + 1))]).astype(np.int64)
+        Pindices = np.concatenate([np.arange(j + 1) for j in range(nv)]).astype(np.int64)
+        pat = dict(rows=rows, nonneg=nu + nl + nc, soc0=nu + nl + nc, c0=nu + nl, maskT=maskT, indptr=indptr,
+                   indices=indices, dense=dense, b=b, tril=tril, Pindptr=Pindptr, Pindices=Pindices)
+        self._pattern[key] = pat
+        return pat
+
+    def solve(self, H, g, L, c, G, C=None, d=None):
+        """(U, status); ``L`` the Cholesky factor of W, x_N = c + G U."""
+        import clarabel
+        from scipy import sparse
+
+        nv = self.nvar
+        n = L.shape[0]
+        nc = 0 if C is None else C.shape[0]
+        pat = self._setup(nc, n)
+        dense, b = pat["dense"], pat["b"].copy()
+        if nc:
+            dense[pat["c0"]:pat["c0"] + nc] = C
+            b[pat["c0"]:pat["c0"] + nc] = d
+        LT = L.T
+        s0 = pat["soc0"]
+        dense[s0 + 1:] = -(LT @ G)
+        b[s0 + 1:] = LT @ c
+        Adata = dense.T[pat["maskT"]]
+        i, j = pat["tril"]
+        Pdata = 0.5 * (H[i, j] + H[j, i])
+        q = np.array(g, float)
+        self.solves += 1
+        solver = self._solver if (self.reuse and self._key == (nc, n)) else None
+        try:
+            if solver is not None:
+                solver.update(P=Pdata, q=q, A=Adata, b=b)
+            else:
+                Pm = sparse.csc_matrix((Pdata, pat["Pindices"], pat["Pindptr"]), shape=(nv, nv))
+                A = sparse.csc_matrix((Adata, pat["indices"], pat["indptr"]), shape=(pat["rows"], nv))
+                cones = ([clarabel.NonnegativeConeT(pat["nonneg"])] if pat["nonneg"] else []) + \
+                    [clarabel.SecondOrderConeT(n + 1)]
+                st = clarabel.DefaultSettings()
+                st.verbose = False
+                st.presolve_enable = False                 # keeps the data-update path available
+                st.tol_gap_abs = st.tol_gap_rel = self.tol
+                st.tol_feas = self.tol
+                solver = clarabel.DefaultSolver(Pm, q, A, b, cones, st)
+                self._solver, self._key = solver, (nc, n)
+            sol = solver.solve()
+        except Exception as exc:
+            self._solver = self._key = None
+            return None, f"clarabel error: {exc}"
+        status = str(sol.status)
+        if "Solved" not in status:
+            self._solver = self._key = None                # set up afresh next time
+            return None, f"clarabel: {status}"
+        U = np.asarray(sol.x, float)
+        if not np.isfinite(U).all():
+            return None, "clarabel: non-finite solution"
+        U = np.clip(U, self.lb, self.ub)
+        r = LT @ (c + G @ U)
+        if not (r @ r <= 1.0):                            # never leave the certified set
+            return None, f"clarabel: x_N outside the terminal set ({r @ r:.3g} > 1)"
+        return U, "optimal"

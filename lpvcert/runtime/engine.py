@@ -1,0 +1,327 @@
+"""The per-step state of the controller in preallocated arrays, and the pure-numpy engine.
+
+A controller step is a small state machine over one :class:`Workspace` (all arrays allocated
+once, per controller).  An engine runs it from an entry point until it is done or needs
+something only Python has (an external QP solve, the conic solve of an active terminal set);
+the controller (lpvcert.runtime.controller) then does that and resumes it:
+
+    START    warm start (Remark 3.3): U_c = [u_1..u_{N-1}, F(rho_{N+1}) x_{N+1}], X_c, u_N,c;
+             the plant/model mismatch max |x - x_1 predicted at k-1|
+    SCHED    P^l = varrho([x; X[:-1]], U), rho_N = varrho(x_N, u_N)
+    BUILD    A(rho_i), B(rho_i), the condensed QP (3.5)-(3.7): H, g, c, free = Phi x0, the terminal
+             rows G_N of Gamma; the cost of the candidate (iteration 0)
+    (QP)     the box QP; if its x_N leaves the terminal set, the exact SOC QP (in Python)
+    POST     clip, X^l, delta = max |X^l - X^{l-1}|, u_N = F(rho_N) x_N, J; next iteration or
+    FINISH   monitors: rho_N and rho_{N+1} = varrho(A(rho_N) x_N + B(rho_N) u_N, u_N) in P,
+             x_N' W(rho_N) x_N <= 1, stage cost, cost decrease; the solution kept for k+1
+
+Engines: :class:`NumpyEngine` here (vectorized numpy, the QP always external: DAQP), and the
+compiled one of lpvcert.runtime._numba (everything above in one call per step, with its own
+warm-started box-QP solver; the external QP only when that fails or state constraints exist).
+Both read and write the same workspace, so the Python parts (external QP, SOC, safety
+fallback) are shared.  ``run(entry)`` returns one of the codes below.
+"""
+from __future__ import annotations
+
+from time import perf_counter
+
+import numpy as np
+
+from . import prediction as pred
+
+# entries
+START, SCHED, BUILD, POST, FINISH, FINISH2 = 0, 1, 2, 3, 4, 5
+# codes returned by run()
+DONE, NEED_QP, NEED_SOC, FAIL, NEED_TERM, NEED_TERM_FINISH = 0, 1, 2, 3, 4, 5
+
+# integer state iv[...]
+IV_IT, IV_L, IV_HAVE_PREV, IV_HAVE_J, IV_USE_SET, IV_HAS_W, IV_HAS_F, IV_CONST_TERM, \
+    IV_EXTERNAL_QP, IV_QP_MAXIT, IV_QP_ITERS, IV_USED, IV_ACTIVE, IV_IN_P, IV_HAS_JC, \
+    IV_BAD_U, IV_QP_STATUS, IV_TIMED, IV_COST_OK = range(19)
+IV_SIZE = 20
+# float state sc[...]
+SC_C, SC_J, SC_JC, SC_DELTA, SC_TVAL, SC_STAGE, SC_MARGIN, SC_MISMATCH, SC_JP, SC_STAGEP, \
+    SC_TOL, SC_COST_TOL, SC_BUILD, SC_SOLVE, SC_TBOX, SC_ACT_TOL = range(16)
+SC_SIZE = 20
+
+# QP status (iv[IV_QP_STATUS]) of the compiled box-QP solver
+QP_OK, QP_NOT_PD, QP_ITER_LIMIT = 0, 1, 2
+SC_CVIOL = 16                      # constraint violation of the predicted states
+
+
+def _float_fields(N, n, m, nr):
+    """The float arrays of the workspace in memory order; the first six are the result of a
+    step (copied once into its StepResult)."""
+    Nm = N * m
+    return (("sc", (SC_SIZE,)), ("u", (m,)), ("U", (N, m)), ("X", (N, n)), ("rho", (N + 1, nr)),
+            ("rhoN", (nr,)),
+            ("x", (n,)), ("xs", (n,)), ("xN1p", (n,)), ("xN1", (n,)), ("lam", (n,)), ("lamn", (n,)),
+            ("t1", (n,)), ("t2", (n,)),
+            ("us", (m,)), ("uNp", (m,)), ("uN", (m,)), ("uNc", (m,)), ("ulo", (m,)), ("uhi", (m,)),
+            ("rhoN1", (nr,)), ("rN1p", (nr,)),
+            ("P", (n, n)), ("W", (n, n)), ("Q", (n, n)), ("AN", (n, n)), ("Lw", (n, n)), ("M", (n, n)),
+            ("MA", (n, n)), ("Ai", (n, n)), ("Wi", (m, n)),
+            ("F", (m, n)), ("Fc", (m, n)), ("BN", (n, m)), ("R", (m, m)), ("pbox", (nr, 2)),
+            ("g", (Nm,)), ("Unew", (Nm,)), ("lb", (Nm,)), ("ub", (Nm,)), ("z", (Nm,)),
+            ("Up", (N, m)), ("Uc", (N, m)), ("Xp", (N, n)), ("Xc", (N, n)), ("free", (N, n)),
+            ("A", (N, n, n)), ("B", (N, n, m)), ("Wb", (N, m, n)),
+            ("GG", (2, n, Nm)), ("GN", (n, Nm)), ("H", (Nm, Nm)), ("Lf", (Nm, Nm)), ("Gam", (N * n, Nm)))
+
+
+FLOAT_FIELDS = tuple(name for name, _ in _float_fields(1, 1, 1, 1))
+INT_FIELDS = ("iv", "act", "idx")
+N_RESULT = 6                       # FLOAT_FIELDS[:N_RESULT] are the step's result
+# F_<name>: index of a float field in the offset table (used by the compiled runner)
+for _k, _name in enumerate(FLOAT_FIELDS):
+    globals()[f"F_{_name}"] = _k
+del _k, _name
+
+
+class Workspace:
+    """All arrays of a step, allocated once: the float arrays in one buffer ``fbuf``, the
+    integer ones in ``ibuf``, ``offsets_array`` the offsets of the float fields in fbuf (for the
+    compiled runner); the named attributes are views (same memory)."""
+
+    def __init__(self, N, n, m, nr):
+        Nm = N * m
+        self.N, self.n, self.m, self.nr, self.Nm = N, n, m, nr, Nm
+        fields = _float_fields(N, n, m, nr)
+        offsets, o = [], 0
+        for _, shape in fields:
+            offsets.append(o)
+            o += int(np.prod(shape))
+        self.fbuf = np.zeros(o)
+        self.offsets_array = np.array(offsets + [o], np.int64)
+        for (name, shape), off in zip(fields, offsets):
+            setattr(self, name, self.fbuf[off:off + int(np.prod(shape))].reshape(shape))
+        self.n_result = offsets[N_RESULT]
+        self.offsets = dict(zip(FLOAT_FIELDS, offsets))
+        self.ibuf = np.zeros(IV_SIZE + 3 * Nm, np.int64)
+        self.iv = self.ibuf[:IV_SIZE]
+        self.act = self.ibuf[IV_SIZE:IV_SIZE + Nm]           # -1 lower, 0 free, +1 upper bound active
+        self.idx = self.ibuf[IV_SIZE + Nm:].reshape(2, Nm)
+        self.sc[:] = np.nan
+        self.sc[SC_CVIOL] = 0.0
+        self.tk = np.zeros(2, np.int64)                      # struct timespec for the compiled clock
+
+    def snapshot(self, code=DONE):
+        """The step's result as one new array (the layout the compiled runner returns)."""
+        snap = np.empty(self.n_result + IV_SIZE + 1)
+        snap[:self.n_result] = self.fbuf[:self.n_result]
+        snap[self.n_result:-1] = self.iv
+        snap[-1] = code
+        return snap
+
+    def active_set(self, U, tol):
+        """act from U: the bounds U lies on (within tol)."""
+        act = self.act
+        act[:] = 0
+        act[U <= self.lb + tol] = -1
+        act[U >= self.ub - tol] = 1
+        return act
+
+
+def in_box(v, box, tol=1e-9):
+    return bool((v >= box[:, 0] - tol).all() and (v <= box[:, 1] + tol).all())
+
+
+class NumpyEngine:
+    """The pure-numpy path: A(rho), B(rho) by the vectorized model kernel, condensing by
+    doubling (lpvcert.runtime.prediction), the QP always external (DAQP via the controller)."""
+
+    name = "numpy"
+
+    def __init__(self, kernel, ws, terminal_at):
+        self.kernel = kernel
+        self.ws = ws
+        self.terminal_at = terminal_at          # rho -> writes P, F, W, Lw into ws (non-constant)
+        N, n, m = ws.N, ws.n, ws.m
+        self._Xall = np.zeros((N + 1, n))
+        self._Uall = np.zeros((N + 1, m))
+
+    def fast(self, x):
+        """A step from START at x: the snapshot array (its last entry the code)."""
+        self.ws.x[:] = x
+        return self.ws.snapshot(self.run(START))
+
+    def run(self, entry):
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        if entry == START:
+            self.start()
+            entry = SCHED
+        while True:
+            if entry == SCHED:
+                self.schedule()
+                if not iv[IV_CONST_TERM]:
+                    self.terminal_at(ws.rho[-1])
+                entry = BUILD
+            if entry == BUILD:
+                self.build()
+                return NEED_QP
+            if entry == POST:
+                if not self.post():
+                    return FAIL
+                if sc[SC_DELTA] <= sc[SC_TOL] or iv[IV_IT] >= iv[IV_L]:
+                    entry = FINISH
+                else:
+                    entry = SCHED
+                    continue
+            if entry in (FINISH, FINISH2):
+                self.finish()
+                return DONE
+
+    # ---- phases
+    def start(self):
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        N = ws.N
+        iv[IV_IT] = 0
+        iv[IV_USED] = 0
+        iv[IV_ACTIVE] = 0
+        iv[IV_HAS_JC] = 0
+        iv[IV_BAD_U] = 0
+        iv[IV_QP_ITERS] = 0
+        sc[SC_DELTA] = np.inf
+        sc[SC_BUILD] = 0.0
+        sc[SC_SOLVE] = 0.0
+        if iv[IV_HAVE_PREV]:
+            sc[SC_MISMATCH] = float(np.max(np.abs(ws.x - ws.Xp[0])))
+            ws.U[:N - 1] = ws.Up[1:]
+            ws.U[N - 1] = ws.uNp
+            ws.X[:N - 1] = ws.Xp[1:]
+            ws.X[N - 1] = ws.xN1p
+            u = ws.us + (ws.Fc @ (ws.xN1p - ws.xs) if iv[IV_HAS_F] else 0.0)
+            ws.uN[:] = np.minimum(np.maximum(u, ws.ulo), ws.uhi)
+        else:
+            sc[SC_MISMATCH] = np.nan
+            u0 = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
+            ws.U[:] = u0
+            ws.X[:] = ws.x
+            ws.uN[:] = u0
+        ws.Uc[:] = ws.U
+        ws.Xc[:] = ws.X
+        ws.uNc[:] = ws.uN
+        ws.active_set(ws.U.ravel(), sc[SC_ACT_TOL])
+
+    def schedule(self):
+        ws = self.ws
+        t0 = perf_counter()
+        self._Xall[0] = ws.x
+        self._Xall[1:] = ws.X
+        self._Uall[:-1] = ws.U
+        self._Uall[-1] = ws.uN
+        ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
+        ws.sc[SC_BUILD] += perf_counter() - t0
+
+    def build(self):
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        N, n = ws.N, ws.n
+        t0 = perf_counter()
+        A, B = self.kernel.AB(ws.rho[:N])
+        ws.A[:] = A
+        ws.B[:] = B
+        Phi, Gamma = pred.condense(A, B)
+        H, g, c, free = pred.qp_matrices(Phi, Gamma, ws.x, ws.Q, ws.R, ws.P, ws.xs, ws.us, self._Rhat2())
+        ws.H[:] = H
+        ws.g[:] = g
+        ws.free[:] = free
+        ws.Gam[:] = Gamma
+        ws.GN[:] = Gamma[-n:]
+        sc[SC_C] = c
+        if iv[IV_IT] == 0 and iv[IV_HAVE_PREV]:
+            Uc = ws.Uc.ravel()
+            sc[SC_JC] = 0.5 * Uc @ (H @ Uc) + g @ Uc + c
+            iv[IV_HAS_JC] = 1
+        sc[SC_BUILD] += perf_counter() - t0
+
+    def _Rhat2(self):
+        R2 = getattr(self, "_R2", None)
+        if R2 is None or not np.array_equal(self._R2src, self.ws.R):
+            self._R2src = self.ws.R.copy()
+            R2 = self._R2 = pred.block_diag_R(self.ws.R, self.ws.N)
+        return R2
+
+    def post(self):
+        """Accept ws.Unew as the iterate; False if it is not finite."""
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        N, n = ws.N, ws.n
+        Un = ws.Unew
+        if not np.isfinite(Un).all():
+            return False
+        np.clip(Un, ws.lb, ws.ub, out=Un)                 # removes solver-tolerance excursions only
+        Xn = (ws.free.ravel() + ws.Gam @ Un).reshape(N, n)
+        sc[SC_DELTA] = float(np.max(np.abs(Xn - ws.X)))
+        ws.X[:] = Xn
+        ws.U.ravel()[:] = Un
+        u = ws.us + (ws.F @ (ws.X[-1] - ws.xs) if iv[IV_HAS_F] else 0.0)
+        ws.uN[:] = np.minimum(np.maximum(u, ws.ulo), ws.uhi)
+        sc[SC_J] = 0.5 * Un @ (ws.H @ Un) + ws.g @ Un + sc[SC_C]
+        ws.active_set(Un, sc[SC_ACT_TOL])
+        iv[IV_IT] += 1
+        iv[IV_USED] = iv[IV_IT]
+        return True
+
+    def finish(self):
+        ws = self.ws
+        const = ws.iv[IV_CONST_TERM]
+        finish(ws, self.kernel, None if const else self.terminal_at)
+        if not const:
+            self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
+
+
+def finish(ws, kernel, terminal_at=None):
+    """The monitors of a finished step (any engine, and the safety fallback): rho_N, x_{N+1},
+    rho_{N+1}, terminal value, stage cost, cost decrease; the solution kept for the next step."""
+    iv, sc = ws.iv, ws.sc
+    u = ws.u
+    u[:] = np.minimum(np.maximum(ws.U[0], ws.ulo), ws.uhi)
+    if not np.isfinite(u).all():                        # cannot happen; never return NaN anyway
+        u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
+        iv[IV_BAD_U] = 1
+    xN = ws.X[-1]
+    ws.rhoN[:] = kernel.schedule(xN[None, :], ws.uN[None, :])[0]
+    if terminal_at is not None:
+        terminal_at(ws.rhoN)
+    if iv[IV_HAS_W]:
+        d = xN - ws.xs
+        sc[SC_TVAL] = float(d @ ws.W @ d)
+    else:
+        sc[SC_TVAL] = np.nan
+    A, B = kernel.AB(ws.rhoN[None, :])
+    ws.AN[:] = A[0]
+    ws.BN[:] = B[0]
+    ws.xN1[:] = A[0] @ xN + B[0] @ ws.uN
+    ws.rhoN1[:] = kernel.schedule(ws.xN1[None, :], ws.uN[None, :])[0]
+    iv[IV_IN_P] = int(in_box(ws.rhoN, ws.pbox) and in_box(ws.rhoN1, ws.pbox))
+    dx = ws.x - ws.xs
+    du = u - ws.us
+    stage = float(dx @ ws.Q @ dx + du @ ws.R @ du)
+    sc[SC_STAGE] = stage
+    J = sc[SC_J]
+    if iv[IV_HAVE_J]:
+        margin = sc[SC_JP] - sc[SC_STAGEP] - J
+        sc[SC_MARGIN] = margin
+        iv[IV_COST_OK] = int(margin >= -sc[SC_COST_TOL] * max(1.0, sc[SC_JP]))
+    else:
+        sc[SC_MARGIN] = np.nan
+        iv[IV_COST_OK] = -1
+    ws.Up[:] = ws.U
+    ws.Xp[:] = ws.X
+    ws.uNp[:] = ws.uN
+    ws.xN1p[:] = ws.xN1
+    ws.rN1p[:] = ws.rhoN1
+    sc[SC_JP] = J
+    sc[SC_STAGEP] = stage
+    iv[IV_HAVE_PREV] = 1
+    iv[IV_HAVE_J] = 1
+
+
+def rollout(A, B, x, U):
+    X = np.empty((len(U), len(x)))
+    for i in range(len(U)):
+        x = A[i] @ x + B[i] @ U[i]
+        X[i] = x
+    return X
