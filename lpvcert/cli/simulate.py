@@ -4,6 +4,15 @@
                      [--no-terminal-constraint] [--horizon-scan NMAX] [--out RUN.json] [--json]
     lpvcert simulate MODEL.toml --no-terminal-constraint --x0 ... --steps K ...   (uncertified)
 
+Input-output certificates (theorem-5.1, theorem-5.1-tracking) and IO model files run the IO
+qLMPC of lpvcert.runtime.io: ``--x0`` is then the initial output of the plant at rest (one
+number per output) and ``--reference`` a set-point sequence ``r1,r2@t;r1,r2@t;...`` (t in
+seconds; the first may omit @0), a single set point ``r1 r2``, or a file with one line
+``t r1 r2`` per set point.  With the terminal set each set point must lie in the certificate's
+admissible set R; without it (``--no-terminal-constraint``, Section 5.4.2) the controller
+previews the sequence and uses the output terminal weight P_y (``--terminal-weight-scale S``:
+P_y = S Q; default the model's cost P, else Q).
+
 Exit 0 when the run is done (its monitors are in the run file), 1 when the certificate is
 refused, 2 on bad input.
 """
@@ -31,10 +40,18 @@ def add_parser(sub):
                    help="drop the terminal set (Section 3.5.2): the run is uncertified")
     p.add_argument("--horizon-scan", type=int, metavar="NMAX", default=None,
                    help="report the smallest horizon <= NMAX whose problem is feasible at k = 0")
-    p.add_argument("--reference", type=float, nargs="+", default=None,
-                   help="output reference r (target selector steady state); default: regulation")
+    p.add_argument("--reference", nargs="+", default=None, metavar="R",
+                   help="output reference: numbers r1 r2 ... (a constant set point), a sequence "
+                        "'r1,r2@t;r1,r2@t;...' (t in seconds), or a file of lines 't r1 r2'; default: regulation")
+    p.add_argument("--plant", choices=["nonlinear", "model"], default=None,
+                   help="the simulated plant: the model's [nonlinear] equations (default when present) or the "
+                        "controller's own model")
+    p.add_argument("--terminal-weight-scale", type=float, default=None, metavar="S",
+                   help="input-output models without terminal constraint: output terminal weight P_y = S Q "
+                        "(Section 5.4.2 uses 100)")
     p.add_argument("--grid", type=int, default=None, help="verification grid (default: the certificate's)")
-    p.add_argument("--kernel", choices=["numpy", "numba"], default=None, help="prediction kernel")
+    p.add_argument("--kernel", choices=["numpy", "numba"], default=None,
+                   help="prediction kernel (state-space; the input-output runtime is numpy)")
     p.add_argument("--out", default=None, help="write the run file (JSON, lpvcert.run/1)")
     p.add_argument("--csv", default=None, help="also write one CSV row per step")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
@@ -48,16 +65,15 @@ def _build_controller(args):
     src = args.source
     if not os.path.exists(src):
         raise CLIError(f"{src}: no such file")
+    if src.endswith(".toml") or _is_io_certificate(src):
+        return _build_io_controller(args)
+    if args.terminal_weight_scale is not None:
+        raise CLIError("--terminal-weight-scale is for input-output models")
     opts = dict(iterations=args.iterations, tol=args.tol, backend=args.kernel)
     try:
         if src.endswith(".toml"):
             from ..model import load_model
-            if not args.no_terminal_constraint:
-                raise CLIError(f"{src} is a model file: it has no certified terminal ingredients; "
-                               "give a certificate, or --no-terminal-constraint to run uncertified")
             model = load_model(src)
-            if model.type != "state-space":
-                raise CLIError(f"{src}: the runtime runs state-space models ({model.type} given)")
             return Controller.uncertified(model, args.horizon or 20, **opts), None
         ctrl = Controller.from_certificate(src, horizon=args.horizon, grid=args.grid,
                                            terminal_constraint=not args.no_terminal_constraint, **opts)
@@ -65,6 +81,78 @@ def _build_controller(args):
     except CertificateRefused as exc:
         return None, str(exc)
     except ControllerError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def _is_io_certificate(path):
+    try:
+        with open(path) as fh:
+            cert = json.load(fh)
+    except (OSError, ValueError):
+        return False                   # the state-space loader reports what is wrong with it
+    return isinstance(cert, dict) and cert.get("method") in ("theorem-5.1", "theorem-5.1-tracking")
+
+
+def _build_io_controller(args):
+    from ..runtime.controller import CertificateRefused, ControllerError
+    from ..runtime.io import IOController
+
+    src = args.source
+    opts = dict(iterations=args.iterations, tol=args.tol)
+    try:
+        if src.endswith(".toml"):
+            from ..model import load_model
+            if not args.no_terminal_constraint:
+                raise CLIError(f"{src} is a model file: it has no certified terminal ingredients; "
+                               "give a certificate, or --no-terminal-constraint to run uncertified")
+            model = load_model(src)
+            if model.type == "state-space":
+                return None, None              # handled by the state-space path
+            horizon = args.horizon or int(model.synthesis_defaults.get("horizon", 20))
+            return IOController.uncertified(model, horizon, terminal_weight=_py(args, model), **opts), None
+        ctrl = IOController.from_certificate(src, horizon=args.horizon, grid=args.grid,
+                                             terminal_constraint=not args.no_terminal_constraint, **opts)
+        if args.terminal_weight_scale is not None:
+            if ctrl.use_terminal_set:
+                raise CLIError("--terminal-weight-scale needs --no-terminal-constraint (Section 5.4.2)")
+            ctrl = ctrl.with_horizon(ctrl.N, terminal_weight=_py(args, ctrl.model))
+        return ctrl, None
+    except CertificateRefused as exc:
+        return None, str(exc)
+    except ControllerError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def _py(args, model):
+    if args.terminal_weight_scale is None:
+        return None
+    if not (math.isfinite(args.terminal_weight_scale) and args.terminal_weight_scale >= 0):
+        raise CLIError("--terminal-weight-scale must be a number >= 0")
+    return args.terminal_weight_scale * model.Q
+
+
+def _reference(values, l, Ts):
+    """A Reference of lpvcert.runtime.io from the --reference words, for l outputs."""
+    from ..runtime.io import Reference, parse_reference
+
+    if values is None:
+        return None
+    if not values:
+        raise CLIError("--reference needs numbers")
+    try:
+        nums = [float(v) for v in values]
+    except ValueError:
+        nums = None
+    try:
+        if nums is not None and not (len(values) == 1 and os.path.isfile(values[0])):
+            if len(nums) != l:
+                raise CLIError(f"--reference has {len(nums)} numbers, the model has {l} outputs")
+            if not all(math.isfinite(v) for v in nums):
+                raise CLIError("--reference must be finite")
+            return Reference.constant(nums)
+        text = values[0] if len(values) == 1 else ";".join(values)
+        return parse_reference(text, l, Ts)
+    except ValueError as exc:
         raise CLIError(str(exc)) from None
 
 
@@ -80,20 +168,25 @@ def run(args):
     if args.horizon_scan is not None and args.horizon_scan < 1:
         raise CLIError("--horizon-scan must be >= 1")
     ctrl, refused = _build_controller(args)
+    if ctrl is None and not refused:             # a state-space model file
+        ctrl, refused = _build_ss_model(args)
     if refused:
         if args.json:
             print(json.dumps({"refused": refused}))
         print(f"lpvcert simulate: {refused}", file=sys.stderr)
         return 1
+    if getattr(ctrl.model, "type", None) == "input-output":
+        return _run_io(args, ctrl)
     model = ctrl.model
+    if args.plant is not None and model.nonlinear is None and args.plant == "nonlinear":
+        raise CLIError(f"{model.name} has no [nonlinear] plant")
     if args.x0 is None:
         raise CLIError(f"--x0 is required: {model.n} numbers ({', '.join(model.states)})")
     if len(args.x0) != model.n:
         raise CLIError(f"--x0 has {len(args.x0)} numbers, the model has {model.n} states ({', '.join(model.states)})")
     if not all(math.isfinite(v) for v in args.x0):
         raise CLIError("--x0 must be finite")
-    if args.reference is not None and len(args.reference) == 0:
-        raise CLIError("--reference needs numbers")
+    reference = _ss_reference(args.reference, model)
     out = {"status": ctrl.status}
     if args.horizon_scan is not None:
         scan = horizon_scan(ctrl, args.x0, args.horizon_scan)
@@ -107,7 +200,8 @@ def run(args):
     steps = args.steps if args.steps is not None else (0 if args.horizon_scan is not None else 100)
     if steps > 0:
         try:
-            runf = simulate(ctrl, args.x0, steps, reference=args.reference)
+            runf = simulate(ctrl, args.x0, steps, reference=reference,
+                            plant={"nonlinear": "nonlinear", "model": "qlpv", None: None}[args.plant])
         except ValueError as exc:
             raise CLIError(str(exc)) from None
         if args.out:
@@ -136,3 +230,126 @@ def run(args):
 def _median(v):
     s = sorted(v)
     return s[len(s) // 2] if s else float("nan")
+
+
+def _build_ss_model(args):
+    from ..model import load_model
+    from ..runtime import Controller
+    from ..runtime.controller import ControllerError
+
+    if not args.no_terminal_constraint:
+        raise CLIError(f"{args.source} is a model file: it has no certified terminal ingredients; "
+                       "give a certificate, or --no-terminal-constraint to run uncertified")
+    if args.terminal_weight_scale is not None:
+        raise CLIError("--terminal-weight-scale is for input-output models")
+    model = load_model(args.source)
+    try:
+        return Controller.uncertified(model, args.horizon or 20, iterations=args.iterations, tol=args.tol,
+                                      backend=args.kernel), None
+    except ControllerError as exc:
+        raise CLIError(str(exc)) from None
+
+
+def _ss_reference(values, model):
+    """State-space runs: numbers (a fixed output reference, as before) or a set-point sequence."""
+    if values is None:
+        return None
+    if not values:
+        raise CLIError("--reference needs numbers")
+    try:
+        nums = [float(v) for v in values]
+    except ValueError:
+        nums = None
+    if nums is not None and not (len(values) == 1 and os.path.isfile(values[0])):
+        return nums
+    from ..runtime.io import parse_reference
+    text = values[0] if len(values) == 1 else ";".join(values)
+    Ts = float(model.Ts or 1.0)
+    err = None
+    for l in range(1, model.n + 1):          # as many numbers per set point as given (<= n)
+        try:
+            return parse_reference(text, l, Ts)
+        except ValueError as exc:
+            err = err or exc
+    raise CLIError(f"--reference: {err}")
+
+
+def _run_io(args, ctrl):
+    """The IO path: --x0 the output at rest, --reference set points, the IO run file."""
+    import numpy as np
+
+    from ..runtime.io import horizon_scan_io, simulate_io
+    from ..runtime import write_csv, write_run
+
+    model = ctrl.model
+    if args.x0 is None:
+        raise CLIError(f"--x0 is required: the initial output of the plant at rest, {model.l} numbers "
+                       f"({', '.join(model.outputs)})")
+    if len(args.x0) != model.l:
+        raise CLIError(f"--x0 has {len(args.x0)} numbers, the model has {model.l} outputs "
+                       f"({', '.join(model.outputs)}): --x0 is the initial output of the plant at rest")
+    if not all(math.isfinite(v) for v in args.x0):
+        raise CLIError("--x0 must be finite")
+    if args.plant == "nonlinear" and model.plant is None:
+        raise CLIError(f"{model.name} has no [nonlinear] plant")
+    ref = _reference(args.reference, model.l, model.Ts)
+    if ref is not None and ctrl.use_terminal_set and ctrl.rbox is not None:
+        for r in ref.points:
+            if np.any(r < ctrl.rbox[:, 0] - 1e-12) or np.any(r > ctrl.rbox[:, 1] + 1e-12):
+                what = ("the admissible set R " + " x ".join(f"[{lo:.4g}, {hi:.4g}]" for lo, hi in ctrl.rbox)
+                        if ctrl.terminal.tracking else "the origin (a regulation certificate)")
+                raise CLIError(f"--reference: set point {r.tolist()} is outside {what}")
+    out = {"status": ctrl.status}
+    if args.horizon_scan is not None:
+        if not ctrl.use_terminal_set:
+            raise CLIError("--horizon-scan needs the terminal constraint")
+        r0 = ref(0) if ref is not None else np.zeros(model.l)
+        scan = horizon_scan_io(ctrl, args.x0, r0, args.horizon_scan)
+        out["horizon_scan"] = scan
+        if not args.json:
+            hs = scan["horizon"]
+            print(f"horizon scan: smallest horizon feasible at k = 0 (plant at rest at --x0, first set point): "
+                  f"{hs if hs is not None else f'none up to {args.horizon_scan}'}")
+        if args.horizon is None and scan["horizon"] is not None:
+            ctrl = ctrl.with_horizon(scan["horizon"])
+    if args.steps is not None:
+        steps = args.steps
+    elif args.horizon_scan is not None:
+        steps = 0
+    else:
+        last = max(ref.switch_steps) if (ref is not None and ref.switch_steps) else 0
+        steps = max(100, last + 200)
+    if steps > 0:
+        try:
+            runf = simulate_io(ctrl, args.x0, steps, reference=ref, plant=args.plant)
+        except ValueError as exc:
+            raise CLIError(str(exc)) from None
+        if args.out:
+            write_run(args.out, runf)
+        if args.csv:
+            write_csv(args.csv, runf)
+        s = runf["summary"]
+        out.update({"run": args.out, "summary": s, "y_final": runf["y"][-1],
+                    "median_step_time_s": _median(runf["step_time_s"])})
+        if not args.json:
+            print(ctrl.status["message"])
+            print(f"{s['steps']} steps, N = {ctrl.N}, {ctrl.L} iteration(s), plant {runf['plant']}: final output "
+                  + " ".join(f"{v:.4g}" for v in runf["y"][-1]))
+            print(f"monitors: {'green' if s['green'] else 'NOT green'} (fallbacks {s['fallbacks']}, terminal "
+                  f"violations {s['terminal_violations']}, rho outside P {s['rho_outside_P']}, candidate violations "
+                  f"{s['candidate_violations']}, set-point changes {s['switches']} (feasible at once "
+                  f"{s['switches_feasible']}, deferred {s['switches_deferred']}), inputs within bounds "
+                  f"{s['inputs_within_bounds']})")
+            print(f"cost decrease at the measured output: {s['cost_decrease_violations']} violation(s)"
+                  + (f" (worst {s['cost_decrease_worst_relative_violation']:.3g} of J(k-1)); the certified decrease "
+                     f"at the model's prediction fails at {s['cost_decrease_unexplained']} of them; plant/model "
+                     f"mismatch max |y - y_model| {s['max_mismatch']:.3g}" if s["cost_decrease_violations"] else ""))
+            print("RMS tracking error " + " ".join(f"{v:.4g}" for v in s["rms_error"])
+                  + "; max |u| " + " ".join(f"{v:.4g}" for v in s["max_abs_u"])
+                  + f"; median step {1e6 * out['median_step_time_s']:.0f} us")
+            if args.out:
+                print(f"run file: {args.out}")
+    if args.json:
+        from ..certificate import dumps
+        print(dumps(out))
+    return 0
