@@ -206,3 +206,19 @@ def test_refuses_failed_verification_wrong_method_and_bad_files(tmp_path, raw):
 def test_refusal_is_a_certificate_refusal_for_the_cli(ct):
     with pytest.raises(CertificateRefused):
         DissipativeController(ct, horizon=3)
+
+
+def test_cli_simulate_dispatches_theorem_7_1(tmp_path, capsys):
+    import json as _json
+    import pathlib as _pl
+
+    from lpvcert.cli import main
+    cert = _pl.Path(__file__).resolve().parents[1] / "certificates" / "example_7_4.theorem-7.1.json"
+    out = tmp_path / "run.json"
+    assert main(["simulate", str(cert), "--x0", "0.01", "0.01", "--steps", "40", "--out", str(out), "--json"]) == 0
+    summary = _json.loads(capsys.readouterr().out.strip().splitlines()[-1])["summary"]
+    assert summary["green"] is True and summary["V_decrease_violations"] == 0
+    assert summary["V_final"] < 1e-6 * summary["V0"]
+    run = _json.loads(out.read_text())
+    assert run["schema"] == "lpvcert.run/1"
+    assert main(["simulate", str(cert), "--x0", "0.01", "0.01", "--horizon", "9"]) == 1

@@ -167,6 +167,8 @@ def run(args):
         raise CLIError("--iterations must be >= 1")
     if args.horizon_scan is not None and args.horizon_scan < 1:
         raise CLIError("--horizon-scan must be >= 1")
+    if _certificate_method(args.source) == "theorem-7.1":
+        return _run_theorem_7_1(args)
     ctrl, refused = _build_controller(args)
     if ctrl is None and not refused:             # a state-space model file
         ctrl, refused = _build_ss_model(args)
@@ -352,4 +354,58 @@ def _run_io(args, ctrl):
     if args.json:
         from ..certificate import dumps
         print(dumps(out))
+    return 0
+
+
+def _certificate_method(path):
+    """The method of a certificate file, or None (model files, unreadable files: the regular
+    path reports those)."""
+    if not str(path).endswith(".json"):
+        return None
+    try:
+        with open(path) as fh:
+            obj = json.load(fh)
+    except (OSError, ValueError):
+        return None
+    return obj.get("method") if isinstance(obj, dict) else None
+
+
+def _run_theorem_7_1(args):
+    """Theorem 7.1 certificates: qLMPC without terminal constraints at the certified horizon,
+    with V = x'Px monitors (lpvcert.runtime.dissipative)."""
+    from ..runtime.closedloop import write_csv, write_run
+    from ..runtime.dissipative import DissipativeController, Theorem71Refused, simulate_theorem_7_1
+
+    for flag, name in ((args.reference, "--reference"), (args.horizon_scan, "--horizon-scan"),
+                       (args.terminal_weight_scale, "--terminal-weight-scale")):
+        if flag is not None:
+            raise CLIError(f"{name} is not available for theorem-7.1 certificates")
+    try:
+        ctrl = DissipativeController.from_certificate(args.source, horizon=args.horizon, iterations=args.iterations,
+                                                      grid=args.grid, tol=args.tol, backend=args.kernel)
+    except Theorem71Refused as exc:
+        if args.json:
+            print(json.dumps({"refused": str(exc), "reason": exc.reason}))
+        print(f"lpvcert simulate: {exc}", file=sys.stderr)
+        return 1
+    model = ctrl.model
+    if args.x0 is None or len(args.x0) != model.n or not all(math.isfinite(v) for v in args.x0):
+        raise CLIError(f"--x0 needs {model.n} finite numbers ({', '.join(model.states)})")
+    plant = {"nonlinear": "nonlinear", "model": "qlpv", None: None}[args.plant]
+    run = simulate_theorem_7_1(None, args.x0, args.steps or 100, controller=ctrl, plant=plant)
+    if args.out:
+        write_run(args.out, run)
+    if args.csv:
+        write_csv(args.csv, run)
+    summ = run.get("summary", {})
+    keys = ("green", "V0", "V_final", "V_decrease_violations", "V_bound_violations", "outside_region",
+            "not_covered", "zero_input_steps", "steps_to_converge")
+    if args.json:
+        print(json.dumps({"status": ctrl.status, "summary": {k: summ.get(k) for k in keys}, "out": args.out}, default=str))
+    else:
+        print(ctrl.status.get("message", ""))
+        for k in keys:
+            print(f"  {k:<22} {summ.get(k)}")
+        if args.out:
+            print(f"run written: {args.out}")
     return 0

@@ -3,6 +3,9 @@
 numpy, scipy and a QP solver only (DAQP for the condensed QP with box constraints, Clarabel's
 native API for the exact terminal ellipsoid); never cvxpy or lpvcert.synthesis.  Importing
 this package is cheap: the controller, the model layer and the solvers load on first use.
+Optional compiled engine (numba, ``backend="numba"``): a whole step in one compiled call with
+its own warm-started box-QP solver (lpvcert.runtime._numba); the pure-numpy engine passes the
+same tests.
 
     from lpvcert.runtime import Controller, simulate
     ctrl = Controller.from_certificate("certificates/adip.json", horizon=40, iterations=2)
@@ -18,6 +21,9 @@ _EXPORTS = {
     "simulate": "closedloop", "write_run": "closedloop", "closed_loop_cost": "closedloop",
     "write_csv": "closedloop", "horizon_scan": "closedloop", "run_csv_text": "closedloop", "steady_state": "target",
     "lqr_terminal": "target",
+    "IOController": "io", "simulate_io": "io", "Reference": "io", "parse_reference": "io",
+    "horizon_scan_io": "io",
+    "DissipativeController": "dissipative", "simulate_theorem_7_1": "dissipative", "Theorem71Refused": "dissipative",
 }
 
 __all__ = sorted(_EXPORTS)
