@@ -1,10 +1,21 @@
-"""Synthesize -> verify -> (refine the grid) -> certificate.
+"""Synthesize -> verify -> (refine the grid) -> (prove) -> certificate.
 
 Gridding (Remark 3.5) makes a solution exact only at the grid points; the independent
-verification on a denser grid finds where a condition fails between them.  Adaptive refinement
-adds, around every failing point, the verification-grid points of the surrounding synthesis
-cell (with their rate pairs, which the synthesis builds itself) and re-solves, until the
-certificate verifies or a budget (rounds, points, time) is spent.  Each round is reported.
+verification on a denser grid finds where a condition fails between them, and the proof over
+the whole box (lpvcert.verify.proof, when asked) finds the cells where it cannot be shown to
+hold.  Adaptive refinement adds synthesis points there and re-solves, until the certificate
+verifies (and, with ``proof``, is proven) or a budget (rounds, points, time) is spent:
+
+* a failed grid verification adds, around the worst failing point of every failed grid
+  condition (and its listed violations, with their successors rho+), the points of a cell of
+  half the current spacing (3 per axis); the synthesis builds the rate pairs itself;
+* a proof with open cells (of conditions more points can repair) adds the centre of the worst
+  open cell in each bin of a 32-per-axis grid of P (violated cells first; at most
+  MAX_OPEN_CELLS bins), and the corners of cells the budget left larger than a bin.
+
+Each round is reported: points (all, added), status, worst margin and where, objective, time,
+and the proof's outcome.  The certificate records the final synthesis points
+(settings.grid_points) and the rounds (settings.refinement).
 """
 from __future__ import annotations
 
@@ -17,6 +28,8 @@ from . import _clean, build
 # conditions that more synthesis points can repair (rate consistency is a modelling assumption)
 GRID_CONDITIONS = ("positivity", "decrease", "invariance", "input_bound", "state_bound", "containment")
 REFINABLE_METHODS = ("corollary-3.1", "theorem-3.2")
+PROOF_DEFAULTS = {"max_cells": 200_000, "time_budget_s": 300.0}
+MAX_OPEN_CELLS = 200       # open-cell bins (lpvcert.verify.proof.open_bins) turned into points per round
 
 
 def _failed_points(report, tol=0.0):
@@ -49,64 +62,159 @@ def _unique(P):
     return P[np.sort(keep)]
 
 
+def _proof_options(proof):
+    if proof is None or proof is False:
+        return None
+    opts = dict(PROOF_DEFAULTS)
+    if isinstance(proof, dict):
+        opts.update(proof)
+    return opts
+
+
+def _worst(report):
+    """(condition, location) of the smallest margin of a grid report."""
+    conds = [(c.get("min_margin"), k, c.get("where")) for k, c in (report.get("conditions") or {}).items()
+             if c.get("min_margin") is not None and c.get("applicable", True)]
+    if not conds:
+        return None, None
+    _, name, where = min(conds, key=lambda t: t[0])
+    return name, where
+
+
+def _g(v):
+    return "-" if v is None else f"{v:.3g}"
+
+
+def _skipped():
+    """The proof entry of a round whose grid verification failed (the proof is not run)."""
+    return {"status": "sampled", "skipped": True, "cells": 0, "closed": 0, "open": 0, "worst_bound": None,
+            "time_s": 0.0, "conditions": {}, "open_cells": [], "open_bins": [], "failed": [],
+            "notes": ["not run: the grid verification failed"]}
+
+
+def _done(report, proof):
+    return report.get("status") in ("verified", "proven") and (proof is None or proof.get("status") == "proven")
+
+
+class _Rounds:
+    """Synthesis, grid verification and proof of one round, and the record of all rounds."""
+
+    def __init__(self, model, method, verify_grid, prove_opts, say, t0, time_budget_s):
+        self.model, self.method, self.verify_grid = model, method, verify_grid
+        self.prove_opts, self.say, self.t0, self.time_budget_s = prove_opts, say, t0, time_budget_s
+        self.rounds = []
+
+    def run(self, rnd, added, grid_k=None, **options):
+        from ..synthesis import synthesize
+        from ..verify import verify_certificate
+        outcome = synthesize(self.model, self.method, progress=self.say, **options)
+        if grid_k is not None:       # refined point sets keep the starting grid's verification density
+            outcome.settings["grid"] = grid_k
+        for line in outcome.log:
+            self.say(line)
+        cert = build(self.method, self.model, outcome.settings, outcome.result, {"status": "pending"}, outcome.solver)
+        self.say("verifying independently on a denser grid")
+        report = verify_certificate(cert, self.model, grid=self.verify_grid)
+        proof = None
+        if self.prove_opts is not None:
+            proof = self._prove(cert) if report.get("status") in ("verified", "proven") else _skipped()
+        self.rounds.append(self._entry(rnd, added, outcome, report, proof))
+        return outcome, cert, report, proof
+
+    def _prove(self, cert):
+        from ..verify.proof import prove
+        opts = dict(self.prove_opts)
+        left = self.time_budget_s - (time.perf_counter() - self.t0)
+        opts["time_budget_s"] = max(1.0, min(float(opts.get("time_budget_s", 300.0)), left))
+        self.say("proving the conditions on the whole parameter box")
+        proof = prove(cert, self.model, progress=self.say, **opts)
+        self.say(f"  proof: {proof['status']}, {proof['cells']} cells, {proof['open']} open, "
+                 f"worst bound {_g(proof['worst_bound'])}, {proof['time_s']:.1f} s")
+        return proof
+
+    def _entry(self, rnd, added, outcome, report, proof):
+        name, where = _worst(report)
+        entry = {"round": rnd, "points": len(outcome.settings.get("grid_points") or []), "added": added,
+                 "status": report.get("status"), "min_margin": report.get("min_margin"),
+                 "worst_condition": name, "where": where, "failed": report.get("failed", []),
+                 "time_s": time.perf_counter() - self.t0,
+                 "objective": outcome.summary.get("objective_value", outcome.summary.get("volume_min"))}
+        if proof is not None:
+            entry["proof"] = {k: proof.get(k) for k in ("status", "cells", "open", "worst_bound", "time_s", "failed")}
+            if proof.get("skipped"):
+                entry["proof"]["skipped"] = True
+        return entry
+
+
+def _next_points(report, proof, box, spacing):
+    """Points to add (and the new spacing), or (None, why) when refinement cannot help."""
+    if report.get("status") not in ("verified", "proven"):
+        failed = set(report.get("failed", []))
+        if not failed & set(GRID_CONDITIONS):
+            return None, spacing, f"the failed checks {sorted(failed)} are not grid effects"
+        bad = _failed_points(report)
+        if bad.size == 0:
+            return None, spacing, "no failing locations reported"
+        spacing = spacing / 2.0
+        return _cell_points(bad, box.bounds, spacing), spacing, ""
+    from ..verify.proof import open_points
+    if proof.get("supported") is False:
+        return None, spacing, f"the proof does not cover this certificate ({'; '.join(proof.get('notes', []))})"
+    pts = open_points(proof, limit=MAX_OPEN_CELLS)
+    if pts.size == 0:
+        return None, spacing, f"the open proof conditions {proof.get('failed')} are not grid effects"
+    return pts[box.contains(pts)], spacing, ""
+
+
 def certify(model, method, refine=True, max_rounds=6, max_points=3000, time_budget_s=900.0,
-            verify_grid=None, progress=None, **options):
+            verify_grid=None, progress=None, proof=None, **options):
     """Returns (certificate dict, outcome of the last synthesis, rounds).  Raises
-    lpvcert.synthesis.SynthesisError when the LMIs are infeasible."""
-    from ..params import grid as make_grid, param_box
-    from ..synthesis import synthesize
-    from ..verify import verify_certificate
+    lpvcert.synthesis.SynthesisError when the LMIs are infeasible.
+
+    ``proof``: None/False (grid verification only), True, or options of
+    lpvcert.verify.proof.prove (max_cells, time_budget_s, ...); then the proof's open cells
+    drive the refinement too, and the verification status becomes "proven" when it closes."""
+    from ..params import param_box
 
     say = progress or (lambda s: None)
     t0 = time.perf_counter()
-    outcome = synthesize(model, method, progress=progress, **options)
-    for line in outcome.log:
-        say(line)
-    cert = build(method, model, outcome.settings, outcome.result, {"status": "pending"}, outcome.solver)
-    say("verifying independently on a denser grid")
-    report = verify_certificate(cert, model, grid=verify_grid)
-    rounds = [{"round": 0, "points": len(outcome.settings.get("grid_points") or []), "added": 0,
-               "status": report.get("status"), "min_margin": report.get("min_margin"),
-               "failed": report.get("failed", []), "time_s": time.perf_counter() - t0,
-               "objective": outcome.summary.get("objective_value", outcome.summary.get("volume_min"))}]
+    run = _Rounds(model, method, verify_grid, _proof_options(proof), say, t0, time_budget_s)
+    outcome, cert, report, prf = run.run(0, 0, **options)
     can_refine = refine and method in REFINABLE_METHODS and model.n_rho > 0
     if can_refine:
         box = param_box(model)
         k = int(options.get("grid") or outcome.settings.get("grid") or 5)
         spacing = (box.bounds[:, 1] - box.bounds[:, 0]) / max(k - 1, 1)
-        # the verification grid is 3x denser: the refinement cell spans one verification step
         pts = np.asarray(outcome.settings["grid_points"], float)
-        grid_opts = {key: v for key, v in options.items() if key != "grid"}
+        grid_opts = {key: v for key, v in options.items() if key not in ("grid", "points")}
     for rnd in range(1, max_rounds + 1):
-        if not can_refine or report.get("status") in ("verified", "proven"):
+        if not can_refine or _done(report, prf):
             break
-        failed = set(report.get("failed", []))
-        if not failed & set(GRID_CONDITIONS):
-            say(f"refinement: the failed checks {sorted(failed)} are not grid effects; stop")
+        new, spacing, why = _next_points(report, prf, box, spacing)
+        if new is None:
+            say(f"refinement: {why}; stop")
             break
-        bad = _failed_points(report)
-        if bad.size == 0:
-            break
-        spacing = spacing / 2.0
-        new = _cell_points(bad, box.bounds, spacing)
         before = len(pts)
-        pts = _unique(np.vstack([pts, new]))
-        added = len(pts) - before
-        if added == 0 or len(pts) > max_points or time.perf_counter() - t0 > time_budget_s:
-            say(f"refinement: budget spent (points {len(pts)}, {time.perf_counter() - t0:.0f} s); stop")
+        merged = _unique(np.vstack([pts, new]))
+        added = len(merged) - before
+        if added == 0 or len(merged) > max_points or time.perf_counter() - t0 > time_budget_s:
+            say(f"refinement: budget spent or nothing to add (points {len(merged)}, "
+                f"{time.perf_counter() - t0:.0f} s); stop")
             break
-        say(f"refinement round {rnd}: worst {report.get('min_margin'):.3g} at {bad[0].round(4).tolist()}; "
-            f"adding {added} points ({len(pts)} in all)")
-        outcome = synthesize(model, method, points=pts, progress=progress, **grid_opts)
-        outcome.settings["grid"] = k
-        cert = build(method, model, outcome.settings, outcome.result, {"status": "pending"}, outcome.solver)
-        report = verify_certificate(cert, model, grid=verify_grid)
-        rounds.append({"round": rnd, "points": len(pts), "added": added, "status": report.get("status"),
-                       "min_margin": report.get("min_margin"), "failed": report.get("failed", []),
-                       "time_s": time.perf_counter() - t0,
-                       "objective": outcome.summary.get("objective_value", outcome.summary.get("volume_min"))})
-        say(f"  round {rnd}: {report.get('status')}, min margin {report.get('min_margin'):.3g}")
+        pts = merged
+        name, where = _worst(report)
+        if report.get("status") in ("verified", "proven"):
+            what = f"proof open cells {prf['open']} (worst bound {_g(prf['worst_bound'])})"
+        else:
+            what = f"worst {_g(report.get('min_margin'))} ({name}) at {where and where.get('rho')}"
+        say(f"refinement round {rnd}: {what}; adding {added} points ({len(pts)} in all)")
+        outcome, cert, report, prf = run.run(rnd, added, grid_k=k, points=pts, **grid_opts)
+        say(f"  round {rnd}: {report.get('status')}, min margin {_g(report.get('min_margin'))}"
+            + (f", proof {prf['status']}" if prf and not prf.get("skipped") else ""))
+    if prf is not None:
+        from ..verify.proof import attach_proof
+        report = attach_proof(report, prf)
     cert["verification"] = _clean(report)
-    if len(rounds) > 1:
-        cert["settings"]["refinement"] = _clean(rounds)
-    return cert, outcome, rounds
+    if len(run.rounds) > 1 or prf is not None:
+        cert["settings"]["refinement"] = _clean(run.rounds)
+    return cert, outcome, run.rounds

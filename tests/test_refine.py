@@ -1,0 +1,105 @@
+"""lpvcert.certificate.certify: adaptive grid refinement driven by the grid verification and
+by the proof's open cells; per-round reports, budgets, the final synthesis grid."""
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+from lpvcert.certificate.certify import _next_points, certify
+from lpvcert.model import load_model, model_from_dict
+from lpvcert.params import param_box
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+# A11 = 1.05 - 0.05 rho^2: the vertices rho = +-1 are the easy plants, rho = 0 the hard one, so
+# a certificate from the 2-point grid (vertices only) fails between them.
+BUMP = {"name": "bump", "states": ["x1", "x2"], "inputs": ["u"], "parameters": ["rho1"],
+        "matrices": {"A": [["1.05 - 0.05*rho1**2", "0.1"], ["0", "1"]], "B": [["0.005"], ["0.1"]]},
+        "scheduling": {"rho1": "x1"}, "parameter_set": {"rho1": [-1, 1]},
+        "input_bounds": {"u": [-1, 1]}, "cost": {"Q": [[1, 0], [0, 1]], "R": [[1]]}}
+
+ROUND_KEYS = {"round", "points", "added", "status", "min_margin", "worst_condition", "where", "failed",
+              "time_s", "objective"}
+
+
+@pytest.fixture(scope="module")
+def bump():
+    return model_from_dict(BUMP)
+
+
+@pytest.fixture(scope="module")
+def bump_proven(bump):
+    return certify(bump, "corollary-3.1", grid=2, basis="constant", proof=True)
+
+
+def test_refinement_repairs_a_coarse_grid_and_is_proven(bump_proven):
+    cert, outcome, rounds = bump_proven
+    assert rounds[0]["status"] == "failed" and "decrease" in rounds[0]["failed"]
+    assert rounds[0]["worst_condition"] == "decrease" and abs(rounds[0]["where"]["rho"][0]) < 0.5
+    assert rounds[0]["proof"]["skipped"] is True          # no proof while the grid check fails
+    assert rounds[-1]["status"] == "verified" and rounds[-1]["proof"]["status"] == "proven"
+    for r in rounds:
+        assert ROUND_KEYS <= set(r)
+    assert [r["round"] for r in rounds] == list(range(len(rounds)))
+    assert all(r["added"] > 0 for r in rounds[1:])
+    v = cert["verification"]
+    assert v["status"] == "proven" and v["proof"]["status"] == "proven"
+    assert {"status", "cells", "closed", "open", "worst_bound", "time_s", "conditions"} <= set(v["proof"])
+
+
+def test_certificate_records_the_final_synthesis_grid(bump_proven):
+    cert, outcome, rounds = bump_proven
+    pts = np.asarray(cert["settings"]["grid_points"])
+    assert len(pts) == rounds[-1]["points"] > 2
+    assert {-1.0, 1.0} <= set(pts[:, 0].round(12))
+    assert cert["settings"]["grid"] == 2                 # the verification density of the start grid
+    assert len(cert["settings"]["refinement"]) == len(rounds)
+    assert cert["settings"]["refinement"][-1]["proof"]["status"] == "proven"
+
+
+def test_without_proof_the_status_stays_verified(bump):
+    cert, _, rounds = certify(bump, "corollary-3.1", grid=2)
+    assert cert["verification"]["status"] == "verified" and "proof" not in cert["verification"]
+    assert all("proof" not in r for r in rounds)
+
+
+def test_no_refine_and_points_budget(bump):
+    cert, _, rounds = certify(bump, "corollary-3.1", grid=2, refine=False)
+    assert len(rounds) == 1 and cert["verification"]["status"] == "failed"
+    cert, _, rounds = certify(bump, "corollary-3.1", grid=2, max_points=3)
+    assert len(rounds) == 1 and cert["verification"]["status"] == "failed"
+
+
+def test_example_3_2_proven_at_once():
+    model = load_model(os.path.join(ROOT, "examples", "example_3_2.toml"))
+    cert, _, rounds = certify(model, "corollary-3.1", grid=5, proof={"max_cells": 1000})
+    assert len(rounds) == 1 and rounds[0]["proof"]["cells"] <= 10
+    assert cert["verification"]["status"] == "proven"
+    assert cert["settings"]["refinement"][0]["proof"]["status"] == "proven"
+
+
+def test_open_proof_cells_become_points(bump):
+    box = param_box(bump)
+    report = {"status": "verified", "conditions": {}}
+    proof = {"status": "sampled", "failed": ["decrease"], "open_bins": [
+        {"condition": "decrease", "rho": [0.3], "size": [0.01], "rel_size": 0.005, "span": [[0.28, 0.33]],
+         "bound": -1e-6, "violated": True, "refinable": True},
+        {"condition": "rate_consistency[rho1]", "rho": [-0.5], "size": [0.1], "rel_size": 0.05,
+         "span": [[-0.5, -0.5]], "bound": -1.0, "violated": True, "refinable": False}]}
+    pts, _, why = _next_points(report, proof, box, np.array([1.0]))
+    assert why == "" and np.allclose(np.sort(pts[:, 0]), [0.28, 0.3, 0.305, 0.33])
+    proof["open_bins"] = proof["open_bins"][1:]
+    pts, _, why = _next_points(report, proof, box, np.array([1.0]))
+    assert pts is None and "not grid effects" in why
+
+
+def test_failed_grid_points_refine_around_the_worst(bump):
+    box = param_box(bump)
+    report = {"status": "failed", "failed": ["decrease"], "conditions": {
+        "decrease": {"ok": False, "where": {"rho": [0.0], "rho_next": [0.0]}, "violations": []}}}
+    pts, spacing, _ = _next_points(report, None, box, np.array([2.0]))
+    assert spacing[0] == 1.0 and np.allclose(np.unique(pts[:, 0]), [-1.0, 0.0, 1.0])
+    report["failed"] = ["rate_consistency"]
+    assert _next_points(report, None, box, np.array([2.0]))[0] is None
