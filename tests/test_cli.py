@@ -128,3 +128,12 @@ def test_garbage_expressions_never_crash(tmp_path, capsys, defs):
     rc = main(["synthesize", str(f), "--out", str(tmp_path / "e.json"), "--quiet", "--grid", "2", "--no-refine"])
     assert rc in (0, 1, 2)
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_verify_with_proof(cert32, capsys):
+    # Example 3.2 with constant ingredients: the proof closes over the whole box in a few cells
+    capsys.readouterr()
+    assert main(["verify", str(cert32), "--proof", "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)["report"]
+    assert rep["status"] == "proven" and rep["proof"]["open"] == 0
+    assert rep["proof"]["worst_bound"] > 0

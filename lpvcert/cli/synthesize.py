@@ -33,6 +33,11 @@ def add_parser(sub):
                    help="no adaptive grid refinement (default: add points where the verification fails, re-solve)")
     p.add_argument("--sequential-only", action="store_true", help="theorem-3.2: no alternating refinement of F and Z")
     p.add_argument("--max-rounds", type=int, default=6, help="adaptive refinement: at most this many rounds")
+    p.add_argument("--proof", action="store_true",
+                   help="also prove the conditions over the whole parameter box (cells, interval bounds); "
+                        "refinement continues until the proof closes or the budget is spent")
+    p.add_argument("--max-cells", type=int, default=200000, help="proof: cell budget")
+    p.add_argument("--proof-time", type=float, default=300.0, help="proof: time budget per attempt (s)")
     p.add_argument("--solver", choices=["CLARABEL", "SCS", "BARRIER"],
                    help="LMI solver (default: Clarabel; theorem-7.1: its own log-barrier method)")
     p.add_argument("--plant-parameter", choices=["shared", "independent"],
@@ -116,8 +121,9 @@ def run(args):
     say(f"{model.summary()}; method {method}; options {opts}")
     from ..certificate.certify import certify
     try:
+        proof = {"max_cells": args.max_cells, "time_budget_s": args.proof_time} if args.proof else None
         cert, outcome, rounds = certify(model, method, refine=not args.no_refine, max_rounds=args.max_rounds,
-                                        verify_grid=args.verify_grid, progress=say, **opts)
+                                        verify_grid=args.verify_grid, progress=say, proof=proof, **opts)
     except SynthesisError as exc:
         print(f"lpvcert synthesize: {exc}", file=sys.stderr)
         if exc.diagnosis:
@@ -147,6 +153,7 @@ def run(args):
             for r in rounds:
                 print(f"  round {r['round']}: {r['points']} points (+{r['added']}), {r['status']}, "
                       f"min margin {fmt(r['min_margin'])}, objective {fmt(r['objective'])}, {fmt(r['time_s'])} s")
+        _print_proof(report)
         print(f"verification: {report.get('status')} on {report.get('points')} points, "
               f"min margin {fmt(report.get('min_margin'))}")
         for line in condition_table(report):
@@ -158,4 +165,19 @@ def run(args):
         else:
             print(f"NOT VERIFIED ({', '.join(report.get('failed', []))}); nothing was written "
                   "(a finer --grid, a richer --basis, or --allow-unverified to inspect it)")
+    if args.proof and report.get("status") != "proven":
+        return 1
     return 0 if verified else 1
+
+
+def _print_proof(report):
+    pr = report.get("proof")
+    if not pr:
+        return
+    print(f"proof over the box: {pr.get('status')}, {pr.get('cells')} cells ({pr.get('closed')} closed, "
+          f"{pr.get('open')} open), worst bound {fmt(pr.get('worst_bound'))}, {fmt(pr.get('time_s'))} s")
+    for name, c in (pr.get("conditions") or {}).items():
+        if isinstance(c, dict):
+            print(f"  {name:<22} {c.get('status', '')}  cells {c.get('cells', '-')}  worst bound {fmt(c.get('worst_bound'))}")
+    for cell in (pr.get("open_cells") or [])[:5]:
+        print(f"  open cell: {cell}")
