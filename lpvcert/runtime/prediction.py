@@ -91,7 +91,6 @@ def qp_matrices(Phi, Gamma, x0, Q, R, P, xs=None, us=None, Rhat2=None):
     ``Rhat2`` = 2 I_N (x) R may be passed precomputed."""
     N, n, _ = Phi.shape
     Nm = Gamma.shape[1]
-    m = Nm // N
     free = Phi @ x0                                   # (N, n)
     dev = free if xs is None else free - xs
     Qs = np.empty((N, n, n))
