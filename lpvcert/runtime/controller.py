@@ -41,6 +41,42 @@ from .qp import BoxQP, SOCSolver
 from .terminal import Terminal
 
 
+def load_verified(path, grid=None, accept=None):
+    """Read a certificate (schema, model hash), check that it was recorded as verified, re-run its
+    verification (its own grid, or ``grid``) and return (cert, model, report); refuse with
+    :class:`CertificateRefused` saying why otherwise.  ``accept(cert, model)`` may return a
+    reason to refuse it before the verification (e.g. the wrong kind of certificate)."""
+    from .. import certificate as C
+
+    try:
+        cert, model = C.read(path)
+    except C.CertificateError as exc:
+        raise CertificateRefused(f"refused: {exc}") from None
+    reason = accept(cert, model) if accept is not None else None
+    if reason:
+        raise CertificateRefused(f"refused: {path}: {reason}")
+    recorded = (cert.get("verification") or {}).get("status")
+    if recorded not in ("verified", "proven"):
+        raise CertificateRefused(f"refused: {path}: its recorded verification status is {recorded!r}")
+    try:
+        from ..verify import verify_certificate
+        report = verify_certificate(cert, model, grid=grid)
+    except (ImportError, ValueError, KeyError, TypeError, C.CertificateError) as exc:
+        raise CertificateRefused(f"refused: {path}: the verification cannot be re-run: {exc}") from None
+    if report.get("status") not in ("verified", "proven"):
+        failed = ", ".join(report.get("failed") or []) or "unknown conditions"
+        raise CertificateRefused(f"refused: {path}: re-running the verification failed ({failed}; "
+                                 f"min margin {report.get('min_margin')})")
+    return cert, model, report
+
+
+def certificate_info(path, cert, report):
+    """What a controller records about the certificate it runs."""
+    from .. import certificate as C
+    return {"path": os.fspath(path), "sha256": C.file_sha256(path), "method": cert["method"],
+            "verification": report}
+
+
 class ControllerError(ValueError):
     """A controller cannot be built (bad settings, or a refused certificate)."""
 
@@ -279,30 +315,14 @@ class Controller:
         grid, or ``grid``) and refuse it with :class:`CertificateRefused` if anything fails."""
         from .. import certificate as C
 
-        try:
-            cert, model = C.read(path)
-        except C.CertificateError as exc:
-            raise CertificateRefused(f"refused: {exc}") from None
-        recorded = (cert.get("verification") or {}).get("status")
-        if recorded not in ("verified", "proven"):
-            raise CertificateRefused(f"refused: {path}: its recorded verification status is {recorded!r}")
-        try:
-            from ..verify import verify_certificate
-            report = verify_certificate(cert, model, grid=grid)
-        except (ImportError, ValueError, KeyError, C.CertificateError) as exc:
-            raise CertificateRefused(f"refused: {path}: the verification cannot be re-run: {exc}") from None
-        if report.get("status") not in ("verified", "proven"):
-            failed = ", ".join(report.get("failed") or []) or "unknown conditions"
-            raise CertificateRefused(f"refused: {path}: re-running the verification failed ({failed}; "
-                                     f"min margin {report.get('min_margin')})")
+        cert, model, report = load_verified(path, grid=grid)
         try:
             terminal = Terminal.from_certificate(cert, model)
         except (C.CertificateError, KeyError, ValueError, np.linalg.LinAlgError) as exc:
             raise CertificateRefused(f"refused: {path}: terminal ingredients unusable: {exc}") from None
         if horizon is None:
             horizon = int((cert.get("settings") or {}).get("horizon") or model.synthesis_defaults.get("horizon", 20))
-        info = {"path": os.fspath(path), "sha256": C.file_sha256(path), "method": cert["method"],
-                "verification": report}
+        info = certificate_info(path, cert, report)
         return cls(model, horizon, terminal=terminal, iterations=iterations, certificate=info, **options)
 
     @classmethod

@@ -75,7 +75,7 @@ from time import perf_counter
 
 import numpy as np
 
-from .controller import CertificateRefused, ControllerError
+from .controller import CertificateRefused, ControllerError, certificate_info, load_verified
 from .qp import BoxQP, SOCSolver
 
 IO_MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok", "terminal_value",
@@ -339,34 +339,21 @@ class IOController:
         anything fails."""
         from .. import certificate as C
 
-        try:
-            cert, model = C.read(path)
-        except C.CertificateError as exc:
-            raise CertificateRefused(f"refused: {exc}") from None
-        if getattr(model, "type", None) != "input-output" or cert.get("method") not in ("theorem-5.1",
-                                                                                         "theorem-5.1-tracking"):
-            raise CertificateRefused(f"refused: {path}: not an input-output certificate (method "
-                                     f"{cert.get('method')!r}, model type {getattr(model, 'type', None)!r})")
-        recorded = (cert.get("verification") or {}).get("status")
-        if recorded not in ("verified", "proven"):
-            raise CertificateRefused(f"refused: {path}: its recorded verification status is {recorded!r}")
-        try:
-            from ..verify import verify_certificate
-            report = verify_certificate(cert, model, grid=grid)
-        except (ImportError, ValueError, KeyError, TypeError, C.CertificateError) as exc:
-            raise CertificateRefused(f"refused: {path}: the verification cannot be re-run: {exc}") from None
-        if report.get("status") not in ("verified", "proven"):
-            failed = ", ".join(report.get("failed") or []) or "unknown conditions"
-            raise CertificateRefused(f"refused: {path}: re-running the verification failed ({failed}; "
-                                     f"min margin {report.get('min_margin')})")
+        def accept(cert, model):
+            if getattr(model, "type", None) != "input-output" or cert.get("method") not in (
+                    "theorem-5.1", "theorem-5.1-tracking"):
+                return (f"not an input-output certificate (method {cert.get('method')!r}, "
+                        f"model type {getattr(model, 'type', None)!r})")
+            return None
+
+        cert, model, report = load_verified(path, grid=grid, accept=accept)
         try:
             terminal = IOTerminal.from_certificate(cert, model)
         except (C.CertificateError, KeyError, ValueError, np.linalg.LinAlgError) as exc:
             raise CertificateRefused(f"refused: {path}: terminal ingredients unusable: {exc}") from None
         if horizon is None:
             horizon = int((cert.get("settings") or {}).get("horizon") or model.synthesis_defaults.get("horizon", 20))
-        info = {"path": os.fspath(path), "sha256": C.file_sha256(path), "method": cert["method"],
-                "verification": report}
+        info = certificate_info(path, cert, report)
         return cls(model, horizon, terminal=terminal, iterations=iterations, certificate=info, **options)
 
     @classmethod
