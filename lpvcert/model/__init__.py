@@ -3,13 +3,14 @@ simulate the nonlinear plant, check the embedding."""
 from __future__ import annotations
 
 import os
+import re
 import tomllib
 
-from .errors import ModelError
+from .errors import ModelError, ResourceLimit, echo
 from .expr import ExpressionError, MatrixFunction, parse_expression
 from .statespace import StateSpaceModel, canonical_json, discretize, spec_sha256
 
-__all__ = ["ModelError", "ExpressionError", "MatrixFunction", "parse_expression", "StateSpaceModel",
+__all__ = ["ModelError", "ExpressionError", "ResourceLimit", "MAX_MODEL_FILE_BYTES", "MatrixFunction", "parse_expression", "StateSpaceModel",
            "load_model", "model_from_dict", "ss_model", "canonical_json", "spec_sha256", "discretize"]
 
 _BUILDERS = {"state-space": StateSpaceModel.from_dict}
@@ -20,33 +21,76 @@ def register_model_type(name, builder):
     _BUILDERS[name] = builder
 
 
+MAX_MODEL_FILE_BYTES = 2 * 1024 * 1024   # a model file is read only below this size
+
+
 def model_from_dict(spec, source="<dict>"):
     """Build a model from a parsed model-file dictionary (the `spec` of a certificate)."""
     if not isinstance(spec, dict):
-        raise ModelError(source, "<top>", "a model must be a table")
+        raise ModelError(source, None, "a model must be a table")
     kind = spec.get("type", "state-space")
     if kind == "input-output" and kind not in _BUILDERS:
         from . import io  # noqa: F401  (registers the input-output builder)
-    builder = _BUILDERS.get(kind)
+    builder = _BUILDERS.get(kind) if isinstance(kind, str) else None
     if builder is None:
-        raise ModelError(source, "type", f"'{kind}' is not one of {', '.join(sorted(set(_BUILDERS) | {'input-output'}))}")
-    return builder(spec, source=source)
+        raise ModelError(source, "type", f"{echo(kind, 40)} is not one of "
+                         f"{', '.join(sorted(set(_BUILDERS) | {'input-output'}))}")
+    try:
+        return builder(spec, source=source)
+    except RecursionError:
+        raise ModelError(source, None, "the model is nested too deeply to process") from None
+
+
+def _toml_line(exc):
+    m = re.search(r"\(at line (\d+), column (\d+)\)", str(exc))
+    return (f"line {m.group(1)}", str(exc)[:m.start()].strip()) if m else (None, str(exc))
 
 
 def load_model(path):
-    """Read a TOML model file (see DESIGN.md); errors name the file, the field and the problem."""
-    path = os.fspath(path)
+    """Read a TOML model file (see DESIGN.md); every problem is one ModelError line
+    ``<file>: <field>: <problem>``.  The size is checked before reading (MAX_MODEL_FILE_BYTES)."""
+    try:
+        path = os.fspath(path)
+    except TypeError:
+        raise ModelError("<model>", None, f"a model path must be a string, got {type(path).__name__}") from None
+    try:
+        isdir = os.path.isdir(path)
+        size = None if isdir else os.stat(path).st_size
+    except FileNotFoundError:
+        raise ModelError(path, None, "cannot read: no such file") from None
+    except (OSError, ValueError) as exc:
+        raise ModelError(path, None, f"cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    if isdir:
+        raise ModelError(path, None, "cannot read: is a directory, not a model file")
+    if size > MAX_MODEL_FILE_BYTES:
+        raise ResourceLimit(None, f"the file has {size} bytes, the limit is {MAX_MODEL_FILE_BYTES} "
+                            "(MAX_MODEL_FILE_BYTES)", size, MAX_MODEL_FILE_BYTES, "MAX_MODEL_FILE_BYTES").at(path)
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            raw = fh.read(MAX_MODEL_FILE_BYTES + 1)
     except FileNotFoundError:
-        raise ModelError(path, "<file>", "no such file") from None
+        raise ModelError(path, None, "cannot read: no such file") from None
     except IsADirectoryError:
-        raise ModelError(path, "<file>", "is a directory") from None
+        raise ModelError(path, None, "cannot read: is a directory, not a model file") from None
+    except PermissionError:
+        raise ModelError(path, None, "cannot read: permission denied") from None
+    except (OSError, ValueError) as exc:      # ValueError: e.g. a NUL byte in the path
+        raise ModelError(path, None, f"cannot read: {getattr(exc, 'strerror', None) or exc}") from None
+    if len(raw) > MAX_MODEL_FILE_BYTES:
+        raise ResourceLimit(None, f"the file has more than {MAX_MODEL_FILE_BYTES} bytes (MAX_MODEL_FILE_BYTES)",
+                            len(raw), MAX_MODEL_FILE_BYTES, "MAX_MODEL_FILE_BYTES").at(path)
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[:exc.start].count(b"\n") + 1
+        raise ModelError(path, f"line {line}", "not UTF-8 text (a model file is a UTF-8 TOML file)") from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise ModelError(path, "<toml>", f"not valid TOML: {exc}") from None
-    except UnicodeDecodeError:
-        raise ModelError(path, "<file>", "not a UTF-8 text file") from None
+        where, msg = _toml_line(exc)
+        raise ModelError(path, where, f"not valid TOML: {msg}") from None
+    except RecursionError:
+        raise ModelError(path, None, "not valid TOML: arrays or tables nested too deeply") from None
     return model_from_dict(data, source=path)
 
 

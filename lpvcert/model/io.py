@@ -47,15 +47,22 @@ import numpy as np
 import sympy as sp
 
 from . import register_model_type
-from .errors import ModelError
+from .errors import ModelError, ResourceLimit, clip, echo
 from .expr import ExpressionError, MatrixFunction, parse_definitions, parse_expression
-from .statespace import _box, _names, _numeric_matrix, _symbolic_matrix, canonical_json, spec_sha256
+from .statespace import (_box, _check_synthesis, _contains_origin, _names, _numeric_matrix, _symbolic_matrix, _text,
+                         canonical_json, clean_spec, spec_sha256)
 
 IO_KEYS = {"name", "type", "time", "outputs", "inputs", "parameters", "definitions", "matrices",
            "scheduling", "parameter_set", "rate_set", "input_bounds", "reference_set", "cost",
            "synthesis", "nonlinear", "description", "simulation"}
 NL_KEYS = {"time", "states", "substeps", "definitions", "equations", "outputs", "at_rest"}
 _MATRIX_NAME = re.compile(r"^([AB])(\d+)$")
+MAX_REFERENCE_POINTS = 729     # references checked for an admissible steady state (vertices + grid)
+MAX_LAGS = 64                  # largest lag index of A_i / B_j
+
+
+def _vec(v):
+    return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
 
 
 # ------------------------------------------------------------------------------ small helpers
@@ -70,7 +77,10 @@ def _matrix_keys(mats, src):
     for k in mats:
         mt = _MATRIX_NAME.match(k)
         if not mt:
-            raise ModelError(src, f"matrices.{k}", "unknown matrix (input-output models take A0, A1, A2, ..., B1, B2, ...)")
+            raise ModelError(src, f"matrices.{clip(k, 20)}", "unknown matrix (input-output models take A0, A1, A2, ..., B1, B2, ...)")
+        if len(mt.group(2)) > 3 or int(mt.group(2)) > MAX_LAGS:
+            raise ResourceLimit(f"matrices.{clip(k, 20)}", f"lag index above the limit {MAX_LAGS} (MAX_LAGS)",
+                                mt.group(2)[:20], MAX_LAGS, "MAX_LAGS").at(src)
         letter, i = mt.group(1), int(mt.group(2))
         if str(i) != mt.group(2):
             raise ModelError(src, f"matrices.{k}", "write the index without leading zeros")
@@ -104,7 +114,7 @@ def _expr_table(tab, keys, names, src, where, what):
         try:
             out.append(parse_expression(tab[k], names, f"{where}.{k}"))
         except ExpressionError as exc:
-            raise ModelError(src, f"{where}.{k}", str(exc)) from None
+            raise exc.at(src) from None
     return out
 
 
@@ -191,7 +201,7 @@ def _parse_plant(nl, outputs, inputs, Ts_names, src):
     try:
         defs = parse_definitions(defs_tab, {**zu, **Ts_names}, "nonlinear.definitions")
     except ExpressionError as exc:
-        raise ModelError(src, "nonlinear.definitions", str(exc)) from None
+        raise exc.at(src) from None
     names = {**zu, **Ts_names, **defs}
     eqs = _expr_table(nl.get("equations"), zs, names, src, "nonlinear.equations", "plant state")
     znames = {s: sp.Symbol(s) for s in zs}
@@ -291,17 +301,16 @@ class IOModel:
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any], source: str = "<dict>") -> "IOModel":
         src = source
-        spec = json.loads(canonical_json(spec))
+        spec = clean_spec(spec, src)
         if "states" in spec:
             raise ModelError(src, "states", "input-output models have no states: declare outputs")
         unknown = set(spec) - IO_KEYS
         if unknown:
-            raise ModelError(src, sorted(unknown)[0], "unknown field")
-        name = spec.get("name")
-        if not isinstance(name, str) or not name:
-            raise ModelError(src, "name", "missing or not a string")
+            raise ModelError(src, clip(sorted(unknown)[0], 40), "unknown field")
+        name = _text(spec, "name", src, required=True)
+        _text(spec, "description", src)
         if spec.get("type") != "input-output":
-            raise ModelError(src, "type", f"'{spec.get('type')}' is not 'input-output'")
+            raise ModelError(src, "type", f"{echo(spec.get('type'), 40)} is not 'input-output'")
         if spec.get("time", "discrete") != "discrete":
             raise ModelError(src, "time", "input-output models are discrete-time (time = \"discrete\")")
         outputs = _names(spec, "outputs", src)
@@ -322,7 +331,7 @@ class IOModel:
         try:
             defs = parse_definitions(defs_tab, {**rho_syms, **Ts_names}, "definitions")
         except ExpressionError as exc:
-            raise ModelError(src, "definitions", str(exc)) from None
+            raise exc.at(src) from None
         names = {**rho_syms, **Ts_names, **defs}
 
         mats = spec.get("matrices")
@@ -348,19 +357,73 @@ class IOModel:
                 raise ModelError(src, f"rate_set.{p}", "must contain 0")
         ubox = _box(spec, "input_bounds", inputs, src, required=False, fill=(-np.inf, np.inf), what="input")
         rbox = _box(spec, "reference_set", outputs, src, what="output") if "reference_set" in spec else None
+        _contains_origin(ubox, inputs, src, "input_bounds", "input")
 
         Q, R, Pc = cls._parse_cost(spec, l, m, src)
         plant = _parse_plant(spec["nonlinear"], outputs, inputs, Ts_names, src) if "nonlinear" in spec else None
-        synth = spec.get("synthesis", {})
-        if not isinstance(synth, dict):
-            raise ModelError(src, "synthesis", "must be a table")
+        synth = _check_synthesis(spec.get("synthesis", {}), src)
 
         model = cls(name=name, outputs=outputs, inputs=inputs, parameters=params, ndy=ndy, ndu=ndu,
                     A0_expr=A0, A_exprs=As, B_exprs=Bs, scheduling=sched, parameter_set=pset,
                     rate_set=rset, input_bounds=ubox, reference_set=rbox, Q=Q, R=R, P_cost=Pc,
                     Ts=Ts, plant=plant, synthesis_defaults=dict(synth), spec=spec, source=source)
         model._check_numeric(src)
+        model._check_equilibria(src)
         return model
+
+    def _reference_points(self):
+        """The reference set's vertices and a modest grid (at most about MAX_REFERENCE_POINTS)."""
+        box = self.reference_set
+        l = box.shape[0]
+        k = 2
+        while (k + 1) ** l <= MAX_REFERENCE_POINTS and k < 9:
+            k += 1
+        if 2 ** l <= MAX_REFERENCE_POINTS:
+            axes = [np.linspace(lo, hi, k) for lo, hi in box]
+            return np.array(np.meshgrid(*axes, indexing="ij")).reshape(l, -1).T
+        rng = np.random.default_rng(0)                    # many outputs: centre + random points
+        return np.vstack([box.mean(axis=1), rng.uniform(box[:, 0], box[:, 1], (MAX_REFERENCE_POINTS, l))])
+
+    def _check_equilibria(self, src):
+        """At rest (y = 0, u = 0) the scheduling lies in P; for every reference of the
+        reference set (vertices and a grid), the steady-state input v(r) (Section 5.3.1) lies
+        strictly inside the input bounds and the steady-state scheduling in P."""
+        tol = lambda lo, hi: 1e-12 * max(1.0, abs(lo), abs(hi))  # noqa: E731
+        with np.errstate(all="ignore"):
+            rho0 = self.schedule(np.zeros(self.n))
+        for i, p in enumerate(self.parameters):
+            lo, hi = self.parameter_set[i]
+            if not (np.isfinite(rho0[i]) and lo - tol(lo, hi) <= rho0[i] <= hi + tol(lo, hi)):
+                raise ModelError(src, f"parameter_set.{p}", f"[{lo:.6g}, {hi:.6g}] does not contain the scheduling at "
+                                 f"rest (y = 0, u = 0): varrho = {rho0[i]:.6g} (scheduling.{p})")
+        if self.reference_set is None:
+            return
+        r = self._reference_points()
+        try:
+            with np.errstate(all="ignore"):
+                u_s, rho_s = self.steady_input(r)
+        except np.linalg.LinAlgError:
+            raise ModelError(src, "reference_set", "the steady-state input v(r) is not defined for every reference "
+                             "(sum_j B_j(rho) singular)") from None
+        bad = ~np.all(np.isfinite(u_s), axis=1) | ~np.all(np.isfinite(rho_s), axis=1)
+        if bad.any():
+            k = int(np.argmax(bad))
+            raise ModelError(src, "reference_set", f"the steady-state input v(r) at r = {_vec(r[k])} is not finite")
+        lo, hi = self.input_bounds[:, 0], self.input_bounds[:, 1]
+        out = (u_s <= lo) | (u_s >= hi)
+        if out.any():
+            k, j = np.argwhere(out)[0]
+            raise ModelError(src, "reference_set", f"the steady-state input at r = {_vec(r[k])} is "
+                             f"{self.inputs[j]} = {u_s[k, j]:.6g}, not strictly inside input_bounds.{self.inputs[j]} "
+                             f"[{lo[j]:.6g}, {hi[j]:.6g}]: every admissible reference needs an admissible input at rest")
+        plo, phi = self.parameter_set[:, 0], self.parameter_set[:, 1]
+        t = 1e-12 * np.maximum(1.0, np.maximum(np.abs(plo), np.abs(phi)))
+        out = (rho_s < plo - t) | (rho_s > phi + t)
+        if out.any():
+            k, i = np.argwhere(out)[0]
+            raise ModelError(src, "reference_set", f"at the reference r = {_vec(r[k])} the steady-state scheduling "
+                             f"{self.parameters[i]} = {rho_s[k, i]:.6g} is outside parameter_set.{self.parameters[i]} "
+                             f"[{plo[i]:.6g}, {phi[i]:.6g}]")
 
     @staticmethod
     def _parse_Ts(spec, declared, src):
@@ -394,10 +457,10 @@ class IOModel:
                 out.append(parse_expression(tab[p], xs, f"scheduling.{p}"))
             except ExpressionError as exc:
                 hint = ""
-                if any(f"'{s}'" in str(exc) for s in outputs + inputs):
+                if any(f"'{s}'" in exc.problem for s in outputs + inputs):
                     hint = (" (a parameter is scheduled on past values: write <name>_1 for its value "
                             "at k-1, <name>_2 at k-2, ...)")
-                raise ModelError(src, f"scheduling.{p}", str(exc) + hint) from None
+                raise ModelError(src, exc.field, exc.problem + hint) from None
         for k in (tab or {}):
             if k not in params:
                 raise ModelError(src, f"scheduling.{k}", f"'{k}' is not a declared parameter")

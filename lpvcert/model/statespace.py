@@ -16,8 +16,8 @@ from typing import Any, Mapping
 import numpy as np
 import sympy as sp
 
-from .errors import ModelError
-from .expr import ExpressionError, MatrixFunction, parse_definitions, parse_expression
+from .errors import ModelError, ResourceLimit, clip, echo
+from .expr import CONSTANTS, FUNCTIONS, ExpressionError, MatrixFunction, parse_definitions, parse_expression
 
 SS_KEYS = {"name", "type", "time", "states", "inputs", "outputs", "parameters", "definitions",
            "matrices", "scheduling", "parameter_set", "rate_set", "input_bounds", "state_bounds",
@@ -33,6 +33,58 @@ def spec_sha256(spec: Mapping) -> str:
 
 
 # ------------------------------------------------------------------------------ small parsers
+MAX_SPEC_DEPTH = 32          # nesting of tables/arrays in a model file
+MAX_SPEC_ITEMS = 200_000     # values in a model file (tables, arrays and scalars)
+MAX_NAMES = 1000             # entries of states / inputs / outputs / parameters
+MAX_HORIZON = 10_000         # [synthesis] horizon, min_horizon
+
+
+def clean_spec(spec, src):
+    """A private JSON-data copy of a model table, built iteratively: only tables with string
+    keys, arrays, strings, numbers and booleans; anything else (a TOML date, a Python object) is
+    refused naming its field.  Nesting and size are bounded (MAX_SPEC_DEPTH, MAX_SPEC_ITEMS)."""
+    if not isinstance(spec, dict):
+        raise ModelError(src, None, "a model must be a table")
+    root = {}
+    stack = [(spec, root, "", 1)]
+    count = 0
+    while stack:
+        obj, out, path, depth = stack.pop()
+        if depth > MAX_SPEC_DEPTH:
+            raise ResourceLimit(path or "<top>", f"tables/arrays nest {depth} deep, the limit is {MAX_SPEC_DEPTH} "
+                                "(MAX_SPEC_DEPTH)", depth, MAX_SPEC_DEPTH, "MAX_SPEC_DEPTH").at(src)
+        items = obj.items() if isinstance(obj, dict) else enumerate(obj)
+        for k, v in items:
+            count += 1
+            if count > MAX_SPEC_ITEMS:
+                raise ResourceLimit(path or "<top>", f"more than {MAX_SPEC_ITEMS} values (MAX_SPEC_ITEMS)",
+                                    count, MAX_SPEC_ITEMS, "MAX_SPEC_ITEMS").at(src)
+            if isinstance(obj, dict):
+                if not isinstance(k, str):
+                    raise ModelError(src, path or "<top>", f"key {echo(k, 30)} is not a string")
+                sub = f"{path}.{k}" if path else k
+            else:
+                sub = f"{path}[{k + 1}]"
+            if isinstance(v, dict):
+                new = {}
+                stack.append((v, new, sub, depth + 1))
+            elif isinstance(v, (list, tuple)):
+                new = [None] * len(v)
+                stack.append((v, new, sub, depth + 1))
+            elif v is None or isinstance(v, (str, bool, int, float)):
+                new = v
+            elif isinstance(v, np.generic) and isinstance(v.item(), (bool, int, float)):
+                new = v.item()
+            else:
+                what = ("a TOML date/time" if type(v).__module__ == "datetime" else f"a {type(v).__name__}")
+                raise ModelError(src, sub, f"{what} is not allowed here (write a string or a number)")
+            if isinstance(obj, dict):
+                out[k] = new
+            else:
+                out[k] = new
+    return root
+
+
 def _names(spec, key, src, required=True):
     v = spec.get(key)
     if v is None:
@@ -41,25 +93,53 @@ def _names(spec, key, src, required=True):
         return []
     if not isinstance(v, list) or not all(isinstance(s, str) for s in v):
         raise ModelError(src, key, "must be a list of names (strings)")
+    if len(v) > MAX_NAMES:
+        raise ResourceLimit(key, f"{len(v)} names, the limit is {MAX_NAMES} (MAX_NAMES)", len(v), MAX_NAMES,
+                            "MAX_NAMES").at(src)
     for s in v:
         if not s.isidentifier():
-            raise ModelError(src, key, f"'{s}' is not a valid name")
+            raise ModelError(src, key, f"{echo(s)} is not a valid name")
     if len(set(v)) != len(v):
         raise ModelError(src, key, "names must be unique")
     return list(v)
 
 
+def _text(spec, key, src, required=False):
+    v = spec.get(key)
+    if v is None:
+        if required:
+            raise ModelError(src, key, "missing (a string)")
+        return None
+    if not isinstance(v, str) or (required and not v):
+        raise ModelError(src, key, f"must be a{' non-empty' if required else ''} string, got {echo(v, 30)}")
+    if len(v) > 10_000:
+        raise ModelError(src, key, f"is {len(v)} characters long, the limit is 10000")
+    return v
+
+
+def _number(e, src, where):
+    """A finite real number from a TOML number or an expression string (no names)."""
+    try:
+        v = parse_expression(e, {}, where)
+    except ExpressionError as exc:
+        raise exc.at(src) from None
+    if v.free_symbols:
+        raise ModelError(src, where, f"{echo(e)} is not a number")
+    try:
+        out = float(v)
+    except (TypeError, ValueError, OverflowError):
+        raise ModelError(src, where, f"{echo(e)} is not a real number") from None
+    if not math.isfinite(out):
+        raise ModelError(src, where, f"{echo(e)} is not finite")
+    return out
+
+
 def _interval(v, src, where, allow_inf=False):
     if not isinstance(v, list) or len(v) != 2:
-        raise ModelError(src, where, "must be an interval [lower, upper]")
-    try:
-        lo, hi = (float(parse_expression(e, {}, where)) for e in v)
-    except (ExpressionError, TypeError) as exc:
-        raise ModelError(src, where, str(exc)) from None
-    if not allow_inf and not (math.isfinite(lo) and math.isfinite(hi)):
-        raise ModelError(src, where, "bounds must be finite")
+        raise ModelError(src, where, f"must be an interval [lower, upper], got {echo(v, 40)}")
+    lo, hi = (_number(e, src, f"{where}[{i + 1}]") for i, e in enumerate(v))
     if not lo < hi:
-        raise ModelError(src, where, f"lower bound {lo} must be below upper bound {hi}")
+        raise ModelError(src, where, f"lower bound {lo:.6g} must be below upper bound {hi:.6g}")
     return lo, hi
 
 
@@ -73,7 +153,7 @@ def _box(spec, key, names, src, required=True, fill=None, what="parameter"):
         raise ModelError(src, key, "must be a table of intervals")
     for k in tab:
         if k not in names:
-            raise ModelError(src, f"{key}.{k}", f"'{k}' is not a declared {what} ({', '.join(names)})")
+            raise ModelError(src, f"{key}.{k}", f"'{k}' is not a declared {what} ({', '.join(names[:12])})")
     out = np.empty((len(names), 2))
     for i, n in enumerate(names):
         if n in tab:
@@ -86,26 +166,24 @@ def _box(spec, key, names, src, required=True, fill=None, what="parameter"):
 
 
 def _numeric_matrix(v, src, where, shape=None, symmetric=False):
-    try:
-        if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
-            raise ValueError
-        M = np.array([[float(parse_expression(e, {}, where)) for e in row] for row in v], dtype=float)
-    except ExpressionError as exc:
-        raise ModelError(src, where, str(exc)) from None
-    except (ValueError, TypeError):
-        raise ModelError(src, where, "must be a matrix (a list of rows of numbers of equal length)") from None
-    if shape is not None and M.shape != shape:
-        raise ModelError(src, where, f"has shape {M.shape[0]}x{M.shape[1]}, expected {shape[0]}x{shape[1]}")
-    if not np.all(np.isfinite(M)):
-        raise ModelError(src, where, "entries must be finite")
+    if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
+        raise ModelError(src, where, "must be a matrix (a list of rows of numbers)")
+    if len({len(r) for r in v}) != 1:
+        raise ModelError(src, where, "rows must have equal length")
+    if shape is not None and (len(v), len(v[0])) != shape:
+        raise ModelError(src, where, f"has shape {len(v)}x{len(v[0])}, expected {shape[0]}x{shape[1]}")
+    M = np.array([[_number(e, src, f"{where}[{i + 1}][{j + 1}]") for j, e in enumerate(row)]
+                  for i, row in enumerate(v)], dtype=float)
     if symmetric and not np.allclose(M, M.T, rtol=1e-9, atol=1e-12 * max(1.0, np.abs(M).max())):
         raise ModelError(src, where, "must be symmetric")
     return M
 
 
-def _symbolic_matrix(v, names, src, where, shape):
+def _symbolic_matrix(v, names, src, where, shape, memo=None):
     if not isinstance(v, list) or not v or not all(isinstance(r, list) for r in v):
         raise ModelError(src, where, "must be a matrix (a list of rows)")
+    if len(v) != shape[0]:
+        raise ModelError(src, where, f"has {len(v)} rows, expected {shape[0]}")
     rows = []
     for i, row in enumerate(v):
         if len(row) != shape[1]:
@@ -113,10 +191,54 @@ def _symbolic_matrix(v, names, src, where, shape):
         try:
             rows.append([parse_expression(e, names, f"{where}[{i + 1}][{j + 1}]") for j, e in enumerate(row)])
         except ExpressionError as exc:
-            raise ModelError(src, where, str(exc)) from None
-    if len(rows) != shape[0]:
-        raise ModelError(src, where, f"has {len(rows)} rows, expected {shape[0]}")
+            raise exc.at(src) from None
     return sp.Matrix(rows)
+
+
+def _check_synthesis(synth, src):
+    """Types of the [synthesis] defaults the tools read (unknown keys: scalars only)."""
+    if not isinstance(synth, dict):
+        raise ModelError(src, "synthesis", "must be a table")
+    posint = lambda v: isinstance(v, int) and not isinstance(v, bool)  # noqa: E731
+    for k, v in synth.items():
+        f = f"synthesis.{k}"
+        if k in ("method", "plant_parameter", "factorization"):
+            if not isinstance(v, str) or not v or len(v) > 100:
+                raise ModelError(src, f, f"must be a name (a string), got {echo(v, 40)}")
+        elif k == "grid":
+            vals = v if isinstance(v, list) else [v]
+            if not vals or not all(posint(g) and 2 <= g <= 10_000 for g in vals):
+                raise ModelError(src, f, f"must be an integer >= 2 (points per axis) or a list of them, got {echo(v, 40)}")
+        elif k in ("horizon", "min_horizon"):
+            if not posint(v) or not 1 <= v <= MAX_HORIZON:
+                raise ModelError(src, f, f"must be an integer from 1 to {MAX_HORIZON}, got {echo(v, 40)}")
+        elif k == "basis":
+            ok = (isinstance(v, str) and v) or (isinstance(v, list) and v and all(isinstance(b, str) for b in v))
+            if not ok:
+                raise ModelError(src, f, f"must be 'constant', 'affine' or a list of expression strings, got {echo(v, 40)}")
+        elif k == "objective":
+            if isinstance(v, list):
+                if len(v) != 2 or not all(isinstance(a, (int, float)) and not isinstance(a, bool)
+                                          and math.isfinite(a) and a > 0 for a in v):
+                    raise ModelError(src, f, f"must be two positive numbers [a1, a2] or 'pmax', got {echo(v, 40)}")
+            elif not isinstance(v, str):
+                raise ModelError(src, f, f"must be 'pmax', 'a1,a2' or [a1, a2], got {echo(v, 40)}")
+        elif k == "pmax":
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and v > 0):
+                raise ModelError(src, f, f"must be a positive number, got {echo(v, 40)}")
+        elif isinstance(v, dict) or (isinstance(v, list) and any(isinstance(a, (dict, list)) for a in v)):
+            raise ModelError(src, f, "must be a number, a string or a list of them")
+    return dict(synth)
+
+
+def _contains_origin(box, names, src, key, what):
+    """Admissible sets must contain the equilibrium they certify: lo < 0 < hi."""
+    for i, n in enumerate(names):
+        lo, hi = box[i]
+        if not lo < 0 < hi:
+            raise ModelError(src, f"{key}.{n}", f"[{lo:.6g}, {hi:.6g}] does not contain the equilibrium {what} 0 "
+                             "strictly inside (the certificate is about the origin; shift the model so the "
+                             "equilibrium is at 0)")
 
 
 # ------------------------------------------------------------------------------ the model
@@ -185,18 +307,17 @@ class StateSpaceModel:
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any], source: str = "<dict>") -> "StateSpaceModel":
         src = source
-        spec = json.loads(canonical_json(spec))  # a private, JSON-clean copy
+        spec = clean_spec(spec, src)  # a private, JSON-clean copy (dates etc. refused by field)
         unknown = set(spec) - SS_KEYS
         if unknown:
-            raise ModelError(src, sorted(unknown)[0], "unknown field")
-        name = spec.get("name")
-        if not isinstance(name, str) or not name:
-            raise ModelError(src, "name", "missing or not a string")
+            raise ModelError(src, clip(sorted(unknown)[0], 40), "unknown field")
+        name = _text(spec, "name", src, required=True)
+        _text(spec, "description", src)
         if spec.get("type", "state-space") != "state-space":
-            raise ModelError(src, "type", f"'{spec.get('type')}' is not 'state-space'")
+            raise ModelError(src, "type", f"{echo(spec.get('type'), 40)} is not 'state-space'")
         time = spec.get("time", "discrete")
         if time not in ("discrete", "continuous"):
-            raise ModelError(src, "time", f"'{time}' must be 'discrete' or 'continuous'")
+            raise ModelError(src, "time", f"{echo(time, 40)} must be 'discrete' or 'continuous'")
         states = _names(spec, "states", src)
         inputs = _names(spec, "inputs", src)
         params = _names(spec, "parameters", src)
@@ -215,7 +336,7 @@ class StateSpaceModel:
         try:
             defs = parse_definitions(defs_tab, rho_syms, "definitions")
         except ExpressionError as exc:
-            raise ModelError(src, "definitions", str(exc)) from None
+            raise exc.at(src) from None
         names = {**rho_syms, **defs}
 
         mats = spec.get("matrices")
@@ -247,7 +368,7 @@ class StateSpaceModel:
             try:
                 sched.append(parse_expression(sched_tab[p], xu, f"scheduling.{p}"))
             except ExpressionError as exc:
-                raise ModelError(src, f"scheduling.{p}", str(exc)) from None
+                raise exc.at(src) from None
         for k in (sched_tab or {}):
             if k not in params:
                 raise ModelError(src, f"scheduling.{k}", f"'{k}' is not a declared parameter")
@@ -259,6 +380,9 @@ class StateSpaceModel:
                 raise ModelError(src, f"rate_set.{p}", "must contain 0")
         ubox = _box(spec, "input_bounds", inputs, src, required=False, fill=(-np.inf, np.inf), what="input")
         xbox = _box(spec, "state_bounds", states, src, required=False, fill=(-np.inf, np.inf), what="state")
+        # the admissible sets must contain the equilibrium (the origin) they certify
+        _contains_origin(ubox, inputs, src, "input_bounds", "input")
+        _contains_origin(xbox, states, src, "state_bounds", "state")
 
         cost = spec.get("cost")
         if not isinstance(cost, dict):
@@ -306,7 +430,12 @@ class StateSpaceModel:
             raise ModelError(src, "discretization", "only continuous-time models are discretized")
         else:
             sim = spec.get("simulation", {})
-            Ts = float(sim.get("Ts", 1.0)) if isinstance(sim, dict) else 1.0
+            if not isinstance(sim, dict):
+                raise ModelError(src, "simulation", "must be a table (Ts = sampling time)")
+            Ts = sim.get("Ts", 1.0)
+            if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not (Ts > 0 and math.isfinite(Ts)):
+                raise ModelError(src, "simulation.Ts", f"must be a positive number (seconds), got {echo(Ts, 30)}")
+            Ts = float(Ts)
 
         nonlinear = None
         if "nonlinear" in spec:
@@ -320,7 +449,7 @@ class StateSpaceModel:
             try:
                 ndefs = parse_definitions(ndefs_tab, xu, "nonlinear.definitions")
             except ExpressionError as exc:
-                raise ModelError(src, "nonlinear.definitions", str(exc)) from None
+                raise exc.at(src) from None
             nnames = {**xu, **ndefs}
             for k in nl:
                 if k not in states:
@@ -332,11 +461,9 @@ class StateSpaceModel:
                 try:
                     nonlinear.append(parse_expression(nl[s], nnames, f"nonlinear.{s}"))
                 except ExpressionError as exc:
-                    raise ModelError(src, f"nonlinear.{s}", str(exc)) from None
+                    raise exc.at(src) from None
 
-        synth = spec.get("synthesis", {})
-        if not isinstance(synth, dict):
-            raise ModelError(src, "synthesis", "must be a table")
+        synth = _check_synthesis(spec.get("synthesis", {}), src)
 
         model = cls(name=name, states=states, inputs=inputs, parameters=params, outputs=outputs,
                     time=time, A_expr=A, B_expr=B, C_expr=C, scheduling=sched, parameter_set=pset,
@@ -344,7 +471,21 @@ class StateSpaceModel:
                     discretization=disc, nonlinear=nonlinear, synthesis_defaults=dict(synth),
                     spec=spec, source=source)
         model._check_numeric(src)
+        model._check_equilibrium(src)
         return model
+
+    def _check_equilibrium(self, src):
+        """The scheduling at the origin, varrho(0, 0), must lie in the parameter set P."""
+        if not self.n_rho:
+            return
+        with np.errstate(all="ignore"):
+            rho0 = self.schedule(np.zeros(self.n), np.zeros(self.m))
+        for i, p in enumerate(self.parameters):
+            lo, hi = self.parameter_set[i]
+            tol = 1e-12 * max(1.0, abs(lo), abs(hi))
+            if not (np.isfinite(rho0[i]) and lo - tol <= rho0[i] <= hi + tol):
+                raise ModelError(src, f"parameter_set.{p}", f"[{lo:.6g}, {hi:.6g}] does not contain the scheduling "
+                                 f"at the equilibrium, varrho(0, 0) = {rho0[i]:.6g} (scheduling.{p} at x = 0, u = 0)")
 
     def _check_numeric(self, src):
         """Evaluate the matrices on the parameter box corners and centre: every entry finite."""
