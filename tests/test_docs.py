@@ -144,7 +144,9 @@ def test_documented_subtable_keys_are_parsed():
 
     text = MODEL_DOC.read_text()
     source = "\n".join(p.read_text() for p in PARSERS)
-    cli = (ROOT / "lpvcert" / "cli" / "synthesize.py").read_text()
+    readers = [ROOT / "lpvcert" / "cli" / "synthesize.py", ROOT / "lpvcert" / "cli" / "options.py",
+               *sorted((ROOT / "lpvcert" / "methods").glob("*.py"))]
+    cli = "\n".join(p.read_text() for p in readers if p.exists())
 
     def table_keys(heading):
         m = re.search(rf"^#+ {re.escape(heading)}\s*$(.*?)^#+ ", text, flags=re.S | re.M)
@@ -156,7 +158,7 @@ def test_documented_subtable_keys_are_parsed():
     nl = _io_nonlinear_keys(text)
     assert set(nl) == set(NL_KEYS), f"IO [nonlinear] keys: documented {sorted(nl)}, parsed {sorted(NL_KEYS)}"
     for key in table_keys("Synthesis defaults"):
-        assert f'"{key}"' in cli, f"documented [synthesis] key '{key}' is not read by lpvcert synthesize"
+        assert f'"{key}"' in cli or f"'{key}'" in cli, f"documented [synthesis] key '{key}' is not read by lpvcert synthesize"
 
 
 def _io_nonlinear_keys(text):
@@ -204,3 +206,9 @@ def test_certificate_limits_are_documented():
     """Every MAX_... constant of lpvcert/certificate is in docs/certificate.md."""
     problems = _limit_problems(DOCS / "certificate.md", ("certificate",))
     assert not problems, "docs/certificate.md reading limits out of date: " + "; ".join(problems)
+
+
+def test_cli_limits_are_documented():
+    """Every MAX_... constant of lpvcert/cli is in docs/cli.md."""
+    problems = _limit_problems(DOCS / "cli.md", ("cli",))
+    assert not problems, "docs/cli.md argument limits out of date: " + "; ".join(problems)
