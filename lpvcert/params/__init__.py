@@ -8,7 +8,29 @@ from dataclasses import dataclass
 import numpy as np
 import sympy as sp
 
+from ..model.errors import ModelError, ResourceLimit
 from ..model.expr import MatrixFunction, parse_expression
+
+# ---- size caps (checked before anything is allocated; the CLI may cite them)
+MAX_GRID_PER_AXIS = 1000        # grid points on one parameter axis
+MAX_GRID_POINTS = 200_000       # grid points in total (also: vertices of a box)
+MAX_RATE_PAIRS = 2_000_000      # (rho, rho + drho) candidates before removing duplicates
+MAX_BASIS_SIZE = 64             # functions in a basis of a parameter-dependent matrix
+MAX_NORMALIZE_POINTS = 10_000   # points used to normalize a user basis function
+
+
+def _mib(nbytes):
+    return f"{nbytes / 2**20:.3g} MiB"
+
+
+def check_size(field, value, limit, hint="", nbytes=None):
+    """Refuse ``value > limit`` with one line naming the field, the value, the limit and (when
+    given) the memory it would take; raises ResourceLimit (a ModelError)."""
+    if value <= limit:
+        return
+    mem = f", about {_mib(nbytes)} of memory" if nbytes is not None else ""
+    raise ResourceLimit(field, f"{value} exceeds the limit {limit}{mem}" + (f" ({hint})" if hint else ""),
+                        value, limit)
 
 
 @dataclass(frozen=True)
@@ -32,6 +54,8 @@ class Box:
     def vertices(self):
         if self.dim == 0:
             return np.zeros((1, 0))
+        check_size("vertices", 2 ** self.dim, MAX_GRID_POINTS, f"2^{self.dim} vertices of the parameter box, "
+                   "MAX_GRID_POINTS", nbytes=2 ** self.dim * self.dim * 8)
         return np.array(list(itertools.product(*self.bounds)), dtype=float)
 
     def normalize(self, rho):
@@ -50,9 +74,21 @@ def grid(box: Box, k) -> np.ndarray:
     """k points per axis (an int, or one per axis), vertices always included: (k^d, d)."""
     if box.dim == 0:
         return np.zeros((1, 0))
-    ks = [int(k)] * box.dim if np.ndim(k) == 0 else [int(v) for v in k]
+    try:
+        ks = [int(k)] * box.dim if np.ndim(k) == 0 else [int(v) for v in k]
+    except (TypeError, ValueError, OverflowError):
+        raise ModelError(None, "grid", f"points per axis must be integers, got {str(k)[:40]!r}") from None
+    if len(ks) != box.dim:
+        raise ModelError(None, "grid", f"{len(ks)} values of points per axis for {box.dim} parameters")
     if any(v < 2 for v in ks):
-        raise ValueError("a grid needs at least 2 points per axis (the vertices)")
+        raise ModelError(None, "grid", "a grid needs at least 2 points per axis (the vertices)")
+    for v in ks:
+        check_size("grid", v, MAX_GRID_PER_AXIS, "points per axis, MAX_GRID_PER_AXIS")
+    total = 1
+    for v in ks:
+        total *= v
+    check_size("grid points", total, MAX_GRID_POINTS, f"{' x '.join(map(str, ks))} points, MAX_GRID_POINTS; "
+               "use fewer points per axis", nbytes=total * box.dim * 8)
     axes = [np.linspace(lo, hi, kk) for (lo, hi), kk in zip(box.bounds, ks)]
     return np.array(list(itertools.product(*axes)), dtype=float)
 
@@ -80,6 +116,12 @@ def rate_pairs(points: np.ndarray, box: Box, rate_box: np.ndarray, constant=Fals
     if constant or box.dim == 0:
         idx = np.arange(points.shape[0])
         return points.copy(), points.copy(), idx
+    V = 1
+    for lo, hi in np.asarray(rate_box, float):
+        V *= len({0.0, float(lo), float(hi)})
+    K, d = points.shape
+    check_size("rate pairs", K * V, MAX_RATE_PAIRS, f"{K} points x {V} rate offsets, MAX_RATE_PAIRS; use a coarser "
+               "grid", nbytes=K * V * d * 8 * 6)
     offs = rate_offsets(rate_box)
     nxt = points[:, None, :] + offs[None, :, :]
     with np.errstate(invalid="ignore"):
@@ -129,6 +171,11 @@ class Basis:
 
     @classmethod
     def from_strings(cls, strings, parameters):
+        """Rebuild a basis from its strings (e.g. a certificate's): bounded like model
+        expressions (lpvcert.model.expr limits) and in number (MAX_BASIS_SIZE)."""
+        if not isinstance(strings, (list, tuple)) or not strings:
+            raise ModelError(None, "basis", "must be a non-empty list of expression strings")
+        check_size("basis", len(strings), MAX_BASIS_SIZE, "functions, MAX_BASIS_SIZE")
         names = {p: sp.Symbol(p) for p in parameters}
         return cls([parse_expression(s, names, f"basis[{i}]") for i, s in enumerate(strings)], list(parameters))
 
@@ -154,9 +201,16 @@ def affine_basis(parameters, box: Box):
 def user_basis(strings, parameters, box: Box, samples=9):
     """User-given sympy expressions; each is normalized to [-1, 1] on the box (estimated on a
     samples^d grid); a constant 1 is prepended when missing."""
+    if not strings:
+        raise ModelError(None, "basis", "an empty list of basis functions")
+    check_size("basis", len(strings) + 1, MAX_BASIS_SIZE, "functions with the constant 1, MAX_BASIS_SIZE")
     names = {p: sp.Symbol(p) for p in parameters}
-    exprs = [parse_expression(s, names, f"basis '{s}'") for s in strings]
-    pts = grid(box, samples)
+    exprs = [parse_expression(s, names, f"basis[{i}]") for i, s in enumerate(strings)]
+    while samples > 2 and samples ** box.dim > MAX_NORMALIZE_POINTS:
+        samples -= 1
+    pts = grid(box, samples) if 2 ** box.dim <= MAX_NORMALIZE_POINTS else \
+        np.vstack([box.center, np.random.default_rng(0).uniform(box.bounds[:, 0], box.bounds[:, 1],
+                                                                (MAX_NORMALIZE_POINTS, box.dim))])
     out = [sp.Integer(1)]
     for e, s in zip(exprs, strings):
         if e.free_symbols == set():
@@ -164,7 +218,7 @@ def user_basis(strings, parameters, box: Box, samples=9):
         vals = MatrixFunction(sp.Matrix([e]), list(names.values()))(pts)[:, 0, 0]
         lo, hi = float(vals.min()), float(vals.max())
         if not np.isfinite([lo, hi]).all():
-            raise ValueError(f"basis function '{s}' is not finite on the parameter box")
+            raise ModelError(None, "basis", f"function {str(s)[:60]!r} is not finite on the parameter box")
         if hi - lo < 1e-12:
             continue
         out.append((e - _num((hi + lo) / 2)) / _num((hi - lo) / 2))
@@ -178,8 +232,9 @@ def make_basis(kind, parameters, box: Box):
     if kind == "constant":
         return constant_basis(parameters)
     if kind == "affine":
+        check_size("basis", len(parameters) + 1, MAX_BASIS_SIZE, "functions 1, rho_1, ..., MAX_BASIS_SIZE")
         return affine_basis(parameters, box)
-    raise ValueError(f"unknown basis '{kind}' (constant, affine, or a list of expressions)")
+    raise ModelError(None, "basis", f"unknown basis {str(kind)[:40]!r} (constant, affine, or a list of expressions)")
 
 
 def param_box(model) -> Box:
