@@ -32,7 +32,7 @@ def fmt(v, spec=".3g"):
 
 
 def run(basis, grid, max_cells, proof_time, budget):
-    from lpvcert.certificate.certify import certify
+    from lpvcert.pipeline import certify
     from lpvcert.model import load_model
     from lpvcert.verify.proof import prove
 

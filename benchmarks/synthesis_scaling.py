@@ -26,7 +26,7 @@ m = load_model({model!r})
 k, which = {k}, {which!r}
 t0 = time.perf_counter()
 if which == "lpvcert":
-    from lpvcert.synthesis import synthesize
+    from lpvcert.methods import synthesize
     out = synthesize(m, "corollary-3.1", grid=k, basis="affine", objective="5,1e4")
     res = dict(objective=out.result["objective_value"], pairs=out.summary["pairs"], status=out.solver["status"],
                solve_s=out.solver["time_s"], build_s=out.solver["build_time_s"])

@@ -8,7 +8,7 @@ import pytest
 
 from lpvcert import certificate as C
 from lpvcert.model import load_model
-from lpvcert.verify import verify_certificate
+from lpvcert.methods import grid_report as verify_certificate
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 CERTS = sorted((ROOT / "certificates").glob("*.json"))
@@ -16,7 +16,7 @@ CERTS = sorted((ROOT / "certificates").glob("*.json"))
 
 @pytest.mark.parametrize("path", CERTS, ids=[p.stem for p in CERTS])
 def test_committed_certificate_verifies_against_its_example(path):
-    cert, model = C.read(path)
+    cert, model = C.read_dict(path)
     # the embedded model is the example file as committed (same canonical hash)
     example = {m.sha256: m for m in (load_model(f) for f in (ROOT / "examples").glob("*.toml"))}
     assert cert["model"]["sha256"] in example, f"{path.name}: no example model with this hash"

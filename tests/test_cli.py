@@ -37,10 +37,10 @@ def test_round_trip(cert32, capsys):
     assert main(["verify", str(cert32), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["verified"] is True and rep["report"]["min_margin"] > 0
-    cert, model = C.read(cert32)
+    cert, model = C.read_dict(cert32)
     assert cert["schema"] == "lpvcert.certificate/1" and cert["method"] == "corollary-3.1"
     assert cert["model"]["sha256"] == model.sha256
-    assert cert["verification"]["status"] == "verified"
+    assert cert["verification"]["status"] == "proven"      # the record of the verdict when it was written
 
 
 @pytest.mark.parametrize("what, fn, rehash, failed", [
@@ -62,7 +62,7 @@ def test_tampering_fails_naming_the_check(cert32, tmp_path, capsys, what, fn, re
 BASE = (EX / "example_3_2.toml").read_text()
 
 BAD_MODELS = {
-    "not toml": ("name = [", "<toml>"),
+    "not toml": ("name = [", "TOML"),
     "missing states": (BASE.replace('states = ["x1", "x2"]\n', ""), "states"),
     "wrong dimensions": (BASE.replace('B = [["0.1"], ["0"]]', 'B = [["0.1", "1"], ["0", "1"]]'), "matrices.B"),
     "non-symmetric Q": (BASE.replace("[-0.6666666666666666, 1.0]]", "[-0.5, 1.0]]"), "cost.Q"),
@@ -133,7 +133,7 @@ def test_garbage_expressions_never_crash(tmp_path, capsys, defs):
 def test_verify_with_proof(cert32, capsys):
     # Example 3.2 with constant ingredients: the proof closes over the whole box in a few cells
     capsys.readouterr()
-    assert main(["verify", str(cert32), "--proof", "--json"]) == 0
+    assert main(["verify", str(cert32), "--json"]) == 0          # the proof is the default
     rep = json.loads(capsys.readouterr().out)["report"]
     assert rep["status"] == "proven" and rep["proof"]["open"] == 0
     assert rep["proof"]["worst_bound"] > 0

@@ -1,4 +1,4 @@
-"""lpvcert.certificate.certify: adaptive grid refinement driven by the grid verification and
+"""lpvcert.pipeline.certify: adaptive grid refinement driven by the grid verification and
 by the proof's open cells; per-round reports, budgets, the final synthesis grid."""
 from __future__ import annotations
 
@@ -7,9 +7,10 @@ import os
 import numpy as np
 import pytest
 
-from lpvcert.certificate.certify import _next_points, certify
+from lpvcert.pipeline import _next_points, certify
 from lpvcert.model import load_model, model_from_dict
 from lpvcert.params import param_box
+from lpvcert.verify import Verdict
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -38,8 +39,8 @@ def test_refinement_repairs_a_coarse_grid_and_is_proven(bump_proven):
     cert, outcome, rounds = bump_proven
     assert rounds[0]["status"] == "failed" and "decrease" in rounds[0]["failed"]
     assert rounds[0]["worst_condition"] == "decrease" and abs(rounds[0]["where"]["rho"][0]) < 0.5
-    assert rounds[0]["proof"]["skipped"] is True          # no proof while the grid check fails
-    assert rounds[-1]["status"] == "verified" and rounds[-1]["proof"]["status"] == "proven"
+    assert "proof" not in rounds[0]                      # no proof while the grid check fails
+    assert rounds[-1]["status"] == "proven" and rounds[-1]["proof"]["status"] == "proven"
     for r in rounds:
         assert ROUND_KEYS <= set(r)
     assert [r["round"] for r in rounds] == list(range(len(rounds)))
@@ -59,15 +60,18 @@ def test_certificate_records_the_final_synthesis_grid(bump_proven):
     assert cert["settings"]["refinement"][-1]["proof"]["status"] == "proven"
 
 
-def test_without_proof_the_status_stays_verified(bump):
-    cert, _, rounds = certify(bump, "corollary-3.1", grid=2)
-    assert cert["verification"]["status"] == "verified" and "proof" not in cert["verification"]
+def test_without_proof_the_status_is_sampled(bump):
+    res = certify(bump, "corollary-3.1", grid=2, proof=False)
+    cert, _, rounds = res
+    assert res.status == "sampled" and res.verdict.verified is not None and not res.verdict.verified.proven
+    assert cert["verification"]["status"] == "sampled" and "proof" not in cert["verification"]
     assert all("proof" not in r for r in rounds)
 
 
 def test_no_refine_and_points_budget(bump):
-    cert, _, rounds = certify(bump, "corollary-3.1", grid=2, refine=False)
-    assert len(rounds) == 1 and cert["verification"]["status"] == "failed"
+    res = certify(bump, "corollary-3.1", grid=2, refine=False)
+    cert, _, rounds = res
+    assert len(rounds) == 1 and cert["verification"]["status"] == "failed" and res.verdict.verified is None
     cert, _, rounds = certify(bump, "corollary-3.1", grid=2, max_points=3)
     assert len(rounds) == 1 and cert["verification"]["status"] == "failed"
 
@@ -82,16 +86,16 @@ def test_example_3_2_proven_at_once():
 
 def test_open_proof_cells_become_points(bump):
     box = param_box(bump)
-    report = {"status": "verified", "conditions": {}}
-    proof = {"status": "sampled", "failed": ["decrease"], "open_bins": [
+    proof = {"status": "sampled", "cells": 10, "failed": ["decrease"], "open_bins": [
         {"condition": "decrease", "rho": [0.3], "size": [0.01], "rel_size": 0.005, "span": [[0.28, 0.33]],
          "bound": -1e-6, "violated": True, "refinable": True},
         {"condition": "rate_consistency[rho1]", "rho": [-0.5], "size": [0.1], "rel_size": 0.05,
          "span": [[-0.5, -0.5]], "bound": -1.0, "violated": True, "refinable": False}]}
-    pts, _, why = _next_points(report, proof, box, np.array([1.0]))
+    verdict = Verdict("sampled", {"status": "sampled", "conditions": {}, "proof": proof}, [], None, None)
+    pts, _, why = _next_points(verdict, box, np.array([1.0]))
     assert why == "" and np.allclose(np.sort(pts[:, 0]), [0.28, 0.3, 0.305, 0.33])
     proof["open_bins"] = proof["open_bins"][1:]
-    pts, _, why = _next_points(report, proof, box, np.array([1.0]))
+    pts, _, why = _next_points(verdict, box, np.array([1.0]))
     assert pts is None and "not grid effects" in why
 
 
@@ -99,7 +103,6 @@ def test_failed_grid_points_refine_around_the_worst(bump):
     box = param_box(bump)
     report = {"status": "failed", "failed": ["decrease"], "conditions": {
         "decrease": {"ok": False, "where": {"rho": [0.0], "rho_next": [0.0]}, "violations": []}}}
-    pts, spacing, _ = _next_points(report, None, box, np.array([2.0]))
+    pts, spacing, _ = _next_points(Verdict("failed", report, ["decrease"], None, None), box, np.array([2.0]))
     assert spacing[0] == 1.0 and np.allclose(np.unique(pts[:, 0]), [-1.0, 0.0, 1.0])
-    report["failed"] = ["rate_consistency"]
-    assert _next_points(report, None, box, np.array([2.0]))[0] is None
+    assert _next_points(Verdict("failed", report, ["rate_consistency"], None, None), box, np.array([2.0]))[0] is None

@@ -33,7 +33,7 @@ def figures_named(doc):
 
 
 def build(path, runs=()):
-    cert, model = C.read(path)
+    cert, model = C.read_dict(path)
     return report.build(cert, model, runs, cert_path=str(path), cert_sha=C.file_sha256(path))
 
 

@@ -6,10 +6,11 @@ import scipy.linalg as sla
 
 from conftest import lti_spec
 from lpvcert import certificate as C
-from lpvcert.certificate.certify import certify
+from lpvcert.pipeline import certify
 from lpvcert.model import load_model, model_from_dict
-from lpvcert.synthesis import SynthesisError, synthesize
-from lpvcert.verify import verify_certificate
+from lpvcert.methods import synthesize
+from lpvcert.synthesis import SynthesisError
+from lpvcert.methods import grid_report as verify_certificate
 
 
 def _P(result, rho=None):

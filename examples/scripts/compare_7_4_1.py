@@ -42,8 +42,9 @@ def ellipse_area(M, level):
 
 def theorem_7_1(model, nmax, progress):
     from lpvcert import certificate as C
-    from lpvcert.synthesis import SynthesisError, synthesize
-    from lpvcert.verify import verify_certificate
+    from lpvcert.methods import synthesize
+from lpvcert.synthesis import SynthesisError
+    from lpvcert.methods import grid_report as verify_certificate
 
     t0 = time.perf_counter()
     try:
@@ -66,8 +67,8 @@ def corollary_3_1(model, ubar=None, progress=None):
     model (and ubar is None), else a fresh synthesis (model defaults: constant basis, grid 5)."""
     from lpvcert import certificate as C
     from lpvcert.model import model_from_dict
-    from lpvcert.synthesis import synthesize
-    from lpvcert.verify import verify_certificate
+    from lpvcert.methods import synthesize
+    from lpvcert.methods import grid_report as verify_certificate
 
     if ubar is not None:
         spec = json.loads(json.dumps(model.spec))
@@ -76,7 +77,7 @@ def corollary_3_1(model, ubar=None, progress=None):
     cert = None
     if ubar is None and os.path.exists(CERT32):
         try:
-            cert, _ = C.read(CERT32)
+            cert, _ = C.read_dict(CERT32)
             if cert["model"]["sha256"] != model.sha256 or cert["method"] != "corollary-3.1":
                 cert = None
         except C.CertificateError:

@@ -38,8 +38,8 @@ GROUPS = ("ellipse", "box", "2x box")
 def certify(model, nmax, progress=print):
     """Theorem 7.1 scan 1..nmax, the verification, the certificate dictionary."""
     from lpvcert import certificate as C
-    from lpvcert.synthesis import synthesize
-    from lpvcert.verify import verify_certificate
+    from lpvcert.methods import synthesize
+    from lpvcert.methods import grid_report as verify_certificate
 
     t0 = time.perf_counter()
     out = synthesize(model, "theorem-7.1", min_horizon=nmax, progress=progress)

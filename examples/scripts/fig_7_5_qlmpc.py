@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lpvcert.verify.dissipation import prediction_matrices, weights
+from lpvcert.synthesis._pdqc import prediction_matrices, weights
 
 
 def box_qp(H, g, lo, hi):

@@ -44,7 +44,7 @@ def certificate(path=None, say=print):
     if path.exists():
         return path
     from lpvcert import certificate as C
-    from lpvcert.certificate.certify import certify
+    from lpvcert.pipeline import certify
     from lpvcert.model import load_model
 
     say(f"{path} not found: synthesizing theorem-5.1-tracking (this takes a few seconds)")

@@ -1,9 +1,12 @@
 """The certificate: versioned JSON that anyone can re-check without trusting the solver.
 
-Layout (DESIGN.md): schema, method, model {name, sha256, spec}, settings, result,
+Layout (docs/certificate.md): schema, method, model {name, sha256, spec}, settings, result,
 verification, solver, lpvcert_version, created.  A parameter-dependent matrix is stored as
 {"basis": [expr strings], "coefficients": [M0, M1, ...]}: M(rho) = sum_i basis_i(rho) M_i.
-Files are written atomically (temporary file in the same folder, fsync, rename).
+
+:class:`Certificate` (lpvcert.certificate.schema) is the typed, immutable, validated object;
+the ``verification`` block of a file is a record and never a verdict (lpvcert.verify decides).
+Files are written atomically and only to regular files that are not inputs (files.py).
 """
 from __future__ import annotations
 
@@ -11,29 +14,15 @@ import datetime as _dt
 import hashlib
 import json
 import math
-import os
-import tempfile
 
 import numpy as np
 
-from ..model import ModelError, model_from_dict, spec_sha256
+from ..model import spec_sha256
+from .errors import CertificateError, ModelHashMismatch, OutputError
+from .files import atomic_write_bytes, atomic_write_text as _atomic_write_text, check_output
+from .schema import SCHEMA, Certificate, TerminalSet, decode_pd, read_json_file
 
-SCHEMA = "lpvcert.certificate/1"
 RUN_SCHEMA = "lpvcert.run/1"
-METHODS = ("corollary-3.1", "theorem-3.2", "theorem-5.1", "theorem-5.1-tracking", "theorem-7.1")
-
-
-class CertificateError(ValueError):
-    """A certificate file is malformed, has the wrong schema, or its model hash does not hold."""
-
-
-class ModelHashMismatch(CertificateError):
-    """The embedded model does not match its recorded sha256: it was changed after certification.
-    ``cert`` and ``model`` (rebuilt from the embedded spec as it is now) are attached."""
-
-    def __init__(self, message, cert=None, model=None):
-        super().__init__(message)
-        self.cert, self.model = cert, model
 
 
 def lpvcert_version():
@@ -56,22 +45,6 @@ def encode_pd(basis_strings, coefficients):
 
 def encode_const(M):
     return encode_pd(["1"], [M])
-
-
-def decode_pd(obj, where="matrix"):
-    """-> (basis strings, coefficients array (nb, r, c)); checks the shape."""
-    if not isinstance(obj, dict) or "basis" not in obj or "coefficients" not in obj:
-        raise CertificateError(f"{where}: expected {{basis, coefficients}}")
-    basis = obj["basis"]
-    try:
-        C = np.array(obj["coefficients"], dtype=float)
-    except (ValueError, TypeError):
-        raise CertificateError(f"{where}: coefficients are not equally sized numeric matrices") from None
-    if C.ndim != 3 or C.shape[0] != len(basis):
-        raise CertificateError(f"{where}: need one coefficient matrix per basis function")
-    if not np.all(np.isfinite(C)):
-        raise CertificateError(f"{where}: coefficients must be finite")
-    return list(basis), C
 
 
 # ---------------------------------------------------------------- JSON helpers
@@ -97,31 +70,14 @@ def dumps(obj) -> str:
     return json.dumps(_clean(obj), indent=1, allow_nan=False)
 
 
-def atomic_write_text(path, text):
-    """Write text to path atomically: nothing half-written is ever left at path."""
-    path = os.fspath(path)
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=os.path.basename(path), dir=folder)
-    try:
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)      # mkstemp creates 0600; give the file the usual mode
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+def atomic_write_text(path, text, inputs=(), what="output"):
+    """Write text to path atomically (see lpvcert.certificate.files): never half-written, never
+    over an input, a symlink, a device or a folder."""
+    return _atomic_write_text(path, text, inputs=inputs, what=what)
 
 
-def atomic_write_json(path, obj):
-    atomic_write_text(path, dumps(obj) + "\n")
+def atomic_write_json(path, obj, inputs=(), what="output"):
+    return atomic_write_text(path, dumps(obj) + "\n", inputs=inputs, what=what)
 
 
 def file_sha256(path):
@@ -131,12 +87,11 @@ def file_sha256(path):
 
 # ---------------------------------------------------------------- certificates
 def build(method, model, settings, result, verification, solver):
-    """Assemble the certificate dictionary (plain JSON data)."""
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method}")
+    """Assemble the certificate dictionary (plain JSON data); ``method`` is a registered name
+    (lpvcert.methods validates it)."""
     return _clean({
         "schema": SCHEMA,
-        "method": method,
+        "method": str(method),
         "model": {"name": model.name, "sha256": spec_sha256(model.spec), "spec": model.spec},
         "settings": settings,
         "result": result,
@@ -147,48 +102,23 @@ def build(method, model, settings, result, verification, solver):
     })
 
 
-def write(path, cert, allow_unverified=False):
-    status = (cert.get("verification") or {}).get("status")
-    if status not in ("verified", "proven") and not allow_unverified:
-        raise CertificateError(f"{path}: the certificate did not verify (status {status!r}); "
-                               "refusing to write it as a certificate (use --allow-unverified to keep it)")
-    atomic_write_json(path, cert)
+def write(path, cert, inputs=()):
+    """Write a certificate dict atomically.  Whether it may be written (what its verdict is) is
+    decided by the caller from a verdict computed now (lpvcert.pipeline), never from the dict."""
+    return atomic_write_json(path, cert, inputs=inputs, what="certificate")
 
 
 def read(path):
-    """Load a certificate; check the schema, the fields and the model hash.
-    Returns (cert dict, model object rebuilt from the embedded spec)."""
-    path = os.fspath(path)
-    try:
-        with open(path) as fh:
-            cert = json.load(fh)
-    except FileNotFoundError:
-        raise CertificateError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise CertificateError(f"{path}: not valid JSON: {exc}") from None
-    return check(cert, path)
+    """Load a certificate file -> :class:`Certificate` (validated; the model hash is checked by
+    the verifier: ``Certificate.hash_ok``)."""
+    return Certificate.read(path)
 
 
-def check(cert, path="<certificate>"):
-    if not isinstance(cert, dict):
-        raise CertificateError(f"{path}: a certificate is a JSON object")
-    if cert.get("schema") != SCHEMA:
-        raise CertificateError(f"{path}: schema: {cert.get('schema')!r} is not {SCHEMA!r}")
-    for key in ("method", "model", "settings", "result", "verification", "solver"):
-        if key not in cert:
-            raise CertificateError(f"{path}: {key}: missing")
-    if cert["method"] not in METHODS:
-        raise CertificateError(f"{path}: method: {cert['method']!r} is not one of {', '.join(METHODS)}")
-    mod = cert["model"]
-    if not isinstance(mod, dict) or not {"name", "sha256", "spec"} <= set(mod):
-        raise CertificateError(f"{path}: model: needs name, sha256 and spec")
-    digest = spec_sha256(mod["spec"])
-    try:
-        model = model_from_dict(mod["spec"], source=f"{path}: model.spec")
-    except ModelError as exc:
-        raise CertificateError(str(exc)) from None
-    if digest != mod["sha256"]:
-        raise ModelHashMismatch(f"{path}: model.sha256: the embedded model does not match its hash "
-                                f"(recorded {str(mod['sha256'])[:12]}..., computed {digest[:12]}...): "
-                                "the model was changed after certification", cert=cert, model=model)
-    return cert, model
+def read_dict(path):
+    """(plain JSON dict, model) of a certificate file, for scripts that work on the data; raises
+    ModelHashMismatch when the embedded model no longer matches its hash."""
+    c = Certificate.read(path)
+    if not c.hash_ok:
+        raise ModelHashMismatch(f"{path}: model.sha256: the embedded model does not match its hash: the model "
+                                "was changed after certification", cert=c.to_dict(), model=c.model)
+    return c.to_dict(), c.model

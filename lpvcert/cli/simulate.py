@@ -50,6 +50,8 @@ def add_parser(sub):
                    help="input-output models without terminal constraint: output terminal weight P_y = S Q "
                         "(Section 5.4.2 uses 100)")
     p.add_argument("--grid", type=int, default=None, help="verification grid (default: the certificate's)")
+    p.add_argument("--sampled", action="store_true",
+                   help="verify the certificate on the grid only (default: also prove it over the box)")
     p.add_argument("--kernel", choices=["numpy", "numba"], default=None,
                    help="prediction kernel (state-space; the input-output runtime is numpy)")
     p.add_argument("--out", default=None, help="write the run file (JSON, lpvcert.run/1)")
@@ -59,66 +61,61 @@ def add_parser(sub):
 
 
 def _build_controller(args):
-    from ..runtime import Controller
-    from ..runtime.controller import CertificateRefused, ControllerError
+    """(controller, None) or (None, why it was refused).  A certificate is read and verified now
+    (proof by default, ``--sampled`` for the grid check only) and its method makes the
+    controller; a model file runs uncertified."""
+    from .. import methods
+    from ..runtime.controller import CertificateRefused, ControllerError, load_verified
+    from ..runtime.dissipative import Theorem71Refused
 
     src = args.source
     if not os.path.exists(src):
         raise CLIError(f"{src}: no such file")
-    if src.endswith(".toml") or _is_io_certificate(src):
+    if src.endswith(".toml"):
         return _build_io_controller(args)
-    if args.terminal_weight_scale is not None:
-        raise CLIError("--terminal-weight-scale is for input-output models")
-    opts = dict(iterations=args.iterations, tol=args.tol, backend=args.kernel)
     try:
-        if src.endswith(".toml"):
-            from ..model import load_model
-            model = load_model(src)
-            return Controller.uncertified(model, args.horizon or 20, **opts), None
-        ctrl = Controller.from_certificate(src, horizon=args.horizon, grid=args.grid,
-                                           terminal_constraint=not args.no_terminal_constraint, **opts)
+        verified = load_verified(src, grid=args.grid, prove=not args.sampled)
+        M = methods.of(verified)
+        opts = dict(horizon=args.horizon, iterations=args.iterations, tol=args.tol)
+        if M.terminal_set:
+            opts["terminal_constraint"] = not args.no_terminal_constraint
+        elif args.no_terminal_constraint:
+            pass                                  # it has none anyway
+        if verified.model.type == "state-space":
+            opts["backend"] = args.kernel
+        elif args.kernel == "numba":
+            raise CLIError("--kernel numba: the input-output runtime is numpy only")
+        ctrl = M.controller(verified, **opts)
+        if args.terminal_weight_scale is not None:
+            if verified.model.type != "input-output":
+                raise CLIError("--terminal-weight-scale is for input-output models")
+            if ctrl.use_terminal_set:
+                raise CLIError("--terminal-weight-scale needs --no-terminal-constraint (Section 5.4.2)")
+            ctrl = ctrl.with_horizon(ctrl.N, terminal_weight=_py(args, ctrl.model))
         return ctrl, None
-    except CertificateRefused as exc:
+    except (CertificateRefused, Theorem71Refused) as exc:
         return None, str(exc)
     except ControllerError as exc:
         raise CLIError(str(exc)) from None
 
 
-def _is_io_certificate(path):
-    try:
-        with open(path) as fh:
-            cert = json.load(fh)
-    except (OSError, ValueError):
-        return False                   # the state-space loader reports what is wrong with it
-    return isinstance(cert, dict) and cert.get("method") in ("theorem-5.1", "theorem-5.1-tracking")
-
-
 def _build_io_controller(args):
-    from ..runtime.controller import CertificateRefused, ControllerError
+    """Model files (uncertified): input-output ones here; state-space ones by _build_ss_model."""
+    from ..runtime.controller import ControllerError
     from ..runtime.io import IOController
 
     src = args.source
     opts = dict(iterations=args.iterations, tol=args.tol)
+    from ..model import load_model
+    if not args.no_terminal_constraint:
+        raise CLIError(f"{src} is a model file: it has no certified terminal ingredients; "
+                       "give a certificate, or --no-terminal-constraint to run uncertified")
+    model = load_model(src)
+    if model.type == "state-space":
+        return None, None              # handled by the state-space path
+    horizon = args.horizon or int(model.synthesis_defaults.get("horizon", 20))
     try:
-        if src.endswith(".toml"):
-            from ..model import load_model
-            if not args.no_terminal_constraint:
-                raise CLIError(f"{src} is a model file: it has no certified terminal ingredients; "
-                               "give a certificate, or --no-terminal-constraint to run uncertified")
-            model = load_model(src)
-            if model.type == "state-space":
-                return None, None              # handled by the state-space path
-            horizon = args.horizon or int(model.synthesis_defaults.get("horizon", 20))
-            return IOController.uncertified(model, horizon, terminal_weight=_py(args, model), **opts), None
-        ctrl = IOController.from_certificate(src, horizon=args.horizon, grid=args.grid,
-                                             terminal_constraint=not args.no_terminal_constraint, **opts)
-        if args.terminal_weight_scale is not None:
-            if ctrl.use_terminal_set:
-                raise CLIError("--terminal-weight-scale needs --no-terminal-constraint (Section 5.4.2)")
-            ctrl = ctrl.with_horizon(ctrl.N, terminal_weight=_py(args, ctrl.model))
-        return ctrl, None
-    except CertificateRefused as exc:
-        return None, str(exc)
+        return IOController.uncertified(model, horizon, terminal_weight=_py(args, model), **opts), None
     except ControllerError as exc:
         raise CLIError(str(exc)) from None
 
@@ -167,8 +164,10 @@ def run(args):
         raise CLIError("--iterations must be >= 1")
     if args.horizon_scan is not None and args.horizon_scan < 1:
         raise CLIError("--horizon-scan must be >= 1")
-    if _certificate_method(args.source) == "theorem-7.1":
-        return _run_theorem_7_1(args)
+    from ..certificate import check_output
+    for out in (args.out, args.csv):
+        if out:
+            check_output(out, [args.source], "run file")
     ctrl, refused = _build_controller(args)
     if ctrl is None and not refused:             # a state-space model file
         ctrl, refused = _build_ss_model(args)
@@ -177,6 +176,9 @@ def run(args):
             print(json.dumps({"refused": refused}))
         print(f"lpvcert simulate: {refused}", file=sys.stderr)
         return 1
+    from ..runtime.dissipative import DissipativeController
+    if isinstance(ctrl, DissipativeController):
+        return _run_theorem_7_1(args, ctrl)
     if getattr(ctrl.model, "type", None) == "input-output":
         return _run_io(args, ctrl)
     model = ctrl.model
@@ -357,37 +359,15 @@ def _run_io(args, ctrl):
     return 0
 
 
-def _certificate_method(path):
-    """The method of a certificate file, or None (model files, unreadable files: the regular
-    path reports those)."""
-    if not str(path).endswith(".json"):
-        return None
-    try:
-        with open(path) as fh:
-            obj = json.load(fh)
-    except (OSError, ValueError):
-        return None
-    return obj.get("method") if isinstance(obj, dict) else None
-
-
-def _run_theorem_7_1(args):
-    """Theorem 7.1 certificates: qLMPC without terminal constraints at the certified horizon,
+def _run_theorem_7_1(args, ctrl):
+    """Certificates without terminal constraints (Theorem 7.1): qLMPC at the certified horizon,
     with V = x'Px monitors (lpvcert.runtime.dissipative)."""
     from ..runtime.closedloop import write_csv, write_run
-    from ..runtime.dissipative import DissipativeController, Theorem71Refused, simulate_theorem_7_1
+    from ..runtime.dissipative import simulate_theorem_7_1
 
-    for flag, name in ((args.reference, "--reference"), (args.horizon_scan, "--horizon-scan"),
-                       (args.terminal_weight_scale, "--terminal-weight-scale")):
+    for flag, name in ((args.reference, "--reference"), (args.horizon_scan, "--horizon-scan")):
         if flag is not None:
-            raise CLIError(f"{name} is not available for theorem-7.1 certificates")
-    try:
-        ctrl = DissipativeController.from_certificate(args.source, horizon=args.horizon, iterations=args.iterations,
-                                                      grid=args.grid, tol=args.tol, backend=args.kernel)
-    except Theorem71Refused as exc:
-        if args.json:
-            print(json.dumps({"refused": str(exc), "reason": exc.reason}))
-        print(f"lpvcert simulate: {exc}", file=sys.stderr)
-        return 1
+            raise CLIError(f"{name} is not available for {ctrl.cert.verified.method} certificates")
     model = ctrl.model
     if args.x0 is None or len(args.x0) != model.n or not all(math.isfinite(v) for v in args.x0):
         raise CLIError(f"--x0 needs {model.n} finite numbers ({', '.join(model.states)})")

@@ -3,7 +3,11 @@
     from lpvcert import report
     doc = report.build(cert, model, runs=[...], cert_path="certificates/x.json")
     report.write(doc, "reports/x.html")           # or .pdf / fmt="pdf"
-    report.make("certificates/x.json", runs=["run.json"], fmt="html", out=None) -> path
+    report.make("certificates/x.json", runs=["run.json"], fmt="html", out=None) -> (path, verdict)
+
+``make`` verifies the certificate now (grid check and proof, ``prove=False`` for the grid
+only) and reports today's verdict: the ``verification`` block stored in the file is never
+restated.  A certificate that does not verify gets a report that says so in its headline.
 
 The report is plain data (lpvcert.report.doc) rendered by lpvcert.report.html (one
 self-contained file: inline CSS, figures as base64 PNG, MathML for the equations, no scripts)
@@ -13,7 +17,7 @@ from __future__ import annotations
 
 import os
 
-from ..certificate import file_sha256, read as read_certificate
+from .. import methods
 from . import content as CT
 from . import doc as D
 from . import ingredients as ingr
@@ -31,7 +35,7 @@ def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None):
     margins = CT.margins_of(cert, model, ing, pts)
     runs = [annotate(dict(r), cert_sha, cert["model"]["sha256"]) for r in runs]
     method = cert["method"]
-    title = CT.METHOD_INFO.get(method, (method,))[0].split(" — ")[0]
+    title = CT._info(method)[0].split(" — ")[0]
     sections = [
         D.section("verdict", "Verdict", [CT.verdict(cert, model, ing, ctx)]),
         CT.model_section(model),
@@ -62,15 +66,24 @@ def close(doc):
         plt.close(f)
 
 
-def write(doc, path, fmt=None):
+def write(doc, path, fmt=None, inputs=()):
     fmt = fmt or os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "html"
+    from ..certificate import atomic_write_bytes, atomic_write_text, check_output
+    check_output(path, inputs, "report")
     if fmt == "html":
         from .html import render
-        from ..certificate import atomic_write_text
-        atomic_write_text(path, render(doc))
+        atomic_write_text(path, render(doc), inputs=inputs, what="report")
     elif fmt == "pdf":
+        import io
+        import zlib
+
         from .pdf import render_pdf
-        render_pdf(doc, path)
+        buf = io.BytesIO()
+        try:
+            render_pdf(doc, buf)
+        except zlib.error as exc:
+            raise OSError(f"cannot compress the PDF: {exc}") from None
+        atomic_write_bytes(path, buf.getvalue(), inputs=inputs, what="report")
     else:
         raise ValueError(f"unknown report format {fmt!r} (html or pdf)")
     _readable(path)
@@ -89,13 +102,21 @@ def default_out(cert_path, fmt):
     return os.path.join(os.path.dirname(os.fspath(cert_path)), f"{base}.{fmt}")
 
 
-def make(cert_path, runs=(), fmt="html", out=None, grid=None):
-    """Read and check a certificate (and run files), write its report; returns the path."""
-    cert, model = read_certificate(cert_path)
-    run_dicts = [load_run(p) for p in runs]
-    doc = build(cert, model, run_dicts, cert_path=os.fspath(cert_path), cert_sha=file_sha256(cert_path), grid=grid)
+def make(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None):
+    """Verify a certificate now, read its run files (paths or run dicts), write its report.
+    Returns (path, verdict)."""
+    from ..certificate import check_output
+    out = out or default_out(cert_path, fmt)
+    inputs = [cert_path] + [r for r in runs if isinstance(r, (str, os.PathLike))]
+    check_output(out, inputs, "report")
+    cert = methods.read(cert_path)
+    verdict = methods.of(cert).verify(cert, prove=prove, progress=progress)
+    data = cert.to_dict()
+    data["verification"] = verdict.report                 # today's verdict, never the stored one
+    run_dicts = [dict(r) if isinstance(r, dict) else load_run(r) for r in runs]
+    doc = build(data, cert.model, run_dicts, cert_path=os.fspath(cert_path), cert_sha=cert.sha256, grid=grid)
     try:
-        return write(doc, out or default_out(cert_path, fmt), fmt)
+        return write(doc, out, fmt, inputs=inputs), verdict
     finally:
         close(doc)
 

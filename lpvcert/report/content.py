@@ -14,22 +14,28 @@ from . import doc as D
 from . import figures as FG
 from . import ingredients as ingr
 from . import mathfmt as MF
+from .. import methods as _methods
 from .margins import MAPS, holds, state_space_margins
 
-METHOD_INFO = {
-    "corollary-3.1": ("Corollary 3.1 — terminal ingredients from one LMI problem",
-                      "LMIs (3.16b–e); terminal set {x : xᵀP(ρ)x ≤ α} (3.15), a sublevel set of the terminal cost"),
-    "theorem-3.2": ("Theorem 3.2 — terminal cost and terminal region (sequential BMI route)",
-                    "feasibility problem (3.12) with X = F Y, then the terminal region problem (3.13); "
-                    "terminal set {x : xᵀZ(ρ)⁻¹x ≤ 1} (3.11)"),
-    "theorem-5.1": ("Theorem 5.1 — input-output qLMPC terminal ingredients",
-                    "LMIs (5.18) on the latent state x(k) = [y(k−1) … u(k−1) …] of (5.14)"),
-    "theorem-5.1-tracking": ("Theorem 5.1 with set-point tracking (5.19)",
-                             "LMIs (5.18b) and (5.19) over the admissible references R; translated terminal set X_r"),
-    "theorem-7.1": ("Theorem 7.1 — stability without terminal constraints (dissipativity, D/G scalings)",
-                    "LMI (7.16) with τ > 0 and a D/G-scaling multiplier M_Θ"),
-}
-GOOD = ("verified", "proven")
+def _method(name):
+    """The registry's Method of a certificate's method name (None when unknown)."""
+    try:
+        return _methods.get(name)
+    except _methods.UnknownMethod:
+        return None
+
+
+def _info(name):
+    M = _method(name)
+    return (M.title, M.summary) if M else (str(name), "")
+
+
+def _kind(name):
+    M = _method(name)
+    return M.report_kind if M else None
+
+
+GOOD = ("proven", "sampled")      # statuses of a certificate verified today
 
 
 # ---------------------------------------------------------------- helpers on the model
@@ -88,9 +94,12 @@ def verdict(cert, model, ing, context):
     status = status_of(cert)
     ver = cert.get("verification") or {}
     name = model.name
-    title = METHOD_INFO.get(method, (method, ""))[0]
-    if status in GOOD:
-        head = f"Certified ({status}): " + _claim(method, cert, name)
+    title = _info(method)[0]
+    if status == "proven":
+        head = "Certified (proven on the whole parameter box, verified for this report): " + _claim(method, cert, name)
+    elif status == "sampled":
+        head = ("SAMPLED — not proven: the conditions hold on the verification grid only (checked for this "
+                "report); between grid points nothing is proven. If they hold everywhere, " + _claim(method, cert, name))
     elif status == "failed":
         failed = ", ".join(map(str, ver.get("failed") or [])) or "see the verification section"
         head = (f"NOT certified: the verification failed ({failed}). Nothing below is guaranteed; "
@@ -103,25 +112,10 @@ def verdict(cert, model, ing, context):
 
 def _claim(method, cert, name):
     res = cert.get("result", {})
-    if method in ("corollary-3.1", "theorem-3.2"):
-        return (f"qLMPC of the model “{name}” with the terminal cost xᵀP(ρ)x and the terminal constraint "
-                "x(k+N) ∈ X(ρ) of this certificate is asymptotically stable at the origin and recursively "
-                "feasible, for every horizon N ≥ 1 and every initial state from which the online problem is "
-                "feasible at k = 0 (Theorem 3.1).")
-    if method == "theorem-5.1":
-        return (f"input-output qLMPC of “{name}” with the terminal cost and terminal set of this certificate "
-                "on the latent state (5.14) is asymptotically stable at the zero-input zero-output equilibrium "
-                "and recursively feasible from every initial condition feasible at k = 0.")
-    if method == "theorem-5.1-tracking":
-        return (f"input-output qLMPC of “{name}” tracking piecewise-constant set points r in the admissible "
-                "reference set R, with the terminal set translated to each set point, is stable and recursively "
-                "feasible after each set-point change whose first problem is feasible (Remark 5.5).")
-    if method == "theorem-7.1":
-        N = res.get("horizon", cert.get("settings", {}).get("horizon"))
-        return (f"qLMPC of “{name}” without terminal constraints and with prediction horizon N = {D.fmt(N)} is "
-                "quadratically stable: V(x) = xᵀPx decreases at every step while the state stays in the region "
-                "below (Theorem 7.1).")
-    return f"the conditions of method {method} hold for the model “{name}”."
+    M = _method(method)
+    if M is None:
+        return f"the conditions of method {method} hold for the model “{name}”."
+    return M.claim_text(name, D.fmt(res.get("horizon", cert.get("settings", {}).get("horizon"))))
 
 
 def _region(method, cert, model, ing, context):
@@ -129,7 +123,7 @@ def _region(method, cert, model, ing, context):
     params = getattr(model, "parameters", [])
     pbox = getattr(model, "parameter_set", np.zeros((0, 2)))
     box = ", ".join(f"{MF.plain_name(p)} ∈ [{D.num(lo)}, {D.num(hi)}]" for p, (lo, hi) in zip(params, pbox))
-    if ing.has_set and method != "theorem-7.1":
+    if ing.has_set and _kind(method) != "dissipative":
         kind = "X(ρ) = {x : xᵀP(ρ)x ≤ α}" if ing.Z is None else "X(ρ) = {x : xᵀZ(ρ)⁻¹x ≤ 1}"
         extra = f", α = {D.num(ing.alpha)}" if ing.Z is None and ing.alpha is not None else ""
         dep = "constant" if ing.set_constant else "parameter-dependent"
@@ -146,7 +140,7 @@ def _region(method, cert, model, ing, context):
             out.append("Inside the terminal set the terminal controller respects "
                        + ", ".join(f"|{MF.plain_name(u)}| ≤ {D.fmt(v)}" for u, v in zip(model.inputs, um))
                        + " (symmetric bounds, Remark 3.6).")
-    if method == "theorem-7.1":
+    if _kind(method) == "dissipative":
         out.append(f"Certified region: the states whose scheduling lies in P ({box}); "
                    "for any input constraint set that contains u = 0 (b ≥ 0), e.g. symmetric input bounds.")
         reg = (cert.get("result") or {}).get("region")
@@ -343,7 +337,7 @@ def _weights(model):
 # ---------------------------------------------------------------- method and settings
 def method_section(cert):
     method = cert["method"]
-    title, lmi = METHOD_INFO.get(method, (method, ""))
+    title, lmi = _info(method)
     s = dict(cert.get("settings") or {})
     pts = s.pop("grid_points", None)
     rows = [("method", method), ("result of the thesis", title), ("conditions", lmi)]
@@ -503,7 +497,7 @@ def certificate_figures(cert, model, ing, margins, context):
     names, bounds = context["names"], context["bounds"]
     n = ing.n
     method = cert["method"]
-    if method == "theorem-7.1" and ing.P_const is not None:
+    if _kind(method) == "dissipative" and ing.P_const is not None:
         P = ing.P_const(np.zeros((1, len(model.parameters))))[0]
         planes = FG.plot_planes(n, sorted(bounds))
         out.append(D.figure(FG.dissipation_region(P, names, bounds, planes),
@@ -536,7 +530,7 @@ def certificate_figures(cert, model, ing, margins, context):
             cap += f" Their half-widths along the state axes differ by at most {D.num(100 * spread, 3)} %."
         out.append(D.figure(FG.terminal_sets(ing, names, bounds, fam, labels, planes, center=ing.center),
                             cap, "terminal-sets"))
-    if method == "theorem-5.1-tracking" and ing.has_set and getattr(model, "reference_set", None) is not None:
+    if _kind(method) == "input-output-tracking" and ing.has_set and getattr(model, "reference_set", None) is not None:
         out.append(_tracking_figure(model, ing, names, bounds))
     if margins:
         out.append(D.figure(FG.margin_maps(margins, [MF.plain_name(p) for p in model.parameters],

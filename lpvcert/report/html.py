@@ -64,7 +64,7 @@ section{break-inside:auto} figure,.math,.verdict,tr{break-inside:avoid} h2{break
 .verdict,.badge,.note,thead th{-webkit-print-color-adjust:exact;print-color-adjust:exact}}
 """
 
-STATUS_CLASS = {"verified": "ok", "proven": "ok", "failed": "bad"}
+STATUS_CLASS = {"proven": "ok", "sampled": "warn", "failed": "bad"}
 # the page may load nothing but its own inline styles and data: images (no scripts, no network)
 CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'; base-uri 'none'; form-action 'none'"
 

@@ -21,7 +21,7 @@ LEFT, RIGHT, TOP, BOTTOM = 0.75, 0.75, 0.7, 0.75
 WIDTH = PAGE_W - LEFT - RIGHT
 SANS, MONO = "DejaVu Sans", "DejaVu Sans Mono"
 COLORS = {"ok": ("#1e7b45", "#e7f5ec"), "bad": ("#b42318", "#fdecea"), "warn": ("#a15c00", "#fff4e0")}
-STATUS_CLASS = {"verified": "ok", "proven": "ok", "failed": "bad"}
+STATUS_CLASS = {"proven": "ok", "sampled": "warn", "failed": "bad"}
 FIG_DPI = 150
 
 
@@ -237,31 +237,39 @@ PUT = {"text": put_text, "note": put_note, "list": put_list, "verdict": put_verd
 
 
 def render_pdf(doc, path):
-    """Write the doc as a PDF to path (atomically: a temporary file, then rename)."""
+    """Write the doc as a PDF to a binary file object, or to path (atomically: a temporary
+    file, then rename)."""
+    if hasattr(path, "write"):
+        _pages(doc, path)
+        return path
     path = os.fspath(path)
     folder = os.path.dirname(os.path.abspath(path))
     os.makedirs(folder, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".pdf", dir=folder)
     os.close(fd)
     try:
-        with PdfPages(tmp, metadata={"Title": doc["title"], "Subject": doc["subtitle"],
-                                     "Creator": "lpvcert report"}) as pdf:
-            pg = Pager(pdf, doc["title"])
-            pg.lines(wrap(doc["title"], _chars(15)), 15, weight="bold")
-            pg.lines([f"{doc['subtitle']}  —  status: {doc.get('status')}"], 10, color="#5b6475")
-            pg.y += 0.15
-            for s in doc["sections"]:
-                pg.need(0.9)
-                pg.y += 0.1
-                pg.line(s["title"], 12.5, weight="bold")
-                pg.rule("#b0b8c6", 0.9)
-                pg.y += 0.1
-                for b in s["blocks"]:
-                    PUT[b["kind"]](pg, b)
-            pg.finish()
+        _pages(doc, tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
     return path
+
+
+def _pages(doc, target):
+    with PdfPages(target, metadata={"Title": doc["title"], "Subject": doc["subtitle"],
+                                    "Creator": "lpvcert report"}) as pdf:
+        pg = Pager(pdf, doc["title"])
+        pg.lines(wrap(doc["title"], _chars(15)), 15, weight="bold")
+        pg.lines([f"{doc['subtitle']}  —  status: {doc.get('status')}"], 10, color="#5b6475")
+        pg.y += 0.15
+        for s in doc["sections"]:
+            pg.need(0.9)
+            pg.y += 0.1
+            pg.line(s["title"], 12.5, weight="bold")
+            pg.rule("#b0b8c6", 0.9)
+            pg.y += 0.1
+            for b in s["blocks"]:
+                PUT[b["kind"]](pg, b)
+        pg.finish()

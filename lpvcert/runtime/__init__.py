@@ -7,9 +7,13 @@ Optional compiled engine (numba, ``backend="numba"``): a whole step in one compi
 its own warm-started box-QP solver (lpvcert.runtime._numba); the pure-numpy engine passes the
 same tests.
 
-    from lpvcert.runtime import Controller, simulate
-    ctrl = Controller.from_certificate("certificates/adip.json", horizon=40, iterations=2)
+    from lpvcert.runtime import controller_for, load_verified, simulate
+    verified = load_verified("certificates/adip.corollary-3.1.affine.json")   # verified now (proof)
+    ctrl = controller_for(verified, horizon=40, iterations=2)                # its method's controller
     run = simulate(ctrl, x0, steps=300)
+
+Controllers are built only from a :class:`lpvcert.verify.VerifiedCertificate` (or explicitly
+uncertified, and they say so in every output).
 """
 from __future__ import annotations
 
@@ -17,7 +21,8 @@ import importlib
 
 _EXPORTS = {
     "Controller": "controller", "StepResult": "controller", "ControllerError": "controller",
-    "CertificateRefused": "controller", "Terminal": "terminal", "StateConstraint": "constraints",
+    "CertificateRefused": "controller", "controller_for": "controller", "load_verified": "controller",
+    "Terminal": "terminal", "StateConstraint": "constraints",
     "simulate": "closedloop", "write_run": "closedloop", "closed_loop_cost": "closedloop",
     "write_csv": "closedloop", "horizon_scan": "closedloop", "run_csv_text": "closedloop", "steady_state": "target",
     "lqr_terminal": "target",

@@ -192,7 +192,7 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
     summary = {k: result[k] for k in ("alpha", "sigma_max_P", "cond_P", "volume_min")}
     summary.update({"objective_value": result["objective_value"], "time_s": info["total_time_s"],
                     "points": len(pts), "pairs": len(rho)})
-    return SynthesisOutcome("corollary-3.1", settings, result, info, summary, log)
+    return SynthesisOutcome(None, settings, result, info, summary, log)
 
 
 def _result(model, bas, Yc, Xc, alpha_tilde, t, pts, tu, xbar, umax):

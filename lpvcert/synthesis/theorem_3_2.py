@@ -236,7 +236,7 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_
     summary = {"volume_min": result["volume_min"], "volume_sequential": result["volume_sequential"],
                "passes": len(history) - 1, "sigma_max_P": result["sigma_max_P"], "cond_P": result["cond_P"],
                "time_s": total, "points": len(pts), "pairs": len(rho)}
-    return SynthesisOutcome("theorem-3.2", settings, result, solver_info, summary, log)
+    return SynthesisOutcome(None, settings, result, solver_info, summary, log)
 
 
 def _lyapunov_for_F(ctx, Fp, margin):

@@ -50,8 +50,8 @@ from ..params import Box, grid as make_grid, make_basis, param_box
 from . import SynthesisError, SynthesisOutcome
 from ._lmi import LMIFamily, chol_factor, diagnose, ok_status, sym
 
-METHOD = "theorem-5.1"
-METHOD_TRACKING = "theorem-5.1-tracking"
+METHOD = "Theorem 5.1"             # label in messages (the registry names the method)
+METHOD_TRACKING = "Theorem 5.1 with (5.19)"
 REFINE = 4                 # reference grid refinement for the tightened bounds
 
 

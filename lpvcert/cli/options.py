@@ -1,0 +1,118 @@
+"""Argument types and shared options of the subcommands: every number is checked where it is
+parsed (finite, in range, under the resource caps), so that a bad argument is one line, exit 2."""
+from __future__ import annotations
+
+import argparse
+import math
+import re
+
+MAX_GRID_ARG = 401          # points per axis on the command line (the total is capped by lpvcert.params)
+MAX_HORIZON_ARG = 2000
+MAX_STEPS_ARG = 1_000_000
+MAX_ITERATIONS_ARG = 1000
+MAX_CELLS_ARG = 5_000_000
+MAX_PROOF_TIME_ARG = 86_400.0
+
+# argparse reads "-1e-3" as an option; numbers with exponents are numbers
+NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
+
+
+def integer(lo, hi, what="a whole number"):
+    def parse(text):
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not {what}") from None
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v} is outside [{lo}, {hi}]")
+        return v
+    return parse
+
+
+def number(lo=-math.inf, hi=math.inf, positive=False):
+    def parse(text):
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text[:40]!r} is not a number") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{text[:40]} is not a finite number")
+        if positive and v <= 0:
+            raise argparse.ArgumentTypeError(f"{v:g} must be positive")
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{v:g} is outside [{lo:g}, {hi:g}]")
+        return v
+    return parse
+
+
+grid_arg = integer(2, MAX_GRID_ARG, "a number of points per axis")
+horizon_arg = integer(1, MAX_HORIZON_ARG, "a horizon")
+steps_arg = integer(0, MAX_STEPS_ARG, "a number of steps")
+iterations_arg = integer(1, MAX_ITERATIONS_ARG, "a number of iterations")
+finite_arg = number()
+positive_arg = number(positive=True)
+
+# types of the synthesis options of lpvcert.methods.OPTIONS on the command line
+OPTION_TYPES = {"grid": grid_arg, "horizon": horizon_arg, "min_horizon": horizon_arg, "pmax": positive_arg,
+                "margin": number(0.0, 1.0)}
+
+
+def add_proof_options(p):
+    p.add_argument("--max-cells", type=integer(1, MAX_CELLS_ARG), default=None,
+                   help="proof: cell budget (default 200000)")
+    p.add_argument("--proof-time", type=number(1.0, MAX_PROOF_TIME_ARG), default=None,
+                   help="proof: time budget in seconds (default 300)")
+
+
+def proof_budget(args):
+    b = {}
+    if getattr(args, "max_cells", None) is not None:
+        b["max_cells"] = args.max_cells
+    if getattr(args, "proof_time", None) is not None:
+        b["time_budget_s"] = args.proof_time
+    return b or None
+
+
+def add_method_options(p):
+    """Every synthesis option of the registry once; which method takes which is checked later
+    (lpvcert.methods: Method.options)."""
+    from ..methods import OPTIONS
+    for o in OPTIONS.values():
+        kw = dict(o.kwargs)
+        if o.name in OPTION_TYPES:
+            kw["type"] = OPTION_TYPES[o.name]
+        kw.setdefault("default", None)
+        p.add_argument(o.flag, dest=f"opt_{o.name}", help=o.help, **kw)
+
+
+def method_options(args, method, defaults):
+    """Options for ``method`` from the model file's [synthesis] defaults and the command line;
+    a command-line option the method does not take is an error naming both."""
+    from ..methods import OPTIONS
+    opts = {k: v for k, v in defaults.items() if k in method.options}
+    for o in OPTIONS.values():
+        v = getattr(args, f"opt_{o.name}", None)
+        if v is None:
+            continue
+        if o.name not in method.options:
+            raise ValueError(f"{o.flag}: not an option of {method.name} "
+                             f"(its options: {', '.join(OPTIONS[n].flag for n in method.options) or 'none'})")
+        opts[o.name] = v
+    if "horizon" in opts and getattr(args, "opt_horizon", None) is not None:
+        opts.pop("min_horizon", None)
+    if "min_horizon" in opts and getattr(args, "opt_min_horizon", None) is not None:
+        opts.pop("horizon", None)
+    if isinstance(opts.get("basis"), str) and opts["basis"] not in ("constant", "affine"):
+        opts["basis"] = [s.strip() for s in opts["basis"].split(",") if s.strip()]
+    obj = opts.get("objective")
+    if isinstance(obj, str) and obj != "pmax":
+        try:
+            vals = [float(v) for v in obj.split(",")]
+            if len(vals) != 2 or not all(math.isfinite(v) and v > 0 for v in vals):
+                raise ValueError
+        except ValueError:
+            raise ValueError(f"--objective: {obj[:40]!r} must be two positive numbers A1,A2 or 'pmax'") from None
+    elif obj is not None and not isinstance(obj, str) and not (
+            isinstance(obj, (list, tuple)) and len(obj) == 2 and all(isinstance(v, (int, float)) for v in obj)):
+        raise ValueError("[synthesis] objective: must be 'pmax' or two positive numbers [a1, a2]")
+    return opts

@@ -1,0 +1,255 @@
+"""Synthesize -> verify -> refine -> prove -> write: the one orchestration of lpvcert.
+
+``certify(model, method)`` returns a :class:`Certified` (the certificate dict, today's
+:class:`lpvcert.verify.Verdict`, the last synthesis outcome, the refinement rounds);
+``write(path, certified, allow_sampled=False)`` writes it only when the verdict is "proven",
+or "sampled" with ``allow_sampled``.  The proof over the box is on by default for every
+method that has one (``proof=False`` for the grid check only).
+
+Gridding (Remark 3.5) makes a solution exact only at the grid points; the independent
+verification on a denser grid finds where a condition fails between them, and the proof over
+the whole box (lpvcert.verify.proof, when asked) finds the cells where it cannot be shown to
+hold.  Adaptive refinement adds synthesis points there and re-solves, until the certificate
+verifies (and, with ``proof``, is proven) or a budget (rounds, points, time) is spent:
+
+* a failed grid verification adds, around the worst failing point of every failed grid
+  condition (and its listed violations, with their successors rho+), the points of a cell of
+  half the current spacing (3 per axis); the synthesis builds the rate pairs itself;
+* a proof with open cells (of conditions more points can repair) adds the centre of the worst
+  open cell in each bin of a 32-per-axis grid of P (violated cells first; at most
+  MAX_OPEN_CELLS bins), and the corners of cells the budget left larger than a bin.
+
+Each round is reported: points (all, added), status, worst margin and where, objective, time,
+and the proof's outcome.  The certificate records the final synthesis points
+(settings.grid_points) and the rounds (settings.refinement).
+"""
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import methods as _methods
+from .certificate import Certificate, _clean, build, write as _write_json
+from .certificate.errors import CertificateError
+from .verify import FAILED, PROVEN, SAMPLED
+
+# conditions that more synthesis points can repair (rate consistency is a modelling assumption)
+GRID_CONDITIONS = ("positivity", "decrease", "invariance", "input_bound", "state_bound", "containment")
+PROOF_DEFAULTS = {"max_cells": 200_000, "time_budget_s": 300.0}
+MAX_OPEN_CELLS = 200       # open-cell bins (lpvcert.verify.proof.open_bins) turned into points per round
+
+
+def _failed_points(report, tol=0.0):
+    """rho of the worst point of every failed grid condition (and their listed violations)."""
+    pts = []
+    for name, c in (report.get("conditions") or {}).items():
+        if c.get("ok") or name not in GRID_CONDITIONS:
+            continue
+        for w in [c.get("where")] + list(c.get("violations") or []):
+            if isinstance(w, dict) and w.get("rho") is not None:
+                pts.append(np.asarray(w["rho"], float))
+                if w.get("rho_next") is not None:
+                    pts.append(np.asarray(w["rho_next"], float))
+    return np.array(pts) if pts else np.zeros((0, 0))
+
+
+def _cell_points(centers, box_bounds, spacing, k=3):
+    """k points per axis across the synthesis cell around each center (clipped to the box)."""
+    out = []
+    for c in centers:
+        axes = [np.clip(np.linspace(ci - hi, ci + hi, k), lo, up)
+                for ci, hi, (lo, up) in zip(c, spacing, box_bounds)]
+        mesh = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(c), -1).T
+        out.append(mesh)
+    return np.vstack(out) if out else np.zeros((0, len(spacing)))
+
+
+def _unique(P):
+    _, keep = np.unique(np.round(P, 12), axis=0, return_index=True)
+    return P[np.sort(keep)]
+
+
+def _proof_options(proof):
+    if proof is None or proof is False:
+        return None
+    opts = dict(PROOF_DEFAULTS)
+    if isinstance(proof, dict):
+        opts.update(proof)
+    return opts
+
+
+def _worst(report):
+    """(condition, location) of the smallest margin of a grid report."""
+    conds = [(c.get("min_margin"), k, c.get("where")) for k, c in (report.get("conditions") or {}).items()
+             if c.get("min_margin") is not None and c.get("applicable", True)]
+    if not conds:
+        return None, None
+    _, name, where = min(conds, key=lambda t: t[0])
+    return name, where
+
+
+def _g(v):
+    return "-" if v is None else f"{v:.3g}"
+
+
+def _proof_of(report):
+    """The proof entry of a verdict's report, or None when no proof ran."""
+    pr = report.get("proof")
+    return pr if isinstance(pr, dict) and pr.get("supported", True) is not False and "cells" in pr else None
+
+
+class _Rounds:
+    """Synthesis and today's verdict (grid check, proof) of each round, and their record."""
+
+    def __init__(self, model, method, verify_grid, prove_opts, say, t0, time_budget_s):
+        self.model, self.method, self.verify_grid = model, method, verify_grid
+        self.prove_opts, self.say, self.t0, self.time_budget_s = prove_opts, say, t0, time_budget_s
+        self.rounds = []
+
+    def run(self, rnd, added, grid_k=None, **options):
+        outcome = self.method.synthesize(self.model, progress=self.say, **options)
+        if grid_k is not None:       # refined point sets keep the starting grid's verification density
+            outcome.settings["grid"] = grid_k
+        for line in outcome.log:
+            self.say(line)
+        cert = build(self.method.name, self.model, outcome.settings, outcome.result, {"status": "pending"},
+                     outcome.solver)
+        self.say("verifying independently on a denser grid" + (" and proving on the whole box"
+                                                               if self.prove_opts is not None else ""))
+        budget = None
+        if self.prove_opts is not None:
+            budget = dict(self.prove_opts)
+            left = self.time_budget_s - (time.perf_counter() - self.t0)
+            budget["time_budget_s"] = max(1.0, min(float(budget.get("time_budget_s", 300.0)), left))
+        verdict = self.method.verify(Certificate.from_json(cert), grid=self.verify_grid,
+                                     prove=self.prove_opts is not None, proof_budget=budget, progress=self.say)
+        proof = _proof_of(verdict.report)
+        if proof is not None:
+            self.say(f"  proof: {proof['status']}, {proof['cells']} cells, {proof['open']} open, "
+                     f"worst bound {_g(proof['worst_bound'])}, {proof['time_s']:.1f} s")
+        self.rounds.append(self._entry(rnd, added, outcome, verdict, proof))
+        return outcome, cert, verdict
+
+    def _entry(self, rnd, added, outcome, verdict, proof):
+        report = verdict.report
+        name, where = _worst(report)
+        entry = {"round": rnd, "points": len(outcome.settings.get("grid_points") or []), "added": added,
+                 "status": verdict.status, "min_margin": report.get("min_margin"),
+                 "worst_condition": name, "where": where, "failed": verdict.failed,
+                 "time_s": time.perf_counter() - self.t0,
+                 "objective": outcome.summary.get("objective_value", outcome.summary.get("volume_min"))}
+        if proof is not None:
+            entry["proof"] = {k: proof.get(k) for k in ("status", "cells", "open", "worst_bound", "time_s", "failed")}
+        return entry
+
+
+def _next_points(verdict, box, spacing):
+    """Points to add (and the new spacing), or (None, why) when refinement cannot help."""
+    report = verdict.report
+    if verdict.status == FAILED:
+        failed = set(verdict.failed)
+        if not failed & set(GRID_CONDITIONS):
+            return None, spacing, f"the failed checks {sorted(failed)} are not grid effects"
+        bad = _failed_points(report)
+        if bad.size == 0:
+            return None, spacing, "no failing locations reported"
+        spacing = spacing / 2.0
+        return _cell_points(bad, box.bounds, spacing), spacing, ""
+    proof = _proof_of(report)
+    if proof is None:
+        return None, spacing, "no proof over the box for this certificate"
+    from .verify.proof import open_points
+    pts = open_points(proof, limit=MAX_OPEN_CELLS)
+    if pts.size == 0:
+        return None, spacing, f"the open proof conditions {proof.get('failed')} are not grid effects"
+    return pts[box.contains(pts)], spacing, ""
+
+
+class Certified:
+    """What :func:`certify` made: ``cert`` (JSON dict, its ``verification`` block the record of
+    today's verdict), ``verdict`` (lpvcert.verify.Verdict), ``outcome`` (last synthesis),
+    ``rounds`` (refinement record), ``method`` (lpvcert.methods.Method)."""
+
+    def __init__(self, cert, verdict, outcome, rounds, method):
+        self.cert, self.verdict, self.outcome, self.rounds, self.method = cert, verdict, outcome, rounds, method
+
+    @property
+    def status(self):
+        return self.verdict.status
+
+    def __iter__(self):          # cert, outcome, rounds = certify(...) as before
+        return iter((self.cert, self.outcome, self.rounds))
+
+
+def certify(model, method=None, refine=True, max_rounds=8, max_points=4000, time_budget_s=900.0,
+            verify_grid=None, progress=None, proof=True, **options):
+    """Synthesize, verify (grid and proof), refine, until proven or a budget is spent ->
+    :class:`Certified`.  Raises lpvcert.synthesis.SynthesisError when the LMIs are infeasible.
+
+    ``method``: a name or :class:`lpvcert.methods.Method` (default: the model type's first).
+    ``proof``: True (default: the proof's open cells drive the refinement), False (grid check
+    only: the status is "sampled" at best), or options of the prover (max_cells,
+    time_budget_s)."""
+    from .params import param_box
+
+    M = method if isinstance(method, _methods.Method) else (
+        _methods.default_for(model) if method is None else _methods.get(method))
+    say = progress or (lambda s: None)
+    t0 = time.perf_counter()
+    run = _Rounds(model, M, verify_grid, _proof_options(proof), say, t0, time_budget_s)
+    outcome, cert, verdict = run.run(0, 0, **options)
+    can_refine = refine and M.refinable and model.n_rho > 0
+    if can_refine:
+        box = param_box(model)
+        k = int(options.get("grid") or outcome.settings.get("grid") or 5)
+        spacing = (box.bounds[:, 1] - box.bounds[:, 0]) / max(k - 1, 1)
+        pts = np.asarray(outcome.settings["grid_points"], float)
+        grid_opts = {key: v for key, v in options.items() if key not in ("grid", "points")}
+    for rnd in range(1, max_rounds + 1):
+        if not can_refine or verdict.status == PROVEN or (verdict.status == SAMPLED and run.prove_opts is None):
+            break
+        new, spacing, why = _next_points(verdict, box, spacing)
+        if new is None:
+            say(f"refinement: {why}; stop")
+            break
+        before = len(pts)
+        merged = _unique(np.vstack([pts, new]))
+        added = len(merged) - before
+        if added == 0 or len(merged) > max_points or time.perf_counter() - t0 > time_budget_s:
+            say(f"refinement: budget spent or nothing to add (points {len(merged)}, "
+                f"{time.perf_counter() - t0:.0f} s of {time_budget_s:.0f} s); stop")
+            break
+        pts = merged
+        name, where = _worst(verdict.report)
+        proof_rep = _proof_of(verdict.report)
+        if verdict.status != FAILED and proof_rep is not None:
+            what = f"proof open cells {proof_rep['open']} (worst bound {_g(proof_rep['worst_bound'])})"
+        else:
+            what = f"worst {_g(verdict.report.get('min_margin'))} ({name}) at {_where(where)}"
+        say(f"refinement round {rnd}: {what}; adding {added} points ({len(pts)} in all)")
+        outcome, cert, verdict = run.run(rnd, added, grid_k=k, points=pts, **grid_opts)
+        say(f"  round {rnd}: {verdict.status}, min margin {_g(verdict.report.get('min_margin'))}")
+    cert["verification"] = _clean(verdict.report)
+    if len(run.rounds) > 1 or run.prove_opts is not None:
+        cert["settings"]["refinement"] = _clean(run.rounds)
+    return Certified(cert, verdict, outcome, run.rounds, M)
+
+
+def _where(where):
+    if not isinstance(where, dict) or where.get("rho") is None:
+        return "-"
+    return "[" + ", ".join(f"{v:.4g}" for v in where["rho"]) + "]"
+
+
+def write(path, certified, allow_sampled=False, inputs=()):
+    """Write the certificate of a :class:`Certified` atomically, only when today's verdict is
+    "proven", or "sampled" with ``allow_sampled``; never over one of ``inputs``."""
+    st = certified.verdict.status
+    if st == FAILED:
+        raise CertificateError(f"{path}: the certificate did not verify ({', '.join(certified.verdict.failed)}); "
+                               "nothing was written")
+    if st == SAMPLED and not allow_sampled:
+        raise CertificateError(f"{path}: the certificate is only SAMPLED (checked on a grid, not proven on the "
+                               "whole box); nothing was written (--allow-sampled writes it marked sampled)")
+    return _write_json(path, certified.cert, inputs=inputs)
