@@ -104,12 +104,10 @@ def test_augmented_plant_lft_reproduces_G_Psi(plant, fact, per_param):
     N = 4
     Q, R = m.Q, m.R
     F = augmented_plant_lft(L.model_step_lft(m), N, m.n, m.m, Q, R, Q, plant, fact)
-    bounds = dv.lifted_bounds(m, N, plant)
-    Qh, _ = dv.weights(Q, R, Q, N)
+    bounds = dv.lifted_box(m, N, plant)
 
     def direct(lifted):
-        A, B, Ap, Bp = dv.step_matrices(m, lifted, N, plant)
-        return dv.augmented_plant(A, B, Ap, Bp, Qh, fact)
+        return dv.direct_plant(m, lifted, N, plant, Q, R, Q, fact)
 
     box = Box(bounds)
     assert L.reproduction_error(F, direct, box, samples=300) < 1e-10

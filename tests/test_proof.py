@@ -23,8 +23,12 @@ CERTS = os.path.join(ROOT, "certificates")
 
 
 def load_cert(name):
+    """A committed certificate as a plain dict and its embedded model (hash checked)."""
     with open(os.path.join(CERTS, name)) as fh:
-        return C.check(json.load(fh))
+        cert = json.load(fh)
+    model = model_from_dict(cert["model"]["spec"])
+    assert model.sha256 == cert["model"]["sha256"]
+    return cert, model
 
 
 # ------------------------------------------------------------------ rounding-safe margins
@@ -227,7 +231,7 @@ def test_example_3_2_is_proven_with_few_cells(name):
     assert conds["decrease"]["status"] == "proven" and conds["decrease"]["cells"] == 1
     assert conds["containment"]["status"] == "implied"
     assert conds["rate_consistency"]["status"] == "not_applicable"
-    if cert["method"] == "theorem-3.2":
+    if "Z" in cert["result"]:
         assert conds["invariance"]["status"] == "proven"
     else:
         assert conds["invariance"]["status"] == "implied"
@@ -249,7 +253,7 @@ def test_tampered_alpha_is_not_proven():
 def adip_gridded(adip):
     """The ADIP constant certificate refined until it verifies on the 25x25 grid (81 -> 213
     points), without the proof."""
-    from lpvcert.certificate.certify import certify
+    from lpvcert.pipeline import certify
     cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="constant", objective=[0.5, 1e4])
     assert cert["verification"]["status"] == "verified"
     return cert
@@ -321,7 +325,7 @@ def test_attach_proof_sets_proven_only_when_both_hold():
 @pytest.mark.slow
 def test_adip_refined_constant_certificate_is_proven(adip):
     """The issue's target: the ADIP constant certificate proven over the whole box."""
-    from lpvcert.certificate.certify import certify
+    from lpvcert.pipeline import certify
     cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="constant", objective=[0.5, 1e4], proof=True,
                               max_rounds=8)
     v = cert["verification"]
@@ -333,7 +337,7 @@ def test_adip_refined_constant_certificate_is_proven(adip):
 def test_adip_refined_affine_certificate_is_proven(adip):
     """Affine ingredients with rate pairs (rho, rho+): decrease on P x V, rate consistency and
     successor bounds proven too (about 3 minutes, mostly synthesis)."""
-    from lpvcert.certificate.certify import certify
+    from lpvcert.pipeline import certify
     cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="affine", objective=[5.0, 1e4], proof=True,
                               max_rounds=6, time_budget_s=1800)
     v = cert["verification"]

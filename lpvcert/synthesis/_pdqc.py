@@ -52,8 +52,8 @@ def lifted_step(step, j, n_rho, n_delta):
 
 
 def augmented_plant_lft(step, N, n, m, Q, R, Pf, plant="shared", factorization="thesis", tol=L.RANK_TOL):
-    """LFT of G_Psi(P): (x, w) -> (x+, z) over the normalized lifted parameters (ordered as in
-    lpvcert.verify.dissipation: step j parameter l has index j n_rho + l, rho_plant last)."""
+    """LFT of G_Psi(P): (x, w) -> (x+, z) over the normalized lifted parameters (step j
+    parameter l has index j n_rho + l, rho_plant last; :func:`lifted_bounds`)."""
     if plant not in ("shared", "independent"):
         raise ValueError(f"plant_parameter must be 'shared' or 'independent', not {plant!r}")
     if factorization not in ("thesis", "trajectory"):
@@ -112,3 +112,140 @@ def augmented_plant_lft(step, N, n, m, Q, R, Pf, plant="shared", factorization="
     row += N * n
     Ru[row:row + N * m, n:] = np.eye(N * m)                            # w
     return L.interconnect(sig.comps, Lb, Lu, Rb, Ru, tol=tol)
+
+
+# ------------------------------------------------------------------------------ direct matrices
+# The synthesis's own construction of (3.5), (3.7), (7.12), (7.13) and (7.16); the verifier
+# (lpvcert.verify.dissipation) writes its checks independently and shares none of this.
+def prediction_matrices(A, B):
+    """Phi(P), Gamma(P) of (3.5) from per-step matrices A (K, N, n, n), B (K, N, n, m):
+    x_{j+1} = A_j x_j + B_j u_j, X = [x_1; ...; x_N] = Phi x_0 + Gamma U."""
+    K, N, n, _ = A.shape
+    m = B.shape[-1]
+    Phi = np.zeros((K, N * n, n))
+    Gam = np.zeros((K, N * n, N * m))
+    Phi_prev = np.broadcast_to(np.eye(n), (K, n, n))
+    Gam_prev = np.zeros((K, n, N * m))
+    for j in range(N):
+        Phi_j = A[:, j] @ Phi_prev
+        Gam_j = A[:, j] @ Gam_prev
+        Gam_j[:, :, j * m:(j + 1) * m] += B[:, j]
+        Phi[:, j * n:(j + 1) * n] = Phi_j
+        Gam[:, j * n:(j + 1) * n] = Gam_j
+        Phi_prev, Gam_prev = Phi_j, Gam_j
+    return Phi, Gam
+
+
+def weights(Q, R, Pf, N):
+    """Qhat = diag(I_{N-1} (x) Q, Pf), Rhat = I_N (x) R  (3.7)."""
+    Q, R, Pf = (np.atleast_2d(np.asarray(X, float)) for X in (Q, R, Pf))
+    n = Q.shape[0]
+    Qh = np.kron(np.eye(N), Q)
+    Qh[(N - 1) * n:, (N - 1) * n:] = Pf
+    return Qh, np.kron(np.eye(N), R)
+
+
+def pdqc_multiplier(Qh, Rh, factorization="thesis"):
+    """M of the factorized PDQC.
+
+    "thesis"      z = [v; Gamma w; w],  M = [[0, 0, I], [0, -4Qhat, 0], [I, 0, -4Rhat]]  (7.13)
+    "trajectory"  z = [Phi x; Gamma w; w],  M = [[0, -2Qhat, 0], [-2Qhat, -4Qhat, 0], [0, 0, -4Rhat]]
+                  (the same quadratic form once v = K_x x = -2 Gamma' Qhat Phi x is substituted)
+    """
+    Nn, Nm = Qh.shape[0], Rh.shape[0]
+    if factorization == "thesis":
+        Z = np.zeros
+        return np.block([[Z((Nm, Nm)), Z((Nm, Nn)), np.eye(Nm)],
+                         [Z((Nn, Nm)), -4 * Qh, Z((Nn, Nm))],
+                         [np.eye(Nm), Z((Nm, Nn)), -4 * Rh]])
+    if factorization == "trajectory":
+        Z = np.zeros
+        return np.block([[Z((Nn, Nn)), -2 * Qh, Z((Nn, Nm))],
+                         [-2 * Qh, -4 * Qh, Z((Nn, Nm))],
+                         [Z((Nm, Nn)), Z((Nm, Nn)), -4 * Rh]])
+    raise ValueError(f"unknown factorization {factorization!r} (thesis, trajectory)")
+
+
+def augmented_plant(A, B, Ap, Bp, Qh, factorization="thesis"):
+    """G_Psi(P) evaluated directly: rows (x+, z), columns (x, w) -> (K, n + nz, n + Nm).
+
+    x+ = A(rho_plant) x + B(rho_plant) K_u w,  z = Psi(P) [K_x(P) x; w]  (7.12)
+    ("trajectory": z = [Phi x; Gamma w; w])."""
+    K, N, n, _ = A.shape
+    m = B.shape[-1]
+    Phi, Gam = prediction_matrices(A, B)
+    Ku = np.hstack([np.eye(m), np.zeros((m, (N - 1) * m))])
+    top = np.concatenate([Ap, Bp @ Ku], axis=2)
+    I = np.broadcast_to(np.eye(N * m), (K, N * m, N * m))
+    Zw = np.zeros((K, N * m, N * m))
+    if factorization == "thesis":
+        Kx = -2 * np.swapaxes(Gam, 1, 2) @ Qh @ Phi                  # K_x(P)  (7.10)
+        Cz = np.concatenate([Kx, np.zeros((K, N * n, n)), np.zeros((K, N * m, n))], axis=1)
+        Dzw = np.concatenate([Zw, Gam, I], axis=1)
+    elif factorization == "trajectory":
+        Cz = np.concatenate([Phi, np.zeros((K, N * n, n)), np.zeros((K, N * m, n))], axis=1)
+        Dzw = np.concatenate([np.zeros((K, N * n, N * m)), Gam, I], axis=1)
+    else:
+        raise ValueError(f"unknown factorization {factorization!r}")
+    return np.concatenate([top, np.concatenate([Cz, Dzw], axis=2)], axis=1)
+
+
+def dissipation_matrix(S, P, tau, M, n):
+    """[*]' P S_x+ - diag(P, 0) + tau [*]' M S_z  for S = G_Psi(P) (rows x+, z; cols x, w)."""
+    Sx, Sz = S[:, :n], S[:, n:]
+    L = np.swapaxes(Sx, 1, 2) @ P @ Sx + tau * np.swapaxes(Sz, 1, 2) @ M @ Sz
+    L[:, :n, :n] -= P
+    return 0.5 * (L + np.swapaxes(L, 1, 2))
+
+
+def step_matrices(model, lifted, N, plant):
+    """Per-step A_j, B_j (K, N, n, *) and the plant's A, B at lifted physical parameters."""
+    K = lifted.shape[0]
+    d = model.n_rho
+    rho = lifted[:, :N * d].reshape(K * N, d)
+    A, B = model.AB(rho)
+    A = A.reshape(K, N, model.n, model.n)
+    B = B.reshape(K, N, model.n, model.m)
+    if plant == "shared":
+        return A, B, A[:, 0], B[:, 0]
+    Ap, Bp = model.AB(lifted[:, N * d:(N + 1) * d])
+    return A, B, Ap, Bp
+
+
+def lifted_bounds(model, N, plant):
+    reps = N + (1 if plant == "independent" else 0)
+    return np.tile(np.asarray(model.parameter_set, float), (reps, 1))
+
+
+def lmi_7_16(M_lft, nd, n, nw, P, tau, Mz, D_blocks, G_blocks):
+    """The left side of (7.16) in the variables W = (x, w, e):
+
+        [A B_w B_e]' P [A B_w B_e] - diag(P, 0, 0) + tau [C_z D_zw D_ze]' M [C_z D_zw D_ze]
+          + [C_d D_dw D_de; 0 0 I]' [[D, G], [G', -D]] [C_d D_dw D_de; 0 0 I]
+
+    with M_lft partitioned as rows (d, x+, z), columns (e, x, w)."""
+    cols = np.r_[nd:nd + n + nw, 0:nd]
+    Ab = M_lft[nd:nd + n][:, cols]
+    Cz = M_lft[nd + n:][:, cols]
+    Cd = M_lft[:nd][:, cols]
+    J = np.zeros((nd, n + nw + nd))
+    J[:, n + nw:] = np.eye(nd)
+    D = _blkdiag(D_blocks, nd)
+    G = _blkdiag(G_blocks, nd)
+    L = Ab.T @ P @ Ab + tau * Cz.T @ Mz @ Cz
+    L[:n, :n] -= P
+    L += Cd.T @ D @ Cd + Cd.T @ G @ J + J.T @ G.T @ Cd - J.T @ D @ J
+    return 0.5 * (L + L.T)
+
+
+def _blkdiag(blocks, size):
+    out = np.zeros((size, size))
+    k = 0
+    for B in blocks:
+        B = np.atleast_2d(np.asarray(B, float))
+        r = B.shape[0]
+        out[k:k + r, k:k + r] = B
+        k += r
+    if k != size:
+        raise ValueError(f"multiplier blocks cover {k} of {size} rows")
+    return out

@@ -58,11 +58,11 @@ import numpy as np
 
 from ..params import lft as L
 from ..params import param_box
-from ..verify import dissipation as dv
 from . import SynthesisError, SynthesisOutcome
+from . import _pdqc as dv                      # the synthesis's own construction (never lpvcert.verify)
 from ._pdqc import augmented_plant_lft
 
-METHOD = "theorem-7.1"
+METHOD = "Theorem 7.1"             # label in messages (the registry names the method)
 QP_CONVENTION = ("U* = argmin 1/2 U'H(P)U + g'U s.t. A_c U <= b (b >= 0), g = 2 Gamma(P)' Qhat Phi(P) x "
                  "(3.7); sector (7.4): U*'(H U* + g) <= 0; filter input v = -g = K_x(P) x")
 LMI_TEXT = ("[A B_w B_e]' P [A B_w B_e] - diag(P,0,0) + tau [C_z D_zw D_ze]' M [C_z D_zw D_ze] "

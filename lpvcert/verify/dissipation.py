@@ -1,30 +1,41 @@
 """Verification of Theorem 7.1 certificates (MPC without terminal constraints), numpy only.
 
-A certificate holds the horizon N, the storage matrix P, tau, the D/G multiplier blocks and the
-nominal plant M of the LFT  G_Psi(P) = F_u(M, Theta)  (Figure 7.4b).  Three conditions:
+Written from the thesis's definitions, sharing no code with the synthesis
+(lpvcert.synthesis.theorem_7_1, _pdqc) beyond reading the certificate.  A certificate holds the
+horizon N, the storage matrix P, tau, the D/G multiplier blocks and the nominal part M of the
+LFT  G_Psi(P) = F_u(M, Theta)  (Figure 7.4b, rows (d, x+, z), columns (e, x, w)).
+
+QP convention (the certificate's ``qp_convention``; the thesis mixes signs):
+U* = argmin 1/2 U'HU + g'U s.t. A_c U <= b, b >= 0, H = 2 (Rhat + Gamma'Qhat Gamma),
+g = -v, v = K_x x, K_x = -2 Gamma'Qhat Phi (7.10).  KKT gives U*'(H U* - v) = -b'lam <= 0, i.e.
+the sector condition [v; w]' Pi [v; w] = 2 v'w - 2 w'Hw >= 0 with Pi of (7.11).
+
+Conditions:
 
 ``lmi_7_16``
-    LMI (7.16) re-evaluated from the stored M, P, tau, D, G (eigenvalues), and the multiplier
-    structure (D_b = D_b' >= 0, G_b = -G_b', tau > 0, P > 0).  Together with an exact LFT this
-    is the proof: the full-block S-procedure with D/G scalings (Lemma 7.2).
+    (7.16) re-assembled from the stored M, P, tau, D, G, written as the quadratic form
+        |x+|_P^2 - |x|_P^2 + tau sigma(z) + d'Dd + 2 d'Ge - e'De,
+    sigma(z) = 2 z_v'z_w - 4 z_g'Qhat z_g - 4 z_w'Rhat z_w (thesis factorization (7.13),
+    z = [v; Gamma w; w]) or 2 z_w'(... ) for the trajectory factorization, and the multiplier
+    structure (D_b = D_b' >= 0, G_b = -G_b', tau > 0, P > 0).
 ``lft_reproduction``
     the stored LFT against the augmented plant evaluated directly, at random lifted parameter
-    vectors in the box, at its vertices, and at 3x the box (an LFT is an identity of rational
+    vectors in the box, at vertices, and at 3x the box (an LFT is an identity of rational
     functions, so it must hold there too).
 ``dissipation_sampled``
-    independent of the LFT: at thousands of lifted parameter vectors (all vertices of the
-    lifted box when there are at most ``max_vertices``, else random vertices) the dissipation
-    inequality of the proof of Theorem 7.1,
+    independent of the LFT and of (7.13): at lifted parameter vectors (all vertices of the
+    lifted box when there are at most ``max_vertices``, else random vertices, plus uniform
+    points) the dissipation inequality of the proof of Theorem 7.1 with the supply of (7.11):
 
-        [*]' P [A(rho_plant)  B(rho_plant) K_u]  -  diag(P, 0)
-          + tau [*]' M [C_z(P)  D_zw(P)]   <  0,     C_z = [K_x(P); 0; 0],  D_zw = [0; Gamma(P); I],
+        V(A x + B u_0) - V(x) + tau (2 v'w - 2 w'H w) < 0   for all (x, w) != 0,
+        u_0 = K_u w, v = K_x x,
 
-    with A(rho_k), B(rho_k) from the model, Phi(P), Gamma(P) of (3.5), K_x(P) = -2 Gamma' Qhat Phi
-    and Psi(P) of (7.12) computed directly (no Theta).  Margin: -lambda_max of the left side.
+    i.e. the matrix [[A'PA - P, A'PB K_u + tau K_x'], [*, K_u'B'PB K_u - 2 tau H]] < 0, with
+    A = A(rho_plant), B = B(rho_plant) and Phi, Gamma, H, K_x of (7.9)-(7.10) computed from the
+    transition matrices of the model.  Margin: -lambda_max.
 
-Lifted parameter vectors are ordered [rho^(0), ..., rho^(N-1)] (rho^(j) the parameter of the
-j-th prediction step, rho^(0) = rho_k) and, when the plant's parameter is lifted independently
-("independent"), rho_plant last.
+Lifted parameter vectors are ordered [rho^(0), ..., rho^(N-1)] (rho^(0) = rho_k) and, when the
+plant's parameter is lifted independently ("independent"), rho_plant last.
 """
 from __future__ import annotations
 
@@ -32,166 +43,321 @@ import itertools
 
 import numpy as np
 
-SQRT_EPS = 1.5e-8
+from ..certificate import CertificateError
+
+METHOD = "lmi-7.16 + lft-reproduction + sampled-dissipation"
+MAX_LMI_SIZE = 4000        # rows of (7.16) the verifier accepts (bounded memory: ~128 MB)
+MAX_HORIZON = 200
 
 
-# ------------------------------------------------------------------------------ direct matrices
-def prediction_matrices(A, B):
-    """Phi(P), Gamma(P) of (3.5) from per-step matrices A (K, N, n, n), B (K, N, n, m):
-    x_{j+1} = A_j x_j + B_j u_j, X = [x_1; ...; x_N] = Phi x_0 + Gamma U."""
-    K, N, n, _ = A.shape
-    m = B.shape[-1]
-    Phi = np.zeros((K, N * n, n))
-    Gam = np.zeros((K, N * n, N * m))
-    Phi_prev = np.broadcast_to(np.eye(n), (K, n, n))
-    Gam_prev = np.zeros((K, n, N * m))
-    for j in range(N):
-        Phi_j = A[:, j] @ Phi_prev
-        Gam_j = A[:, j] @ Gam_prev
-        Gam_j[:, :, j * m:(j + 1) * m] += B[:, j]
-        Phi[:, j * n:(j + 1) * n] = Phi_j
-        Gam[:, j * n:(j + 1) * n] = Gam_j
-        Phi_prev, Gam_prev = Phi_j, Gam_j
-    return Phi, Gam
+# ------------------------------------------------------------------------------ the reader
+def _matrix(obj, where, shape=None):
+    try:
+        A = np.asarray(obj, float)
+    except (TypeError, ValueError):
+        raise CertificateError(f"{where}: not a numeric matrix") from None
+    A = np.atleast_2d(A) if A.ndim < 2 else A
+    if A.ndim != 2:
+        raise CertificateError(f"{where}: not a matrix")
+    if shape is not None and A.shape != shape:
+        raise CertificateError(f"{where}: is {A.shape[0]}x{A.shape[1]}, expected {shape[0]}x{shape[1]}")
+    if not np.all(np.isfinite(A)):
+        raise CertificateError(f"{where}: has non-finite entries")
+    return A
 
 
-def weights(Q, R, Pf, N):
-    """Qhat = diag(I_{N-1} (x) Q, Pf), Rhat = I_N (x) R  (3.7)."""
-    Q, R, Pf = (np.atleast_2d(np.asarray(X, float)) for X in (Q, R, Pf))
-    n = Q.shape[0]
-    Qh = np.kron(np.eye(N), Q)
-    Qh[(N - 1) * n:, (N - 1) * n:] = Pf
-    return Qh, np.kron(np.eye(N), R)
+def read_certificate(cert, model):
+    """The Theorem 7.1 data of a certificate dict, shapes and types checked against ``model``."""
+    res = cert.get("result") if isinstance(cert, dict) else None
+    if not isinstance(res, dict):
+        raise CertificateError("result: missing or not an object")
+    for key in ("horizon", "P", "tau", "weights", "lft", "multiplier", "box"):
+        if key not in res:
+            raise CertificateError(f"result.{key}: missing")
+    try:
+        N = int(res["horizon"])
+    except (TypeError, ValueError):
+        raise CertificateError("result.horizon: not an integer") from None
+    if not 1 <= N <= MAX_HORIZON or N != res["horizon"]:
+        raise CertificateError(f"result.horizon: must be an integer in [1, {MAX_HORIZON}]")
+    n, m, d = model.n, model.m, model.n_rho
+    P = _matrix(res["P"], "result.P", (n, n))
+    try:
+        tau = float(res["tau"])
+    except (TypeError, ValueError):
+        raise CertificateError("result.tau: not a number") from None
+    if not np.isfinite(tau):
+        raise CertificateError("result.tau: not finite")
+    w = res["weights"]
+    if not isinstance(w, dict):
+        raise CertificateError("result.weights: not an object")
+    Q = _matrix(w.get("Q"), "result.weights.Q", (n, n))
+    R = _matrix(w.get("R"), "result.weights.R", (m, m))
+    Pf = _matrix(w.get("P_terminal"), "result.weights.P_terminal", (n, n))
+    plant = res.get("plant_parameter", "shared")
+    if plant not in ("shared", "independent"):
+        raise CertificateError("result.plant_parameter: must be 'shared' or 'independent'")
+    fact = res.get("factorization", "thesis")
+    if fact not in ("thesis", "trajectory"):
+        raise CertificateError("result.factorization: must be 'thesis' or 'trajectory'")
+    lft = res["lft"]
+    if not isinstance(lft, dict) or "M" not in lft or "blocks" not in lft:
+        raise CertificateError("result.lft: needs M and blocks")
+    n_lift = (N + (plant == "independent")) * d
+    try:
+        blocks = [(int(i), int(r)) for i, r in lft["blocks"]]
+    except (TypeError, ValueError):
+        raise CertificateError("result.lft.blocks: must be [[parameter index, repetitions], ...]") from None
+    if any(not 0 <= i < n_lift or r < 1 for i, r in blocks):
+        raise CertificateError(f"result.lft.blocks: indices must lie in [0, {n_lift}) and repetitions be >= 1")
+    nd = int(sum(r for _, r in blocks))
+    nw = N * m
+    nz = (N * m if fact == "thesis" else N * n) + N * n + N * m
+    if nd + n + nw > MAX_LMI_SIZE:
+        raise CertificateError(f"result.lft: (7.16) would have {nd + n + nw} rows (limit {MAX_LMI_SIZE})")
+    M = _matrix(lft["M"], "result.lft.M", (nd + n + nz, nd + n + nw))
+    mult = res["multiplier"]
+    if not isinstance(mult, dict) or not isinstance(mult.get("blocks"), list):
+        raise CertificateError("result.multiplier.blocks: missing or not a list")
+    if len(mult["blocks"]) != len(blocks):
+        raise CertificateError(f"result.multiplier.blocks: {len(mult['blocks'])} blocks for {len(blocks)} LFT blocks")
+    D, G = [], []
+    for k, (b, (_, r)) in enumerate(zip(mult["blocks"], blocks)):
+        if not isinstance(b, dict):
+            raise CertificateError(f"result.multiplier.blocks[{k}]: not an object")
+        D.append(_matrix(b.get("D"), f"result.multiplier.blocks[{k}].D", (r, r)))
+        G.append(_matrix(b.get("G"), f"result.multiplier.blocks[{k}].G", (r, r)))
+    box = _matrix(res["box"], "result.box", (d, 2))
+    return {"N": N, "P": P, "tau": tau, "Q": Q, "R": R, "Pf": Pf, "plant": plant, "factorization": fact,
+            "M": M, "blocks": blocks, "nd": nd, "nw": nw, "nz": nz, "D": D, "G": G, "box": box}
 
 
-def pdqc_multiplier(Qh, Rh, factorization="thesis"):
-    """M of the factorized PDQC.
-
-    "thesis"      z = [v; Gamma w; w],  M = [[0, 0, I], [0, -4Qhat, 0], [I, 0, -4Rhat]]  (7.13)
-    "trajectory"  z = [Phi x; Gamma w; w],  M = [[0, -2Qhat, 0], [-2Qhat, -4Qhat, 0], [0, 0, -4Rhat]]
-                  (the same quadratic form once v = K_x x = -2 Gamma' Qhat Phi x is substituted)
-    """
-    Nn, Nm = Qh.shape[0], Rh.shape[0]
-    if factorization == "thesis":
-        Z = np.zeros
-        return np.block([[Z((Nm, Nm)), Z((Nm, Nn)), np.eye(Nm)],
-                         [Z((Nn, Nm)), -4 * Qh, Z((Nn, Nm))],
-                         [np.eye(Nm), Z((Nm, Nn)), -4 * Rh]])
-    if factorization == "trajectory":
-        Z = np.zeros
-        return np.block([[Z((Nn, Nn)), -2 * Qh, Z((Nn, Nm))],
-                         [-2 * Qh, -4 * Qh, Z((Nn, Nm))],
-                         [Z((Nm, Nn)), Z((Nm, Nn)), -4 * Rh]])
-    raise ValueError(f"unknown factorization {factorization!r} (thesis, trajectory)")
-
-
-def augmented_plant(A, B, Ap, Bp, Qh, factorization="thesis"):
-    """G_Psi(P) evaluated directly: rows (x+, z), columns (x, w) -> (K, n + nz, n + Nm).
-
-    x+ = A(rho_plant) x + B(rho_plant) K_u w,  z = Psi(P) [K_x(P) x; w]  (7.12)
-    ("trajectory": z = [Phi x; Gamma w; w])."""
-    K, N, n, _ = A.shape
-    m = B.shape[-1]
-    Phi, Gam = prediction_matrices(A, B)
-    Ku = np.hstack([np.eye(m), np.zeros((m, (N - 1) * m))])
-    top = np.concatenate([Ap, Bp @ Ku], axis=2)
-    I = np.broadcast_to(np.eye(N * m), (K, N * m, N * m))
-    Zw = np.zeros((K, N * m, N * m))
-    if factorization == "thesis":
-        Kx = -2 * np.swapaxes(Gam, 1, 2) @ Qh @ Phi                  # K_x(P)  (7.10)
-        Cz = np.concatenate([Kx, np.zeros((K, N * n, n)), np.zeros((K, N * m, n))], axis=1)
-        Dzw = np.concatenate([Zw, Gam, I], axis=1)
-    elif factorization == "trajectory":
-        Cz = np.concatenate([Phi, np.zeros((K, N * n, n)), np.zeros((K, N * m, n))], axis=1)
-        Dzw = np.concatenate([np.zeros((K, N * n, N * m)), Gam, I], axis=1)
-    else:
-        raise ValueError(f"unknown factorization {factorization!r}")
-    return np.concatenate([top, np.concatenate([Cz, Dzw], axis=2)], axis=1)
-
-
-def dissipation_matrix(S, P, tau, M, n):
-    """[*]' P S_x+ - diag(P, 0) + tau [*]' M S_z  for S = G_Psi(P) (rows x+, z; cols x, w)."""
-    Sx, Sz = S[:, :n], S[:, n:]
-    L = np.swapaxes(Sx, 1, 2) @ P @ Sx + tau * np.swapaxes(Sz, 1, 2) @ M @ Sz
-    L[:, :n, :n] -= P
-    return 0.5 * (L + np.swapaxes(L, 1, 2))
+# ------------------------------------------------------------------------------ the thesis's matrices
+def lifted_box(model, N, plant):
+    """The lifted box of Section 7.2.2: every rho^(j) (and rho_plant) in P independently."""
+    reps = N + (1 if plant == "independent" else 0)
+    return np.vstack([np.asarray(model.parameter_set, float)] * reps)
 
 
 def step_matrices(model, lifted, N, plant):
-    """Per-step A_j, B_j (K, N, n, *) and the plant's A, B at lifted physical parameters."""
-    K = lifted.shape[0]
-    d = model.n_rho
-    rho = lifted[:, :N * d].reshape(K * N, d)
-    A, B = model.AB(rho)
-    A = A.reshape(K, N, model.n, model.n)
-    B = B.reshape(K, N, model.n, model.m)
+    """A(rho^(j)), B(rho^(j)) per step (K, N, n, *) and the plant's A, B at lifted vectors."""
+    K, d = lifted.shape[0], model.n_rho
+    A, B = model.AB(lifted[:, :N * d].reshape(K * N, d))
+    A, B = A.reshape(K, N, model.n, model.n), B.reshape(K, N, model.n, model.m)
     if plant == "shared":
         return A, B, A[:, 0], B[:, 0]
     Ap, Bp = model.AB(lifted[:, N * d:(N + 1) * d])
     return A, B, Ap, Bp
 
 
-def lifted_bounds(model, N, plant):
-    reps = N + (1 if plant == "independent" else 0)
-    return np.tile(np.asarray(model.parameter_set, float), (reps, 1))
+def transition_predictions(A, B):
+    """Phi, Gamma of (7.9) from the transition matrices T(i, j) = A_{i-1} ... A_j (T(j, j) = I):
+    block row i (x_{i+1}) of Phi is T(i+1, 0), block (i, j) of Gamma is T(i+1, j+1) B_j, j <= i."""
+    K, N, n, _ = A.shape
+    m = B.shape[-1]
+    I = np.broadcast_to(np.eye(n), (K, n, n))
+    Phi = np.zeros((K, N * n, n))
+    Gam = np.zeros((K, N * n, N * m))
+    for j in range(N):                      # column block j: the response to u_j
+        T = I
+        for i in range(j, N):               # T = T(i+1, j+1)
+            Gam[:, i * n:(i + 1) * n, j * m:(j + 1) * m] = T @ B[:, j]
+            T = A[:, i + 1] @ T if i + 1 < N else T
+    T = I
+    for i in range(N):
+        T = A[:, i] @ T                     # T(i+1, 0)
+        Phi[:, i * n:(i + 1) * n] = T
+    return Phi, Gam
 
 
-# ------------------------------------------------------------------------------ LMI (7.16)
-def lmi_7_16(M_lft, nd, n, nw, P, tau, Mz, D_blocks, G_blocks):
-    """The left side of (7.16) in the variables W = (x, w, e):
+def stacked_weights(Q, R, Pf, N):
+    """Qhat = diag(Q, ..., Q, Pf) (N blocks), Rhat = diag(R, ..., R) of (7.10)."""
+    n, m = Q.shape[0], R.shape[0]
+    Qh = np.zeros((N * n, N * n))
+    Rh = np.zeros((N * m, N * m))
+    for j in range(N):
+        Qh[j * n:(j + 1) * n, j * n:(j + 1) * n] = Pf if j == N - 1 else Q
+        Rh[j * m:(j + 1) * m, j * m:(j + 1) * m] = R
+    return Qh, Rh
 
-        [A B_w B_e]' P [A B_w B_e] - diag(P, 0, 0) + tau [C_z D_zw D_ze]' M [C_z D_zw D_ze]
-          + [C_d D_dw D_de; 0 0 I]' [[D, G], [G', -D]] [C_d D_dw D_de; 0 0 I]
 
-    with M_lft partitioned as rows (d, x+, z), columns (e, x, w)."""
+def direct_plant(model, lifted, N, plant, Q, R, Pf, factorization):
+    """G_Psi(P) evaluated directly (rows x+, z; columns x, w), for the LFT comparison:
+    x+ = A_p x + B_p w_0, and z = [K_x x; Gamma w; w] (thesis) or [Phi x; Gamma w; w]."""
+    A, B, Ap, Bp = step_matrices(model, lifted, N, plant)
+    Phi, Gam = transition_predictions(A, B)
+    Qh, _ = stacked_weights(Q, R, Pf, N)
+    K, n, m = A.shape[0], model.n, model.m
+    nw = N * m
+    top = np.zeros((K, n, n + nw))
+    top[:, :, :n] = Ap
+    top[:, :, n:n + m] = Bp
+    first = -2.0 * np.swapaxes(Gam, 1, 2) @ Qh @ Phi if factorization == "thesis" else Phi
+    r1 = first.shape[1]
+    Z = np.zeros((K, r1 + N * n + nw, n + nw))
+    Z[:, :r1, :n] = first
+    Z[:, r1:r1 + N * n, n:] = Gam
+    Z[:, r1 + N * n:, n:] = np.eye(nw)
+    return np.concatenate([top, Z], axis=1)
+
+
+def dissipation_margins(model, data, lifted):
+    """-lambda_max of the dissipation matrix at each lifted vector (see the module doc)."""
+    N, P, tau = data["N"], data["P"], data["tau"]
+    A, B, Ap, Bp = step_matrices(model, lifted, N, data["plant"])
+    Phi, Gam = transition_predictions(A, B)
+    Qh, Rh = stacked_weights(data["Q"], data["R"], data["Pf"], N)
+    GtQ = np.swapaxes(Gam, 1, 2) @ Qh
+    H = 2.0 * (Rh + GtQ @ Gam)                              # (7.10)
+    Kx = -2.0 * GtQ @ Phi                                   # (7.10)
+    n, m = model.n, model.m
+    K, nw = lifted.shape[0], N * m
+    B0 = np.zeros((K, n, nw))
+    B0[:, :, :m] = Bp                                       # B K_u
+    S = np.concatenate([Ap, B0], axis=2)                    # x+ = S [x; w]
+    L = np.swapaxes(S, 1, 2) @ P @ S
+    L[:, :n, :n] -= P
+    L[:, :n, n:] += tau * np.swapaxes(Kx, 1, 2)             # tau 2 x'K_x'w  (supply of (7.11))
+    L[:, n:, :n] += tau * Kx
+    L[:, n:, n:] -= 2.0 * tau * H
+    L = 0.5 * (L + np.swapaxes(L, 1, 2))
+    return -np.linalg.eigvalsh(L)[:, -1]
+
+
+# ------------------------------------------------------------------------------ (7.16)
+def lmi_terms(data, n):
+    """The blocks of (7.16) from the stored LFT (columns W = (x, w, e)): returns (S_x, S_z,
+    C_d, J) with x+ = S_x W, z = S_z W, d = C_d W, e = J W."""
+    M, nd, nw = data["M"], data["nd"], data["nw"]
     cols = np.r_[nd:nd + n + nw, 0:nd]
-    Ab = M_lft[nd:nd + n][:, cols]
-    Cz = M_lft[nd + n:][:, cols]
-    Cd = M_lft[:nd][:, cols]
+    Sx = M[nd:nd + n][:, cols]
+    Sz = M[nd + n:][:, cols]
+    Cd = M[:nd][:, cols]
     J = np.zeros((nd, n + nw + nd))
     J[:, n + nw:] = np.eye(nd)
-    D = _blkdiag(D_blocks, nd)
-    G = _blkdiag(G_blocks, nd)
-    L = Ab.T @ P @ Ab + tau * Cz.T @ Mz @ Cz
-    L[:n, :n] -= P
-    L += Cd.T @ D @ Cd + Cd.T @ G @ J + J.T @ G.T @ Cd - J.T @ D @ J
-    return 0.5 * (L + L.T)
+    return Sx, Sz, Cd, J
 
 
-def _blkdiag(blocks, size):
-    out = np.zeros((size, size))
+def supply_rows(data, n):
+    """Row blocks of z and the sign pattern of sigma(z) = z' M_z z (7.13) as a list of
+    (weight, i-block, j-block, matrix): sigma = sum weight * z_i' matrix z_j."""
+    N, m = data["N"], data["R"].shape[0]
+    Qh, Rh = stacked_weights(data["Q"], data["R"], data["Pf"], N)
+    if data["factorization"] == "thesis":        # z = [v; Gamma w; w]: 2 v'w - 4 |Gw|_Q^2 - 4 |w|_R^2
+        sizes = [N * m, N * n, N * m]
+        terms = [(2.0, 0, 2, None), (-4.0, 1, 1, Qh), (-4.0, 2, 2, Rh)]
+    else:                                         # z = [Phi x; Gamma w; w]: -4 (Phi x)'Q(Gw) - 4|Gw|_Q^2 - 4|w|_R^2
+        sizes = [N * n, N * n, N * m]
+        terms = [(-4.0, 0, 1, Qh), (-4.0, 1, 1, Qh), (-4.0, 2, 2, Rh)]
+    return sizes, terms
+
+
+def lmi_matrix(data, n, interval=False):
+    """The left side of (7.16) as a float matrix, or (interval=True) as an enclosure (m, r) of
+    the exact matrix the stored floats define (every product with its rounding-error bound)."""
+    from ._interval import i_add, i_matmul, i_mul, const
+
+    Sx, Sz, Cd, J = lmi_terms(data, n)
+    P, tau = data["P"], data["tau"]
+    sizes, terms = supply_rows(data, n)
+    offs = np.cumsum([0] + sizes)
+    Dm = np.zeros((data["nd"], data["nd"]))
+    Gm = np.zeros_like(Dm)
     k = 0
-    for B in blocks:
-        B = np.atleast_2d(np.asarray(B, float))
-        r = B.shape[0]
-        out[k:k + r, k:k + r] = B
+    for Db, Gb in zip(data["D"], data["G"]):
+        r = Db.shape[0]
+        Dm[k:k + r, k:k + r] = Db
+        Gm[k:k + r, k:k + r] = Gb
         k += r
-    if k != size:
-        raise ValueError(f"multiplier blocks cover {k} of {size} rows")
-    return out
+    c = lambda X: (np.asarray(X, float), np.zeros(np.shape(X)))  # noqa: E731
+    if not interval:
+        L = Sx.T @ P @ Sx
+        L[:n, :n] -= P
+        for wgt, i, j, W in terms:
+            Zi, Zj = Sz[offs[i]:offs[i + 1]], Sz[offs[j]:offs[j + 1]]
+            T = Zi.T @ (Zj if W is None else W @ Zj)
+            L += tau * wgt * (0.5 * (T + T.T)) if i != j else tau * wgt * T
+        L += Cd.T @ Dm @ Cd + Cd.T @ Gm @ J + J.T @ Gm.T @ Cd - J.T @ Dm @ J
+        return 0.5 * (L + L.T)
+    mm = lambda a, b: i_matmul(a, b)  # noqa: E731
+    L = mm(mm(c(Sx.T), c(P)), c(Sx))
+    E = np.zeros_like(L[0])
+    E[:n, :n] = P
+    L = i_add(L, (-E, np.zeros_like(E)))
+    for wgt, i, j, W in terms:
+        Zi, Zj = Sz[offs[i]:offs[i + 1]], Sz[offs[j]:offs[j + 1]]
+        T = mm(c(Zi.T), c(Zj) if W is None else mm(c(W), c(Zj)))
+        if i != j:
+            T = (0.5 * (T[0] + T[0].T), 0.5 * (T[1] + T[1].T))
+        L = i_add(L, i_mul(i_mul(const(tau), const(wgt)), T))
+    DG = i_add(mm(mm(c(Cd.T), c(Dm)), c(Cd)), mm(mm(c(Cd.T), c(Gm)), c(J)))
+    DG = i_add(DG, mm(mm(c(J.T), c(Gm.T)), c(Cd)))
+    DG = i_add(DG, (-(J.T @ Dm @ J), np.zeros_like(DG[0])))       # J selects e: exact
+    L = i_add(L, DG)
+    m_, r_ = L
+    return 0.5 * (m_ + m_.T), np.maximum(r_, r_.T)
+
+
+def multiplier_structure(data):
+    """D_b symmetric PSD, G_b skew, tau > 0, P > 0: the worst numbers."""
+    P, D, G = data["P"], data["D"], data["G"]
+    return {"lambda_min_P": float(np.linalg.eigvalsh(0.5 * (P + P.T)).min()),
+            "max_asym_P": float(np.abs(P - P.T).max()),
+            "tau": data["tau"],
+            "lambda_min_D": min([float(np.linalg.eigvalsh(0.5 * (Db + Db.T)).min()) for Db in D] or [0.0]),
+            "max_asym_D": max([float(np.abs(Db - Db.T).max()) for Db in D] or [0.0]),
+            "max_sym_G": max([float(np.abs(Gb + Gb.T).max()) for Gb in G] or [0.0])}
 
 
 # ------------------------------------------------------------------------------ LFT evaluation
 def lft_eval(M, blocks, p, q, delta):
-    """F_u(M, Theta(delta)) (numpy; no lpvcert.params)."""
+    """F_u(M, Theta(delta)) = M22 + M21 Theta (I - M11 Theta)^-1 M12 at normalized delta (K, n_lift)."""
     delta = np.atleast_2d(delta)
     nd = int(sum(r for _, r in blocks))
-    idx = np.concatenate([np.full(r, i, dtype=int) for i, r in blocks]) if nd else np.zeros(0, int)
-    th = delta[:, idx]
     K = delta.shape[0]
-    M11, M12, M21, M22 = M[:nd, :nd], M[:nd, nd:], M[nd:, :nd], M[nd:, nd:]
+    M22 = M[nd:, nd:]
     if nd == 0:
         return np.broadcast_to(M22, (K, p, q)).copy()
-    X = np.eye(nd)[None] - M11[None] * th[:, None, :]
-    Y = np.linalg.solve(X, np.broadcast_to(M12, (K, nd, q)))
-    return M22[None] + (M21[None] * th[:, None, :]) @ Y
+    idx = np.concatenate([np.full(r, i, dtype=int) for i, r in blocks])
+    th = delta[:, idx]
+    X = np.eye(nd)[None] - M[:nd, :nd][None] * th[:, None, :]
+    Y = np.linalg.solve(X, np.broadcast_to(M[:nd, nd:], (K, nd, q)))
+    return M22[None] + (M[nd:, :nd][None] * th[:, None, :]) @ Y
+
+
+def lft_errors(model, data, samples, seed):
+    """max relative error of the stored LFT against direct evaluation: box, vertices, 3x box."""
+    bounds = lifted_box(model, data["N"], data["plant"])
+    centre, half = bounds.mean(axis=1), 0.5 * (bounds[:, 1] - bounds[:, 0])
+    rng = np.random.default_rng(seed + 1)
+    nd, n = data["nd"], model.n
+    p_out, q_in = data["M"].shape[0] - nd, data["M"].shape[1] - nd
+    errs = {}
+    for name, fac in (("box", 1.0), ("3x_box", 3.0)):
+        delta = rng.uniform(-fac, fac, size=(min(samples, 1000), bounds.shape[0]))
+        delta = np.vstack([delta, fac * rng.choice([-1.0, 1.0], size=(200, bounds.shape[0]))])
+        ref = direct_plant(model, centre + delta * half, data["N"], data["plant"], data["Q"], data["R"],
+                           data["Pf"], data["factorization"])
+        if ref.shape[1:] != (p_out, q_in):
+            errs[name] = float("inf")
+            continue
+        with np.errstate(all="ignore"):
+            try:
+                val = lft_eval(data["M"], data["blocks"], p_out, q_in, delta)
+            except np.linalg.LinAlgError:
+                errs[name] = float("inf")
+                continue
+        e = np.abs(val - ref).reshape(len(delta), -1).max(axis=1)
+        s = np.maximum(1.0, np.abs(ref).reshape(len(delta), -1).max(axis=1))
+        errs[name] = float(np.nan_to_num((e / s).max(), nan=np.inf))
+    return errs
 
 
 # ------------------------------------------------------------------------------ sampling
 def lifted_samples(bounds, samples, max_vertices, seed=0, grid=None):
     """Vertices (all, or ``samples`` random ones when there are more than ``max_vertices``),
-    ``samples`` uniform points, and with ``grid`` k also ``samples`` random points of the
-    k-per-axis grid.  Returns (points (K, d), number of vertex points)."""
+    ``samples`` uniform points, the centre and with ``grid`` k also ``samples`` random points of
+    the k-per-axis grid.  Returns (points (K, d), number of vertex points)."""
     rng = np.random.default_rng(seed)
     d = bounds.shape[0]
     lo, hi = bounds[:, 0], bounds[:, 1]
@@ -204,113 +370,66 @@ def lifted_samples(bounds, samples, max_vertices, seed=0, grid=None):
     parts = [V, U, 0.5 * (lo + hi)[None]]
     if grid and int(grid) >= 2:
         k = int(grid)
-        G = rng.integers(0, k, size=(samples, d)) / (k - 1)
-        parts.append(lo + G * (hi - lo))
+        parts.append(lo + rng.integers(0, k, size=(samples, d)) / (k - 1) * (hi - lo))
     return np.vstack(parts), V.shape[0]
 
 
 # ------------------------------------------------------------------------------ the verifier
-def _decode(result):
-    N = int(result["horizon"])
-    P = np.asarray(result["P"], float)
-    tau = float(result["tau"])
-    w = result["weights"]
-    Q, R, Pf = (np.asarray(w[k], float) for k in ("Q", "R", "P_terminal"))
-    lft = result["lft"]
-    M = np.asarray(lft["M"], float)
-    blocks = [(int(i), int(r)) for i, r in lft["blocks"]]
-    mult = result["multiplier"]["blocks"]
-    D = [np.asarray(b["D"], float) for b in mult]
-    G = [np.asarray(b["G"], float) for b in mult]
-    return N, P, tau, Q, R, Pf, M, blocks, D, G
+def _failed_format(msg):
+    return {"status": "failed", "method": METHOD, "points": 0, "min_margin": None,
+            "conditions": {"format": {"ok": False, "error": msg}}, "failed": ["format"]}
 
 
 def verify(cert, model, grid=None, samples=4000, max_vertices=2 ** 16, seed=0, chunk=4096,
            tol=1e-9, lft_tol=1e-8, **options):
     """Verification report of a Theorem 7.1 certificate (see the module docstring)."""
-    res = cert.get("result") or {}
+    if options:
+        raise TypeError(f"verify: unknown option(s) {', '.join(sorted(options))}")
+    if getattr(model, "type", None) != "state-space":
+        return _failed_format("Theorem 7.1 certificates need a state-space model")
     try:
-        N, P, tau, Q, R, Pf, M, blocks, D, G = _decode(res)
-    except (KeyError, TypeError, ValueError) as exc:
-        return {"status": "failed", "method": "lmi-7.16 + lft-reproduction + sampled-dissipation",
-                "points": 0, "min_margin": None, "conditions": {"format": {"ok": False, "error": f"{exc!r}"}},
-                "failed": ["format"]}
-    plant = res.get("plant_parameter", "shared")
-    fact = res.get("factorization", "thesis")
-    n, m = model.n, model.m
-    nw = N * m
-    nd = int(sum(r for _, r in blocks))
-    Qh, Rh = weights(Q, R, Pf, N)
-    Mz = pdqc_multiplier(Qh, Rh, fact)
-    bounds = lifted_bounds(model, N, plant)
-    conditions, failed = {}, []
-
-    # the stored box must be the model's box (the certificate covers exactly that box)
-    box_ok = np.allclose(np.asarray(res["box"], float), model.parameter_set, rtol=0, atol=1e-12)
-    conditions["box"] = {"ok": bool(box_ok), "box": np.asarray(res["box"], float).tolist()}
+        data = read_certificate(cert, model)
+    except CertificateError as exc:
+        return _failed_format(str(exc))
+    n = model.n
+    conditions = {}
+    bounds = lifted_box(model, data["N"], data["plant"])
+    box_ok = np.allclose(data["box"], model.parameter_set, rtol=0, atol=1e-12)
+    conditions["box"] = {"ok": bool(box_ok), "box": data["box"].tolist(),
+                         **({} if box_ok else {"reason": "result.box is not the model's parameter box"})}
 
     # ---- (7.16) with the stored multiplier
-    scale = max(1.0, float(np.linalg.eigvalsh(P).max()), tau)
-    try:
-        L = lmi_7_16(M, nd, n, nw, P, tau, Mz, D, G)
-        lam = float(np.linalg.eigvalsh(L).max())
-        d_min = min([float(np.linalg.eigvalsh(0.5 * (Db + Db.T)).min()) for Db in D] or [0.0])
-        d_sym = max([float(np.abs(Db - Db.T).max()) for Db in D] or [0.0])
-        g_skew = max([float(np.abs(Gb + Gb.T).max()) for Gb in G] or [0.0])
-        p_min = float(np.linalg.eigvalsh(P).min())
-        sizes_ok = [int(np.shape(Db)[0]) for Db in D] == [r for _, r in blocks]
-        ok = (-lam > tol * scale and d_min >= -tol * scale and d_sym <= tol * scale
-              and g_skew <= tol * scale and tau > 0 and p_min > 0 and sizes_ok)
-        conditions["lmi_7_16"] = {"ok": bool(ok), "min_margin": -lam, "size": int(L.shape[0]),
-                                  "lambda_min_P": p_min, "tau": tau, "lambda_min_D": d_min,
-                                  "max_asym_D": d_sym, "max_sym_G": g_skew, "block_sizes_match": bool(sizes_ok)}
-    except ValueError as exc:
-        conditions["lmi_7_16"] = {"ok": False, "error": str(exc)}
+    st = multiplier_structure(data)
+    scale = max(1.0, float(np.abs(data["P"]).max()), abs(data["tau"]))
+    L = lmi_matrix(data, n)
+    lam = float(np.linalg.eigvalsh(L).max())
+    ok = (-lam > tol * scale and st["lambda_min_D"] >= -tol * scale and st["max_asym_D"] <= tol * scale
+          and st["max_sym_G"] <= tol * scale and st["tau"] > 0 and st["lambda_min_P"] > 0
+          and st["max_asym_P"] <= tol * scale)
+    conditions["lmi_7_16"] = {"ok": bool(ok), "min_margin": -lam, "size": int(L.shape[0]), **st}
 
-    # ---- LFT reproduction (box, vertices, 3x box)
-    p_out, q_in = M.shape[0] - nd, M.shape[1] - nd
-    center, half = bounds.mean(axis=1), 0.5 * (bounds[:, 1] - bounds[:, 0])
-    rng = np.random.default_rng(seed + 1)
-    errs = {}
-    for name, fac in (("box", 1.0), ("3x_box", 3.0)):
-        delta = rng.uniform(-fac, fac, size=(min(samples, 1000), bounds.shape[0]))
-        delta = np.vstack([delta, fac * rng.choice([-1.0, 1.0], size=(200, bounds.shape[0]))])
-        lifted = center + delta * half
-        A, B, Ap, Bp = step_matrices(model, lifted, N, plant)
-        ref = augmented_plant(A, B, Ap, Bp, Qh, fact)
-        if ref.shape[1:] != (p_out, q_in):
-            errs[name] = float("inf")
-            continue
-        val = lft_eval(M, blocks, p_out, q_in, delta)
-        e = np.abs(val - ref).reshape(len(delta), -1).max(axis=1)
-        s = np.maximum(1.0, np.abs(ref).reshape(len(delta), -1).max(axis=1))
-        errs[name] = float((e / s).max())
+    # ---- LFT reproduction
+    errs = lft_errors(model, data, samples, seed)
     conditions["lft_reproduction"] = {"ok": bool(max(errs.values()) < lft_tol), "max_rel_error": errs,
                                       "tolerance": lft_tol}
 
-    # ---- sampled dissipation inequality, no LFT
+    # ---- sampled dissipation inequality, no LFT, no (7.13)
     pts, n_vert = lifted_samples(bounds, samples, max_vertices, seed, grid)
     worst, where = np.inf, None
     for k0 in range(0, len(pts), chunk):
-        lifted = pts[k0:k0 + chunk]
-        A, B, Ap, Bp = step_matrices(model, lifted, N, plant)
-        S = augmented_plant(A, B, Ap, Bp, Qh, "thesis")
-        Ld = dissipation_matrix(S, P, tau, pdqc_multiplier(Qh, Rh, "thesis"), n)
-        lam = np.linalg.eigvalsh(Ld)[:, -1]
-        i = int(np.argmax(lam))
-        if -lam[i] < worst:
-            worst, where = float(-lam[i]), lifted[i]
-    p_min = float(np.linalg.eigvalsh(P).min())
-    ok = worst > tol * scale and p_min > 0
+        mg = dissipation_margins(model, data, pts[k0:k0 + chunk])
+        mg = np.where(np.isnan(mg), -np.inf, mg)
+        i = int(np.argmin(mg))
+        if mg[i] < worst:
+            worst, where = float(mg[i]), pts[k0 + i]
+    ok = worst > tol * scale and st["lambda_min_P"] > 0 and st["tau"] > 0
     conditions["dissipation_sampled"] = {
         "ok": bool(ok), "min_margin": worst, "points": int(len(pts)), "vertices": int(n_vert),
         "all_vertices": bool(2 ** bounds.shape[0] <= max_vertices),
         "where": {"lifted_rho": where.reshape(-1, model.n_rho).tolist() if where is not None else None}}
 
     failed = [k for k, c in conditions.items() if not c["ok"]]
-    return {"status": "verified" if not failed else "failed",
-            "method": "lmi-7.16 + lft-reproduction + sampled-dissipation",
-            "points": int(len(pts)), "vertices": int(n_vert), "horizon": N, "plant_parameter": plant,
-            "min_margin": float(min(conditions["dissipation_sampled"]["min_margin"],
-                                    conditions.get("lmi_7_16", {}).get("min_margin", -np.inf))),
-            "conditions": conditions, "failed": failed}
+    return {"status": "verified" if not failed else "failed", "method": METHOD,
+            "points": int(len(pts)), "vertices": int(n_vert), "horizon": data["N"], "plant_parameter": data["plant"],
+            "min_margin": float(min(worst, -lam)), "conditions": conditions, "failed": failed}
+

@@ -4,7 +4,9 @@ The certificate stores (docs/internals.md) Y(rho), X(rho) on bases, and either a
 (Corollary 3.1, terminal set {x : x' P(rho) x <= alpha}) or Z(rho) (Theorem 3.2, terminal set
 {x : x' Z(rho)^-1 x <= 1}); an optional F(rho) takes precedence over X(rho) Y(rho)^-1.
 
-Every method is brought to the common form of (3.11):
+The kind of terminal region is read from the result, never from the method's name: a result
+with ``Z`` has a Theorem 3.2 region, one with only ``alpha`` a sublevel-set region (Corollary
+3.1).  Every certificate is brought to the common form of (3.11):
 
     Psi(x, rho) = x' P(rho) x,      P = Y^-1
     X(rho)      = {x : x' W(rho) x <= 1},   W = Z^-1,   Z = alpha Y  (Corollary 3.1, (3.15))
@@ -25,7 +27,6 @@ from ..certificate import CertificateError, decode_pd
 from ..model.expr import ExpressionError
 from ..params import Basis
 
-SS_METHODS = ("corollary-3.1", "theorem-3.2")
 SYMMETRY_TOL = 1e-8   # relative asymmetry of a stored Y or Z coefficient that is still rounding
 
 
@@ -110,27 +111,27 @@ def _scalar(result, key):
 
 
 class TerminalIngredients:
-    """Decoded terminal ingredients of a corollary-3.1 / theorem-3.2 certificate."""
+    """Decoded state-space terminal ingredients (Y, X or F, and alpha or Z)."""
 
     def __init__(self, cert, model):
-        method = cert.get("method")
-        if method not in SS_METHODS:
-            raise CertificateError(f"method: {method!r} has no state-space terminal ingredients")
-        res = cert.get("result")
+        res = cert.get("result") if isinstance(cert, dict) else None
         if not isinstance(res, dict):
             raise CertificateError("result: missing or not an object")
+        if "Z" not in res and "alpha" not in res:
+            raise CertificateError("result: neither alpha (sublevel-set region) nor Z (Theorem 3.2 region): "
+                                   "no state-space terminal ingredients")
         n, m = model.n, model.m
-        self.method = method
+        self.method = cert.get("method")      # for reports only
         self.model = model
         self.Y = _decode(res, "Y", model, (n, n), symmetric=True)
         self.F = _decode(res, "F", model, (m, n)) if "F" in res else None
         self.X = _decode(res, "X", model, (m, n)) if self.F is None else None
-        if method == "corollary-3.1":
-            self.alpha = _scalar(res, "alpha")
-            self.Z = None
-        else:
+        if "Z" in res:                         # Theorem 3.2: {x : x' Z^-1 x <= 1}
             self.alpha = None
             self.Z = _decode(res, "Z", model, (n, n), symmetric=True)
+        else:                                  # sublevel set {x : x' P x <= alpha} (3.15)
+            self.alpha = _scalar(res, "alpha")
+            self.Z = None
 
     # ---- structure
     @property

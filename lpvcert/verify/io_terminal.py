@@ -45,16 +45,19 @@ from ..params import Basis, Box, grid as make_grid, param_box
 from ._linalg import finite_or, lam_min, rel_lam_min, tr
 
 TOL = 1e-9
-METHODS = ("theorem-5.1", "theorem-5.1-tracking")
 
 
 # ------------------------------------------------------------------ reading the certificate
-def ingredients(cert, model):
-    """Y (n, n), X basis and coefficients, alpha from the certificate (shapes checked)."""
-    method = cert.get("method")
-    if method not in METHODS:
-        raise CertificateError(f"io_terminal: method {method!r} is not one of {', '.join(METHODS)}")
-    res = cert.get("result") or {}
+def ingredients(cert, model, tracking=None):
+    """Y (n, n), X basis and coefficients, alpha from the certificate (shapes checked).
+
+    ``tracking``: the tracking variant (5.19) (the method registry passes it); None reads it
+    from the result (a tracking result records its tightened bounds under ``tracking``)."""
+    res = cert.get("result") if isinstance(cert, dict) else None
+    if not isinstance(res, dict):
+        raise CertificateError("result: missing or not an object")
+    if tracking is None:
+        tracking = "tracking" in res
     for key in ("Y", "X", "alpha"):
         if key not in res:
             raise CertificateError(f"result.{key}: missing")
@@ -73,7 +76,7 @@ def ingredients(cert, model):
         xb = Basis.from_strings(xbasis, model.parameters)
     except ValueError as exc:
         raise CertificateError(f"result.X.basis: {exc}") from None
-    return {"method": method, "tracking": method.endswith("tracking"), "Y": 0.5 * (Yc[0] + Yc[0].T),
+    return {"method": cert.get("method"), "tracking": bool(tracking), "Y": 0.5 * (Yc[0] + Yc[0].T),
             "X_basis": xb, "X_coeffs": Xc, "alpha": alpha, "alpha_tilde": res.get("alpha_tilde"),
             "result": res}
 
@@ -299,8 +302,9 @@ def closed_loop(ing, model, refs, samples, seed):
 
 # ------------------------------------------------------------------ the verifier
 def verify(cert, model, grid=None, tol=TOL, strict=False, reference_grid=None, closed_loop_samples=200,
-           closed_loop_references=5, seed=0, closed_loop_check=True, **options):
-    """Verify a theorem-5.1 or theorem-5.1-tracking certificate against ``model``.
+           closed_loop_references=5, seed=0, closed_loop_check=True, tracking=None, **options):
+    """Verify a Theorem 5.1 certificate (regulation, or tracking (5.19) with ``tracking=True``;
+    None: read from the result) against ``model``.
 
     Options: ``grid`` points per axis of P (int or list); ``reference_grid`` points per axis of
     R (tracking); ``tol``; ``strict`` (margin > 0 everywhere); ``closed_loop_check`` and its
@@ -311,7 +315,7 @@ def verify(cert, model, grid=None, tol=TOL, strict=False, reference_grid=None, c
     if getattr(model, "type", None) != "input-output":
         raise CertificateError("theorem-5.1 certificates need an input-output model")
     t0 = time.perf_counter()
-    ing = ingredients(cert, model)
+    ing = ingredients(cert, model, tracking)
     settings = cert.get("settings") or {}
     box = param_box(model)
     kv = denser(settings.get("grid") or _count_axes(settings.get("grid_points"), box), box.dim, grid)
@@ -345,7 +349,12 @@ def verify(cert, model, grid=None, tol=TOL, strict=False, reference_grid=None, c
     ni = max(1, len(idx))
     cond["input_bound"] = condition(
         inp, lambda k: {"rho": pts[k // ni].tolist(), "input": model.inputs[idx[k % ni]]}, rule(),
-        definition="1 - sqrt(K_i W K_i')/ubar_i (5.18c)/(5.19a)", u_bar=bounds["u"].tolist())
+        definition="1 - sqrt(K_i W K_i')/ubar_i (5.18c)/(5.19a), ubar_i = min(hi_i - u_s, u_s - lo_i) in the "
+        "actual box", u_bar=bounds["u"].tolist(),
+        **({"reason": "; ".join(f"input_bounds.{model.inputs[i]} = [{model.input_bounds[i, 0]:g}, "
+                                f"{model.input_bounds[i, 1]:g}] leaves no room around the steady input"
+                                for i in np.flatnonzero(~(bounds["u"] > 0)))}
+           if np.any(~(bounds["u"] > 0)) else {}))
     rm = row_margins(ing, rows, bounds)
     for kind, eq in (("parameter", "(5.18d)/(5.19b)"), ("past_input", "(5.18e)/(5.19c)")):
         sel = [r for r in rm if r[0] == kind]

@@ -78,6 +78,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import sympy as sp
 
+from ..certificate import CertificateError
 from ._interval import U, Jet, block, const, eye, gamma, i_div, i_matmul, i_mul, i_sub, to_is, up
 from ._interval_expr import ExprJets, MatrixJets, Unsupported, discretize_jet, number
 from .ingredients import load_ingredients
@@ -281,7 +282,7 @@ class Problem:
     def __init__(self, cert, model):
         self.model = model
         self.ing = ing = load_ingredients(cert, model)
-        self.method = ing.method
+        self.sublevel = ing.Z is None          # region {x'Px <= alpha} (Corollary 3.1) vs Z (Theorem 3.2)
         self.d, self.n, self.m = model.n_rho, model.n, model.m
         self.P = np.asarray(model.parameter_set, float).reshape(self.d, 2)
         self.V = np.asarray(model.rate_set, float).reshape(self.d, 2)
@@ -303,7 +304,7 @@ class Problem:
         self.Sz, self.Szt = Jet.constant(Sz), Jet.constant(Sz.T)
         self.sched = affine_schedule(model)
         self.xbar = state_bounds(model, self.sched)
-        self.umax = model.symmetric_input_bounds()
+        self.umax = input_room(model)
         self.constant = ing.is_constant
 
     def depends_on_next(self, name):
@@ -422,7 +423,7 @@ def _bounded_row(ev, g, b):
     Theorem 3.2 (g = c' Z):                 [[b^2, g], [g', Z]] > 0;
     both after the congruence diag(sigma, S) that makes the corner ~1."""
     p = ev.p
-    if p.method == "corollary-3.1":
+    if p.sublevel:
         sigma = float(np.sqrt(p.alpha) / b)
         corner = i_div(i_mul(const(sigma * b), const(sigma * b)), const(p.alpha))
         S, St, M = p.S, p.St, ev.Y()
@@ -437,7 +438,7 @@ def _bounded_row(ev, g, b):
 def _input_bound(i):
     def build(ev):
         p = ev.p
-        if p.method == "corollary-3.1":
+        if p.sublevel:
             g = ev.X()[i:i + 1, :]
         else:
             g = ev.F()[i:i + 1, :] @ ev.Z()
@@ -449,7 +450,7 @@ def _state_bound(j):
     def build(ev):
         p = ev.p
         xb = p.xbar[j]
-        if p.method == "corollary-3.1":      # Z_jj = alpha Y_jj
+        if p.sublevel:                       # Z_jj = alpha Y_jj
             zjj = ev.Y()[j:j + 1, j:j + 1] * _scalar(i_div(const(p.alpha), i_mul(const(xb), const(xb))))
         else:
             zjj = ev.Z()[j:j + 1, j:j + 1] * _scalar(i_div(const(1.0), i_mul(const(xb), const(xb))))
@@ -460,7 +461,7 @@ def _state_bound(j):
 def _phi_rows(ev, j, kappa):
     """e_j (Phi - kappa I) Z in the units of _bounded_row (Corollary 3.1: e_j (A Y + B X - kappa Y))."""
     p = ev.p
-    if p.method == "corollary-3.1":
+    if p.sublevel:
         A, B = ev.AB()
         M = A @ ev.Y() + B @ ev.X()
         if kappa:
@@ -489,29 +490,53 @@ def _successor(j):
     return build
 
 
+def input_room(model):
+    """Per input, the room min(hi_i, -lo_i) of the actual box [lo_i, hi_i] around u = 0: the
+    terminal set is symmetric, so max_x F_i x = -min_x F_i x = sqrt(F_i Z F_i') (Lemma 3.2) must
+    stay below hi_i and above lo_i.  <= 0 when the box does not contain 0 in its interior
+    (then no terminal set exists); inf where unbounded."""
+    lo, hi = np.asarray(model.input_bounds, float).T
+    return np.minimum(hi, -lo)
+
+
+def _box_excludes_zero(model, i):
+    lo, hi = model.input_bounds[i]
+    return {"status": "violated", "cells": 0, "closed": 0, "open": 0, "worst_bound": None,
+            "reason": f"input_bounds.{model.inputs[i]} = [{lo:g}, {hi:g}] does not contain 0 in its interior: "
+                      "no terminal set around the origin satisfies it"}
+
+
 def conditions(p: Problem):
     """The conditions to prove, and the ones that are implied, not applicable or not covered."""
     conds, notes = [], {}
     pairY = "pair" if p.depends_on_next("Y") else "rho"
     conds.append(Condition("positivity", "Y", "rho", _positivity_Y, "lambda_min(S Y S') > 0"))
-    if p.method == "corollary-3.1":
+    if p.sublevel:
         conds.append(Condition("positivity", "alpha", "rho", _alpha_positive, "alpha > 0"))
     else:
         conds.append(Condition("positivity", "Z", "rho", _positivity_Z, "lambda_min(Sz Z Sz') > 0"))
     conds.append(Condition("decrease", "", pairY, _decrease,
                            "D [[Y,*,*,*],[AY+BX, Y(rho+),*,*],[Lq Y,0,I,*],[Rh X,0,0,I]] D' + D(Y Eq Y + X'Er X)D' > 0 "
                            "(3.16b)/(3.12b): P - Phi'P(rho+)Phi - Q - F'RF > 0"))
-    if p.method == "theorem-3.2":
+    if not p.sublevel:
         conds.append(Condition("invariance", "", "pair" if p.depends_on_next("Z") else "rho", _invariance,
                                "[[Z, Z Phi'], [Phi Z, Z(rho+)]] > 0 (3.13b)"))
     else:
         notes["invariance"] = {"status": "implied", "reason": "Corollary 3.1: X(rho) is a sublevel set of the "
                                "decreasing x'P(rho)x (Q + F'RF >= 0), so the decrease implies invariance"}
     for i in range(p.m):
-        if np.isfinite(p.umax[i]):
+        if np.isfinite(p.umax[i]) and not p.umax[i] > 0:
+            notes[f"input_bound[{p.model.inputs[i]}]"] = _box_excludes_zero(p.model, i)
+        elif np.isfinite(p.umax[i]):
             conds.append(Condition("input_bound", p.model.inputs[i], "rho", _input_bound(i),
                                    "[[u_max^2, e_i F Z], [*, Z]] > 0 (3.16c)/(3.13c)"))
     for j in sorted(p.xbar):
+        if not p.xbar[j] > 0:
+            notes[f"state_bound[{p.model.states[j]}]"] = {
+                "status": "violated", "cells": 0, "closed": 0, "open": 0, "worst_bound": None,
+                "reason": f"the bounds of state {p.model.states[j]} (parameter box through (3.8), or "
+                          "[state_bounds]) do not contain 0 in their interior"}
+            continue
         conds.append(Condition("state_bound", p.model.states[j], "rho", _state_bound(j),
                                "1 - Z_jj / xbar_j^2 > 0 (3.16d)/(3.13d)"))
     uncovered = [p.model.parameters[i] for i, s in enumerate(p.sched) if s is None]
@@ -539,7 +564,7 @@ def conditions(p: Problem):
                 continue
             conds.append(Condition("rate_consistency", p.model.parameters[i], "rho", _rate(i),
                                    "d^2 e_j (Phi - I) Z (Phi - I)' e_j' < v_i^2 (Lemma 3.2)", refinable=False))
-        for j in sorted(p.xbar):
+        for j in sorted(j for j in p.xbar if p.xbar[j] > 0):
             conds.append(Condition("successor_bound", p.model.states[j], "rho", _successor(j),
                                    "e_j Phi Z Phi' e_j' < xbar_j^2 (rho(x+) in P)"))
     return conds, notes
@@ -666,7 +691,7 @@ def _evaluate(p: Problem, cond: Condition, lo, hi):
     c = 0.5 * lo + 0.5 * hi
     rad = up(np.maximum(hi - c, c - lo), 4)
     Z = Jet.variables(np.vstack([c, c]), np.vstack([rad, np.zeros_like(rad)]))
-    J = cond.build(Eval(p, Z, cond.layout)).sym()
+    J = cond.build(getattr(p, "evaluator", Eval)(p, Z, cond.layout)).sym()
     bound, upper, split = cell_bounds(J, len(c), rad)
     violated = (upper < 0) & _admissible_centre(p, c, cond.layout)
     return bound, upper, violated, split
@@ -716,19 +741,27 @@ def prove(cert, model, max_cells=200_000, time_budget_s=300.0, progress=None, mi
     conditions: {name: {...}}, open_cells: [...], ...}."""
     say = progress or (lambda s: None)
     budget = _Budget(max_cells, time_budget_s)
-    if getattr(model, "type", None) != "state-space" or cert.get("method") not in ("corollary-3.1", "theorem-3.2"):
-        return _unsupported(f"no proof for method {cert.get('method')!r} (state-space terminal ingredients only)", budget)
+    if getattr(model, "type", None) != "state-space":
+        return _unsupported("prove() covers state-space terminal ingredients (prove_io: input-output, "
+                            "prove_dissipation: Theorem 7.1)", budget)
     try:
         p = Problem(cert, model)
         conds, notes = conditions(p)
-    except Unsupported as exc:
+    except (Unsupported, CertificateError) as exc:
         return _unsupported(str(exc), budget)
+    return run_cells(p, conds, notes, budget, say, min_width, chunk)
+
+
+def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK):
+    """The branch and bound over the cells of P (and V) for a list of Conditions; ``p`` provides
+    P, V, d (and what the conditions' builders read through ``Eval``, or its own evaluator
+    ``p.evaluator(p, z, layout)``).  Returns the report (see the module doc)."""
     states = [_State(cd, 0, *_initial(p, cd.layout)) for cd in conds]
     for s in states:
         s.D = s.lo.shape[1]
     pairs = any(s.cond.layout == "pair" for s in states)
     say(f"proof: {len(conds)} conditions on P{' x V (rate pairs)' if pairs else ''}; "
-        f"budget {max_cells} cells, {time_budget_s:.0f} s")
+        f"budget {budget.max_cells} cells, {budget.time_budget_s:.0f} s")
     it = 0
     while any(len(s.lo) for s in states):
         it += 1

@@ -32,7 +32,9 @@ invariance      condition 2, (3.14):  W(rho) - Phi' W(rho+drho) Phi >= 0;  margi
                 sublevel set of a decreasing V, Q + F'RF >= 0) and reported as such.
 input_bound     condition 5, (3.13c)/(3.16c):  F_i Z F_i' <= u_max,i^2  (Z = alpha Y);
                 margin = 1 - sqrt(F_i Z F_i') / u_max,i = 1 - max_{x in X(rho)} |u_i| / u_max,i
-                (Lemma 3.2).  The model's bounds (Remark 3.6) are used, not the certificate's.
+                (Lemma 3.2), u_max,i = min(hi_i, -lo_i) of the model's actual box [lo_i, hi_i]
+                (a box that does not contain 0 strictly fails, with the reason); the
+                certificate's recorded bounds are not used.
 state_bound     condition 6 via (3.8), (3.13d)/(3.16d):  Z_jj <= xbar_j^2 for the scheduled states;
                 margin = 1 - sqrt(Z_jj) / xbar_j.
 containment     condition 6 for every parameter, sampled: x in X(rho) (grid rho, boundary and
@@ -209,11 +211,12 @@ def pair_margins(ing, model, pts, at, rho_next, idx):
 def bound_margins(ing, model, at):
     """Input (condition 5) and state (condition 6 via (3.8)) margins at the grid points."""
     Z = at["Z"]
-    umax = model.symmetric_input_bounds()
+    umax = input_room(model)
     q = np.einsum("kin,knl,kil->ki", at["F"], Z, at["F"])        # F_i Z F_i'
     bounded = np.flatnonzero(np.isfinite(umax))
     with np.errstate(divide="ignore", invalid="ignore"):
         inp = 1 - np.sqrt(np.maximum(q[:, bounded], 0)) / umax[bounded]
+    inp = np.where(umax[bounded] > 0, inp, -np.inf)               # the box excludes u = 0
     xbar = model.scheduled_state_bounds()
     states = sorted(xbar)
     zjj = Z[:, states, states] if states else np.zeros((len(Z), 0))
@@ -225,6 +228,21 @@ def bound_margins(ing, model, at):
     inp = np.where(okp[:, None], inp, -np.inf)
     stb = np.where(okp[:, None], stb, -np.inf)
     return inp, bounded, stb, states, xb
+
+
+def input_room(model):
+    """min(hi_i, -lo_i) per input: the terminal set is symmetric about 0, so u_i = F_i x ranges
+    over [-s, s], s = sqrt(F_i Z F_i') (Lemma 3.2), which lies in [lo_i, hi_i] iff s <= hi_i and
+    s <= -lo_i.  Not positive when the box does not contain 0 in its interior."""
+    lo, hi = np.asarray(model.input_bounds, float).T
+    return np.minimum(hi, -lo)
+
+
+def _excluded_inputs(model):
+    room = input_room(model)
+    return [f"input_bounds.{model.inputs[i]} = [{model.input_bounds[i, 0]:g}, {model.input_bounds[i, 1]:g}] "
+            "does not contain 0 in its interior: no terminal set around the origin satisfies it"
+            for i in np.flatnonzero(np.isfinite(room) & ~(room > 0))]
 
 
 def grid_values(ing, model, pts):
@@ -304,7 +322,9 @@ def verify(cert, model, grid=None, tol=TOL, strict=False, closed_loop=True, clos
     ni = max(1, len(ins))
     cond["input_bound"] = condition(
         inp, lambda k: {"rho": pts[k // ni].tolist(), "input": model.inputs[ins[k % ni]]}, rule(tol, strict),
-        definition="1 - sqrt(F_i Z F_i')/u_max_i", u_max=model.symmetric_input_bounds().tolist())
+        definition="1 - sqrt(F_i Z F_i')/min(hi_i, -lo_i) (the actual box [lo_i, hi_i])",
+        u_max=input_room(model).tolist(), input_bounds=np.asarray(model.input_bounds, float).tolist(),
+        **({"reason": "; ".join(_excluded_inputs(model))} if _excluded_inputs(model) else {}))
     ns = max(1, len(sts))
     cond["state_bound"] = condition(
         stb, lambda k: {"rho": pts[k // ns].tolist(), "state": model.states[sts[k % ns]]}, rule(tol, strict),

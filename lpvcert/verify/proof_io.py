@@ -1,0 +1,385 @@
+"""A proof, over the whole parameter box, of the conditions of Theorem 5.1 (and of its tracking
+variant (5.19) over the reference set), on the latent state (5.14); numpy, scipy, sympy only.
+
+``prove_io(cert, model, tracking=None, max_cells=..., time_budget_s=..., progress=None) -> report``
+
+The same cells, interval jets, vertex linearization and Weyl bound as lpvcert.verify.proof (its
+:func:`~lpvcert.verify.proof.run_cells` runs the branch and bound; the report has the same
+format, status "proven" | "sampled").  Y is constant (Theorem 5.1), so no rate pairs are needed.
+With K = X(rho) Y^-1, W = alpha Y and A_hat(rho) = [A0^-1 [A_1 .. A_ndy B_1 .. B_ndu]; shift]
+(lpvcert.model.io), each condition is a matrix that is positive definite iff it holds strictly:
+
+positivity       S Y S' > 0; alpha > 0.
+decrease         (5.18b): P - Phi'P Phi - C_y'QC_y - C_u'RC_u > 0, Phi = A_hat + B_hat K, as
+                 [[Y + Y C_y'E_q C_y Y + Y C_u'E_r C_u Y, *, *, *], [T (A_hat Y + B_hat X), T Y T', *, *],
+                  [L_q C_y Y, 0, I, *], [L_r C_u Y, 0, 0, I]] > 0  (congruence diag(S, S_2, I, I)),
+                 T = diag(C_0 A0(rho), I): the row congruence with T removes A0^-1 (no interval
+                 inverse), C_0 = A0(centre)^-1 a float matrix; a singular T would make the
+                 matrix singular, so the proof also proves T (and A0) invertible on the cell.
+input_bound      (5.18c)/(5.19a): [[ubar_i^2/alpha, X_i], [X_i', Y]] > 0  (max_x |K_i x| < ubar_i).
+parameter_bound  (5.18d)/(5.19b): rhobar_j^2 - alpha c'Y c > 0 for rho_j = c x + d (every lag).
+past_input_bound (5.18e)/(5.19c): ubar_i^2 - alpha Y_jj > 0 for every past input and lag.
+reference_set    tracking: over the cells of R, u_s(r) and rho_s(r) keep the room ubar, rhobar
+                 to the actual boxes: hi - u_s,i(r) - ubar_i > 0, u_s,i(r) - lo_i - ubar_i > 0,
+                 likewise rho_s (covered when varrho reads past outputs only and
+                 sum_j B_j = I, so u_s = (A0 - sum_i A_i)(rho_s) r exactly).
+
+ubar, rhobar: regulation the room min(hi, -lo) of the actual input box around u = 0 and the
+room of P around rho_s = varrho(0) (a box that excludes them fails); tracking the certificate's
+recorded tightened bounds (both halves are proven: the ellipsoid conditions with these numbers,
+and the references keep at least this room).  The closed-loop behaviour between the LMIs'
+assumptions and the plant (what (5.19) neglects away from rho_s) stays a sampled check of the
+grid verifier.
+"""
+from __future__ import annotations
+
+import numpy as np
+import sympy as sp
+
+from ..certificate import CertificateError
+from ._interval import Jet, block, const, eye, i_div, i_matmul, i_mul, i_sub, to_is
+from ._interval_expr import ExprJets, MatrixJets, Unsupported
+from .io_terminal import bound_rows, ingredients, selectors
+from .proof import (CHUNK, Condition, _Budget, _scalar, _scaling, _unsupported, factor_psd, run_cells)
+
+
+class _XMatrix:
+    """X(rho) = sum_b x_b(rho) X_b as a jet."""
+
+    def __init__(self, basis, coeffs, syms):
+        self.coeffs = coeffs
+        self.f = ExprJets(basis.exprs, syms)
+
+    def __call__(self, jets):
+        out = None
+        for b, Cb in zip(self.f(jets), self.coeffs):
+            if not np.any(Cb):
+                continue
+            t = b * Jet.constant(Cb)
+            out = t if out is None else out + t
+        return out if out is not None else Jet.constant(np.zeros(self.coeffs.shape[1:]))
+
+
+class IOProblem:
+    """Everything the cells of P share for an input-output certificate."""
+
+    def __init__(self, cert, model, tracking):
+        self.model = model
+        self.ing = ing = ingredients(cert, model, tracking)
+        self.tracking = ing["tracking"]
+        self.d, self.n, self.m, self.l = model.n_rho, model.n, model.m, model.l
+        self.P = np.asarray(model.parameter_set, float).reshape(self.d, 2)
+        self.V = np.zeros((self.d, 2))
+        self.constant = True
+        self.evaluator = _IOEval
+        syms = model.rho_symbols
+        A0 = model.A0_expr if model.A0_expr is not None else sp.eye(model.l)
+        self.fA0 = MatrixJets(A0, syms)
+        self.fAB = MatrixJets(sp.Matrix.hstack(*model.A_exprs, *model.B_exprs), syms)
+        self.fX = _XMatrix(ing["X_basis"], ing["X_coeffs"], syms)
+        self.Y = ing["Y"]
+        self.alpha = float(ing["alpha"])
+        centre = self.P.mean(axis=1)
+        self.C0 = np.linalg.inv(model.A0(centre))
+        Ah, Bh = model.AB(centre)
+        self.shift = Ah[self.l:]                      # the constant rows of A_hat
+        self.Bh = Bh
+        self.Cy, self.Cu = selectors(model)
+        self.Lq, EQ = factor_psd(model.Q)
+        self.Lr, ER = factor_psd(model.R)
+        EQ = Jet(EQ[0][None], EQ[1][None])
+        ER = Jet(ER[0][None], ER[1][None])
+        Yj = Jet.constant(self.Y)
+        self.S = _scaling(self.Y)
+        Sj = Jet.constant(self.S)
+        Cy, Cu = Jet.constant(self.Cy), Jet.constant(self.Cu)
+        self.top = Sj @ (Yj + Yj @ Cy.T @ EQ @ Cy @ Yj + Yj @ Cu.T @ ER @ Cu @ Yj) @ Sj.T
+        T0 = np.eye(self.n)
+        self.S2 = _scaling(T0 @ self.Y @ T0.T)         # T(centre) = I
+        self.LQ = (Jet.constant(self.Lq @ self.Cy) @ Yj @ Sj.T) if self.Lq.shape[0] else None
+        self.LR = (Jet.constant(self.Lr @ self.Cu) @ Yj @ Sj.T) if self.Lr.shape[0] else None
+
+
+class _IOEval:
+    def __init__(self, p, z, layout):
+        self.p = p
+        self.rho = z[:p.d]
+        self._c = {}
+
+    def get(self, key, make):
+        if key not in self._c:
+            self._c[key] = make()
+        return self._c[key]
+
+    def X(self):
+        return self.get("X", lambda: self.p.fX(self.rho))
+
+    def T_top(self):
+        """C_0 A0(rho) (l x l) and C_0 [A_1 .. B_ndu](rho) (l x n)."""
+        p = self.p
+        return self.get("T", lambda: (Jet.constant(p.C0) @ p.fA0(self.rho), Jet.constant(p.C0) @ p.fAB(self.rho)))
+
+
+def _decrease(ev):
+    p = ev.p
+    n, l = p.n, p.l
+    T0, Atop = ev.T_top()
+    Yj, Sj = Jet.constant(p.Y), Jet.constant(p.S)
+    S2 = Jet.constant(p.S2)
+    # T (A_hat Y + B_hat X): top rows C0 [A B] Y (+ T B_hat X, B_hat has no top rows), then the shift
+    X = ev.X()
+    BX = Jet.constant(p.Bh) @ X                                      # (n, n): rows of u(k-1)
+    top_rows = Atop @ Yj + BX[0:l, :]
+    rest = Jet.constant(p.shift) @ Yj + BX[l:n, :]
+    G = block([[top_rows], [rest]])
+    # T Y T' with T = diag(T0, I)
+    Tm = block([[T0, Jet.constant(np.zeros((l, n - l)))], [Jet.constant(np.zeros((n - l, l))), eye(n - l)]])
+    H = S2 @ Tm @ Yj @ Tm.T @ S2.T
+    Gs = S2 @ G @ Sj.T
+    extra = [b for b in (p.LQ, p.LR) if b is not None]
+    k = len(extra)
+    rows = [[p.top, Gs.T] + [b.T for b in extra], [Gs, H] + [None] * k]
+    for i, b in enumerate(extra):
+        rows.append([b, None] + [eye(b.shape[0]) if j == i else None for j in range(k)])
+    return block(rows)
+
+
+def _positivity_Y(ev):
+    S = ev.p.S
+    return Jet.constant(S @ ev.p.Y @ S.T)
+
+
+def _alpha(ev):
+    return Jet.constant(np.array([[ev.p.alpha]]))
+
+
+def _input(i, ubar):
+    def build(ev):
+        p = ev.p
+        sigma = float(np.sqrt(p.alpha) / ubar)
+        corner = i_div(i_mul(const(sigma * ubar), const(sigma * ubar)), const(p.alpha))
+        off = (ev.X()[i:i + 1, :] @ Jet.constant(p.S.T)) * sigma
+        return block([[_scalar(corner), off], [off.T, Jet.constant(p.S @ p.Y @ p.S.T)]])
+    return build
+
+
+def _row_bound(c, b):
+    """1 - alpha c'Y c / b^2 > 0 (a constant: enclosed with its rounding)."""
+    def build(ev):
+        p = ev.p
+        cy = i_matmul(i_matmul((c[None], np.zeros((1, len(c)))), (p.Y, np.zeros_like(p.Y))),
+                      (c[:, None], np.zeros((len(c), 1))))
+        q = i_div(i_mul(const(p.alpha), cy), i_mul(const(b), const(b)))
+        return Jet.constant(np.ones((1, 1))) - _scalar((np.asarray(q[0]).reshape(1, 1), np.asarray(q[1]).reshape(1, 1)))
+    return build
+
+
+def _violated(reason):
+    return {"status": "violated", "cells": 0, "closed": 0, "open": 0, "worst_bound": None, "reason": reason}
+
+
+def _rooms(p, model):
+    """ubar (m,), rhobar (n_rho,) used by the ellipsoid conditions, and notes."""
+    notes = {}
+    lo_u, hi_u = np.asarray(model.input_bounds, float).T
+    lo_p, hi_p = p.P.T
+    if not p.tracking:
+        ubar = np.minimum(hi_u, -lo_u)
+        sm = model.scheduling_map()
+        d0 = sm[1] if sm is not None else np.zeros(p.d)
+        rhobar = np.array([float(to_is(*i_sub(const(min(hi_p[j] - d0[j], d0[j] - lo_p[j])), const(0.0)))[0])
+                           * (1 - 1e-15) for j in range(p.d)]) if p.d else np.zeros(0)
+        return ubar, rhobar, notes
+    rec = (p.ing["result"].get("bounds") or {})
+    try:
+        ubar = np.asarray(rec["u"], float).reshape(p.m)
+        rhobar = np.asarray(rec["rho"], float).reshape(p.d)
+    except (KeyError, TypeError, ValueError):
+        raise CertificateError("result.bounds: a tracking certificate records its tightened bounds u, rho") from None
+    if not (np.all(np.isfinite(ubar) | np.isinf(hi_u)) and np.all(np.isfinite(rhobar))):
+        raise CertificateError("result.bounds: not finite")
+    return ubar, rhobar, notes
+
+
+def conditions(p):
+    model = p.model
+    conds, notes = [], {}
+    conds.append(Condition("positivity", "Y", "rho", _positivity_Y, "lambda_min(S Y S') > 0"))
+    conds.append(Condition("positivity", "alpha", "rho", _alpha, "alpha > 0"))
+    conds.append(Condition("decrease", "", "rho", _decrease,
+                           "diag(S,S2,I,I)[[Y+YCy'EqCyY+YCu'ErCuY,*,*,*],[T(A_hat Y+B_hat X),TYT',*,*],[LqCyY,0,I,*],"
+                           "[LrCuY,0,0,I]]diag(S,S2,I,I)' > 0 (5.18b)"))
+    ubar, rhobar, notes = _rooms(p, model)
+    p.ubar, p.rhobar = ubar, rhobar
+    for i in range(p.m):
+        if not np.isfinite(ubar[i]):
+            continue
+        if not ubar[i] > 0:
+            notes[f"input_bound[{model.inputs[i]}]"] = _violated(
+                f"input_bounds.{model.inputs[i]} = [{model.input_bounds[i, 0]:g}, {model.input_bounds[i, 1]:g}] "
+                "leaves no room around the steady input")
+            continue
+        conds.append(Condition("input_bound", model.inputs[i], "rho", _input(i, float(ubar[i])),
+                               "[[ubar^2/alpha, X_i], [X_i', Y]] > 0 (5.18c)/(5.19a)"))
+    rows = bound_rows(model)
+    if rows is None:
+        raise Unsupported("the scheduling is not affine in the latent state: Theorem 5.1 does not apply")
+    for kind, lab, c, j in rows:
+        b = rhobar[j] if kind == "parameter" else ubar[j]
+        name = f"{lab.get('parameter') or lab.get('input')}@{lab['lag']}"
+        if not np.isfinite(b):
+            continue
+        if not b > 0:
+            notes[f"{kind}_bound[{name}]"] = _violated(f"no room around the steady state for {name}")
+            continue
+        conds.append(Condition(f"{kind}_bound", name, "rho", _row_bound(np.asarray(c, float), float(b)),
+                               "1 - alpha c'Yc / bound^2 > 0 " + ("(5.18d)/(5.19b)" if kind == "parameter"
+                                                                  else "(5.18e)/(5.19c)")))
+    return conds, notes
+
+
+# ------------------------------------------------------------------ the reference set (tracking)
+class RefProblem:
+    """Cells of R for the tracking conditions: u_s(r), rho_s(r) keep the room ubar, rhobar."""
+
+    def __init__(self, p, model):
+        self.model = model
+        R = np.asarray(model.reference_set, float)
+        self.P = R.reshape(model.l, 2)
+        self.d = model.l
+        self.V = np.zeros((self.d, 2))
+        self.constant = True
+        self.evaluator = _RefEval
+        sm = model.scheduling_map()
+        if sm is None:
+            raise Unsupported("the scheduling is not affine in the latent state")
+        C, d0 = sm
+        l, ny = model.l, model.l * model.ndy
+        if np.any(C[:, ny:]):
+            raise Unsupported("the scheduling reads past inputs: u_s is a fixed point, not enclosed")
+        if sp.simplify(sum(model.B_exprs, sp.zeros(l, model.m)) - sp.eye(l)) != sp.zeros(l, model.m):
+            raise Unsupported("sum_j B_j is not the identity: u_s = v(r) needs an interval solve")
+        self.Cr = sum(C[:, k * l:(k + 1) * l] for k in range(model.ndy))    # rho_s = Cr r + d0
+        self.d0 = d0
+        syms = model.rho_symbols
+        A0 = model.A0_expr if model.A0_expr is not None else sp.eye(l)
+        self.fH = MatrixJets(A0 - sum(model.A_exprs, sp.zeros(l, l)), syms)
+        self.ubar, self.rhobar = p.ubar, p.rhobar
+
+
+class _RefEval:
+    def __init__(self, q, z, layout):
+        self.q = q
+        self.r = z[:q.d]
+        self._c = {}
+
+    def rho_s(self):
+        if "rho" not in self._c:
+            q = self.q
+            out = []
+            for j in range(q.Cr.shape[0]):
+                e = Jet.constant(np.array(q.d0[j]))
+                for k in range(q.d):
+                    if q.Cr[j, k]:
+                        e = e + self.r[k] * Jet.constant(np.array(q.Cr[j, k]))
+                out.append(e)
+            self._c["rho"] = out
+        return self._c["rho"]
+
+    def u_s(self):
+        if "u" not in self._c:
+            H = self.q.fH(self.rho_s())
+            out = []
+            for i in range(H.shape[0]):
+                e = None
+                for k in range(self.q.d):
+                    t = H[i:i + 1, k:k + 1] * _as11(self.r[k])
+                    e = t if e is None else e + t
+                out.append(e)
+            self._c["u"] = out
+        return self._c["u"]
+
+
+def _as11(j):
+    """A scalar jet as a 1x1 matrix jet."""
+    gm = None if j.gm is None else j.gm[..., None, None]
+    gr = None if j.gr is None else j.gr[..., None, None]
+    return Jet(j.m[..., None, None], j.r[..., None, None], gm, gr)
+
+
+def _room(kind, i, upper):
+    """hi - f - bar > 0 (upper) or f - lo - bar > 0 for f = u_s,i or rho_s,i."""
+    def build(ev):
+        q = ev.q
+        if kind == "u":
+            f = ev.u_s()[i]
+            lo, hi = q.model.input_bounds[i]
+            bar = q.ubar[i]
+        else:
+            f = _as11(ev.rho_s()[i])
+            lo, hi = q.model.parameter_set[i]
+            bar = q.rhobar[i]
+        if upper:
+            return Jet.constant(np.array([[hi - bar]]), np.array([[abs(hi - bar) * 4e-16]])) - f
+        return f - Jet.constant(np.array([[lo + bar]]), np.array([[abs(lo + bar) * 4e-16]]))
+    return build
+
+
+def _reference_conditions(q):
+    conds = []
+    for i in range(q.model.m):
+        if np.isfinite(q.ubar[i]):
+            for up_ in (True, False):
+                conds.append(Condition("reference_set", f"u_s[{q.model.inputs[i]}]{'<' if up_ else '>'}",
+                                       "rho", _room("u", i, up_), "u_s(r) keeps ubar to the input box (5.19a)"))
+    for j in range(q.model.n_rho):
+        for up_ in (True, False):
+            conds.append(Condition("reference_set", f"rho_s[{q.model.parameters[j]}]{'<' if up_ else '>'}",
+                                   "rho", _room("rho", j, up_), "rho_s(r) keeps rhobar to P (5.19b)"))
+    return conds
+
+
+# ------------------------------------------------------------------ entry point
+def prove_io(cert, model, tracking=None, max_cells=200_000, time_budget_s=300.0, progress=None, min_width=1e-9,
+             chunk=CHUNK, **options):
+    """Prove a Theorem 5.1 certificate (``tracking``: the (5.19) variant; None reads it from the
+    result) on the whole parameter box and, for tracking, the reference set (module doc)."""
+    if options:
+        raise TypeError(f"prove_io: unknown option(s) {', '.join(sorted(options))}")
+    say = progress or (lambda s: None)
+    budget = _Budget(max_cells, time_budget_s)
+    if getattr(model, "type", None) != "input-output":
+        return _unsupported("prove_io covers input-output models", budget)
+    try:
+        p = IOProblem(cert, model, tracking)
+        conds, notes = conditions(p)
+    except (Unsupported, CertificateError, np.linalg.LinAlgError) as exc:
+        return _unsupported(str(exc), budget)
+    rep = run_cells(p, conds, notes, budget, say, min_width, chunk)
+    rep["bounds_used"] = {"u_bar": p.ubar.tolist(), "rho_bar": p.rhobar.tolist()}
+    if not p.tracking:
+        return rep
+    try:
+        q = RefProblem(p, model)
+    except Unsupported as exc:
+        rep["conditions"]["reference_set"] = {"status": "not_covered", "cells": 0, "closed": 0, "open": 0,
+                                              "worst_bound": None, "reason": str(exc)}
+        rep["status"] = "sampled"
+        rep["failed"].append("reference_set")
+        return rep
+    rr = run_cells(q, _reference_conditions(q), {}, budget, say, min_width, chunk)
+    rep["conditions"]["reference_set"] = rr["conditions"]["reference_set"]
+    rep["conditions"]["reference_set"]["variables"] = "r"
+    for k in ("closed", "open"):
+        rep[k] += rr[k]
+    rep["cells"] = int(budget.cells)
+    rep["open_cells"] += [dict(c, r=c.pop("rho")) for c in rr["open_cells"]]
+    rep["failed"] += rr["failed"]
+    if rr["status"] != "proven":
+        rep["status"] = "sampled"
+    if rr["worst_bound"] is not None:
+        rep["worst_bound"] = min(rep["worst_bound"], rr["worst_bound"]) if rep["worst_bound"] is not None \
+            else rr["worst_bound"]
+    rep["time_s"] = round(budget.elapsed(), 3)
+    rep["budget"]["exhausted"] = bool(budget.exhausted)
+    return rep
