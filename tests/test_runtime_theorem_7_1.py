@@ -163,8 +163,9 @@ def test_refuses_bounds_that_exclude_zero_and_accepts_asymmetric_bounds_around_z
         return edit
 
     p = forged(tmp_path, raw, bounds(0.02, 0.1), name="b_negative.json")
-    msg = refused("b-negative", DissipativeController.from_certificate, p)
-    assert "do not contain 0" in msg and "b >= 0" in msg
+    # refused already when the certificate's model is loaded (input_bounds must contain 0)
+    msg = refused("certificate", DissipativeController.from_certificate, p)
+    assert "input_bounds.u: [0.02, 0.1] does not contain the equilibrium input 0" in msg
     p = forged(tmp_path, raw, bounds(-0.05, 0.1), name="asymmetric.json")
     ctrl = DissipativeController.from_certificate(p)            # b >= 0 holds: runs
     run = simulate_theorem_7_1(None, [0.02, 0.0], 40, controller=ctrl)
