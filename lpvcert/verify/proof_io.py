@@ -355,21 +355,24 @@ def prove_io(cert, model, tracking=None, max_cells=200_000, time_budget_s=300.0,
         conds, notes = conditions(p)
     except (Unsupported, CertificateError, np.linalg.LinAlgError) as exc:
         return _unsupported(str(exc), budget)
+    rr, ref_note = None, None
+    if p.tracking:                        # the reference set first: cheap, and not starved by the decrease
+        try:
+            q = RefProblem(p, model)
+            rr = run_cells(q, _reference_conditions(q), {}, budget, say, min_width, chunk)
+        except Unsupported as exc:
+            ref_note = str(exc)
     rep = run_cells(p, conds, notes, budget, say, min_width, chunk)
     rep["bounds_used"] = {"u_bar": p.ubar.tolist(), "rho_bar": p.rhobar.tolist()}
     if not p.tracking:
         return rep
-    try:
-        q = RefProblem(p, model)
-    except Unsupported as exc:
+    if rr is None:
         rep["conditions"]["reference_set"] = {"status": "not_covered", "cells": 0, "closed": 0, "open": 0,
-                                              "worst_bound": None, "reason": str(exc)}
+                                              "worst_bound": None, "reason": ref_note}
         rep["status"] = "sampled"
         rep["failed"].append("reference_set")
         return rep
-    rr = run_cells(q, _reference_conditions(q), {}, budget, say, min_width, chunk)
-    rep["conditions"]["reference_set"] = rr["conditions"]["reference_set"]
-    rep["conditions"]["reference_set"]["variables"] = "r"
+    rep["conditions"]["reference_set"] = dict(rr["conditions"]["reference_set"], variables="r")
     for k in ("closed", "open"):
         rep[k] += rr[k]
     rep["cells"] = int(budget.cells)
