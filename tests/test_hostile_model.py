@@ -108,6 +108,16 @@ def test_exponentially_growing_definitions_are_refused_by_the_expanded_size():
     assert e.value == 6 * 2 ** first - 5 and e.limit == E.MAX_EXPR_NODES
 
 
+def test_total_size_of_a_matrix_is_bounded():
+    s = ex32()
+    s["definitions"]["d0"] = "rho1"
+    for i in range(1, 11):
+        s["definitions"][f"d{i}"] = f"d{i - 1}*rho1 + d{i - 1}*rho2"
+    s["matrices"]["A"] = [["d10", "d10"], ["d10", "d10"]]     # 4 x (6 * 2**10 - 5) nodes
+    e = refused(s)
+    assert e.field == "matrices.A" and e.value == 4 * (6 * 2 ** 10 - 5) and e.limit == E.MAX_MATRIX_NODES
+
+
 def test_3000_chained_definitions_resolve_in_linear_time():
     s = ex32()
     s["definitions"]["d0"] = "rho1"
@@ -182,6 +192,10 @@ def test_non_utf8_and_toml_syntax_errors_name_the_line(tmp_path):
     with pytest.raises(ModelError) as info:
         load_model(p)
     assert info.value.field == "line 3" and info.value.problem.startswith("not valid TOML")
+    p.write_text('name = "m"\nstates = [\n')
+    with pytest.raises(ModelError) as info:
+        load_model(p)
+    assert info.value.field == "line 3" and "end of document" in info.value.problem
 
 
 @pytest.mark.parametrize("text", ["rho2+" * 3000 + "rho2", "-" * 19990 + "rho2", "(" * 500 + "rho2" + ")" * 500])

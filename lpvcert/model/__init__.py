@@ -88,6 +88,8 @@ def load_model(path):
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         where, msg = _toml_line(exc)
+        if where is None and "end of document" in msg:
+            where = f"line {text.count(chr(10)) + 1}"
         raise ModelError(path, where, f"not valid TOML: {msg}") from None
     except RecursionError:
         raise ModelError(path, None, "not valid TOML: arrays or tables nested too deeply") from None

@@ -17,7 +17,8 @@ limit):
 * numbers: exact numbers at most MAX_NUMBER_BITS bits in numerator and denominator, floats
   finite; powers with a numeric exponent |p| <= MAX_EXPONENT (no ``10**10**10``);
 * the result, after substituting definitions: at most MAX_EXPR_NODES nodes counted as a tree
-  (what printing and lambdify cost) and depth MAX_EXPR_DEPTH, counted on the shared graph
+  (what printing and lambdify cost; MAX_MATRIX_NODES per matrix, MAX_MODEL_NODES per model)
+  and depth MAX_EXPR_DEPTH, counted on the shared graph
   without expanding anything; no complex, infinite or undefined constants (``1/0``,
   ``sqrt(-1)``, ``acos(2)``);
 * definitions: at most MAX_DEFINITIONS, resolved in one topological order, each parsed once.
@@ -34,7 +35,7 @@ import sympy as sp
 
 from .errors import ExpressionError, ResourceLimit, clip, echo
 
-__all__ = ["ExpressionError", "ResourceLimit", "parse_expression", "parse_definitions", "measure",
+__all__ = ["ExpressionError", "ResourceLimit", "parse_expression", "parse_definitions", "measure", "check_total",
            "MatrixFunction", "lambdify_vector", "FUNCTIONS", "CONSTANTS"]
 
 # ---- resource limits (documented in the module docstring; the CLI may cite them)
@@ -43,7 +44,9 @@ MAX_NESTING = 40              # brackets / nested operators / calls in one expre
 MAX_UNARY_RUN = 4             # consecutive unary signs, e.g. '- -x'
 MAX_EXPONENT = 64             # |p| of a numeric exponent
 MAX_NUMBER_BITS = 1100        # bits of an exact number's numerator and denominator (~1e331)
-MAX_EXPR_NODES = 20000        # tree size of an expression after substituting definitions
+MAX_EXPR_NODES = 10000        # tree size of an expression after substituting definitions
+MAX_MATRIX_NODES = 20000      # the same summed over one matrix / table of expressions
+MAX_MODEL_NODES = 50000       # ... and over all expressions of a model (what compiling costs)
 MAX_EXPR_DEPTH = 60           # depth of that tree (printers and lambdify recurse on it)
 MAX_DEFINITIONS = 5000        # entries of one [definitions] table
 
@@ -308,6 +311,15 @@ def measure(expr, where="expression", text=None, memo=None):
             _check_constant(e, where, shown)
         memo[k] = (size, depth, const, e)
     return memo[id(expr)][:2]
+
+
+def check_total(exprs, where, limit=MAX_MATRIX_NODES, limit_name="MAX_MATRIX_NODES"):
+    """Refuse a list of expressions whose tree sizes sum to more than ``limit``."""
+    total = sum(measure(e, where)[0] for e in exprs)
+    if total > limit:
+        raise ResourceLimit(where, f"the expressions have {total} nodes in all after substituting definitions, "
+                            f"the limit is {limit} ({limit_name})", total, limit, limit_name)
+    return total
 
 
 def _check_constant(e, where, shown):

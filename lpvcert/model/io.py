@@ -48,8 +48,8 @@ import sympy as sp
 
 from . import register_model_type
 from .errors import ModelError, ResourceLimit, clip, echo
-from .expr import ExpressionError, MatrixFunction, parse_definitions, parse_expression
-from .statespace import (_box, _check_synthesis, _contains_origin, _names, _numeric_matrix, _symbolic_matrix, _text,
+from .expr import ExpressionError, MatrixFunction, check_total, parse_definitions, parse_expression
+from .statespace import (_box, _check_model_total, _check_synthesis, _contains_origin, _names, _numeric_matrix, _symbolic_matrix, _text,
                          canonical_json, clean_spec, spec_sha256)
 
 IO_KEYS = {"name", "type", "time", "outputs", "inputs", "parameters", "definitions", "matrices",
@@ -115,6 +115,10 @@ def _expr_table(tab, keys, names, src, where, what):
             out.append(parse_expression(tab[k], names, f"{where}.{k}"))
         except ExpressionError as exc:
             raise exc.at(src) from None
+    try:
+        check_total(out, where)
+    except ExpressionError as exc:
+        raise exc.at(src) from None
     return out
 
 
@@ -360,6 +364,7 @@ class IOModel:
         _contains_origin(ubox, inputs, src, "input_bounds", "input")
 
         Q, R, Pc = cls._parse_cost(spec, l, m, src)
+        _check_model_total([e for M in ([A0] if A0 is not None else []) + As + Bs for e in M] + sched, src)
         plant = _parse_plant(spec["nonlinear"], outputs, inputs, Ts_names, src) if "nonlinear" in spec else None
         synth = _check_synthesis(spec.get("synthesis", {}), src)
 

@@ -17,7 +17,8 @@ import numpy as np
 import sympy as sp
 
 from .errors import ModelError, ResourceLimit, clip, echo
-from .expr import CONSTANTS, FUNCTIONS, ExpressionError, MatrixFunction, parse_definitions, parse_expression
+from .expr import (MAX_MODEL_NODES, ExpressionError, MatrixFunction, check_total, parse_definitions,
+                   parse_expression)
 
 SS_KEYS = {"name", "type", "time", "states", "inputs", "outputs", "parameters", "definitions",
            "matrices", "scheduling", "parameter_set", "rate_set", "input_bounds", "state_bounds",
@@ -192,6 +193,10 @@ def _symbolic_matrix(v, names, src, where, shape, memo=None):
             rows.append([parse_expression(e, names, f"{where}[{i + 1}][{j + 1}]") for j, e in enumerate(row)])
         except ExpressionError as exc:
             raise exc.at(src) from None
+    try:
+        check_total([e for r in rows for e in r], where)
+    except ExpressionError as exc:
+        raise exc.at(src) from None
     return sp.Matrix(rows)
 
 
@@ -229,6 +234,13 @@ def _check_synthesis(synth, src):
         elif isinstance(v, dict) or (isinstance(v, list) and any(isinstance(a, (dict, list)) for a in v)):
             raise ModelError(src, f, "must be a number, a string or a list of them")
     return dict(synth)
+
+
+def _check_model_total(exprs, src):
+    try:
+        check_total(exprs, "matrices/scheduling/nonlinear", MAX_MODEL_NODES, "MAX_MODEL_NODES")
+    except ExpressionError as exc:
+        raise exc.at(src) from None
 
 
 def _contains_origin(box, names, src, key, what):
@@ -470,6 +482,7 @@ class StateSpaceModel:
                     rate_set=rset, input_bounds=ubox, state_bounds=xbox, Q=Q, R=R, P_cost=Pc, Ts=Ts,
                     discretization=disc, nonlinear=nonlinear, synthesis_defaults=dict(synth),
                     spec=spec, source=source)
+        _check_model_total(list(A) + list(B) + (list(C) if C is not None else []) + sched + (nonlinear or []), src)
         model._check_numeric(src)
         model._check_equilibrium(src)
         return model
