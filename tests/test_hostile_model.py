@@ -438,3 +438,31 @@ def test_random_model_dicts_load_or_raise_model_error(edits):
             return
     A, B = m.AB(np.zeros((1, m.n_rho)))
     assert np.all(np.isfinite(A)) and np.all(np.isfinite(B))
+
+
+# ------------------------------------------------------------------ through the command line
+def test_cli_synthesize_refuses_a_power_tower_in_one_line(tmp_path, capsys):
+    from lpvcert.cli import main
+    text = (EXAMPLES / "example_3_2.toml").read_text()
+    text = text.replace('a12 = "-2/3 + 0.1*rho2"', 'a12 = "-2/3 + 0.1*rho2"\nzz = "10**10**10"')
+    text = text.replace('A = [["a11", "a12"]', 'A = [["a11 + 1e-30*zz", "a12"]')
+    f = tmp_path / "zz.toml"
+    f.write_text(text)
+    with bounded(5):
+        assert main(["synthesize", str(f), "--out", str(tmp_path / "zz.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"{f}: definitions.zz: '10**10**10': exponent" in err
+    assert not (tmp_path / "zz.json").exists()
+
+
+def test_cli_verify_refuses_a_power_tower_in_a_certificate_basis(tmp_path, capsys):
+    import json
+    from lpvcert.cli import main
+    cert = json.loads((EXAMPLES.parent / "certificates" / "adip.corollary-3.1.affine.json").read_text())
+    cert["result"]["Y"]["basis"][0] = "10**10**10"
+    f = tmp_path / "hostile.json"
+    f.write_text(json.dumps(cert))
+    with bounded(10):
+        assert main(["verify", str(f)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "basis[0]: '10**10**10': exponent" in err
