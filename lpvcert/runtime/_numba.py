@@ -34,15 +34,22 @@ from __future__ import annotations
 
 import numpy as np
 
-try:  # pragma: no cover - optional
+_IMPORT_ERROR = None
+try:  # pragma: no cover - a dependency; the numpy engine runs without it
     import numba
     from numba import njit
-except ImportError:  # pragma: no cover
+except Exception as _exc:  # pragma: no cover - ImportError, or a broken numba/llvmlite install
     numba = None
+    _IMPORT_ERROR = f"{type(_exc).__name__}: {_exc}".splitlines()[0]
 
 
 def numba_available():
     return numba is not None
+
+
+def numba_import_error():
+    """Why numba could not be imported (one line), or None."""
+    return _IMPORT_ERROR
 
 
 if numba is not None:
@@ -228,6 +235,9 @@ if numba is not None:
         sc[3] = np.inf                  # SC_DELTA
         sc[12] = 0.0                    # SC_BUILD
         sc[13] = 0.0                    # SC_SOLVE
+        sc[17] = 0.0                    # SC_TERM
+        sc[18] = 0.0                    # SC_MU
+        iv[19] = 0                      # IV_TERM_ITERS
         if iv[2]:                       # IV_HAVE_PREV
             mm = 0.0
             for r in range(n):
@@ -492,37 +502,160 @@ if numba is not None:
         iv[2] = 1                                    # IV_HAVE_PREV
         iv[3] = 1                                    # IV_HAVE_J
 
+    @njit(cache=True)
+    def _terminal_slope(GN, W, cN, xs, u, act, Uf, idx, z, v, d):
+        """t(u) = d' W d with d = x_N - x_s = c + G u, and its derivative along the multiplier
+        path, dt/dmu = -4 v_F' (H_mu)_FF^-1 v_F with v = G'W d (the box QP's free set F and the
+        upper Cholesky factor Uf of (H_mu)_FF, left by _box_qp).  d: 2 n scratch entries."""
+        n, nv = GN.shape
+        for r in range(n):
+            s = cN[r] - xs[r]
+            for j in range(nv):
+                s += GN[r, j] * u[j]
+            d[r] = s
+        t = 0.0
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += W[r, q] * d[q]
+            d[n + r] = s
+            t += d[r] * s
+        nf = 0
+        for j in range(nv):
+            s = 0.0
+            for r in range(n):
+                s += GN[r, j] * d[n + r]
+            v[j] = s
+            if act[j] == 0:
+                idx[nf] = j
+                nf += 1
+        q = 0.0
+        for k in range(nf):                          # y = Uf^-T v_F, q = ||y||^2
+            s = v[idx[k]]
+            for c in range(k):
+                s -= Uf[c, k] * z[c]
+            z[k] = s / Uf[k, k]
+            q += z[k] * z[k]
+        return t, -4.0 * q
+
+    @njit(cache=True)
+    def _soc_qp(H, g, GN, W, cN, xs, r2, lb, ub, u, act, maxit, Uf, z, idx, jdx, Hm, K, gm, kc, ub_, v, dn):
+        """The QP with the terminal ellipsoid, min 1/2 u'Hu + g'u s.t. lb <= u <= ub and
+        t(u) = (c + G u)' W (c + G u) <= r2 (c = x_N free - x_s, G = G_N), without a conic solver:
+        the constraint is one convex quadratic, so the optimum is the box-QP minimizer of the
+        Lagrangian 1/2 u'(H + 2 mu K)u + (g + 2 mu kc)'u (K = G'WG, kc = G'W c) at the multiplier
+        mu >= 0 with t(u(mu)) = r2 (complementarity; t(u(mu)) is non-increasing in mu).  mu by a
+        safeguarded Newton iteration on the secular function 1/sqrt(t(mu)) - 1/sqrt(r2) (nearly
+        linear, as in trust-region methods) inside a bracket [lo, hi], every box QP warm-started
+        from the previous one (u, act).  On entry u, act, Uf hold the box-QP solution at mu = 0
+        (t > r2).  Returns (ok, mu, box-QP iterations); u is the solution, strictly feasible
+        (t <= r2) at the upper end of the bracket."""
+        n, nv = GN.shape
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += W[r, q] * (cN[q] - xs[q])
+            dn[r] = s                                     # W c
+        for j in range(nv):
+            s = 0.0
+            for r in range(n):
+                s += GN[r, j] * dn[r]
+            kc[j] = s
+        for j in range(nv):                               # K = G'WG (dn: W G[:, j])
+            for r in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += W[r, q] * GN[q, j]
+                dn[r] = s
+            for i in range(j, nv):
+                s = 0.0
+                for r in range(n):
+                    s += GN[r, i] * dn[r]
+                K[i, j] = s
+                K[j, i] = s
+        hmax = 0.0
+        kmax = 0.0
+        for i in range(nv):
+            hmax = max(hmax, abs(H[i, i]))
+            kmax = max(kmax, abs(K[i, i]))
+        if not (kmax > 0.0 and np.isfinite(kmax) and np.isfinite(hmax)):
+            return False, 0.0, 0
+        mu0 = 1e-6 * max(hmax, 1e-300) / kmax
+        rr = np.sqrt(r2)
+        t, dt = _terminal_slope(GN, W, cN, xs, u, act, Uf, idx, z, v, dn)
+        mu = 0.0
+        lo = 0.0
+        hi = np.inf
+        have = False
+        its = 0
+        for k in range(100):
+            cand = np.nan
+            if dt < 0.0 and t > 0.0:
+                st = np.sqrt(t)
+                cand = mu - (1.0 / st - 1.0 / rr) / (-0.5 * dt / (t * st))
+            if have:
+                if not (cand > lo and cand < hi):
+                    cand = 0.5 * (lo + hi)
+            elif not (cand > lo and np.isfinite(cand)):
+                cand = max(4.0 * lo, mu0)
+            mu = cand
+            for i in range(nv):
+                for j in range(nv):
+                    Hm[i, j] = H[i, j] + 2.0 * mu * K[i, j]
+                gm[i] = g[i] + 2.0 * mu * kc[i]
+            status, it = _box_qp(Hm, gm, lb, ub, u, act, maxit, Uf, z, idx, jdx)
+            its += it
+            if status != 0:
+                return False, mu, its
+            t, dt = _terminal_slope(GN, W, cN, xs, u, act, Uf, idx, z, v, dn)
+            if t <= r2:
+                hi = mu
+                have = True
+                for i in range(nv):
+                    ub_[i] = u[i]
+                if t >= r2 * (1.0 - 1e-10):         # (the rounding floor of t is ~1e-11)
+                    break
+            else:
+                lo = mu
+            if have and hi - lo <= 1e-13 * hi:
+                break
+            if not have and mu > 1e30 * mu0:
+                return False, mu, its                    # no point of the box in the set
+        if not have:
+            return False, mu, its
+        for i in range(nv):
+            u[i] = ub_[i]
+        return True, hi, its
+
     # ------------------------------------------------------------------ the clock
-    def _make_clock():
-        """Monotonic seconds inside compiled code (clock_gettime through ctypes), or None."""
-        import ctypes
-        import time as _time
+    # thread CPU time of the calling thread (clock_gettime(CLOCK_THREAD_CPUTIME_ID) bound by
+    # symbol name, so that every function calling it stays cacheable on disk): the one clock
+    # of every timing figure of the runtime (= time.thread_time in Python)
+    _CLOCK_ID = int(getattr(__import__("time"), "CLOCK_THREAD_CPUTIME_ID", 3))
+    _clock_gettime = numba.types.ExternalFunction(
+        "clock_gettime", numba.types.int32(numba.types.int32, numba.types.CPointer(numba.types.int64)))
 
-        try:
-            cg = ctypes.CDLL(None).clock_gettime
-        except (AttributeError, OSError):  # pragma: no cover - not a POSIX libc
-            return None
-        cg.argtypes = [ctypes.c_int, ctypes.c_void_p]
-        cg.restype = ctypes.c_int
-        if ctypes.sizeof(ctypes.c_long) != 8:  # pragma: no cover - struct timespec layout
-            return None
-        clk = int(getattr(_time, "CLOCK_MONOTONIC", 1))
+    @njit(cache=True)
+    def _now(tk):
+        _clock_gettime(_CLOCK_ID, tk.ctypes)
+        return tk[0] + 1e-9 * tk[1]
 
-        @njit
-        def now(tk):
-            cg(clk, tk.ctypes)
-            return tk[0] + 1e-9 * tk[1]
-
-        probe = np.zeros(2, np.int64)
-        t = now(probe)
-        if not (abs(t - _time.monotonic()) < 1.0):  # pragma: no cover - wrong layout or clock
-            return None
-        return now
-
-    @njit
+    @njit(cache=True)
     def _no_clock(tk):
         return 0.0
 
+    def _clock_works():
+        """Is the compiled clock the thread CPU clock of Python (checked once per process)?"""
+        import ctypes
+        import time as _time
+
+        if ctypes.sizeof(ctypes.c_long) != 8:  # pragma: no cover - struct timespec layout
+            return False
+        try:
+            t = _now(np.zeros(2, np.int64))
+        except Exception:  # pragma: no cover - no clock_gettime symbol
+            return False
+        return abs(t - _time.thread_time()) < 0.05
 
 # consistency of the hard-coded workspace indices above with lpvcert.runtime.engine
 from . import engine as _E  # noqa: E402
@@ -533,337 +666,334 @@ assert (_E.IV_IT, _E.IV_L, _E.IV_HAVE_PREV, _E.IV_HAVE_J, _E.IV_USE_SET, _E.IV_H
 assert (_E.SC_C, _E.SC_J, _E.SC_JC, _E.SC_DELTA, _E.SC_TVAL, _E.SC_STAGE, _E.SC_MARGIN, _E.SC_MISMATCH,
         _E.SC_JP, _E.SC_STAGEP, _E.SC_TOL, _E.SC_COST_TOL, _E.SC_BUILD, _E.SC_SOLVE, _E.SC_TBOX,
         _E.SC_ACT_TOL) == tuple(range(16))
+assert (_E.SC_CVIOL, _E.SC_TERM, _E.SC_MU, _E.SC_R2, _E.IV_TERM_ITERS) == (16, 17, 18, 19, 19)
 assert (_E.START, _E.SCHED, _E.BUILD, _E.POST, _E.FINISH, _E.FINISH2) == tuple(range(6))
 assert (_E.DONE, _E.NEED_QP, _E.NEED_SOC, _E.FAIL, _E.NEED_TERM, _E.NEED_TERM_FINISH) == tuple(range(6))
 
 
-def _specialized(n, m):
-    """The hot cores with the state and input dimensions as compile-time constants (the small
-    loops unroll); cached on disk per (n, m)."""
-    key = ("spec", n, m)
-    if key in _CACHE:
-        return _CACHE[key]
+# ---------------------------------------------------------------------- per-model templates
+# Plain functions, never called here: their source is written into the generated module of a
+# model (lpvcert.runtime._numba._kernel_module) with the dimensions n, m, nr, nn as module
+# constants (the small loops unroll), the model's abd1/sched1 and the clock ``now`` as its
+# globals, and compiled there with cache=True, so that a second process loads the whole step
+# kernel from disk.
 
-    @njit(cache=True)
-    def build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG, lam, lamn, M, MA, Ai, Wi):
-        """H, g of (3.7), free = Phi x0, G_N (Gamma too for state constraints), and the cost of
-        the candidate at iteration 0 (its constant c is not needed: costs are evaluated along
-        the rollouts).  Backward: M_i, lam_i, W_i = B_i' M_i, g; forward: the
-        rows of Gamma (two buffers), H[i, :i] = 2 W_i Gamma[i, :i], mirrored."""
-        N = A.shape[0]
-        Nm = N * m
-        for i in range(N):
-            for r in range(n):
-                s = 0.0
-                if i == 0:
-                    for q in range(n):
-                        s += A[0, r, q] * x[q]
-                else:
-                    for q in range(n):
-                        s += A[i, r, q] * free[i - 1, q]
-                free[i, r] = s
+def _tpl_build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG, lam, lamn, M, MA, Ai, Wi):
+    """H, g of (3.7), free = Phi x0, G_N (Gamma too for state constraints), and the cost of
+    the candidate at iteration 0 (its constant c is not needed: costs are evaluated along
+    the rollouts).  Backward: M_i, lam_i, W_i = B_i' M_i, g; forward: the
+    rows of Gamma (two buffers), H[i, :i] = 2 W_i Gamma[i, :i], mirrored."""
+    N = A.shape[0]
+    Nm = N * m
+    for i in range(N):
         for r in range(n):
             s = 0.0
+            if i == 0:
+                for q in range(n):
+                    s += A[0, r, q] * x[q]
+            else:
+                for q in range(n):
+                    s += A[i, r, q] * free[i - 1, q]
+            free[i, r] = s
+    for r in range(n):
+        s = 0.0
+        for q in range(n):
+            M[r, q] = P[r, q]
+            s += P[r, q] * (free[N - 1, q] - xs[q])
+        lam[r] = s
+    for i in range(N - 1, -1, -1):
+        for a in range(m):
+            for c in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += B[i, q, a] * M[q, c]
+                Wb[i, a, c] = s
+            s = 0.0
             for q in range(n):
-                M[r, q] = P[r, q]
-                s += P[r, q] * (free[N - 1, q] - xs[q])
-            lam[r] = s
-        for i in range(N - 1, -1, -1):
-            for a in range(m):
+                s += B[i, q, a] * lam[q]
+            for b in range(m):
+                s -= R[a, b] * us[b]
+            g[i * m + a] = 2.0 * s
+        if i > 0:
+            for r in range(n):
                 for c in range(n):
                     s = 0.0
                     for q in range(n):
-                        s += B[i, q, a] * M[q, c]
-                    Wb[i, a, c] = s
+                        s += M[r, q] * A[i, q, c]
+                    MA[r, c] = s
+            for r in range(n):
+                for c in range(r, n):                # M_{i-1} = Q + A_i' M_i A_i (symmetric)
+                    s = Q[r, c]
+                    for q in range(n):
+                        s += A[i, q, r] * MA[q, c]
+                    M[r, c] = s
+                    M[c, r] = s
                 s = 0.0
                 for q in range(n):
-                    s += B[i, q, a] * lam[q]
-                for b in range(m):
-                    s -= R[a, b] * us[b]
-                g[i * m + a] = 2.0 * s
-            if i > 0:
-                for r in range(n):
-                    for c in range(n):
-                        s = 0.0
-                        for q in range(n):
-                            s += M[r, q] * A[i, q, c]
-                        MA[r, c] = s
-                for r in range(n):
-                    for c in range(r, n):                # M_{i-1} = Q + A_i' M_i A_i (symmetric)
-                        s = Q[r, c]
-                        for q in range(n):
-                            s += A[i, q, r] * MA[q, c]
-                        M[r, c] = s
-                        M[c, r] = s
-                    s = 0.0
-                    for q in range(n):
-                        s += Q[r, q] * (free[i - 1, q] - xs[q]) + A[i, q, r] * lam[q]
-                    lamn[r] = s
-                for r in range(n):
-                    lam[r] = lamn[r]
-        gam = iv[8]                                  # IV_EXTERNAL_QP: Gamma for constraint rows
-        for i in range(N):
-            Gc = GG[i % 2]
-            Gp = GG[(i + 1) % 2]
-            w = i * m
+                    s += Q[r, q] * (free[i - 1, q] - xs[q]) + A[i, q, r] * lam[q]
+                lamn[r] = s
             for r in range(n):
-                for q in range(n):
-                    Ai[r, q] = A[i, r, q]
-            for a in range(m):
-                for r in range(n):
-                    Wi[a, r] = 2.0 * Wb[i, a, r]
-            for c in range(w):                       # Gamma row i = A_i Gamma row i-1
-                for r in range(n):
-                    s = 0.0
-                    for q in range(n):
-                        s += Ai[r, q] * Gp[q, c]
-                    Gc[r, c] = s
-            for r in range(n):
-                for a in range(m):
-                    Gc[r, w + a] = B[i, r, a]
-            for c in range(w + m):                   # H[i, :i+1] = 2 W_i Gamma[i, :i+1]
-                for a in range(m):
-                    s = 0.0
-                    for r in range(n):
-                        s += Wi[a, r] * Gc[r, c]
-                    H[w + a, c] = s
-            for a in range(m):
-                row = w + a
-                for b in range(m):
-                    H[row, w + b] += 2.0 * R[a, b]
-                for c in range(w):
-                    H[c, row] = H[row, c]
-            for a in range(m):                       # the diagonal block exactly symmetric
-                for b in range(a):
-                    h = 0.5 * (H[w + a, w + b] + H[w + b, w + a])
-                    H[w + a, w + b] = h
-                    H[w + b, w + a] = h
-            if gam:
-                for r in range(n):
-                    for c in range(w + m):
-                        Gam[i * n + r, c] = Gc[r, c]
-                    for c in range(w + m, Nm):
-                        Gam[i * n + r, c] = 0.0
-        Gl = GG[(N - 1) % 2]
+                lam[r] = lamn[r]
+    gam = iv[8]                                  # IV_EXTERNAL_QP: Gamma for constraint rows
+    for i in range(N):
+        Gc = GG[i % 2]
+        Gp = GG[(i + 1) % 2]
+        w = i * m
         for r in range(n):
-            for c in range(Nm):
-                GN[r, c] = Gl[r, c]
-        if iv[0] == 0 and iv[2]:                     # iteration 0 with a previous solution
-            sc[2] = _rollout_cost(A, B, x, Uc, xs, us, Q, R, P, lam, lamn)   # SC_JC: the candidate's cost
-            iv[14] = 1                               # IV_HAS_JC
+            for q in range(n):
+                Ai[r, q] = A[i, r, q]
+        for a in range(m):
+            for r in range(n):
+                Wi[a, r] = 2.0 * Wb[i, a, r]
+        for c in range(w):                       # Gamma row i = A_i Gamma row i-1
+            for r in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += Ai[r, q] * Gp[q, c]
+                Gc[r, c] = s
+        for r in range(n):
+            for a in range(m):
+                Gc[r, w + a] = B[i, r, a]
+        for c in range(w + m):                   # H[i, :i+1] = 2 W_i Gamma[i, :i+1]
+            for a in range(m):
+                s = 0.0
+                for r in range(n):
+                    s += Wi[a, r] * Gc[r, c]
+                H[w + a, c] = s
+        for a in range(m):
+            row = w + a
+            for b in range(m):
+                H[row, w + b] += 2.0 * R[a, b]
+            for c in range(w):
+                H[c, row] = H[row, c]
+        for a in range(m):                       # the diagonal block exactly symmetric
+            for b in range(a):
+                h = 0.5 * (H[w + a, w + b] + H[w + b, w + a])
+                H[w + a, w + b] = h
+                H[w + b, w + a] = h
+        if gam:
+            for r in range(n):
+                for c in range(w + m):
+                    Gam[i * n + r, c] = Gc[r, c]
+                for c in range(w + m, Nm):
+                    Gam[i * n + r, c] = 0.0
+    Gl = GG[(N - 1) % 2]
+    for r in range(n):
+        for c in range(Nm):
+            GN[r, c] = Gl[r, c]
+    if iv[0] == 0 and iv[2]:                     # iteration 0 with a previous solution
+        sc[2] = _rollout_cost(A, B, x, Uc, xs, us, Q, R, P, lam, lamn)   # SC_JC: the candidate's cost
+        iv[14] = 1                               # IV_HAS_JC
 
-    @njit(cache=True)
-    def post(iv, sc, x, xs, us, A, B, Q, R, P, Un, U, X, uN, F, ulo, uhi, lb, ub, act, xc, xn):
-        """Accept Un as the iterate: clip, X by rollout, delta = max |X^l - X^{l-1}|, the cost
-        J along X, u_N, the active set.  False if Un (or the rollout) is not finite."""
-        N = A.shape[0]
-        Nm = N * m
-        for j in range(Nm):
-            if not np.isfinite(Un[j]):
-                return False
-            Un[j] = min(max(Un[j], lb[j]), ub[j])    # removes solver-tolerance excursions only
-        delta = 0.0
-        J = 0.0
+def _tpl_post(iv, sc, x, xs, us, A, B, Q, R, P, Un, U, X, uN, F, ulo, uhi, lb, ub, act, xc, xn):
+    """Accept Un as the iterate: clip, X by rollout, delta = max |X^l - X^{l-1}|, the cost
+    J along X, u_N, the active set.  False if Un (or the rollout) is not finite."""
+    N = A.shape[0]
+    Nm = N * m
+    for j in range(Nm):
+        if not np.isfinite(Un[j]):
+            return False
+        Un[j] = min(max(Un[j], lb[j]), ub[j])    # removes solver-tolerance excursions only
+    delta = 0.0
+    J = 0.0
+    for r in range(n):
+        xc[r] = x[r]
+    for i in range(N):
         for r in range(n):
-            xc[r] = x[r]
-        for i in range(N):
-            for r in range(n):
-                dr = xc[r] - xs[r]
-                s = 0.0
-                for q in range(n):
-                    s += Q[r, q] * (xc[q] - xs[q])
-                J += dr * s
-            for a in range(m):
-                da = Un[i * m + a] - us[a]
-                s = 0.0
-                for b in range(m):
-                    s += R[a, b] * (Un[i * m + b] - us[b])
-                J += da * s
-            for r in range(n):
-                s = 0.0
-                for q in range(n):
-                    s += A[i, r, q] * xc[q]
-                for a in range(m):
-                    s += B[i, r, a] * Un[i * m + a]
-                xn[r] = s
-            for r in range(n):
-                delta = max(delta, abs(xn[r] - X[i, r]))
-                X[i, r] = xn[r]
-                xc[r] = xn[r]
-            for a in range(m):
-                U[i, a] = Un[i * m + a]
+            dr = xc[r] - xs[r]
+            s = 0.0
+            for q in range(n):
+                s += Q[r, q] * (xc[q] - xs[q])
+            J += dr * s
+        for a in range(m):
+            da = Un[i * m + a] - us[a]
+            s = 0.0
+            for b in range(m):
+                s += R[a, b] * (Un[i * m + b] - us[b])
+            J += da * s
         for r in range(n):
             s = 0.0
             for q in range(n):
-                s += P[r, q] * (xc[q] - xs[q])
-            J += (xc[r] - xs[r]) * s
-        if not (np.isfinite(delta) and np.isfinite(J)):
-            return False
-        sc[3] = delta                                # SC_DELTA
-        sc[1] = J                                    # SC_J
-        _terminal_input(uN, F, X[N - 1], xs, us, ulo, uhi, iv[6])
-        _act_from(act, Un, lb, ub, sc[15])
-        iv[0] += 1                                   # IV_IT
-        iv[11] = iv[0]                               # IV_USED
-        return True
+                s += A[i, r, q] * xc[q]
+            for a in range(m):
+                s += B[i, r, a] * Un[i * m + a]
+            xn[r] = s
+        for r in range(n):
+            delta = max(delta, abs(xn[r] - X[i, r]))
+            X[i, r] = xn[r]
+            xc[r] = xn[r]
+        for a in range(m):
+            U[i, a] = Un[i * m + a]
+    for r in range(n):
+        s = 0.0
+        for q in range(n):
+            s += P[r, q] * (xc[q] - xs[q])
+        J += (xc[r] - xs[r]) * s
+    if not (np.isfinite(delta) and np.isfinite(J)):
+        return False
+    sc[3] = delta                                # SC_DELTA
+    sc[1] = J                                    # SC_J
+    _terminal_input(uN, F, X[N - 1], xs, us, ulo, uhi, iv[6])
+    _act_from(act, Un, lb, ub, sc[15])
+    iv[0] += 1                                   # IV_IT
+    iv[11] = iv[0]                               # IV_USED
+    return True
 
-    out = _CACHE[key] = (build, post)
-    return out
-
-
-def _make_runner(abd1, sched1, now, n, m, nr, cont, Ts, order):
-    """The per-model step kernel: the state machine of lpvcert.runtime.engine in one call
-    ``run(F, I, O, tk, entry, x) -> snapshot`` on the flat workspace buffers (few arguments: cheap to
-    call).  Compiled per process (it calls the model's generated functions); the cores it
-    calls are cached on disk."""
-    build, post = _specialized(n, m)
-    nn = n * n
-
-    @njit
-    def steps(F, I, O, tk, entry):
-        N = (O[_E.F_U + 1] - O[_E.F_U]) // m
-        Nm = N * m
-        iv = I[:_E.IV_SIZE]
-        act = I[_E.IV_SIZE:_E.IV_SIZE + Nm]
-        idx0 = I[_E.IV_SIZE + Nm:_E.IV_SIZE + 2 * Nm]
-        idx1 = I[_E.IV_SIZE + 2 * Nm:_E.IV_SIZE + 3 * Nm]
-        sc = F[O[_E.F_sc]:O[_E.F_sc] + _E.SC_SIZE]
-        u = F[O[_E.F_u]:O[_E.F_u] + m]
-        U = F[O[_E.F_U]:O[_E.F_U] + Nm].reshape((N, m))
-        X = F[O[_E.F_X]:O[_E.F_X] + N * n].reshape((N, n))
-        rho = F[O[_E.F_rho]:O[_E.F_rho] + (N + 1) * nr].reshape((N + 1, nr))
-        rhoN = F[O[_E.F_rhoN]:O[_E.F_rhoN] + nr]
-        x = F[O[_E.F_x]:O[_E.F_x] + n]
-        xs = F[O[_E.F_xs]:O[_E.F_xs] + n]
-        xN1p = F[O[_E.F_xN1p]:O[_E.F_xN1p] + n]
-        xN1 = F[O[_E.F_xN1]:O[_E.F_xN1] + n]
-        lam = F[O[_E.F_lam]:O[_E.F_lam] + n]
-        lamn = F[O[_E.F_lamn]:O[_E.F_lamn] + n]
-        t1 = F[O[_E.F_t1]:O[_E.F_t1] + n]
-        t2 = F[O[_E.F_t2]:O[_E.F_t2] + n]
-        us = F[O[_E.F_us]:O[_E.F_us] + m]
-        uNp = F[O[_E.F_uNp]:O[_E.F_uNp] + m]
-        uN = F[O[_E.F_uN]:O[_E.F_uN] + m]
-        uNc = F[O[_E.F_uNc]:O[_E.F_uNc] + m]
-        ulo = F[O[_E.F_ulo]:O[_E.F_ulo] + m]
-        uhi = F[O[_E.F_uhi]:O[_E.F_uhi] + m]
-        rhoN1 = F[O[_E.F_rhoN1]:O[_E.F_rhoN1] + nr]
-        rN1p = F[O[_E.F_rN1p]:O[_E.F_rN1p] + nr]
-        P = F[O[_E.F_P]:O[_E.F_P] + nn].reshape((n, n))
-        W = F[O[_E.F_W]:O[_E.F_W] + nn].reshape((n, n))
-        Q = F[O[_E.F_Q]:O[_E.F_Q] + nn].reshape((n, n))
-        AN = F[O[_E.F_AN]:O[_E.F_AN] + nn].reshape((n, n))
-        M = F[O[_E.F_M]:O[_E.F_M] + nn].reshape((n, n))
-        MA = F[O[_E.F_MA]:O[_E.F_MA] + nn].reshape((n, n))
-        Fk = F[O[_E.F_F]:O[_E.F_F] + m * n].reshape((m, n))
-        Ai = F[O[_E.F_Ai]:O[_E.F_Ai] + nn].reshape((n, n))
-        Wi = F[O[_E.F_Wi]:O[_E.F_Wi] + m * n].reshape((m, n))
-        Fc = F[O[_E.F_Fc]:O[_E.F_Fc] + m * n].reshape((m, n))
-        BN = F[O[_E.F_BN]:O[_E.F_BN] + n * m].reshape((n, m))
-        R = F[O[_E.F_R]:O[_E.F_R] + m * m].reshape((m, m))
-        pbox = F[O[_E.F_pbox]:O[_E.F_pbox] + 2 * nr].reshape((nr, 2))
-        g = F[O[_E.F_g]:O[_E.F_g] + Nm]
-        Unew = F[O[_E.F_Unew]:O[_E.F_Unew] + Nm]
-        lb = F[O[_E.F_lb]:O[_E.F_lb] + Nm]
-        ub = F[O[_E.F_ub]:O[_E.F_ub] + Nm]
-        z = F[O[_E.F_z]:O[_E.F_z] + Nm]
-        Up = F[O[_E.F_Up]:O[_E.F_Up] + Nm].reshape((N, m))
-        Uc = F[O[_E.F_Uc]:O[_E.F_Uc] + Nm].reshape((N, m))
-        Xp = F[O[_E.F_Xp]:O[_E.F_Xp] + N * n].reshape((N, n))
-        Xc = F[O[_E.F_Xc]:O[_E.F_Xc] + N * n].reshape((N, n))
-        free = F[O[_E.F_free]:O[_E.F_free] + N * n].reshape((N, n))
-        A = F[O[_E.F_A]:O[_E.F_A] + N * nn].reshape((N, n, n))
-        B = F[O[_E.F_B]:O[_E.F_B] + N * n * m].reshape((N, n, m))
-        Wb = F[O[_E.F_Wb]:O[_E.F_Wb] + N * m * n].reshape((N, m, n))
-        GG = F[O[_E.F_GG]:O[_E.F_GG] + 2 * n * Nm].reshape((2, n, Nm))
-        GN = F[O[_E.F_GN]:O[_E.F_GN] + n * Nm].reshape((n, Nm))
-        H = F[O[_E.F_H]:O[_E.F_H] + Nm * Nm].reshape((Nm, Nm))
-        Lf = F[O[_E.F_Lf]:O[_E.F_Lf] + Nm * Nm].reshape((Nm, Nm))
-        Gam = F[O[_E.F_Gam]:O[_E.F_Gam] + N * n * Nm].reshape((N * n, Nm))
-        if entry == 0:                                           # START
-            _core_start(iv, sc, x, xs, us, Up, Xp, uNp, xN1p, U, X, uN, Uc, Xc, uNc, Fc, ulo, uhi,
-                        lb, ub, act)
-            entry = 1
-        while True:
-            if entry == 1:                                       # SCHED
-                t0 = now(tk)
-                sched1(x, U[0], rho[0])
-                for i in range(1, N):
-                    sched1(X[i - 1], U[i], rho[i])
-                sched1(X[N - 1], uN, rho[N])
-                sc[12] += now(tk) - t0
-                if iv[7] == 0:                                   # terminal not constant
-                    return 4                                     # NEED_TERM
-                entry = 2
-            if entry == 2:                                       # BUILD (+ QP)
-                t0 = now(tk)
-                for i in range(N):
-                    abd1(rho[i], A[i], B[i])
-                build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG,
-                      lam, lamn, M, MA, Ai, Wi)
-                t3 = now(tk)
-                sc[12] += t3 - t0
-                iv[12] = 0                                       # IV_ACTIVE
-                if iv[8]:                                        # IV_EXTERNAL_QP
-                    return 1                                     # NEED_QP
-                for j in range(Nm):
-                    Unew[j] = U[j // m, j % m]
-                status, its = _box_qp(H, g, lb, ub, Unew, act, iv[9], Lf, z, idx0, idx1)
-                iv[10] += its
-                iv[16] = status
-                if status != 0:
-                    sc[13] += now(tk) - t3
-                    return 1                                     # NEED_QP (the external solver)
-                if iv[4]:                                        # IV_USE_SET: x_N in X(rho_N)?
-                    tv = _terminal_value(free, GN, Unew, xs, W, t1)
-                    sc[14] = tv
-                    if not (tv <= 1.0):
-                        sc[13] += now(tk) - t3
-                        return 2                                 # NEED_SOC
+def _tpl_steps(F, I, O, tk, entry):
+    N = (O[_E.F_U + 1] - O[_E.F_U]) // m
+    Nm = N * m
+    iv = I[:_E.IV_SIZE]
+    act = I[_E.IV_SIZE:_E.IV_SIZE + Nm]
+    idx0 = I[_E.IV_SIZE + Nm:_E.IV_SIZE + 2 * Nm]
+    idx1 = I[_E.IV_SIZE + 2 * Nm:_E.IV_SIZE + 3 * Nm]
+    sc = F[O[_E.F_sc]:O[_E.F_sc] + _E.SC_SIZE]
+    u = F[O[_E.F_u]:O[_E.F_u] + m]
+    U = F[O[_E.F_U]:O[_E.F_U] + Nm].reshape((N, m))
+    X = F[O[_E.F_X]:O[_E.F_X] + N * n].reshape((N, n))
+    rho = F[O[_E.F_rho]:O[_E.F_rho] + (N + 1) * nr].reshape((N + 1, nr))
+    rhoN = F[O[_E.F_rhoN]:O[_E.F_rhoN] + nr]
+    x = F[O[_E.F_x]:O[_E.F_x] + n]
+    xs = F[O[_E.F_xs]:O[_E.F_xs] + n]
+    xN1p = F[O[_E.F_xN1p]:O[_E.F_xN1p] + n]
+    xN1 = F[O[_E.F_xN1]:O[_E.F_xN1] + n]
+    lam = F[O[_E.F_lam]:O[_E.F_lam] + n]
+    lamn = F[O[_E.F_lamn]:O[_E.F_lamn] + n]
+    t1 = F[O[_E.F_t1]:O[_E.F_t1] + n]
+    t2 = F[O[_E.F_t2]:O[_E.F_t2] + n]
+    us = F[O[_E.F_us]:O[_E.F_us] + m]
+    uNp = F[O[_E.F_uNp]:O[_E.F_uNp] + m]
+    uN = F[O[_E.F_uN]:O[_E.F_uN] + m]
+    uNc = F[O[_E.F_uNc]:O[_E.F_uNc] + m]
+    ulo = F[O[_E.F_ulo]:O[_E.F_ulo] + m]
+    uhi = F[O[_E.F_uhi]:O[_E.F_uhi] + m]
+    rhoN1 = F[O[_E.F_rhoN1]:O[_E.F_rhoN1] + nr]
+    rN1p = F[O[_E.F_rN1p]:O[_E.F_rN1p] + nr]
+    P = F[O[_E.F_P]:O[_E.F_P] + nn].reshape((n, n))
+    W = F[O[_E.F_W]:O[_E.F_W] + nn].reshape((n, n))
+    Q = F[O[_E.F_Q]:O[_E.F_Q] + nn].reshape((n, n))
+    AN = F[O[_E.F_AN]:O[_E.F_AN] + nn].reshape((n, n))
+    M = F[O[_E.F_M]:O[_E.F_M] + nn].reshape((n, n))
+    MA = F[O[_E.F_MA]:O[_E.F_MA] + nn].reshape((n, n))
+    Fk = F[O[_E.F_F]:O[_E.F_F] + m * n].reshape((m, n))
+    Ai = F[O[_E.F_Ai]:O[_E.F_Ai] + nn].reshape((n, n))
+    Wi = F[O[_E.F_Wi]:O[_E.F_Wi] + m * n].reshape((m, n))
+    Fc = F[O[_E.F_Fc]:O[_E.F_Fc] + m * n].reshape((m, n))
+    BN = F[O[_E.F_BN]:O[_E.F_BN] + n * m].reshape((n, m))
+    R = F[O[_E.F_R]:O[_E.F_R] + m * m].reshape((m, m))
+    pbox = F[O[_E.F_pbox]:O[_E.F_pbox] + 2 * nr].reshape((nr, 2))
+    g = F[O[_E.F_g]:O[_E.F_g] + Nm]
+    Unew = F[O[_E.F_Unew]:O[_E.F_Unew] + Nm]
+    lb = F[O[_E.F_lb]:O[_E.F_lb] + Nm]
+    ub = F[O[_E.F_ub]:O[_E.F_ub] + Nm]
+    z = F[O[_E.F_z]:O[_E.F_z] + Nm]
+    Up = F[O[_E.F_Up]:O[_E.F_Up] + Nm].reshape((N, m))
+    Uc = F[O[_E.F_Uc]:O[_E.F_Uc] + Nm].reshape((N, m))
+    Xp = F[O[_E.F_Xp]:O[_E.F_Xp] + N * n].reshape((N, n))
+    Xc = F[O[_E.F_Xc]:O[_E.F_Xc] + N * n].reshape((N, n))
+    free = F[O[_E.F_free]:O[_E.F_free] + N * n].reshape((N, n))
+    A = F[O[_E.F_A]:O[_E.F_A] + N * nn].reshape((N, n, n))
+    B = F[O[_E.F_B]:O[_E.F_B] + N * n * m].reshape((N, n, m))
+    Wb = F[O[_E.F_Wb]:O[_E.F_Wb] + N * m * n].reshape((N, m, n))
+    GG = F[O[_E.F_GG]:O[_E.F_GG] + 2 * n * Nm].reshape((2, n, Nm))
+    GN = F[O[_E.F_GN]:O[_E.F_GN] + n * Nm].reshape((n, Nm))
+    H = F[O[_E.F_H]:O[_E.F_H] + Nm * Nm].reshape((Nm, Nm))
+    Lf = F[O[_E.F_Lf]:O[_E.F_Lf] + Nm * Nm].reshape((Nm, Nm))
+    Gam = F[O[_E.F_Gam]:O[_E.F_Gam] + N * n * Nm].reshape((N * n, Nm))
+    Hm = F[O[_E.F_Hm]:O[_E.F_Hm] + Nm * Nm].reshape((Nm, Nm))
+    Km = F[O[_E.F_Km]:O[_E.F_Km] + Nm * Nm].reshape((Nm, Nm))
+    gm = F[O[_E.F_gm]:O[_E.F_gm] + Nm]
+    kc = F[O[_E.F_kc]:O[_E.F_kc] + Nm]
+    Ub = F[O[_E.F_Ub]:O[_E.F_Ub] + Nm]
+    vn = F[O[_E.F_vn]:O[_E.F_vn] + Nm]
+    dn = F[O[_E.F_dn]:O[_E.F_dn] + 2 * n]
+    if entry == 0:                                           # START
+        _core_start(iv, sc, x, xs, us, Up, Xp, uNp, xN1p, U, X, uN, Uc, Xc, uNc, Fc, ulo, uhi,
+                    lb, ub, act)
+        entry = 1
+    while True:
+        if entry == 1:                                       # SCHED
+            t0 = now(tk)
+            sched1(x, U[0], rho[0])
+            for i in range(1, N):
+                sched1(X[i - 1], U[i], rho[i])
+            sched1(X[N - 1], uN, rho[N])
+            sc[12] += now(tk) - t0
+            if iv[7] == 0:                                   # terminal not constant
+                return 4                                     # NEED_TERM
+            entry = 2
+        if entry == 2:                                       # BUILD (+ QP)
+            t0 = now(tk)
+            for i in range(N):
+                abd1(rho[i], A[i], B[i])
+            build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG,
+                  lam, lamn, M, MA, Ai, Wi)
+            t3 = now(tk)
+            sc[12] += t3 - t0
+            iv[12] = 0                                       # IV_ACTIVE
+            if iv[8]:                                        # IV_EXTERNAL_QP
+                return 1                                     # NEED_QP
+            for j in range(Nm):
+                Unew[j] = U[j // m, j % m]
+            status, its = _box_qp(H, g, lb, ub, Unew, act, iv[9], Lf, z, idx0, idx1)
+            iv[10] += its
+            iv[16] = status
+            if status != 0:
                 sc[13] += now(tk) - t3
-                entry = 3
-            if entry == 3:                                       # POST
-                if not post(iv, sc, x, xs, us, A, B, Q, R, P, Unew, U, X, uN, Fk, ulo, uhi, lb, ub,
-                            act, t1, t2):
-                    return 3                                     # FAIL
-                if sc[3] <= sc[10] or iv[0] >= iv[1]:
-                    entry = 4
-                else:
-                    entry = 1
-                    continue
-            if entry == 4:                                       # FINISH
-                sched1(X[N - 1], uN, rhoN)
-                if iv[7] == 0:
-                    return 5                                     # NEED_TERM_FINISH
-                entry = 5
-            if entry == 5:
-                abd1(rhoN, AN, BN)
-                _core_tail(AN, BN, X[N - 1], uN, xN1)
-                sched1(xN1, uN, rhoN1)
-                _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rhoN, rhoN1, pbox, Q, R,
-                             Up, Xp, uNp, xN1p, rN1p, ulo, uhi, t1)
-                return 0                                         # DONE
-            return 3
+                return 1                                     # NEED_QP (the external solver)
+            t4 = now(tk)
+            sc[13] += t4 - t3
+            if iv[4]:                                        # IV_USE_SET: x_N in X(rho_N)?
+                tv = _terminal_value(free, GN, Unew, xs, W, t1)
+                sc[14] = tv
+                if not (tv <= 1.0):                          # active: the exact terminal QP
+                    ok, mu, its = _soc_qp(H, g, GN, W, free[N - 1], xs, sc[19], lb, ub, Unew, act, iv[9],
+                                          Lf, z, idx0, idx1, Hm, Km, gm, kc, Ub, vn, dn)
+                    iv[19] += its
+                    sc[18] = mu
+                    sc[17] += now(tk) - t4
+                    if not ok:
+                        return 2                             # NEED_SOC (the conic solver)
+                    iv[12] = 1                               # IV_ACTIVE
+            entry = 3
+        if entry == 3:                                       # POST
+            if not post(iv, sc, x, xs, us, A, B, Q, R, P, Unew, U, X, uN, Fk, ulo, uhi, lb, ub,
+                        act, t1, t2):
+                return 3                                     # FAIL
+            if sc[3] <= sc[10] or iv[0] >= iv[1]:
+                entry = 4
+            else:
+                entry = 1
+                continue
+        if entry == 4:                                       # FINISH
+            sched1(X[N - 1], uN, rhoN)
+            if iv[7] == 0:
+                return 5                                     # NEED_TERM_FINISH
+            entry = 5
+        if entry == 5:
+            abd1(rhoN, AN, BN)
+            _core_tail(AN, BN, X[N - 1], uN, xN1)
+            sched1(xN1, uN, rhoN1)
+            _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rhoN, rhoN1, pbox, Q, R,
+                         Up, Xp, uNp, xN1p, rN1p, ulo, uhi, t1)
+            return 0                                         # DONE
+        return 3
 
-    @njit
-    def run(F, I, O, tk, entry, x):
-        """One step from ``entry`` (x: the measured state, used at START); returns a new array:
-        the step's result (F[:O[N_RESULT]]), the integer state iv (as floats), the code."""
-        if entry == 0:
-            o = O[_E.F_x]
-            for r in range(n):
-                F[o + r] = x[r]
-        code = steps(F, I, O, tk, entry)
-        nres = O[_E.N_RESULT]
-        snap = np.empty(nres + _E.IV_SIZE + 1)
-        for j in range(nres):
-            snap[j] = F[j]
-        for j in range(_E.IV_SIZE):
-            snap[nres + j] = I[j]
-        snap[nres + _E.IV_SIZE] = code
-        return snap
-
-    return run
+def _tpl_run(F, I, O, tk, entry, x):
+    """One step from ``entry`` (x: the measured state, used at START); returns a new array:
+    the step's result (F[:O[N_RESULT]]), the integer state iv (as floats), the code."""
+    if entry == 0:
+        o = O[_E.F_x]
+        for r in range(n):
+            F[o + r] = x[r]
+    code = steps(F, I, O, tk, entry)
+    nres = O[_E.N_RESULT]
+    snap = np.empty(nres + _E.IV_SIZE + 1)
+    for j in range(nres):
+        snap[j] = F[j]
+    for j in range(_E.IV_SIZE):
+        snap[nres + j] = I[j]
+    snap[nres + _E.IV_SIZE] = code
+    return snap
 
 
 # ---------------------------------------------------------------------- model functions
@@ -1006,16 +1136,6 @@ def _compile_point(name, groups, entries):
     return njit(ns[name])
 
 
-def _compile_discretized(model, cont, Ts, order):
-    import sympy
-
-    src = _discretized_source("_abd1", [str(s) for s in model.rho_symbols], model.A_expr, model.B_expr,
-                              cont, Ts, order, sympy)
-    ns = {"numpy": np, "_lpv_sincq": _lpv_sincq}
-    exec(compile(src, "<lpvcert-numba _abd1>", "exec"), ns)
-    return njit(ns["_abd1"])
-
-
 def _rows_ab(f1):
     """Vectorized form of the one-point discretized model: rho (K, n_rho) -> A, B."""
     @njit
@@ -1025,15 +1145,7 @@ def _rows_ab(f1):
     return rows
 
 
-def _rows2(f1):
-    @njit
-    def rows(X, U, out):
-        for k in range(X.shape[0]):
-            f1(X[k], U[k], out[k])
-    return rows
-
-
-@(njit if numba is not None else (lambda f: f))
+@(njit(cache=True) if numba is not None else (lambda f: f))
 def _sched_none(x, u, out):  # pragma: no cover - models without scheduling
     return 0
 
@@ -1047,10 +1159,143 @@ def _c(a):
         else np.ascontiguousarray(a, dtype=np.float64)
 
 
+# ---------------------------------------------------------------------- the generated module
+_CORES = ("_core_start", "_box_qp", "_soc_qp", "_terminal_value", "_core_tail", "_core_finish",
+          "_terminal_input", "_act_from", "_rollout_cost", "_lpv_sincq")
+
+
+def cache_dir():
+    """Where the generated kernel modules (and numba's cache of them, in __pycache__ beside
+    them) are kept: $LPVCERT_CACHE_DIR, else $XDG_CACHE_HOME/lpvcert/kernels (~/.cache), else
+    a per-user directory in the temporary directory; None if none is writable."""
+    import os
+    import tempfile
+
+    cands = []
+    if os.environ.get("LPVCERT_CACHE_DIR"):
+        cands.append(os.environ["LPVCERT_CACHE_DIR"])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    cands.append(os.path.join(base, "lpvcert", "kernels"))
+    cands.append(os.path.join(tempfile.gettempdir(), f"lpvcert-kernels-{os.getuid() if hasattr(os, 'getuid') else 0}"))
+    for d in cands:
+        try:
+            os.makedirs(os.path.join(d, "__pycache__"), exist_ok=True)
+            probe = os.path.join(d, "__pycache__", f".probe-{os.getpid()}")
+            with open(probe, "w"):
+                pass
+            os.remove(probe)
+            return d
+        except OSError:
+            continue
+    return None
+
+
+def _source_stamp():
+    """Hash of the code the generated module is built from (this file and the workspace
+    layout): a change to either gives new module names, never a stale cache."""
+    import hashlib
+    import os
+
+    h = _CACHE.get("stamp")
+    if h is None:
+        here = os.path.dirname(os.path.abspath(__file__))
+        d = hashlib.sha256(numba.__version__.encode())
+        for f in ("_numba.py", "engine.py"):
+            with open(os.path.join(here, f), "rb") as fh:
+                d.update(fh.read())
+        h = _CACHE["stamp"] = d.hexdigest()
+    return h
+
+
+def _module_source(model, cont, Ts, order, timed, key):
+    import inspect
+    import textwrap
+
+    import sympy
+
+    n, m, nr = model.n, model.m, model.n_rho
+    x_names = [str(s) for s in model.x_symbols]
+    u_names = [str(s) for s in model.u_symbols]
+    parts = [f'"""Generated by lpvcert.runtime._numba for the model {model.name!r} (sha256 {model.sha256});\n'
+             f'key {key}.  The compiled controller step of lpvcert.runtime.engine, cached by numba in\n'
+             f'__pycache__ beside this file.  Safe to delete (it is generated again)."""',
+             "import numpy", "import numpy as np", "from numba import njit", "",
+             "from lpvcert.runtime import engine as _E",
+             f"from lpvcert.runtime._numba import {', '.join(_CORES)}",
+             f"from lpvcert.runtime._numba import {'_now' if timed else '_no_clock'} as now",
+             "" if model.scheduling else "from lpvcert.runtime._numba import _sched_none as sched1",
+             f"n, m, nr, nn = {n}, {m}, {nr}, {n * n}", ""]
+    parts.append("@njit(cache=True)\n" + _discretized_source("abd1", [str(s) for s in model.rho_symbols],
+                                                              model.A_expr, model.B_expr, cont, Ts, order, sympy))
+    if model.scheduling:
+        parts.append("@njit(cache=True)\n" + _point_source("sched1", [("_x", x_names), ("_u", u_names)],
+                                                            list(model.scheduling), sympy))
+    parts.append("@njit(cache=True)\ndef ab_rows(V, A, B):\n    for k in range(V.shape[0]):\n"
+                 "        abd1(V[k], A[k], B[k])\n")
+    parts.append("@njit(cache=True)\ndef sched_rows(X, U, out):\n    for k in range(X.shape[0]):\n"
+                 "        sched1(X[k], U[k], out[k])\n")
+    for name in ("build", "post", "steps", "run"):
+        src = textwrap.dedent(inspect.getsource(globals()[f"_tpl_{name}"]))
+        parts.append("@njit(cache=True)\n" + src.replace(f"def _tpl_{name}(", f"def {name}(", 1))
+    return "\n\n".join(parts) + "\n"
+
+
+def kernel_module(model, cont, Ts, order):
+    """(module, cold): the generated module of this model's step kernel, written once per
+    (model, discretization, code version) into :func:`cache_dir` and imported from there;
+    ``cold`` when numba's cache of it is empty (its first compilation on this machine).
+    Without a writable directory the module is compiled in memory (uncached)."""
+    import glob
+    import hashlib
+    import importlib.util
+    import os
+    import sys
+
+    timed = _CACHE.get("timed")
+    if timed is None:
+        timed = _CACHE["timed"] = _clock_works()
+    key = hashlib.sha256(repr((model.sha256, bool(cont), float(Ts), int(order), model.n, model.m, model.n_rho,
+                               bool(timed), _source_stamp())).encode()).hexdigest()[:24]
+    name = f"lpvcert_kernel_{key}"
+    if name in sys.modules:
+        return sys.modules[name], False
+    d = cache_dir()
+    if d is None:
+        src = _module_source(model, cont, Ts, order, timed, key).replace("@njit(cache=True)", "@njit")
+        mod = type(sys)(name)
+        exec(compile(src, f"<{name}>", "exec"), mod.__dict__)
+        sys.modules[name] = mod
+        return mod, True
+    path = os.path.join(d, name + ".py")
+    if not os.path.exists(path):
+        src = _module_source(model, cont, Ts, order, timed, key)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as fh:
+            fh.write(src)
+        os.replace(tmp, path)                      # atomic; concurrent writers write the same text
+    cold = not glob.glob(os.path.join(d, "__pycache__", f"{name}.run-*.nbi"))
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[name] = mod
+    try:
+        spec.loader.exec_module(mod)
+    except BaseException:
+        sys.modules.pop(name, None)
+        raise
+    return mod, cold
+
+
+def _notice(model):
+    import sys
+    print(f"lpvcert: compiling the runtime kernel for {model.name} (first use, cached afterwards)...",
+          file=sys.stderr, flush=True)
+
+
 class NumbaKernel:
     """Drop-in for the numpy kernel: AB, schedule, build (A, B, condensed QP) fused; and the
-    compiled step engine (:meth:`engine`).  The compiled functions are kept per model (by its
-    hash), so a second controller of the same model compiles nothing."""
+    compiled step engine (:meth:`runner`).  The model's functions and the step kernel live in a
+    generated module (:func:`kernel_module`) cached on disk, so a second process (or a second
+    controller of the same model) compiles nothing."""
 
     name = "numba"
 
@@ -1062,20 +1307,13 @@ class NumbaKernel:
         self.order = 1 if disc.get("method", "taylor") == "euler" else int(disc.get("order", 4))
         self.Ts = float(model.Ts or 1.0)
         self.exact = False
+        self.compiled_now = False
         self._zn, self._zm = np.zeros(self.n), np.zeros(self.m)
         try:
-            key = (model.sha256, self.order, self.Ts, self.continuous)
-            fns = _CACHE.get(key)
-            if fns is None:
-                x_names = [str(s) for s in model.x_symbols]
-                u_names = [str(s) for s in model.u_symbols]
-                abd1 = _compile_discretized(model, self.continuous, self.Ts, self.order)
-                sched1 = (_compile_point("_sched1", [("_x", x_names), ("_u", u_names)], list(model.scheduling))
-                          if model.scheduling else _sched_none)
-                fns = {"abd1": abd1, "sched1": sched1, "ab": _rows_ab(abd1), "sched": _rows2(sched1)}
-                _CACHE[key] = fns
-            self._fns = fns
-            self._ab, self._sched = fns["ab"], fns["sched"]
+            mod, cold = kernel_module(model, self.continuous, self.Ts, self.order)
+            self._mod = mod
+            self.cold = cold
+            self._ab, self._sched = mod.ab_rows, mod.sched_rows
             self._check()
         except Exception as exc:  # any compile problem: the numpy kernel is used instead
             self.error = f"{type(exc).__name__}: {exc}"
@@ -1104,21 +1342,16 @@ class NumbaKernel:
         return H, g, c, free, Gam.reshape(-1, Gam.shape[2])
 
     def runner(self):
-        """The compiled step kernel of this model (compiled on first use, kept per model)."""
-        run = self._fns.get("run")
-        if run is None:
-            clock = _CACHE.get("clock")
-            if clock is None:
-                clock = _CACHE["clock"] = _make_clock() or _no_clock
-            run = self._fns["run"] = _make_runner(self._fns["abd1"], self._fns["sched1"], clock, self.n, self.m,
-                                                  self.n_rho, self.continuous, self.Ts, self.order)
-            self._fns["timed"] = clock is not _no_clock
-        return run, self._fns["timed"]
+        """(the compiled step kernel of this model, whether it measures time)."""
+        return self._mod.run, bool(_CACHE.get("timed"))
 
     def _check(self, samples=16, seed=0):
         rng = np.random.default_rng(seed)
         box = np.asarray(self.model.parameter_set, float).reshape(-1, 2)
         rho = rng.uniform(box[:, 0], box[:, 1], size=(samples, self.n_rho))
+        if self.cold:
+            _notice(self.model)
+            self.compiled_now = True
         A0, B0 = self.model.AB(rho)
         A1, B1 = self.AB(rho)
         scale = max(1.0, float(np.abs(A0).max()), float(np.abs(B0).max()))

@@ -23,7 +23,7 @@ fallback) are shared.  ``run(entry)`` returns one of the codes below.
 """
 from __future__ import annotations
 
-from time import perf_counter
+from time import thread_time
 
 import numpy as np
 
@@ -47,6 +47,10 @@ SC_SIZE = 20
 # QP status (iv[IV_QP_STATUS]) of the compiled box-QP solver
 QP_OK, QP_NOT_PD, QP_ITER_LIMIT = 0, 1, 2
 SC_CVIOL = 16                      # constraint violation of the predicted states
+SC_TERM = 17                       # thread CPU time of the terminal-set solves of the step
+SC_MU = 18                         # multiplier of the terminal constraint (last active solve)
+SC_R2 = 19                         # (1 - soc_margin)^2: the squared radius the active set is solved to
+IV_TERM_ITERS = 19                 # box-QP iterations of the terminal multiplier search
 
 
 def _float_fields(N, n, m, nr):
@@ -65,7 +69,8 @@ def _float_fields(N, n, m, nr):
             ("g", (Nm,)), ("Unew", (Nm,)), ("lb", (Nm,)), ("ub", (Nm,)), ("z", (Nm,)),
             ("Up", (N, m)), ("Uc", (N, m)), ("Xp", (N, n)), ("Xc", (N, n)), ("free", (N, n)),
             ("A", (N, n, n)), ("B", (N, n, m)), ("Wb", (N, m, n)),
-            ("GG", (2, n, Nm)), ("GN", (n, Nm)), ("H", (Nm, Nm)), ("Lf", (Nm, Nm)), ("Gam", (N * n, Nm)))
+            ("GG", (2, n, Nm)), ("GN", (n, Nm)), ("H", (Nm, Nm)), ("Lf", (Nm, Nm)), ("Gam", (N * n, Nm)),
+            ("Hm", (Nm, Nm)), ("Km", (Nm, Nm)), ("gm", (Nm,)), ("kc", (Nm,)), ("Ub", (Nm,)), ("vn", (Nm,)), ("dn", (2 * n,)))
 
 
 FLOAT_FIELDS = tuple(name for name, _ in _float_fields(1, 1, 1, 1))
@@ -185,6 +190,9 @@ class NumpyEngine:
         sc[SC_DELTA] = np.inf
         sc[SC_BUILD] = 0.0
         sc[SC_SOLVE] = 0.0
+        sc[SC_TERM] = 0.0
+        sc[SC_MU] = 0.0
+        iv[IV_TERM_ITERS] = 0
         if iv[IV_HAVE_PREV]:
             sc[SC_MISMATCH] = float(np.max(np.abs(ws.x - ws.Xp[0])))
             ws.U[:N - 1] = ws.Up[1:]
@@ -206,19 +214,19 @@ class NumpyEngine:
 
     def schedule(self):
         ws = self.ws
-        t0 = perf_counter()
+        t0 = thread_time()
         self._Xall[0] = ws.x
         self._Xall[1:] = ws.X
         self._Uall[:-1] = ws.U
         self._Uall[-1] = ws.uN
         ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
-        ws.sc[SC_BUILD] += perf_counter() - t0
+        ws.sc[SC_BUILD] += thread_time() - t0
 
     def build(self):
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
-        t0 = perf_counter()
+        t0 = thread_time()
         A, B = self.kernel.AB(ws.rho[:N])
         ws.A[:] = A
         ws.B[:] = B
@@ -234,7 +242,7 @@ class NumpyEngine:
             Uc = ws.Uc.ravel()
             sc[SC_JC] = 0.5 * Uc @ (H @ Uc) + g @ Uc + c
             iv[IV_HAS_JC] = 1
-        sc[SC_BUILD] += perf_counter() - t0
+        sc[SC_BUILD] += thread_time() - t0
 
     def _Rhat2(self):
         R2 = getattr(self, "_R2", None)

@@ -239,3 +239,83 @@ class SOCSolver:
         if not (r @ r <= 1.0):                            # never leave the certified set
             return None, f"clarabel: x_N outside the terminal set ({r @ r:.3g} > 1)"
         return U, "optimal"
+
+
+def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100):
+    """The QP with the terminal ellipsoid, min 1/2 U'HU + g'U s.t. the box (and the linear rows
+    of ``box_solve``) and t(U) = (c + G U)' W (c + G U) <= r2, without a conic solver: the
+    numpy twin of lpvcert.runtime._numba._soc_qp.  The optimum minimizes the Lagrangian
+    1/2 U'(H + 2 mu K)U + (g + 2 mu kc)'U (K = G'WG, kc = G'Wc) over the box at the multiplier
+    mu >= 0 where t = r2 (complementarity); mu by safeguarded Newton on 1/sqrt(t(mu)) - 1/sqrt(r2)
+    with dt/dmu = -4 v_F' (H_mu)_FF^-1 v_F, v = G'W x_N, F the free variables (bisection when
+    the step leaves the bracket).  ``box_solve(Hm, gm) -> (U, free mask or None, status)``
+    (warm-started by the caller).  Returns (U, mu, status); U None on failure; a returned U
+    satisfies t(U) <= r2."""
+    Wc = W @ c
+    WG = W @ G
+    K = G.T @ WG
+    K = 0.5 * (K + K.T)
+    kc = G.T @ Wc
+    ct = float(c @ Wc)
+    hmax, kmax = float(np.max(np.abs(np.diag(H)))), float(np.max(np.abs(np.diag(K))))
+    if not (np.isfinite(hmax) and np.isfinite(kmax) and kmax > 0.0):
+        return None, 0.0, "terminal set: degenerate G'WG"
+    mu0 = 1e-6 * max(hmax, 1e-300) / kmax
+    rr = np.sqrt(r2)
+
+    def at(mu):
+        Hm = H + (2.0 * mu) * K
+        U, free, status = box_solve(Hm, g + (2.0 * mu) * kc)
+        if U is None:
+            return None, None, None, status
+        dN = c + G @ U
+        WdN = W @ dN
+        t = float(dN @ WdN)
+        v = G.T @ WdN                                  # = K U + kc
+        dt = np.nan
+        if free is not None:
+            if free.any():
+                try:
+                    Lc = np.linalg.cholesky(Hm[np.ix_(free, free)])
+                    y = np.linalg.solve(Lc, v[free])
+                    dt = -4.0 * float(y @ y)
+                except np.linalg.LinAlgError:
+                    dt = np.nan
+            else:
+                dt = 0.0
+        return U, t, dt, status
+
+    mu = lo = 0.0
+    hi, best = np.inf, None
+    U, t, dt, status = at(0.0)
+    if U is None:
+        return None, 0.0, status
+    if t <= r2:
+        return U, 0.0, "optimal"
+    for _ in range(maxit):
+        cand = np.nan
+        if dt < 0.0 and t > 0.0:
+            st = np.sqrt(t)
+            cand = mu - (1.0 / st - 1.0 / rr) / (-0.5 * dt / (t * st))
+        if best is not None:
+            if not (lo < cand < hi):
+                cand = 0.5 * (lo + hi)
+        elif not (cand > lo and np.isfinite(cand)):
+            cand = max(4.0 * lo, mu0)
+        mu = cand
+        U, t, dt, status = at(mu)
+        if U is None:
+            return None, mu, status
+        if t <= r2:
+            hi, best = mu, U
+            if t >= r2 * (1.0 - 1e-10):             # (the rounding floor of t is ~1e-11)
+                break
+        else:
+            lo = mu
+        if best is not None and hi - lo <= 1e-13 * hi:
+            break
+        if best is None and mu > 1e30 * mu0:
+            return None, mu, "terminal set: no input sequence reaches it"
+    if best is None:
+        return None, mu, "terminal set: multiplier search did not converge"
+    return best, hi, "optimal"
