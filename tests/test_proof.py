@@ -254,8 +254,8 @@ def adip_gridded(adip):
     """The ADIP constant certificate refined until it verifies on the 25x25 grid (81 -> 213
     points), without the proof."""
     from lpvcert.pipeline import certify
-    cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="constant", objective=[0.5, 1e4])
-    assert cert["verification"]["status"] == "verified"
+    cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="constant", objective=[0.5, 1e4], proof=False)
+    assert cert["verification"]["status"] == "sampled"
     return cert
 
 

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from lpvcert import certificate as C
+from lpvcert import methods
 from lpvcert import report
 from lpvcert.cli import main
 from lpvcert.report import figures as FG
@@ -142,9 +143,12 @@ def test_html_has_every_part(tmp_path, method):
     C.write(path, cert)
     run = tmp_path / "run.json"
     C.atomic_write_json(run, data.run_file(model, cert))
-    out = report.make(path, runs=[run], fmt="html", out=tmp_path / "r.html")
+    out, verdict = report.make_with_verdict(path, runs=[run], fmt="html", out=tmp_path / "r.html")
     html = open(out).read()
-    for part in ("Verdict", "Certified (verified)", "Model", "Parameter box P", "Method and settings",
+    # the headline is today's verdict, computed independently here
+    today = methods.verify_file(path, prove=True).status
+    assert verdict.status == today and report.HEADLINES[today] in html
+    for part in ("Verdict", "Model", "Parameter box P", "Method and settings",
                  "Results", "eigenvalues of P", "condition of P", "terminal-region volume", "Verification",
                  "where it binds", "Rate-consistency", "Provenance", "sha256", "Closed loop", "future_field",
                  "<math", "mtable"):
@@ -169,11 +173,12 @@ def test_html_is_self_contained(c31, tmp_path):
 
 
 def test_failed_certificate_says_so(tmp_path):
-    cert, model, _ = data.lti_certificate(status="failed")
+    cert, model, _ = data.lti_certificate(status="proven")        # the file claims proven ...
+    cert["result"]["alpha"] *= 100.0                                # ... but the set is 10x too wide
     path = tmp_path / "bad.json"
-    C.write(path, cert, allow_unverified=True)
+    C.write(path, cert)
     html = open(report.make(path, out=tmp_path / "bad.html")).read()
-    assert "NOT certified" in html and "decrease" in html
+    assert "NOT certified" in html and "input_bound" in html
     assert 'class="verdict bad"' in html
 
 
@@ -199,13 +204,14 @@ def test_pdf_is_written(c31, tmp_path):
 # ---------------------------------------------------------------- command line
 def test_cli_writes_html_and_pdf(c31, tmp_path, capsys):
     path, *_ = c31
-    assert main(["report", str(path), "--out", str(tmp_path / "a.html")]) == 0
+    expect = 0 if methods.verify_file(path).status == "proven" else 1     # exit 1: not proven today
+    assert main(["report", str(path), "--out", str(tmp_path / "a.html")]) == expect
     assert (tmp_path / "a.html").read_text().startswith("<!DOCTYPE html>")
-    assert main(["report", str(path), "--out", str(tmp_path / "a.pdf"), "--json"]) == 0
+    assert main(["report", str(path), "--out", str(tmp_path / "a.pdf"), "--json"]) == expect
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert out["format"] == "pdf" and out["status"] == "verified"
+    assert out["format"] == "pdf" and out["status"] == methods.verify_file(path).status
     assert (tmp_path / "a.pdf").read_bytes().startswith(b"%PDF")
-    assert main(["report", str(path)]) == 0                                   # default: beside the cert
+    assert main(["report", str(path)]) == expect                              # default: beside the cert
     assert path.with_suffix(".html").exists()
 
 

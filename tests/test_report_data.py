@@ -31,7 +31,7 @@ def lqr_ingredients(model, scale=1.0):
     return P, F, Y, alpha, umax, xbar
 
 
-def verification(status="verified", margin=1e-3):
+def verification(status="sampled", margin=1e-3):
     return {"status": status, "method": "grid", "grid": 15, "points": 225, "pairs": 225,
             "min_margin": margin,
             "conditions": {
@@ -40,10 +40,10 @@ def verification(status="verified", margin=1e-3):
                 "state bound": {"min_margin": 0.02, "where": {"rho": [0.2, 0.2], "state": "x1"}, "ok": True},
                 "rate consistency": {"min_margin": 1.0, "where": {}, "ok": True,
                                      "note": "constant ingredients: no rate assumption"}},
-            "failed": [] if status == "verified" else ["decrease"]}
+            "failed": [] if status != "failed" else ["decrease"]}
 
 
-def lti_certificate(method="corollary-3.1", status="verified", model=None):
+def lti_certificate(method="corollary-3.1", status="sampled", model=None):
     model = model or load_model(EXAMPLE)
     P, F, Y, alpha, umax, xbar = lqr_ingredients(model)
     result = {"Y": C.encode_const(Y), "X": C.encode_const(F @ Y), "u_max": umax.tolist(),
@@ -140,7 +140,7 @@ def dissipation_certificate():
     result = {"horizon": 4, "P": P.tolist(), "tau": 0.25, "region": {"level": level}, "scan": scan,
               "multiplier": {"structure": "D/G scalings", "blocks": []},
               "requires": "b >= 0 (U = 0 feasible)"}
-    ver = {"status": "verified", "method": "lmi-7.16 + sampled-dissipation", "points": 1000, "min_margin": 1e-4,
+    ver = {"status": "sampled", "method": "lmi-7.16 + sampled-dissipation", "points": 1000, "min_margin": 1e-4,
            "conditions": {"lmi_7_16": {"min_margin": 1e-4, "where": None, "ok": True}}, "failed": []}
     cert = C.build("theorem-7.1", model, {"horizon": 4}, result, ver, {"name": "CLARABEL", "status": "optimal"})
     return cert, model, P, level

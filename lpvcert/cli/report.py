@@ -52,7 +52,7 @@ def run(args):
 
     fmt = choose_format(args.format, args.out)
     out = args.out or report.default_out(args.certificate, fmt)
-    path, verdict = report.make(args.certificate, runs=args.runs, fmt=fmt, out=out, grid=args.grid,
+    path, verdict = report.make_with_verdict(args.certificate, runs=args.runs, fmt=fmt, out=out, grid=args.grid,
                                 prove=not args.sampled, progress=Progress(args.quiet or args.json))
     ok = verdict.status == PROVEN or (args.sampled and verdict.status == SAMPLED)
     if args.json:

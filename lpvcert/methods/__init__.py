@@ -86,6 +86,7 @@ class Method:
     prover: str | None               # "module:function(cert, model, **options) -> proof report"
     controller_factory: str          # "module:function(verified, **options) -> controller"
     report_kind: str                 # which report sections render it (lpvcert.report.content)
+    requires: tuple = ()             # result fields a certificate of this method must have
     options: tuple = ()              # accepted synthesis options (names in OPTIONS)
     check_options: dict = field(default_factory=dict)     # passed to grid_check and prover
     refinable: bool = False          # more synthesis points can repair a failed condition
@@ -105,6 +106,14 @@ class Method:
         outcome.method = self.name
         return outcome
 
+    def check_fields(self, cert):
+        """A certificate of this method has the method's result fields (else it is not one)."""
+        res = cert.result
+        missing = [k for k in self.requires if k not in res]
+        if missing:
+            raise CertificateError(f"{cert.path or '<certificate>'}: result: a {self.name} certificate needs "
+                                   f"{', '.join(missing)} (is the method field right?)")
+
     @property
     def provable(self):
         return _resolve(self.prover) is not None
@@ -116,6 +125,7 @@ class Method:
             raise TypeError("Method.verify takes a Certificate")
         if cert.method != self.name:
             raise ValueError(f"a {cert.method} certificate is not checked as {self.name}")
+        self.check_fields(cert)
         grid_fn = _resolve(self.grid_check)
         if grid_fn is None:
             raise ImportError(f"{self.name}: verifier {self.grid_check} is not available")
@@ -195,7 +205,7 @@ def grid_report(cert, model, grid=None, **options):
 def read(path) -> Certificate:
     """Read and validate a certificate file whose method is registered."""
     cert = Certificate.read(path)
-    get(cert.method)
+    get(cert.method).check_fields(cert)
     return cert
 
 
@@ -211,6 +221,7 @@ _SS_CLAIM = ("qLMPC of the model “{name}” with the terminal cost xᵀP(ρ)x 
 
 register(Method(
     name="corollary-3.1",
+    requires=("Y", "X", "alpha"),
     title="Corollary 3.1 — terminal ingredients from one LMI problem",
     summary="LMIs (3.16b–e); terminal set {x : xᵀP(ρ)x ≤ α} (3.15), a sublevel set of the terminal cost",
     claim=_SS_CLAIM,
@@ -225,6 +236,7 @@ register(Method(
 ))
 register(Method(
     name="theorem-3.2",
+    requires=("Y", "X", "Z"),
     title="Theorem 3.2 — terminal cost and terminal region (sequential BMI route)",
     summary="feasibility problem (3.12) with X = F Y, then the terminal region problem (3.13); "
             "terminal set {x : xᵀZ(ρ)⁻¹x ≤ 1} (3.11)",
@@ -240,6 +252,7 @@ register(Method(
 ))
 register(Method(
     name="theorem-5.1",
+    requires=("Y", "X", "alpha"),
     title="Theorem 5.1 — input-output qLMPC terminal ingredients",
     summary="LMIs (5.18) on the latent state x(k) = [y(k−1) … u(k−1) …] of (5.14)",
     claim=("input-output qLMPC of “{name}” with the terminal cost and terminal set of this certificate on the "
@@ -256,6 +269,7 @@ register(Method(
 ))
 register(Method(
     name="theorem-5.1-tracking",
+    requires=("Y", "X", "alpha", "tracking"),
     title="Theorem 5.1 with set-point tracking (5.19)",
     summary="LMIs (5.18b) and (5.19) over the admissible references R; translated terminal set X_r",
     claim=("input-output qLMPC of “{name}” tracking piecewise-constant set points r in the admissible reference "
@@ -272,6 +286,7 @@ register(Method(
 ))
 register(Method(
     name="theorem-7.1",
+    requires=("horizon", "P", "tau"),
     title="Theorem 7.1 — stability without terminal constraints (dissipativity, D/G scalings)",
     summary="LMI (7.16) with τ > 0 and a D/G-scaling multiplier M_Θ",
     claim=("qLMPC of “{name}” without terminal constraints and with prediction horizon N = {N} is quadratically "

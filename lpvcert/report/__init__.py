@@ -103,8 +103,16 @@ def default_out(cert_path, fmt):
 
 
 def make(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None):
-    """Verify a certificate now, read its run files (paths or run dicts), write its report.
-    Returns (path, verdict)."""
+    """Verify a certificate now, read its run files (paths or run dicts), write its report;
+    returns the path (:func:`make_with_verdict` also returns today's verdict)."""
+    return make_with_verdict(cert_path, runs, fmt, out, grid, prove, progress)[0]
+
+
+HEADLINES = {"proven": "Certified (proven", "sampled": "SAMPLED — not proven", "failed": "NOT certified"}
+
+
+def make_with_verdict(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None):
+    """:func:`make`, returning (path, verdict)."""
     from ..certificate import check_output
     out = out or default_out(cert_path, fmt)
     inputs = [cert_path] + [r for r in runs if isinstance(r, (str, os.PathLike))]

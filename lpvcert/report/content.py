@@ -202,8 +202,11 @@ def _rate_check(ver):
     conds = ver.get("conditions") or {}
     for name, c in conds.items():
         if "rate" in str(name).lower() and isinstance(c, dict):
+            if c.get("applicable") is False or c.get("ok") is None:
+                return ("Rate-consistency check: not needed (" + str(c.get("note") or "constant ingredients")
+                        + ").")
             parts = [f"margin {D.fmt(c.get('min_margin'))}"]
-            if "worst_ratio" in c:
+            if c.get("worst_ratio") is not None:
                 parts.append(f"the closed loop uses at most {D.num(100 * c['worst_ratio'], 3)} % of the assumed rate")
             if c.get("note"):
                 parts.append(str(c["note"]))
