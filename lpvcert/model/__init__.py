@@ -31,10 +31,12 @@ def model_from_dict(spec, source="<dict>"):
     kind = spec.get("type", "state-space")
     if kind == "input-output" and kind not in _BUILDERS:
         from . import io  # noqa: F401  (registers the input-output builder)
+    if kind == "velocity" and kind not in _BUILDERS:
+        from . import velocity  # noqa: F401  (registers the velocity-form builder, Chapter 4)
     builder = _BUILDERS.get(kind) if isinstance(kind, str) else None
     if builder is None:
         raise ModelError(source, "type", f"{echo(kind, 40)} is not one of "
-                         f"{', '.join(sorted(set(_BUILDERS) | {'input-output'}))}")
+                         f"{', '.join(sorted(set(_BUILDERS) | {'input-output', 'velocity'}))}")
     try:
         return builder(spec, source=source)
     except RecursionError:
