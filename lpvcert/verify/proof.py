@@ -732,13 +732,13 @@ class _Budget:
 
 
 def prove(cert, model, max_cells=200_000, time_budget_s=300.0, progress=None, min_width=1e-9,
-          chunk=CHUNK):
+          chunk=CHUNK, cell_map=None):
     """Prove the certificate's conditions on the whole parameter box (see the module doc).
 
     ``max_cells`` bounds the number of cell evaluations (all conditions together),
     ``time_budget_s`` the wall time; ``min_width`` (relative to the box) stops splitting.
     Returns the report {status: proven|sampled, cells, closed, open, worst_bound, time_s,
-    conditions: {name: {...}}, open_cells: [...], ...}."""
+    conditions: {name: {...}}, open_cells: [...], ...}.  ``cell_map``: see :func:`run_cells`."""
     say = progress or (lambda s: None)
     budget = _Budget(max_cells, time_budget_s)
     if getattr(model, "type", None) != "state-space":
@@ -749,13 +749,18 @@ def prove(cert, model, max_cells=200_000, time_budget_s=300.0, progress=None, mi
         conds, notes = conditions(p)
     except (Unsupported, CertificateError) as exc:
         return _unsupported(str(exc), budget)
-    return run_cells(p, conds, notes, budget, say, min_width, chunk)
+    return run_cells(p, conds, notes, budget, say, min_width, chunk, cell_map=cell_map)
 
 
-def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK):
+def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK, cell_map=None):
     """The branch and bound over the cells of P (and V) for a list of Conditions; ``p`` provides
     P, V, d (and what the conditions' builders read through ``Eval``, or its own evaluator
-    ``p.evaluator(p, z, layout)``).  Returns the report (see the module doc)."""
+    ``p.evaluator(p, z, layout)``).  Returns the report (see the module doc).
+
+    ``cell_map(jobs) -> results`` (optional; e.g. a process pool or Dask, lpvcert.campaign)
+    evaluates a pass's chunks at once: jobs [(condition index, lo, hi)], results in the same
+    order, each what :func:`_evaluate` returns or the exception it raised.  The pass is then
+    processed in order exactly as without it, so the verdict and the cells are the same."""
     states = [_State(cd, 0, *_initial(p, cd.layout)) for cd in conds]
     for s in states:
         s.D = s.lo.shape[1]
@@ -765,16 +770,35 @@ def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK):
     it = 0
     while any(len(s.lo) for s in states):
         it += 1
-        for s in states:
+        pre = _evaluate_pass(states, budget, chunk, cell_map) if cell_map is not None else [None] * len(states)
+        for s, done in zip(states, pre):
             if len(s.lo):
-                _iterate(p, s, budget, min_width, chunk)
+                _iterate(p, s, budget, min_width, chunk, done)
         say(f"  proof pass {it}: {budget.cells} cells, frontier {sum(len(s.lo) for s in states)}, "
             f"open {sum(len(s.open) for s in states)}, {budget.elapsed():.1f} s")
     return _report(p, states, notes, budget)
 
 
-def _iterate(p, s: _State, budget: _Budget, min_width, chunk):
-    """Evaluate the frontier of one condition; close, mark open, or split each cell."""
+def _evaluate_pass(states, budget, chunk, cell_map):
+    """{chunk offset: result} per condition for the chunks :func:`_iterate` will evaluate in
+    this pass (those within the remaining cell budget), evaluated at once by ``cell_map``."""
+    jobs, where, room = [], [], budget.max_cells - budget.cells
+    for i, s in enumerate(states):
+        for a in range(0, len(s.lo), chunk):
+            n = min(chunk, len(s.lo) - a)
+            if n <= room:
+                room -= n
+                jobs.append((i, s.lo[a:a + n], s.hi[a:a + n]))
+                where.append((i, a))
+    pre = [{} for _ in states]
+    for (i, a), r in zip(where, cell_map(jobs) if jobs else []):
+        pre[i][a] = r
+    return pre
+
+
+def _iterate(p, s: _State, budget: _Budget, min_width, chunk, done=None):
+    """Evaluate the frontier of one condition; close, mark open, or split each cell
+    (``done``: results evaluated already, by chunk offset)."""
     lo_all, hi_all = s.lo, s.hi
     new_lo, new_hi = [], []
     for a in range(0, len(lo_all), chunk):
@@ -784,7 +808,10 @@ def _iterate(p, s: _State, budget: _Budget, min_width, chunk):
                        for k in range(len(lo))]
             continue
         try:
-            bound, centre, viol, split = _evaluate(p, s.cond, lo, hi)
+            r = done.get(a) if done else None
+            if isinstance(r, Exception):
+                raise r
+            bound, centre, viol, split = r if r is not None else _evaluate(p, s.cond, lo, hi)
         except Unsupported as exc:
             s.error = str(exc)
             s.open += [_Open(-np.inf, lo[k], hi[k], False, np.nan, str(exc)) for k in range(len(lo))]

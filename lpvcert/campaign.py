@@ -1,0 +1,1062 @@
+"""Closed-loop campaigns: many runs of a certificate's (or a model's) controller, on a process
+pool or Dask, resumable, with a results table and a Figure 7.5-style figure.
+
+A campaign is the product of initial states x0 (named groups: samples on the boundary of the
+state box or of a certificate's region, a grid, a file, literal points), horizons N, iteration
+counts L, input saturation levels and disturbances.  Each run is one closed loop of ``steps``
+samples with the model's plant (lpvcert.runtime's controllers; the loop of
+lpvcert.runtime.closedloop with disturbances and early stops) and ends
+
+    converged   max|x| < converged_tol (default 1e-8): stopped there
+    diverged    max|x| > diverged_tol (default 10), a non-finite state, or the controller failed
+    bounded     neither, after ``steps`` samples
+    refused     the certificate does not cover the run (another horizon, other input bounds, ...)
+                and ``uncertified`` was not asked for; the reason is recorded
+
+A run is *certified* when a verified certificate's own controller ran it (Method.controller:
+the certificate's horizon rules, its input bounds); with ``uncertified=True`` every other run
+uses ``Controller.uncertified`` on the run's model (terminal-constraint-free qLMPC, the model's
+terminal weight) and says so in its row.
+
+Results: one CSV row per run (COLUMNS), keyed by ``run_id``, a hash of everything that
+determines the run (source file hash, x0, N, L, tol, saturation, disturbance, steps, plant,
+kernel, thresholds, the uncertified policy).  Rows are appended as runs finish, one
+``os.write`` of a whole line on an O_APPEND descriptor (then fsync), so an interrupted campaign
+keeps every finished run and a rerun of the same command skips them; a torn last line is cut
+off before appending.  At the end the file is rewritten atomically in the campaign's run order,
+so the table is the same whatever the executor (the time columns aside).  Trajectories go to
+``RESULTS.traj.jsonl`` (same rules), the campaign's description to ``RESULTS.meta.json``.
+
+Executors (:func:`executor`): a local process pool (concurrent.futures.ProcessPoolExecutor,
+spawn) by default, Dask (distributed.Client) given a scheduler address, or this process
+(``workers=0``).  A run depends only on its parameters (fresh controller, numpy engine, seeded
+noise), so the outcomes are bitwise the same on every executor.  The certificate is verified
+once in the calling process (its proof over the box on the executor: :func:`verify`); a
+VerifiedCertificate never crosses a process boundary, so each worker process re-checks the
+certificate on the grid before it builds controllers.
+"""
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import itertools
+import json
+import math
+import os
+import threading
+import time
+
+import numpy as np
+
+SCHEMA = "lpvcert.campaign/1"
+OUTCOMES = ("converged", "bounded", "diverged", "refused")
+COLUMNS = ("run_id", "group", "index", "x0", "horizon", "iterations", "saturation", "disturbance", "steps",
+           "outcome", "certified", "reason", "steps_run", "final_norm", "max_norm", "cost", "fallbacks",
+           "scheduling_left_P", "max_abs_u", "inputs_within_bounds", "V_decrease_violations", "not_covered",
+           "zero_input_steps", "time_s", "cpu_s")
+TIME_COLUMNS = ("time_s", "cpu_s")
+_INT = ("index", "horizon", "iterations", "steps", "steps_run", "fallbacks", "V_decrease_violations",
+        "not_covered", "zero_input_steps")
+_FLOAT = ("final_norm", "max_norm", "cost", "scheduling_left_P", "max_abs_u", "time_s", "cpu_s")
+_BOOL = ("certified", "inputs_within_bounds")
+
+MAX_RUNS = 1_000_000            # runs of one campaign
+MAX_POINTS = 100_000            # initial states of one group
+MAX_TRAJECTORY_STEPS = 100_000  # stored samples per run (the run itself is not cut)
+
+
+class CampaignError(ValueError):
+    """Bad campaign input (a spec, a file): one line, exit code 2."""
+
+
+# ============================================================================ the source
+class Source:
+    """A certificate or model file: ``kind`` ("certificate" | "model"), ``path``, ``sha256`` of
+    the file, ``model``, ``certificate`` (lpvcert.certificate.Certificate or None)."""
+
+    def __init__(self, path):
+        from .certificate import CertificateError
+        from .model import load_model
+
+        self.path = os.fspath(path)
+        try:
+            with open(self.path, "rb") as fh:
+                data = fh.read()
+        except OSError as exc:
+            raise CampaignError(f"{self.path}: {exc.strerror or exc}") from None
+        self.sha256 = hashlib.sha256(data).hexdigest()
+        self.certificate = None
+        if self.path.lower().endswith(".json"):
+            from . import methods
+            try:
+                self.certificate = methods.read(self.path)
+            except CertificateError as exc:
+                raise CampaignError(str(exc)) from None
+            self.kind, self.model = "certificate", self.certificate.model
+        else:
+            self.kind, self.model = "model", load_model(self.path)
+        if getattr(self.model, "type", "state-space") != "state-space":
+            raise CampaignError(f"{self.path}: campaigns run state-space models ({self.model.name} is "
+                                f"{self.model.type}); use lpvcert simulate for input-output models")
+
+    @property
+    def method(self):
+        if self.certificate is None:
+            return None
+        from . import methods
+        return methods.of(self.certificate)
+
+    def region(self):
+        """{"P", "level"} of a certificate that records a region {x'Px <= c}, else None."""
+        if self.certificate is None:
+            return None
+        res = self.certificate.result
+        reg, P = res.get("region"), res.get("P")
+        if not isinstance(reg, dict) or "level" not in reg or P is None:
+            return None
+        try:
+            P = np.asarray(P, float).reshape(self.model.n, self.model.n)
+            c = float(reg["level"])
+        except (TypeError, ValueError):
+            return None
+        return {"P": P.tolist(), "level": c} if np.all(np.isfinite(P)) and c > 0 else None
+
+    def state_box(self):
+        """Symmetric bounds per state that keep the scheduling in P (affine scheduling, (3.8))
+        and the model's [state_bounds]; None where a state is unbounded."""
+        b = self.model.scheduled_state_bounds()
+        return [float(b[j]) if j in b and np.isfinite(b[j]) else None for j in range(self.model.n)]
+
+
+# ============================================================================ the product
+def parse_range(text):
+    """'1-12', '1,3,5', '2-4,8' -> sorted unique positive integers."""
+    out = set()
+    for part in str(text).split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                a, b = (int(v) for v in part.split("-", 1))
+                if b < a or b - a > 100_000:
+                    raise ValueError
+                out.update(range(a, b + 1))
+            elif part:
+                out.add(int(part))
+        except ValueError:
+            raise CampaignError(f"{text[:40]!r}: expected whole numbers like 1-12 or 1,3,5") from None
+    if not out or min(out) < 1:
+        raise CampaignError(f"{text[:40]!r}: expected positive whole numbers")
+    return sorted(out)
+
+
+def _scale(spec):
+    body, _, s = spec.partition("*")
+    if not s:
+        return body, 1.0
+    try:
+        v = float(s)
+    except ValueError:
+        raise CampaignError(f"{spec[:40]!r}: the scale after '*' must be a number") from None
+    if not (math.isfinite(v) and v > 0):
+        raise CampaignError(f"{spec[:40]!r}: the scale must be positive")
+    return body, v
+
+
+def _count(text, spec, default):
+    if not text:
+        return default
+    try:
+        k = int(text)
+    except ValueError:
+        raise CampaignError(f"{spec[:40]!r}: {text[:20]!r} is not a whole number") from None
+    if not 1 <= k <= MAX_POINTS:
+        raise CampaignError(f"{spec[:40]!r}: {k} is outside [1, {MAX_POINTS}]")
+    return k
+
+
+def _box_or_fail(source, spec):
+    box = source.state_box()
+    if any(b is None for b in box):
+        free = [source.model.states[j] for j, b in enumerate(box) if b is None]
+        raise CampaignError(f"{spec[:40]!r}: the state box of {source.model.name} is unbounded in "
+                            f"{', '.join(free)} (no affine scheduling, no [state_bounds]): give points or a file")
+    return np.array(box, float)
+
+
+def _directions(n, k):
+    """k unit directions: angles 2 pi i / k in the plane; seeded normal samples otherwise."""
+    if n == 1:
+        return np.array([[1.0], [-1.0]] * ((k + 1) // 2))[:k]
+    if n == 2:
+        a = np.linspace(0, 2 * np.pi, k, endpoint=False)
+        return np.stack([np.cos(a), np.sin(a)], 1)
+    d = np.random.default_rng(0).standard_normal((k, n))
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def initial_states(specs, source):
+    """[(group, [x0, ...])] from specs 'LABEL=SPEC' or 'SPEC' (the label is then the spec):
+
+    box[:K][*S]     the points of the K-per-axis grid (default 3) on the boundary of the state
+                    box (vertices and edge midpoints for K = 3), scaled by S
+    grid:K[*S]      the whole K-per-axis grid of the state box, scaled by S
+    region:K[*S]    K points on the boundary of the certificate's region {x'Px = c} (angles in
+                    the plane), scaled by S
+    file:PATH       one initial state per line (numbers separated by commas or blanks; # comments)
+    X1,X2,...       one point
+    """
+    n = source.model.n
+    groups = []
+    for raw in specs:
+        label, eq, spec = str(raw).partition("=")
+        if not eq:
+            label, spec = raw, raw
+        label, spec = label.strip(), spec.strip()
+        if spec.startswith("file:"):
+            pts = _read_points(spec[5:], n)
+        elif spec.split(":")[0].split("*")[0] in ("box", "grid", "region"):
+            body, s = _scale(spec)
+            kind, _, arg = body.partition(":")
+            if kind == "region":
+                reg = source.region()
+                if reg is None:
+                    raise CampaignError(f"{spec[:40]!r}: {source.path} records no region {{x'Px <= c}}")
+                P, c = np.asarray(reg["P"]), reg["level"]
+                d = _directions(n, _count(arg, spec, 8))
+                pts = np.array([v * math.sqrt(c / float(v @ P @ v)) for v in d]) * s
+            else:
+                k = _count(arg, spec, 3)
+                if k < 2 or k ** n > MAX_POINTS:
+                    raise CampaignError(f"{spec[:40]!r}: {k} points per axis in {n} dimensions is outside "
+                                        f"[2, {MAX_POINTS}] points")
+                b = _box_or_fail(source, spec)
+                axes = [np.linspace(-bj, bj, k) for bj in b]
+                idx = itertools.product(range(k), repeat=n)
+                pts = np.array([[axes[j][i[j]] for j in range(n)] for i in idx
+                                if kind == "grid" or any(v in (0, k - 1) for v in i)]) * s
+        else:
+            pts = _read_numbers(spec, n, f"initial state {spec[:40]!r}")[None]
+        if len(pts) == 0:
+            raise CampaignError(f"initial states {spec[:40]!r}: no points")
+        if not np.all(np.isfinite(pts)):
+            raise CampaignError(f"initial states {spec[:40]!r}: not finite")
+        groups.append((label, [np.asarray(p, float) for p in pts]))
+    if len({g for g, _ in groups}) != len(groups):
+        raise CampaignError("initial-state groups must have distinct labels (LABEL=SPEC)")
+    return groups
+
+
+def _read_numbers(text, n, what):
+    parts = [p for p in text.replace(",", " ").split() if p]
+    try:
+        v = np.array([float(p) for p in parts], float)
+    except ValueError:
+        raise CampaignError(f"{what}: expected {n} numbers") from None
+    if v.shape != (n,):
+        raise CampaignError(f"{what}: expected {n} numbers, got {len(v)}")
+    return v
+
+
+def _read_points(path, n):
+    try:
+        with open(path) as fh:
+            lines = fh.read(10_000_000).splitlines()
+    except OSError as exc:
+        raise CampaignError(f"{path}: {exc.strerror or exc}") from None
+    pts = []
+    for i, line in enumerate(lines, 1):
+        line = line.split("#", 1)[0].strip()
+        if line:
+            pts.append(_read_numbers(line, n, f"{path}:{i}"))
+        if len(pts) > MAX_POINTS:
+            raise CampaignError(f"{path}: more than {MAX_POINTS} initial states")
+    return np.array(pts).reshape(-1, n)
+
+
+def parse_saturation(text):
+    """'model' (the model's input bounds), a number s (|u_j| <= s for every input) or 'xK' (the
+    model's bounds scaled by K); returned as canonical text."""
+    t = str(text).strip().lower()
+    if t == "model":
+        return "model"
+    scaled = t.startswith("x")
+    try:
+        v = float(t[1:] if scaled else t)
+    except ValueError:
+        raise CampaignError(f"saturation {text[:40]!r}: 'model', a positive number or xK") from None
+    if not (math.isfinite(v) and v > 0):
+        raise CampaignError(f"saturation {text[:40]!r}: must be positive and finite")
+    return ("x" if scaled else "") + repr(v)
+
+
+def parse_disturbance(text, n):
+    """'none', 'const:W1,..,Wn' (added to every x_{k+1}), 'impulse:W1,..,Wn@K' (at step K only),
+    'noise:SIGMA' (Gaussian, seeded by the run's hash); returned as canonical text."""
+    t = str(text).strip()
+    if t == "none":
+        return t
+    kind, _, arg = t.partition(":")
+    if kind == "noise":
+        try:
+            s = float(arg)
+        except ValueError:
+            raise CampaignError(f"disturbance {t[:40]!r}: noise:SIGMA with a number SIGMA") from None
+        if not (math.isfinite(s) and s >= 0):
+            raise CampaignError(f"disturbance {t[:40]!r}: SIGMA must be finite and >= 0")
+        return f"noise:{s!r}"
+    if kind in ("const", "impulse"):
+        vec, at, k = arg.partition("@")
+        w = _read_numbers(vec, n, f"disturbance {t[:40]!r}")
+        if not np.all(np.isfinite(w)):
+            raise CampaignError(f"disturbance {t[:40]!r}: not finite")
+        body = ",".join(repr(float(v)) for v in w)
+        if kind == "const":
+            if at:
+                raise CampaignError(f"disturbance {t[:40]!r}: const takes no @K")
+            return f"const:{body}"
+        try:
+            k = int(k)
+        except ValueError:
+            raise CampaignError(f"disturbance {t[:40]!r}: impulse:W@K with a step K") from None
+        if k < 0:
+            raise CampaignError(f"disturbance {t[:40]!r}: K must be >= 0")
+        return f"impulse:{body}@{k}"
+    raise CampaignError(f"disturbance {t[:40]!r}: none | const:W | impulse:W@K | noise:SIGMA")
+
+
+class Plan:
+    """The runs of a campaign (in order) and its settings (``context``, what every run shares)."""
+
+    def __init__(self, source, x0, horizons, iterations=(2,), saturations=("model",), disturbances=("none",),
+                 steps=100, tol=1e-6, uncertified=False, converged_tol=1e-8, diverged_tol=10.0, plant=None,
+                 kernel="numpy", prove=True):
+        self.source = source if isinstance(source, Source) else Source(source)
+        src = self.source
+        self.groups = initial_states(x0, src) if x0 and isinstance(x0[0], str) else list(x0)
+        self.horizons = [int(v) for v in horizons]
+        self.iterations = [int(v) for v in iterations]
+        self.saturations = [parse_saturation(s) for s in saturations]
+        self.disturbances = [parse_disturbance(d, src.model.n) for d in disturbances]
+        if plant not in (None, "nonlinear", "qlpv"):
+            raise CampaignError(f"plant {plant!r}: nonlinear or qlpv")
+        if kernel not in ("numpy", "numba"):
+            raise CampaignError(f"kernel {kernel!r}: numpy or numba")
+        for name, v in (("steps", steps), ("tol", tol), ("converged_tol", converged_tol),
+                        ("diverged_tol", diverged_tol)):
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise CampaignError(f"{name} {v!r}: must be a finite number >= 0")
+        self.context = {"source": src.path, "source_sha256": src.sha256, "kind": src.kind,
+                        "steps": int(steps), "tol": float(tol), "uncertified": bool(uncertified),
+                        "converged_tol": float(converged_tol), "diverged_tol": float(diverged_tol),
+                        "plant": plant, "kernel": kernel}
+        self.prove = bool(prove)
+        n = (sum(len(p) for _, p in self.groups) * len(self.horizons) * len(self.iterations)
+             * len(self.saturations) * len(self.disturbances))
+        if n > MAX_RUNS:
+            raise CampaignError(f"{n} runs: more than {MAX_RUNS} in one campaign")
+        if n == 0:
+            raise CampaignError("the campaign has no runs")
+        self.runs = []
+        for sat in self.saturations:
+            for dist in self.disturbances:
+                for L in self.iterations:
+                    for N in self.horizons:
+                        for g, pts in self.groups:
+                            for i, x0v in enumerate(pts):
+                                self.runs.append(self._run(g, i, x0v, N, L, sat, dist))
+
+    def _run(self, group, index, x0, N, L, sat, dist):
+        r = {"group": group, "index": index, "x0": [float(v) for v in x0], "horizon": N, "iterations": L,
+             "saturation": sat, "disturbance": dist}
+        key = {k: self.context[k] for k in ("source_sha256", "steps", "tol", "uncertified", "converged_tol",
+                                            "diverged_tol", "plant", "kernel")}
+        text = json.dumps({**key, **{k: r[k] for k in r}}, sort_keys=True, allow_nan=False)
+        r["run_id"] = hashlib.sha256(text.encode()).hexdigest()[:20]
+        return r
+
+    def meta(self):
+        src = self.source
+        return {"schema": SCHEMA, "source": src.path, "source_sha256": src.sha256, "kind": src.kind,
+                "model": src.model.name, "states": list(src.model.states),
+                "method": None if src.method is None else src.method.name,
+                "certified_horizon": _certified_horizon(src),
+                "model_input_bounds": np.asarray(src.model.input_bounds, float).tolist(),
+                "groups": [{"label": g, "points": [p.tolist() for p in pts]} for g, pts in self.groups],
+                "horizons": self.horizons, "iterations": self.iterations, "saturations": self.saturations,
+                "disturbances": self.disturbances, "context": self.context, "runs": len(self.runs),
+                "sets": {"box": src.state_box(), "region": src.region()}}
+
+
+def _certified_horizon(src):
+    if src.certificate is None:
+        return None
+    h = src.certificate.result.get("horizon")
+    return int(h) if isinstance(h, (int, float)) and not isinstance(h, bool) else None
+
+
+# ============================================================================ one run (in a worker)
+_CACHE = {}
+_LOCK = threading.Lock()
+
+
+def _worker_source(ctx):
+    """(model, VerifiedCertificate or None, note) of the campaign's source in this process: read
+    once, the file hash checked against the campaign's, the certificate re-checked on the grid."""
+    key = (ctx["source"], ctx["source_sha256"])
+    with _LOCK:
+        if key in _CACHE:
+            return _CACHE[key]
+        src = Source(ctx["source"])
+        if src.sha256 != ctx["source_sha256"]:
+            raise CampaignError(f"{ctx['source']}: the file changed during the campaign")
+        verified, note = None, ""
+        if src.certificate is not None:
+            from .runtime.controller import CertificateRefused, load_verified
+            try:
+                verified = load_verified(src.path, prove=False)
+            except CertificateRefused as exc:
+                note = str(exc)
+        _CACHE[key] = (src.model, verified, note)
+        return _CACHE[key]
+
+
+def _run_model(model, sat):
+    """The model with the saturation level's input bounds (the model itself when unchanged)."""
+    if sat == "model":
+        return model
+    base = np.asarray(model.input_bounds, float)
+    if sat.startswith("x"):
+        new = base * float(sat[1:])
+    else:
+        s = float(sat)
+        new = np.tile([-s, s], (model.m, 1))
+    if np.array_equal(new, base):
+        return model
+    key = ("model", model.sha256, sat)
+    with _LOCK:
+        if key not in _CACHE:
+            from .model import model_from_dict
+            spec = json.loads(json.dumps(model.spec))
+            spec["input_bounds"] = {u: [float(lo), float(hi)] for u, (lo, hi) in zip(model.inputs, new)}
+            _CACHE[key] = model_from_dict(spec)
+        return _CACHE[key]
+
+
+def _controller(ctx, run):
+    """(controller or None, certified, reason)."""
+    from .runtime import Controller
+    from .runtime.controller import ControllerError
+
+    model, verified, note = _worker_source(ctx)
+    mrun = _run_model(model, run["saturation"])
+    opts = {"iterations": run["iterations"], "tol": ctx["tol"], "backend": ctx["kernel"]}
+    reason = note
+    if verified is not None and mrun is model:
+        from . import methods
+        try:
+            return methods.of(verified).controller(verified, horizon=run["horizon"], **opts), True, ""
+        except ControllerError as exc:
+            reason = str(exc)
+    elif verified is not None:
+        reason = (f"input bounds {np.asarray(mrun.input_bounds).tolist()} are not the certified "
+                  f"{np.asarray(model.input_bounds).tolist()}")
+    elif ctx["kind"] == "model":
+        reason = "a model file has no certificate"
+    if not ctx["uncertified"]:
+        return None, False, reason + (" (uncertified runs: --uncertified)" if ctx["kind"] == "model" else "")
+    try:
+        return Controller.uncertified(mrun, run["horizon"], **opts), False, reason
+    except ControllerError as exc:
+        return None, False, f"uncertified controller: {exc}"
+
+
+def _disturbance(spec, n, run_id, steps):
+    """(K, n) additive disturbances of the plant state, deterministic per run."""
+    W = np.zeros((steps, n))
+    if spec == "none" or steps == 0:
+        return W
+    kind, _, arg = spec.partition(":")
+    if kind == "noise":
+        rng = np.random.default_rng(int(run_id[:16], 16))
+        return float(arg) * rng.standard_normal((steps, n))
+    vec, _, k = arg.partition("@")
+    w = np.array([float(v) for v in vec.split(",")])
+    if kind == "const":
+        W[:] = w
+    elif int(k) < steps:
+        W[int(k)] = w
+    return W
+
+
+def run_one(ctx, run):
+    """One closed loop -> (row, trajectory); never raises for a failing controller or plant."""
+    w0, c0 = time.perf_counter(), time.thread_time()
+    row = {k: None for k in COLUMNS}
+    row.update({k: run[k] for k in ("run_id", "group", "index", "horizon", "iterations", "saturation",
+                                    "disturbance")})
+    row["x0"], row["steps"] = list(run["x0"]), ctx["steps"]
+    x = np.asarray(run["x0"], float)
+    traj = [x.tolist()]
+    ctrl, certified, reason = _controller(ctx, run)
+    row["certified"], row["reason"] = certified, reason
+    if ctrl is None:
+        row.update(outcome="refused", steps_run=0)
+    else:
+        row.update(_loop(ctx, run, ctrl, x, traj))
+        if row["reason"] and row.get("_why"):
+            row["reason"] = f"{row['reason']}; {row['_why']}"
+        elif row.get("_why"):
+            row["reason"] = row["_why"]
+        row.pop("_why", None)
+    row["time_s"], row["cpu_s"] = time.perf_counter() - w0, time.thread_time() - c0
+    return row, traj
+
+
+def _loop(ctx, run, ctrl, x, traj):
+    from .runtime.controller import ControllerError
+
+    model = ctrl.model
+    steps = ctx["steps"]
+    W = _disturbance(run["disturbance"], model.n, run["run_id"], steps)
+    lo, hi = model.parameter_set[:, 0], model.parameter_set[:, 1]
+    ub = np.asarray(model.input_bounds, float)
+    Q, R = np.asarray(model.Q, float), np.asarray(model.R, float)
+    use_nl = None if ctx["plant"] is None else ctx["plant"] == "nonlinear"
+    outcome, why = "bounded", ""
+    cost = max_u = 0.0
+    fallbacks = left = vdec = uncovered = zero = applied = 0
+    within, prevV, max_norm = True, None, float(np.abs(x).max())
+    for k in range(steps):
+        try:
+            with np.errstate(all="ignore"):
+                r = ctrl.step(x)
+        except (ArithmeticError, ValueError, np.linalg.LinAlgError, ControllerError) as exc:
+            outcome, why = "diverged", f"controller failed at step {k}: {type(exc).__name__}: {exc}"[:300]
+            break
+        u = np.asarray(r.u, float)
+        rho = np.asarray(r.rho, float)
+        left += bool(getattr(r, "clipped", 0) or np.any(rho < lo - 1e-12) or np.any(rho > hi + 1e-12))
+        fallbacks += bool(r.flag)
+        within &= bool(np.all(u >= ub[:, 0] - 1e-12) and np.all(u <= ub[:, 1] + 1e-12))
+        max_u = max(max_u, float(np.abs(u).max(initial=0.0)))
+        V = getattr(r, "V", None)
+        if V is not None:
+            if prevV is not None and not (V < prevV or prevV <= 1e-300):
+                vdec += 1
+            prevV = V
+            uncovered += r.covered is False
+            zero += r.applied == "zero"
+        with np.errstate(all="ignore"):
+            cost += float(x @ Q @ x + u @ R @ u)
+            x = np.asarray(model.plant_step(x, u, use_nonlinear=use_nl), float) + W[k]
+        applied += 1
+        if len(traj) <= MAX_TRAJECTORY_STEPS:
+            traj.append(x.tolist())
+        if not np.all(np.isfinite(x)):
+            outcome, why = "diverged", f"state not finite at step {k + 1}"
+            break
+        nx = float(np.abs(x).max())
+        max_norm = max(max_norm, nx)
+        if nx > ctx["diverged_tol"]:
+            outcome = "diverged"
+            break
+        if nx < ctx["converged_tol"]:
+            outcome = "converged"
+            break
+    done = applied
+    fin = float(np.abs(x).max()) if np.all(np.isfinite(x)) else math.inf
+    out = {"outcome": outcome, "_why": why, "steps_run": int(done), "final_norm": fin,
+           "max_norm": max_norm if math.isfinite(max_norm) else math.inf, "cost": cost,
+           "fallbacks": fallbacks, "scheduling_left_P": left / max(1, done), "max_abs_u": max_u,
+           "inputs_within_bounds": within}
+    if getattr(ctrl, "certified", False) and hasattr(ctrl, "V"):
+        out.update(V_decrease_violations=vdec, not_covered=uncovered, zero_input_steps=zero)
+    return out
+
+
+def run_batch(payload):
+    """Worker entry point: (context, [run, ...]) -> [(row, trajectory), ...]."""
+    ctx, runs = payload
+    return [run_one(ctx, r) for r in runs]
+
+
+# ============================================================================ executors
+class InProcess:
+    """Everything in this process, in order."""
+
+    name, workers = "in-process", 1
+
+    def map(self, fn, items):
+        return [fn(it) for it in items]
+
+    def map_unordered(self, fn, items):
+        for it in items:
+            yield fn(it)
+
+    def close(self, cancel=False):
+        pass
+
+
+class LocalPool:
+    """concurrent.futures.ProcessPoolExecutor (spawned processes)."""
+
+    name = "process pool"
+
+    def __init__(self, workers=None):
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+        self.workers = int(workers or min(2, os.cpu_count() or 1))
+        self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
+
+    def map(self, fn, items):
+        return list(self.pool.map(fn, items))
+
+    def map_unordered(self, fn, items):
+        from concurrent.futures import as_completed
+        futs = [self.pool.submit(fn, it) for it in items]
+        for f in as_completed(futs):
+            yield f.result()
+
+    def close(self, cancel=False):
+        self.pool.shutdown(wait=True, cancel_futures=cancel)
+
+
+class DaskPool:
+    """A Dask distributed scheduler (``address`` tcp://...; its workers need lpvcert installed)."""
+
+    name = "dask"
+
+    def __init__(self, address, timeout=30):
+        try:
+            from distributed import Client
+        except ImportError:
+            raise CampaignError("--scheduler needs dask's distributed (pip install 'lpvcert[dask]')") from None
+        try:
+            self.client = Client(address, timeout=timeout, set_as_default=False)
+        except (OSError, TimeoutError) as exc:
+            raise CampaignError(f"scheduler {address}: cannot connect ({exc})") from None
+        self.address = address
+        self.workers = max(1, sum(w.get("nthreads", 1) for w in self.client.scheduler_info()["workers"].values()))
+        self.name = f"dask {address}"
+
+    def map(self, fn, items):
+        futs = [self.client.submit(fn, it, pure=False) for it in items]
+        return self.client.gather(futs)
+
+    def map_unordered(self, fn, items):
+        from distributed import as_completed
+        futs = [self.client.submit(fn, it, pure=False) for it in items]
+        try:
+            for f in as_completed(futs):
+                yield f.result()
+        finally:
+            for f in futs:
+                f.cancel()
+
+    def close(self, cancel=False):
+        self.client.close()
+
+
+def executor(workers=None, scheduler=None):
+    """Dask given a scheduler address; this process for workers=0; else a local process pool."""
+    if scheduler:
+        return DaskPool(scheduler)
+    if workers == 0:
+        return InProcess()
+    return LocalPool(workers)
+
+
+# ============================================================================ the results file
+def _cell(col, v):
+    if v is None:
+        return ""
+    if col == "x0":
+        return " ".join(repr(float(a)) for a in v)
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+def _parse(col, text):
+    if text == "":
+        return None
+    if col == "x0":
+        return [float(a) for a in text.split()]
+    if col in _BOOL:
+        return text == "true"
+    if col in _INT:
+        return int(text)
+    if col in _FLOAT:
+        return float(text)
+    return text
+
+
+def row_line(row):
+    buf = io.StringIO()
+    csv.writer(buf, lineterminator="\n").writerow([_cell(c, row.get(c)) for c in COLUMNS])
+    return buf.getvalue()
+
+
+def header_line():
+    return ",".join(COLUMNS) + "\n"
+
+
+def read_results(path):
+    """The rows of a results file (a torn last line is ignored); CampaignError when it is not one."""
+    try:
+        with open(path, newline="") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise CampaignError(f"{path}: {exc.strerror or exc}") from None
+    if not text.endswith("\n"):
+        text = text[:text.rfind("\n") + 1]
+    rd = csv.reader(io.StringIO(text))
+    head = next(rd, None)
+    if head is None:
+        return []
+    if tuple(head) != COLUMNS:
+        raise CampaignError(f"{path}: not an lpvcert campaign results file (its columns differ)")
+    rows = []
+    for i, rec in enumerate(rd, 2):
+        if len(rec) != len(COLUMNS):
+            raise CampaignError(f"{path}:{i}: {len(rec)} fields, expected {len(COLUMNS)}")
+        try:
+            rows.append({c: _parse(c, t) for c, t in zip(COLUMNS, rec)})
+        except ValueError as exc:
+            raise CampaignError(f"{path}:{i}: {exc}") from None
+    return rows
+
+
+class _Appender:
+    """Whole lines appended by single writes on an O_APPEND descriptor, fsynced."""
+
+    def __init__(self, path, header=None):
+        self.path = path
+        if os.path.exists(path):
+            with open(path, "rb+") as fh:           # cut a torn last line
+                data = fh.read()
+                if data and not data.endswith(b"\n"):
+                    fh.truncate(data.rfind(b"\n") + 1)
+        self.fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        if header and os.fstat(self.fd).st_size == 0:
+            self.write(header)
+
+    def write(self, text):
+        data = text.encode("utf-8")
+        n = os.write(self.fd, data)
+        if n != len(data):
+            raise OSError(f"{self.path}: short write")
+        os.fsync(self.fd)
+
+    def close(self):
+        os.close(self.fd)
+
+
+def traj_path(results):
+    return os.path.splitext(results)[0] + ".traj.jsonl"
+
+
+def meta_path(results):
+    return os.path.splitext(results)[0] + ".meta.json"
+
+
+def read_trajectories(path, ids=None):
+    """{run_id: (K, n) array} from a trajectory file (torn lines ignored)."""
+    out = {}
+    if not os.path.exists(path):
+        return out
+    with open(path) as fh:
+        for line in fh:
+            if not line.endswith("\n"):
+                break
+            try:
+                rec = json.loads(line)
+            except ValueError:
+                continue
+            if ids is None or rec.get("run_id") in ids:
+                out[rec["run_id"]] = np.asarray(rec["x"], float)
+    return out
+
+
+# ============================================================================ running it
+def _batches(runs, workers):
+    size = max(1, min(16, len(runs) // max(1, 4 * workers)))
+    return [runs[a:a + size] for a in range(0, len(runs), size)]
+
+
+def run(plan, out, ex=None, progress=None, trajectories=True, inputs=()):
+    """Run the plan's runs that ``out`` does not have yet; returns (rows in plan order, stats).
+    ``progress(done, total, skipped)`` after every finished batch."""
+    from .certificate import atomic_write_json, atomic_write_text, check_output
+
+    for p in (out, traj_path(out), meta_path(out)):
+        check_output(p, [plan.source.path, *inputs], "campaign output")
+    existing = read_results(out) if os.path.exists(out) else []
+    done = {r["run_id"]: r for r in existing}
+    pending = [r for r in plan.runs if r["run_id"] not in done]
+    skipped = len(plan.runs) - len(pending)
+    own = ex is None
+    ex = ex or executor()
+    t0 = time.perf_counter()
+    meta = {**plan.meta(), "executor": ex.name, "workers": ex.workers}
+    atomic_write_json(meta_path(out), {**meta, "status": "running"})
+    rows_out = _Appender(out, header_line())
+    traj_out = _Appender(traj_path(out)) if trajectories else None
+    total, finished, interrupted = len(plan.runs), skipped, False
+    if progress:
+        progress(finished, total, skipped)
+    try:
+        for batch in ex.map_unordered(run_batch, [(plan.context, b) for b in _batches(pending, ex.workers)]):
+            for row, tr in batch:
+                if traj_out is not None:
+                    tr = [[float(f"{v:.9g}") for v in xk] for xk in tr]
+                    traj_out.write(json.dumps({"run_id": row["run_id"], "x": tr}, allow_nan=True) + "\n")
+                rows_out.write(row_line(row))
+                done[row["run_id"]] = row
+                finished += 1
+            if progress:
+                progress(finished, total, skipped)
+    except BaseException:
+        interrupted = True
+        ex.close(cancel=True)
+        raise
+    finally:
+        rows_out.close()
+        if traj_out is not None:
+            traj_out.close()
+        if own and not interrupted:
+            ex.close()
+    ordered = [done[r["run_id"]] for r in plan.runs]
+    ids = {r["run_id"] for r in plan.runs}
+    rest = [r for r in existing if r["run_id"] not in ids]
+    atomic_write_text(out, header_line() + "".join(row_line(r) for r in ordered + rest), inputs=[plan.source.path])
+    wall = time.perf_counter() - t0
+    stats = {"runs": total, "ran": len(pending), "skipped": skipped, "wall_s": wall,
+             "counts": {o: sum(r["outcome"] == o for r in ordered) for o in OUTCOMES}}
+    atomic_write_json(meta_path(out), {**meta, "status": "done", **stats})
+    return ordered, stats
+
+
+def outcomes_equal(a, b):
+    """Rows a and b agree in every column but the time columns (bitwise: the CSV texts)."""
+    def key(rows):
+        return sorted(tuple(_cell(c, r.get(c)) for c in COLUMNS if c not in TIME_COLUMNS) for r in rows)
+    return key(a) == key(b)
+
+
+# ============================================================================ tables
+def outcome_table(rows, certified_horizon=None):
+    """{group: [{"N", "converged", "bounded", "diverged", "refused", "left_P", "certified", "runs"}]}."""
+    out = {}
+    for g in dict.fromkeys(r["group"] for r in rows):
+        sel = [r for r in rows if r["group"] == g]
+        lines = []
+        for N in sorted({r["horizon"] for r in sel}):
+            s = [r for r in sel if r["horizon"] == N]
+            e = {o: sum(r["outcome"] == o for r in s) for o in OUTCOMES}
+            e.update(N=N, runs=len(s), left_P=sum((r["scheduling_left_P"] or 0) > 0 for r in s),
+                     certified=sum(bool(r["certified"]) for r in s))
+            lines.append(e)
+        out[g] = lines
+    return out
+
+
+def markdown_tables(rows):
+    parts = []
+    for g, lines in outcome_table(rows).items():
+        parts.append(f"\n### initial conditions: {g}\n")
+        parts.append("| N | runs | converged | bounded | diverged | refused | certified | scheduling left P |")
+        parts.append("|---|---|---|---|---|---|---|---|")
+        for e in lines:
+            parts.append(f"| {e['N']} | {e['runs']} | {e['converged']} | {e['bounded']} | {e['diverged']} | "
+                         f"{e['refused']} | {e['certified']} | {e['left_P']} |")
+    return "\n".join(parts).lstrip("\n")
+
+
+def all_converge_from(rows):
+    """Per group: the smallest N from which every run converges (None if none)."""
+    out = {}
+    for g, lines in outcome_table(rows).items():
+        Ns = [e["N"] for e in lines]
+        ok = {e["N"]: e["converged"] == e["runs"] for e in lines}
+        out[g] = next((N for N in Ns if all(ok[M] for M in Ns if M >= N)), None)
+    return out
+
+
+# ============================================================================ the figure
+def figure(path, rows, meta, trajectories=None, saturation=None, horizons=None):
+    """Figure 7.5's layout: phase portraits (one saturation level) at three horizons, and the
+    fraction of converged runs per horizon and initial-state group."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    trajectories = trajectories or {}
+    Ns = sorted({r["horizon"] for r in rows})
+    groups = list(dict.fromkeys(r["group"] for r in rows))
+    sats = list(dict.fromkeys(r["saturation"] for r in rows))
+    sat = saturation if saturation in sats else ("1.0" if "1.0" in sats else sats[0])
+    conv = all_converge_from(rows)
+    nc = _certified_horizon_of(meta)
+    first = [v for v in conv.values() if v is not None]
+    n_sim = max(first) if first else Ns[-1]
+    shown = horizons or list(dict.fromkeys([max(Ns[0], _prev(Ns, n_sim)), n_sim, nc if nc in Ns else Ns[-1]]))
+    n = len(meta.get("states") or [0, 0])
+    portraits = n == 2
+    cols = (len(shown) if portraits else 0) + 1
+    fig, axes = plt.subplots(1, cols, figsize=(4.8 * cols, 4.6), squeeze=False)
+    axes = axes[0]
+    colour = {"converged": "tab:green", "bounded": "tab:orange", "diverged": "tab:red", "refused": "tab:gray"}
+    box = (meta.get("sets") or {}).get("box")
+    reg = (meta.get("sets") or {}).get("region")
+    if portraits:
+        lim = np.array([b if b else 1.0 for b in (box or [1.0, 1.0])], float) * 2.5
+        for ax, N in zip(axes, shown):
+            for r in rows:
+                if r["horizon"] != N or r["saturation"] != sat:
+                    continue
+                tr = trajectories.get(r["run_id"])
+                if tr is not None and len(tr):
+                    tr = np.clip(tr, -2 * lim, 2 * lim)
+                    ax.plot(tr[:, 0], tr[:, 1], color=colour[r["outcome"]], lw=0.8)
+                ax.plot(*r["x0"][:2], "k.", ms=4)
+            if box and all(box):
+                ax.add_patch(plt.Rectangle((-box[0], -box[1]), 2 * box[0], 2 * box[1], fill=False, ls="--",
+                                           label="state box (scheduling in P)"))
+            if reg:
+                th = np.linspace(0, 2 * np.pi, 200)
+                Lc = np.linalg.cholesky(np.linalg.inv(np.asarray(reg["P"]) / reg["level"]))
+                e = (Lc @ np.stack([np.cos(th), np.sin(th)])).T
+                ax.plot(e[:, 0], e[:, 1], "b-", lw=1.2, label="certified {x'Px <= c}")
+            ax.set_xlim(-lim[0], lim[0])
+            ax.set_ylim(-lim[1], lim[1])
+            cert = any(r["certified"] for r in rows if r["horizon"] == N and r["saturation"] == sat)
+            ax.set_title(f"N = {N}, saturation {_sat_text(sat)}" + (" (certified)" if cert else ""))
+            ax.set_xlabel((meta.get("states") or ["x1", "x2"])[0])
+            ax.set_ylabel((meta.get("states") or ["x1", "x2"])[1])
+            ax.legend(loc="upper left", fontsize=7)
+    ax = axes[-1]
+    for g, ls in zip(groups, itertools.cycle(("-", "--", ":", "-."))):
+        frac = [np.mean([r["outcome"] == "converged" for r in rows if r["horizon"] == N and r["group"] == g])
+                for N in Ns]
+        ax.plot(Ns, frac, ls, marker="o", label=f"converged, x0: {g}")
+    if nc is not None:
+        ax.axvline(nc, color="b", lw=1, label=f"certified horizon N = {nc}")
+    ax.set_xlabel("horizon N")
+    ax.set_ylabel(f"fraction of runs ({len(sats)} saturation level{'s' if len(sats) > 1 else ''})")
+    ax.set_ylim(-0.05, 1.05)
+    ax.legend(fontsize=7, loc="lower right")
+    ax.set_title("closed-loop campaign (Figure 7.5)")
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, dpi=110, format="png")
+    plt.close(fig)
+    return buf.getvalue()
+
+
+def _prev(Ns, N):
+    lower = [M for M in Ns if M < N]
+    return lower[-1] if lower else N
+
+
+def _certified_horizon_of(meta):
+    h = meta.get("certified_horizon")
+    return int(h) if isinstance(h, int) else None
+
+
+def _sat_text(sat):
+    if sat == "model":
+        return "of the model"
+    if sat.startswith("x"):
+        return f"{sat[1:]} x the model's"
+    return f"|u| <= {float(sat):g}"
+
+
+def write_figure(path, rows, meta, trajectories=None, saturation=None, inputs=()):
+    from .certificate import atomic_write_bytes
+    png = figure(path, rows, meta, trajectories, saturation)
+    atomic_write_bytes(path, png, inputs=list(inputs))
+    return path
+
+
+# ============================================================================ the proof on an executor
+def _proof_problem(text, digest):
+    key = ("proof", digest)
+    with _LOCK:
+        if key not in _CACHE:
+            from .model import model_from_dict
+            from .verify import proof
+            cert = json.loads(text)
+            model = model_from_dict(cert["model"]["spec"])
+            p = proof.Problem(cert, model)
+            conds, _ = proof.conditions(p)
+            _CACHE[key] = (p, conds)
+        return _CACHE[key]
+
+
+def proof_cells(payload):
+    """Worker entry point of the proof: (certificate JSON, its hash, [(condition, lo, hi)]) ->
+    what lpvcert.verify.proof._evaluate returns per job (or the exception it raised)."""
+    text, digest, jobs = payload
+    from .verify import proof
+    p, conds = _proof_problem(text, digest)
+    out = []
+    for i, lo, hi in jobs:
+        try:
+            out.append(proof._evaluate(p, conds[i], lo, hi))
+        except proof.Unsupported as exc:
+            out.append(exc)
+    return out
+
+
+def cell_map(ex, cert_dict, pieces=None):
+    """A ``cell_map`` for lpvcert.verify.proof.prove: every chunk of a pass is cut into pieces
+    spread over the executor's workers, the pieces' results joined back per chunk."""
+    text = json.dumps(cert_dict, sort_keys=True)
+    digest = hashlib.sha256(text.encode()).hexdigest()
+    pieces = pieces or 2 * ex.workers
+
+    def mapper(jobs):
+        cells = sum(len(lo) for _, lo, _ in jobs)
+        size = max(1, -(-cells // max(1, pieces)))
+        parts, owner = [], []
+        for j, (i, lo, hi) in enumerate(jobs):
+            for a in range(0, len(lo), size):
+                parts.append((i, lo[a:a + size], hi[a:a + size]))
+                owner.append(j)
+        tasks = [(text, digest, parts[a:a + 1]) for a in range(len(parts))]
+        results = [r[0] for r in ex.map(proof_cells, tasks)]
+        out = [[] for _ in jobs]
+        for j, r in zip(owner, results):
+            out[j].append(r)
+        return [_join(rs) for rs in out]
+    return mapper
+
+
+def _join(rs):
+    for r in rs:
+        if isinstance(r, Exception):
+            return r
+    if len(rs) == 1:
+        return rs[0]
+    return tuple(np.concatenate([r[k] for r in rs]) for k in range(len(rs[0])))
+
+
+def verify(source, ex=None, prove=True, proof_budget=None, progress=None):
+    """Today's verdict on a certificate file (lpvcert.verify via its method), its proof's cells
+    evaluated on the executor when the method's prover takes a ``cell_map`` (others run here)."""
+    import inspect
+
+    from . import methods
+    src = source if isinstance(source, Source) else Source(source)
+    if src.certificate is None:
+        raise CampaignError(f"{src.path}: a model file, not a certificate")
+    M = methods.of(src.certificate)
+    budget = dict(proof_budget or {})
+    prover = methods._resolve(M.prover)
+    if prove and ex is not None and prover is not None and "cell_map" in inspect.signature(prover).parameters:
+        budget["cell_map"] = cell_map(ex, src.certificate.to_dict())
+    return M.verify(src.certificate, prove=prove, proof_budget=budget or None, progress=progress)
