@@ -1,0 +1,718 @@
+"""Exact qLMPC iterations: the derivative-consistent prediction (Appendix A, Newton-type SQP).
+
+Standard qLMPC (Figure 3.1a) freezes the scheduling P^l = varrho(X^{l-1}, U^{l-1}) and solves
+the LTV QP (3.7) with Phi(P^l), Gamma(P^l).  Its fixed point is not a stationary point of the
+NMPC problem it approximates,
+
+    min_U  J(U) = sum_{i<N} l(x_i, u_i) + x_N' P x_N,   x_{i+1} = f(x_i, u_i),  u in [lb, ub]   (A.1)
+
+because the frozen QP drops the derivative coupling of A(rho(x, u)), B(rho(x, u)).  Here the
+prediction model is the same discrete map the controller uses,
+
+    f(x, u) = A(rho(x, u)) x + B(rho(x, u)) u      (A, B the model's discrete A(rho), B(rho):
+                                                    the Euler/Taylor discretization (3.25) of
+                                                    Ac, Bc for continuous-time models)
+
+or, when asked (``source="nonlinear"``), the model's [nonlinear] equations (discrete, or Euler
+x + Ts f_c(x, u) for continuous time).  At the current iterate (U^l, X^l = rollout of f) the
+QP is built from the Jacobians
+
+    J_x,i = df/dx = A_i + sum_j (dA/drho_j x_i + dB/drho_j u_i) drho_j/dx        (chain rule)
+    J_u,i = df/du = B_i + sum_j (dA/drho_j x_i + dB/drho_j u_i) drho_j/du
+
+(dA/drho_j of the Taylor polynomial by forward differentiation of its Horner recursion), in the
+condensed form of lpvcert.runtime.prediction: Phi, Gamma = condense(J_x, J_u),
+X ~ X^l + Gamma (U - U^l), so free = X^l - Gamma U^l and H = 2 (Rhat + Gamma' Qhat Gamma),
+g = 2 (Gamma' Qhat (free - Xs) - Rhat Us) as in (3.7).  This is the Gauss-Newton SQP subproblem
+(A.4) with the Hessian of the Lagrangian replaced by that of the quadratic cost (A.9); at U^l the
+QP's gradient H U^l + g equals grad J(U^l) exactly, so a converged iteration satisfies the KKT
+conditions of (A.1) (lpvcert.runtime.kkt measures them).  The step is globalized by a
+backtracking (Armijo) line search on J when no terminal set is active.
+
+The point functions (A(rho), B(rho), their derivatives, varrho and its Jacobian) are generated
+once from the model's sympy expressions as plain Python source; with numba they are compiled
+(``backend="numba"``) together with the trajectory and Gauss-Newton loops below, otherwise the
+same source runs as Python (``backend="python"``, for small problems and tests).
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from . import engine as E
+from . import prediction as pred
+from .controller import Controller, ControllerError
+
+# ----------------------------------------------------------------------------- code generation
+
+
+def _sinc_classes():
+    import sympy as sp
+
+    class DSinc(sp.Function):
+        """d/dz sin(z)/z, evaluated by a series near 0 (no cancellation)."""
+        nargs = 1
+
+    class Sinc(sp.Function):
+        nargs = 1
+
+        def fdiff(self, argindex=1):
+            return DSinc(self.args[0])
+
+    return Sinc, DSinc
+
+
+def _printer(Sinc, DSinc):
+    from sympy.printing.pycode import PythonCodePrinter
+
+    class P(PythonCodePrinter):
+        def _print_Sinc(self, e):
+            return f"_sinc({self._print(e.args[0])})"
+
+        def _print_DSinc(self, e):
+            return f"_dsinc({self._print(e.args[0])})"
+
+    return P({"fully_qualified_modules": True, "inline": True})
+
+
+def _sinc(z):
+    if abs(z) < 1e-4:
+        z2 = z * z
+        return 1.0 - z2 / 6.0 + z2 * z2 / 120.0
+    return math.sin(z) / z
+
+
+def _dsinc(z):
+    if abs(z) < 1e-4:
+        return z * (-1.0 / 3.0 + z * z / 30.0)
+    return (z * math.cos(z) - math.sin(z)) / (z * z)
+
+
+def _function_source(name, args, exprs, printer):
+    """``def name(a0, a1, ..., out)``: out[k] = exprs[k], common subexpressions eliminated;
+    args: [(argname, [symbols])] (each arg an array of those symbols' values)."""
+    import sympy as sp
+
+    lines = [f"def {name}({', '.join(a for a, _ in args)}, out):"]
+    for a, syms in args:
+        for k, s in enumerate(syms):
+            lines.append(f"    {s} = {a}[{k}]")
+    if exprs:
+        reps, red = sp.cse(exprs, symbols=sp.numbered_symbols("_c"))
+        for s, e in reps:
+            lines.append(f"    {s} = {printer.doprint(e)}")
+        for k, e in enumerate(red):
+            lines.append(f"    out[{k}] = {printer.doprint(sp.sympify(e))}")
+    lines.append("    return 0")
+    return "\n".join(lines) + "\n"
+
+
+def point_source(model, source="qlpv"):
+    """The Python source of the model's point functions (also exec'd with other namespaces,
+    e.g. CasADi's, by the benchmark and the tests):
+
+    qlpv:      _ab(r, out)        Ac(rho), Bc(rho) entries (row-major, A then B; discrete models:
+                                  A, B themselves)
+               _dab(r, out)       d[Ac|Bc]/drho_j, j-major
+               _sch(x, u, out)    rho = varrho(x, u)
+               _dsch(x, u, out)   [drho_j/dx | drho_j/du], j-major
+    nonlinear: _fn(x, u, out)     the [nonlinear] right-hand side f_c(x, u) (or next state)
+               _dfn(x, u, out)    its Jacobian [df/dx | df/du], row-major
+    """
+    import sympy as sp
+
+    Sinc, DSinc = _sinc_classes()
+    printer = _printer(Sinc, DSinc)
+    n, m, nr = model.n, model.m, model.n_rho
+    xs = [sp.Symbol(f"_x{k}") for k in range(n)]
+    us = [sp.Symbol(f"_u{k}") for k in range(m)]
+    rs = [sp.Symbol(f"_r{k}") for k in range(nr)]
+    sub = dict(zip(model.x_symbols, xs)) | dict(zip(model.u_symbols, us)) | dict(zip(model.rho_symbols, rs))
+
+    def prep(e):
+        return sp.sympify(e).xreplace(sub).replace(sp.sinc, Sinc)
+
+    if source == "qlpv":
+        ab = [prep(e) for e in list(model.A_expr) + list(model.B_expr)]
+        dab = [sp.diff(e, r) for r in rs for e in ab]
+        sch = [prep(e) for e in model.scheduling]
+        dsch = [sp.diff(e, v) for e in sch for v in xs + us]
+        return "".join([
+            _function_source("_ab", [("r", rs)], ab, printer),
+            _function_source("_dab", [("r", rs)], dab, printer),
+            _function_source("_sch", [("x", xs), ("u", us)], sch, printer),
+            _function_source("_dsch", [("x", xs), ("u", us)], dsch, printer)])
+    if source == "nonlinear":
+        if model.nonlinear is None:
+            raise ControllerError(f"{model.name} has no [nonlinear] equations to predict with")
+        fn = [prep(e) for e in model.nonlinear]
+        dfn = [sp.diff(e, v) for e in fn for v in xs + us]
+        return "".join([_function_source("_fn", [("x", xs), ("u", us)], fn, printer),
+                        _function_source("_dfn", [("x", xs), ("u", us)], dfn, printer)])
+    raise ControllerError(f"prediction source must be 'qlpv' or 'nonlinear', got {source!r}")
+
+
+# ----------------------------------------------------------------------------- the kernels
+# Written in plain scalar-loop Python so that numba compiles them as they are (the generated
+# point functions _ab, _dab, _sch, _dsch / _fn, _dfn and the sizes are module globals of the
+# namespace they are exec'd in).
+
+_KERNELS = '''
+def _matmul(A, B, out):
+    p, q = A.shape
+    r = B.shape[1]
+    for i in range(p):
+        for j in range(r):
+            s = 0.0
+            for k in range(q):
+                s += A[i, k] * B[k, j]
+            out[i, j] = s
+
+
+def _point_qlpv(x, u, jac, xn, Jx, Ju, s):
+    """x+ = A(rho) x + B(rho) u and (jac) its Jacobians; s: scratch dict-free arrays."""
+    rho, ab, dab, dsc, Ac, Bc, S, T1, Ad, Bd, dAc, dBc, dS, T2, dA, dB, v = s
+    _sch(x, u, rho)
+    _ab(rho, ab)
+    for i in range(NX):
+        for j in range(NX):
+            Ac[i, j] = ab[i * NX + j]
+        for j in range(NU):
+            Bc[i, j] = ab[NX * NX + i * NU + j]
+    if CONT:
+        # Horner: S = I + (T/k) Ac (I + ...), A = I + T Ac S, B = T S Bc        (3.25)
+        for i in range(NX):
+            for j in range(NX):
+                S[i, j] = (TS / ORDER) * Ac[i, j] if ORDER >= 2 else 0.0
+            S[i, i] += 1.0
+        for o in range(ORDER - 1, 1, -1):
+            _matmul(Ac, S, T1)
+            for i in range(NX):
+                for j in range(NX):
+                    S[i, j] = (TS / o) * T1[i, j]
+                S[i, i] += 1.0
+        _matmul(Ac, S, T1)
+        for i in range(NX):
+            for j in range(NX):
+                Ad[i, j] = TS * T1[i, j]
+            Ad[i, i] += 1.0
+        _matmul(S, Bc, Bd)
+        for i in range(NX):
+            for j in range(NU):
+                Bd[i, j] *= TS
+    else:
+        Ad[:, :] = Ac
+        Bd[:, :] = Bc
+    for i in range(NX):
+        acc = 0.0
+        for j in range(NX):
+            acc += Ad[i, j] * x[j]
+        for j in range(NU):
+            acc += Bd[i, j] * u[j]
+        xn[i] = acc
+    if not jac:
+        return
+    Jx[:, :] = Ad
+    Ju[:, :] = Bd
+    _dab(rho, dab)
+    _dsch(x, u, dsc)
+    nab = NX * NX + NX * NU
+    for r in range(NR):
+        for i in range(NX):
+            for j in range(NX):
+                dAc[i, j] = dab[r * nab + i * NX + j]
+            for j in range(NU):
+                dBc[i, j] = dab[r * nab + NX * NX + i * NU + j]
+        if CONT:
+            # forward derivative of the Horner recursion: dS = (T/o)(dAc S + Ac dS)
+            for i in range(NX):
+                for j in range(NX):
+                    S[i, j] = (TS / ORDER) * Ac[i, j] if ORDER >= 2 else 0.0
+                    dS[i, j] = (TS / ORDER) * dAc[i, j] if ORDER >= 2 else 0.0
+                S[i, i] += 1.0
+            for o in range(ORDER - 1, 1, -1):
+                _matmul(dAc, S, T1)
+                _matmul(Ac, dS, T2)
+                for i in range(NX):
+                    for j in range(NX):
+                        dS[i, j] = (TS / o) * (T1[i, j] + T2[i, j])
+                _matmul(Ac, S, T1)
+                for i in range(NX):
+                    for j in range(NX):
+                        S[i, j] = (TS / o) * T1[i, j]
+                    S[i, i] += 1.0
+            _matmul(dAc, S, T1)
+            _matmul(Ac, dS, T2)
+            for i in range(NX):
+                for j in range(NX):
+                    dA[i, j] = TS * (T1[i, j] + T2[i, j])
+            _matmul(dS, Bc, dB)
+            _matmul(S, dBc, Bd)          # Bd reused as scratch (Ju already holds B)
+            for i in range(NX):
+                for j in range(NU):
+                    dB[i, j] = TS * (dB[i, j] + Bd[i, j])
+        else:
+            dA[:, :] = dAc
+            dB[:, :] = dBc
+        for i in range(NX):
+            acc = 0.0
+            for j in range(NX):
+                acc += dA[i, j] * x[j]
+            for j in range(NU):
+                acc += dB[i, j] * u[j]
+            v[i] = acc
+        for i in range(NX):
+            for j in range(NX):
+                Jx[i, j] += v[i] * dsc[r * (NX + NU) + j]
+            for j in range(NU):
+                Ju[i, j] += v[i] * dsc[r * (NX + NU) + NX + j]
+
+
+def _point_nonlinear(x, u, jac, xn, Jx, Ju, s):
+    f, df = s[0], s[1]
+    _fn(x, u, f)
+    for i in range(NX):
+        xn[i] = x[i] + TS * f[i] if CONT else f[i]
+    if not jac:
+        return
+    _dfn(x, u, df)
+    for i in range(NX):
+        for j in range(NX):
+            Jx[i, j] = TS * df[i * (NX + NU) + j] if CONT else df[i * (NX + NU) + j]
+        if CONT:
+            Jx[i, i] += 1.0
+        for j in range(NU):
+            Ju[i, j] = TS * df[i * (NX + NU) + NX + j] if CONT else df[i * (NX + NU) + NX + j]
+
+
+def _scratch_qlpv():
+    nab = NX * NX + NX * NU
+    return (np.empty(max(NR, 1)), np.empty(nab), np.empty(max(NR, 1) * nab), np.empty(max(NR, 1) * (NX + NU)),
+                np.empty((NX, NX)), np.empty((NX, NU)), np.empty((NX, NX)), np.empty((NX, NX)),
+                np.empty((NX, NX)), np.empty((NX, NU)), np.empty((NX, NX)), np.empty((NX, NU)),
+            np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NX)), np.empty((NX, NU)), np.empty(NX))
+
+
+def _scratch_nl():
+    return (np.empty(NX), np.empty(NX * (NX + NU)))
+
+
+def trajectory(x0, U, jac, X, Jx, Ju):
+    """X[i] = x_{i+1} = f(x_i, u_i) from x0; with jac the Jacobians at (x_i, u_i)."""
+    s = _scratch()
+    N = U.shape[0]
+    xc = x0.copy()
+    for i in range(N):
+        _point(xc, U[i], jac, X[i], Jx[i], Ju[i], s)
+        xc[:] = X[i]
+    return 0
+
+
+def cost(x0, X, U, Q, R, P, xs, us):
+    """J = sum_{i<N} l(x_i, u_i) + (x_N - xs)' P (x_N - xs)."""
+    N = U.shape[0]
+    J = 0.0
+    d = x0 - xs
+    for i in range(N):
+        e = U[i] - us
+        J += d @ (Q @ d) + e @ (R @ e)
+        d = X[i] - xs
+    return J + d @ (P @ d)
+
+
+def condensed(x0, X, U, Jx, Ju, Q, R, P, xs, us, G, H, g, free):
+    """The Gauss-Newton QP in the condensed form (3.5)-(3.7) at (X, U): Gamma = G (N n, N m),
+    free = X - Gamma U, H = 2 (Rhat + Gamma' Qhat Gamma), g = 2 (Gamma' Qhat (free - Xs) - Rhat Us);
+    returns c (J of the linearized prediction = 1/2 U'HU + g'U + c)."""
+    N = U.shape[0]
+    nv = N * NU
+    G[:, :] = 0.0
+    for i in range(N):
+        # block row i: Gamma[i, j] = Jx_i Gamma[i-1, j] (j < i), Gamma[i, i] = Ju_i      (3.5)
+        for a in range(NX):
+            for col in range(i * NU):
+                s = 0.0
+                for b in range(NX):
+                    s += Jx[i, a, b] * G[(i - 1) * NX + b, col]
+                G[i * NX + a, col] = s
+            for c in range(NU):
+                G[i * NX + a, i * NU + c] = Ju[i, a, c]
+    fr = free
+    for r in range(N * NX):
+        s = 0.0
+        for col in range(nv):
+            s += G[r, col] * U[col // NU, col % NU]
+        fr[r] = X[r // NX, r % NX] - s
+    QG = np.empty((N * NX, nv))
+    Qd = np.empty(N * NX)
+    for i in range(N):
+        for a in range(NX):
+            for col in range(nv):
+                s = 0.0
+                for b in range(NX):
+                    s += (P[a, b] if i == N - 1 else Q[a, b]) * G[i * NX + b, col]
+                QG[i * NX + a, col] = s
+            s = 0.0
+            for b in range(NX):
+                s += (P[a, b] if i == N - 1 else Q[a, b]) * (fr[i * NX + b] - xs[b])
+            Qd[i * NX + a] = s
+    H[:, :] = 2.0 * (G.T @ QG)
+    for i in range(N):
+        for a in range(NU):
+            for b in range(NU):
+                H[i * NU + a, i * NU + b] += 2.0 * R[a, b]
+    g[:] = 2.0 * (G.T @ Qd)
+    Ru = R @ us
+    for i in range(N):
+        for a in range(NU):
+            g[i * NU + a] -= 2.0 * Ru[a]
+    d0 = x0 - xs
+    c = d0 @ (Q @ d0) + N * (us @ Ru)
+    for r in range(N * NX):
+        c += (fr[r] - xs[r % NX]) * Qd[r]
+    return c
+
+
+def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info):
+    """Unconstrained exact qLMPC iterations from U (N, m), to convergence: each iteration the
+    condensed Gauss-Newton QP at (X, U) (exact Jacobians), its minimizer U* = -H^-1 g, an
+    Armijo backtracking step U + t (U* - U) on J, X its rollout.  U, X are updated in place;
+    info = [iterations, J, delta = max |X^l - X^{l-1}|, |H U + g|_inf at the last build]."""
+    N = U.shape[0]
+    nv = N * NU
+    Jx = np.empty((N, NX, NX))
+    Ju = np.empty((N, NX, NU))
+    G = np.empty((N * NX, nv))
+    H = np.empty((nv, nv))
+    g = np.empty(nv)
+    free = np.empty(N * NX)
+    Xt = np.empty((N, NX))
+    Ut = np.empty((N, NU))
+    trajectory(x0, U, True, X, Jx, Ju)
+    J = cost(x0, X, U, Q, R, P, xs, us)
+    delta = np.inf
+    gnorm = np.inf
+    it = 0
+    while it < maxit:
+        condensed(x0, X, U, Jx, Ju, Q, R, P, xs, us, G, H, g, free)
+        Uf = U.reshape(nv)
+        grad = H @ Uf + g                       # = grad J(U) (exact Jacobians)
+        gnorm = np.max(np.abs(grad))
+        L = np.linalg.cholesky(H)
+        y = np.linalg.solve(L, -g)
+        Us = np.linalg.solve(L.T, y)
+        dU = Us - Uf
+        slope = grad @ dU
+        t = 1.0
+        while True:
+            Ut.reshape(nv)[:] = Uf + t * dU
+            trajectory(x0, Ut, True, Xt, Jx, Ju)
+            Jt = cost(x0, Xt, Ut, Q, R, P, xs, us)
+            # Armijo; a full step when the predicted decrease is below the rounding of J (local
+            # Newton-type convergence, Appendix A)
+            if Jt <= J + 1e-4 * t * slope or t < 1e-6 or -slope <= 1e-10 * (1.0 + abs(J)):
+                break
+            t *= 0.5
+        delta = np.max(np.abs(Xt - X))
+        U[:, :] = Ut
+        X[:, :] = Xt
+        J = Jt
+        it += 1
+        if delta <= tol:
+            break
+    info[0] = it
+    info[1] = J
+    info[2] = delta
+    info[3] = gnorm
+    return it
+'''
+
+
+class ExactPrediction:
+    """The controller's discrete prediction map f(x, u) with exact Jacobians (module
+    docstring), compiled once per model.  ``source``: "qlpv" (A(rho(x, u)) x + B(rho(x, u)) u,
+    the map qLMPC predicts with) or "nonlinear" (the [nonlinear] equations).  ``backend``:
+    None (numba when it imports), "numba" or "python"."""
+
+    def __init__(self, model, source="qlpv", backend=None):
+        if getattr(model, "type", "state-space") != "state-space":
+            raise ControllerError(f"exact prediction needs a state-space model; {model.name} is {model.type}")
+        if backend is None:
+            from ._numba import numba_available
+            backend = "numba" if numba_available() else "python"
+        if backend not in ("numba", "python"):
+            raise ControllerError(f"exact prediction backend must be 'numba' or 'python', got {backend!r}")
+        self.model, self.source, self.backend = model, source, backend
+        self.n, self.m, self.n_rho = model.n, model.m, model.n_rho
+        self.continuous = model.time == "continuous"
+        disc = model.discretization or {}
+        self.order = 1 if (disc.get("method", "taylor") == "euler" or source == "nonlinear") else int(disc.get("order", 4))
+        self.Ts = float(model.Ts) if self.continuous else 1.0
+        self.point_source = point_source(model, source)
+        ns = {"np": np, "math": math, "_sinc": _sinc, "_dsinc": _dsinc,
+              "NX": self.n, "NU": self.m, "NR": self.n_rho, "CONT": self.continuous, "TS": self.Ts,
+              "ORDER": self.order, "QLPV": source == "qlpv"}
+        if backend == "numba":
+            import numba
+            ns["_sinc"] = numba.njit(_sinc)
+            ns["_dsinc"] = numba.njit(_dsinc)
+        exec(compile(self.point_source, f"<lpvcert.exact {model.name}>", "exec"), ns)
+        exec(compile(_KERNELS, "<lpvcert.exact kernels>", "exec"), ns)
+        q = source == "qlpv"
+        ns["_point"] = ns["_point_qlpv" if q else "_point_nonlinear"]
+        ns["_scratch"] = ns["_scratch_qlpv" if q else "_scratch_nl"]
+        if backend == "numba":
+            import numba
+            names = (["_ab", "_dab", "_sch", "_dsch", "_point", "_scratch"] if q else ["_fn", "_dfn", "_point", "_scratch"])
+            for k in names + ["_matmul", "trajectory", "cost", "condensed", "gauss_newton"]:
+                ns[k] = numba.njit(ns[k])
+        self._ns = ns
+
+    # ---- numpy-facing API
+    def f(self, x, u):
+        """x+ = f(x, u) for one point."""
+        X = np.empty((1, self.n))
+        self._ns["trajectory"](np.asarray(x, float).copy(), np.asarray(u, float).reshape(1, self.m), False, X,
+                               np.empty((1, self.n, self.n)), np.empty((1, self.n, self.m)))
+        return X[0]
+
+    def rollout(self, x0, U):
+        """X = [x_1; ...; x_N] (N, n) of the prediction map from x0 under U (N, m)."""
+        U = np.ascontiguousarray(U, float).reshape(-1, self.m)
+        N = U.shape[0]
+        X = np.empty((N, self.n))
+        self._ns["trajectory"](np.ascontiguousarray(x0, float).copy(), U, False, X,
+                               np.empty((N, self.n, self.n)), np.empty((N, self.n, self.m)))
+        return X
+
+    def jacobians(self, x0, U):
+        """(X, J_x (N, n, n), J_u (N, n, m)): the rollout and df/dx, df/du at (x_i, u_i)."""
+        U = np.ascontiguousarray(U, float).reshape(-1, self.m)
+        N = U.shape[0]
+        X = np.empty((N, self.n))
+        Jx, Ju = np.empty((N, self.n, self.n)), np.empty((N, self.n, self.m))
+        self._ns["trajectory"](np.ascontiguousarray(x0, float).copy(), U, True, X, Jx, Ju)
+        return X, Jx, Ju
+
+    def qp(self, x0, U, Q, R, P, xs=None, us=None):
+        """The Gauss-Newton QP at U in the runtime's condensed form: dict with X (rollout),
+        Phi, Gamma (from lpvcert.runtime.prediction.condense of the Jacobians), free
+        (X - Gamma U, (N, n)), H, g, c (1/2 U'HU + g'U + c = J(U) at U)."""
+        x0 = np.asarray(x0, float)
+        U = np.ascontiguousarray(U, float).reshape(-1, self.m)
+        N, n = U.shape[0], self.n
+        xs = np.zeros(n) if xs is None else np.asarray(xs, float)
+        us = np.zeros(self.m) if us is None else np.asarray(us, float)
+        X, Jx, Ju = self.jacobians(x0, U)
+        Phi, Gamma = pred.condense(Jx, Ju)
+        free = X - (Gamma @ U.ravel()).reshape(N, n)
+        Qs = np.empty((N, n, n))
+        Qs[:-1] = Q
+        Qs[-1] = P
+        Nm = Gamma.shape[1]
+        QG = (Qs @ Gamma.reshape(N, n, Nm)).reshape(N * n, Nm)
+        H = Gamma.T @ QG
+        H = H + H.T + pred.block_diag_R(R, N)
+        dev = free - xs
+        Qd = np.einsum("kij,kj->ki", Qs, dev).ravel()
+        g = 2.0 * (Gamma.T @ Qd) - 2.0 * np.tile(np.asarray(R) @ us, N)
+        c = float((x0 - xs) @ Q @ (x0 - xs) + dev.ravel() @ Qd + N * (us @ np.asarray(R) @ us))
+        return {"X": X, "Jx": Jx, "Ju": Ju, "Phi": Phi, "Gamma": Gamma, "free": free, "H": H, "g": g, "c": c}
+
+    def cost(self, x0, U, Q, R, P, xs=None, us=None):
+        X = self.rollout(x0, U)
+        return pred.cost(np.asarray(x0, float), X, np.asarray(U, float).reshape(-1, self.m), Q, R, P, xs, us)
+
+    def solve(self, x0, U0, Q, R, P, xs=None, us=None, maxit=50, tol=1e-10):
+        """Unconstrained exact qLMPC iterated from U0 (the compiled Gauss-Newton loop).
+        Returns (U, X, info) with info {iterations, cost, delta, grad_inf}."""
+        U = np.array(U0, float).reshape(-1, self.m)
+        X = np.empty((U.shape[0], self.n))
+        info = np.empty(4)
+        xs = np.zeros(self.n) if xs is None else np.asarray(xs, float)
+        us = np.zeros(self.m) if us is None else np.asarray(us, float)
+        self._ns["gauss_newton"](np.asarray(x0, float).copy(), U, X, np.ascontiguousarray(Q, float),
+                                 np.ascontiguousarray(R, float), np.ascontiguousarray(P, float),
+                                 xs, us, int(maxit), float(tol), info)
+        return U, X, {"iterations": int(info[0]), "cost": float(info[1]), "delta": float(info[2]),
+                      "grad_inf": float(info[3])}
+
+
+_CACHE = {}
+
+
+def prediction_for(model, source="qlpv", backend=None):
+    """The ExactPrediction of a model (compiled once per model hash, source and backend)."""
+    key = (model.sha256, source, backend)
+    p = _CACHE.get(key)
+    if p is None:
+        p = _CACHE[key] = ExactPrediction(model, source, backend)
+    return p
+
+
+# ----------------------------------------------------------------------------- the controller
+
+class ExactEngine(E.NumpyEngine):
+    """The numpy engine with the derivative-consistent prediction: SCHED rolls the model out
+    (X^l = f-rollout of U^l, not the frozen LTV prediction), BUILD gives the Gauss-Newton QP
+    in the condensed form (the box QP / exact terminal set are then solved by the controller
+    as for every qLMPC step), POST takes an Armijo step on J and re-rolls out.  When there are
+    no finite bounds, no terminal set and no state constraints, a whole step is one compiled
+    Gauss-Newton loop (:meth:`ExactPrediction.solve`)."""
+
+    name = "exact"
+
+    def __init__(self, kernel, ws, terminal_at, prediction, unconstrained):
+        super().__init__(kernel, ws, terminal_at)
+        self.prediction = prediction
+        self.unconstrained = unconstrained
+
+    def fast(self, x):
+        ws = self.ws
+        ws.x[:] = x
+        if not (self.unconstrained and ws.iv[E.IV_CONST_TERM]):
+            return ws.snapshot(self.run(E.START))
+        iv, sc = ws.iv, ws.sc
+        t0 = E.thread_time()
+        self.start()
+        p = self.prediction
+        U = ws.U                                        # the candidate (warm start, Remark 3.3)
+        Xc = p.rollout(x, U)
+        ws.Xc[:] = Xc
+        if iv[E.IV_HAVE_PREV]:
+            sc[E.SC_JC] = pred.cost(ws.x, Xc, ws.Uc, ws.Q, ws.R, ws.P, ws.xs, ws.us)
+            iv[E.IV_HAS_JC] = 1
+        info = np.empty(4)
+        p._ns["gauss_newton"](ws.x.copy(), U, ws.X, ws.Q, ws.R, ws.P, ws.xs.copy(), ws.us.copy(),
+                              int(iv[E.IV_L]), float(sc[E.SC_TOL]), info)
+        iv[E.IV_IT] = iv[E.IV_USED] = int(info[0])
+        sc[E.SC_J] = info[1]
+        sc[E.SC_DELTA] = info[2]
+        u = ws.us + (ws.F @ (ws.X[-1] - ws.xs) if iv[E.IV_HAS_F] else 0.0)
+        ws.uN[:] = np.minimum(np.maximum(u, ws.ulo), ws.uhi)
+        self._schedule_all()
+        sc[E.SC_BUILD] = E.thread_time() - t0
+        self.finish()
+        return ws.snapshot(E.DONE)
+
+    def _schedule_all(self):
+        ws = self.ws
+        self._Xall[0] = ws.x
+        self._Xall[1:] = ws.X
+        self._Uall[:-1] = ws.U
+        self._Uall[-1] = ws.uN
+        ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
+
+    def schedule(self):
+        ws = self.ws
+        t0 = E.thread_time()
+        if ws.iv[E.IV_IT] == 0:                         # the candidate's own prediction
+            ws.X[:] = self.prediction.rollout(ws.x, ws.U)
+            ws.Xc[:] = ws.X
+        self._schedule_all()
+        ws.sc[E.SC_BUILD] += E.thread_time() - t0
+
+    def build(self):
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        n = ws.n
+        t0 = E.thread_time()
+        q = self.prediction.qp(ws.x, ws.U, ws.Q, ws.R, ws.P, ws.xs, ws.us)
+        ws.A[:] = q["Jx"]
+        ws.B[:] = q["Ju"]
+        ws.H[:] = q["H"]
+        ws.g[:] = q["g"]
+        ws.free[:] = q["free"]
+        ws.Gam[:] = q["Gamma"]
+        ws.GN[:] = q["Gamma"][-n:]
+        sc[E.SC_C] = q["c"]
+        if iv[E.IV_IT] == 0 and iv[E.IV_HAVE_PREV]:
+            sc[E.SC_JC] = pred.cost(ws.x, ws.X, ws.Uc, ws.Q, ws.R, ws.P, ws.xs, ws.us)
+            iv[E.IV_HAS_JC] = 1
+        sc[E.SC_BUILD] += E.thread_time() - t0
+
+    def post(self):
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        N = ws.N
+        Un = ws.Unew
+        if not np.isfinite(Un).all():
+            return False
+        np.clip(Un, ws.lb, ws.ub, out=Un)
+        p = self.prediction
+        U0 = ws.U.ravel().copy()
+        J0 = 0.5 * U0 @ (ws.H @ U0) + ws.g @ U0 + sc[E.SC_C]      # = J(U^l)
+        dU = Un - U0
+        slope = (ws.H @ U0 + ws.g) @ dU
+        t = 1.0
+        while True:                                   # Armijo on J (the box is convex: U stays in it)
+            Ut = U0 + t * dU
+            Xt = p.rollout(ws.x, Ut.reshape(N, ws.m))
+            Jt = pred.cost(ws.x, Xt, Ut.reshape(N, ws.m), ws.Q, ws.R, ws.P, ws.xs, ws.us)
+            if (iv[E.IV_ACTIVE] or Jt <= J0 + 1e-4 * t * slope or t < 1e-6
+                    or -slope <= 1e-10 * (1.0 + abs(J0))):
+                break
+            t *= 0.5
+        sc[E.SC_DELTA] = float(np.max(np.abs(Xt - ws.X)))
+        ws.X[:] = Xt
+        ws.U.ravel()[:] = Ut
+        u = ws.us + (ws.F @ (ws.X[-1] - ws.xs) if iv[E.IV_HAS_F] else 0.0)
+        ws.uN[:] = np.minimum(np.maximum(u, ws.ulo), ws.uhi)
+        sc[E.SC_J] = Jt
+        ws.active_set(Ut, sc[E.SC_ACT_TOL])
+        iv[E.IV_IT] += 1
+        iv[E.IV_USED] = iv[E.IV_IT]
+        return True
+
+
+PREDICTIONS = ("frozen", "exact")
+
+
+class ExactController(Controller):
+    """qLMPC with exact iterations (module docstring): the Controller with the
+    derivative-consistent prediction of ``source`` ("qlpv": the model's own discrete qLPV map,
+    or "nonlinear": its [nonlinear] equations).  Same options as :class:`Controller`
+    (``backend`` selects the compiled point functions: None/"numba" or "numpy"/"python").
+    With a VerifiedCertificate the terminal weight, controller and set are the certificate's
+    (only the prediction changes) and the status says which prediction is used."""
+
+    def __init__(self, model, horizon, *, source="qlpv", backend=None, **options):
+        pbackend = {"numpy": "python", "python": "python", "numba": "numba", None: None}.get(backend, backend)
+        super().__init__(model, horizon, backend="numpy", **options)
+        self.prediction = prediction_for(model, source, pbackend)
+        self.source = source
+        self._options.update(backend=backend)
+        unconstrained = (not np.isfinite(self.lb).any() and not np.isfinite(self.ub).any()
+                         and not self.use_terminal_set and not self.constraints)
+        self.engine = ExactEngine(self.kernel, self.ws, self._terminal_into, self.prediction, unconstrained)
+        self._fast = self.engine.fast
+        self.reset()
+
+    @classmethod
+    def uncertified(cls, model, horizon, **options):
+        options.setdefault("terminal_constraint", False)
+        return cls(model, horizon, **options)
+
+    def with_horizon(self, horizon, **changes):
+        from .controller import derive_options
+        opts, note = derive_options(self.verified, self._options, changes)
+        if opts.get("certificate") is None and opts.get("terminal") is None:
+            opts["terminal"] = self.terminal
+        ctrl = ExactController(self.model, horizon, source=self.source, **opts)
+        ctrl.derived_note = note or self.derived_note if opts.get("certificate") is None else None
+        return ctrl
+
+    @property
+    def status(self):
+        st = dict(super().status)
+        what = ("exact qLMPC iterations (Gauss-Newton SQP on the "
+                + ("qLPV map A(rho(x,u)) x + B(rho(x,u)) u" if self.source == "qlpv" else "[nonlinear] equations")
+                + ", Appendix A)")
+        st["message"] = f"{st['message']}; prediction: {what}"
+        st["prediction"] = "exact-" + self.source
+        st["kernel"] = f"exact-{self.prediction.backend}"
+        return st
+
+
+__all__ = ["ExactPrediction", "ExactController", "ExactEngine", "prediction_for", "point_source"]
