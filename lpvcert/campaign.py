@@ -37,9 +37,7 @@ certificate on the grid before it builds controllers.
 """
 from __future__ import annotations
 
-import csv
 import hashlib
-import io
 import itertools
 import json
 import math
@@ -49,25 +47,13 @@ import time
 
 import numpy as np
 
-SCHEMA = "lpvcert.campaign/1"
-OUTCOMES = ("converged", "bounded", "diverged", "refused")
-COLUMNS = ("run_id", "group", "index", "x0", "horizon", "iterations", "saturation", "disturbance", "steps",
-           "outcome", "certified", "reason", "steps_run", "final_norm", "max_norm", "cost", "fallbacks",
-           "scheduling_left_P", "max_abs_u", "inputs_within_bounds", "V_decrease_violations", "not_covered",
-           "zero_input_steps", "time_s", "cpu_s")
-TIME_COLUMNS = ("time_s", "cpu_s")
-_INT = ("index", "horizon", "iterations", "steps", "steps_run", "fallbacks", "V_decrease_violations",
-        "not_covered", "zero_input_steps")
-_FLOAT = ("final_norm", "max_norm", "cost", "scheduling_left_P", "max_abs_u", "time_s", "cpu_s")
-_BOOL = ("certified", "inputs_within_bounds")
+from .report.campaign import (COLUMNS, OUTCOMES, SCHEMA, TIME_COLUMNS, CampaignError, all_converge_from,  # noqa: F401
+                              figure, header_line, markdown_tables, meta_path, outcome_table, outcomes_equal,
+                              read_results, read_trajectories, row_line, traj_path, write_figure)
 
 MAX_RUNS = 1_000_000            # runs of one campaign
 MAX_POINTS = 100_000            # initial states of one group
 MAX_TRAJECTORY_STEPS = 100_000  # stored samples per run (the run itself is not cut)
-
-
-class CampaignError(ValueError):
-    """Bad campaign input (a spec, a file): one line, exit code 2."""
 
 
 # ============================================================================ the source
@@ -668,68 +654,6 @@ def executor(workers=None, scheduler=None):
 
 
 # ============================================================================ the results file
-def _cell(col, v):
-    if v is None:
-        return ""
-    if col == "x0":
-        return " ".join(repr(float(a)) for a in v)
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float):
-        return repr(v)
-    return str(v)
-
-
-def _parse(col, text):
-    if text == "":
-        return None
-    if col == "x0":
-        return [float(a) for a in text.split()]
-    if col in _BOOL:
-        return text == "true"
-    if col in _INT:
-        return int(text)
-    if col in _FLOAT:
-        return float(text)
-    return text
-
-
-def row_line(row):
-    buf = io.StringIO()
-    csv.writer(buf, lineterminator="\n").writerow([_cell(c, row.get(c)) for c in COLUMNS])
-    return buf.getvalue()
-
-
-def header_line():
-    return ",".join(COLUMNS) + "\n"
-
-
-def read_results(path):
-    """The rows of a results file (a torn last line is ignored); CampaignError when it is not one."""
-    try:
-        with open(path, newline="") as fh:
-            text = fh.read()
-    except OSError as exc:
-        raise CampaignError(f"{path}: {exc.strerror or exc}") from None
-    if not text.endswith("\n"):
-        text = text[:text.rfind("\n") + 1]
-    rd = csv.reader(io.StringIO(text))
-    head = next(rd, None)
-    if head is None:
-        return []
-    if tuple(head) != COLUMNS:
-        raise CampaignError(f"{path}: not an lpvcert campaign results file (its columns differ)")
-    rows = []
-    for i, rec in enumerate(rd, 2):
-        if len(rec) != len(COLUMNS):
-            raise CampaignError(f"{path}:{i}: {len(rec)} fields, expected {len(COLUMNS)}")
-        try:
-            rows.append({c: _parse(c, t) for c, t in zip(COLUMNS, rec)})
-        except ValueError as exc:
-            raise CampaignError(f"{path}:{i}: {exc}") from None
-    return rows
-
-
 class _Appender:
     """Whole lines appended by single writes on an O_APPEND descriptor, fsynced."""
 
@@ -753,32 +677,6 @@ class _Appender:
 
     def close(self):
         os.close(self.fd)
-
-
-def traj_path(results):
-    return os.path.splitext(results)[0] + ".traj.jsonl"
-
-
-def meta_path(results):
-    return os.path.splitext(results)[0] + ".meta.json"
-
-
-def read_trajectories(path, ids=None):
-    """{run_id: (K, n) array} from a trajectory file (torn lines ignored)."""
-    out = {}
-    if not os.path.exists(path):
-        return out
-    with open(path) as fh:
-        for line in fh:
-            if not line.endswith("\n"):
-                break
-            try:
-                rec = json.loads(line)
-            except ValueError:
-                continue
-            if ids is None or rec.get("run_id") in ids:
-                out[rec["run_id"]] = np.asarray(rec["x"], float)
-    return out
 
 
 # ============================================================================ running it
@@ -838,148 +736,6 @@ def run(plan, out, ex=None, progress=None, trajectories=True, inputs=()):
              "counts": {o: sum(r["outcome"] == o for r in ordered) for o in OUTCOMES}}
     atomic_write_json(meta_path(out), {**meta, "status": "done", **stats})
     return ordered, stats
-
-
-def outcomes_equal(a, b):
-    """Rows a and b agree in every column but the time columns (bitwise: the CSV texts)."""
-    def key(rows):
-        return sorted(tuple(_cell(c, r.get(c)) for c in COLUMNS if c not in TIME_COLUMNS) for r in rows)
-    return key(a) == key(b)
-
-
-# ============================================================================ tables
-def outcome_table(rows, certified_horizon=None):
-    """{group: [{"N", "converged", "bounded", "diverged", "refused", "left_P", "certified", "runs"}]}."""
-    out = {}
-    for g in dict.fromkeys(r["group"] for r in rows):
-        sel = [r for r in rows if r["group"] == g]
-        lines = []
-        for N in sorted({r["horizon"] for r in sel}):
-            s = [r for r in sel if r["horizon"] == N]
-            e = {o: sum(r["outcome"] == o for r in s) for o in OUTCOMES}
-            e.update(N=N, runs=len(s), left_P=sum((r["scheduling_left_P"] or 0) > 0 for r in s),
-                     certified=sum(bool(r["certified"]) for r in s))
-            lines.append(e)
-        out[g] = lines
-    return out
-
-
-def markdown_tables(rows):
-    parts = []
-    for g, lines in outcome_table(rows).items():
-        parts.append(f"\n### initial conditions: {g}\n")
-        parts.append("| N | runs | converged | bounded | diverged | refused | certified | scheduling left P |")
-        parts.append("|---|---|---|---|---|---|---|---|")
-        for e in lines:
-            parts.append(f"| {e['N']} | {e['runs']} | {e['converged']} | {e['bounded']} | {e['diverged']} | "
-                         f"{e['refused']} | {e['certified']} | {e['left_P']} |")
-    return "\n".join(parts).lstrip("\n")
-
-
-def all_converge_from(rows):
-    """Per group: the smallest N from which every run converges (None if none)."""
-    out = {}
-    for g, lines in outcome_table(rows).items():
-        Ns = [e["N"] for e in lines]
-        ok = {e["N"]: e["converged"] == e["runs"] for e in lines}
-        out[g] = next((N for N in Ns if all(ok[M] for M in Ns if M >= N)), None)
-    return out
-
-
-# ============================================================================ the figure
-def figure(path, rows, meta, trajectories=None, saturation=None, horizons=None):
-    """Figure 7.5's layout: phase portraits (one saturation level) at three horizons, and the
-    fraction of converged runs per horizon and initial-state group."""
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    trajectories = trajectories or {}
-    Ns = sorted({r["horizon"] for r in rows})
-    groups = list(dict.fromkeys(r["group"] for r in rows))
-    sats = list(dict.fromkeys(r["saturation"] for r in rows))
-    sat = saturation if saturation in sats else ("1.0" if "1.0" in sats else sats[0])
-    conv = all_converge_from(rows)
-    nc = _certified_horizon_of(meta)
-    first = [v for v in conv.values() if v is not None]
-    n_sim = max(first) if first else Ns[-1]
-    shown = horizons or list(dict.fromkeys([max(Ns[0], _prev(Ns, n_sim)), n_sim, nc if nc in Ns else Ns[-1]]))
-    n = len(meta.get("states") or [0, 0])
-    portraits = n == 2
-    cols = (len(shown) if portraits else 0) + 1
-    fig, axes = plt.subplots(1, cols, figsize=(4.8 * cols, 4.6), squeeze=False)
-    axes = axes[0]
-    colour = {"converged": "tab:green", "bounded": "tab:orange", "diverged": "tab:red", "refused": "tab:gray"}
-    box = (meta.get("sets") or {}).get("box")
-    reg = (meta.get("sets") or {}).get("region")
-    if portraits:
-        lim = np.array([b if b else 1.0 for b in (box or [1.0, 1.0])], float) * 2.5
-        for ax, N in zip(axes, shown):
-            for r in rows:
-                if r["horizon"] != N or r["saturation"] != sat:
-                    continue
-                tr = trajectories.get(r["run_id"])
-                if tr is not None and len(tr):
-                    tr = np.clip(tr, -2 * lim, 2 * lim)
-                    ax.plot(tr[:, 0], tr[:, 1], color=colour[r["outcome"]], lw=0.8)
-                ax.plot(*r["x0"][:2], "k.", ms=4)
-            if box and all(box):
-                ax.add_patch(plt.Rectangle((-box[0], -box[1]), 2 * box[0], 2 * box[1], fill=False, ls="--",
-                                           label="state box (scheduling in P)"))
-            if reg:
-                th = np.linspace(0, 2 * np.pi, 200)
-                Lc = np.linalg.cholesky(np.linalg.inv(np.asarray(reg["P"]) / reg["level"]))
-                e = (Lc @ np.stack([np.cos(th), np.sin(th)])).T
-                ax.plot(e[:, 0], e[:, 1], "b-", lw=1.2, label="certified {x'Px <= c}")
-            ax.set_xlim(-lim[0], lim[0])
-            ax.set_ylim(-lim[1], lim[1])
-            cert = any(r["certified"] for r in rows if r["horizon"] == N and r["saturation"] == sat)
-            ax.set_title(f"N = {N}, saturation {_sat_text(sat)}" + (" (certified)" if cert else ""))
-            ax.set_xlabel((meta.get("states") or ["x1", "x2"])[0])
-            ax.set_ylabel((meta.get("states") or ["x1", "x2"])[1])
-            ax.legend(loc="upper left", fontsize=7)
-    ax = axes[-1]
-    for g, ls in zip(groups, itertools.cycle(("-", "--", ":", "-."))):
-        frac = [np.mean([r["outcome"] == "converged" for r in rows if r["horizon"] == N and r["group"] == g])
-                for N in Ns]
-        ax.plot(Ns, frac, ls, marker="o", label=f"converged, x0: {g}")
-    if nc is not None:
-        ax.axvline(nc, color="b", lw=1, label=f"certified horizon N = {nc}")
-    ax.set_xlabel("horizon N")
-    ax.set_ylabel(f"fraction of runs ({len(sats)} saturation level{'s' if len(sats) > 1 else ''})")
-    ax.set_ylim(-0.05, 1.05)
-    ax.legend(fontsize=7, loc="lower right")
-    ax.set_title("closed-loop campaign (Figure 7.5)")
-    fig.tight_layout()
-    buf = io.BytesIO()
-    fig.savefig(buf, dpi=110, format="png")
-    plt.close(fig)
-    return buf.getvalue()
-
-
-def _prev(Ns, N):
-    lower = [M for M in Ns if M < N]
-    return lower[-1] if lower else N
-
-
-def _certified_horizon_of(meta):
-    h = meta.get("certified_horizon")
-    return int(h) if isinstance(h, int) else None
-
-
-def _sat_text(sat):
-    if sat == "model":
-        return "of the model"
-    if sat.startswith("x"):
-        return f"{sat[1:]} x the model's"
-    return f"|u| <= {float(sat):g}"
-
-
-def write_figure(path, rows, meta, trajectories=None, saturation=None, inputs=()):
-    from .certificate import atomic_write_bytes
-    png = figure(path, rows, meta, trajectories, saturation)
-    atomic_write_bytes(path, png, inputs=list(inputs))
-    return path
 
 
 # ============================================================================ the proof on an executor

@@ -25,6 +25,8 @@ def add_parser(sub):
     p.add_argument("certificate", metavar="CERT.json", help="the certificate file")
     p.add_argument("--run", dest="runs", metavar="RUN.json", action="extend", nargs="+", default=[],
                    help="closed-loop run file(s) written by `lpvcert simulate` (repeatable)")
+    p.add_argument("--campaign", metavar="RESULTS.csv", default=None,
+                   help="attach a campaign of this certificate (`lpvcert campaign`): its tables and figure")
     p.add_argument("--format", choices=FORMATS, default=None,
                    help="html (default) or pdf; taken from --out's extension when not given")
     p.add_argument("--out", metavar="PATH", default=None,
@@ -53,7 +55,8 @@ def run(args):
     fmt = choose_format(args.format, args.out)
     out = args.out or report.default_out(args.certificate, fmt)
     path, verdict = report.make_with_verdict(args.certificate, runs=args.runs, fmt=fmt, out=out, grid=args.grid,
-                                prove=not args.sampled, progress=Progress(args.quiet or args.json))
+                                prove=not args.sampled, progress=Progress(args.quiet or args.json),
+                                campaign=args.campaign)
     ok = verdict.status == PROVEN or (args.sampled and verdict.status == SAMPLED)
     if args.json:
         print(json.dumps({"report": path, "format": fmt, "status": verdict.status, "failed": verdict.failed}))

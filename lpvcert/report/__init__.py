@@ -27,8 +27,8 @@ FORMATS = ("html", "pdf")
 __all__ = ["build", "write", "make", "close", "RunError", "FORMATS", "default_out"]
 
 
-def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None):
-    """The report of a checked certificate (and run dicts) as a doc (plain data)."""
+def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None, campaigns=()):
+    """The report of a checked certificate (and run dicts, campaign sections) as a doc (plain data)."""
     ing = ingr.Ingredients(cert, getattr(model, "parameters", []))
     box, pts = ingr.report_grid(model, per_axis=grid, budget=1681)
     ctx = CT.context_of(cert, model, ing, pts)
@@ -49,6 +49,7 @@ def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None):
     rs = run_section(runs, cert, model, ing, ctx)
     if rs:
         sections.append(rs)
+    sections += list(campaigns)                 # lpvcert.report.campaign.section
     sections.append(CT.provenance_section(cert, cert_path or "—", cert_sha or "—", model))
     return {"title": f"lpvcert certificate report: {model.name}", "subtitle": f"{method} ({title})",
             "status": CT.status_of(cert), "sections": [s for s in sections if s],
@@ -102,27 +103,33 @@ def default_out(cert_path, fmt):
     return os.path.join(os.path.dirname(os.fspath(cert_path)), f"{base}.{fmt}")
 
 
-def make(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None):
+def make(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None, campaign=None):
     """Verify a certificate now, read its run files (paths or run dicts), write its report;
     returns the path (:func:`make_with_verdict` also returns today's verdict)."""
-    return make_with_verdict(cert_path, runs, fmt, out, grid, prove, progress)[0]
+    return make_with_verdict(cert_path, runs, fmt, out, grid, prove, progress, campaign)[0]
 
 
 HEADLINES = {"proven": "Certified (proven", "sampled": "SAMPLED — not proven", "failed": "NOT certified"}
 
 
-def make_with_verdict(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None):
-    """:func:`make`, returning (path, verdict)."""
+def make_with_verdict(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None, campaign=None):
+    """:func:`make`, returning (path, verdict); ``campaign``: a results file of lpvcert campaign."""
     from ..certificate import check_output
     out = out or default_out(cert_path, fmt)
     inputs = [cert_path] + [r for r in runs if isinstance(r, (str, os.PathLike))]
     check_output(out, inputs, "report")
     cert = methods.read(cert_path)
+    camp = []
+    if campaign is not None:
+        from .campaign import section as campaign_section
+        camp = [campaign_section(campaign, cert.sha256, cert.model_name)]
+        inputs.append(campaign)
     verdict = methods.of(cert).verify(cert, prove=prove, progress=progress)
     data = cert.to_dict()
     data["verification"] = verdict.report                 # today's verdict, never the stored one
     run_dicts = [dict(r) if isinstance(r, dict) else load_run(r) for r in runs]
-    doc = build(data, cert.model, run_dicts, cert_path=os.fspath(cert_path), cert_sha=cert.sha256, grid=grid)
+    doc = build(data, cert.model, run_dicts, cert_path=os.fspath(cert_path), cert_sha=cert.sha256, grid=grid,
+                campaigns=camp)
     try:
         return write(doc, out, fmt, inputs=inputs), verdict
     finally:
