@@ -634,7 +634,9 @@ class DaskPool:
         from distributed import as_completed
         futs = [self.client.submit(fn, it, pure=False) for it in items]
         try:
-            for f in as_completed(futs):
+            with self.client.as_current():
+                done = as_completed(futs)
+            for f in done:
                 yield f.result()
         finally:
             for f in futs:
