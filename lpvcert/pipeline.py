@@ -12,12 +12,20 @@ the whole box (lpvcert.verify.proof, when asked) finds the cells where it cannot
 hold.  Adaptive refinement adds synthesis points there and re-solves, until the certificate
 verifies (and, with ``proof``, is proven) or a budget (rounds, points, time) is spent:
 
-* a failed grid verification adds, around the worst failing point of every failed grid
-  condition (and its listed violations, with their successors rho+), the points of a cell of
-  half the current spacing (3 per axis); the synthesis builds the rate pairs itself;
-* a proof with open cells (of conditions more points can repair) adds the centre of the worst
-  open cell in each bin of a 32-per-axis grid of P (violated cells first; at most
-  MAX_OPEN_CELLS bins), and the corners of cells the budget left larger than a bin.
+* a failed grid verification adds the failing points themselves: the worst point of every
+  failed grid condition and its listed violations (with their successors rho+); the synthesis
+  builds the rate pairs itself;
+* a proof with open (or violated) cells of conditions more points can repair adds only the
+  points the proof needs: the rho-centre of the worst open cell in each bin of the proof's
+  32-per-axis summary of P (violated cells first; at most MAX_OPEN_CELLS points, none closer
+  than MIN_SEPARATION grid spacings to a synthesis point or to each other);
+* it stops early when more points cannot help: nothing new to add, the open conditions are
+  not grid effects, the proof did not improve (open cells and worst bound) for
+  STALL_ROUNDS rounds, or the next round (estimated from the last one) would not fit the time
+  budget.
+
+Each round costs one LMI solve on all points (Clarabel has no warm start; the assembly is a
+small fraction of the solve), so the strategy is to add few, well-placed points.
 
 Each round is reported: points (all, added), status, worst margin and where, objective, time,
 and the proof's outcome.  The certificate records the final synthesis points
@@ -37,7 +45,9 @@ from .verify import FAILED, PROVEN, SAMPLED
 # conditions that more synthesis points can repair (rate consistency is a modelling assumption)
 GRID_CONDITIONS = ("positivity", "decrease", "invariance", "input_bound", "state_bound", "containment")
 PROOF_DEFAULTS = {"max_cells": 200_000, "time_budget_s": 300.0}
-MAX_OPEN_CELLS = 200       # open-cell bins (lpvcert.verify.proof.open_bins) turned into points per round
+MAX_OPEN_CELLS = 64        # open-cell bins (the proof's open_bins) turned into points per round
+MIN_SEPARATION = 0.05      # new points closer than this many starting-grid spacings to a point are dropped
+STALL_ROUNDS = 2           # stop when the proof has not improved for this many rounds
 
 
 def _failed_points(report, tol=0.0):
@@ -52,6 +62,30 @@ def _failed_points(report, tol=0.0):
                 if w.get("rho_next") is not None:
                     pts.append(np.asarray(w["rho_next"], float))
     return np.array(pts) if pts else np.zeros((0, 0))
+
+
+def _separated(new, old, spacing, sep=MIN_SEPARATION):
+    """The rows of ``new`` at least sep*spacing (per axis, max-norm) from every row of ``old``
+    and from each other (earlier rows first: callers order by priority)."""
+    if new.size == 0:
+        return new
+    h = np.maximum(np.asarray(spacing, float) * sep, 1e-12)
+    keep = []
+    ref = old / h if old.size else np.zeros((0, new.shape[1]))
+    for q in new / h:
+        if ref.size and np.min(np.abs(ref - q).max(axis=1)) < 1.0:
+            continue
+        keep.append(q)
+        ref = np.vstack([ref, q[None]]) if ref.size else q[None]
+    return np.array(keep) * h if keep else np.zeros((0, new.shape[1]))
+
+
+def _proof_points(proof, limit=MAX_OPEN_CELLS):
+    """rho-centres of the worst open cell of each bin of the proof's summary (violated first),
+    refinable conditions only."""
+    pts = [np.asarray(r["rho"], float) for r in (proof.get("open_bins") or [])
+           if r.get("refinable", True)]
+    return np.array(pts[:limit]) if pts else np.zeros((0, 0))
 
 
 def _cell_points(centers, box_bounds, spacing, k=3):
@@ -108,7 +142,9 @@ class _Rounds:
         self.rounds = []
 
     def run(self, rnd, added, grid_k=None, **options):
+        t_round, c_round = time.perf_counter(), time.process_time()
         outcome = self.method.synthesize(self.model, progress=self.say, **options)
+        t_syn, c_syn = time.perf_counter() - t_round, time.process_time() - c_round
         if grid_k is not None:       # refined point sets keep the starting grid's verification density
             outcome.settings["grid"] = grid_k
         for line in outcome.log:
@@ -122,13 +158,21 @@ class _Rounds:
             budget = dict(self.prove_opts)
             left = self.time_budget_s - (time.perf_counter() - self.t0)
             budget["time_budget_s"] = max(1.0, min(float(budget.get("time_budget_s", 300.0)), left))
+        t_ver, c_ver = time.perf_counter(), time.process_time()
         verdict = self.method.verify(Certificate.from_json(cert), grid=self.verify_grid,
                                      prove=self.prove_opts is not None, proof_budget=budget, progress=self.say)
+        t_ver, c_ver = time.perf_counter() - t_ver, time.process_time() - c_ver
         proof = _proof_of(verdict.report)
         if proof is not None:
             self.say(f"  proof: {proof['status']}, {proof['cells']} cells, {proof['open']} open, "
                      f"worst bound {_g(proof['worst_bound'])}, {proof['time_s']:.1f} s")
-        self.rounds.append(self._entry(rnd, added, outcome, verdict, proof))
+        entry = self._entry(rnd, added, outcome, verdict, proof)
+        # wall and CPU seconds of this round's phases (the proof's wall time is inside verify_s)
+        entry["timing"] = {"synthesis_s": t_syn, "synthesis_cpu_s": c_syn, "verify_s": t_ver, "verify_cpu_s": c_ver,
+                           "proof_s": float(proof["time_s"]) if proof is not None else 0.0,
+                           "solver_s": outcome.solver.get("time_s") if isinstance(outcome.solver, dict) else None,
+                           "round_s": time.perf_counter() - t_round}
+        self.rounds.append(entry)
         return outcome, cert, verdict
 
     def _entry(self, rnd, added, outcome, verdict, proof):
@@ -144,23 +188,27 @@ class _Rounds:
         return entry
 
 
+def _proof_only(failed):
+    """The verdict failed only because the proof found violated cells (grid check passed)."""
+    return bool(failed) and all(str(f).startswith("proof: ") for f in failed)
+
+
 def _next_points(verdict, box, spacing):
-    """Points to add (and the new spacing), or (None, why) when refinement cannot help."""
+    """Points to add (and the spacing), or (None, spacing, why) when refinement cannot help."""
     report = verdict.report
-    if verdict.status == FAILED:
+    if verdict.status == FAILED and not _proof_only(verdict.failed):
         failed = set(verdict.failed)
         if not failed & set(GRID_CONDITIONS):
             return None, spacing, f"the failed checks {sorted(failed)} are not grid effects"
         bad = _failed_points(report)
         if bad.size == 0:
             return None, spacing, "no failing locations reported"
-        spacing = spacing / 2.0
-        return _cell_points(bad, box.bounds, spacing), spacing, ""
+        bad = np.clip(bad, box.bounds[:, 0], box.bounds[:, 1])
+        return bad, spacing, ""
     proof = _proof_of(report)
     if proof is None:
         return None, spacing, "no proof over the box for this certificate"
-    from .verify.proof import open_points
-    pts = open_points(proof, limit=MAX_OPEN_CELLS)
+    pts = _proof_points(proof)
     if pts.size == 0:
         return None, spacing, f"the open proof conditions {proof.get('failed')} are not grid effects"
     return pts[box.contains(pts)], spacing, ""
@@ -206,24 +254,39 @@ def certify(model, method=None, refine=True, max_rounds=8, max_points=4000, time
         spacing = (box.bounds[:, 1] - box.bounds[:, 0]) / max(k - 1, 1)
         pts = np.asarray(outcome.settings["grid_points"], float)
         grid_opts = {key: v for key, v in options.items() if key not in ("grid", "points")}
+        spacing0 = spacing.copy()
+    best, stall = None, 0
     for rnd in range(1, max_rounds + 1):
         if not can_refine or verdict.status == PROVEN or (verdict.status == SAMPLED and run.prove_opts is None):
             break
+        proof_rep = _proof_of(verdict.report)
+        if proof_rep is not None:            # progress of the proof: fewer open cells or a better worst bound
+            score = (proof_rep.get("open") or 0, -(proof_rep.get("worst_bound") or -np.inf))
+            if best is not None and score[0] >= best[0] and score[1] >= best[1]:
+                stall += 1
+            else:
+                stall = 0
+            best = score if best is None else (min(best[0], score[0]), min(best[1], score[1]))
+            if stall >= STALL_ROUNDS:
+                say(f"refinement: the proof has not improved for {stall} rounds; stop")
+                break
         new, spacing, why = _next_points(verdict, box, spacing)
         if new is None:
             say(f"refinement: {why}; stop")
             break
-        before = len(pts)
-        merged = _unique(np.vstack([pts, new]))
-        added = len(merged) - before
-        if added == 0 or len(merged) > max_points or time.perf_counter() - t0 > time_budget_s:
-            say(f"refinement: budget spent or nothing to add (points {len(merged)}, "
-                f"{time.perf_counter() - t0:.0f} s of {time_budget_s:.0f} s); stop")
+        new = _separated(new, pts, spacing0)
+        elapsed = time.perf_counter() - t0
+        last = run.rounds[-1]["timing"]["round_s"]
+        grow = (len(pts) + len(new)) / max(len(pts), 1)
+        if len(new) == 0 or len(pts) + len(new) > max_points or elapsed + last * grow > time_budget_s:
+            say(f"refinement: budget spent or nothing new to add ({len(new)} new points, {len(pts)} in all, "
+                f"{elapsed:.0f} s of {time_budget_s:.0f} s, the last round took {last:.0f} s); stop")
             break
-        pts = merged
+        before = len(pts)
+        pts = _unique(np.vstack([pts, new]))
+        added = len(pts) - before
         name, where = _worst(verdict.report)
-        proof_rep = _proof_of(verdict.report)
-        if verdict.status != FAILED and proof_rep is not None:
+        if proof_rep is not None:
             what = f"proof open cells {proof_rep['open']} (worst bound {_g(proof_rep['worst_bound'])})"
         else:
             what = f"worst {_g(verdict.report.get('min_margin'))} ({name}) at {_where(where)}"

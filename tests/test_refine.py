@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from lpvcert.pipeline import _next_points, certify
+from lpvcert.pipeline import _next_points, _separated, certify
 from lpvcert.model import load_model, model_from_dict
 from lpvcert.params import param_box
 from lpvcert.verify import Verdict
@@ -93,7 +93,13 @@ def test_open_proof_cells_become_points(bump):
          "span": [[-0.5, -0.5]], "bound": -1.0, "violated": True, "refinable": False}]}
     verdict = Verdict("sampled", {"status": "sampled", "conditions": {}, "proof": proof}, [], None, None)
     pts, _, why = _next_points(verdict, box, np.array([1.0]))
-    assert why == "" and np.allclose(np.sort(pts[:, 0]), [0.28, 0.3, 0.305, 0.33])
+    # only the worst point of each open bin (not its neighbourhood), refinable conditions only
+    assert why == "" and np.allclose(pts[:, 0], [0.3])
+    # a proof that found violated cells fails the verdict; refinement still follows the proof
+    failed = Verdict("failed", {"status": "failed", "conditions": {}, "proof": proof},
+                     ["proof: decrease violated"], None, None)
+    pts, _, why = _next_points(failed, box, np.array([1.0]))
+    assert why == "" and np.allclose(pts[:, 0], [0.3])
     proof["open_bins"] = proof["open_bins"][1:]
     pts, _, why = _next_points(verdict, box, np.array([1.0]))
     assert pts is None and "not grid effects" in why
@@ -104,5 +110,39 @@ def test_failed_grid_points_refine_around_the_worst(bump):
     report = {"status": "failed", "failed": ["decrease"], "conditions": {
         "decrease": {"ok": False, "where": {"rho": [0.0], "rho_next": [0.0]}, "violations": []}}}
     pts, spacing, _ = _next_points(Verdict("failed", report, ["decrease"], None, None), box, np.array([2.0]))
-    assert spacing[0] == 1.0 and np.allclose(np.unique(pts[:, 0]), [-1.0, 0.0, 1.0])
+    # the failing point itself (and its successor), no cell around it
+    assert spacing[0] == 2.0 and np.allclose(np.unique(pts[:, 0]), [0.0])
     assert _next_points(Verdict("failed", report, ["rate_consistency"], None, None), box, np.array([2.0]))[0] is None
+
+
+def test_new_points_keep_their_distance():
+    old = np.array([[0.0, 0.0], [1.0, 1.0]])
+    new = np.array([[0.001, 0.0], [0.5, 0.5], [0.502, 0.5], [0.5, 0.9]])
+    out = _separated(new, old, np.array([1.0, 1.0]), sep=0.05)
+    assert np.allclose(out, [[0.5, 0.5], [0.5, 0.9]])
+    assert _separated(new[:1], old, np.array([1.0, 1.0]), sep=0.05).shape == (0, 2)
+
+
+# The default synthesis margins (relative: decrease by the stage cost plus 2e-3 V, bounds shrunk
+# by 0.1%) must leave the proof a clear margin: its worst bound (a proven lower bound of
+# lambda_min of the unit-diagonal-scaled condition matrices) well above the rounding level.
+# Measured on the bump: 1.2e-6..8.4e-7 for margins 1e-4..1e-2 against 5.4e-9 with the former
+# absolute default 1e-7.
+PROVEN_BOUND_FLOOR = 1e-7
+
+
+def test_default_margin_gives_a_sturdy_proof(bump_proven):
+    cert, outcome, rounds = bump_proven
+    proof = cert["verification"]["proof"]
+    assert proof["status"] == "proven" and proof["worst_bound"] >= PROVEN_BOUND_FLOOR
+    # the relative decrease margin eps is what the grid verifier measures: at least 2 eps - eps^2
+    eps = cert["settings"]["margin"]
+    assert eps >= 1e-4
+    assert cert["verification"]["conditions"]["decrease"]["min_margin"] >= (2 * eps - eps ** 2) * 0.99
+    for name in ("input_bound", "state_bound"):
+        assert cert["verification"]["conditions"][name]["min_margin"] >= 0.99 * cert["settings"]["bound_margin"]
+
+
+def test_thin_margin_gives_a_thin_proof(bump):
+    thin = certify(bump, "corollary-3.1", grid=2, basis="constant", margin=1e-7, bound_margin=1e-6)
+    assert thin.cert["verification"]["proof"]["worst_bound"] < PROVEN_BOUND_FLOOR

@@ -4,9 +4,9 @@ Variables: Y(rho) = P(rho)^-1 and X(rho) = F(rho) Y(rho) on a basis, alpha_tilde
 Implemented, at every grid point rho and every rate pair (rho, rho + drho):
 
   (3.16b)  [ Y            *          *   *  ]
-           [ A Y + B X    Y(rho+dr)  *   *  ]  >= eps I     with Q = L'L (never Q^-1) and the
-           [ L Y          0          I   *  ]               R^-1 block written as R^{1/2} X, I
-           [ R^{1/2} X    0          0   I  ]
+           [ A Y + B X    Y(rho+dr)  *   *  ]  >= eps diag(Y, Y(rho+dr), I, I)   with Q = L'L
+           [ L Y          0          I   *  ]       (never Q^-1) and the R^-1 block written
+           [ R^{1/2} X    0          0   I  ]       as R^{1/2} X, I
   (3.16c)  [ alpha_tilde u_i,max^2   e_i X ;  *  Y ] >= 0        every bounded input i
   (3.16d)  e_j Y e_j' <= alpha_tilde xbar_j^2                    every scheduled state j (3.8)
   (3.16e)  Y >= t I,  t >= eps_t
@@ -18,6 +18,20 @@ feasible: alpha_tilde -> 0, P -> infinity).  Two well-posed choices are offered:
   * "pmax" (default): min alpha_tilde subject to lambda_max(P(rho)) <= p_max on the grid, i.e.
     t >= 1/p_max, with p_max = 100 * lambda_max(P_LQR) at the box centre unless given.
 The problem is solved in scaled coordinates x = Tx x_s, u = Tu u_s (see _lmi.scaling).
+
+Strictness (relative margins, independent of the coordinates' scaling).  The decrease LMI is
+imposed as M >= eps diag(Y, Y(rho+), I, I) (eps = ``margin``): by the Schur complement and a
+congruence with P this is (1 - eps)^2 P - Phi' P(rho+) Phi - Q - F'RF >= 0, i.e. the decrease
+covers the stage cost plus the fraction 2 eps - eps^2 of V(x) -- exactly the margin the grid
+verifier reports for the decrease.  The input and state bounds (3.16c), (3.16d) are imposed
+with u_max and xbar shrunk by the factor 1 - ``bound_margin`` (their verified margins are then
+>= bound_margin).  Defaults (DEFAULT_MARGIN, DEFAULT_BOUND_MARGIN) are chosen on the ADIP so
+that the proof over the box closes with a clear margin (see benchmarks/proof_adip.py).
+
+Rate pairs.  For an affine basis the decrease at a fixed rho is affine in rho+ (Y(rho+) is), so
+the vertices of (rho + V) intersected with P cover every admissible rho+: only those 2^d pairs
+per point are imposed (lpvcert.params.rate_pairs also lists drho = 0 and the edge midpoints,
+which the verifier keeps; here they would only be redundant LMIs).
 """
 from __future__ import annotations
 
@@ -59,19 +73,69 @@ def ellipsoid_volume(shape_matrix):
     return vn * np.exp(0.5 * logdet) * (sign > 0)
 
 
+# Strictness margins (relative, see the module doc), chosen on the ADIP (benchmarks/proof_adip.py):
+# the decrease covers the stage cost plus 2e-3 V(x) at the grid points, and u_max, xbar are
+# shrunk by 0.1%.  Measured (constant / affine bases, 9x9 start): proven at once or after one
+# round of a few points, worst proven bound ~1e-7 / ~1e-6 (the former default 1e-7 / 1e-6 gave
+# 1e-10..1e-11 and needed 2-4 rounds of re-solves), at the price of a Remark 3.7 objective
+# ~10% / ~20% above its margin-free optimum and a terminal-set volume within -5%..+4%.
+DEFAULT_MARGIN = 1e-3
+DEFAULT_BOUND_MARGIN = 1e-3
+
+
+def _is_affine(bas):
+    """Every basis function is a polynomial of degree <= 1 in the parameters."""
+    import sympy as sp
+    syms = [sp.Symbol(p) for p in bas.parameters]
+    try:
+        return all(sp.Poly(sp.expand(e), *syms).total_degree() <= 1 for e in bas.exprs) if syms else True
+    except (sp.PolynomialError, sp.GeneratorsNeeded):
+        return False
+
+
+def vertex_pairs(pts, box, rate_set):
+    """(rho, rho+) with rho+ at the vertices of (rho + V) intersected with P (2^d per point,
+    duplicates removed) and the index of rho in pts: for an affine basis these cover every
+    admissible successor parameter."""
+    import itertools
+    pts = np.atleast_2d(pts)
+    K, d = pts.shape
+    V = np.asarray(rate_set, float).reshape(d, 2)
+    corners = np.array(list(itertools.product(*[(0, 1)] * d)), int)          # (2^d, d)
+    lo = np.clip(pts + V[:, 0], box.bounds[:, 0], box.bounds[:, 1])
+    hi = np.clip(pts + V[:, 1], box.bounds[:, 0], box.bounds[:, 1])
+    nxt = np.where(corners[None] == 0, lo[:, None, :], hi[:, None, :])      # (K, 2^d, d)
+    rho = np.repeat(pts, len(corners), axis=0)
+    idx = np.repeat(np.arange(K), len(corners))
+    rho_next = nxt.reshape(-1, d)
+    _, keep = np.unique(np.round(np.hstack([rho, rho_next]), 12), axis=0, return_index=True)
+    keep = np.sort(keep)
+    return rho[keep], rho_next[keep], idx[keep]
+
+
 def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, points=None,
-               margin=1e-7, bound_margin=1e-6, solver="CLARABEL", progress=None, use_rate_pairs=True,
+               margin=None, bound_margin=None, solver="CLARABEL", progress=None, use_rate_pairs=True,
                scale=True, **unused):
+    """Solve (3.16) on a grid (or the given ``points``) -> SynthesisOutcome.  ``margin``: the
+    relative decrease margin eps of (3.16b) (default DEFAULT_MARGIN); ``bound_margin``: the
+    relative shrink of the input and state bounds (default DEFAULT_BOUND_MARGIN)."""
     if unused:
         raise TypeError(f"corollary-3.1: unknown option(s) {', '.join(unused)}")
     t_start = time.perf_counter()
+    margin = DEFAULT_MARGIN if margin is None else float(margin)
+    bound_margin = DEFAULT_BOUND_MARGIN if bound_margin is None else float(bound_margin)
+    if not (0.0 <= margin < 1.0 and 0.0 <= bound_margin < 1.0):
+        raise ValueError("corollary-3.1: margin and bound_margin must lie in [0, 1)")
     say = progress or (lambda s: None)
     n, m = model.n, model.m
     box = param_box(model)
     pts = np.atleast_2d(np.asarray(points, float)) if points is not None else make_grid(box, grid)
     bas = make_basis(basis, model.parameters, box)
     obj = _objective_spec(objective, model, pmax)
-    rho, rho_next, idx = rate_pairs(pts, box, model.rate_set, constant=bas.is_constant or not use_rate_pairs)
+    if not bas.is_constant and use_rate_pairs and _is_affine(bas) and box.dim:
+        rho, rho_next, idx = vertex_pairs(pts, box, model.rate_set)
+    else:
+        rho, rho_next, idx = rate_pairs(pts, box, model.rate_set, constant=bas.is_constant or not use_rate_pairs)
     if not bas.is_constant and not use_rate_pairs:
         rho_next = rho.copy()
 
@@ -113,10 +177,11 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
         Z = lambda a, b: np.zeros((P, a, b))  # noqa: E731
         I = lambda a: np.broadcast_to(np.eye(a), (P, a, a))  # noqa: E731
         T = lambda M: np.swapaxes(M, 1, 2)  # noqa: E731
-        return np.block([[Y, T(AYBX), T(LY), T(RX)],
-                         [AYBX, Yn, Z(n, r), Z(n, m)],
-                         [LY, Z(r, n), I(r), Z(r, m)],
-                         [RX, Z(m, n), Z(m, r), I(m)]])
+        k = 1.0 - margin            # M - eps diag(Y, Yn, I, I) >= 0 (relative margin)
+        return np.block([[k * Y, T(AYBX), T(LY), T(RX)],
+                         [AYBX, k * Yn, Z(n, r), Z(n, m)],
+                         [LY, Z(r, n), k * I(r), Z(r, m)],
+                         [RX, Z(m, n), Z(m, r), k * I(m)]])
 
     def input_bound(i):  # (3.16c) at every grid point
         def f(v):
@@ -139,7 +204,7 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
     prob = ConicProblem(lay)
     wp = [{"rho": rho[p].tolist(), "rho_next": rho_next[p].tolist()} for p in range(len(rho))]
     wk = [{"rho": q.tolist()} for q in pts]
-    prob.add_psd("decrease (3.16b)", decrease, wp, margin=margin)
+    prob.add_psd("decrease (3.16b)", decrease, wp)
     for i in range(m):
         if np.isfinite(umax[i]) and obj["kind"] != "max-t":
             prob.add_psd(f"input bound (3.16c) {model.inputs[i]}", input_bound(i), wk)
