@@ -132,6 +132,23 @@ def test_3000_chained_definitions_resolve_in_linear_time():
     assert m.A(rho)[1, 1] == pytest.approx((0.2 + 3000 * -0.1) / 3001, rel=1e-14)
 
 
+def test_constant_definitions_sharing_subexpressions_are_evaluated_once():
+    # constant d_i = sqrt(d_{i-1} + 2) * atan(d_{i-1}): sympy's automatic simplification asks
+    # assumptions of constants through tree-walking evalf (exponential here); large constants
+    # are collapsed to their value while building, so this loads, with the right number
+    s = ex32()
+    s["definitions"]["d0"] = "sqrt(2)"
+    for i in range(1, 41):
+        s["definitions"][f"d{i}"] = f"sqrt(d{i - 1} + 2)*atan(d{i - 1})"
+    s["matrices"]["A"][1][1] = "d40/10"
+    with bounded(20):
+        m = model_from_dict(s, "ex.toml")
+    d = np.sqrt(2.0)
+    for _ in range(40):
+        d = np.sqrt(d + 2) * np.arctan(d)
+    assert m.A(np.zeros(2))[1, 1] == pytest.approx(d / 10, rel=1e-12)
+
+
 def test_deep_definition_chain_is_refused_by_depth():
     # d_i = d_{i-1}*rho1 + 1 has depth 2 i + 1 (Add > Mul > previous)
     s = ex32()

@@ -26,6 +26,7 @@ limit):
 from __future__ import annotations
 
 import ast
+import cmath
 import math
 from collections import deque
 from typing import Callable, Iterable, Mapping, Sequence
@@ -49,6 +50,7 @@ MAX_MATRIX_NODES = 20000      # the same summed over one matrix / table of expre
 MAX_MODEL_NODES = 50000       # ... and over all expressions of a model (what compiling costs)
 MAX_EXPR_DEPTH = 60           # depth of that tree (printers and lambdify recurse on it)
 MAX_DEFINITIONS = 5000        # entries of one [definitions] table
+MAX_CONST_NODES = 32          # larger constant sub-expressions are replaced by their value
 
 # Closed function namespace: name -> (sympy function, number of arguments).
 FUNCTIONS: dict[str, tuple[Callable, int]] = {
@@ -189,7 +191,7 @@ def _parse(text, names, where, memo):
     if not isinstance(text, str):
         raise ExpressionError(where, f"expected a number or an expression string, got {type(text).__name__}")
     tree = _parse_tree(text, where)
-    return _finish(_build(tree, names, where, text), where, text, memo)
+    return _finish(_build(tree, names, where, text, memo), where, text, memo)
 
 
 def _finish(expr, where, text, memo):
@@ -197,8 +199,22 @@ def _finish(expr, where, text, memo):
     return expr
 
 
-def _build(node, names, where, text):
-    rec = lambda n: _build(n, names, where, text)  # noqa: E731
+def _collapse(out, where, text, memo):
+    """Measure a freshly built node (limits enforced while building, not after) and replace a
+    constant sub-expression of more than MAX_CONST_NODES nodes by its value: sympy's automatic
+    simplification asks assumptions of constants through evalf, which walks trees (exponential
+    on the shared graph that definitions build)."""
+    size, _ = measure(out, where, text, memo)
+    val = memo[id(out)][2]
+    if val is not None and size > MAX_CONST_NODES and not out.is_Number:
+        out = sp.Float(val.real)
+        memo[id(out)] = (1, 1, complex(val.real), out)
+    return out
+
+
+def _build(node, names, where, text, memo):
+    rec = lambda n: _build(n, names, where, text, memo)  # noqa: E731
+    done = lambda e: _collapse(e, where, text, memo)  # noqa: E731
     if isinstance(node, ast.Constant):
         v = node.value
         if isinstance(v, bool) or not isinstance(v, (int, float)):
@@ -235,7 +251,7 @@ def _build(node, names, where, text):
             out = sp.Add(*terms) if fam is _ADD_FAMILY else sp.Mul(*terms)
             if out.is_Number:
                 _check_number(out, where, text)
-            return out
+            return done(out)
         if isinstance(node.op, ast.Pow):
             base = rec(node.left)
             p = rec(node.right)
@@ -250,11 +266,11 @@ def _build(node, names, where, text):
             out = base ** p
             if out.is_Number:
                 _check_number(out, where, text)
-            return out
+            return done(out)
         raise ExpressionError(where, f"{echo(text)}: operator {type(node.op).__name__} is not allowed")
     if isinstance(node, ast.UnaryOp):
         if isinstance(node.op, ast.USub):
-            return -rec(node.operand)
+            return done(-rec(node.operand))
         if isinstance(node.op, ast.UAdd):
             return rec(node.operand)
         raise ExpressionError(where, f"{echo(text)}: operator {type(node.op).__name__} is not allowed")
@@ -268,7 +284,7 @@ def _build(node, names, where, text):
         fn, nargs = FUNCTIONS[node.func.id]
         if len(node.args) != nargs:
             raise ExpressionError(where, f"{echo(text)}: {node.func.id} takes {nargs} argument(s)")
-        return fn(*[rec(a) for a in node.args])
+        return done(fn(*[rec(a) for a in node.args]))
     raise ExpressionError(where, f"{echo(text)}: {type(node).__name__} is not allowed in an expression")
 
 
@@ -277,8 +293,10 @@ def measure(expr, where="expression", text=None, memo=None):
     """(tree size, depth) of ``expr`` counted on its shared graph (linear in distinct nodes,
     never expanding), refusing results over MAX_EXPR_NODES / MAX_EXPR_DEPTH, forbidden atoms
     (zoo, nan, oo, I), exponents over MAX_EXPONENT, oversized numbers and constant
-    sub-expressions that are not finite reals (``acos(2)``, ``(-2)**(1/3)``)."""
-    memo = {} if memo is None else memo     # id -> (size, depth, constant, obj)
+    sub-expressions that are not finite reals (``acos(2)``, ``(-2)**(1/3)``).  Constants are
+    evaluated once per distinct node in complex double precision (sympy's evalf walks trees,
+    exponential on a shared graph)."""
+    memo = {} if memo is None else memo     # id -> (size, depth, value or None if not constant, obj)
     shown = text if text is not None else "the expression"
     stack = [(expr, False)]
     while stack:
@@ -290,7 +308,7 @@ def measure(expr, where="expression", text=None, memo=None):
             if e.is_Atom:
                 if e.is_Number or e in _FORBIDDEN_ATOMS:
                     _check_number(e, where, shown)
-                memo[k] = (1, 1, not e.is_Symbol, e)
+                memo[k] = (1, 1, None if e.is_Symbol else _atom_value(e), e)
                 continue
             if e.is_Pow:
                 _check_exponent(e.exp, where, shown)
@@ -300,17 +318,72 @@ def measure(expr, where="expression", text=None, memo=None):
         kids = [memo[id(a)] for a in e.args]
         size = 1 + sum(c[0] for c in kids)
         depth = 1 + max((c[1] for c in kids), default=0)
-        const = all(c[2] for c in kids)
         if size > MAX_EXPR_NODES:
             raise ResourceLimit(where, f"{echo(shown)} has {size} nodes after substituting definitions, the "
                                 f"limit is {MAX_EXPR_NODES} (MAX_EXPR_NODES)", size, MAX_EXPR_NODES, "MAX_EXPR_NODES")
         if depth > MAX_EXPR_DEPTH:
             raise ResourceLimit(where, f"{echo(shown)} nests {depth} levels deep after substituting definitions, "
                                 f"the limit is {MAX_EXPR_DEPTH} (MAX_EXPR_DEPTH)", depth, MAX_EXPR_DEPTH, "MAX_EXPR_DEPTH")
-        if const and not (e.is_Number or e.is_NumberSymbol):
-            _check_constant(e, where, shown)
-        memo[k] = (size, depth, const, e)
+        val = None
+        if all(c[2] is not None for c in kids):
+            val = _node_value(e, [c[2] for c in kids])
+            if not (math.isfinite(val.real) and math.isfinite(val.imag)):
+                raise ExpressionError(where, f"{echo(shown)}: {echo(e, 30)} is not finite")
+            if val.imag != 0 and abs(val.imag) > 1e-12 * max(1.0, abs(val.real)):
+                raise ExpressionError(where, f"{echo(shown)}: {echo(e, 30)} is not real "
+                                      f"(value {val.real:.6g}{val.imag:+.6g}i)")
+        memo[k] = (size, depth, val, e)
     return memo[id(expr)][:2]
+
+
+def _atom_value(e):
+    try:
+        return complex(float(e))
+    except OverflowError:
+        return complex(math.copysign(math.inf, 1 if e > 0 else -1))
+    except (TypeError, ValueError):
+        return complex(e.evalf(17))
+
+
+def _sinc(z):
+    return cmath.sin(z) / z if z != 0 else 1.0
+
+
+_CMATH = {sp.sin: cmath.sin, sp.cos: cmath.cos, sp.tan: cmath.tan, sp.asin: cmath.asin,
+          sp.acos: cmath.acos, sp.atan: cmath.atan, sp.sinh: cmath.sinh, sp.cosh: cmath.cosh,
+          sp.tanh: cmath.tanh, sp.exp: cmath.exp, sp.log: cmath.log, sp.Abs: abs, sp.sinc: _sinc,
+          sp.sign: lambda z: complex((z.real > 0) - (z.real < 0))}
+
+
+def _node_value(e, vals):
+    """The complex value of a constant node from its children's values (inf when it overflows)."""
+    try:
+        with np.errstate(all="ignore"):
+            if e.is_Add:
+                return complex(sum(vals))
+            if e.is_Mul:
+                out = 1 + 0j
+                for v in vals:
+                    out *= v
+                return out
+            if e.is_Pow:
+                b, p = vals
+                if b == 0 and p.real < 0:
+                    return complex(math.inf)
+                return complex(b ** p)
+            fn = _CMATH.get(e.func)
+            if fn is not None:
+                return complex(fn(*vals))
+            if e.func is sp.atan2:
+                y, x = vals
+                if y.imag or x.imag:
+                    return complex(0, math.inf)
+                return complex(math.atan2(y.real, x.real))
+            return complex(e.evalf(17))       # a constant sympy made of something else (rare)
+    except (OverflowError, ZeroDivisionError):
+        return complex(math.inf)
+    except (ValueError, TypeError, ArithmeticError):
+        return complex(math.nan)
 
 
 def check_total(exprs, where, limit=MAX_MATRIX_NODES, limit_name="MAX_MATRIX_NODES"):
@@ -320,18 +393,6 @@ def check_total(exprs, where, limit=MAX_MATRIX_NODES, limit_name="MAX_MATRIX_NOD
         raise ResourceLimit(where, f"the expressions have {total} nodes in all after substituting definitions, "
                             f"the limit is {limit} ({limit_name})", total, limit, limit_name)
     return total
-
-
-def _check_constant(e, where, shown):
-    """A constant sub-expression must be a finite real number."""
-    try:
-        z = complex(e.evalf(15))
-    except (TypeError, ValueError, OverflowError, ArithmeticError):
-        raise ExpressionError(where, f"{echo(shown)}: {echo(e, 30)} cannot be evaluated to a real number") from None
-    if not (math.isfinite(z.real) and math.isfinite(z.imag)):
-        raise ExpressionError(where, f"{echo(shown)}: {echo(e, 30)} is not finite")
-    if z.imag != 0 and abs(z.imag) > 1e-12 * max(1.0, abs(z.real)):
-        raise ExpressionError(where, f"{echo(shown)}: {echo(e, 30)} is not real (value {z.real:.6g}{z.imag:+.6g}i)")
 
 
 def parse_definitions(defs: Mapping[str, object], base: Mapping[str, sp.Expr], where: str) -> dict:
@@ -379,7 +440,7 @@ def parse_definitions(defs: Mapping[str, object], base: Mapping[str, sp.Expr], w
         field = f"{where}.{key}"
         value = defs[key]
         if key in trees:
-            expr = _finish(_build(trees[key], names, field, value), field, value, memo)
+            expr = _finish(_build(trees[key], names, field, value, memo), field, value, memo)
         else:
             expr = _parse(value, names, field, memo)
         names[key] = expr

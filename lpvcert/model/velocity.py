@@ -354,10 +354,13 @@ class VelocityModel:
     # ---- compiled evaluation: one generated function per map, with common subexpressions
     # eliminated (the expressions come from the safe parser; sympy prints them to numpy code)
     def _compiled(self, key, exprs, variables, scalar=False):
-        def make():
-            fn = sp.lambdify(list(variables), list(exprs), modules=["math"] if scalar else _NUMPY, cse=True)
-            return fn
-        return self._get((key, scalar), make)
+        """``exprs``/``variables``: callables giving them (evaluated on the first call only)."""
+        k = (key, scalar)
+        fn = self._cache.get(k)
+        if fn is None:
+            fn = self._cache[k] = sp.lambdify(list(variables()), list(exprs()),
+                                              modules=["math"] if scalar else _NUMPY, cse=True)
+        return fn
 
     # ---- symbolic Jacobians (4.3)/(4.7)
     def _get(self, key, make):
@@ -376,21 +379,22 @@ class VelocityModel:
 
     def jacobians(self, rho):
         """(Fx (K, nx, nx), Fu (K, nx, m), Hx (K, l, nx)) at rho (K, n_rho)."""
-        shapes = [M.shape for M in self.jacobian_exprs]
-        exprs = [e for M in self.jacobian_exprs for e in M]
+        shapes = self._get("jshapes", lambda: [M.shape for M in self.jacobian_exprs])
+        exprs = lambda: [e for M in self.jacobian_exprs for e in M]  # noqa: E731
+        ne = sum(r * c for r, c in shapes)
         rho = np.atleast_2d(np.asarray(rho, float))
         K = rho.shape[0]
         if K == 1:
-            fn = self._compiled("jac", exprs, self.rho_symbols, scalar=True)
+            fn = self._compiled("jac", exprs, lambda: self.rho_symbols, scalar=True)
             try:
                 flat = np.array([fn(*rho[0].tolist())], float)
             except (ValueError, ZeroDivisionError, OverflowError):
-                flat = np.full((1, len(exprs)), np.nan)
+                flat = np.full((1, ne), np.nan)
         else:
-            fn = self._compiled("jac", exprs, self.rho_symbols)
+            fn = self._compiled("jac", exprs, lambda: self.rho_symbols)
             with np.errstate(all="ignore"):
                 vals = fn(*rho.T)
-            flat = np.empty((K, len(exprs)))
+            flat = np.empty((K, ne))
             for i, v in enumerate(vals):
                 flat[:, i] = v
         out, o = [], 0
@@ -471,9 +475,9 @@ class VelocityModel:
     def f(self, x, u):
         """f(x, u) of (4.2)/(4.6); x (nx,) or (K, nx)."""
         if np.ndim(x) == 1 and np.ndim(u) == 1:
-            fn = self._compiled("f", self.f_expr, self.x_symbols + self.u_symbols, scalar=True)
+            fn = self._compiled("f", lambda: self.f_expr, lambda: self.x_symbols + self.u_symbols, scalar=True)
             return np.array(fn(*np.asarray(x, float).tolist(), *np.asarray(u, float).tolist()), float)
-        fn = self._compiled("f", self.f_expr, self.x_symbols + self.u_symbols)
+        fn = self._compiled("f", lambda: self.f_expr, lambda: self.x_symbols + self.u_symbols)
         x2 = np.atleast_2d(np.asarray(x, float))
         u2 = np.broadcast_to(np.atleast_2d(u), (x2.shape[0], self.m))
         vals = fn(*x2.T, *u2.T)
@@ -482,9 +486,9 @@ class VelocityModel:
     def h(self, x):
         """h(x); x (nx,) or (K, nx)."""
         if np.ndim(x) == 1:
-            fn = self._compiled("h", self.h_expr, self.x_symbols, scalar=True)
+            fn = self._compiled("h", lambda: self.h_expr, lambda: self.x_symbols, scalar=True)
             return np.array(fn(*np.asarray(x, float).tolist()), float)
-        fn = self._compiled("h", self.h_expr, self.x_symbols)
+        fn = self._compiled("h", lambda: self.h_expr, lambda: self.x_symbols)
         x2 = np.atleast_2d(np.asarray(x, float))
         vals = fn(*x2.T)
         return np.column_stack([np.broadcast_to(v, (x2.shape[0],)) for v in vals])
