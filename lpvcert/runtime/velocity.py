@@ -1,0 +1,386 @@
+"""Velocity-form qLMPC (Chapter 4): the online problem (4.16) on the velocity model (4.10).
+
+    min_{DU}  sum_{i=0}^{N-1} ||y_i - y_sp||_Q1^2 + ||delta x_i||_Q2^2 + ||Du_i||_R^2
+              + ||y_N - y_sp||_P^2,   P = alpha Q1                                     (4.11), (4.16a)
+    s.t.      xi_{i+1} = A(rho_i) xi_i + B(rho_i) Du_i,  y_i = C(rho_i) xi_i           (4.16b)
+              h_c(x_i) <= b (states), h_c(y_i) <= b (outputs), i = 1..N in qLPV form   (4.16c), (3.21)/(3.22)
+              u_i = u_{k-1} + sum_{j<=i} Du_j in U, i = 0..N-1                         (4.16d)
+              delta x_N = 0                                                             (4.16e)
+
+condensed at a frozen scheduling sequence rho_0..rho_N (xi_i = Phi_i xi_0 + Gamma_i DU) into a QP
+in DU with the equality (4.16e) and the inequalities, solved by DAQP (equality rows: sense 5).
+qLMPC iterations as in Figure 3.1a: the scheduling of the next QP comes from the states
+x_i = x_k + ... predicted by the last QP's solution (the absolute state is carried as in
+lpvcert.model.velocity), until max |DU^l - DU^(l-1)| <= tol or ``iterations`` QPs.  The warm
+start is Step I of Theorem 4.1: the previous DU* shifted, with Du_{k+N} = 0 appended (and its
+predicted states shifted for the first scheduling).  The set point may change at any step.
+
+No cvxpy: numpy and DAQP only.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .qp import _daqp
+
+
+class VelocityControllerError(ValueError):
+    """A velocity-form controller cannot be built (bad settings, or a refused certificate)."""
+
+
+@dataclass
+class VelocityStep:
+    """One step: u (m,) applied, du = u - u_{k-1}; DU (N, m); U (N, m) predicted inputs;
+    Y (N+1, l) predicted outputs y_k..y_{k+N}; X (N+1, nx) predicted states; XI (N+1, n);
+    cost J_k (4.16a) of the last QP's solution at its scheduling; iterations; delta
+    max |DU^l - DU^(l-1)| of the last iteration; terminal_velocity max |delta x_N|; violation:
+    largest predicted nonlinear-constraint value above its bound (evaluated on the predicted
+    states with the exact h_c); flag "" or why the step fell back; qp_status; times."""
+
+    u: np.ndarray
+    du: np.ndarray
+    DU: np.ndarray
+    U: np.ndarray
+    Y: np.ndarray
+    X: np.ndarray
+    XI: np.ndarray
+    cost: float
+    iterations: int
+    delta: float
+    terminal_velocity: float
+    violation: float
+    flag: str = ""
+    qp_status: str = "optimal"
+    build_s: float = 0.0
+    solve_s: float = 0.0
+    info: dict = field(default_factory=dict)
+
+
+class VelocityController:
+    """Velocity-form qLMPC (module docstring) of a :class:`lpvcert.model.velocity.VelocityModel`.
+
+    ``constraints``: names of the model's [constraints] to impose (default: the active ones);
+    ``P``: the terminal offset weight (default alpha Q1 of the model; a certificate's P when
+    built from one); ``Q``/``R`` override the model's weights (uncertified tuning studies).
+    Built from a certificate only through :meth:`from_certificate` (a VerifiedCertificate), or
+    explicitly ``certified=None`` (uncertified)."""
+
+    def __init__(self, model, horizon=20, iterations=5, tol=1e-6, constraints=None, P=None, Q=None, R=None,
+                 certificate=None):
+        if getattr(model, "type", None) != "velocity":
+            raise VelocityControllerError("a VelocityController needs a velocity model (model type 'velocity')")
+        if not isinstance(horizon, int) or horizon < 1:
+            raise VelocityControllerError(f"horizon must be a positive integer, got {horizon!r}")
+        if not isinstance(iterations, int) or iterations < 1:
+            raise VelocityControllerError(f"iterations must be a positive integer, got {iterations!r}")
+        if not _daqp():
+            raise VelocityControllerError("the velocity-form controller needs the QP solver daqp")
+        self.model, self.N, self.L, self.tol = model, horizon, iterations, float(tol)
+        names = [c.name for c in model.constraints]
+        if constraints is None:
+            sel = [c for c in model.constraints if c.active]
+        else:
+            for c in constraints:
+                if c not in names:
+                    raise VelocityControllerError(f"{c!r} is not a constraint of {model.name} ({', '.join(names)})")
+            sel = [c for c in model.constraints if c.name in constraints]
+        self.constraints = sel
+        self._cfun = [(c, *c.functions()) for c in sel]
+        l = model.l
+        self.Q = np.asarray(model.Q if Q is None else Q, float)
+        self.Q1, self.Q2 = self.Q[:l, :l], self.Q[l:, l:]
+        self.R = np.asarray(model.R if R is None else R, float)
+        self.P = np.asarray(model.P_terminal if P is None else P, float)
+        self.certificate = certificate
+        self.certified = certificate is not None
+        self.y_sp = np.asarray(model.simulation.get("y_sp", np.zeros(l)), float)
+        self.reset()
+
+    # ------------------------------------------------------------------ construction
+    @classmethod
+    def from_certificate(cls, verified, horizon=None, iterations=5, tol=1e-6, constraints=None, **kw):
+        """The controller of a verified Theorem 4.1 certificate (VerifiedCertificate only)."""
+        from ..verify import VerifiedCertificate
+        if not isinstance(verified, VerifiedCertificate):
+            raise VelocityControllerError("a certified velocity-form controller takes a VerifiedCertificate "
+                                          "(lpvcert.runtime.load_verified)")
+        if kw:
+            raise VelocityControllerError(f"options {', '.join(sorted(kw))} cannot be changed on a certificate")
+        cert = verified.certificate
+        res = cert.result
+        model = cert.model
+        P = np.asarray(res["P"], float)
+        alpha = float(res["alpha"])
+        if not np.allclose(P, alpha * model.Q1, rtol=1e-12, atol=0):
+            raise VelocityControllerError("the certificate's P is not alpha Q1 (Theorem 4.1)")
+        N = int(horizon or cert.settings.get("horizon") or model.synthesis_defaults.get("horizon") or 20)
+        return cls(model, horizon=N, iterations=iterations, tol=tol, constraints=constraints, P=P,
+                   certificate=verified)
+
+    def reset(self):
+        self._DU = None           # last optimal DU (N, m)
+        self._X = None            # its predicted states x_{k+1..k+N}
+        self._J = None
+        self._ysp_last = None
+
+    def set_point(self, y_sp):
+        y = np.asarray(y_sp, float).reshape(-1)
+        if y.shape != (self.model.l,) or not np.all(np.isfinite(y)):
+            raise VelocityControllerError(f"the set point needs {self.model.l} finite numbers")
+        self.y_sp = y
+
+    # ------------------------------------------------------------------ prediction
+    def _matrices(self, X, U):
+        """(4.10) matrices at rho_i = varrho(x_i, u_i), i = 0..N (u_N = u_{N-1})."""
+        m = self.model
+        return m.matrices(m.schedule(X, U))
+
+    def _condense(self, mats, xi0):
+        """xi_i = Phi_i xi0 + G_i DU and x_i - x_0 = Px_i xi0 + Gx_i DU for i = 0..N."""
+        A, B, C, Ax, Bx = mats
+        N, mu = self.N, self.model.m
+        n, nx = A.shape[1], Ax.shape[1]
+        nv = N * mu
+        Phi = np.empty((N + 1, n)); G = np.zeros((N + 1, n, nv))
+        Px = np.zeros((N + 1, nx)); Gx = np.zeros((N + 1, nx, nv))
+        Phi[0] = xi0
+        for i in range(N):
+            sl = slice(i * mu, (i + 1) * mu)
+            Phi[i + 1] = A[i] @ Phi[i]
+            G[i + 1] = A[i] @ G[i]
+            G[i + 1][:, sl] += B[i]
+            Px[i + 1] = Px[i] + Ax[i] @ Phi[i]
+            Gx[i + 1] = Gx[i] + Ax[i] @ G[i]
+            Gx[i + 1][:, sl] += Bx[i]
+        return Phi, G, Px, Gx
+
+    def _qp(self, mats, xi0, x0, u_prev, Xlin, Ylin):
+        """The condensed QP (1/2 DU'H DU + g'DU, E DU = e, Ci DU <= di) and its pieces."""
+        mdl, N, mu = self.model, self.N, self.model.m
+        l = mdl.l
+        C = mats[2]
+        Phi, G, Px, Gx = self._condense(mats, xi0)
+        ysp = self.y_sp
+        nv = N * mu
+        Yg = C @ G                                                  # (N+1, l, nv): y_i = Yg_i DU + yc_i
+        yc = np.einsum("iab,ib->ia", C, Phi) - ysp
+        W = np.concatenate([np.broadcast_to(self.Q1, (N, l, l)), self.P[None]])
+        WY = W @ Yg
+        Dg, dc = G[:N, l:], Phi[:N, l:]                             # delta x_i, i < N
+        QD = self.Q2 @ Dg
+        H = (np.kron(np.eye(N), 2 * self.R) + 2 * np.einsum("ian,iam->nm", Yg, WY)
+             + 2 * np.einsum("ian,iam->nm", Dg, QD))
+        g = 2 * np.einsum("ian,ia->n", WY, yc) + 2 * np.einsum("ian,ia->n", QD, dc)
+        c0 = float(np.einsum("ia,iab,ib->", yc, W, yc) + np.einsum("ia,ab,ib->", dc, self.Q2, dc))
+        # (4.16e) delta x_N = 0
+        E, e = G[N][l:], -Phi[N][l:]
+        rows, up, lo = [], [], []
+        # (4.16d): u_i = u_prev + sum_{j<=i} Du_j within the input bounds
+        S = np.kron(np.tril(np.ones((N, N))), np.eye(mu))
+        ub, lb = mdl.input_bounds[:, 1], mdl.input_bounds[:, 0]
+        fin_u, fin_l = np.tile(np.isfinite(ub), N), np.tile(np.isfinite(lb), N)
+        if fin_u.any() or fin_l.any():
+            keep = fin_u | fin_l
+            rows.append(S[keep])
+            up.append(np.where(fin_u, np.tile(ub, N) - np.tile(u_prev, N), np.inf)[keep])
+            lo.append(np.where(fin_l, np.tile(lb, N) - np.tile(u_prev, N), -np.inf)[keep])
+        # (4.16c): state bounds and nonlinear constraints on x_1..x_N (or y_1..y_N), (3.22) at Xlin
+        xb = mdl.state_bounds
+        for j in range(mdl.nx):
+            if np.isfinite(xb[j]).any():
+                Rj = Gx[1:, j, :]
+                base = x0[j] + Px[1:, j]
+                rows.append(Rj); up.append(xb[j, 1] - base); lo.append(xb[j, 0] - base)
+        for c, h, jac in self._cfun:
+            lin = Xlin if c.on == "states" else Ylin
+            J = jac(lin)[:, 0, :]                                   # (N, nv_c)
+            b = c.upper - h(lin)[:, 0] + np.einsum("ij,ij->i", J, lin)
+            if c.on == "states":
+                Rr = np.einsum("ij,ijk->ik", J, Gx[1:])
+                base = np.einsum("ij,ij->i", J, x0 + Px[1:])
+            else:
+                Rr = np.einsum("ij,ijk->ik", J, Yg[1:])
+                base = np.einsum("ij,ij->i", J, np.einsum("iab,ib->ia", C[1:], Phi[1:]))
+            rows.append(Rr); up.append(b - base); lo.append(np.full(N, -np.inf))
+        Ci = np.vstack(rows) if rows else np.zeros((0, nv))
+        du = np.concatenate(up) if up else np.zeros(0)
+        dl = np.concatenate(lo) if lo else np.zeros(0)
+        # rows no Du can change (x_1 and y_1 under (4.20), where B has no position rows) are
+        # fixed by the current state: they are dropped (their value is reported as a violation)
+        free = np.any(Ci != 0, axis=1)
+        Ci, du, dl = Ci[free], du[free], dl[free]
+        return dict(H=H, g=g, c0=c0, E=E, e=e, Ci=Ci, du=du, dl=dl, Phi=Phi, G=G, Px=Px, Gx=Gx, C=C)
+
+    def _solve(self, q):
+        daqp = _daqp()
+        A = np.ascontiguousarray(np.vstack([q["E"], q["Ci"]]), float)
+        bu = np.ascontiguousarray(np.concatenate([q["e"], q["du"]]), float)
+        bl = np.ascontiguousarray(np.concatenate([q["e"], q["dl"]]), float)
+        sense = np.zeros(len(bu), np.int32)
+        sense[:len(q["e"])] = 5                                     # equality rows (4.16e)
+        H = np.ascontiguousarray(0.5 * (q["H"] + q["H"].T), float)
+        try:
+            DU, _, flag, info = daqp.solve(H, np.ascontiguousarray(q["g"], float), A, bu, bl, sense)
+        except Exception as exc:   # a solver crash is a failed step, never an exception online
+            return None, f"daqp error: {exc}"
+        if flag not in (1, 2):
+            return None, {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
+                          -5: "nonconvex", -6: "overdetermined initial active set"}.get(flag, f"daqp exit {flag}")
+        return np.asarray(DU, float), "optimal"
+
+    def _trajectory(self, q, DU, x0):
+        XI = q["Phi"] + q["G"] @ DU
+        X = x0 + q["Px"] + q["Gx"] @ DU
+        Y = np.einsum("iab,ib->ia", q["C"], XI)
+        return XI, X, Y
+
+    # ------------------------------------------------------------------ the step
+    def step(self, x, u_prev, xi=None, y_sp=None, x_prev=None):
+        """One step from the plant's state ``x`` (or its estimate) and the last input ``u_prev``
+        (u_{k-1}); ``xi`` the velocity state [y; delta x] (default: from the model,
+        lpvcert.model.velocity.VelocityModel.velocity_state); ``y_sp`` a new set point."""
+        t0 = time.perf_counter()
+        mdl, N, mu = self.model, self.N, self.model.m
+        if y_sp is not None:
+            self.set_point(y_sp)
+        x = np.asarray(x, float)
+        u_prev = np.asarray(u_prev, float)
+        if xi is None:
+            xi = mdl.velocity_state(x, u_prev, x_prev=x_prev)
+        xi = np.asarray(xi, float)
+        # warm start (Step I of Theorem 4.1): shifted DU*, Du_{k+N} = 0; its states shifted
+        if self._DU is not None:
+            DU = np.vstack([self._DU[1:], np.zeros((1, mu))]).ravel()
+            Xs = np.vstack([x, self._X[2:], self._X[-1:]])          # x_k, x_{k+1..k+N} (last repeated)
+        else:
+            DU = np.zeros(N * mu)
+            Xs = np.tile(x, (N + 1, 1))
+        Us = u_prev + np.cumsum(DU.reshape(N, mu), axis=0)
+        Us = np.vstack([Us, Us[-1:]])
+        candidate = DU.copy()
+        flag, status, delta, it = "", "optimal", np.inf, 0
+        build = solve = 0.0
+        q = None
+        Ylin = None
+        for it in range(1, self.L + 1):
+            tb = time.perf_counter()
+            mats = self._matrices(Xs, Us)
+            if Ylin is None:
+                Ylin = np.tile(xi[:mdl.l] if mdl.time == "continuous" else mdl.h(x), (N, 1))
+            q = self._qp(mats, xi, x, u_prev, Xs[1:], Ylin)
+            ts = time.perf_counter()
+            new, status = self._solve(q)
+            solve += time.perf_counter() - ts
+            build += ts - tb
+            if new is None:
+                flag = f"qp {status} at iteration {it}"
+                break
+            delta = float(np.max(np.abs(new - DU)))
+            DU = new
+            XI, X, Y = self._trajectory(q, DU, x)
+            Xs = X
+            Ylin = Y[1:]
+            Us = u_prev + np.cumsum(DU.reshape(N, mu), axis=0)
+            Us = np.vstack([Us, Us[-1:]])
+            if delta <= self.tol:
+                break
+        if q is None or flag:
+            # fall back to the Step I candidate (feasible for the previous prediction)
+            DU = candidate
+            if q is None:
+                q = self._qp(self._matrices(Xs, Us), xi, x, u_prev, Xs[1:], np.tile(xi[:mdl.l], (N, 1)))
+        XI, X, Y = self._trajectory(q, DU, x)
+        cost = float(0.5 * DU @ q["H"] @ DU + q["g"] @ DU + q["c0"])
+        DUm = DU.reshape(N, mu)
+        U = u_prev + np.cumsum(DUm, axis=0)
+        viol = 0.0
+        for c, h, _ in self._cfun:
+            vals = h(X[1:] if c.on == "states" else Y[1:])[:, 0]
+            viol = max(viol, float(np.max(vals - c.upper, initial=0.0)))
+        self._DU, self._X = DUm.copy(), X.copy()
+        info = {}
+        if self._J is not None and self._ysp_last is not None and np.array_equal(self._ysp_last, self.y_sp):
+            info["cost_decrease"] = self._J - cost
+        self._J, self._ysp_last = cost, self.y_sp.copy()
+        return VelocityStep(u=U[0].copy(), du=DUm[0].copy(), DU=DUm, U=U, Y=Y, X=X, XI=XI, cost=cost,
+                            iterations=it, delta=delta, terminal_velocity=float(np.max(np.abs(XI[-1][mdl.l:]))),
+                            violation=viol, flag=flag, qp_status=status, build_s=build, solve_s=solve,
+                            info={**info, "step_s": time.perf_counter() - t0})
+
+
+def controller_from_verified(verified, **options):
+    """Method.controller for Theorem 4.1 certificates."""
+    return VelocityController.from_certificate(verified, **options)
+
+
+# ---------------------------------------------------------------------- closed loop
+def simulate_velocity(ctrl, x0, steps, u0=None, setpoints=None, observer=None, noise_std=0.0, seed=0,
+                      substeps=None):
+    """Closed loop of ``ctrl`` with the model's nonlinear plant (RK4 sub-steps, input held).
+
+    ``setpoints``: [(k, y_sp), ...] set-point changes at steps k (default: the controller's);
+    ``u0``: the input before k = 0 (default: the equilibrium input of x0, a plant at rest);
+    ``observer``: a QLPVKalmanFilter-like object with ``estimate(y_meas, u_prev, du_prev)``
+    returning (x_hat, xi_hat), fed the measured outputs h(x) + noise; without it the
+    controller gets the exact state.  Returns a run dict (t, x, u, y, y_sp, x_sub: the plant's
+    sub-step states, monitors, flags, step_time_s, step_cpu_s)."""
+    mdl = ctrl.model
+    rng = np.random.default_rng(seed)
+    x = np.asarray(x0, float).copy()
+    u_prev = mdl.equilibrium_input(x) if u0 is None else np.asarray(u0, float).copy()
+    changes = dict((int(k), np.asarray(y, float)) for k, y in (setpoints or []))
+    X, U, Yp, Ysp, Xsub, flags = [x.copy()], [], [], [], [], []
+    mon = {"cost": [], "iterations": [], "delta": [], "terminal_velocity": [], "violation": [],
+           "cost_decrease": []}
+    wall, cpu = [], []
+    x_prev = x.copy()
+    du_prev = np.zeros(mdl.m)
+    for k in range(steps):
+        if k in changes:
+            ctrl.set_point(changes[k])
+        y_meas = mdl.h(x)
+        if noise_std:
+            y_meas = y_meas + noise_std * rng.standard_normal(mdl.l)
+        w0, c0 = time.perf_counter(), time.thread_time()
+        if observer is not None:
+            xh, xih = observer.estimate(y_meas, u_prev, du_prev)
+            r = ctrl.step(xh, u_prev, xi=xih)
+        else:
+            r = ctrl.step(x, u_prev, x_prev=x_prev if mdl.time == "discrete" else None)
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.thread_time() - c0)
+        u = r.u
+        traj = mdl.plant_trajectory(x, u, substeps)
+        Xsub.append(traj)
+        x_prev, x = x, traj[-1].copy()
+        du_prev = u - u_prev
+        u_prev = u
+        X.append(x.copy()); U.append(u.copy()); Yp.append(y_meas); Ysp.append(ctrl.y_sp.copy())
+        flags.append(r.flag)
+        for key in ("cost", "iterations", "delta", "terminal_velocity", "violation"):
+            mon[key].append(getattr(r, key))
+        mon["cost_decrease"].append(r.info.get("cost_decrease"))
+    X = np.array(X)
+    return {"t": (np.arange(steps) * mdl.Ts).tolist(), "Ts": mdl.Ts, "x": X, "u": np.array(U),
+            "y": mdl.h(X), "y_meas": np.array(Yp), "y_sp": np.array(Ysp), "x_sub": np.array(Xsub),
+            "monitors": mon, "flags": flags, "step_time_s": wall, "step_cpu_s": cpu,
+            "horizon": ctrl.N, "iterations": ctrl.L, "certified": ctrl.certified}
+
+
+def closed_loop_cost(run, ctrl):
+    """sum_k ||y_k - y_sp||_Q1^2 + ||delta x_k||_Q2^2 + ||Du_k||_R^2 along a run (4.11),
+    delta x_k = f(x_k, u_{k-1}) of the plant."""
+    mdl = ctrl.model
+    x, u, ysp = run["x"], run["u"], run["y_sp"]
+    K = len(u)
+    u_before = np.vstack([mdl.equilibrium_input(x[0])[None], u[:-1]])
+    J = 0.0
+    for k in range(K):
+        e = mdl.h(x[k]) - ysp[k]
+        dx = mdl.f(x[k], u_before[k]) if mdl.time == "continuous" else x[k + 1] - x[k]
+        du = u[k] - u_before[k]
+        J += e @ ctrl.Q1 @ e + dx @ ctrl.Q2 @ dx + du @ ctrl.R @ du
+    return float(J)
