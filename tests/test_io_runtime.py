@@ -47,17 +47,16 @@ def robot():
 @pytest.fixture(scope="module")
 def cert_path(robot, tmp_path_factory):
     """A theorem-5.1-tracking certificate of the robot (grid 3: a few seconds; verified)."""
-    from lpvcert.certificate.certify import certify
-    cert, _, _ = certify(robot, "theorem-5.1-tracking", grid=3)
-    assert cert["verification"]["status"] == "verified"
-    path = tmp_path_factory.mktemp("io") / "robot.json"
-    C.write(path, cert)
+    from lpvcert.pipeline import certify
+    cert, _, _ = certify(robot, "theorem-5.1-tracking", grid=3, proof=False)
+    assert cert["verification"]["status"] == "sampled"
+    C.write(path := tmp_path_factory.mktemp("io") / "robot.json", cert)
     return path
 
 
 @pytest.fixture(scope="module")
 def ctrl(cert_path):
-    return IOController.from_certificate(cert_path)
+    return IOController.from_certificate(cert_path, prove=False)
 
 
 # ------------------------------------------------------------------ prediction and cost
@@ -295,22 +294,21 @@ def test_certificates_are_refused_with_a_reason(cert_path, tmp_path):
     bad["result"]["alpha_tilde"] /= 1.5
     p = tmp_path / "alpha.json"
     p.write_text(json.dumps(bad))
-    with pytest.raises(CertificateRefused, match="re-running the verification failed.*parameter_bound"):
-        IOController.from_certificate(p)
+    with pytest.raises(CertificateRefused, match="does not verify.*parameter_bound"):
+        IOController.from_certificate(p, prove=False)
     bad = copy.deepcopy(cert)
     bad["model"]["spec"]["cost"]["Q"] = [[1500.0, 0.0], [0.0, 1000.0]]
     p.write_text(json.dumps(bad))
-    with pytest.raises(CertificateRefused, match="hash"):
-        IOController.from_certificate(p)
+    with pytest.raises(CertificateRefused, match="sha256"):
+        IOController.from_certificate(p, prove=False)
     bad = copy.deepcopy(cert)
-    bad["verification"]["status"] = "failed"
+    bad["verification"]["status"] = "failed"                 # a record only: verified now, it holds
     p.write_text(json.dumps(bad))
-    with pytest.raises(CertificateRefused, match="recorded verification status"):
-        IOController.from_certificate(p)
+    assert IOController.from_certificate(p, prove=False).certified
     ss = ROOT / "certificates" / "example_3_2.corollary-3.1.json"
     if ss.exists():
         with pytest.raises(CertificateRefused, match="not an input-output certificate"):
-            IOController.from_certificate(ss)
+            IOController.from_certificate(ss, prove=False)
     with pytest.raises(ControllerError, match="input-output"):
         IOController(load_model(ROOT / "examples" / "example_3_2.toml"), 5)
 
@@ -386,18 +384,18 @@ def test_parse_reference(tmp_path):
 def test_cli_simulate_io(cert_path, tmp_path, capsys):
     from lpvcert.cli import main
     out = tmp_path / "run.json"
-    assert main(["simulate", str(cert_path), "--x0", "0", "0", "--reference", "0.3,0.5;-0.2,0.1@0.6",
+    assert main(["simulate", str(cert_path), "--sampled", "--x0", "0", "0", "--reference", "0.3,0.5;-0.2,0.1@0.6",
                  "--steps", "120", "--out", str(out), "--json"]) == 0
     rep = json.loads(capsys.readouterr().out)
     assert rep["summary"]["green"] and rep["summary"]["switches"] == 2 and rep["status"]["certified"]
     run = json.loads(out.read_text())
     assert run["type"] == "input-output" and len(run["u"]) == 120
     np.testing.assert_allclose(run["reference"]["r"][60], [-0.2, 0.1])
-    assert main(["simulate", str(cert_path), "--x0", "0", "0", "--reference", "0.5,0.8", "--steps", "40"]) == 0
+    assert main(["simulate", str(cert_path), "--sampled", "--x0", "0", "0", "--reference", "0.5,0.8", "--steps", "40"]) == 0
     text = capsys.readouterr().out
     assert "monitors: green" in text and "cost decrease at the measured output" in text and "RMS" in text
-    assert main(["simulate", str(cert_path), "--x0", "0", "0", "0"]) == 2                 # outputs, not states
-    assert main(["simulate", str(cert_path), "--x0", "0", "0", "--reference", "2,0"]) == 2   # outside R
+    assert main(["simulate", str(cert_path), "--sampled", "--x0", "0", "0", "0"]) == 2                 # outputs, not states
+    assert main(["simulate", str(cert_path), "--sampled", "--x0", "0", "0", "--reference", "2,0"]) == 2   # outside R
     assert "outside the admissible set R" in capsys.readouterr().err
     model = str(ROOT / "examples" / "robot_io.toml")
     assert main(["simulate", model, "--x0", "0", "0", "--steps", "5"]) == 2                 # needs the flag
@@ -408,4 +406,4 @@ def test_cli_simulate_io(cert_path, tmp_path, capsys):
     cert["result"]["alpha"] *= 1.5
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps(cert))
-    assert main(["simulate", str(bad), "--x0", "0", "0", "--steps", "2"]) == 1
+    assert main(["simulate", str(bad), "--sampled", "--x0", "0", "0", "--steps", "2"]) == 1

@@ -8,8 +8,9 @@ import pytest
 from lpvcert import certificate as C
 from lpvcert.certificate import CertificateError
 from lpvcert.model import load_model, model_from_dict
-from lpvcert.synthesis import SynthesisError, synthesize
-from lpvcert.verify import verify_certificate
+from lpvcert.methods import synthesize
+from lpvcert.synthesis import SynthesisError
+from lpvcert.methods import grid_report as verify_certificate
 
 B4, B5 = 0.3264, 0.3957
 
@@ -68,7 +69,7 @@ def test_regulation_certificate_verifies_and_roundtrips(regulation, robot, tmp_p
     assert len(out.result["X"]["basis"]) == 1
     p = tmp_path / "robot.json"
     C.write(p, cert)
-    cert2, model2 = C.read(p)
+    cert2, model2 = C.read_dict(p)
     assert model2.sha256 == robot.sha256
     assert verify_certificate(cert2, model2)["status"] == "verified"
 
@@ -104,8 +105,10 @@ def test_tampering_fails(tracking, robot, name):
 def test_changed_model_is_refused(tracking, robot):
     cert = copy.deepcopy(tracking[0])
     cert["model"]["spec"]["cost"]["Q"] = [[1500.0, 0.0], [0.0, 1000.0]]
-    with pytest.raises(CertificateError, match="does not match its hash"):
-        C.check(cert)
+    changed = C.Certificate.from_json(cert)
+    assert not changed.hash_ok
+    from lpvcert import methods
+    assert "model.sha256" in methods.of(changed).verify(changed, prove=False).failed
     heavier = model_from_dict(cert["model"]["spec"])      # the same ingredients for a 10x larger Q
     rep = verify_certificate(tracking[0], heavier)
     assert "decrease" in rep["failed"]

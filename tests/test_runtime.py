@@ -126,9 +126,12 @@ def test_terminal_ellipsoid_is_exact(adip, backend):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("certified", [True, False])
 def test_failed_qp_applies_candidate(ex32, monkeypatch, certified, backend):
-    term = lqr_terminal(ex32, alpha=0.01)
-    ctrl = Controller(ex32, 8, terminal=term, iterations=2, backend=backend, qp="daqp",
-                      certificate={"sha256": "0" * 64, "method": "corollary-3.1", "path": "x"} if certified else None)
+    if certified:                # a real certificate, verified now (a dict is never certified)
+        from lpvcert.runtime import load_verified
+        v = load_verified("certificates/example_3_2.corollary-3.1.json", prove=False)
+        ctrl = Controller(ex32, 8, iterations=2, backend=backend, qp="daqp", certificate=v)
+    else:
+        ctrl = Controller(ex32, 8, terminal=lqr_terminal(ex32, alpha=0.01), iterations=2, backend=backend, qp="daqp")
     r0 = ctrl.step([-0.05, -0.1])
     assert not r0.flag
     monkeypatch.setattr(ctrl.box, "solve", lambda *a, **k: (None, "infeasible"))
@@ -174,12 +177,12 @@ def test_state_constraint_in_qlpv_form(ex32, backend):
 @pytest.fixture(scope="module")
 def ex32_cert(tmp_path_factory, ex32):
     from lpvcert import certificate as C
-    from lpvcert.synthesis import synthesize
-    from lpvcert.verify import verify_certificate
+    from lpvcert.methods import synthesize
+    from lpvcert.methods import grid_report as verify_certificate
     out = synthesize(ex32, "corollary-3.1", grid=5, basis="constant")
     cert = C.build("corollary-3.1", ex32, out.settings, out.result, {"status": "pending"}, out.solver)
     cert["verification"] = verify_certificate(cert, ex32)
-    assert cert["verification"]["status"] == "verified"
+    assert cert["verification"]["status"] == "verified"          # the grid checker's own word
     path = tmp_path_factory.mktemp("cert") / "ex32.json"
     C.write(path, cert)
     return path, cert
@@ -195,12 +198,16 @@ def test_refuses_tampered_certificates(ex32_cert, tmp_path):
     bad_alpha["result"]["alpha"] = 100 * cert["result"]["alpha"]
     failed = copy.deepcopy(cert)
     failed["verification"]["status"] = "failed"
-    for name, c, why in (("hash", bad_hash, "sha256"), ("alpha", bad_alpha, "verification failed"),
-                         ("failed", failed, "recorded verification")):
+    from lpvcert.certificate import dumps
+    for name, c, why in (("hash", bad_hash, "model.sha256"), ("alpha", bad_alpha, "does not verify")):
         p = tmp_path / f"{name}.json"
-        p.write_text(json.dumps(c))
+        p.write_text(dumps(c))
         with pytest.raises(CertificateRefused, match=why):
             Controller.from_certificate(p, horizon=5)
+    # the record in the file is never read: one that says "failed" is verified now, and holds
+    p = tmp_path / "failed.json"
+    p.write_text(dumps(failed))
+    assert Controller.from_certificate(p, horizon=5).certified
 
 
 # ---------------------------------------------------------------- import cost

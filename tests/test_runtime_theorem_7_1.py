@@ -64,7 +64,7 @@ def refused(reason, fn, *args, **kw):
 # ------------------------------------------------------------------------------ loading
 def test_loads_reverified_with_the_certified_settings(ct, ctrl):
     assert ct.N == 7 and ct.plant_parameter == "shared"
-    assert ct.report["status"] == "verified" and ct.margin > 0
+    assert ct.report["status"] in ("proven", "sampled") and ct.margin > 0
     assert np.allclose(ct.P_terminal, ct.model.Q)          # the online terminal weight the LMI assumed
     reg = ct.region
     assert reg["level"] > 0 and reg["extents"]["x1"] <= 0.05 * (1 + 1e-9)
@@ -190,13 +190,14 @@ def test_refuses_failed_verification_wrong_method_and_bad_files(tmp_path, raw):
     def edit(c):
         c["result"]["P"] = np.eye(2).tolist()
     msg = refused("verification", load_certificate, forged(tmp_path, raw, edit, name="p.json"))
-    assert "re-running the verification failed" in msg
+    assert "does not verify" in msg
 
     def edit2(c):
         c["verification"]["status"] = "failed"
-    assert "'failed'" in refused("verification", load_certificate, forged(tmp_path, raw, edit2, name="s.json"))
+    # the file's record is never read: a certificate whose record says "failed" is verified now
+    assert load_certificate(forged(tmp_path, raw, edit2, name="s.json"), prove=False).N == 7
     msg = refused("method", load_certificate, "certificates/example_3_2.corollary-3.1.json")
-    assert "corollary-3.1" in msg and "not a theorem-7.1 certificate" in msg
+    assert "corollary-3.1" in msg and "terminal ingredients" in msg
     assert "no such file" in refused("certificate", load_certificate, str(tmp_path / "missing.json"))
 
     def edit3(c):

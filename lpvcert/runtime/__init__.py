@@ -22,6 +22,7 @@ import importlib
 _EXPORTS = {
     "Controller": "controller", "StepResult": "controller", "ControllerError": "controller",
     "CertificateRefused": "controller", "controller_for": "controller", "load_verified": "controller",
+    "select_backend": "controller", "BackendUnavailable": "controller",
     "Terminal": "terminal", "StateConstraint": "constraints",
     "simulate": "closedloop", "write_run": "closedloop", "closed_loop_cost": "closedloop",
     "write_csv": "closedloop", "horizon_scan": "closedloop", "run_csv_text": "closedloop", "steady_state": "target",

@@ -29,7 +29,7 @@ here: the external solves, the safety fallback and the monitors' assembly.
 from __future__ import annotations
 
 import os
-from time import perf_counter
+from time import thread_time
 
 import numpy as np
 
@@ -41,40 +41,101 @@ from .qp import BoxQP, SOCSolver
 from .terminal import Terminal
 
 
-def load_verified(path, grid=None, accept=None):
-    """Read a certificate (schema, model hash), check that it was recorded as verified, re-run its
-    verification (its own grid, or ``grid``) and return (cert, model, report); refuse with
-    :class:`CertificateRefused` saying why otherwise.  ``accept(cert, model)`` may return a
-    reason to refuse it before the verification (e.g. the wrong kind of certificate)."""
-    from .. import certificate as C
+def load_verified(source, grid=None, accept=None, prove=True, progress=None):
+    """A :class:`lpvcert.verify.VerifiedCertificate` from ``source``: one already (returned as
+    it is) or a certificate path, read and verified now (grid check and, unless ``prove`` is
+    False, the proof over the box).  Refuses with :class:`CertificateRefused` saying why;
+    ``accept(cert)`` may return a reason to refuse it first (e.g. the wrong kind)."""
+    from .. import methods
+    from ..certificate import CertificateError
+    from ..verify import VerifiedCertificate
 
-    try:
-        cert, model = C.read(path)
-    except C.CertificateError as exc:
-        raise CertificateRefused(f"refused: {exc}") from None
-    reason = accept(cert, model) if accept is not None else None
+    if isinstance(source, VerifiedCertificate):
+        verified = source
+    elif isinstance(source, (str, os.PathLike)):
+        try:
+            verdict = methods.verify_file(source, grid=grid, prove=prove, progress=progress)
+        except CertificateError as exc:
+            raise CertificateRefused(f"refused: {exc}") from None
+        if verdict.verified is None:
+            failed = ", ".join(verdict.failed) or "unknown conditions"
+            raise CertificateRefused(f"refused: {source}: the certificate does not verify ({failed}; "
+                                     f"min margin {verdict.report.get('min_margin')})")
+        verified = verdict.verified
+    else:
+        raise CertificateRefused(f"refused: a controller takes a VerifiedCertificate or a certificate path, "
+                                 f"not a {type(source).__name__} (a dict is never certified)")
+    reason = accept(verified.certificate) if accept is not None else None
     if reason:
-        raise CertificateRefused(f"refused: {path}: {reason}")
-    recorded = (cert.get("verification") or {}).get("status")
-    if recorded not in ("verified", "proven"):
-        raise CertificateRefused(f"refused: {path}: its recorded verification status is {recorded!r}")
+        raise CertificateRefused(f"refused: {verified.certificate.path or 'certificate'}: {reason}")
+    return verified
+
+
+def certificate_info(verified):
+    """What a controller records about the certificate it runs (today's verdict)."""
+    c = verified.certificate
+    return {"path": c.path, "sha256": c.sha256, "method": c.method, "status": verified.status,
+            "checked": verified.checked, "verification": verified.report}
+
+
+def _require_verified(certificate, model):
+    """The ``certificate=`` argument of a controller: a VerifiedCertificate of this model, or None."""
+    from ..verify import VerifiedCertificate
+    if certificate is None:
+        return None
+    if not isinstance(certificate, VerifiedCertificate):
+        raise ControllerError(f"certificate= takes a VerifiedCertificate (lpvcert.verify), not a "
+                              f"{type(certificate).__name__}: nothing else is certified")
+    if certificate.model.sha256 != model.sha256:
+        raise ControllerError(f"the certificate is for model {certificate.model.name!r} "
+                              f"(sha256 {certificate.model.sha256[:12]}...), not for {model.name!r} "
+                              f"(sha256 {model.sha256[:12]}...)")
+    return certificate
+
+
+def derive_options(verified, options, changes):
+    """Options of a controller derived by ``with_horizon``: the certificate stays only when every
+    change is one its method's guarantee allows (Method.derivable); otherwise it is dropped and
+    the reason returned."""
+    if verified is None:
+        return {**options, **changes}, None
+    from .. import methods
+    allowed = set(methods.of(verified).derivable)
+    changed = sorted(k for k, v in changes.items() if k not in allowed and not _same(options.get(k), v))
+    if not changed:
+        return {**options, **changes}, None
+    out = {**options, **changes, "certificate": None}
+    return out, (f"derived from certificate {verified.sha256[:12]}... with {', '.join(changed)} changed, "
+                 "which its guarantee does not cover")
+
+
+def _same(a, b):
+    if a is b:
+        return True
     try:
-        from ..verify import verify_certificate
-        report = verify_certificate(cert, model, grid=grid)
-    except (ImportError, ValueError, KeyError, TypeError, C.CertificateError) as exc:
-        raise CertificateRefused(f"refused: {path}: the verification cannot be re-run: {exc}") from None
-    if report.get("status") not in ("verified", "proven"):
-        failed = ", ".join(report.get("failed") or []) or "unknown conditions"
-        raise CertificateRefused(f"refused: {path}: re-running the verification failed ({failed}; "
-                                 f"min margin {report.get('min_margin')})")
-    return cert, model, report
+        return bool(np.all(np.asarray(a) == np.asarray(b))) and np.shape(a) == np.shape(b)
+    except Exception:
+        return False
 
 
-def certificate_info(path, cert, report):
-    """What a controller records about the certificate it runs."""
-    from .. import certificate as C
-    return {"path": os.fspath(path), "sha256": C.file_sha256(path), "method": cert["method"],
-            "verification": report}
+def _terminal_of(verified, model):
+    try:
+        return Terminal.from_certificate(verified.certificate.to_dict(), model)
+    except (ValueError, KeyError, np.linalg.LinAlgError) as exc:
+        raise CertificateRefused(f"refused: {verified.certificate.path}: terminal ingredients unusable: {exc}") from None
+
+
+def controller_for(source, grid=None, prove=True, **options):
+    """The controller a certificate's method makes (state-space, input-output or Theorem 7.1),
+    from a VerifiedCertificate or a certificate path (verified now)."""
+    from .. import methods
+    verified = load_verified(source, grid=grid, prove=prove)
+    return methods.of(verified).controller(verified, **options)
+
+
+def controller_from_verified(verified, **options):
+    """Method.controller for state-space terminal-ingredient certificates."""
+    return Controller.from_certificate(verified, **options)
 
 
 class ControllerError(ValueError):
@@ -98,11 +159,12 @@ class StepResult:
     terminal_active; mismatch max |x_k - x_k predicted at k-1| (plant/model); candidate_ok
     J(k) <= cost of the warm-start candidate (Remark 3.3); build_s, solve_s; info."""
 
-    __slots__ = ("flag", "_s", "_io", "_lay", "_elapsed", "_info")
+    __slots__ = ("flag", "_s", "_io", "_lay", "_elapsed", "_info", "_kkt")
 
     def __init__(self, snap, flag, lay, elapsed):
         self._s, self._io, self._lay, self._elapsed, self._info = snap, lay["n_result"], lay, elapsed, None
         self.flag = flag
+        self._kkt = None              # what lpvcert.runtime.kkt needs, then the residual
 
     def _v(self, name):
         o, shape, size = self._lay[name]
@@ -122,7 +184,19 @@ class StepResult:
     delta = property(lambda self: float(self._s[E.SC_DELTA]))
     rho_in_P = property(lambda self: bool(self._iv(E.IV_IN_P)))
     terminal_active = property(lambda self: bool(self._iv(E.IV_ACTIVE)))
-    solve_s = property(lambda self: float(self._s[E.SC_SOLVE]))
+    solve_s = property(lambda self: float(self._s[E.SC_SOLVE]) + float(self._s[E.SC_TERM]),
+                       doc="thread CPU time of the QP solves (box QP and terminal set)")
+    time_qp_s = property(lambda self: float(self._s[E.SC_SOLVE]), doc="thread CPU time of the box QPs")
+    time_terminal_s = property(lambda self: float(self._s[E.SC_TERM]),
+                               doc="thread CPU time of the exact terminal-set solves (active set)")
+    kernel = property(lambda self: self._lay["kernel"], doc="the engine that ran the step")
+
+    @property
+    def kkt_residual(self):
+        """|| U - clip(U - grad J(U), lb, ub) ||_inf of the NMPC problem on the controller's
+        prediction map (lpvcert.runtime.kkt); computed on access, not part of the step time."""
+        from .kkt import step_residual
+        return step_residual(self)
 
     @property
     def terminal_value(self):
@@ -154,16 +228,22 @@ class StepResult:
         return bool(self._s[E.SC_J] <= Jc + self._s[E.SC_COST_TOL] * max(1.0, abs(Jc)))
 
     @property
+    def time_build_s(self):
+        """Thread CPU time of the prediction build (scheduling, A(rho), B(rho), H, g)."""
+        return self.build_s
+
+    @property
     def build_s(self):
         if self._iv(E.IV_TIMED) or self._lay["kernel"] != "numba":
             return float(self._s[E.SC_BUILD])
-        return self._elapsed - float(self._s[E.SC_SOLVE])       # no clock inside compiled code
+        return self._elapsed - self.solve_s       # no clock inside compiled code
 
     @property
     def info(self):
         if self._info is None:
             self._info = {"elapsed_s": self._elapsed, "constraint_violation": float(self._s[E.SC_CVIOL]),
-                          "qp_iterations": self._iv(E.IV_QP_ITERS)}
+                          "qp_iterations": self._iv(E.IV_QP_ITERS), "terminal_multiplier": float(self._s[E.SC_MU]),
+                          "terminal_qp_iterations": self._iv(E.IV_TERM_ITERS)}
         return self._info
 
     def __repr__(self):
@@ -179,7 +259,9 @@ class Controller:
     keeps the terminal cost and drops the set (Section 3.5.2).  A controller built without a
     verified certificate runs uncertified and says so in :attr:`status`.
 
-    ``backend``: "numpy" (default, or LPVCERT_KERNEL) or "numba" (the compiled engine).
+    ``backend``: None (LPVCERT_KERNEL, else the compiled engine when numba imports, else numpy),
+    "numpy" or "numba" (:func:`select_backend`; an unavailable "numba" raises
+    :class:`BackendUnavailable`).
     ``qp``: "auto" (the compiled engine's own box-QP solver, DAQP for the numpy engine) or
     "daqp" (DAQP always)."""
 
@@ -194,6 +276,13 @@ class Controller:
             raise ControllerError(f"iterations must be a positive integer, got {iterations!r}")
         if qp not in ("auto", "daqp"):
             raise ControllerError(f"qp must be 'auto' or 'daqp', got {qp!r}")
+        self.verified = _require_verified(certificate, model)
+        if self.verified is not None:
+            if terminal is not None:
+                raise ControllerError("give terminal ingredients or a certificate, not both: a certificate's "
+                                      "controller uses the certificate's own terminal ingredients")
+            terminal = _terminal_of(self.verified, model)
+        self.derived_note = None
         self.model = model
         self.N = int(horizon)
         self._L, self._tol = int(iterations), float(tol)
@@ -206,7 +295,8 @@ class Controller:
             Pc = P if P is not None else (model.P_cost if model.P_cost is not None else model.Q)
             self.P_fixed = np.ascontiguousarray(Pc, float)
         self.use_terminal_set = bool(terminal_constraint and terminal is not None and terminal.has_set)
-        self.certificate = certificate            # {"sha256", "path", "method", "verification"} or None
+        # what the run files record of the certificate: {path, sha256, method, status, verification} or None
+        self.certificate = None if self.verified is None else certificate_info(self.verified)
         self.soc_margin = float(soc_margin)
         self.cost_tol = float(cost_tol)
         ib = np.asarray(model.input_bounds, float)
@@ -221,9 +311,9 @@ class Controller:
             sb = StateConstraint.box(model.state_bounds[:, 0], model.state_bounds[:, 1])
             if sb is not None:
                 self.constraints.append(sb)
-        self._options = dict(terminal=terminal, iterations=iterations, tol=tol,
+        self._options = dict(terminal=None if self.verified is not None else terminal, iterations=iterations, tol=tol,
                              terminal_constraint=terminal_constraint, P=P, state_constraints=state_constraints,
-                             use_state_bounds=use_state_bounds, certificate=certificate,
+                             use_state_bounds=use_state_bounds, certificate=self.verified,
                              soc_margin=soc_margin, cost_tol=cost_tol, backend=backend, qp=qp)
         self.kernel = _make_kernel(model, backend)
         self.pbox = np.asarray(model.parameter_set, float).reshape(-1, 2)
@@ -282,6 +372,7 @@ class Controller:
         iv[E.IV_EXTERNAL_QP] = int(bool(self.constraints) or qp == "daqp" or self.kernel.name != "numba")
         iv[E.IV_QP_MAXIT] = 10 * self.N * self.m + 50
         sc[E.SC_COST_TOL] = self.cost_tol
+        sc[E.SC_R2] = (1.0 - self.soc_margin) ** 2        # the active terminal set is solved to this radius
         sc[E.SC_ACT_TOL] = 1e-9 * max(1.0, float(np.max(np.abs(np.concatenate(
             [self.lb[np.isfinite(self.lb)], self.ub[np.isfinite(self.ub)], [1.0]])))))
         if term is None:
@@ -297,7 +388,12 @@ class Controller:
     def _terminal_into(self, rho, F_only=False):
         """P, F, W (and W's Cholesky factor) of the terminal ingredients at rho, into the
         workspace; ``F_only``: F(rho) as the next candidate's terminal controller."""
-        d = self.terminal.at(rho)
+        try:
+            d = self.terminal.at(rho)
+        except Exception:             # outside P the ingredients may not be definite (W(rho) not PD)
+            rc = np.clip(rho, self.pbox[:, 0], self.pbox[:, 1])
+            d = self.terminal.at(rc)  # raises again for a non-finite rho: the step falls back
+            self._term_note = "terminal ingredients evaluated at rho clipped into P (rho outside P)"
         ws = self.ws
         if F_only:
             ws.Fc[:] = d["F"]
@@ -310,20 +406,17 @@ class Controller:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_certificate(cls, path, horizon=None, iterations=2, grid=None, **options):
-        """Load a certificate; check schema and model hash, re-run its verification (on its own
-        grid, or ``grid``) and refuse it with :class:`CertificateRefused` if anything fails."""
-        from .. import certificate as C
-
-        cert, model, report = load_verified(path, grid=grid)
-        try:
-            terminal = Terminal.from_certificate(cert, model)
-        except (C.CertificateError, KeyError, ValueError, np.linalg.LinAlgError) as exc:
-            raise CertificateRefused(f"refused: {path}: terminal ingredients unusable: {exc}") from None
+    def from_certificate(cls, source, horizon=None, iterations=2, grid=None, prove=True, **options):
+        """The certified controller of a :class:`lpvcert.verify.VerifiedCertificate`, or of a
+        certificate path (read and verified now: grid check and proof, ``prove=False`` for the
+        grid check only); refused with :class:`CertificateRefused` if anything fails."""
+        verified = load_verified(source, grid=grid, prove=prove,
+                                 accept=lambda c: None if c.model.type == "state-space" else
+                                 f"not a state-space certificate ({c.method}): use lpvcert.runtime.controller_for")
         if horizon is None:
-            horizon = int((cert.get("settings") or {}).get("horizon") or model.synthesis_defaults.get("horizon", 20))
-        info = certificate_info(path, cert, report)
-        return cls(model, horizon, terminal=terminal, iterations=iterations, certificate=info, **options)
+            horizon = int(verified.certificate.settings.get("horizon")
+                          or verified.model.synthesis_defaults.get("horizon", 20))
+        return cls(verified.model, horizon, iterations=iterations, certificate=verified, **options)
 
     @classmethod
     def uncertified(cls, model, horizon, **options):
@@ -333,10 +426,16 @@ class Controller:
         return cls(model, horizon, **options)
 
     def with_horizon(self, horizon, **changes):
-        """The same controller (same verified certificate, no re-verification) with another
-        horizon or settings."""
-        opts = {**self._options, **changes}
-        return Controller(self.model, horizon, **opts)
+        """The same controller with another horizon or settings, no re-verification.  It stays
+        certified only for changes its method's guarantee covers (horizon, iterations,
+        tolerance, backend for terminal-ingredient methods); any other change (terminal
+        ingredients, weights, bounds) gives an uncertified controller that says why."""
+        opts, note = derive_options(self.verified, self._options, changes)
+        if opts.get("certificate") is None and opts.get("terminal") is None:
+            opts["terminal"] = self.terminal
+        ctrl = Controller(self.model, horizon, **opts)
+        ctrl.derived_note = note or self.derived_note if opts.get("certificate") is None else None
+        return ctrl
 
     # ------------------------------------------------------------------ status
     @property
@@ -346,8 +445,11 @@ class Controller:
     @property
     def status(self):
         if self.certified:
-            msg = (f"certified: {self.certificate['method']} certificate {self.certificate['sha256'][:12]}..., "
-                   "re-verified; terminal constraint enforced exactly")
+            msg = (f"certified ({self.verified.status}): {self.certificate['method']} certificate "
+                   f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; "
+                   "terminal constraint enforced exactly")
+        elif self.derived_note:
+            msg = f"UNCERTIFIED: {self.derived_note}"
         elif self.certificate is not None:
             msg = "uncertified: certificate loaded but the terminal constraint is off (Section 3.5.2)"
         elif self.terminal is not None and self.use_terminal_set:
@@ -356,6 +458,7 @@ class Controller:
             msg = "uncertified: no terminal constraint (Section 3.5.2)"
         return {"certified": self.certified, "message": msg,
                 "certificate": None if self.certificate is None else self.certificate["sha256"],
+                "verdict": None if not self.certified else self.verified.status,
                 "terminal_constraint": self.use_terminal_set, "horizon": self.N, "iterations": self.L,
                 "kernel": self.kernel.name}
 
@@ -403,23 +506,43 @@ class Controller:
     # ------------------------------------------------------------------ one step
     def step(self, x, xs=None, us=None):
         """One controller step at the measured state x; (xs, us) a steady state to track
-        (3.20).  Returns a :class:`StepResult`; its ``u`` is finite and within the bounds."""
-        t_start = perf_counter()
-        x = np.ascontiguousarray(x, dtype=float)
-        if x.shape != self._xshape:
-            x = x.reshape(self.n)
+        (3.20).  Returns a :class:`StepResult`; its ``u`` is finite and within the bounds for
+        every state (nan, inf, huge, far outside the box): a numerical failure anywhere ends in
+        a flagged fallback, never in an exception.  Times are thread CPU time."""
+        t_start = thread_time()
+        try:
+            x = np.ascontiguousarray(x, dtype=float)
+            if x.shape != self._xshape:
+                x = x.reshape(self.n)
+        except (TypeError, ValueError) as exc:
+            raise ControllerError(f"step: the state must be {self.n} numbers ({exc})") from None
         if xs is not None or us is not None or self._ref is not None:
             self._reference(xs, us)
-        snap = self._fast(x)                      # the whole step when nothing needs Python
-        code = snap[-1]
-        if code:
-            flag = self._complete(int(code))
+        self._term_note = ""
+        s = x.sum()
+        if s - s != 0.0 and not np.isfinite(x).all():
+            self.ws.x[:] = x
+            flag = self._emergency("state not finite")
             snap = self.ws.snapshot()
         else:
-            flag = ""
+            try:
+                snap = self._fast(x)                  # the whole step when nothing needs Python
+                code = snap[-1]
+                if code:
+                    flag = self._complete(int(code))
+                    snap = self.ws.snapshot()
+                else:
+                    flag = ""
+            except Exception as exc:                  # any numerical failure: flagged, never raised
+                flag = self._safe_fallback(f"step failed ({_one_line(exc)})")
+                snap = self.ws.snapshot()
         if snap[self.ws.n_result + E.IV_BAD_U]:
             flag = (flag + "; " if flag else "") + "non-finite input replaced"
-        return StepResult(snap, flag, self._lay, perf_counter() - t_start)
+        if self._term_note:
+            flag = (flag + "; " if flag else "") + self._term_note
+        res = StepResult(snap, flag, self._lay, thread_time() - t_start)
+        res._kkt = (self, x.copy(), self.ws.P.copy(), self.ws.xs.copy(), self.ws.us.copy())   # kkt_residual
+        return res
 
     def _reference(self, xs, us):
         ws = self.ws
@@ -438,8 +561,9 @@ class Controller:
         ws.us[:] = 0.0 if us is None else us
 
     def _complete(self, code):
-        """The parts of a step that run in Python: the external box QP (DAQP), the conic solve
-        of an active terminal set, and the safety fallback.  Returns the flag ("" or why)."""
+        """The parts of a step that run in Python: the external box QP (DAQP), the exact
+        terminal QP when the compiled one did not finish it (multiplier search over DAQP
+        solves, then Clarabel's conic solve), and the safety fallback.  Returns the flag."""
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         run = self.engine.run
@@ -447,30 +571,62 @@ class Controller:
             if code == E.DONE:
                 return ""
             if code == E.FAIL:
-                return self._fallback("qp failed (non-finite solution)")
-            t0 = perf_counter()
+                return self._safe_fallback("qp failed (non-finite solution)")
+            t0 = thread_time()
             C = d = None
             if self.constraints:
                 C, d = stack_rows(self.constraints, ws.X, ws.free, ws.Gam)
+            if not (np.isfinite(ws.g).all() and np.isfinite(ws.H).all()
+                    and (C is None or (np.isfinite(C).all() and np.isfinite(d).all()))):
+                return self._safe_fallback("qp data not finite")
             if code == E.NEED_QP:
                 Unew, status = self.box.solve(ws.H, ws.g, C, d, warm=ws.act)
                 if Unew is None or not np.isfinite(Unew).all():
-                    return self._fallback(f"qp failed ({status if Unew is None else 'non-finite solution'})")
+                    return self._safe_fallback(f"qp failed ({status if Unew is None else 'non-finite solution'})")
                 iv[E.IV_ACTIVE] = 0
                 if self.use_terminal_set:
                     dN = ws.free[-1] + ws.GN @ Unew - ws.xs
                     if not (dN @ ws.W @ dN <= 1.0):
                         code = E.NEED_SOC
+            t1 = thread_time()
+            sc[E.SC_SOLVE] += t1 - t0
             if code == E.NEED_SOC:                   # the terminal constraint is active
-                Unew, status = self.soc.solve(ws.H, ws.g, ws.Lw, ws.free[-1] - ws.xs, ws.GN, C, d)
+                Unew, status = self._terminal_qp(C, d)
+                sc[E.SC_TERM] += thread_time() - t1
                 if Unew is None:
-                    return self._fallback(f"qp failed ({status})")
+                    return self._safe_fallback(f"qp failed ({status})")
                 iv[E.IV_ACTIVE] = 1
             ws.Unew[:] = Unew
-            sc[E.SC_SOLVE] += perf_counter() - t0
             code = run(E.POST)
             if code == E.DONE and self.constraints:
                 sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
+
+    def _terminal_qp(self, C, d):
+        """The QP with the active terminal ellipsoid: the multiplier search over warm-started
+        DAQP solves (lpvcert.runtime.qp.terminal_qp), Clarabel's conic solve if that fails."""
+        from .qp import terminal_qp
+
+        ws = self.ws
+        box = self.box
+        nv = self.N * self.m
+
+        def box_solve(Hm, gm):
+            U, status = box.solve(Hm, gm, C, d, warm=None)
+            if U is None or not np.isfinite(U).all():
+                return None, None, status
+            free = None if box.sense is None else (box.sense[:nv] == 0)
+            return U, free, status
+
+        c = ws.free[-1] - ws.xs
+        U, mu, status = terminal_qp(ws.H, ws.g, ws.W, c, ws.GN, float(ws.sc[E.SC_R2]), box_solve)
+        if U is not None:
+            U = np.clip(U, self.lb, self.ub)
+            dN = c + ws.GN @ U
+            if dN @ ws.W @ dN <= 1.0:
+                ws.sc[E.SC_MU] = mu
+                return U, "optimal"
+        U, status2 = self.soc.solve(ws.H, ws.g, ws.Lw, c, ws.GN, C, d)
+        return U, (status2 if U is None else "optimal")
 
     def _fallback(self, why):
         """Apply the candidate (shifted sequence + terminal controller, Remark 3.3) and finish
@@ -489,7 +645,10 @@ class Controller:
         rho, rho_N = self._schedule(x, ws.Xc, U, uN)
         A, B = self.kernel.AB(rho)
         X = E.rollout(A, B, x, U)
-        P = self._terminal_at(rho_N)["P"]
+        try:
+            P = self._terminal_at(rho_N)["P"]
+        except Exception:                     # outside the box W(rho) may not be definite
+            P = self._terminal_at(np.clip(rho_N, self.pbox[:, 0], self.pbox[:, 1]))["P"]
         sc[E.SC_J] = pred.cost(x, X, U, self.Q, self.R, P, ws.xs, ws.us)
         sc[E.SC_DELTA] = np.nan
         ws.U[:] = U
@@ -508,6 +667,48 @@ class Controller:
             sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
         return f"{why}; {what}"
 
+    def _safe_fallback(self, why):
+        """:meth:`_fallback`, and if even that fails numerically, :meth:`_emergency`."""
+        try:
+            with np.errstate(all="ignore"):
+                return self._fallback(why)
+        except Exception as exc:
+            return self._emergency(f"{why}; fallback failed ({_one_line(exc)})")
+
+    def _emergency(self, why):
+        """The last resort of a step that cannot be computed (state not finite, or the fallback
+        failed): the shifted previous input (the candidate's first input) when it is finite,
+        else the steady-state input (0 for regulation), clipped into the bounds; no prediction
+        (nan), the next step starts cold.  Returns the flag."""
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        with np.errstate(all="ignore"):
+            u, what = None, "applied the clipped steady-state input"
+            if iv[E.IV_HAVE_PREV]:
+                cand = ws.Up[1] if self.N > 1 else ws.uNp
+                if np.isfinite(cand).all():
+                    u, what = cand.copy(), "applied the shifted previous input"
+            if u is None:
+                u = ws.us.copy() if np.isfinite(ws.us).all() else np.zeros(self.m)
+            u = np.clip(u, self.u_lo, self.u_hi)
+            if not np.isfinite(u).all():
+                u = np.clip(np.zeros(self.m), self.u_lo, self.u_hi)
+            ws.u[:] = u
+            ws.U[:] = u
+            ws.X[:] = np.nan
+            ws.rho[:] = np.nan
+            ws.rhoN[:] = np.nan
+            for k in (E.SC_J, E.SC_DELTA, E.SC_TVAL, E.SC_MARGIN, E.SC_MISMATCH):
+                sc[k] = np.nan
+            dx, du = ws.x - ws.xs, u - ws.us
+            sc[E.SC_STAGE] = float(dx @ ws.Q @ dx + du @ ws.R @ du)
+            for k in (E.IV_USED, E.IV_ACTIVE, E.IV_HAS_JC, E.IV_IN_P, E.IV_BAD_U):
+                iv[k] = 0
+            iv[E.IV_COST_OK] = -1
+            iv[E.IV_HAVE_PREV] = 0              # nothing to warm-start from: the next step starts cold
+            iv[E.IV_HAVE_J] = 0                 # and the cost monitor restarts
+        return f"{why}; {what} (emergency: no prediction)"
+
     # ------------------------------------------------------------------ analysis helpers
     def feasible_at(self, x0, iterations=20, tol=1e-9):
         """Is the problem feasible at x0 (k = 0), after iterating the scheduling to
@@ -524,6 +725,11 @@ class Controller:
         return feasible, r
 
 
+def _one_line(exc):
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0][:200]}" if text else type(exc).__name__
+
+
 def _same_ref(a, b):
     for p, q in zip(a, b):
         if (p is None) != (q is None) or (p is not None and not np.array_equal(p, q)):
@@ -535,17 +741,52 @@ def _rollout(A, B, x, U):
     return E.rollout(A, B, x, U)
 
 
+class BackendUnavailable(ControllerError):
+    """The compiled engine was asked for (``backend="numba"`` or LPVCERT_KERNEL=numba) but
+    cannot be used; the message says why in one line."""
+
+
+BACKENDS = ("numpy", "numba")
+
+
+def select_backend(requested=None):
+    """The engine a controller runs: ``requested`` "numpy" or "numba"; None: LPVCERT_KERNEL if
+    set, else "numba" when numba imports, else "numpy".  An explicit "numba" that cannot load
+    raises :class:`BackendUnavailable` (never a silent fall-back)."""
+    explicit = requested is not None
+    if requested is None:
+        requested = os.environ.get("LPVCERT_KERNEL") or None
+        explicit = requested is not None
+    if requested is None:
+        from ._numba import numba_available
+        return "numba" if numba_available() else "numpy"
+    if requested not in BACKENDS:
+        raise ControllerError(f"unknown kernel backend {requested!r} (numpy, numba)")
+    if requested == "numba":
+        from ._numba import numba_available, numba_import_error
+        if not numba_available():
+            raise BackendUnavailable(f"backend 'numba' requested but numba cannot be imported "
+                                     f"({numba_import_error()}); install numba or use backend 'numpy'")
+    return requested
+
+
 def _make_kernel(model, backend):
-    """The numpy kernel, or the compiled one (``backend="numba"`` or LPVCERT_KERNEL=numba)."""
-    backend = backend or os.environ.get("LPVCERT_KERNEL", "numpy")
-    if backend == "numba":
-        from ._numba import NumbaKernel, numba_available
-        if numba_available():
-            k = NumbaKernel(model)
-            if k.exact:
-                return k
-    if backend not in ("numpy", "numba"):
-        raise ControllerError(f"unknown kernel backend {backend!r} (numpy, numba)")
+    """The kernel of :func:`select_backend`'s choice; an explicitly requested compiled kernel
+    that cannot be built raises :class:`BackendUnavailable`, the default one falls back to
+    numpy with a one-line notice on stderr."""
+    explicit = backend is not None or bool(os.environ.get("LPVCERT_KERNEL"))
+    name = select_backend(backend)
+    if name == "numba":
+        from ._numba import NumbaKernel
+        k = NumbaKernel(model)
+        if k.exact:
+            return k
+        why = getattr(k, "error", "unknown error")
+        if explicit:
+            raise BackendUnavailable(f"backend 'numba': the compiled kernel of {model.name} is unusable ({why})")
+        import sys
+        print(f"lpvcert: compiled kernel unusable for {model.name} ({why}); running the numpy engine",
+              file=sys.stderr)
     return NumpyKernel(model)
 
 

@@ -71,7 +71,6 @@ import numpy as np
 from . import engine as E
 from .controller import CertificateRefused, Controller, ControllerError
 
-METHOD = "theorem-7.1"
 V_REL_TOL = 1e-9            # relative tolerance of the V monitors (rounding of V and the plant step)
 CONVERGED = 1e-6            # steps_to_converge: V(x_j) <= CONVERGED * V(x_0) for all later j
 
@@ -96,11 +95,13 @@ class Theorem71Certificate:
     (t of the re-run (7.16)), ``region`` ({"level", "state_bounds", "extents"} or None),
     ``report`` (the re-run verification)."""
 
-    def __init__(self, path, cert, model, report):
-        self.path = os.fspath(path)
-        self.cert, self.model, self.report = cert, model, report
-        from .. import certificate as C
-        self.sha256 = C.file_sha256(path)
+    def __init__(self, verified):
+        c = verified.certificate
+        self.verified = verified
+        self.path = c.path or "<certificate>"
+        self.cert, self.model, self.report = c.to_dict(), c.model, verified.report
+        self.sha256 = c.sha256
+        cert, model = self.cert, self.model
         res = cert["result"]
         try:
             self.N = int(res["horizon"])
@@ -120,13 +121,14 @@ class Theorem71Certificate:
         if self.plant_parameter not in ("shared", "independent"):
             _refuse("certificate", f"{self.path}: result.plant_parameter {self.plant_parameter!r} "
                                    "is not 'shared' or 'independent'")
-        lmi = (report.get("conditions") or {}).get("lmi_7_16") or {}
+        lmi = (self.report.get("conditions") or {}).get("lmi_7_16") or {}
         self.margin = float(lmi.get("min_margin", 0.0))
         self.region = check_region(model, self.P, res.get("region"), self.box, self.path)
 
     @property
     def info(self):
-        return {"path": self.path, "sha256": self.sha256, "method": METHOD, "verification": self.report}
+        from .controller import certificate_info
+        return certificate_info(self.verified)
 
 
 def _matrix(obj, shape, where):
@@ -136,39 +138,37 @@ def _matrix(obj, shape, where):
     return M
 
 
-def load_certificate(path, grid=None, model=None, **verify_options):
-    """Read a theorem-7.1 certificate (schema, model hash), check its recorded status, re-run
-    its verification and refuse it (:class:`Theorem71Refused`) when anything fails.  ``model``:
-    the model the caller means to control; refused unless it is the certified one (same hash)."""
-    from .. import certificate as C
+def load_certificate(source, grid=None, model=None, prove=True):
+    """A :class:`Theorem71Certificate` from a :class:`lpvcert.verify.VerifiedCertificate` or a
+    certificate path (read and verified now); refused (:class:`Theorem71Refused`) when anything
+    fails.  ``model``: the model the caller means to control; refused unless it is the
+    certified one (same hash)."""
+    from .. import methods
+    from .controller import CertificateRefused, load_verified
 
     try:
-        cert, cmodel = C.read(path)
-    except C.ModelHashMismatch as exc:
-        _refuse("model-hash", str(exc))
-    except C.CertificateError as exc:
-        _refuse("certificate", str(exc))
-    if cert["method"] != METHOD:
-        _refuse("method", f"{path}: a {cert['method']!r} certificate is not a theorem-7.1 certificate "
-                          "(terminal-ingredient certificates run with lpvcert.runtime.Controller)")
+        verified = load_verified(source, grid=grid, prove=prove)
+    except CertificateRefused as exc:
+        reason = "model-hash" if "model.sha256" in str(exc) else (
+            "verification" if "does not verify" in str(exc) else "certificate")
+        _refuse(reason, str(exc).removeprefix("refused: "))
+    path = verified.certificate.path or "<certificate>"
+    cmodel = verified.model
+    if methods.of(verified).terminal_set:
+        _refuse("method", f"{path}: a {verified.method} certificate has terminal ingredients; it runs with "
+                          "lpvcert.runtime.Controller (this controller runs terminal-constraint-free certificates)")
     if getattr(cmodel, "type", "state-space") != "state-space":
-        _refuse("method", f"{path}: theorem-7.1 runs state-space models; {cmodel.name} is {cmodel.type}")
+        _refuse("method", f"{path}: terminal-constraint-free certificates run state-space models; "
+                          f"{cmodel.name} is {cmodel.type}")
     if model is not None and model.sha256 != cmodel.sha256:
         _refuse("model-hash", f"{path}: the model given ({model.name}, sha256 {model.sha256[:12]}...) is not the "
                               f"certified one ({cmodel.name}, sha256 {cmodel.sha256[:12]}...)")
-    recorded = (cert.get("verification") or {}).get("status")
-    if recorded not in ("verified", "proven"):
-        _refuse("verification", f"{path}: its recorded verification status is {recorded!r}")
-    try:
-        from ..verify import verify_certificate
-        report = verify_certificate(cert, cmodel, grid=grid, **verify_options)
-    except (ImportError, ValueError, KeyError, TypeError, np.linalg.LinAlgError) as exc:
-        _refuse("verification", f"{path}: the verification cannot be re-run: {exc}")
-    if report.get("status") not in ("verified", "proven"):
-        failed = ", ".join(report.get("failed") or []) or "unknown conditions"
-        _refuse("verification", f"{path}: re-running the verification failed ({failed}; "
-                                f"min margin {report.get('min_margin')})")
-    return Theorem71Certificate(path, cert, cmodel, report)
+    return Theorem71Certificate(verified)
+
+
+def controller_from_verified(verified, **options):
+    """Method.controller for Theorem 7.1 certificates."""
+    return DissipativeController.from_certificate(verified, **options)
 
 
 def check_region(model, P, region, box, path="<certificate>"):
@@ -300,7 +300,7 @@ class DissipativeController:
     def __init__(self, certificate, horizon=None, iterations=1, tol=1e-6, *, terminal_constraint=False,
                  terminal_weight=None, input_bounds=None, state_constraints=(), use_state_bounds=None,
                  backend=None, qp="auto", cost_tol=1e-6):
-        ct = certificate
+        ct = certificate if isinstance(certificate, Theorem71Certificate) else load_certificate(certificate)
         model = ct.model
         self.cert = ct
         self.model = model
@@ -332,10 +332,10 @@ class DissipativeController:
         self.reset()
 
     @classmethod
-    def from_certificate(cls, path, horizon=None, iterations=1, grid=None, model=None, **options):
-        """Load and re-verify a theorem-7.1 certificate (:func:`load_certificate`) and build the
-        controller; refuses (:class:`Theorem71Refused`) what the certificate does not cover."""
-        return cls(load_certificate(path, grid=grid, model=model), horizon, iterations, **options)
+    def from_certificate(cls, source, horizon=None, iterations=1, grid=None, model=None, prove=True, **options):
+        """The controller of a VerifiedCertificate or a certificate path (read and verified now,
+        :func:`load_certificate`); refuses (:class:`Theorem71Refused`) what it does not cover."""
+        return cls(load_certificate(source, grid=grid, model=model, prove=prove), horizon, iterations, **options)
 
     def with_horizon(self, horizon, **changes):
         """The same certificate (no re-verification) with other settings, checked again."""
@@ -366,10 +366,12 @@ class DissipativeController:
         reg = ("region {x'Px <= %.4g}" % ct.region["level"]) if ct.region else "no region recorded (rho_k in P monitored)"
         sched = ("predicted scheduling clipped into P" if self.clipping
                  else "QP scheduling checked against P (u = 0 where it leaves P)")
-        msg = (f"certified: theorem-7.1 certificate {ct.sha256[:12]}..., re-verified; qLMPC without terminal "
+        msg = (f"certified ({ct.verified.status}): {ct.verified.method} certificate {ct.sha256[:12]}..., "
+               f"verified {ct.verified.checked}; qLMPC without terminal "
                f"constraints, N = {self.N} (the certified horizon), terminal weight of the certificate, input "
                f"bounds containing 0 (b >= 0); {sched}; {reg}")
-        return {"certified": True, "message": msg, "certificate": ct.sha256, "method": METHOD,
+        return {"certified": True, "message": msg, "certificate": ct.sha256, "method": ct.verified.method,
+                "verdict": ct.verified.status,
                 "terminal_constraint": False, "horizon": self.N, "iterations": self.L,
                 "kernel": self.kernel.name, "plant_parameter": ct.plant_parameter,
                 "region": ct.region, "lmi_margin": ct.margin}
@@ -392,7 +394,22 @@ class DissipativeController:
             _refuse("tracking", "a theorem-7.1 certificate covers regulation to the origin; a steady-state "
                                 "target (xs, us) is not certified")
         x = np.asarray(x, float).reshape(self.model.n)
-        r = self.inner.step(x)
+        r = self.inner.step(x)                  # never raises (Controller.step)
+        try:
+            with np.errstate(all="ignore"):
+                return self._step(x, r)
+        except Exception as exc:                # the monitors failed numerically: apply u = 0
+            text = str(exc).strip().splitlines()
+            why = f"step failed ({type(exc).__name__}: {text[0][:200] if text else ''})"
+            u = np.clip(self._zero, self.inner.u_lo, self.inner.u_hi)
+            self._prev = None
+            self._replaced = True
+            return DissipativeStep(r, u=u, flag=f"{why}; applied u = 0 (emergency)", V=float("nan"),
+                                   in_region=None, rho_k=np.full(self.model.n_rho, np.nan), rho_in_P=False,
+                                   qp_scheduling_in_P=False, clipped=0, covered=False, applied="zero",
+                                   last_decrease_ok=None, last_bound_ok=None, _mismatch_ok=False)
+
+    def _step(self, x, r):
         u, flag = r.u, r.flag
         rho = r.rho
         if self._sched_uses_u:
@@ -588,7 +605,7 @@ def annotate_run(run, ctrl, x0, inside):
     })
     s["green"] = bool(s["inputs_within_bounds"] and K > 0 and uncovered == 0 and s["V_decrease_violations"] == 0
                       and s["V_bound_violations"] == 0 and s["outside_region"] == 0 and s["rho_outside_P"] == 0)
-    run["method"] = METHOD
+    run["method"] = ct.verified.method
     run["certified"] = True
     run["theorem_7_1"] = {
         "certificate": ct.path, "certified_horizon": ct.N, "P": ct.P.tolist(), "tau": ct.tau,

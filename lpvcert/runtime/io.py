@@ -71,11 +71,12 @@ from __future__ import annotations
 import os
 import re
 import time
-from time import perf_counter
+from time import perf_counter, thread_time  # noqa: F401 (thread CPU time: the runtime's clock)
 
 import numpy as np
 
-from .controller import CertificateRefused, ControllerError, certificate_info, load_verified
+from .controller import (CertificateRefused, ControllerError, _require_verified, certificate_info,
+                         derive_options, load_verified)
 from .qp import BoxQP, SOCSolver
 
 IO_MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok", "terminal_value",
@@ -193,6 +194,20 @@ class IOKernel:
 
 
 # ---------------------------------------------------------------------------- terminal ingredients
+def _io_terminal_of(verified, model):
+    from .. import methods
+    tracking = methods.of(verified).check_options.get("tracking", False)     # what was verified
+    try:
+        return IOTerminal.from_certificate(verified.certificate.to_dict(), model, tracking)
+    except (ValueError, KeyError, np.linalg.LinAlgError) as exc:
+        raise CertificateRefused(f"refused: {verified.certificate.path}: terminal ingredients unusable: {exc}") from None
+
+
+def controller_from_verified(verified, **options):
+    """Method.controller for input-output certificates."""
+    return IOController.from_certificate(verified, **options)
+
+
 class IOTerminal:
     """The certified ingredients on the latent state: P = Y^-1, K(rho) = X(rho) Y^-1, alpha; the
     terminal set {x : (x - x_r)' P (x - x_r) <= alpha}, W = P / alpha = L L'."""
@@ -221,9 +236,10 @@ class IOTerminal:
         self._X_basis = X_basis
 
     @classmethod
-    def from_certificate(cls, cert, model):
+    def from_certificate(cls, cert, model, tracking):
+        """``tracking`` comes from the certificate's method (what was verified), not the file."""
         from ..verify.io_terminal import ingredients
-        ing = ingredients(cert, model)
+        ing = ingredients(cert, model, tracking=bool(tracking))
         return cls(ing["Y"], ing["X_basis"], ing["X_coeffs"], ing["alpha"], model.parameters, ing["tracking"],
                    method=ing["method"])
 
@@ -295,6 +311,13 @@ class IOController:
             raise ControllerError(f"iterations must be a positive integer, got {iterations!r}")
         if not (isinstance(intermediate, (int, np.integer)) and 0 <= intermediate <= len(LAMBDAS)):
             raise ControllerError(f"intermediate must be an integer from 0 to {len(LAMBDAS)}")
+        self.verified = _require_verified(certificate, model)
+        if self.verified is not None:
+            if terminal is not None:
+                raise ControllerError("give terminal ingredients or a certificate, not both: a certificate's "
+                                      "controller uses the certificate's own terminal ingredients")
+            terminal = _io_terminal_of(self.verified, model)
+        self.derived_note = None
         self.model = model
         self.N, self.L, self.tol = int(horizon), int(iterations), float(tol)
         self.l, self.m, self.n, self.n_rho = model.l, model.m, model.n, model.n_rho
@@ -305,7 +328,8 @@ class IOController:
         self.use_terminal_set = bool(terminal_constraint and terminal is not None)
         Py = terminal_weight if terminal_weight is not None else (model.P_cost if model.P_cost is not None else model.Q)
         self.Py = np.asarray(Py, float).reshape(self.l, self.l)
-        self.certificate = certificate
+        # what the run files record of the certificate: {path, sha256, method, status, verification} or None
+        self.certificate = None if self.verified is None else certificate_info(self.verified)
         self.soc_margin, self.cost_tol = float(soc_margin), float(cost_tol)
         self.intermediate = int(intermediate)
         ib = np.asarray(model.input_bounds, float)
@@ -322,9 +346,9 @@ class IOController:
                 self.rbox = np.asarray(model.reference_set, float)
             else:
                 self.rbox = np.zeros((self.l, 2))           # regulation: the origin only
-        self._options = dict(terminal=terminal, iterations=iterations, tol=tol,
+        self._options = dict(terminal=None if self.verified is not None else terminal, iterations=iterations, tol=tol,
                              terminal_constraint=terminal_constraint, terminal_weight=terminal_weight,
-                             certificate=certificate, soc_margin=soc_margin, cost_tol=cost_tol,
+                             certificate=self.verified, soc_margin=soc_margin, cost_tol=cost_tol,
                              intermediate=intermediate)
         self._weights()
         self._indices()
@@ -333,28 +357,16 @@ class IOController:
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_certificate(cls, path, horizon=None, iterations=2, grid=None, **options):
-        """Load a theorem-5.1(-tracking) certificate; check schema and model hash, re-run its
-        verification (its own grid, or ``grid``) and refuse it with CertificateRefused if
-        anything fails."""
-        from .. import certificate as C
-
-        def accept(cert, model):
-            if getattr(model, "type", None) != "input-output" or cert.get("method") not in (
-                    "theorem-5.1", "theorem-5.1-tracking"):
-                return (f"not an input-output certificate (method {cert.get('method')!r}, "
-                        f"model type {getattr(model, 'type', None)!r})")
-            return None
-
-        cert, model, report = load_verified(path, grid=grid, accept=accept)
-        try:
-            terminal = IOTerminal.from_certificate(cert, model)
-        except (C.CertificateError, KeyError, ValueError, np.linalg.LinAlgError) as exc:
-            raise CertificateRefused(f"refused: {path}: terminal ingredients unusable: {exc}") from None
+    def from_certificate(cls, source, horizon=None, iterations=2, grid=None, prove=True, **options):
+        """The certified IO controller of a :class:`lpvcert.verify.VerifiedCertificate` (or of a
+        certificate path, read and verified now); refused with CertificateRefused otherwise."""
+        verified = load_verified(source, grid=grid, prove=prove,
+                                 accept=lambda c: None if c.model.type == "input-output" else
+                                 f"not an input-output certificate ({c.method}, a {c.model.type} model)")
         if horizon is None:
-            horizon = int((cert.get("settings") or {}).get("horizon") or model.synthesis_defaults.get("horizon", 20))
-        info = certificate_info(path, cert, report)
-        return cls(model, horizon, terminal=terminal, iterations=iterations, certificate=info, **options)
+            horizon = int(verified.certificate.settings.get("horizon")
+                          or verified.model.synthesis_defaults.get("horizon", 20))
+        return cls(verified.model, horizon, iterations=iterations, certificate=verified, **options)
 
     @classmethod
     def uncertified(cls, model, horizon, **options):
@@ -363,8 +375,14 @@ class IOController:
         return cls(model, horizon, **options)
 
     def with_horizon(self, horizon, **changes):
-        """The same controller (same verified certificate, no re-verification), another horizon."""
-        return IOController(self.model, horizon, **{**self._options, **changes})
+        """The same controller, another horizon or settings, no re-verification; it stays
+        certified only for changes the method's guarantee covers (see Controller.with_horizon)."""
+        opts, note = derive_options(self.verified, self._options, changes)
+        if opts.get("certificate") is None and opts.get("terminal") is None:
+            opts["terminal"] = self.terminal
+        ctrl = IOController(self.model, horizon, **opts)
+        ctrl.derived_note = (note or self.derived_note) if opts.get("certificate") is None else None
+        return ctrl
 
     # ------------------------------------------------------------------ status
     @property
@@ -374,8 +392,11 @@ class IOController:
     @property
     def status(self):
         if self.certified:
-            msg = (f"certified: {self.certificate['method']} certificate {self.certificate['sha256'][:12]}..., "
-                   "re-verified; translated terminal set enforced exactly (IO qLMPC)")
+            msg = (f"certified ({self.verified.status}): {self.certificate['method']} certificate "
+                   f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; "
+                   "translated terminal set enforced exactly (IO qLMPC)")
+        elif self.derived_note:
+            msg = f"UNCERTIFIED: {self.derived_note}"
         elif self.certificate is not None:
             msg = "uncertified: certificate loaded but the terminal constraint is off (Section 5.4.2)"
         elif self.use_terminal_set:
@@ -570,7 +591,7 @@ class IOController:
         Jc = None
         it, delta, J, active = 0, np.inf, np.nan, False
         while it < self.L:
-            t0 = perf_counter()
+            t0 = thread_time()
             Xi = self._guess_latent(yk, uk, Y, U, uN)
             rho = self.kernel.schedule(Xi[:N])
             fy, Gy = self._predict(rho, yk, uk)
@@ -578,7 +599,7 @@ class IOController:
             H, g, c = self._qp(fy, Gy, fN, GN, yk, tgt)
             if it == 0 and cand is not None:
                 Jc = float(0.5 * Uc @ (H @ Uc) + g @ Uc + c)
-            t1 = perf_counter()
+            t1 = thread_time()
             info["build_s"] += t1 - t0
             act = np.where(U.ravel() <= self.lb + 1e-9, -1, np.where(U.ravel() >= self.ub - 1e-9, 1, 0))
             Un, status = self.box.solve(H, g, warm=act)
@@ -590,7 +611,7 @@ class IOController:
                 if not (dN @ self.terminal.W @ dN <= 1.0):
                     active = True
                     Un, status = self.soc.solve(H, g, self.terminal.L, fN - tgt.xr, GN)
-            info["solve_s"] += perf_counter() - t1
+            info["solve_s"] += thread_time() - t1
             if Un is None or not np.all(np.isfinite(Un)):
                 return None, f"qp failed ({status if Un is None else 'non-finite solution'})"
             Un = np.clip(Un, self.lb, self.ub)
@@ -660,12 +681,12 @@ class IOController:
             U = np.clip(np.nan_to_num(cand["U"]), self.u_lo, self.u_hi)
             Yg = np.nan_to_num(cand["Y"])
             uN = np.clip(np.nan_to_num(cand["uN"]), self.u_lo, self.u_hi)
-        t0 = perf_counter()
+        t0 = thread_time()
         rho = self.kernel.schedule(self._guess_latent(yk, uk, Yg, U, uN)[:N])
         fy, Gy = self._predict(rho, yk, uk)
         fN, GN = self._terminal_map(fy, Gy, yk, uk)
         H, g, c = self._qp(fy, Gy, fN, GN, yk, tgt)
-        info["build_s"] += perf_counter() - t0
+        info["build_s"] += thread_time() - t0
         Uv = U.ravel()
         xN = fN + GN @ Uv
         out = {"U": U, "Y": (fy + Gy @ Uv).reshape(N, self.l), "rho": rho, "J": float(0.5 * Uv @ (H @ Uv) + g @ Uv + c),
@@ -674,6 +695,43 @@ class IOController:
 
     # ------------------------------------------------------------------ one step
     def step(self, y, r=None, u_s=None):
+        """One step at the measured output y = y(k) (:meth:`_step`).  Never raises for any
+        measurement or numerical failure: a step that cannot be computed applies the previous
+        input (or the clipped zero input), finite and within the bounds, flagged, and the next
+        step starts cold."""
+        try:
+            y = np.asarray(y, float).reshape(self.l)
+        except (TypeError, ValueError) as exc:
+            raise ControllerError(f"step: the output must be {self.l} numbers ({exc})") from None
+        t_start = thread_time()
+        try:
+            with np.errstate(all="ignore"):
+                return self._step(y, r, u_s)
+        except ControllerError:
+            raise
+        except Exception as exc:
+            return self._emergency(y, exc, t_start)
+
+    def _emergency(self, y, exc, t_start):
+        text = str(exc).strip().splitlines()
+        why = f"step failed ({type(exc).__name__}: {text[0][:200] if text else ''})"
+        u, what = self._up[0].copy() if len(self._up) else np.zeros(self.m), "applied the previous input"
+        if not np.all(np.isfinite(u)):
+            u, what = np.zeros(self.m), "applied the zero input"
+        u = np.clip(u, self.u_lo, self.u_hi)
+        if not np.all(np.isfinite(u)):
+            u = np.clip(np.zeros(self.m), self.u_lo, self.u_hi)
+        yv = np.nan_to_num(np.asarray(y, float), nan=0.0, posinf=0.0, neginf=0.0)
+        self._yp = np.vstack([yv[None, :], self._yp[:-1]])
+        self._up = np.vstack([u[None, :], self._up[:-1]])
+        self._prev = None                  # nothing to warm-start from: the next step starts cold
+        self._J = None                     # and the cost monitor restarts
+        return IOStepResult(u=u, flag=f"{why}; {what} (emergency: no prediction)", iterations=0,
+                            cost=float("nan"), terminal_active=False, rho_in_P=False, switch=False,
+                            deferred=False, build_s=0.0, solve_s=0.0,
+                            info={"elapsed_s": thread_time() - t_start, "fallback": True, "emergency": True})
+
+    def _step(self, y, r=None, u_s=None):
         """One step at the measured output y = y(k).
 
         ``r``: the set point (l,) (None: the origin, or the last one); with the terminal set the
@@ -681,7 +739,7 @@ class IOController:
         terminal-constraint-free mode ``r`` may be a preview (N+1, l) = r(k..k+N) (held at its
         last value when shorter), ``u_s`` its steady inputs (default v(r)).  The returned u is
         finite and within the bounds."""
-        t_start = perf_counter()
+        t_start = thread_time()
         y = np.asarray(y, float).reshape(self.l)
         flags = []
         bad_y = not np.all(np.isfinite(y))
@@ -735,7 +793,7 @@ class IOController:
         # of y(k), separated from the plant/model mismatch
         Jn = Jm = None
         if monitor and cand is not None and self._J[2] == tgt.key:
-            t0 = perf_counter()
+            t0 = thread_time()
             if np.array_equal(y_nom, y) and sol.get("Jc") is not None:
                 Jn = sol["Jc"]
             else:
@@ -744,7 +802,7 @@ class IOController:
                 Jn = self._candidate_cost(cand, yk_nom, uk, tgt)
             Jc = sol["J"] if fell_back else sol.get("Jc")
             Jm = None if Jc is None else Jc - Jn
-            info["monitor_s"] += perf_counter() - t0
+            info["monitor_s"] += thread_time() - t0
         # ---- monitors
         res = self._finish(sol, tgt, y, yk, cand is not None and not fell_back, Jn, Jm, y_nom)
         res.update(switch=bool(switch), switch_feasible=(bool(tgt is req and not fell_back) if switch else None),
@@ -753,7 +811,7 @@ class IOController:
             res["cost_decrease_ok"] = None
         res["flag"] = "; ".join(flags)
         res["build_s"], res["solve_s"] = info["build_s"], info["solve_s"]
-        res["info"] = {"elapsed_s": perf_counter() - t_start, "targets_tried": tried, "fallback": fell_back,
+        res["info"] = {"elapsed_s": thread_time() - t_start, "targets_tried": tried, "fallback": fell_back,
                        "monitor_s": info["monitor_s"]}
         return IOStepResult(**res)
 
