@@ -145,9 +145,9 @@ def test_disturbances(src71):
 
 
 # ---------------------------------------------------------------------------- results file
-def _small_plan(src71, horizons=(7,)):
+def _small_plan(src71, horizons=(7,), steps=150):
     return C.Plan(src71, ["v=0.05,0.1", "w=-0.05,0.0"], list(horizons), saturations=["0.1", "1"], uncertified=True,
-                  **FIG75)
+                  **{**FIG75, "steps": steps})
 
 
 def test_resumable_results(src71, tmp_path):
@@ -178,7 +178,7 @@ def test_resumable_results(src71, tmp_path):
 
 def test_dask_gives_the_same_outcomes(src71, tmp_path):
     distributed = pytest.importorskip("distributed")
-    plan = _small_plan(src71, (3, 7))
+    plan = _small_plan(src71, (3, 7), steps=60)
     ref, _ = C.run(plan, str(tmp_path / "a.csv"), C.InProcess())
     with distributed.LocalCluster(processes=False, n_workers=1, threads_per_worker=2, dashboard_address=":0") as cl:
         ex = C.executor(scheduler=cl.scheduler_address)
@@ -193,7 +193,7 @@ def test_dask_gives_the_same_outcomes(src71, tmp_path):
 
 @pytest.mark.slow
 def test_process_pool_gives_the_same_outcomes(src71, tmp_path):
-    plan = _small_plan(src71, (3, 7))
+    plan = _small_plan(src71, (3, 7), steps=60)
     ref, _ = C.run(plan, str(tmp_path / "a.csv"), C.InProcess())
     ex = C.executor(workers=2)
     try:
@@ -246,11 +246,19 @@ def test_cli_campaign_and_report(tmp_path, capsys):
     assert main(["campaign", CERT71, "--x0", "box:1", "--workers", "0", "--out", out]) == 2
     assert main(["campaign", CERT71, "--x0", "0.1", "--workers", "0", "--out", out]) == 2
     assert main(["campaign", CERT71, "--proof-only", "--workers", "0", "--sampled", "--quiet"]) == 0
-    capsys.readouterr()
+    assert main(["campaign", MODEL74, "--proof-only", "--workers", "0"]) == 2
+
+
+def test_report_attaches_a_campaign(tmp_path, capsys):
+    from lpvcert.cli import main
+
+    out = str(tmp_path / "r.csv")
+    assert main(["campaign", CERT71, "--x0", "v=0.05,0.1", "--horizons", "7", "--iterations", "10", "--steps", "60",
+                 "--workers", "0", "--sampled", "--out", out, "--quiet", "--no-figure"]) == 0
     html = str(tmp_path / "r.html")
-    assert main(["report", CERT71, "--campaign", out, "--sampled", "--out", html, "--quiet"]) == 0
+    assert main(["report", CERT71, "--campaign", out, "--sampled", "--grid", "5", "--out", html, "--quiet"]) == 0
     page = open(html).read()
-    assert "Closed-loop campaign" in page and "every run from v converges for all N" in page
-    assert main(["report", CERT32, "--campaign", out, "--sampled", "--out", str(tmp_path / "x.html"),
+    assert "Closed-loop campaign" in page and "every run from v converges for all N ≥ 7" in page
+    assert main(["report", CERT32, "--campaign", out, "--sampled", "--grid", "5", "--out", str(tmp_path / "x.html"),
                  "--quiet"]) == 2                                # not a campaign of that certificate
     assert not os.path.exists(tmp_path / "x.html")
