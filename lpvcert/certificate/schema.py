@@ -32,10 +32,12 @@ SCHEMA = "lpvcert.certificate/1"
 MAX_FILE_BYTES = 64 * 2 ** 20       # a certificate file larger than this is refused unread
 MAX_DEPTH = 64                      # JSON nesting depth
 MAX_DIM = 400                       # rows/columns of a stored matrix
-MAX_BASIS = 256                     # basis functions of a parameter-dependent matrix
+MAX_BASIS = 64                      # basis functions of a parameter-dependent matrix (= params.MAX_BASIS_SIZE)
 MAX_BASIS_CHARS = 400               # characters of one basis expression
 MAX_GRID = 401                      # settings.grid (points per axis)
 MAX_HORIZON = 2000                  # settings.horizon / result.horizon
+MAX_GRID_POINTS = 20_000            # settings.grid_points (synthesis points, refinement included)
+MAX_LIST = 100_000                  # entries of any other list the verifier reads (rate_set, u_max, ...)
 _METHOD_RE = re.compile(r"^[a-z][a-z0-9.\-]{0,63}$")
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
 _STRING_RE = re.compile(r'"(?:[^"\\]|\\.)*"', re.S)
@@ -70,6 +72,8 @@ def load_json_text(text, where):
         raise
     except (json.JSONDecodeError, RecursionError) as exc:
         raise _err(where, f"not valid JSON ({exc})") from None
+    except ValueError as exc:                   # e.g. an integer of more than 4300 digits
+        raise _err(where, f"not valid JSON: {str(exc).split(';')[0]}") from None
 
 
 def _reject_constant(name):
@@ -144,6 +148,10 @@ def matrix(obj, where, square=False, max_dim=MAX_DIM):
         raise _err(where, "must be a matrix (a list of rows)")
     if len(obj) > max_dim or any(len(r) > max_dim for r in obj):
         raise _err(where, f"larger than {max_dim} x {max_dim}")
+    for i, r in enumerate(obj):
+        if not all(type(v) in (int, float) for v in r):
+            bad = next(v for v in r if type(v) not in (int, float))
+            raise _err(f"{where}[{i}]", f"entries must be numbers, got {type(bad).__name__} {str(bad)[:20]!r}")
     try:
         M = np.array(obj, dtype=float)
     except (ValueError, TypeError):
@@ -203,17 +211,150 @@ def _check_result(result, where, n, m):
         _number(result["tau"], f"{where}.tau")
     if "horizon" in result:
         _integer(result["horizon"], f"{where}.horizon", 1, MAX_HORIZON)
+    for key in ("alpha_tilde", "t", "sigma_max_P", "cond_P", "volume_min", "objective_value",
+                "lambda_min_P", "lambda_max_P"):
+        if key in result and result[key] is not None:
+            _number(result[key], f"{where}.{key}")
+    if "u_max" in result:
+        u = result["u_max"]
+        if not isinstance(u, list) or (m is not None and len(u) != m):
+            raise _err(f"{where}.u_max", f"must be a list of {m if m is not None else 'the'} input bounds")
+        for i, v in enumerate(u):
+            _extended(v, f"{where}.u_max[{i}]")
+    for key in ("xbar", "bounds", "tracking", "permutation", "multiplier", "lft", "weights", "margin", "region",
+                "alternative"):
+        if key in result and result[key] is not None:
+            _dict(result[key], f"{where}.{key}")
+    for key in ("latent_state", "box", "scan", "refinement", "volume_at"):
+        if key in result and result[key] is not None:
+            if not isinstance(result[key], list) or len(result[key]) > MAX_LIST:
+                raise _err(f"{where}.{key}", f"must be a list of at most {MAX_LIST} entries")
 
 
-def _check_settings(settings, where):
-    if "grid" in settings and settings["grid"] is not None:
-        _integer(settings["grid"], f"{where}.grid", 2, MAX_GRID)
-    if "horizon" in settings and settings["horizon"] is not None:
-        _integer(settings["horizon"], f"{where}.horizon", 1, MAX_HORIZON)
-    pts = settings.get("grid_points")
-    if pts is not None:
-        if not isinstance(pts, list) or len(pts) > 200_000:
-            raise _err(f"{where}.grid_points", "must be a list of at most 200000 points")
+def _grid_count(obj, where, dim):
+    """settings.grid and the like: points per axis, one integer or one per parameter axis."""
+    if isinstance(obj, list):
+        if dim is not None and len(obj) != dim:
+            raise _err(where, f"has {len(obj)} entries; the model has {dim} parameters")
+        for i, v in enumerate(obj):
+            _integer(v, f"{where}[{i}]", 2, MAX_GRID)
+    else:
+        _integer(obj, where, 2, MAX_GRID)
+
+
+def _points(obj, where, box):
+    """A list of parameter points (each of the model's dimension, finite, inside the box)."""
+    if not isinstance(obj, list) or len(obj) > MAX_GRID_POINTS:
+        raise _err(where, f"must be a list of at most {MAX_GRID_POINTS} points")
+    if not obj:
+        return
+    dim = None if box is None else box.shape[0]
+    for i, p in enumerate(obj):
+        if not isinstance(p, list) or (dim is not None and len(p) != dim) or \
+                any(isinstance(v, bool) or not isinstance(v, (int, float)) for v in p):
+            raise _err(f"{where}[{i}]", f"must be a list of {dim if dim is not None else 'the'} numbers "
+                                        "(one per parameter)")
+    P = np.asarray(obj, float)
+    if P.ndim != 2 or not np.all(np.isfinite(P)):
+        raise _err(where, "points must be lists of finite numbers")
+    if box is not None and dim:
+        tol = 1e-9 * (1.0 + np.abs(box).max())
+        bad = np.flatnonzero(np.any((P < box[:, 0] - tol) | (P > box[:, 1] + tol), axis=1))
+        if bad.size:
+            raise _err(f"{where}[{int(bad[0])}]", f"{P[bad[0]].tolist()} lies outside the parameter box")
+
+
+def _bound_pairs(obj, where, dim):
+    """rate_set: [[lo, hi], ...] with numbers or the strings 'inf' / '-inf'."""
+    if not isinstance(obj, list) or (dim is not None and len(obj) != dim):
+        raise _err(where, f"must be a list of {dim if dim is not None else 'the'} [low, high] pairs")
+    for i, pr in enumerate(obj):
+        if not isinstance(pr, list) or len(pr) != 2:
+            raise _err(f"{where}[{i}]", "must be a pair [low, high]")
+        lo, hi = (_extended(v, f"{where}[{i}]") for v in pr)
+        if not lo <= hi:
+            raise _err(f"{where}[{i}]", f"low {lo:g} is above high {hi:g}")
+
+
+def _extended(v, where):
+    if isinstance(v, str) and v in ("inf", "-inf"):
+        return float(v)
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or v != v:
+        raise _err(where, f"must be a number or 'inf' / '-inf', got {v!r:.40}")
+    return float(v)
+
+
+# settings the verifiers, the runtime or the report read, with their types
+_SETTINGS_NONNEG = ("margin", "bound_margin", "backoff", "reference_backoff", "tol")
+_SETTINGS_HORIZONS = ("horizon", "min_horizon", "start_horizon", "requested_horizon")
+_SETTINGS_GRIDS = ("grid", "reference_grid", "reference_bound_grid")
+_SETTINGS_STRINGS = ("solver", "plant_parameter", "factorization", "normalization", "lyapunov")
+
+
+def _check_settings(settings, where, model=None):
+    box = None
+    if model is not None and getattr(model, "parameter_set", None) is not None:
+        try:
+            box = np.asarray(model.parameter_set, float).reshape(-1, 2)
+        except (TypeError, ValueError):
+            box = None
+    dim = None if box is None else box.shape[0]
+    for key in _SETTINGS_GRIDS:
+        if settings.get(key) is not None:
+            _grid_count(settings[key], f"{where}.{key}", dim if key == "grid" else None)
+    for key in _SETTINGS_HORIZONS:
+        if settings.get(key) is not None:
+            _integer(settings[key], f"{where}.{key}", 1, MAX_HORIZON)
+    for key in _SETTINGS_NONNEG:
+        if settings.get(key) is not None:
+            v = _number(settings[key], f"{where}.{key}")
+            if v < 0:
+                raise _err(f"{where}.{key}", f"must be >= 0, got {v:g}")
+    for key in _SETTINGS_STRINGS:
+        if settings.get(key) is not None:
+            _string(settings[key], f"{where}.{key}", 400)
+    if settings.get("max_passes") is not None:
+        _integer(settings["max_passes"], f"{where}.max_passes", 0, 1000)
+    if settings.get("basis") is not None:
+        b = settings["basis"]
+        if isinstance(b, list):
+            if len(b) > MAX_BASIS:
+                raise _err(f"{where}.basis", f"more than {MAX_BASIS} functions")
+            for i, e in enumerate(b):
+                _string(e, f"{where}.basis[{i}]", MAX_BASIS_CHARS)
+        else:
+            _string(b, f"{where}.basis", MAX_BASIS * MAX_BASIS_CHARS)
+    for key in ("objective", "scaling"):
+        if settings.get(key) is not None:
+            _dict(settings[key], f"{where}.{key}")
+    if settings.get("refinement") is not None and not isinstance(settings["refinement"], list):
+        raise _err(f"{where}.refinement", "must be a list")
+    if settings.get("rate_set") is not None:
+        _bound_pairs(settings["rate_set"], f"{where}.rate_set", dim)
+    if settings.get("grid_points") is not None:
+        _points(settings["grid_points"], f"{where}.grid_points", box)
+
+
+def _parse_bases(result, where, model):
+    """Parse every basis of the result now (bounded by the expression parser's limits), so a
+    hostile expression is refused here, naming its field, and never reaches an evaluation."""
+    from ..params import Basis
+    parsed = {}
+    params = list(getattr(model, "parameters", None) or [])
+    for key in PD_FIELDS:
+        if key not in result:
+            continue
+        strings, C = decode_pd(result[key], f"{where}.{key}")
+        try:
+            parsed[key] = (Basis.from_strings(strings, params), C)
+        except (ModelError, ValueError, TypeError, RecursionError, MemoryError, OverflowError) as exc:
+            raise _err(f"{where}.{key}.basis", _plain(exc)) from None
+    return parsed
+
+
+def _plain(exc):
+    text = str(exc)
+    return text[:300] if text else type(exc).__name__
 
 
 # ------------------------------------------------------------------------------ the object
@@ -276,8 +417,12 @@ class Certificate:
             digest = spec_sha256(spec)
         except (TypeError, ValueError) as exc:
             raise _err(f"{where}: model.spec", f"cannot be hashed: {exc}") from None
-        _check_settings(obj["settings"], f"{where}: settings")
+        _check_settings(obj["settings"], f"{where}: settings", model)
         _check_result(obj["result"], f"{where}: result", getattr(model, "n", None), getattr(model, "m", None))
+        bases = _parse_bases(obj["result"], f"{where}: result", model)
+        for key in ("lpvcert_version", "created"):
+            if key in obj and obj[key] is not None:
+                _string(obj[key], f"{where}: {key}", 200)
         self = object.__new__(cls)
         text = json.dumps(obj, sort_keys=True, allow_nan=False)
         s = object.__setattr__
@@ -291,7 +436,7 @@ class Certificate:
         s(self, "sha256", sha256 or hashlib.sha256(text.encode()).hexdigest())
         s(self, "lpvcert_version", str(obj.get("lpvcert_version", "")))
         s(self, "created", str(obj.get("created", "")))
-        s(self, "_cache", {})
+        s(self, "_cache", dict(bases))
         return self
 
     # -------------------------------------------------------------- data (fresh copies)
@@ -360,6 +505,17 @@ class Certificate:
         if X is None or Y is None:
             return None
         return np.linalg.solve(np.swapaxes(Y, -1, -2), np.swapaxes(X, -1, -2)).swapaxes(-1, -2)
+
+    def terminal_controller(self, rho=None):
+        """The terminal controller u = F(rho) x as a static-gain ``control.StateSpace`` (no
+        states; D = F(rho)), sampled like the model."""
+        import control
+        F = self.F(rho)
+        if F is None:
+            return None
+        Ts = getattr(self.model, "Ts", None)
+        return control.ss(np.zeros((0, 0)), np.zeros((0, F.shape[1])), np.zeros((F.shape[0], 0)), F,
+                          Ts if Ts else True)
 
     @property
     def alpha(self):

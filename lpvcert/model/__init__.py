@@ -49,7 +49,7 @@ def _toml_line(exc):
 
 
 def load_model(path):
-    """Read a TOML model file (see DESIGN.md); every problem is one ModelError line
+    """Read a TOML model file (docs/model-file.md); every problem is one ModelError line
     ``<file>: <field>: <problem>``.  The size is checked before reading (MAX_MODEL_FILE_BYTES)."""
     try:
         path = os.fspath(path)

@@ -664,6 +664,29 @@ class StateSpaceModel:
                 "max_rel_error": float((err / scale).max()),
                 "worst_x": x[k].tolist(), "worst_u": u[k].tolist()}
 
+    # ---------------------------------------------------------------- python-control interop
+    def frozen(self, rho):
+        """The frozen (LTI) model at one parameter value as a ``control.StateSpace``: the
+        discrete-time A(rho), B(rho) the synthesis and the runtime use (continuous-time models
+        discretized as in Section 3.5.1), C(rho) (identity when the model has no outputs),
+        D = 0, dt = Ts (True when the model has no sampling time)."""
+        import control
+        rho = np.asarray(rho, float).reshape(self.n_rho)
+        A, B = self.AB(rho[None, :])
+        C = self.C(rho) if self.C_expr is not None else np.eye(self.n)
+        C = np.asarray(C, float).reshape(-1, self.n)
+        return control.ss(A[0], B[0], C, np.zeros((C.shape[0], self.m)), self.Ts if self.Ts else True)
+
+    def frozen_closed_loop(self, rho, F):
+        """x+ = (A(rho) + B(rho) F) x + B(rho) v at one rho, as a ``control.StateSpace`` with
+        the state as output: the terminal controller's loop Phi = A + B F of Theorem 3.1."""
+        import control
+        rho = np.asarray(rho, float).reshape(self.n_rho)
+        A, B = self.AB(rho[None, :])
+        F = np.asarray(F, float).reshape(self.m, self.n)
+        return control.ss(A[0] + B[0] @ F, B[0], np.eye(self.n), np.zeros((self.n, self.m)),
+                          self.Ts if self.Ts else True)
+
     def summary(self):
         return (f"{self.name}: state-space qLPV, {self.time}-time, n={self.n}, m={self.m}, "
                 f"n_rho={self.n_rho} ({', '.join(self.parameters)})")

@@ -1,0 +1,43 @@
+"""python-control interop: frozen models and the terminal controller as control.StateSpace."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+control = pytest.importorskip("control")
+
+from lpvcert.certificate import Certificate  # noqa: E402
+
+CERT = "certificates/example_3_2.corollary-3.1.json"
+
+
+def test_frozen_model_is_the_discrete_model():
+    c = Certificate.read(CERT)
+    m = c.model
+    rho = np.array([0.1, -0.05])
+    sys = m.frozen(rho)
+    A, B = m.AB(rho[None, :])
+    assert sys.isdtime() and np.allclose(sys.A, A[0]) and np.allclose(sys.B, B[0])
+    # one step of the StateSpace equals one step of the model
+    x0, u = np.array([0.03, -0.02]), np.array([0.01])
+    resp = control.forced_response(sys, T=[0, 1], U=np.array([[u[0], 0.0]]), X0=x0, return_x=True)
+    assert np.allclose(resp.states[:, 1], A[0] @ x0 + B[0] @ u, atol=1e-14)
+
+
+def test_terminal_loop_is_schur_on_the_box_corners():
+    c = Certificate.read(CERT)
+    m = c.model
+    for rho in ([-0.2, -0.2], [-0.2, 0.2], [0.2, -0.2], [0.2, 0.2], [0.0, 0.0]):
+        cl = m.frozen_closed_loop(rho, c.F(rho))
+        A, B = m.AB(np.array([rho]))
+        assert np.allclose(cl.A, A[0] + B[0] @ c.F(rho))
+        assert np.max(np.abs(control.poles(cl))) < 1.0          # implied by the certified decrease
+        # the certified decrease P - Phi' P Phi > 0 at this frozen point (Theorem 3.1, condition 3)
+        P = c.P(rho)
+        assert np.linalg.eigvalsh(P - cl.A.T @ P @ cl.A).min() > 0
+
+
+def test_terminal_controller_is_a_static_gain():
+    c = Certificate.read(CERT)
+    K = c.terminal_controller([0.0, 0.0])
+    assert K.nstates == 0 and np.allclose(K.D, c.F([0.0, 0.0]))
