@@ -19,7 +19,7 @@ import time
 
 from . import CLIError
 from ._common import Progress, print_verdict
-from .options import add_proof_options, integer, iterations_arg, number, positive_arg, proof_budget, steps_arg
+from .options import add_proof_options, integer, iterations_arg, positive_arg, proof_budget, steps_arg
 
 MAX_WORKERS_ARG = 256
 MAX_LIST_ARG = 1000             # values of one product axis
