@@ -251,10 +251,11 @@ def test_tampered_alpha_is_not_proven():
 
 @pytest.fixture(scope="module")
 def adip_gridded(adip):
-    """The ADIP constant certificate refined until it verifies on the 25x25 grid (81 -> 213
-    points), without the proof."""
+    """The ADIP constant certificate refined until it verifies on the 25x25 grid (81 -> 101
+    points), without the proof, with thin margins (the default margins 1e-3 make it provable)."""
     from lpvcert.pipeline import certify
-    cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="constant", objective=[0.5, 1e4], proof=False)
+    cert, _, rounds = certify(adip, "corollary-3.1", grid=9, basis="constant", objective=[0.5, 1e4], proof=False,
+                              margin=1e-6, bound_margin=1e-6)
     assert cert["verification"]["status"] == "sampled"
     return cert
 
