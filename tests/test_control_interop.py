@@ -41,3 +41,20 @@ def test_terminal_controller_is_a_static_gain():
     c = Certificate.read(CERT)
     K = c.terminal_controller([0.0, 0.0])
     assert K.nstates == 0 and np.allclose(K.D, c.F([0.0, 0.0]))
+
+
+def test_lpvcert_check(capsys, tmp_path):
+    from lpvcert.cli import main
+    assert main(["check", "examples/example_3_2.toml", "--json"]) == 0
+    import json
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["ok"] and rep["checks"]["embedding"]["max_rel_error"] < 1e-12
+    # an unstable, uncontrollable mode: x2+ = 1.2 x2 with no input
+    bad = (open("examples/example_3_2.toml").read()
+           .replace('B = [["0.1"], ["0"]]', 'B = [["0.1"], ["0"]]').replace('["1", "0"]]', '["0", "1.2"]]'))
+    f = tmp_path / "unstab.toml"
+    f.write_text(bad)
+    rc = main(["check", str(f), "--json"])
+    rep = json.loads(capsys.readouterr().out)
+    assert rc == 1 and rep["checks"]["stabilizable"]["ok"] is False
+    assert rep["checks"]["stabilizable"]["min_margin"] < 1e-8

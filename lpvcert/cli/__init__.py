@@ -18,7 +18,7 @@ import importlib
 import os
 import sys
 
-COMMANDS = ["synthesize", "verify", "simulate", "report", "campaign"]
+COMMANDS = ["check", "synthesize", "verify", "simulate", "report", "campaign"]
 EXIT_OK, EXIT_NOT_VERIFIED, EXIT_BAD_INPUT, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 3, 130
 MAX_MESSAGE = 400              # characters of an error line
 
