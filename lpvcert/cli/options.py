@@ -12,6 +12,7 @@ MAX_STEPS_ARG = 1_000_000
 MAX_ITERATIONS_ARG = 1000
 MAX_CELLS_ARG = 5_000_000
 MAX_PROOF_TIME_ARG = 86_400.0
+MAX_SYNTHESIS_POINTS = 20_000   # synthesis grid points in total (a certificate stores at most this many)
 
 # argparse reads "-1e-3" as an option; numbers with exponents are numbers
 NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")

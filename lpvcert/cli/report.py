@@ -52,6 +52,8 @@ def run(args):
     from .. import report
     from ..verify import PROVEN, SAMPLED
 
+    if args.out is not None and not args.out.strip():
+        raise CLIError("--out: empty path")
     fmt = choose_format(args.format, args.out)
     out = args.out or report.default_out(args.certificate, fmt)
     path, verdict = report.make_with_verdict(args.certificate, runs=args.runs, fmt=fmt, out=out, grid=args.grid,

@@ -24,6 +24,7 @@ import os
 import sys
 
 from . import CLIError
+from .options import finite_arg, grid_arg, horizon_arg, iterations_arg, number, positive_arg, steps_arg
 
 
 def add_parser(sub):
@@ -31,14 +32,14 @@ def add_parser(sub):
                        description="Load and re-verify a certificate (or a model file, uncertified), run "
                                    "qLMPC in closed loop with the model's plant, write the run file.")
     p.add_argument("source", metavar="CERT.json|MODEL.toml")
-    p.add_argument("--x0", type=float, nargs="+", help="initial state (one number per state)")
-    p.add_argument("--steps", type=int, default=None, help="number of samples K (default 100)")
-    p.add_argument("--horizon", type=int, default=None, help="prediction horizon N")
-    p.add_argument("--iterations", type=int, default=2, help="maximum qLMPC iterations per step (default 2)")
-    p.add_argument("--tol", type=float, default=1e-6, help="stop tolerance on the predicted states")
+    p.add_argument("--x0", type=finite_arg, nargs="+", help="initial state (one number per state)")
+    p.add_argument("--steps", type=steps_arg, default=None, help="number of samples K (default 100)")
+    p.add_argument("--horizon", type=horizon_arg, default=None, help="prediction horizon N")
+    p.add_argument("--iterations", type=iterations_arg, default=2, help="maximum qLMPC iterations per step (default 2)")
+    p.add_argument("--tol", type=positive_arg, default=1e-6, help="stop tolerance on the predicted states")
     p.add_argument("--no-terminal-constraint", action="store_true",
                    help="drop the terminal set (Section 3.5.2): the run is uncertified")
-    p.add_argument("--horizon-scan", type=int, metavar="NMAX", default=None,
+    p.add_argument("--horizon-scan", type=horizon_arg, metavar="NMAX", default=None,
                    help="report the smallest horizon <= NMAX whose problem is feasible at k = 0")
     p.add_argument("--reference", nargs="+", default=None, metavar="R",
                    help="output reference: numbers r1 r2 ... (a constant set point), a sequence "
@@ -46,16 +47,18 @@ def add_parser(sub):
     p.add_argument("--plant", choices=["nonlinear", "model"], default=None,
                    help="the simulated plant: the model's [nonlinear] equations (default when present) or the "
                         "controller's own model")
-    p.add_argument("--terminal-weight-scale", type=float, default=None, metavar="S",
+    p.add_argument("--terminal-weight-scale", type=number(0.0), default=None, metavar="S",
                    help="input-output models without terminal constraint: output terminal weight P_y = S Q "
                         "(Section 5.4.2 uses 100)")
-    p.add_argument("--grid", type=int, default=None, help="verification grid (default: the certificate's)")
+    p.add_argument("--grid", type=grid_arg, default=None, help="verification grid (default: the certificate's)")
     p.add_argument("--sampled", action="store_true",
                    help="verify the certificate on the grid only (default: also prove it over the box)")
     p.add_argument("--kernel", choices=["numpy", "numba"], default=None,
                    help="prediction kernel (state-space; the input-output runtime is numpy)")
     p.add_argument("--out", default=None, help="write the run file (JSON, lpvcert.run/1)")
     p.add_argument("--csv", default=None, help="also write one CSV row per step")
+    p.add_argument("--strict", action="store_true",
+                   help="exit 1 when the run is not green (the line names the monitors that failed)")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     return p
 
@@ -156,25 +159,23 @@ def _reference(values, l, Ts):
 def run(args):
     from ..runtime import horizon_scan, simulate, write_csv, write_run
 
-    if args.steps is not None and args.steps < 0:
-        raise CLIError("--steps must be >= 0")
-    if args.horizon is not None and args.horizon < 1:
-        raise CLIError("--horizon must be >= 1")
-    if args.iterations < 1:
-        raise CLIError("--iterations must be >= 1")
-    if args.horizon_scan is not None and args.horizon_scan < 1:
-        raise CLIError("--horizon-scan must be >= 1")
     from ..certificate import check_output
-    for out in (args.out, args.csv):
-        if out:
-            check_output(out, [args.source], "run file")
+    if not os.path.exists(args.source):
+        raise CLIError(f"{args.source}: no such file")
+    if os.path.isdir(args.source):
+        raise CLIError(f"{args.source}: is a folder, not a certificate or model file")
+    if args.out and args.csv and os.path.abspath(args.out) == os.path.abspath(args.csv):
+        raise CLIError(f"--out and --csv are the same file {args.out}; refusing to overwrite one with the other")
+    for out, what in ((args.out, "run file"), (args.csv, "CSV file")):
+        if out is not None:
+            check_output(out, [args.source] + _reference_files(args), what)
     ctrl, refused = _build_controller(args)
     if ctrl is None and not refused:             # a state-space model file
         ctrl, refused = _build_ss_model(args)
     if refused:
         if args.json:
             print(json.dumps({"refused": refused}))
-        print(f"lpvcert simulate: {refused}", file=sys.stderr)
+        print(f"lpvcert simulate: refused: {refused}", file=sys.stderr)
         return 1
     from ..runtime.dissipative import DissipativeController
     if isinstance(ctrl, DissipativeController):
@@ -191,6 +192,7 @@ def run(args):
     if not all(math.isfinite(v) for v in args.x0):
         raise CLIError("--x0 must be finite")
     reference = _ss_reference(args.reference, model)
+    _warn_domain(ctrl, args.x0)
     out = {"status": ctrl.status}
     if args.horizon_scan is not None:
         scan = horizon_scan(ctrl, args.x0, args.horizon_scan)
@@ -225,10 +227,95 @@ def run(args):
                   f"{s['inputs_within_bounds']}); median step {1e6 * out['median_step_time_s']:.0f} us")
             if args.out:
                 print(f"run file: {args.out}")
+        if args.json:
+            from ..certificate import dumps
+            print(dumps(out))
+        return _strict(args, runf["summary"])
     if args.json:
         from ..certificate import dumps
         print(dumps(out))
     return 0
+
+
+# monitors of a run summary: (key, what is wrong when it is "bad")
+_MONITORS = (("fallbacks", "fallbacks"), ("cost_decrease_violations", "cost-decrease violations"),
+             ("terminal_violations", "terminal-set violations"), ("rho_outside_P", "rho outside P"),
+             ("candidate_violations", "candidate violations"), ("V_decrease_violations", "V-decrease violations"),
+             ("V_bound_violations", "V-bound violations"), ("outside_region", "steps outside the region"),
+             ("not_covered", "steps not covered by the certificate"), ("inputs_within_bounds", "inputs out of bounds"))
+
+
+def failed_monitors(summary):
+    """The monitors that keep a run from being green, as 'name count' texts."""
+    bad = []
+    for key, what in _MONITORS:
+        v = summary.get(key)
+        if isinstance(v, bool):
+            if v is False:
+                bad.append(what)
+        elif isinstance(v, (int, float)) and v:
+            bad.append(f"{what} {v:g}")
+    return bad
+
+
+def _strict(args, summary):
+    """Exit code of a completed run: 0, or 1 under --strict when it is not green."""
+    if not args.strict or summary.get("green", False):
+        return 0
+    bad = failed_monitors(summary) or ["green is false"]
+    print(f"lpvcert simulate: refused: --strict: the run is not green: {', '.join(bad)}", file=sys.stderr)
+    return 1
+
+
+def _warn(text):
+    print(f"lpvcert simulate: warning: {text}", file=sys.stderr)
+
+
+def _vec(v):
+    return "[" + ", ".join(f"{float(a):.4g}" for a in v) + "]"
+
+
+def _warn_domain(ctrl, x0):
+    """One warning line when x0 lies outside the certified domain: its scheduling parameter
+    outside the parameter box, or (terminal-ingredient certificates) x0 outside the terminal
+    set and the horizon-N problem infeasible at k = 0."""
+    import numpy as np
+
+    model = ctrl.model
+    try:
+        rho = np.asarray(model.schedule(np.asarray(x0, float)), float)
+        box = np.asarray(model.parameter_set, float).reshape(-1, 2)
+    except Exception:                              # noqa: BLE001 - a warning never stops a run
+        return
+    if rho.size and box.shape[0] == rho.size:
+        out = [i for i in range(rho.size) if not box[i, 0] - 1e-12 <= rho[i] <= box[i, 1] + 1e-12]
+        if out:
+            names = list(getattr(model, "parameters", [])) or [f"rho{i + 1}" for i in range(rho.size)]
+            parts = [f"{names[i]} = {rho[i]:.4g} not in [{box[i, 0]:.4g}, {box[i, 1]:.4g}]" for i in out]
+            _warn(f"x0 = {_vec(x0)} is outside the certified domain: outside the parameter box "
+                  f"({'; '.join(parts)}); the certificate says nothing about this run")
+            return
+    verified = getattr(ctrl, "verified", None)
+    if verified is None or not getattr(ctrl, "use_terminal_set", False):
+        return
+    try:
+        inside = verified.certificate.contains(np.asarray(x0, float), rho)
+    except Exception:                              # noqa: BLE001
+        inside = None
+    if inside:
+        return
+    try:
+        feasible, _ = ctrl.feasible_at(np.asarray(x0, float))
+    except Exception:                              # noqa: BLE001
+        return
+    if not feasible:
+        _warn(f"x0 = {_vec(x0)} is outside the certified domain: not in the terminal set and the horizon-"
+              f"{ctrl.N} problem is infeasible at k = 0 (try --horizon-scan NMAX or a longer --horizon)")
+
+
+def _reference_files(args):
+    vals = args.reference or []
+    return [vals[0]] if len(vals) == 1 and os.path.isfile(vals[0]) else []
 
 
 def _median(v):
@@ -265,6 +352,8 @@ def _ss_reference(values, model):
     except ValueError:
         nums = None
     if nums is not None and not (len(values) == 1 and os.path.isfile(values[0])):
+        if not all(math.isfinite(v) for v in nums):
+            raise CLIError("--reference must be finite")
         return nums
     from ..runtime.io import parse_reference
     text = values[0] if len(values) == 1 else ";".join(values)
@@ -353,6 +442,10 @@ def _run_io(args, ctrl):
                   + f"; median step {1e6 * out['median_step_time_s']:.0f} us")
             if args.out:
                 print(f"run file: {args.out}")
+        if args.json:
+            from ..certificate import dumps
+            print(dumps(out))
+        return _strict(args, s)
     if args.json:
         from ..certificate import dumps
         print(dumps(out))
@@ -372,7 +465,8 @@ def _run_theorem_7_1(args, ctrl):
     if args.x0 is None or len(args.x0) != model.n or not all(math.isfinite(v) for v in args.x0):
         raise CLIError(f"--x0 needs {model.n} finite numbers ({', '.join(model.states)})")
     plant = {"nonlinear": "nonlinear", "model": "qlpv", None: None}[args.plant]
-    run = simulate_theorem_7_1(None, args.x0, args.steps or 100, controller=ctrl, plant=plant)
+    _warn_domain(ctrl, args.x0)
+    run = simulate_theorem_7_1(None, args.x0, 100 if args.steps is None else args.steps, controller=ctrl, plant=plant)
     if args.out:
         write_run(args.out, run)
     if args.csv:
@@ -388,4 +482,4 @@ def _run_theorem_7_1(args, ctrl):
             print(f"  {k:<22} {summ.get(k)}")
         if args.out:
             print(f"run written: {args.out}")
-    return 0
+    return _strict(args, summ)

@@ -12,7 +12,7 @@ import sys
 
 from . import CLIError
 from ._common import Progress, fmt, print_json, print_verdict
-from .options import add_method_options, add_proof_options, integer, method_options, number, proof_budget
+from .options import MAX_SYNTHESIS_POINTS, add_method_options, add_proof_options, integer, method_options, number, proof_budget
 
 
 def add_parser(sub):
@@ -59,7 +59,51 @@ def _method(args, model):
         opts = method_options(args, M, d)
     except ValueError as exc:
         raise CLIError(str(exc)) from None
+    _check_basis(args, model, opts)
+    _check_points(args, model, opts)
     return M, opts
+
+
+def _check_basis(args, model, opts):
+    """A basis word that is neither constant, affine nor a parameter: say which were meant."""
+    import difflib
+    import re
+    b = opts.get("basis")
+    src = "--basis" if getattr(args, "opt_basis", None) is not None else f"{args.model}: synthesis.basis"
+    if isinstance(b, list) and not b:
+        raise CLIError(f"{src}: empty: give constant, affine, or comma-separated expressions in "
+                       f"{', '.join(model.parameters) or 'the parameters'}")
+    if isinstance(b, list) and len(b) == 1 and re.fullmatch(r"[A-Za-z_]\w*", b[0]) and b[0] not in model.parameters:
+        close = difflib.get_close_matches(b[0], ["constant", "affine"] + list(model.parameters), n=1)
+        raise CLIError(f"{src}: {b[0][:40]!r} is neither constant, affine nor an expression in the parameters "
+                       f"({', '.join(model.parameters) or 'none'})" + (f"; did you mean {close[0]}?" if close else ""))
+    if isinstance(b, list):
+        from ..model import ModelError
+        from ..params import Basis
+        try:
+            Basis.from_strings(b, list(model.parameters))       # bounded parse, nothing evaluated
+        except (ModelError, ValueError) as exc:
+            raise CLIError(f"{src}: {exc}") from None
+
+
+def _check_points(args, model, opts):
+    """The synthesis LMIs grow with the grid: at most MAX_SYNTHESIS_POINTS points (what a
+    certificate may store, lpvcert.certificate.schema.MAX_GRID_POINTS)."""
+    import math
+    g = opts.get("grid")
+    dim = len(getattr(model, "parameters", []) or [])
+    if g is None or not dim:
+        return
+    src = "--grid" if getattr(args, "opt_grid", None) is not None else f"{args.model}: synthesis.grid"
+    ks = list(g) if isinstance(g, (list, tuple)) else [g] * dim
+    try:
+        total = math.prod(int(k) for k in ks)
+    except (TypeError, ValueError):
+        raise CLIError(f"{src}: {str(g)[:40]} is not a number of points per axis") from None
+    if total > MAX_SYNTHESIS_POINTS:
+        raise CLIError(f"{src}: {g} points per axis on {dim} parameter axes are {total} synthesis points; the limit "
+                       f"is {MAX_SYNTHESIS_POINTS} (MAX_SYNTHESIS_POINTS): use a coarser grid, the adaptive "
+                       "refinement adds points where a condition needs them")
 
 
 def run(args):
@@ -71,6 +115,8 @@ def run(args):
     say = Progress(args.quiet or args.json)
     model = load_model(args.model)
     M, opts = _method(args, model)
+    if args.out is not None and not args.out.strip():
+        raise CLIError("--out: empty path")
     out = args.out or f"{os.path.splitext(os.path.basename(args.model))[0]}.{M.name}.json"
     check_output(out, [args.model], "certificate")
     say(f"{model.summary()}; method {M.name}; options "

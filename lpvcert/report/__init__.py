@@ -21,7 +21,7 @@ from .. import methods
 from . import content as CT
 from . import doc as D
 from . import ingredients as ingr
-from .runs import RunError, annotate, load_run, run_section
+from .runs import RunError, annotate, check_against, load_run, run_section
 
 FORMATS = ("html", "pdf")
 __all__ = ["build", "write", "make", "close", "RunError", "FORMATS", "default_out"]
@@ -124,10 +124,11 @@ def make_with_verdict(cert_path, runs=(), fmt="html", out=None, grid=None, prove
         from .campaign import section as campaign_section
         camp = [campaign_section(campaign, cert.sha256, cert.model_name)]
         inputs.append(campaign)
+    run_dicts = [check_against(dict(r) if isinstance(r, dict) else load_run(r), cert.sha256,
+                               cert.model_sha256, cert.model) for r in runs]      # before the slow part
     verdict = methods.of(cert).verify(cert, prove=prove, progress=progress)
     data = cert.to_dict()
     data["verification"] = verdict.report                 # today's verdict, never the stored one
-    run_dicts = [dict(r) if isinstance(r, dict) else load_run(r) for r in runs]
     doc = build(data, cert.model, run_dicts, cert_path=os.fspath(cert_path), cert_sha=cert.sha256, grid=grid,
                 campaigns=camp)
     try:

@@ -20,14 +20,14 @@ class RunError(ValueError):
 
 
 def load_run(path):
+    """Read and check a run file: bounded size and nesting (the certificate reader's limits),
+    every failure one RunError naming the file and the field."""
+    from ..certificate import CertificateError, read_json_file
     path = os.fspath(path)
     try:
-        with open(path) as fh:
-            run = json.load(fh)
-    except FileNotFoundError:
-        raise RunError(f"{path}: no such file") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise RunError(f"{path}: not valid JSON: {exc}") from None
+        run, _ = read_json_file(path, what="run")
+    except CertificateError as exc:
+        raise RunError(str(exc)) from None
     return check_run(run, path)
 
 
@@ -39,15 +39,67 @@ def check_run(run, path="<run>"):
     for key in REQUIRED:
         if key not in run:
             raise RunError(f"{path}: {key}: missing")
-    try:
-        x = np.asarray(run["x"], float)
-        u = np.asarray(run["u"], float)
-    except (TypeError, ValueError):
-        raise RunError(f"{path}: x and u must be numeric arrays") from None
-    if x.ndim != 2 or u.ndim not in (1, 2) or len(u) == 0:
-        raise RunError(f"{path}: x must be [K+1][n] and u [K][m]")
+    x = _array(run["x"], f"{path}: x", 2)
+    u = _array(run["u"], f"{path}: u", (1, 2))
+    if len(u) == 0 or len(x) == 0:
+        raise RunError(f"{path}: x must be [K+1][n] and u [K][m] with K >= 1")
+    if len(x) not in (len(u), len(u) + 1):
+        raise RunError(f"{path}: x has {len(x)} rows and u {len(u)}; a run has K + 1 states and K inputs")
+    for key in ("monitors", "summary", "flags", "model", "reference"):
+        if run.get(key) is not None and not isinstance(run[key], (dict, list) if key == "flags" else dict):
+            raise RunError(f"{path}: {key}: must be a JSON object, got {type(run[key]).__name__}")
+    if run.get("certificate") is not None and not isinstance(run["certificate"], str):
+        raise RunError(f"{path}: certificate: must be the certificate's sha256 (a string)")
+    for key in ("t", "step_time_s", "step_cpu_s"):
+        if run.get(key) is not None:
+            _array(run[key], f"{path}: {key}", (1, 2))
     run = dict(run)
     run["_path"] = path
+    return run
+
+
+MAX_RUN_ENTRIES = 5_000_000     # numbers in one array of a run file
+
+
+def _array(obj, where, ndim):
+    """A finite numeric array of the given dimension(s) from run-file data."""
+    if not isinstance(obj, list):
+        raise RunError(f"{where}: must be a list of numbers, got {type(obj).__name__}")
+    try:
+        a = np.asarray(obj, float)
+    except (TypeError, ValueError, OverflowError):
+        raise RunError(f"{where}: must be equally long rows of numbers") from None
+    if a.dtype == object or a.ndim not in ((ndim,) if isinstance(ndim, int) else ndim):
+        raise RunError(f"{where}: must be equally long rows of numbers")
+    if a.size > MAX_RUN_ENTRIES:
+        raise RunError(f"{where}: more than {MAX_RUN_ENTRIES} numbers")
+    if not np.all(np.isfinite(a)):
+        raise RunError(f"{where}: entries must be finite")
+    return a
+
+
+def check_against(run, cert_sha, model_sha, model):
+    """Refuse a run of another certificate or another model, or of the wrong dimensions: its
+    numbers would be shown as if they belonged to this certificate."""
+    path = run.get("_path", "<run>")
+    c = run.get("certificate")
+    if c is not None and c != cert_sha:
+        raise RunError(f"{path}: certificate: the run used another certificate (sha256 {str(c)[:12]}...), not this "
+                       f"one ({str(cert_sha)[:12]}...); refusing to mix their numbers")
+    m = (run.get("model") or {}).get("sha256")
+    if m is not None and m != model_sha:
+        raise RunError(f"{path}: model.sha256: the run is of another model ({str(m)[:12]}...), not the certified "
+                       f"model; refusing to mix their numbers")
+    name = (run.get("model") or {}).get("name")
+    if m is None and name is not None and name != getattr(model, "name", name):
+        raise RunError(f"{path}: model.name: the run is of model {str(name)[:60]!r}, not {model.name!r}")
+    n = np.shape(run["x"])[-1]
+    sizes = {getattr(model, "n", None), len(getattr(model, "outputs", None) or [])} - {None, 0}
+    if sizes and n not in sizes:
+        raise RunError(f"{path}: x: {n} columns; the certified model has {getattr(model, 'n', '?')} states")
+    m_in = getattr(model, "m", None)
+    if m_in and np.ndim(run["u"]) == 2 and np.shape(run["u"])[-1] != m_in:
+        raise RunError(f"{path}: u: {np.shape(run['u'])[-1]} columns; the certified model has {m_in} inputs")
     return run
 
 
