@@ -1,5 +1,6 @@
 """Theorem 7.1: the independent verifier and the proof refuse forged certificates; the committed
-certificate's (7.16) is proven with the grid verifier's margin."""
+certificate is proven: (7.16) with the grid verifier's margin, and the stored LFT against the
+verifier's own exact expansion of the model's prediction."""
 import copy
 import json
 import os
@@ -9,6 +10,7 @@ import pytest
 
 from lpvcert.model import model_from_dict
 from lpvcert.verify import dissipation as dv
+from lpvcert.verify import lft_exact as lx
 from lpvcert.verify.proof_dissipation import prove_dissipation
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -22,7 +24,8 @@ def committed():
     return cert, model_from_dict(cert["model"]["spec"])
 
 
-def test_committed_certificate_lmi_proven_and_lft_open(committed):
+def test_committed_certificate_proven(committed):
+    """(7.16) rounding-safe, and the stored LFT proven within what its margin absorbs."""
     cert, model = committed
     rep = dv.verify(cert, model, **FAST)
     assert rep["status"] == "verified", rep["failed"]
@@ -37,8 +40,70 @@ def test_committed_certificate_lmi_proven_and_lft_open(committed):
     assert rep["conditions"]["dissipation_sampled"]["min_margin"] >= lmi["worst_bound"] - 1e-12
     assert rep["conditions"]["dissipation_sampled"]["all_vertices"]
     lft = pr["conditions"]["lft_exactness"]
-    assert pr["status"] == "sampled" and lft["status"] == "open"
-    assert lft["sampled_max_abs_error"] < 1e-6 * lft["absorbable_error"]
+    assert pr["status"] == "proven" and lft["status"] == "proven", lft
+    # the proven bound is above what sampling sees and well below what the margin absorbs
+    assert lft["sampled_max_rel_error"]["box"] <= lft["eps"] < 0.25 * lft["absorbable_error"]
+    assert 0 < lft["margin_after_lft"] < lmi["worst_bound"]
+    assert pr["worst_bound"] == lft["margin_after_lft"]
+
+
+def _poly_at(G, mono, delta):
+    """sum_alpha C_alpha delta^alpha of a truncated PolyMat at a point."""
+    e = np.stack([mono.exponent(G.keys, i) for i in range(mono.nvar)], axis=1)
+    w = np.prod(delta[None, :] ** e, axis=1)
+    return np.einsum("k,kij->ij", w, G.m)
+
+
+def test_exact_expansion_reproduces_the_model_and_the_lft(committed):
+    """The verifier's own expansion of G_Psi, evaluated at random points, matches the direct
+    evaluation within its proven tail, and the stored LFT within the proven eps."""
+    cert, model = committed
+    data = dv.read_certificate(cert, model)
+    box = dv.lifted_box(model, data["N"], data["plant"])
+    c, h = box.mean(axis=1), 0.5 * (box[:, 1] - box[:, 0])
+    mono, G = lx.model_prediction(model, data, 4, c, h)
+    tail = G.prof[5:].sum(axis=0).max()
+    rng = np.random.default_rng(5)
+    dist = lx.lft_distance(model, data, degrees=(4,))
+    for _ in range(20):
+        delta = rng.uniform(-1, 1, size=box.shape[0])
+        ref = dv.direct_plant(model, (c + h * delta)[None], data["N"], data["plant"], data["Q"], data["R"],
+                              data["Pf"], data["factorization"])[0]
+        val = _poly_at(G, mono, delta)
+        assert np.abs(val - ref).max() <= tail + 1e-12
+        fu = dv.lft_eval(data["M"], data["blocks"], *ref.shape, delta[None])[0]
+        assert np.abs(fu - ref).max() <= dist["max_entry"]
+
+
+@pytest.mark.parametrize("scale", [pytest.param(1e-7, marks=pytest.mark.slow), 1e-5,
+                                   pytest.param(1e-3, marks=pytest.mark.slow)])
+def test_perturbed_lft_is_bounded_and_refused_beyond_what_the_margin_absorbs(committed, scale):
+    """A perturbed entry of M22 (the x+ row: F_u moves by exactly that much everywhere) is seen by
+    the exact comparison: eps covers it, and the proof closes only while the LMI margin absorbs
+    it (absorbable about 2.5e-6 here)."""
+    cert, model = committed
+    bad = copy.deepcopy(cert)
+    M = np.asarray(bad["result"]["lft"]["M"])
+    nd = bad["result"]["lft"]["nd"]
+    M[nd, nd] += scale
+    bad["result"]["lft"]["M"] = M.tolist()
+    pr = prove_dissipation(bad, model)
+    lft = pr["conditions"]["lft_exactness"]
+    assert lft["eps"] >= scale
+    if scale < 0.1 * lft["absorbable_error"]:
+        assert pr["status"] == "proven"
+    else:
+        assert pr["status"] == "sampled" and lft["status"] == "open" and lft["margin_after_lft"] < 0
+
+
+def test_non_polynomial_model_is_not_covered(committed):
+    cert, model = committed
+    spec = copy.deepcopy(cert["model"]["spec"])
+    spec["definitions"]["a11"] = "4/3 + 0.2*sin(rho1)"
+    other = model_from_dict(spec)
+    data = dv.read_certificate(cert, other)
+    rep = lx.lft_distance(other, data)
+    assert rep["supported"] is False and "polynomial" in rep["reason"]
 
 
 def _tamper(cert, what):
