@@ -22,7 +22,7 @@ from .expr import (MAX_MODEL_NODES, ExpressionError, MatrixFunction, check_total
 
 SS_KEYS = {"name", "type", "time", "states", "inputs", "outputs", "parameters", "definitions",
            "matrices", "scheduling", "parameter_set", "rate_set", "input_bounds", "state_bounds",
-           "cost", "synthesis", "discretization", "nonlinear", "description", "simulation"}
+           "cost", "synthesis", "discretization", "nonlinear", "description", "simulation", "disturbance"}
 
 
 def canonical_json(obj) -> str:
@@ -285,6 +285,7 @@ class StateSpaceModel:
     _cache: dict = field(default_factory=dict, repr=False)
 
     type = "state-space"
+    disturbance = None              # [disturbance] (lpvcert.model.disturbance.DisturbanceModel) or None
 
     # ---- sizes and symbols
     @property
@@ -485,6 +486,9 @@ class StateSpaceModel:
         _check_model_total(list(A) + list(B) + (list(C) if C is not None else []) + sched + (nonlinear or []), src)
         model._check_numeric(src)
         model._check_equilibrium(src)
+        if "disturbance" in spec:                 # (3.23), lpvcert.model.disturbance
+            from .disturbance import parse_disturbance
+            model.disturbance = parse_disturbance(spec["disturbance"], model, names, src)
         return model
 
     def _check_equilibrium(self, src):
