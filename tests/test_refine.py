@@ -123,7 +123,7 @@ def test_new_points_keep_their_distance():
     assert _separated(new[:1], old, np.array([1.0, 1.0]), sep=0.05).shape == (0, 2)
 
 
-# The default synthesis margins (relative: decrease by the stage cost plus 2e-3 V, bounds shrunk
+# The default synthesis margins (relative: decrease by the stage cost plus 4e-3 V, bounds shrunk
 # by 0.1%) must leave the proof a clear margin: its worst bound (a proven lower bound of
 # lambda_min of the unit-diagonal-scaled condition matrices) well above the rounding level.
 # Measured on the bump: 1.2e-6..8.4e-7 for margins 1e-4..1e-2 against 5.4e-9 with the former

@@ -130,3 +130,29 @@ def test_affine_basis_uses_the_vertices_of_the_rate_box_only():
     ours = {tuple(np.round(np.r_[a, b], 12)) for a, b in zip(rho, nxt)}
     theirs = {tuple(np.round(np.r_[a, b], 12)) for a, b in zip(r2, n2)}
     assert ours < theirs
+
+
+def test_parameter_dependent_ingredients_keep_their_rate_assumption():
+    # a tight rate set: the terminal controller's own closed loop must keep |rho+ - rho| <= v on
+    # X(rho) (what Corollary 3.1 leaves to the user); synthesis imposes it at the grid points
+    spec = {"name": "tight", "states": ["x1", "x2"], "inputs": ["u"], "parameters": ["r1"],
+            "matrices": {"A": [["1 + 0.02*r1", "0.1"], ["0", "1"]], "B": [["0.005"], ["0.1"]]},
+            "scheduling": {"r1": "x1"}, "parameter_set": {"r1": [-1, 1]}, "rate_set": {"r1": [-0.002, 0.002]},
+            "input_bounds": {"u": [-1, 1]}, "cost": {"Q": [[1, 0], [0, 1]], "R": [[1]]}}
+    m = model_from_dict(spec)
+    out = synthesize(m, "corollary-3.1", grid=3, basis="affine", objective="pmax")
+    names, Yc = C.decode_pd(out.result["Y"])
+    _, Xc = C.decode_pd(out.result["X"])
+    from lpvcert.params import make_basis, param_box
+    bas = make_basis("affine", m.parameters, param_box(m))
+    pts = np.asarray(out.settings["grid_points"])
+    bv = bas(pts)
+    alpha, v = out.result["alpha"], 0.002 * (1 - out.settings["bound_margin"])
+    for k, rho in enumerate(pts):
+        Y = np.einsum("i,irc->rc", bv[k], np.asarray(Yc))
+        X = np.einsum("i,irc->rc", bv[k], np.asarray(Xc))
+        A, B = m.AB(rho)
+        g = ((A - np.eye(2)) @ Y + B @ X)[0]
+        assert np.sqrt(alpha * g @ np.linalg.solve(Y, g)) <= v * (1 + 1e-6)
+    # and the terminal set is not empty
+    assert np.isfinite(alpha) and alpha > 0

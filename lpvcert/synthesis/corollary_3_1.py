@@ -28,6 +28,13 @@ with u_max and xbar shrunk by the factor 1 - ``bound_margin`` (their verified ma
 >= bound_margin).  Defaults (DEFAULT_MARGIN, DEFAULT_BOUND_MARGIN) are chosen on the ADIP so
 that the proof over the box closes with a clear margin (see benchmarks/proof_adip.py).
 
+Rate consistency and successor bound (parameter-dependent bases only).  What the thesis leaves
+to the user -- the terminal controller's own closed loop keeps rho+ - rho in V and rho(x+) in P
+on X(rho) -- is imposed at the grid points as two more LMIs of the form (3.16c) (Lemma 3.2):
+[[alpha_tilde b^2, e_j((A - I)Y + BX)], [*, Y]] >= 0 with b = v_i/|d| (1 - bound_margin) for
+varrho_i = c0 + d x_j, and [[alpha_tilde xbar_j^2, e_j(AY + BX)], [*, Y]] >= 0; the verifier
+and the proof check both on the whole box (rate_consistency, successor_bound).
+
 Rate pairs.  For an affine basis the decrease at a fixed rho is affine in rho+ (Y(rho+) is), so
 the vertices of (rho + V) intersected with P cover every admissible rho+: only those 2^d pairs
 per point are imposed (lpvcert.params.rate_pairs also lists drho = 0 and the edge midpoints,
@@ -73,13 +80,15 @@ def ellipsoid_volume(shape_matrix):
     return vn * np.exp(0.5 * logdet) * (sign > 0)
 
 
-# Strictness margins (relative, see the module doc), chosen on the ADIP (benchmarks/proof_adip.py):
-# the decrease covers the stage cost plus 2e-3 V(x) at the grid points, and u_max, xbar are
-# shrunk by 0.1%.  Measured (constant / affine bases, 9x9 start): proven at once or after one
-# round of a few points, worst proven bound ~1e-7 / ~1e-6 (the former default 1e-7 / 1e-6 gave
-# 1e-10..1e-11 and needed 2-4 rounds of re-solves), at the price of a Remark 3.7 objective
-# ~10% / ~20% above its margin-free optimum and a terminal-set volume within -5%..+4%.
-DEFAULT_MARGIN = 1e-3
+# Strictness margins (relative, see the module doc), chosen on the ADIP (benchmarks/proof_adip.py,
+# 9x9 start, the thesis's objectives): with margin 2e-3 (the decrease covers the stage cost plus
+# 4e-3 V(x) at the grid points) and u_max, xbar (and the rate and successor bounds) shrunk by
+# 0.1%, the constant and the affine certificates are proven from the first solve (no re-solve),
+# worst proven bounds 7e-8 / 4e-7 (the former absolute 1e-7 / 1e-6 gave 1e-10..1e-11 after 2-4
+# rounds of re-solves), at the price of a Remark 3.7 objective 18% / 39% above its margin-free
+# value, sigma_max(P) 1.5e6 / 4.7e6, terminal-set volume +5% / -4% against the former
+# certificates.  Smaller margins need refinement rounds; 5e-3 doubles sigma_max(P) (affine).
+DEFAULT_MARGIN = 2e-3
 DEFAULT_BOUND_MARGIN = 1e-3
 
 
@@ -91,6 +100,25 @@ def _is_affine(bas):
         return all(sp.Poly(sp.expand(e), *syms).total_degree() <= 1 for e in bas.exprs) if syms else True
     except (sp.PolynomialError, sp.GeneratorsNeeded):
         return False
+
+
+def _state_schedules(model):
+    """Per parameter i with varrho_i = c0 + d x_j (affine in one state): (i, j, d); others are
+    left out (the verifier reports their rate consistency as not covered)."""
+    import sympy as sp
+    out = []
+    for i, e in enumerate(model.scheduling):
+        free = e.free_symbols
+        if len(free) != 1:
+            continue
+        (sym,) = free
+        if sym.name not in model.states:
+            continue
+        d = sp.diff(e, sym)
+        if d.free_symbols or d == 0 or sp.expand(e - e.subs(sym, 0) - d * sym) != 0:
+            continue
+        out.append((i, model.states.index(sym.name), float(d)))
+    return out
 
 
 def vertex_pairs(pts, box, rate_set):
@@ -191,6 +219,21 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
             return np.block([[a, Xi], [np.swapaxes(Xi, 1, 2), Y]])
         return f
 
+    def row_bound(j, b, minus_identity):
+        """[[alpha_tilde (b/tx_j)^2, g], [g', Y]] >= 0, g = e_j ((A - I) Y + B X) (or A Y + B X) at
+        every grid point: max over the terminal set X(rho) of |e_j (Phi - I) x| (or |e_j Phi x|)
+        <= b (Lemma 3.2), in the scaled coordinates."""
+        Aj = As[:, j:j + 1, :] - (np.eye(n)[j:j + 1][None] if minus_identity else 0.0)
+        Bj = Bs[:, j:j + 1, :]
+
+        def f(v):
+            Y = np.einsum("pi,irc->prc", bv, stackY(v))
+            X = np.einsum("pi,irc->prc", bv, stackX(v))
+            g = Aj @ Y + Bj @ X
+            a = np.broadcast_to(v["alpha_tilde"] * (b / tx[j]) ** 2, (len(Y), 1, 1))
+            return np.block([[a, g], [np.swapaxes(g, 1, 2), Y]])
+        return f
+
     def state_bound(v):  # (3.16d): alpha_tilde xbar_j^2 - e_j Y e_j' >= 0
         Y = np.einsum("pi,irc->prc", bv, stackY(v))
         return np.concatenate([v["alpha_tilde"] * (xb / tx[j]) ** 2 - Y[:, j, j] for j, xb in xbar.items()])
@@ -211,6 +254,18 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
     if xbar and obj["kind"] != "max-t":
         prob.add_nonneg("state bound (3.16d)", state_bound,
                         [{**w, "state": model.states[j]} for j in xbar for w in wk])
+    if not bas.is_constant and obj["kind"] != "max-t":
+        # What Corollary 3.1 leaves to the user for parameter-dependent ingredients (the verifier's
+        # rate_consistency and successor_bound): the terminal controller's closed loop keeps
+        # rho+ - rho in V (|d| |e_j (Phi - I) x| <= v_i) and rho(x+) in P (|e_j Phi x| <= xbar_j)
+        # on X(rho); imposed with the same relative shrink as the input and state bounds.
+        for i, j, d in _state_schedules(model):
+            v = min(-float(model.rate_set[i, 0]), float(model.rate_set[i, 1]))
+            if np.isfinite(v) and v > 0:
+                prob.add_psd(f"rate consistency {model.parameters[i]}",
+                             row_bound(j, v / abs(d) * (1.0 - bound_margin), True), wk)
+        for j, xb in xbar.items():
+            prob.add_psd(f"successor bound {model.states[j]}", row_bound(j, xb, False), wk)
     prob.add_psd("Y >= t I (3.16e)", y_above_t, wk)
     eps_t = 1e-12
     t_min = 1.0 / obj["p_max"] if obj["kind"] == "pmax" else eps_t
