@@ -9,7 +9,7 @@ discretization, Ts = 0.01), the same cost (Q, R of the model file, terminal weig
 Riccati solution at rho = 0), N = 40, no constraints (the model's [input_bounds] removed):
 
   exact qLMPC     lpvcert.runtime.exact.ExactController: Gauss-Newton SQP iterations with the
-                  Jacobians of the qLPV map, iterated to convergence (max |X^l - X^{l-1}| <= 1e-10,
+                  Jacobians of the qLPV map, iterated to convergence (max |X^l - X^{l-1}| <= 1e-8,
                   at most 100), compiled loop (numba)
   standard qLMPC  lpvcert.runtime.Controller: frozen scheduling (Figure 3.1a), iterated to the
                   same tolerance (its fixed point)
@@ -146,10 +146,10 @@ def main(argv=None):
             return r.u, (lambda: {"kkt": kkt(x, r.U), "it": r.iterations, "flag": r.flag})
         return step
 
-    exact = ExactController.uncertified(m, N, iterations=100, tol=1e-10, P=P)
+    exact = ExactController.uncertified(m, N, iterations=100, tol=1e-8, P=P)
     exact.step(x0)                                   # compile (numba) outside the timed run
     exact.reset()
-    std = Controller.uncertified(m, N, iterations=100, tol=1e-10, P=P)
+    std = Controller.uncertified(m, N, iterations=100, tol=1e-8, P=P)
     std.step(x0)
     std.reset()
     nl = Ipopt(casadi_dynamics(m), m, N, P)

@@ -50,9 +50,16 @@ from .controller import Controller, ControllerError
 def _sinc_classes():
     import sympy as sp
 
+    class D2Sinc(sp.Function):
+        """d2/dz2 sin(z)/z = -sinc(z) - 2 sinc'(z)/z (series near 0)."""
+        nargs = 1
+
     class DSinc(sp.Function):
         """d/dz sin(z)/z, evaluated by a series near 0 (no cancellation)."""
         nargs = 1
+
+        def fdiff(self, argindex=1):
+            return D2Sinc(self.args[0])
 
     class Sinc(sp.Function):
         nargs = 1
@@ -73,6 +80,9 @@ def _printer(Sinc, DSinc):
         def _print_DSinc(self, e):
             return f"_dsinc({self._print(e.args[0])})"
 
+        def _print_D2Sinc(self, e):
+            return f"_d2sinc({self._print(e.args[0])})"
+
     return P({"fully_qualified_modules": True, "inline": True})
 
 
@@ -87,6 +97,13 @@ def _dsinc(z):
     if abs(z) < 1e-4:
         return z * (-1.0 / 3.0 + z * z / 30.0)
     return (z * math.cos(z) - math.sin(z)) / (z * z)
+
+
+def _d2sinc(z):
+    if abs(z) < 1e-3:
+        z2 = z * z
+        return -1.0 / 3.0 + z2 / 10.0 - z2 * z2 / 168.0
+    return -math.sin(z) / z - 2.0 * (z * math.cos(z) - math.sin(z)) / (z * z * z)
 
 
 def _function_source(name, args, exprs, printer):
@@ -117,8 +134,11 @@ def point_source(model, source="qlpv"):
                _dab(r, out)       d[Ac|Bc]/drho_j, j-major
                _sch(x, u, out)    rho = varrho(x, u)
                _dsch(x, u, out)   [drho_j/dx | drho_j/du], j-major
+               _d2ab(r, out)      d2[Ac|Bc]/drho_j drho_l, (j, l)-major
+               _d2sch(x, u, out)  Hessians of rho_j in z = (x, u), j-major
     nonlinear: _fn(x, u, out)     the [nonlinear] right-hand side f_c(x, u) (or next state)
                _dfn(x, u, out)    its Jacobian [df/dx | df/du], row-major
+               _d2fn(x, u, out)   the Hessians of its components in z = (x, u)
     """
     import sympy as sp
 
@@ -138,18 +158,24 @@ def point_source(model, source="qlpv"):
         dab = [sp.diff(e, r) for r in rs for e in ab]
         sch = [prep(e) for e in model.scheduling]
         dsch = [sp.diff(e, v) for e in sch for v in xs + us]
+        d2ab = [sp.diff(e, r, q) for r in rs for q in rs for e in ab]
+        d2sch = [sp.diff(e, v, w) for e in sch for v in xs + us for w in xs + us]
         return "".join([
             _function_source("_ab", [("r", rs)], ab, printer),
             _function_source("_dab", [("r", rs)], dab, printer),
+            _function_source("_d2ab", [("r", rs)], d2ab, printer),
             _function_source("_sch", [("x", xs), ("u", us)], sch, printer),
-            _function_source("_dsch", [("x", xs), ("u", us)], dsch, printer)])
+            _function_source("_dsch", [("x", xs), ("u", us)], dsch, printer),
+            _function_source("_d2sch", [("x", xs), ("u", us)], d2sch, printer)])
     if source == "nonlinear":
         if model.nonlinear is None:
             raise ControllerError(f"{model.name} has no [nonlinear] equations to predict with")
         fn = [prep(e) for e in model.nonlinear]
         dfn = [sp.diff(e, v) for e in fn for v in xs + us]
+        d2fn = [sp.diff(e, v, w) for e in fn for v in xs + us for w in xs + us]
         return "".join([_function_source("_fn", [("x", xs), ("u", us)], fn, printer),
-                        _function_source("_dfn", [("x", xs), ("u", us)], dfn, printer)])
+                        _function_source("_dfn", [("x", xs), ("u", us)], dfn, printer),
+                        _function_source("_d2fn", [("x", xs), ("u", us)], d2fn, printer)])
     raise ControllerError(f"prediction source must be 'qlpv' or 'nonlinear', got {source!r}")
 
 
@@ -298,6 +324,140 @@ def _scratch_nl():
     return (np.empty(NX), np.empty(NX * (NX + NU)))
 
 
+def _hess_qlpv(x, u, lam, M):
+    """M = d2/dz2 (lam' f(z)), z = (x, u), f = [A B](rho(z)) z:
+    M = sum_j (w_j g_j' + g_j w_j') + sum_jl b_jl g_j g_l' + sum_j a_j d2rho_j,
+    w_j = (d[A B]/drho_j)' lam, a_j = lam' d[A B]/drho_j z, b_jl = lam' d2[A B]/drho_j drho_l z,
+    g_j = grad rho_j; second derivatives of the Horner recursion by forward differentiation."""
+    nz = NX + NU
+    nab = NX * NX + NX * NU
+    rho = np.empty(NR)
+    _sch(x, u, rho)
+    ab = np.empty(nab)
+    _ab(rho, ab)
+    dab = np.empty(NR * nab)
+    _dab(rho, dab)
+    d2ab = np.empty(NR * NR * nab)
+    _d2ab(rho, d2ab)
+    dsc = np.empty(NR * nz)
+    _dsch(x, u, dsc)
+    d2sc = np.empty(NR * nz * nz)
+    _d2sch(x, u, d2sc)
+    Ac = ab[:NX * NX].copy().reshape(NX, NX)
+    Bc = ab[NX * NX:].copy().reshape(NX, NU)
+    dAc = np.empty((NR, NX, NX))
+    dBc = np.empty((NR, NX, NU))
+    d2Ac = np.empty((NR, NR, NX, NX))
+    d2Bc = np.empty((NR, NR, NX, NU))
+    for j in range(NR):
+        dAc[j] = dab[j * nab:j * nab + NX * NX].copy().reshape(NX, NX)
+        dBc[j] = dab[j * nab + NX * NX:(j + 1) * nab].copy().reshape(NX, NU)
+        for l in range(NR):
+            o0 = (j * NR + l) * nab
+            d2Ac[j, l] = d2ab[o0:o0 + NX * NX].copy().reshape(NX, NX)
+            d2Bc[j, l] = d2ab[o0 + NX * NX:o0 + nab].copy().reshape(NX, NU)
+    dA = np.empty((NR, NX, NX))
+    dB = np.empty((NR, NX, NU))
+    d2A = np.empty((NR, NR, NX, NX))
+    d2B = np.empty((NR, NR, NX, NU))
+    if CONT:
+        I = np.eye(NX)
+        c = TS / ORDER if ORDER >= 2 else 0.0
+        S = I + c * Ac
+        dS = np.empty((NR, NX, NX))
+        d2S = np.empty((NR, NR, NX, NX))
+        for j in range(NR):
+            dS[j] = c * dAc[j]
+            for l in range(NR):
+                d2S[j, l] = c * d2Ac[j, l]
+        for o in range(ORDER - 1, 1, -1):
+            c = TS / o
+            n2 = np.empty((NR, NR, NX, NX))
+            n1 = np.empty((NR, NX, NX))
+            for j in range(NR):
+                for l in range(NR):
+                    n2[j, l] = c * (d2Ac[j, l] @ S + dAc[j] @ dS[l] + dAc[l] @ dS[j] + Ac @ d2S[j, l])
+                n1[j] = c * (dAc[j] @ S + Ac @ dS[j])
+            d2S = n2
+            dS = n1
+            S = I + c * (Ac @ S)
+        for j in range(NR):
+            dA[j] = TS * (dAc[j] @ S + Ac @ dS[j])
+            dB[j] = TS * (dS[j] @ Bc + S @ dBc[j])
+            for l in range(NR):
+                d2A[j, l] = TS * (d2Ac[j, l] @ S + dAc[j] @ dS[l] + dAc[l] @ dS[j] + Ac @ d2S[j, l])
+                d2B[j, l] = TS * (d2S[j, l] @ Bc + dS[j] @ dBc[l] + dS[l] @ dBc[j] + S @ d2Bc[j, l])
+    else:
+        dA[:] = dAc
+        dB[:] = dBc
+        d2A[:] = d2Ac
+        d2B[:] = d2Bc
+    M[:, :] = 0.0
+    for j in range(NR):
+        w = np.concatenate((dA[j].T @ lam, dB[j].T @ lam))
+        a = lam @ (dA[j] @ x + dB[j] @ u)
+        for p in range(nz):
+            gp = dsc[j * nz + p]
+            for q in range(nz):
+                M[p, q] += w[p] * dsc[j * nz + q] + gp * w[q] + a * d2sc[(j * nz + p) * nz + q]
+        for l in range(NR):
+            b = lam @ (d2A[j, l] @ x + d2B[j, l] @ u)
+            for p in range(nz):
+                for q in range(nz):
+                    M[p, q] += b * dsc[j * nz + p] * dsc[l * nz + q]
+
+
+def _hess_nonlinear(x, u, lam, M):
+    """M = d2/dz2 (lam' f(z)) of the [nonlinear] map (Euler: x + Ts f_c)."""
+    nz = NX + NU
+    d2 = np.empty(NX * nz * nz)
+    _d2fn(x, u, d2)
+    for p in range(nz):
+        for q in range(nz):
+            s = 0.0
+            for k in range(NX):
+                s += lam[k] * d2[(k * nz + p) * nz + q]
+            M[p, q] = TS * s if CONT else s
+
+
+def newton_term(x0, X, U, Jx, Ju, Q, P, xs, G, Hc):
+    """Hc = sum_i T_i' M_i T_i, the second-order part of the exact Hessian of J(U)
+    (Appendix A: B_l = the Hessian of the Lagrangian), T_i = d(x_i, u_i)/dU from Gamma = G,
+    M_i = d2/dz2 (lambda_{i+1}' f)(x_i, u_i), lambda the adjoint (lpvcert.runtime.kkt)."""
+    N = U.shape[0]
+    nv = N * NU
+    nz = NX + NU
+    lam = 2.0 * (P @ (X[N - 1] - xs))
+    Hc[:, :] = 0.0
+    M = np.empty((nz, nz))
+    T = np.zeros((nz, nv))
+    for i in range(N - 1, -1, -1):
+        xi = x0 if i == 0 else X[i - 1]
+        _hess(xi, U[i], lam, M)
+        T[:, :] = 0.0
+        if i > 0:
+            T[:NX, :] = G[(i - 1) * NX:i * NX, :]
+        for a in range(NU):
+            T[NX + a, i * NU + a] = 1.0
+        Hc += T.T @ (M @ T)
+        if i > 0:
+            lam = 2.0 * (Q @ (xi - xs)) + Jx[i].T @ lam
+    return 0
+
+
+def adjoint_gradient(x0, X, U, Jx, Ju, Q, R, P, xs, us, grad):
+    """grad J(U) by the adjoint recursion (lpvcert.runtime.kkt); returns |grad|_inf."""
+    N = U.shape[0]
+    lam = 2.0 * (P @ (X[N - 1] - xs))
+    for i in range(N - 1, -1, -1):
+        gi = 2.0 * (R @ (U[i] - us)) + Ju[i].T @ lam
+        for a in range(NU):
+            grad[i * NU + a] = gi[a]
+        if i > 0:
+            lam = 2.0 * (Q @ (X[i - 1] - xs)) + Jx[i].T @ lam
+    return np.max(np.abs(grad))
+
+
 def trajectory(x0, U, jac, X, Jx, Ju):
     """X[i] = x_{i+1} = f(x_i, u_i) from x0; with jac the Jacobians at (x_i, u_i)."""
     s = _scratch()
@@ -374,7 +534,7 @@ def condensed(x0, X, U, Jx, Ju, Q, R, P, xs, us, G, H, g, free):
     return c
 
 
-def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info):
+def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info, newton):
     """Unconstrained exact qLMPC iterations from U (N, m), to convergence: each iteration the
     condensed Gauss-Newton QP at (X, U) (exact Jacobians), its minimizer U* = -H^-1 g, an
     Armijo backtracking step U + t (U* - U) on J, X its rollout.  U, X are updated in place;
@@ -389,6 +549,8 @@ def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info):
     free = np.empty(N * NX)
     Xt = np.empty((N, NX))
     Ut = np.empty((N, NU))
+    Hc = np.empty((nv, nv))
+    nfall = 0
     trajectory(x0, U, True, X, Jx, Ju)
     J = cost(x0, X, U, Q, R, P, xs, us)
     delta = np.inf
@@ -399,10 +561,36 @@ def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info):
         Uf = U.reshape(nv)
         grad = H @ Uf + g                       # = grad J(U) (exact Jacobians)
         gnorm = np.max(np.abs(grad))
-        L = np.linalg.cholesky(H)
-        y = np.linalg.solve(L, -g)
-        Us = np.linalg.solve(L.T, y)
-        dU = Us - Uf
+        ok = False
+        if newton:                              # exact Hessian (Newton-SQP), if positive definite
+            newton_term(x0, X, U, Jx, Ju, Q, P, xs, G, Hc)
+            Hn = H + Hc
+            try:
+                L = np.linalg.cholesky(Hn)
+                ok = True
+            except Exception:
+                nfall += 1
+                # indefinite: the full Newton step on the KKT system grad J = 0 (Appendix A,
+                # Newton-SQP), kept when it halves |grad J|_inf (its local quadratic regime)
+                dN = np.linalg.solve(Hn, -grad)
+                Ut.reshape(nv)[:] = Uf + dN
+                trajectory(x0, Ut, True, Xt, Jx, Ju)
+                gt = np.empty(nv)
+                gnt = adjoint_gradient(x0, Xt, Ut, Jx, Ju, Q, R, P, xs, us, gt)
+                if gnt <= 0.5 * gnorm:
+                    delta = np.max(np.abs(Xt - X))
+                    U[:, :] = Ut
+                    X[:, :] = Xt
+                    J = cost(x0, X, U, Q, R, P, xs, us)
+                    it += 1
+                    if delta <= tol:
+                        break
+                    continue
+                trajectory(x0, U, True, X, Jx, Ju)      # restore the Jacobians at U
+        if not ok:                              # the Gauss-Newton Hessian (always positive definite)
+            L = np.linalg.cholesky(H)
+        y = np.linalg.solve(L, -grad)
+        dU = np.linalg.solve(L.T, y)            # the QP step: U* - U = -Hq^-1 grad J(U)
         slope = grad @ dU
         t = 1.0
         while True:
@@ -425,6 +613,7 @@ def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info):
     info[1] = J
     info[2] = delta
     info[3] = gnorm
+    info[4] = nfall
     return it
 '''
 
@@ -450,22 +639,25 @@ class ExactPrediction:
         self.order = 1 if (disc.get("method", "taylor") == "euler" or source == "nonlinear") else int(disc.get("order", 4))
         self.Ts = float(model.Ts) if self.continuous else 1.0
         self.point_source = point_source(model, source)
-        ns = {"np": np, "math": math, "_sinc": _sinc, "_dsinc": _dsinc,
+        ns = {"np": np, "math": math, "_sinc": _sinc, "_dsinc": _dsinc, "_d2sinc": _d2sinc,
               "NX": self.n, "NU": self.m, "NR": self.n_rho, "CONT": self.continuous, "TS": self.Ts,
               "ORDER": self.order, "QLPV": source == "qlpv"}
         if backend == "numba":
             import numba
             ns["_sinc"] = numba.njit(_sinc)
             ns["_dsinc"] = numba.njit(_dsinc)
+            ns["_d2sinc"] = numba.njit(_d2sinc)
         exec(compile(self.point_source, f"<lpvcert.exact {model.name}>", "exec"), ns)
         exec(compile(_KERNELS, "<lpvcert.exact kernels>", "exec"), ns)
         q = source == "qlpv"
         ns["_point"] = ns["_point_qlpv" if q else "_point_nonlinear"]
         ns["_scratch"] = ns["_scratch_qlpv" if q else "_scratch_nl"]
+        ns["_hess"] = ns["_hess_qlpv" if q else "_hess_nonlinear"]
         if backend == "numba":
             import numba
-            names = (["_ab", "_dab", "_sch", "_dsch", "_point", "_scratch"] if q else ["_fn", "_dfn", "_point", "_scratch"])
-            for k in names + ["_matmul", "trajectory", "cost", "condensed", "gauss_newton"]:
+            names = (["_ab", "_dab", "_d2ab", "_sch", "_dsch", "_d2sch"] if q else ["_fn", "_dfn", "_d2fn"])
+            for k in names + ["_point", "_scratch", "_hess", "_matmul", "trajectory", "cost", "condensed",
+                              "newton_term", "adjoint_gradient", "gauss_newton"]:
                 ns[k] = numba.njit(ns[k])
         self._ns = ns
 
@@ -495,7 +687,7 @@ class ExactPrediction:
         self._ns["trajectory"](np.ascontiguousarray(x0, float).copy(), U, True, X, Jx, Ju)
         return X, Jx, Ju
 
-    def qp(self, x0, U, Q, R, P, xs=None, us=None):
+    def qp(self, x0, U, Q, R, P, xs=None, us=None, hessian="gauss-newton"):
         """The Gauss-Newton QP at U in the runtime's condensed form: dict with X (rollout),
         Phi, Gamma (from lpvcert.runtime.prediction.condense of the Jacobians), free
         (X - Gamma U, (N, n)), H, g, c (1/2 U'HU + g'U + c = J(U) at U)."""
@@ -518,25 +710,49 @@ class ExactPrediction:
         Qd = np.einsum("kij,kj->ki", Qs, dev).ravel()
         g = 2.0 * (Gamma.T @ Qd) - 2.0 * np.tile(np.asarray(R) @ us, N)
         c = float((x0 - xs) @ Q @ (x0 - xs) + dev.ravel() @ Qd + N * (us @ np.asarray(R) @ us))
-        return {"X": X, "Jx": Jx, "Ju": Ju, "Phi": Phi, "Gamma": Gamma, "free": free, "H": H, "g": g, "c": c}
+        hess = "gauss-newton"
+        if _newton(hessian):
+            # the exact Hessian of J (Newton-SQP): H + Hc, with g, c moved so that the QP's value
+            # and gradient at U stay J(U) and grad J(U)
+            Hc = np.empty_like(H)
+            self._ns["newton_term"](x0, X, U, Jx, Ju, np.ascontiguousarray(Q, float),
+                                    np.ascontiguousarray(P, float), xs, np.ascontiguousarray(Gamma), Hc)
+            Hn = H + Hc
+            try:
+                np.linalg.cholesky(Hn)
+                Uf = U.ravel()
+                HcU = Hc @ Uf
+                H, g, c = Hn, g - HcU, c + 0.5 * Uf @ HcU
+                hess = "exact"
+            except np.linalg.LinAlgError:
+                pass
+        return {"hessian": hess, "X": X, "Jx": Jx, "Ju": Ju, "Phi": Phi, "Gamma": Gamma, "free": free, "H": H, "g": g, "c": c}
 
     def cost(self, x0, U, Q, R, P, xs=None, us=None):
         X = self.rollout(x0, U)
         return pred.cost(np.asarray(x0, float), X, np.asarray(U, float).reshape(-1, self.m), Q, R, P, xs, us)
 
-    def solve(self, x0, U0, Q, R, P, xs=None, us=None, maxit=50, tol=1e-10):
-        """Unconstrained exact qLMPC iterated from U0 (the compiled Gauss-Newton loop).
-        Returns (U, X, info) with info {iterations, cost, delta, grad_inf}."""
+    def solve(self, x0, U0, Q, R, P, xs=None, us=None, maxit=50, tol=1e-10, hessian="exact"):
+        """Unconstrained exact qLMPC iterated from U0 (the compiled loop; ``hessian`` "exact":
+        Newton-SQP, the Gauss-Newton Hessian where the exact one is not positive definite;
+        "gauss-newton").  Returns (U, X, info) with info {iterations, cost, delta, grad_inf,
+        gn_fallbacks}."""
         U = np.array(U0, float).reshape(-1, self.m)
         X = np.empty((U.shape[0], self.n))
-        info = np.empty(4)
+        info = np.empty(5)
         xs = np.zeros(self.n) if xs is None else np.asarray(xs, float)
         us = np.zeros(self.m) if us is None else np.asarray(us, float)
         self._ns["gauss_newton"](np.asarray(x0, float).copy(), U, X, np.ascontiguousarray(Q, float),
                                  np.ascontiguousarray(R, float), np.ascontiguousarray(P, float),
-                                 xs, us, int(maxit), float(tol), info)
+                                 xs, us, int(maxit), float(tol), info, _newton(hessian))
         return U, X, {"iterations": int(info[0]), "cost": float(info[1]), "delta": float(info[2]),
-                      "grad_inf": float(info[3])}
+                      "grad_inf": float(info[3]), "gn_fallbacks": int(info[4])}
+
+
+def _newton(hessian):
+    if hessian not in ("exact", "gauss-newton"):
+        raise ControllerError(f"hessian must be 'exact' or 'gauss-newton', got {hessian!r}")
+    return hessian == "exact"
 
 
 _CACHE = {}
@@ -563,10 +779,12 @@ class ExactEngine(E.NumpyEngine):
 
     name = "exact"
 
-    def __init__(self, kernel, ws, terminal_at, prediction, unconstrained):
+    def __init__(self, kernel, ws, terminal_at, prediction, unconstrained, hessian="exact"):
         super().__init__(kernel, ws, terminal_at)
         self.prediction = prediction
         self.unconstrained = unconstrained
+        self.hessian = hessian
+        self.newton = _newton(hessian)
 
     def fast(self, x):
         ws = self.ws
@@ -578,14 +796,16 @@ class ExactEngine(E.NumpyEngine):
         self.start()
         p = self.prediction
         U = ws.U                                        # the candidate (warm start, Remark 3.3)
+        if not iv[E.IV_HAVE_PREV]:
+            self.frozen_start()
         Xc = p.rollout(x, U)
         ws.Xc[:] = Xc
         if iv[E.IV_HAVE_PREV]:
             sc[E.SC_JC] = pred.cost(ws.x, Xc, ws.Uc, ws.Q, ws.R, ws.P, ws.xs, ws.us)
             iv[E.IV_HAS_JC] = 1
-        info = np.empty(4)
+        info = np.empty(5)
         p._ns["gauss_newton"](ws.x.copy(), U, ws.X, ws.Q, ws.R, ws.P, ws.xs.copy(), ws.us.copy(),
-                              int(iv[E.IV_L]), float(sc[E.SC_TOL]), info)
+                              int(iv[E.IV_L]), float(sc[E.SC_TOL]), info, self.newton)
         iv[E.IV_IT] = iv[E.IV_USED] = int(info[0])
         sc[E.SC_J] = info[1]
         sc[E.SC_DELTA] = info[2]
@@ -595,6 +815,35 @@ class ExactEngine(E.NumpyEngine):
         sc[E.SC_BUILD] = E.thread_time() - t0
         self.finish()
         return ws.snapshot(E.DONE)
+
+    def frozen_start(self, iterations=50, tol=1e-8):
+        """A cold start (k = 0, no previous solution): standard qLMPC iterations on the frozen
+        scheduling (Figure 3.1a, unconstrained QP, clipped into the box) from the constant
+        guess, as the initial guess of the exact iterations; Newton from U = 0 may find a
+        poor stationary point of the nonconvex problem, the frozen fixed point is close to a
+        good one."""
+        ws = self.ws
+        N, n = ws.N, ws.n
+        Rhat2 = self._Rhat2()
+        X = ws.X.copy()
+        for _ in range(iterations):
+            self._Xall[0] = ws.x
+            self._Xall[1:] = X
+            self._Uall[:-1] = ws.U
+            self._Uall[-1] = ws.uN
+            rho = self.kernel.schedule(self._Xall, self._Uall)
+            A, B = self.kernel.AB(rho[:N])
+            Phi, Gamma = pred.condense(A, B)
+            H, g, c, free = pred.qp_matrices(Phi, Gamma, ws.x, ws.Q, ws.R, ws.P, ws.xs, ws.us, Rhat2)
+            Un = np.clip(np.linalg.solve(H, -g), ws.lb, ws.ub)
+            if not np.isfinite(Un).all():
+                return
+            Xn = (free.ravel() + Gamma @ Un).reshape(N, n)
+            d = float(np.max(np.abs(Xn - X)))
+            X = Xn
+            ws.U.ravel()[:] = Un
+            if d <= tol:
+                break
 
     def _schedule_all(self):
         ws = self.ws
@@ -608,6 +857,8 @@ class ExactEngine(E.NumpyEngine):
         ws = self.ws
         t0 = E.thread_time()
         if ws.iv[E.IV_IT] == 0:                         # the candidate's own prediction
+            if not ws.iv[E.IV_HAVE_PREV]:
+                self.frozen_start()
             ws.X[:] = self.prediction.rollout(ws.x, ws.U)
             ws.Xc[:] = ws.X
         self._schedule_all()
@@ -618,7 +869,7 @@ class ExactEngine(E.NumpyEngine):
         iv, sc = ws.iv, ws.sc
         n = ws.n
         t0 = E.thread_time()
-        q = self.prediction.qp(ws.x, ws.U, ws.Q, ws.R, ws.P, ws.xs, ws.us)
+        q = self.prediction.qp(ws.x, ws.U, ws.Q, ws.R, ws.P, ws.xs, ws.us, hessian=self.hessian)
         ws.A[:] = q["Jx"]
         ws.B[:] = q["Ju"]
         ws.H[:] = q["H"]
@@ -677,15 +928,16 @@ class ExactController(Controller):
     With a VerifiedCertificate the terminal weight, controller and set are the certificate's
     (only the prediction changes) and the status says which prediction is used."""
 
-    def __init__(self, model, horizon, *, source="qlpv", backend=None, **options):
+    def __init__(self, model, horizon, *, source="qlpv", hessian="exact", backend=None, **options):
         pbackend = {"numpy": "python", "python": "python", "numba": "numba", None: None}.get(backend, backend)
+        _newton(hessian)
         super().__init__(model, horizon, backend="numpy", **options)
         self.prediction = prediction_for(model, source, pbackend)
-        self.source = source
-        self._options.update(backend=backend)
+        self.source, self.hessian = source, hessian
+        self._options.update(backend=backend, hessian=hessian)
         unconstrained = (not np.isfinite(self.lb).any() and not np.isfinite(self.ub).any()
                          and not self.use_terminal_set and not self.constraints)
-        self.engine = ExactEngine(self.kernel, self.ws, self._terminal_into, self.prediction, unconstrained)
+        self.engine = ExactEngine(self.kernel, self.ws, self._terminal_into, self.prediction, unconstrained, hessian)
         self._fast = self.engine.fast
         self.reset()
 
@@ -706,7 +958,7 @@ class ExactController(Controller):
     @property
     def status(self):
         st = dict(super().status)
-        what = ("exact qLMPC iterations (Gauss-Newton SQP on the "
+        what = ("exact qLMPC iterations (" + ("Newton" if self.hessian == "exact" else "Gauss-Newton") + " SQP on the "
                 + ("qLPV map A(rho(x,u)) x + B(rho(x,u)) u" if self.source == "qlpv" else "[nonlinear] equations")
                 + ", Appendix A)")
         st["message"] = f"{st['message']}; prediction: {what}"
