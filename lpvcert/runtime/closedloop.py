@@ -18,7 +18,7 @@ RUN_SCHEMA = "lpvcert.run/1"
 
 MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok",
             "terminal_value", "terminal_active", "rho_in_P", "candidate_ok", "mismatch", "iterations", "delta",
-            "build_s", "solve_s", "time_build_s", "time_qp_s", "time_terminal_s")
+            "build_s", "solve_s", "time_build_s", "time_qp_s", "time_terminal_s", "kkt_residual")
 # every time figure (step_cpu_s, build_s, solve_s, time_*_s) is thread CPU time of the controller
 # thread (time.thread_time; inside compiled code clock_gettime(CLOCK_THREAD_CPUTIME_ID));
 # step_time_s alone is wall time
