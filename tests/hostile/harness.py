@@ -37,6 +37,21 @@ def preload():
                     importlib.import_module(ref.split(":")[0])
                 except ImportError:
                     pass
+    # the lazy imports and caches of the model and certificate readers
+    import glob
+    root = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
+    from lpvcert.certificate import Certificate
+    from lpvcert.model import load_model
+    for path in sorted(glob.glob(os.path.join(root, "certificates", "*.json")))[:8]:
+        try:
+            Certificate.read(path)
+        except Exception:                       # noqa: BLE001 - warming up only
+            pass
+    for path in sorted(glob.glob(os.path.join(root, "examples", "*.toml"))):
+        try:
+            load_model(path)
+        except Exception:                       # noqa: BLE001
+            pass
 
 
 TIME_LIMIT = 10                 # seconds per case (a resource bound, not a speed assertion)
