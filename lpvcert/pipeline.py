@@ -88,17 +88,6 @@ def _proof_points(proof, limit=MAX_OPEN_CELLS):
     return np.array(pts[:limit]) if pts else np.zeros((0, 0))
 
 
-def _cell_points(centers, box_bounds, spacing, k=3):
-    """k points per axis across the synthesis cell around each center (clipped to the box)."""
-    out = []
-    for c in centers:
-        axes = [np.clip(np.linspace(ci - hi, ci + hi, k), lo, up)
-                for ci, hi, (lo, up) in zip(c, spacing, box_bounds)]
-        mesh = np.array(np.meshgrid(*axes, indexing="ij")).reshape(len(c), -1).T
-        out.append(mesh)
-    return np.vstack(out) if out else np.zeros((0, len(spacing)))
-
-
 def _unique(P):
     _, keep = np.unique(np.round(P, 12), axis=0, return_index=True)
     return P[np.sort(keep)]
