@@ -116,6 +116,13 @@ def _g(v):
     return "-" if v is None else f"{v:.3g}"
 
 
+def _binding(proof):
+    """The condition with the smallest worst bound of a proof report (None when there is none)."""
+    wb = [(c["worst_bound"], k) for k, c in (proof.get("conditions") or {}).items()
+          if isinstance(c, dict) and c.get("worst_bound") is not None]
+    return min(wb)[1] if wb else None
+
+
 def _proof_of(report):
     """The proof entry of a verdict's report, or None when no proof ran."""
     pr = report.get("proof")
@@ -154,7 +161,8 @@ class _Rounds:
         proof = _proof_of(verdict.report)
         if proof is not None:
             self.say(f"  proof: {proof['status']}, {proof['cells']} cells, {proof['open']} open, "
-                     f"worst bound {_g(proof['worst_bound'])}, {proof['time_s']:.1f} s")
+                     f"worst bound {_g(proof['worst_bound'])} ({_binding(proof) or '-'}; relative: "
+                     f"lambda_min of the unit-diagonal-scaled condition matrices), {proof['time_s']:.1f} s")
         entry = self._entry(rnd, added, outcome, verdict, proof)
         # wall and CPU seconds of this round's phases (the proof's wall time is inside verify_s)
         entry["timing"] = {"synthesis_s": t_syn, "synthesis_cpu_s": c_syn, "verify_s": t_ver, "verify_cpu_s": c_ver,
@@ -174,6 +182,7 @@ class _Rounds:
                  "objective": outcome.summary.get("objective_value", outcome.summary.get("volume_min"))}
         if proof is not None:
             entry["proof"] = {k: proof.get(k) for k in ("status", "cells", "open", "worst_bound", "time_s", "failed")}
+            entry["proof"]["binding"] = _binding(proof)
         return entry
 
 

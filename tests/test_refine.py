@@ -48,6 +48,10 @@ def test_refinement_repairs_a_coarse_grid_and_is_proven(bump_proven):
     v = cert["verification"]
     assert v["status"] == "proven" and v["proof"]["status"] == "proven"
     assert {"status", "cells", "closed", "open", "worst_bound", "time_s", "conditions"} <= set(v["proof"])
+    binding = rounds[-1]["proof"]["binding"]
+    assert v["proof"]["conditions"][binding]["worst_bound"] == v["proof"]["worst_bound"]
+    t = rounds[-1]["timing"]
+    assert t["synthesis_s"] > 0 and t["verify_s"] >= t["proof_s"] > 0 and t["round_s"] >= t["synthesis_s"]
 
 
 def test_certificate_records_the_final_synthesis_grid(bump_proven):
