@@ -37,10 +37,11 @@ import numpy as np
 import sympy as sp
 
 from ..certificate import CertificateError
-from ._interval import Jet, block, const, eye, i_div, i_matmul, i_mul, i_sub, to_is
-from ._interval_expr import ExprJets, MatrixJets, Unsupported
+from ._interval import (Jet, _dsinc_point, _sinc_point, block, const, from_is, i_add, i_div, i_dsinc, i_matmul,
+                        i_mul, i_sinc, i_sub, to_is, up)
+from ._interval_expr import ExprJets, MatrixJets, Unsupported, number
 from .io_terminal import bound_rows, ingredients, selectors
-from .proof import (CHUNK, Condition, _Budget, _scalar, _scaling, _unsupported, factor_psd, run_cells)
+from .proof import CHUNK, Condition, _Budget, _scalar, _scaling, _unsupported, run_cells
 
 
 class _XMatrix:
@@ -73,31 +74,214 @@ class IOProblem:
         self.constant = True
         self.evaluator = _IOEval
         syms = model.rho_symbols
-        A0 = model.A0_expr if model.A0_expr is not None else sp.eye(model.l)
-        self.fA0 = MatrixJets(A0, syms)
-        self.fAB = MatrixJets(sp.Matrix.hstack(*model.A_exprs, *model.B_exprs), syms)
         self.fX = _XMatrix(ing["X_basis"], ing["X_coeffs"], syms)
         self.Y = ing["Y"]
         self.alpha = float(ing["alpha"])
-        centre = self.P.mean(axis=1)
-        self.C0 = np.linalg.inv(model.A0(centre))
-        Ah, Bh = model.AB(centre)
-        self.shift = Ah[self.l:]                      # the constant rows of A_hat
-        self.Bh = Bh
         self.Cy, self.Cu = selectors(model)
-        self.Lq, EQ = factor_psd(model.Q)
-        self.Lr, ER = factor_psd(model.R)
-        EQ = Jet(EQ[0][None], EQ[1][None])
-        ER = Jet(ER[0][None], ER[1][None])
-        Yj = Jet.constant(self.Y)
         self.S = _scaling(self.Y)
-        Sj = Jet.constant(self.S)
-        Cy, Cu = Jet.constant(self.Cy), Jet.constant(self.Cu)
-        self.top = Sj @ (Yj + Yj @ Cy.T @ EQ @ Cy @ Yj + Yj @ Cu.T @ ER @ Cu @ Yj) @ Sj.T
-        T0 = np.eye(self.n)
-        self.S2 = _scaling(T0 @ self.Y @ T0.T)         # T(centre) = I
-        self.LQ = (Jet.constant(self.Lq @ self.Cy) @ Yj @ Sj.T) if self.Lq.shape[0] else None
-        self.LR = (Jet.constant(self.Lr @ self.Cu) @ Yj @ Sj.T) if self.Lr.shape[0] else None
+        self.dec = DecreaseExpansion(model, ing, self.P.mean(axis=1))
+
+
+def _exact(e):
+    """The sympy expression with every Float replaced by its exact binary value (a Rational),
+    so that expanding and collecting are exact rational arithmetic."""
+    e = sp.sympify(e)
+    return e.xreplace({f: sp.Rational(f) for f in e.atoms(sp.Float)})
+
+
+def _iv(M):
+    """A constant interval matrix (m, r) from a matrix of sympy Rationals (lpvcert's number())."""
+    R, C = M.shape
+    m, r = np.zeros((R, C)), np.zeros((R, C))
+    for i in range(R):
+        for j in range(C):
+            m[i, j], r[i, j] = number(sp.sympify(M[i, j]))
+    return m, r
+
+
+def _centred(point, slope, std):
+    """Enclosure of f over the interval a = (m, r) as [f(m) +- (err + slope r)] (mean value:
+    |f'| <= slope everywhere) intersected with the standard enclosure ``std(a)``."""
+    def enc(a):
+        m, r = a
+        v, e = point(m)
+        rad = up(e + slope * r)
+        lo1, hi1 = to_is(v, rad)
+        lo2, hi2 = to_is(*std(a))
+        return from_is(np.maximum(lo1, lo2), np.minimum(hi1, hi2))
+    return enc
+
+
+# sinc(x) = int_0^1 cos(x t) dt, so |sinc^(k)(x)| <= int_0^1 t^k dt = 1/(k+1) for every real x
+_SINC = _centred(_sinc_point, 0.5, i_sinc)
+_DSINC = _centred(_dsinc_point, 1.0 / 3.0, i_dsinc)
+
+
+class _Jets(ExprJets):
+    """ExprJets with centred enclosures of sinc and sinc' (tight on small cells anywhere; the
+    standard ones fall back to the global ranges for |x| > 4.49 and |x| > 2.08)."""
+
+    def _eval(self, e, env, cache):
+        if isinstance(e, sp.sinc) and e not in env:
+            hit = cache.get(e)
+            if hit is None:
+                hit = self._eval(e.args[0], env, cache).apply(_SINC, _DSINC)
+                cache[e] = hit
+            return hit
+        return super()._eval(e, env, cache)
+
+
+def _shifted_expansion(A0q, Nq, Cq, syms, centre):
+    """[(label, g(rho), T)] with  A0^-1 (N - A0 C) = sum g(rho) T  exactly (T rational l x n).
+
+    Every outermost function application a(rho) of A0 and N (cos(rho2), sinc(rho1 + rho2), ...)
+    and every bare parameter is written as its centre value (a rational) plus a deviation
+    delta_a(rho) = a(rho) - a_c; adj(A0) (N - A0 C) is then a polynomial in the deviations with
+    exact rational coefficients, collected per monomial:  g = delta^alpha / det(A0).  Shifted
+    atoms keep the monomials nearly uncorrelated (no large coefficient matrices that cancel,
+    which the triangle inequality of a cell bound would not see).  When the entries are not
+    polynomial in the atoms, one function per entry: g_ij = [adj(A0)(N - A0 C)]_ij / det(A0)."""
+    l, n = Nq.shape
+    adj = A0q.adjugate() if l > 1 else sp.Matrix([[1]])
+    det = sp.expand(A0q.det()) if l > 1 else A0q[0, 0]
+    funcs = set()
+    for e in list(A0q) + list(Nq):
+        funcs |= {f for f in e.atoms(sp.Function)}
+    outer = sorted((f for f in funcs if not any(f != g and g.has(f) for g in funcs)), key=str)
+    env = dict(zip(syms, [sp.Float(float(v), 53) for v in centre]))
+    F = [sp.Dummy(f"F{k}") for k in range(len(outer))]
+    Dv = [sp.Dummy(f"d{k}") for k in range(len(outer) + len(syms))]
+    centres = [sp.Rational(float(f.xreplace(env).evalf(30))) for f in outer] + [sp.Rational(float(v)) for v in centre]
+    dev_expr = [f - c for f, c in zip(outer, centres)] + [s_ - c for s_, c in zip(syms, centres[len(outer):])]
+    sub1 = dict(zip(outer, F))
+    sub2 = {s_: c + d for s_, c, d in zip(syms, centres[len(outer):], Dv[len(outer):])}
+    sub3 = {f: c + d for f, c, d in zip(F, centres, Dv)}
+    shift = lambda e: e.xreplace(sub1).xreplace(sub2).xreplace(sub3)  # noqa: E731
+    try:
+        A0d = A0q.applyfunc(shift)
+        Rd = (Nq.applyfunc(shift) - A0d * Cq)
+        Pd = (A0d.adjugate() if l > 1 else sp.Matrix([[1]])) * Rd
+        coll = {}
+        for i in range(l):
+            for j in range(n):
+                e = sp.expand(Pd[i, j])
+                if e == 0:
+                    continue
+                for mono, coeff in sp.Poly(e, *Dv).terms():
+                    if not coeff.is_Rational:
+                        raise sp.PolynomialError("not rational")
+                    coll.setdefault(mono, sp.zeros(l, n))[i, j] += coeff
+    except (sp.PolynomialError, sp.GeneratorsNeeded, ValueError):
+        coll = None
+    if coll is not None and len(coll) <= 64:
+        out = []
+        for mono, T in sorted(coll.items()):
+            num = sp.Mul(*[d ** k for d, k in zip(dev_expr, mono)])
+            out.append((f"delta^{mono}/det A0", num / det, T))
+        return out
+    R = (Nq - A0q * Cq).applyfunc(sp.expand)
+    P = (adj * R).applyfunc(sp.expand)
+    out = []
+    for i in range(l):
+        for j in range(n):
+            if P[i, j] != 0:
+                T = sp.zeros(l, n)
+                T[i, j] = 1
+                out.append((f"t[{i},{j}]", P[i, j] / det, T))
+    return out
+
+
+class DecreaseExpansion:
+    """(5.18b) as  M(rho) = M_c + sum_k g_k(rho) M_k  with constant symmetric interval matrices
+    M_k and scalar functions g_k of rho (see :func:`_decrease`).
+
+    Top rows of A_hat:  T(rho) = A0^-1 N(rho), N = [A_1 .. A_ndy B_1 .. B_ndu].  With a float
+    matrix C (the value at the box centre, read as an exact binary rational matrix)
+
+        T = C + A0^-1 (N - A0 C) = C + adj(A0) (N - A0 C) / det(A0)
+
+    exactly; the entries t_ij(rho) = [adj(A0) (N - A0 C)]_ij / det(A0) are sympy expressions
+    expanded in exact rational arithmetic (the model's floats as their binary values).
+    N - A0 C vanishes at the centre, so the t_ij carry only the genuine rho-dependence of the
+    one-step matrix (small), not the large A0(rho) of the row-scaled form.  With
+    B_hat X(rho) = sum_b x_b(rho) B_hat X_b, the one-step matrix times Y is exactly
+
+        Phi(rho) Y = G_c + sum_ij t_ij(rho) E_ij Y + sum_b x_b(rho) B_hat X_b,   G_c = [C; shift] Y
+
+    (E_ij the unit matrix of top-row entry (i, j)), so g_k runs over the t_ij and the x_b, and
+    every congruence W G_k W' (a rank-one W e_i (e_j' Y W') for the t_ij: no entrywise smearing
+    of a dense W over interval radii) is a constant interval matrix computed once.  A zero
+    det A0 somewhere in a cell makes the enclosure of 1/det unbounded: the cell stays open (so a
+    proven cell also proves A0 invertible on it)."""
+
+    def __init__(self, model, ing, centre):
+        l, n = model.l, model.n
+        self.l, self.n = l, n
+        A0 = model.A0_expr if model.A0_expr is not None else sp.eye(l)
+        N = sp.Matrix.hstack(*model.A_exprs, *model.B_exprs)
+        if N.shape != (l, n):
+            raise Unsupported("[A_1 .. B_ndu] does not match the latent state")
+        A0q = sp.Matrix(A0).applyfunc(_exact)
+        Nq = N.applyfunc(_exact)
+        Cf = np.array(model.AB(centre)[0][:l], float)     # ~ A0^-1 N at the centre (any float C is exact)
+        if not np.all(np.isfinite(Cf)):
+            raise Unsupported("A0 is singular at the centre of the box")
+        Cq = sp.Matrix(l, n, [sp.Rational(float(v)) for v in Cf.ravel()])
+        terms = _shifted_expansion(A0q, Nq, Cq, list(model.rho_symbols), centre)
+        Ah, Bh = model.AB(centre)
+        self.shift = Ah[l:]                      # the constant rows of A_hat (0/1 by construction)
+        self.Bh = Bh
+        Y = ing["Y"]
+        Yi = (Y, np.zeros_like(Y))
+        try:
+            W = np.linalg.inv(np.linalg.cholesky(Y))   # any nonsingular float matrix: W Y W' ~ I
+        except np.linalg.LinAlgError:
+            W = _scaling(Y)
+        if not np.all(np.isfinite(W)):
+            W = _scaling(Y)
+        self.W = W
+        Wi, Wti = (W, np.zeros_like(W)), (W.T, np.zeros_like(W))
+        cong = lambda G: i_matmul(i_matmul(Wi, G), Wti)  # noqa: E731
+        Cy, Cu = selectors(model)
+        z = lambda M: (M, np.zeros_like(M))  # noqa: E731
+        Qx = i_add(i_matmul(i_matmul(z(Cy.T), z(np.asarray(model.Q, float))), z(Cy)),
+                   i_matmul(i_matmul(z(Cu.T), z(np.asarray(model.R, float))), z(Cu)))
+        top = cong(i_sub(Yi, i_matmul(i_matmul(Yi, Qx), Yi)))
+        Gc = cong(i_matmul(z(np.vstack([Cf, self.shift])), Yi))
+        self.Mc = self._sym_block(top, Gc, cong(Yi))
+        self.Mk, exprs, self.labels = [], [], []
+        zn = np.zeros((n - l, n))
+        for label, g, Tq in terms:
+            Tm, Tr = _iv(Tq)
+            self.Mk.append(self._sym_block(None, cong(i_matmul((np.vstack([Tm, zn]), np.vstack([Tr, zn])), Yi)), None))
+            exprs.append(g)
+            self.labels.append(label)
+        for b, Cb in zip(ing["X_basis"].exprs, ing["X_coeffs"]):
+            if not np.any(Cb):
+                continue
+            self.Mk.append(self._sym_block(None, cong(i_matmul(z(Bh), z(Cb))), None))
+            exprs.append(b)
+            self.labels.append(f"x[{b}]")
+        self.exprs = exprs
+        self.f = _Jets(exprs, model.rho_symbols)
+        self.C = Cf
+
+    def _sym_block(self, top, G, H):
+        """[[top, G'], [G, H]] as an interval matrix (None: zero blocks)."""
+        n = self.n
+        z = np.zeros((n, n))
+        tm, tr = top if top is not None else (z, z)
+        hm, hr = H if H is not None else (z, z)
+        gm, gr = G
+        m = np.block([[tm, gm.T], [gm, hm]])
+        r = np.block([[tr, gr.T], [gr, hr]])
+        return m, r
+
+    def __call__(self, rho):
+        out = Jet.constant(*self.Mc)
+        for g, (Mm, Mr) in zip(self.f(rho), self.Mk):
+            out = out + g * Jet.constant(Mm, Mr)
+        return out
 
 
 class _IOEval:
@@ -114,34 +298,23 @@ class _IOEval:
     def X(self):
         return self.get("X", lambda: self.p.fX(self.rho))
 
-    def T_top(self):
-        """C_0 A0(rho) (l x l) and C_0 [A_1 .. B_ndu](rho) (l x n)."""
-        p = self.p
-        return self.get("T", lambda: (Jet.constant(p.C0) @ p.fA0(self.rho), Jet.constant(p.C0) @ p.fAB(self.rho)))
-
 
 def _decrease(ev):
-    p = ev.p
-    n, l = p.n, p.l
-    T0, Atop = ev.T_top()
-    Yj, Sj = Jet.constant(p.Y), Jet.constant(p.S)
-    S2 = Jet.constant(p.S2)
-    # T (A_hat Y + B_hat X): top rows C0 [A B] Y (+ T B_hat X, B_hat has no top rows), then the shift
-    X = ev.X()
-    BX = Jet.constant(p.Bh) @ X                                      # (n, n): rows of u(k-1)
-    top_rows = Atop @ Yj + BX[0:l, :]
-    rest = Jet.constant(p.shift) @ Yj + BX[l:n, :]
-    G = block([[top_rows], [rest]])
-    # T Y T' with T = diag(T0, I)
-    Tm = block([[T0, Jet.constant(np.zeros((l, n - l)))], [Jet.constant(np.zeros((n - l, l))), eye(n - l)]])
-    H = S2 @ Tm @ Yj @ Tm.T @ S2.T
-    Gs = S2 @ G @ Sj.T
-    extra = [b for b in (p.LQ, p.LR) if b is not None]
-    k = len(extra)
-    rows = [[p.top, Gs.T] + [b.T for b in extra], [Gs, H] + [None] * k]
-    for i, b in enumerate(extra):
-        rows.append([b, None] + [eye(b.shape[0]) if j == i else None for j in range(k)])
-    return block(rows)
+    """(5.18b) in the form  D [[Y - Y Q_x Y, (Phi Y)'], [Phi Y, Y]] D' > 0,  D = diag(W, W),
+    Q_x = C_y'Q C_y + C_u'R C_u, Phi Y = A_hat Y + B_hat X(rho) (no Y^-1 appears).
+
+    Soundness.  For any float W (here ~ chol(Y)^-1) the matrix above positive definite forces D
+    nonsingular (else D M D' would be singular), so M = [[Y - Y Q_x Y, Y Phi'], [Phi Y, Y]] > 0;
+    its Schur complement in the (2,2) block gives Y > 0 and Y - Y Q_x Y - Y Phi' Y^-1 Phi Y > 0,
+    i.e. (congruence with P = Y^-1) P - Phi'P Phi - C_y'QC_y - C_u'RC_u > 0: the decrease of
+    (5.18b) with the full stage cost, which is what the grid verifier checks pointwise.
+    The matrix is affine in Phi Y = G_c + sum_k g_k(rho) G_k (:class:`DecreaseExpansion`), so
+    D M D' = M_c + sum_k g_k(rho) M_k with the congruences M_k = D [[0, G_k'], [G_k, 0]] D'
+    computed once as interval matrices; on a cell only the scalar jets of the g_k vary, and the
+    cell bound of lpvcert.verify.proof (mean-value form, vertices, Weyl) sees radii
+    sum_k |g_k - g_k(c) - grad g_k(c) dz| |M_k|: the dense congruence by W is never applied to an
+    interval matrix of width O(cell)."""
+    return ev.p.dec(ev.rho)
 
 
 def _positivity_Y(ev):
@@ -207,8 +380,8 @@ def conditions(p):
     conds.append(Condition("positivity", "Y", "rho", _positivity_Y, "lambda_min(S Y S') > 0"))
     conds.append(Condition("positivity", "alpha", "rho", _alpha, "alpha > 0"))
     conds.append(Condition("decrease", "", "rho", _decrease,
-                           "diag(S,S2,I,I)[[Y+YCy'EqCyY+YCu'ErCuY,*,*,*],[T(A_hat Y+B_hat X),TYT',*,*],[LqCyY,0,I,*],"
-                           "[LrCuY,0,0,I]]diag(S,S2,I,I)' > 0 (5.18b)"))
+                           "diag(W,W)[[Y - Y Qx Y, (A_hat Y + B_hat X)'], [A_hat Y + B_hat X, Y]]diag(W,W)' > 0, "
+                           "W ~ chol(Y)^-1, Qx = Cy'Q Cy + Cu'R Cu (5.18b)"))
     ubar, rhobar, notes = _rooms(p, model)
     p.ubar, p.rhobar = ubar, rhobar
     for i in range(p.m):
