@@ -174,3 +174,63 @@ def test_adip_torque_bias_full_plant_offset_free_with_the_disturbance_model_offs
     assert not run0["offset_free"]["enabled"]
     assert abs(X0[-1, 0] - X0[-2, 0]) < 1e-7                         # settled ...
     assert abs(X0[-1, 0] - R_SET[0]) > 5e-3                           # ... with an offset in theta1
+
+
+@pytest.mark.slow
+def test_adip_sensor_offset_needs_the_second_disturbance(verified):
+    """Section 3.5.2, Figures 3.10/3.11: torque bias 0.05 N m and a 0.01 rad offset of the measured
+    pendulum angle.  With the two disturbances of examples/adip_offset_free.toml the true angles reach
+    the set point (d_hat = the two biases); with the input disturbance alone theta1 keeps an offset."""
+    m = load_model(EXAMPLE)
+    ctrl = OffsetFreeController(m, 20, certificate=verified, iterations=2, backend="numpy")
+    run = simulate_offset_free(ctrl, np.zeros(4), 350, R_SET, output_bias=[0.0, 0.01])
+    X = np.asarray(run["x"])
+    assert np.abs(X[-1, :2] - R_SET).max() < 1e-6
+    np.testing.assert_allclose(run["offset_free"]["d_hat"][-1], [BIAS, 0.01], atol=1e-7)
+    assert not any(run["flags"]) and all(run["offset_free"]["offset_ok"])
+    one = OffsetFreeController(_one_disturbance(), 20, certificate=verified, iterations=2, backend="numpy")
+    run1 = simulate_offset_free(one, np.zeros(4), 300, R_SET, output_bias=[0.0, 0.01])
+    X1 = np.asarray(run1["x"])
+    assert np.abs(X1[-1] - X1[-2]).max() < 1e-6 and abs(X1[-1, 0] - R_SET[0]) > 0.1
+
+
+# ------------------------------------------------------------------------------ refusals and flags
+def test_refusals(verified, tmp_path):
+    m = load_model(EXAMPLE)
+    with pytest.raises(OffsetFreeError, match="no \\[disturbance\\] table"):
+        OffsetFreeController(load_model(ROOT / "examples" / "adip.toml"), 10, backend="numpy")
+    with pytest.raises(OffsetFreeError, match="takes a VerifiedCertificate"):
+        OffsetFreeController(m, 10, certificate=verified.certificate.to_dict(), backend="numpy")
+    s = _spec()
+    s["cost"]["R"] = [[1000.0]]                      # another model: the certificate is not for it
+    with pytest.raises(OffsetFreeError, match="the certificate is for model 'adip'"):
+        OffsetFreeController(model_from_dict(s), 10, certificate=verified, backend="numpy")
+
+
+def test_a_target_on_the_input_bound_is_flagged_not_certified(verified):
+    """u_s on its bound leaves no room for the terminal controller (gamma = 0): the step says so."""
+    m = _one_disturbance()
+    ctrl = OffsetFreeController(m, 10, certificate=verified, backend="numpy")
+    ctrl.reset(np.zeros(4), d_hat0=[0.3])           # believes in a 0.3 N m disturbance
+    res = ctrl.step([0.0, 0.0], [1.0, 0.0])          # theta1 = 1 rad would need |u_s| > 0.5
+    assert res.target_ok is False and "target not certified" in res.flag and "gamma" in res.flag
+    assert -0.5 - 1e-12 <= res.u[0] <= 0.5 + 1e-12 and res.u_s[0] == pytest.approx(-0.5, abs=1e-9)
+
+
+# ------------------------------------------------------------------------------ command line
+def test_cli_runs_a_model_with_a_disturbance_table_offset_free(tmp_path, capsys):
+    import json
+
+    from lpvcert.cli import main
+    out = tmp_path / "run.json"
+    rc = main(["simulate", str(EXAMPLE), "--x0", "0", "0", "0", "0", "--reference", "0.2", "0", "--steps", "120",
+               "--kernel", "numpy", "--out", str(out), "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert res["status"]["certified"] is False and res["status"]["disturbances"] == ["d_tau", "d_pendulum"]
+    assert abs(res["d_hat"][0] - BIAS) < 5e-3 and res["summary"]["inputs_within_bounds"]
+    run = json.loads(out.read_text())
+    assert run["offset_free"]["input_bias"] == [BIAS] and len(run["u"]) == 120
+    rc = main(["simulate", str(ROOT / "examples" / "adip.toml"), "--disturbance-model", "--x0", "0", "0", "0", "0"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "disturbance: the model has no [disturbance] table" in err and "\n" not in err

@@ -59,6 +59,9 @@ def add_parser(sub):
     p.add_argument("--csv", default=None, help="also write one CSV row per step")
     p.add_argument("--strict", action="store_true",
                    help="exit 1 when the run is not green (the line names the monitors that failed)")
+    p.add_argument("--disturbance-model", nargs="?", const=True, default=None, metavar="MODEL.toml",
+                   help="offset-free tracking (Section 3.3) with the model's [disturbance] table (a model file "
+                        "with one runs so automatically); with a certificate: the model file with the table")
     p.add_argument("--json", action="store_true", help="print a machine-readable summary")
     return p
 
@@ -169,6 +172,9 @@ def run(args):
     for out, what in ((args.out, "run file"), (args.csv, "CSV file")):
         if out is not None:
             check_output(out, [args.source] + _reference_files(args), what)
+    from .offset_free import run_offset_free, wants_offset_free
+    if wants_offset_free(args):                  # [disturbance]: lpvcert.runtime.offset_free
+        return run_offset_free(args)
     ctrl, refused = _build_controller(args)
     if ctrl is None and not refused:             # a state-space model file
         ctrl, refused = _build_ss_model(args)

@@ -214,7 +214,15 @@ class OffsetFreeController:
                                    terminal_constraint=terminal_constraint, backend=backend)
             self.certificate = certificate_info(self.verified)
         else:
-            self.ctrl = Controller.uncertified(self.aug, horizon, iterations=iterations, tol=tol, backend=backend)
+            # terminal weight without terminal set: the model's cost P, else the LQR Riccati solution at the
+            # centre of P (the pragmatic terminal cost of the end of Section 3.3), on x only
+            Pa = None
+            if model.P_cost is None:
+                from .target import lqr_terminal
+                Pa = np.zeros((n + nd, n + nd))
+                Pa[:n, :n] = lqr_terminal(model).at(None)["P"]
+            self.ctrl = Controller.uncertified(self.aug, horizon, iterations=iterations, tol=tol, backend=backend,
+                                               P=Pa)
             self.certificate = None
         self.kernel = self.ctrl.kernel
         self.xbox = admissible_state_box(model)
@@ -424,6 +432,8 @@ def simulate_offset_free(ctrl, x0, steps, reference, *, plant=None, input_bias=N
     ``[disturbance.simulation]`` (or the arguments): u_plant = u + input_bias,
     y = C x + output_bias (+ noise).  ``reference``: r (p,) or a callable k -> r.  Returns a run
     dict (schema lpvcert.run/1 with an ``offset_free`` section)."""
+    import time
+
     from .closedloop import MONITORS, RUN_SCHEMA, summarize
     from .target import steady_state
 
@@ -446,7 +456,7 @@ def simulate_offset_free(ctrl, x0, steps, reference, *, plant=None, input_bias=N
         ctrl.reset(x if x_hat0 is None else x_hat0)
     else:
         ctrl.reset()
-    X, U, Y, flags = [x.copy()], [], [], []
+    X, U, Y, flags, wall, cpu = [x.copy()], [], [], [], [], []
     monitors = [k for k in MONITORS if k != "kkt_residual"]      # the KKT residual: lpvcert.runtime.kkt on demand
     mon = {k: [] for k in monitors}
     extra = {k: [] for k in ("x_hat", "d_hat", "x_s", "u_s", "gamma", "target_ok", "offset", "offset_ok",
@@ -457,6 +467,7 @@ def simulate_offset_free(ctrl, x0, steps, reference, *, plant=None, input_bias=N
         y = model.C(model.schedule(x, np.zeros(m))) @ x if model.C_expr is not None else x.copy()
         y = y + yb + (noise_std * rng.standard_normal(len(y)) if noise_std else 0.0)
         Y.append(y.tolist())
+        c0, w0 = time.thread_time(), time.perf_counter()
         if offset_free:
             res = ctrl.step(y, r)
             for key in ("x_hat", "d_hat", "x_s", "u_s"):
@@ -473,6 +484,8 @@ def simulate_offset_free(ctrl, x0, steps, reference, *, plant=None, input_bias=N
             res = inner = ctrl.step(x, xs, us)
             extra["x_s"].append(xs.tolist())
             extra["u_s"].append(us.tolist())
+        wall.append(time.perf_counter() - w0)
+        cpu.append(time.thread_time() - c0)           # the whole step: estimator, target, qLMPC
         for key in monitors:
             mon[key].append(getattr(inner, key))
         flags.append(res.flag)
@@ -493,6 +506,7 @@ def simulate_offset_free(ctrl, x0, steps, reference, *, plant=None, input_bias=N
         "kernel": st["kernel"], "plant": "nonlinear" if use_nl else "qlpv",
         "states": list(model.states), "inputs": list(model.inputs),
         "t": [k * Ts for k in range(K)], "x": [v.tolist() for v in X], "u": U, "y": Y,
+        "step_time_s": wall, "step_cpu_s": cpu,
         "monitors": mon, "flags": flags,
         "summary": summarize(mon, flags, U, np.asarray(model.input_bounds, float)),
         "offset_free": {"enabled": offset_free, "disturbances": list(dist.names) if (dist and offset_free) else [],
