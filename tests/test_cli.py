@@ -137,3 +137,20 @@ def test_verify_with_proof(cert32, capsys):
     rep = json.loads(capsys.readouterr().out)["report"]
     assert rep["status"] == "proven" and rep["proof"]["open"] == 0
     assert rep["proof"]["worst_bound"] > 0
+
+
+def test_verify_against_an_edited_model(tmp_path, capsys):
+    """`verify CERT --model EDITED.toml`: do the certificate's ingredients hold for the edit?"""
+    cert = str(EX.parent / "certificates" / "example_3_2.corollary-3.1.json")
+    heavy = tmp_path / "heavy.toml"
+    heavy.write_text(BASE.replace("R = [[0.001]]", "R = [[10.0]]"))      # (3.16b) cannot hold any more
+    light = tmp_path / "light.toml"
+    light.write_text(BASE.replace("R = [[0.001]]", "R = [[0.0005]]"))    # a lighter input weight: still holds
+    assert main(["verify", cert, "--model", str(heavy), "--json", "--quiet"]) == 1
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["applies_to"] == "an edited model" and "decrease" in rep["failed"]
+    assert main(["verify", cert, "--model", str(light), "--json", "--quiet"]) == 0
+    assert json.loads(capsys.readouterr().out)["status"] == "proven"
+    assert main(["verify", cert, "--model", str(EX / "adip.toml"), "--quiet"]) == 2
+    before = heavy.read_bytes()
+    assert heavy.read_bytes() == before
