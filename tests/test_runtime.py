@@ -397,3 +397,132 @@ def test_step_result_fields(ex32):
     assert r1.U.shape == (6, 1) and r1.X.shape == (6, 2) and r1.rho.shape == (6, ex32.n_rho)
     assert r0.U is not r1.U and not np.shares_memory(r0.U, r1.U)       # results are snapshots
     assert "cost=" in repr(r1)
+
+
+# ---------------------------------------------------------------- the lean numpy engine
+@settings(max_examples=30, deadline=None)
+@given(N=st.integers(1, 17), n=st.integers(1, 4), m=st.integers(1, 2), seed=st.integers(0, 10_000),
+       track=st.booleans())
+def test_condenser_equals_condense_and_qp_matrices(N, n, m, seed, track):
+    """The lean build (lag doubling with the free response as an extra column, one gather,
+    K = S'S with square roots of a semidefinite Q) gives the reference H, g, c, Phi x0, Gamma
+    and predictions to rounding."""
+    rng = np.random.default_rng(seed)
+    A = np.eye(n) + 0.3 * rng.normal(size=(N, n, n))
+    B = rng.normal(size=(N, n, m))
+    x0 = rng.normal(size=n)
+    Q = np.diag(rng.uniform(0.0, 3.0, n))
+    Q[0, 0] = 0.0                                            # semidefinite
+    R = np.eye(m) * rng.uniform(0.5, 2.0)
+    Pm = rng.normal(size=(n, n))
+    P = Pm @ Pm.T + np.eye(n)
+    xs, us = (rng.normal(size=n), rng.normal(size=m)) if track else (np.zeros(n), np.zeros(m))
+    Phi, Gam = pred.condense(A, B)
+    H, g, c, free = pred.qp_matrices(Phi, Gam, x0, Q, R, P, xs, us)
+    cd = pred.Condenser(N, n, m)
+    fr = np.empty((N, n))
+    K = cd.build(A, B, x0, xs, Q, P, fr)
+    H2 = 2.0 * K[1:, 1:] + pred.block_diag_R(R, N)
+    g2 = 2.0 * K[1:, 0] - 2.0 * np.tile(R @ us, N)
+    x0d = x0 - xs
+    c2 = x0d @ Q @ x0d + K[0, 0] + N * (us @ R @ us)
+    scale = max(1.0, float(np.abs(H).max()))
+    assert np.abs(H2 - H).max() <= 1e-12 * scale and np.array_equal(H2, H2.T)
+    assert np.abs(g2 - g).max() <= 1e-12 * scale
+    assert abs(c2 - c) <= 1e-12 * max(1.0, abs(c), scale)
+    assert np.abs(fr - free).max() <= 1e-12 * max(1.0, float(np.abs(free).max()))
+    assert np.abs(cd.gamma(np.empty_like(Gam)) - Gam).max() <= 1e-12 * max(1.0, float(np.abs(Gam).max()))
+    U = rng.normal(size=N * m)
+    X = cd.predict(U, xs, np.empty((N, n)))
+    assert np.allclose(X, _rollout(A, B, x0, U.reshape(N, m)), rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.parametrize("path", [ADIP, EX32, "examples/example_7_4.toml"])
+def test_lean_kernel_evaluations_equal_the_model_layer(path):
+    model = load_model(path)
+    k = NumpyKernel(model)
+    assert k.exact and k.lean_ok
+    rng = np.random.default_rng(7)
+    box = np.asarray(model.parameter_set, float).reshape(-1, 2)
+    rho = rng.uniform(box[:, 0], box[:, 1], size=(41, model.n_rho))
+    A0, B0 = model.AB(rho)
+    A, B = np.empty_like(A0), np.empty_like(B0)
+    k.AB_into(rho, A, B)
+    assert np.abs(A - A0).max() <= 1e-12 * max(1.0, float(np.abs(A0).max()))
+    assert np.abs(B - B0).max() <= 1e-12 * max(1.0, float(np.abs(B0).max()))
+    A1, B1 = k.AB1(rho[3])
+    assert np.allclose(A1, A0[3], rtol=1e-12, atol=1e-14) and np.allclose(B1, B0[3], rtol=1e-12, atol=1e-14)
+    x, u = rng.normal(size=(5, model.n)), rng.normal(size=(5, model.m))
+    r0 = model.schedule(x, u)
+    assert np.allclose(k.schedule_into(x, u, np.empty((5, model.n_rho))), r0, rtol=1e-13, atol=1e-15)
+    assert np.allclose(k.schedule1(x[2], u[2], np.empty(model.n_rho)), r0[2], rtol=1e-13, atol=1e-15)
+
+
+def test_daqp_model_path_equals_daqp_solve():
+    """The persistent daqp.Model (box-only QPs) returns what a fresh daqp.solve returns, over a
+    sequence of changing QPs with warm starts."""
+    daqp = pytest.importorskip("daqp")
+    from lpvcert.runtime.qp import BoxQP
+    rng = np.random.default_rng(11)
+    nv = 20
+    lb, ub = -np.full(nv, 0.3), np.full(nv, 0.3)
+    box = BoxQP(nv, lb, ub)
+    act = np.zeros(nv, np.int64)
+    for _ in range(30):
+        M = rng.normal(size=(nv, nv))
+        H = M @ M.T + 0.5 * np.eye(nv)
+        g = 3.0 * rng.normal(size=nv)
+        U, status = box.solve(H, g, warm=act)
+        assert status == "optimal"
+        U0, _, flag, _ = daqp.solve(H.copy(), g.copy(), np.zeros((0, nv)), ub.copy(), lb.copy(), np.zeros(nv, np.int32))
+        assert flag == 1 and np.allclose(U, U0, atol=1e-9)
+        act = np.where(U >= ub - 1e-9, 1, np.where(U <= lb + 1e-9, -1, 0))
+
+
+@pytest.mark.parametrize("iterations,terminal_constraint", [(1, False), (2, True)])
+def test_lean_numpy_engine_reproduces_the_reference_path(iterations, terminal_constraint):
+    """The lean numpy engine against the reference path (condense + qp_matrices, vectorized
+    one-point evaluations) on the ADIP closed loop with the certified ellipsoid, active at
+    first.  The QP data of the first step (one iteration: the same scheduling) agree to 1e-12
+    (relative); the ADIP's H has
+    cond ~ 1.6e8 (R = 2000 against Q(2,2) = 1000 over 40 steps), so a rounding-level change
+    of H moves the QP solution by ~1e-8: inputs agree to 1e-7, predictions (40 steps of an
+    unstable plant) to 1e-6.  The lean
+    engine's cost is summed along the prediction and equals pred.cost to 1e-9 (relative); the
+    reference's 1/2 U'HU + g'U + c cancels (c ~ 1e6 here): it agrees to 1e-7, as do the stage
+    costs (R u^2 with u to 1e-9); the compiled engine agrees with both."""
+    from lpvcert.runtime import load_verified
+    v = load_verified("certificates/adip.corollary-3.1.constant.json", prove=False)
+    opts = dict(iterations=iterations, terminal_constraint=terminal_constraint)
+    lean = Controller.from_certificate(v, horizon=40, backend="numpy", **opts)
+    ref = Controller.from_certificate(v, horizon=40, backend="numpy", **opts)
+    ref.engine.lean = False
+    ctrls = [lean, ref] + ([Controller.from_certificate(v, horizon=40, backend="numba", **opts)]
+                           if numba_available() else [])
+    model = lean.model
+    x = np.array([0.7, 0.0, 0.0, 0.0])                      # the ellipsoid active for the first steps
+    active = 0
+    for k in range(40):
+        rs = [c.step(x) for c in ctrls]
+        a, b = rs[0], rs[1]
+        if k == 0 and iterations == 1:          # the same scheduling: the same QP data
+            scale = float(np.abs(ref.ws.H).max())
+            assert np.abs(lean.ws.H - ref.ws.H).max() <= 1e-12 * scale
+            assert np.abs(lean.ws.g - ref.ws.g).max() <= 1e-12 * scale
+            assert np.abs(lean.ws.GN - ref.ws.GN).max() <= 1e-12 * float(np.abs(ref.ws.GN).max())
+        assert not a.flag and not b.flag
+        assert np.abs(a.u - b.u).max() <= 1e-7 and np.abs(a.U - b.U).max() <= 1e-7, k
+        assert np.abs(a.X - b.X).max() <= 1e-6 and np.abs(a.rho_N - b.rho_N).max() <= 1e-6   # 40 unstable steps
+        P = lean.ws.P
+        Jr = pred.cost(x, a.X, a.U, model.Q, model.R, P)
+        assert abs(a.cost - Jr) <= 1e-9 * max(1.0, Jr)
+        assert abs(a.cost - b.cost) <= 1e-7 * max(1.0, abs(b.cost))
+        assert abs(a.stage_cost - b.stage_cost) <= 1e-7 * max(1.0, b.stage_cost)      # R u^2, u to 1e-9
+        for key in ("iterations", "terminal_ok", "rho_in_P", "terminal_active", "cost_decrease_ok", "candidate_ok"):
+            assert getattr(a, key) == getattr(b, key), (k, key)
+        if len(rs) > 2:
+            assert np.abs(rs[2].u - a.u).max() <= 1e-6 and abs(rs[2].cost - a.cost) <= 1e-6 * max(1.0, a.cost)
+        assert a.time_build_s > 0 and a.time_qp_s > 0
+        active += a.terminal_active
+        x = model.plant_step(x, a.u)
+    assert active >= (1 if terminal_constraint else 0)

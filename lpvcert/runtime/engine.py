@@ -15,7 +15,7 @@ the controller (lpvcert.runtime.controller) then does that and resumes it:
     FINISH   monitors: rho_N and rho_{N+1} = varrho(A(rho_N) x_N + B(rho_N) u_N, u_N) in P,
              x_N' W(rho_N) x_N <= 1, stage cost, cost decrease; the solution kept for k+1
 
-Engines: :class:`NumpyEngine` here (vectorized numpy, the QP always external: DAQP), and the
+Engines: :class:`NumpyEngine` here (lean vectorized numpy, the QP always external: DAQP), and the
 compiled one of lpvcert.runtime._numba (everything above in one call per step, with its own
 warm-started box-QP solver; the external QP only when that fails or state constraints exist).
 Both read and write the same workspace, so the Python parts (external QP, SOC, safety
@@ -131,8 +131,15 @@ def in_box(v, box, tol=1e-9):
 
 
 class NumpyEngine:
-    """The pure-numpy path: A(rho), B(rho) by the vectorized model kernel, condensing by
-    doubling (lpvcert.runtime.prediction), the QP always external (DAQP via the controller)."""
+    """The pure-numpy path, lean: every array of a step preallocated (here, in the workspace and
+    in a :class:`lpvcert.runtime.prediction.Condenser`), A(rho_i), B(rho_i) for all i in one
+    vectorized evaluation (``kernel.AB_into``), Phi x0 and Gamma by the lag doubling of the
+    Condenser (one batched matmul per level, no Python loop over the horizon), H, g and c from
+    one product K = S'S, the box QP by DAQP (its Model API, warm-started from the shifted
+    active set; in the controller), the one-point evaluations of the monitors in Python floats
+    (``kernel.AB1``, ``kernel.schedule1``).  A kernel whose lean evaluations did not reproduce
+    the model layer (``kernel.lean_ok`` False) runs the reference path of
+    :mod:`lpvcert.runtime.prediction` (``condense`` + ``qp_matrices``) instead."""
 
     name = "numpy"
 
@@ -143,11 +150,31 @@ class NumpyEngine:
         N, n, m = ws.N, ws.n, ws.m
         self._Xall = np.zeros((N + 1, n))
         self._Uall = np.zeros((N + 1, m))
+        self.lean = bool(getattr(kernel, "lean_ok", False))
+        self.need_gamma = True                  # ws.Gam for state-constraint rows (the controller says)
+        self.cond = pred.Condenser(N, n, m) if self.lean else None
+        self._Xn = np.zeros((N, n))
+        self._dX = np.zeros((N, n))
+        self._Hu = np.zeros(N * m)
+        self._Rus2 = np.zeros(N * m)
+        self._code = np.zeros(1)
+        self._weights_set = False
+        self._D = np.zeros((N, n))
+        self._Y = np.zeros((N, n))
+        self._E = np.zeros((N, m))
+        self._ER = np.zeros((N, m))
+        self._x0cost = 0.0
 
     def fast(self, x):
-        """A step from START at x: the snapshot array (its last entry the code)."""
+        """A step from START at x: the snapshot array (its last entry the code); a step that
+        needs the controller (the external QP) returns only the code (the controller takes the
+        snapshot when the step is done)."""
         self.ws.x[:] = x
-        return self.ws.snapshot(self.run(START))
+        code = self.run(START)
+        if code == DONE:
+            return self.ws.snapshot(code)
+        self._code[0] = code
+        return self._code
 
     def run(self, entry):
         ws = self.ws
@@ -199,8 +226,11 @@ class NumpyEngine:
             ws.U[N - 1] = ws.uNp
             ws.X[:N - 1] = ws.Xp[1:]
             ws.X[N - 1] = ws.xN1p
-            u = ws.us + (ws.Fc @ (ws.xN1p - ws.xs) if iv[IV_HAS_F] else 0.0)
-            ws.uN[:] = np.minimum(np.maximum(u, ws.ulo), ws.uhi)
+            if iv[IV_HAS_F]:
+                u = ws.us + ws.Fc @ (ws.xN1p - ws.xs)
+                np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
+            else:
+                np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi, out=ws.uN)
         else:
             sc[SC_MISMATCH] = np.nan
             u0 = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
@@ -219,10 +249,61 @@ class NumpyEngine:
         self._Xall[1:] = ws.X
         self._Uall[:-1] = ws.U
         self._Uall[-1] = ws.uN
-        ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
+        if self.lean:
+            self.kernel.schedule_into(self._Xall, self._Uall, ws.rho)
+        else:
+            ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
         ws.sc[SC_BUILD] += thread_time() - t0
 
     def build(self):
+        if not self.lean:
+            return self._build_reference()
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        N, m = ws.N, ws.m
+        t0 = thread_time()
+        cd = self.cond
+        self.kernel.AB_into(ws.rho[:N], ws.A, ws.B)
+        if not (self._weights_set and iv[IV_CONST_TERM]):
+            cd.weights(ws.Q, ws.P)
+            self._weights_set = True
+        K = cd.build(ws.A, ws.B, ws.x, ws.xs, ws.Q, ws.P, ws.free)
+        H, g = ws.H, ws.g
+        np.multiply(K[1:, 1:], 2.0, out=H)
+        H += self._Rhat2()
+        np.multiply(K[1:, 0], 2.0, out=g)
+        x0d = ws.x - ws.xs
+        c = float(x0d @ ws.Q @ x0d) + float(K[0, 0])
+        if ws.us.any():
+            Ru = ws.R @ ws.us
+            self._Rus2.reshape(N, m)[:] = 2.0 * Ru
+            g -= self._Rus2
+            c += float(N * (ws.us @ Ru))
+        sc[SC_C] = c
+        ws.GN[:] = cd.Zterm[:, 1:]
+        if self.need_gamma:
+            cd.gamma(ws.Gam)
+        self._x0cost = float(x0d @ ws.Q @ x0d)
+        if iv[IV_IT] == 0 and iv[IV_HAVE_PREV]:                # the candidate's cost, along its prediction
+            sc[SC_JC] = self._cost(cd.predict(ws.Uc.ravel(), ws.xs, self._Xn), ws.Uc)
+            iv[IV_HAS_JC] = 1
+        sc[SC_BUILD] += thread_time() - t0
+
+    def _cost(self, X, U):
+        """J = l(x0, u0) + ... + (x_N - xs)' P (x_N - xs) along X (N, n), U (N, m) (3.6): summed
+        along the prediction, not from 1/2 U'HU + g'U + c (which cancels: c and the quadratic
+        terms of an unstable free response are orders of magnitude above J)."""
+        ws = self.ws
+        cd = self.cond
+        D = np.subtract(X, ws.xs, out=self._D)
+        Y = np.matmul(D, cd.FQ.T, out=self._Y)
+        yN = cd.FP @ D[-1]
+        E = np.subtract(U, ws.us, out=self._E)
+        ER = np.matmul(E, ws.R, out=self._ER)
+        Ys = Y[:-1]
+        return self._x0cost + float(np.vdot(Ys, Ys)) + float(yN @ yN) + float(np.vdot(ER, E))
+
+    def _build_reference(self):
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
@@ -257,16 +338,29 @@ class NumpyEngine:
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
         Un = ws.Unew
-        if not np.isfinite(Un).all():
+        s = float(Un.sum())
+        if s - s != 0.0:                                   # nan or inf somewhere
             return False
         np.clip(Un, ws.lb, ws.ub, out=Un)                 # removes solver-tolerance excursions only
-        Xn = (ws.free.ravel() + ws.Gam @ Un).reshape(N, n)
-        sc[SC_DELTA] = float(np.max(np.abs(Xn - ws.X)))
+        if self.lean:
+            Xn = self.cond.predict(Un, ws.xs, self._Xn)
+        else:
+            Xn = (ws.free.ravel() + ws.Gam @ Un).reshape(N, n)
+        dX = np.subtract(Xn, ws.X, out=self._dX)
+        np.abs(dX, out=dX)
+        sc[SC_DELTA] = float(dX.max())
         ws.X[:] = Xn
         ws.U.ravel()[:] = Un
-        u = ws.us + (ws.F @ (ws.X[-1] - ws.xs) if iv[IV_HAS_F] else 0.0)
-        ws.uN[:] = np.minimum(np.maximum(u, ws.ulo), ws.uhi)
-        sc[SC_J] = 0.5 * Un @ (ws.H @ Un) + ws.g @ Un + sc[SC_C]
+        if iv[IV_HAS_F]:
+            u = ws.us + ws.F @ (ws.X[-1] - ws.xs)
+            np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
+        else:
+            np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi, out=ws.uN)
+        if self.lean:
+            sc[SC_J] = self._cost(ws.X, ws.U)
+        else:
+            np.matmul(ws.H, Un, out=self._Hu)
+            sc[SC_J] = 0.5 * float(Un @ self._Hu) + float(ws.g @ Un) + sc[SC_C]
         ws.active_set(Un, sc[SC_ACT_TOL])
         iv[IV_IT] += 1
         iv[IV_USED] = iv[IV_IT]
@@ -275,9 +369,62 @@ class NumpyEngine:
     def finish(self):
         ws = self.ws
         const = ws.iv[IV_CONST_TERM]
-        finish(ws, self.kernel, None if const else self.terminal_at)
+        if self.lean:
+            finish_lean(ws, self.kernel, None if const else self.terminal_at)
+        else:
+            finish(ws, self.kernel, None if const else self.terminal_at)
         if not const:
             self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
+
+
+def finish_lean(ws, kernel, terminal_at=None):
+    """:func:`finish` with the one-point evaluations in Python floats (the same numbers)."""
+    iv, sc = ws.iv, ws.sc
+    u = ws.u
+    np.minimum(np.maximum(ws.U[0], ws.ulo), ws.uhi, out=u)
+    s = float(u.sum())
+    if s - s != 0.0:                                    # cannot happen; never return NaN anyway
+        u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
+        iv[IV_BAD_U] = 1
+    xN = ws.X[-1]
+    kernel.schedule1(xN, ws.uN, ws.rhoN)
+    if terminal_at is not None:
+        terminal_at(ws.rhoN)
+    if iv[IV_HAS_W]:
+        d = xN - ws.xs
+        sc[SC_TVAL] = float(d @ ws.W @ d)
+    else:
+        sc[SC_TVAL] = np.nan
+    A, B = kernel.AB1(ws.rhoN)
+    ws.AN[:] = A
+    ws.BN[:] = B
+    np.add(A @ xN, B @ ws.uN, out=ws.xN1)
+    kernel.schedule1(ws.xN1, ws.uN, ws.rhoN1)
+    pb = ws.pbox
+    lo, hi = pb[:, 0] - 1e-9, pb[:, 1] + 1e-9
+    iv[IV_IN_P] = int(bool((ws.rhoN >= lo).all() and (ws.rhoN <= hi).all()
+                           and (ws.rhoN1 >= lo).all() and (ws.rhoN1 <= hi).all()))
+    dx = ws.x - ws.xs
+    du = u - ws.us
+    stage = float(dx @ ws.Q @ dx) + float(du @ ws.R @ du)
+    sc[SC_STAGE] = stage
+    J = sc[SC_J]
+    if iv[IV_HAVE_J]:
+        margin = sc[SC_JP] - sc[SC_STAGEP] - J
+        sc[SC_MARGIN] = margin
+        iv[IV_COST_OK] = int(margin >= -sc[SC_COST_TOL] * max(1.0, sc[SC_JP]))
+    else:
+        sc[SC_MARGIN] = np.nan
+        iv[IV_COST_OK] = -1
+    ws.Up[:] = ws.U
+    ws.Xp[:] = ws.X
+    ws.uNp[:] = ws.uN
+    ws.xN1p[:] = ws.xN1
+    ws.rN1p[:] = ws.rhoN1
+    sc[SC_JP] = J
+    sc[SC_STAGEP] = stage
+    iv[IV_HAVE_PREV] = 1
+    iv[IV_HAVE_J] = 1
 
 
 def finish(ws, kernel, terminal_at=None):

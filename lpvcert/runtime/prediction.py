@@ -125,3 +125,119 @@ def cost(x0, X, U, Q, R, P, xs=None, us=None):
     E = U if us is None else U - us
     stage = np.einsum("ki,ij,kj->", D[:-1], Q, D[:-1]) + np.einsum("ki,ij,kj->", E, R, E)
     return float(stage + D[-1] @ P @ D[-1])
+
+
+class Condenser:
+    """The condensed QP (3.5)-(3.7) of one scheduling sequence in preallocated arrays (the lean
+    path of the numpy engine; the same numbers as :func:`condense` + :func:`qp_matrices`).
+
+    Lag storage by doubling, as :func:`condense`, with each lag block widened to w = m + 1
+    columns: ``G[i, :, d w : (d+1) w] = A_i ... A_{i-d+1} [B_{i-d} | e_{i-d}]`` with e_0 = A_0 x0
+    and e_j = 0 (j > 0), so that the e-column at lag i is the free response Phi_i x0: per level
+    one batched matmul for the new lags and one for the window products
+    T_2L[i] = T_L[i] T_L[i-L] (ceil(log2 N) levels, no loop over the horizon, no Phi).  One
+    gather (a precomputed index) then writes
+
+        Z = [Phi x0 - Xs | Gamma]        rows ordered state-major: (r, i) for i < N-1, then x_N
+
+    and with F'F = Q (F'F = P(rho_N) for the x_N rows; symmetric square roots from eigh, so a
+    semidefinite Q is fine) S = blkdiag(F) Z, one product K = S' S gives Gamma' Qhat Gamma,
+    Gamma' Qhat (Phi x0 - Xs) and the constant of (3.7) at once."""
+
+    def __init__(self, N, n, m):
+        self.N, self.n, self.m = N, n, m
+        Nm = N * m
+        w = self.w = m + 1
+        self.C = C = Nm + 1
+        self.G = np.zeros((N, n, (N + 1) * w))
+        G = self.G
+        self.levels = []
+        L = 1
+        T = None                                        # T_1 = A: set per build
+        while L < N:
+            hi = min(2 * L, N)
+            Tn = np.zeros((N, n, n)) if hi < N else None
+            self.levels.append((L, hi, G[:N - L, :, :(hi - L) * w], G[L:, :, L * w:hi * w], Tn))
+            L = hi
+        self.lag0_B = G[:, :, :m]
+        self.e0 = G[0, :, m]
+        # gather index: Z[p, 0] = free, Z[p, 1 + j m + a] = Gamma[(i, r), (j, a)] (zero slot above)
+        rows = [(r, i) for r in range(n) for i in range(N - 1)] + [(r, N - 1) for r in range(n)]
+        stride_i, stride_r = n * (N + 1) * w, (N + 1) * w
+        idx = np.empty((N * n, C), np.int64)
+        zero = N * w                                    # lag N of row 0: never written
+        for p, (r, i) in enumerate(rows):
+            base = i * stride_i + r * stride_r
+            idx[p, 0] = base + i * w + m
+            for j in range(N):
+                for a in range(m):
+                    idx[p, 1 + j * m + a] = base + (i - j) * w + a if j <= i else zero + a
+        self.idx = idx
+        self.row_state = np.array([r for r, _ in rows], np.int64)
+        self.free_idx = np.array([[i * stride_i + r * stride_r + i * w + m for r in range(n)]
+                                  for i in range(N)], np.int64)
+        self.Z = np.empty((N * n, C))
+        ns = n * (N - 1)
+        self.Zst = self.Z[:ns].reshape(n, (N - 1) * C)
+        self.Zterm = self.Z[ns:]
+        self.S = np.empty((N * n, C))
+        self.Sst = self.S[:ns].reshape(n, (N - 1) * C)
+        self.Sterm = self.S[ns:]
+        self.K = np.empty((C, C))
+        self.FQ = self.FP = None
+        self._Qsrc = self._Psrc = None
+        self.xsr = np.empty(N * n)
+        self.Uaug = np.ones(C)
+        self.v = np.empty(N * n)
+
+    @staticmethod
+    def _sqrt_factor(M):
+        """F with F'F = M (symmetric, semidefinite): diag(sqrt(lambda)) V'."""
+        lam, V = np.linalg.eigh(0.5 * (M + M.T))
+        return np.ascontiguousarray(np.sqrt(np.maximum(lam, 0.0))[:, None] * V.T)
+
+    def weights(self, Q, P):
+        if self._Qsrc is None or not np.array_equal(self._Qsrc, Q):
+            self._Qsrc, self.FQ = Q.copy(), self._sqrt_factor(Q)
+        if self._Psrc is None or not np.array_equal(self._Psrc, P):
+            self._Psrc, self.FP = P.copy(), self._sqrt_factor(P)
+
+    def build(self, A, B, x0, xs, Q, P, free):
+        """Z, K for A (N, n, n), B (N, n, m) at x0 (tracking xs); ``free`` (N, n) <- Phi x0."""
+        self.lag0_B[:] = B
+        np.matmul(A[0], x0, out=self.e0)
+        T = A
+        for L, hi, src, dst, Tn in self.levels:
+            np.matmul(T[L:], src, out=dst)
+            if Tn is not None:
+                np.matmul(T[2 * L:], T[L:-L], out=Tn[2 * L:])
+                T = Tn
+        np.take(self.G, self.idx, out=self.Z)
+        np.take(self.G, self.free_idx, out=free)
+        Z0 = self.Z[:, 0]
+        np.take(xs, self.row_state, out=self.xsr)
+        Z0 -= self.xsr
+        self.weights(Q, P)
+        np.matmul(self.FQ, self.Zst, out=self.Sst)
+        np.matmul(self.FP, self.Zterm, out=self.Sterm)
+        np.matmul(self.S.T, self.S, out=self.K)
+        return self.K
+
+    def predict(self, U, xs, X):
+        """X (N, n) <- Phi x0 + Gamma U (from the last build)."""
+        N, n = self.N, self.n
+        self.Uaug[1:] = U
+        v = np.matmul(self.Z, self.Uaug, out=self.v)
+        ns = n * (N - 1)
+        np.add(v[:ns].reshape(n, N - 1).T, xs, out=X[:N - 1])
+        np.add(v[ns:], xs, out=X[N - 1])
+        return X
+
+    def gamma(self, out):
+        """Gamma (N n, N m) in the usual row order (i, r) (for state constraints)."""
+        N, n = self.N, self.n
+        ns = n * (N - 1)
+        G3 = out.reshape(N, n, -1)
+        G3[:N - 1] = self.Z[:ns, 1:].reshape(n, N - 1, N * self.m).transpose(1, 0, 2)
+        G3[N - 1] = self.Z[ns:, 1:]
+        return out

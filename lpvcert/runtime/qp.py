@@ -3,8 +3,10 @@
     min_U 1/2 U' H U + g' U   s.t.  lb <= U <= ub,   C U <= d,   ||L' (c + G U)||_2 <= r
 
 * box (and linear) constraints: DAQP, the dense dual active-set solver (warm-started from the
-  previous active set).  Arrays handed to daqp are always fresh C-contiguous copies (daqp reads
-  non-contiguous views wrongly);
+  previous active set).  Box-only QPs go through one persistent ``daqp.Model`` (set up once,
+  then ``update(H, f, sense)`` + ``solve``: no new workspace per solve), fed from the solver's
+  own C-contiguous buffers (daqp reads non-contiguous views wrongly); with linear rows
+  ``daqp.solve`` on fresh C-contiguous copies;
 * the terminal ellipsoid x_N' W x_N <= 1 (x_N = c + G U, W = L L') is a second-order cone
   constraint on U; it is solved exactly with Clarabel's native API (clarabel.DefaultSolver).
   Its radius is shrunk by a relative ``margin`` so that the solver's tolerance cannot put x_N
@@ -47,6 +49,58 @@ class BoxQP:
         self.sense = None
         self.last_iterations = 0
         self._A0 = np.zeros((0, nvar))
+        self._model = None                 # the persistent daqp.Model of box-only QPs
+        self._H = np.zeros((nvar, nvar))
+        self._f = np.zeros(nvar)
+        self._sense = np.zeros(nvar, np.int32)
+        self._smap = np.array([3, 0, 1], np.int32)     # act -1 / 0 / +1 -> daqp sense
+
+    def _solve_box(self, daqp, H, g, warm):
+        """The box-only QP on the persistent daqp.Model (no per-solve setup)."""
+        nv = self.nvar
+        np.copyto(self._H, H)
+        np.copyto(self._f, g)
+        sense = self._sense
+        if warm is not None:
+            np.take(self._smap, np.asarray(warm)[:nv] + 1, out=sense)
+        elif self.sense is not None and len(self.sense) == nv:
+            sense[:] = self.sense
+        else:
+            sense[:] = 0
+        try:
+            if self._model is None:
+                model = daqp.Model()
+                flag = model.setup(self._H, self._f, self._A0, self.ub, self.lb, sense)
+                flag = flag[0] if isinstance(flag, tuple) else flag
+                model.settings = {"primal_tol": self.primal_tol}
+                self._model = model
+            else:
+                flag = self._model.update(H=self._H, f=self._f, sense=sense)
+                flag = flag[0] if isinstance(flag, tuple) else flag
+            if flag < 0:
+                self._model = None
+                self.sense = None
+                return None, f"daqp setup failed ({flag}: H not positive definite?)"
+            U, _, flag, info = self._model.solve()
+        except Exception as exc:  # a solver crash is a failed step, never an exception online
+            self._model = None
+            self.sense = None
+            return None, f"daqp error: {exc}"
+        return self._result(U, flag, info, nv)
+
+    def _result(self, U, flag, info, nb):
+        if flag not in (1, 2):
+            self.sense = None
+            self._model = None
+            return None, {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
+                          -5: "nonconvex", -6: "overdetermined initial active set"}.get(flag, f"daqp exit {flag}")
+        lam = np.asarray(info["lam"])
+        s = np.zeros(nb, np.int32)
+        s[lam > 0] = 1
+        s[lam < 0] = 3
+        self.sense = s
+        self.last_iterations = int(info.get("iterations", 0))
+        return np.array(U, float), "optimal"
 
     def solve(self, H, g, C=None, d=None, warm=None):
         """``warm``: the active set to start from (-1 lower, 0 free, +1 upper bound, per
@@ -54,6 +108,8 @@ class BoxQP:
         daqp = _daqp()
         if not daqp:
             return solve_clarabel(H, g, self.lb, self.ub, C, d)
+        if C is None:
+            return self._solve_box(daqp, H, g, warm)
         nc = 0 if C is None else C.shape[0]
         A = self._A0 if C is None else np.ascontiguousarray(C, float)
         bu = self.lb_ub_rows(d, upper=True)
@@ -70,17 +126,7 @@ class BoxQP:
         except Exception as exc:  # a solver crash is a failed step, never an exception online
             self.sense = None
             return None, f"daqp error: {exc}"
-        if flag not in (1, 2):
-            self.sense = None
-            return None, {-1: "infeasible", -2: "cycling", -3: "unbounded", -4: "iteration limit",
-                          -5: "nonconvex", -6: "overdetermined initial active set"}.get(flag, f"daqp exit {flag}")
-        lam = np.asarray(info["lam"])
-        s = np.zeros(nb, np.int32)
-        s[lam > 0] = 1
-        s[lam < 0] = 3
-        self.sense = s
-        self.last_iterations = int(info.get("iterations", 0))
-        return np.asarray(U, float), "optimal"
+        return self._result(U, flag, info, nb)
 
     def lb_ub_rows(self, d, upper):
         b = self.ub if upper else self.lb
