@@ -324,6 +324,7 @@ class Controller:
             self._fast = self.engine.fast
         else:
             self.engine = NumpyEngine(self.kernel, self.ws, self._terminal_into)
+            self.engine.need_gamma = bool(self.constraints)      # Gamma only for state-constraint rows
             self._fast = self.engine.fast
         ws = self.ws
         self._lay = {name: (ws.offsets[name], getattr(ws, name).shape, getattr(ws, name).size)
