@@ -11,11 +11,14 @@ With K = X(rho) Y^-1, W = alpha Y and A_hat(rho) = [A0^-1 [A_1 .. A_ndy B_1 .. B
 
 positivity       S Y S' > 0; alpha > 0.
 decrease         (5.18b): P - Phi'P Phi - C_y'QC_y - C_u'RC_u > 0, Phi = A_hat + B_hat K, as
-                 [[Y + Y C_y'E_q C_y Y + Y C_u'E_r C_u Y, *, *, *], [T (A_hat Y + B_hat X), T Y T', *, *],
-                  [L_q C_y Y, 0, I, *], [L_r C_u Y, 0, 0, I]] > 0  (congruence diag(S, S_2, I, I)),
-                 T = diag(C_0 A0(rho), I): the row congruence with T removes A0^-1 (no interval
-                 inverse), C_0 = A0(centre)^-1 a float matrix; a singular T would make the
-                 matrix singular, so the proof also proves T (and A0) invertible on the cell.
+                 D [[Y - Y Q_x Y, (Phi Y)'], [Phi Y, Y]] D' > 0, D = diag(W, W), W ~ chol(Y)^-1
+                 (a float matrix), Q_x = C_y'QC_y + C_u'RC_u, Phi Y = A_hat Y + B_hat X (no Y^-1).
+                 Phi Y is expanded exactly as G_c + sum_k g_k(rho) G_k (:class:`DecreaseExpansion`:
+                 A0^-1 N = C + adj(A0) (N - A0 C) / det A0 with C the centre value, in deviations of
+                 the model's atoms from their centre values, exact rationals), so the matrix is
+                 M_c + sum_k g_k(rho) M_k with constant congruences M_k = D [[0, G_k'], [G_k, 0]] D'
+                 computed once: only scalar jets vary over a cell (a dense congruence applied to
+                 an interval matrix would smear its radii over every entry).
 input_bound      (5.18c)/(5.19a): [[ubar_i^2/alpha, X_i], [X_i', Y]] > 0  (max_x |K_i x| < ubar_i).
 parameter_bound  (5.18d)/(5.19b): rhobar_j^2 - alpha c'Y c > 0 for rho_j = c x + d (every lag).
 past_input_bound (5.18e)/(5.19c): ubar_i^2 - alpha Y_jj > 0 for every past input and lag.
