@@ -1,28 +1,33 @@
-"""Per-step time of ADIP qLMPC (N = 40) against nonlinear MPC of the same problem with CasADi.
+"""Per-step time of ADIP qLMPC (N = 40) against a plain numpy qLMPC and nonlinear MPC with CasADi.
 
     python benchmarks/runtime_adip.py [--steps K] [--cert certificates/adip.corollary-3.1.constant.json]
-                                      [--x0 0.3 0 0 0] [--plant compiled|python] [--json OUT.json]
+                                      [--plant compiled|python] [--json OUT.json]
 
-Controllers (each in closed loop with the full ADIP equations of motion, same x0, same K):
-  qLMPC exact-ellipsoid  certified terminal set (SOC, exact), 2 iterations      (numpy, numba engines)
-  qLMPC no-terminal      terminal cost only, 1 iteration                         (numpy, numba engines)
-  IPOPT                  multiple shooting of the qLPV model, same cost / bounds / terminal set,
-                         primal-dual warm start from the shifted solution
-  CasADi SQP             Gauss-Newton SQP (the cost is quadratic: its Hessian is the GN Hessian),
-                         multiple shooting, QPs by qrqp, warm-started, at most 3 SQP iterations
+Prints ONE table from one run (every controller in the same process, in closed loop with the
+full ADIP equations of motion, same x0, same K):
 
-Per-step times: thread CPU time and wall time of the controller call only (median, p95, max;
-the first step, with its setup, left out); closed-loop cost sum_k x_k' Q x_k + u_k' R u_k.
-Every controller runs the full monitors of lpvcert.runtime (no lean mode).
+  (a) x0 = [0.1, 0, 0, 0], terminal cost of the certificate, no terminal set, 1 iteration:
+      lpvcert numba, lpvcert numpy, a plain numpy condensed qLMPC + daqp.solve (written here:
+      PlainQLMPC), CasADi IPOPT NMPC (multiple shooting, primal-dual warm start) and a CasADi
+      Gauss-Newton SQP (qrqp, multiple shooting, warm-started, at most 3 QPs);
+  (b) x0 = [0.7, 0, 0, 0], the certified exact terminal ellipsoid (certificate loaded with
+      load_verified(..., prove=False)), 2 iterations: lpvcert numba, lpvcert numpy, IPOPT with
+      the same ellipsoid.  With N = 40 the ellipsoid is active on the first steps only; the
+      notes give the median over those steps.
+
+Columns: median and p95 thread CPU time of the controller call per step (the first step, with
+its setup, left out), IPOPT's median over the row's (x IPOPT), the closed-loop cost
+sum_k x_k' Q x_k + u_k' R u_k and its gap to IPOPT's, and for lpvcert the medians of the
+per-step time_build_s and time_qp_s + time_terminal_s.  Every lpvcert controller runs the full
+monitors (no lean mode).  The load average (/proc/loadavg) at the start and the end is printed
+with the numbers: on a shared machine the absolute times are inflated, the ratios in one run
+are the comparable figures.
 
 The plant between two steps: ``compiled`` (default when numba is installed) integrates the
 model's [nonlinear] equations with the same RK4 sub-steps as ``model.plant_step`` in compiled
-code, checked against it at start-up (the trajectories are the same to rounding); ``python``
-uses ``model.plant_step`` itself, about 2 ms of interpreted numpy per sample, which evicts the
-caches between two controller steps and slows every controller (a simulation artefact, not part
-of a control loop).  The machine load (os.getloadavg) is printed with the numbers.  Needs casadi
-for the NMPC rows (pip install casadi, the `bench` extra); the numba rows need numba.  Never used
-as a timed test.
+code, checked against it at start-up; ``python`` uses ``model.plant_step`` itself (about 2 ms of
+interpreted numpy per sample, which evicts the caches between two controller steps).  Needs
+casadi for the NMPC rows (the `bench` extra).  Never used as a timed test.
 """
 from __future__ import annotations
 
@@ -285,35 +290,94 @@ class GaussNewtonSQP:
         return np.clip(Us[0], self.lbw[n * (N + 1):][:m], self.ubw[n * (N + 1):][:m])
 
 
-# ------------------------------------------------------------------ main
+class PlainQLMPC:
+    """The reference a user would write: condensed qLMPC in plain numpy + daqp.solve, one QP per
+    step on the scheduling of the shifted previous solution (Figure 3.1a with 1 iteration),
+    Gamma row by row in a Python loop, H = 2 (Gamma' Qhat Gamma + Rhat), no monitors."""
+
+    def __init__(self, model, N, P, iterations=1):
+        import daqp
+
+        from lpvcert.runtime.kernel import ModelKernel
+        self.daqp, self.k, self.N, self.L = daqp, ModelKernel(model), N, iterations
+        self.n, self.m = model.n, model.m
+        self.Q, self.R, self.P = np.asarray(model.Q, float), np.asarray(model.R, float), np.asarray(P, float)
+        ib = np.asarray(model.input_bounds, float)
+        self.lb, self.ub = np.tile(ib[:, 0], N), np.tile(ib[:, 1], N)
+        self.Qh = np.kron(np.eye(N), self.Q)
+        self.Qh[-self.n:, -self.n:] = self.P
+        self.Rh = np.kron(np.eye(N), self.R)
+        self.U = np.zeros((N, self.m))
+        self.X = None
+
+    def __call__(self, x):
+        N, n, m = self.N, self.n, self.m
+        X = np.tile(x, (N, 1)) if self.X is None else self.X
+        U = self.U
+        for _ in range(self.L):
+            rho = self.k.schedule(np.vstack([x, X[:-1]]), U)
+            A, B = self.k.AB(rho)
+            G = np.zeros((N * n, N * m))
+            free = np.empty((N, n))
+            xi = x
+            for i in range(N):
+                xi = A[i] @ xi
+                free[i] = xi
+                if i:
+                    G[i * n:(i + 1) * n, :i * m] = A[i] @ G[(i - 1) * n:i * n, :i * m]
+                G[i * n:(i + 1) * n, i * m:(i + 1) * m] = B[i]
+            H = 2.0 * (G.T @ self.Qh @ G + self.Rh)
+            g = 2.0 * (G.T @ (self.Qh @ free.ravel()))
+            Uv, _, flag, _ = self.daqp.solve(H, g, np.zeros((0, N * m)), self.ub.copy(), self.lb.copy(),
+                                             np.zeros(N * m, np.int32))
+            U = np.asarray(Uv).reshape(N, m)
+            X = (free.ravel() + G @ Uv).reshape(N, n)
+        self.U = np.vstack([U[1:], U[-1:]])
+        self.X = np.vstack([X[1:], X[-1:]])
+        return U[0]
+
+
+def _run(ctl, plant, x0, K, log=None):
+    X, U, cpu, wall = closed_loop(ctl, plant, x0, K)
+    return X, U, cpu
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--cert", default=CERT)
-    ap.add_argument("--x0", type=float, nargs=4, default=[0.3, 0.0, 0.0, 0.0])
     ap.add_argument("--horizon", type=int, default=40)
     ap.add_argument("--plant", choices=["compiled", "python"], default="compiled")
-    ap.add_argument("--backends", nargs="+", default=["numpy", "numba"], choices=["numpy", "numba"])
     ap.add_argument("--no-nmpc", action="store_true", help="qLMPC rows only")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
-    x0, K, N = np.array(args.x0), args.steps, args.horizon
-
-    base = Controller.from_certificate(args.cert, horizon=N, iterations=2)
+    from lpvcert.runtime import load_verified
+    K, N = args.steps, args.horizon
+    verified = load_verified(args.cert, prove=False)
+    base = Controller.from_certificate(verified, horizon=N, iterations=2)
     model = base.model
     plant, plant_kind = make_plant(model, args.plant)
-    load0 = os.getloadavg()
-    print(f"ADIP, N = {N}, {K} steps from x0 = {x0.tolist()}; plant: {plant_kind}; "
-          f"load average {load0[0]:.2f} {load0[1]:.2f} {load0[2]:.2f} on {os.cpu_count()} CPUs", flush=True)
+    up0 = open("/proc/loadavg").read().split()[:3] if os.path.exists("/proc/loadavg") else os.getloadavg()
     term = base.terminal.at(np.zeros(model.n_rho))
     P, W = term["P"], term["W"]
+    have_casadi = False
+    if not args.no_nmpc:
+        try:
+            import casadi  # noqa: F401
+            have_casadi = True
+            f = casadi_dynamics(model)
+        except ImportError:
+            print("casadi not installed: NMPC rows skipped (pip install casadi)")
+    backends = ["numba"] + ["numpy"] if numba_available() else ["numpy"]
+    scen = [("a", "ADIP, no terminal constr., 1 it.", np.array([0.1, 0.0, 0.0, 0.0]),
+             dict(iterations=1, terminal_constraint=False), False),
+            ("b", "ADIP, exact terminal ellipsoid, 2 it.", np.array([0.7, 0.0, 0.0, 0.0]),
+             dict(iterations=2, terminal_constraint=True), True)]
     rows = []
-    backends = [b for b in args.backends if b == "numpy" or numba_available()]
-    for be in backends:
-        for name, opts in (("qLMPC exact ellipsoid, 2 it.", dict(iterations=2, terminal_constraint=True)),
-                           ("qLMPC no terminal constr., 1 it.", dict(iterations=1, terminal_constraint=False))):
+    for key, title, x0, opts, tc in scen:
+        entries = []
+        for be in backends:
             ctrl = base.with_horizon(N, backend=be, **opts)
-            ctrl.reset()
             ctrl.step(x0)
             ctrl.reset()
             log = []
@@ -323,70 +387,69 @@ def main(argv=None):
                 log.append(r)
                 return r.u
 
-            X, U, cpu, wall = closed_loop(step, plant, x0, K)
-            mon = {"fallbacks": sum(1 for r in log if r.flag),
-                   "terminal_active_steps": sum(1 for r in log if r.terminal_active),
-                   "terminal_violations": sum(1 for r in log if r.terminal_ok is False),
-                   "cost_decrease_violations": sum(1 for r in log if r.cost_decrease_ok is False),
-                   "rho_outside_P": sum(1 for r in log if not r.rho_in_P),
-                   "iterations": float(np.mean([r.iterations for r in log])),
-                   "build_median_us": float(np.median([r.build_s for r in log[1:]]) * 1e6),
-                   "solve_median_us": float(np.median([r.solve_s for r in log[1:]]) * 1e6)}
-            rows.append({"controller": f"{name} [{ctrl.kernel.name}]", "kind": "tc" if opts["terminal_constraint"] else "free",
-                         "cpu": stats(cpu), "wall": stats(wall), "cost": cl_cost(X, U, model.Q, model.R),
-                         "fallbacks": mon["fallbacks"], "max_abs_u": float(np.abs(U).max()), "monitors": mon})
-            print(_fmt(rows[-1]), flush=True)
-    try:
-        if args.no_nmpc:
-            raise ImportError
-        import casadi  # noqa: F401
-    except ImportError:
-        if not args.no_nmpc:
-            print("casadi not installed: NMPC rows skipped (pip install casadi)")
-    else:
-        f = casadi_dynamics(model)
-        for name, kind, make in (("IPOPT NMPC, ellipsoid", "tc", lambda: IpoptMPC(f, model, N, P, W)),
-                                 ("IPOPT NMPC, no terminal constr.", "free", lambda: IpoptMPC(f, model, N, P)),
-                                 ("CasADi GN-SQP (qrqp), no terminal constr.", "free",
-                                  lambda: GaussNewtonSQP(f, model, N, P))):
-            ctl = make()
-            X, U, cpu, wall = closed_loop(ctl, plant, x0, K)
-            rows.append({"controller": name, "kind": kind, "cpu": stats(cpu), "wall": stats(wall),
-                         "cost": cl_cost(X, U, model.Q, model.R), "fallbacks": 0,
-                         "max_abs_u": float(np.abs(U).max())})
-            print(_fmt(rows[-1]), flush=True)
-    load1 = os.getloadavg()
-    print(f"load average at the end {load1[0]:.2f} {load1[1]:.2f} {load1[2]:.2f}")
-    _compare(rows)
+            X, U, cpu = _run(step, plant, x0, K)
+            act = np.array([r.terminal_active for r in log])
+            entries.append((f"lpvcert {be}", X, U, cpu, act, sum(bool(r.flag) for r in log),
+                            float(np.median([r.time_build_s for r in log[1:]])),
+                            float(np.median([r.time_qp_s + r.time_terminal_s for r in log[1:]]))))
+        if not tc:
+            X, U, cpu = _run(PlainQLMPC(model, N, P), plant, x0, K)
+            entries.append(("plain numpy qLMPC + daqp", X, U, cpu, None, 0, None, None))
+        if have_casadi:
+            X, U, cpu = _run(IpoptMPC(f, model, N, P, W if tc else None), plant, x0, K)
+            entries.append(("CasADi IPOPT NMPC (MS, warm)", X, U, cpu, None, 0, None, None))
+            if not tc:
+                X, U, cpu = _run(GaussNewtonSQP(f, model, N, P), plant, x0, K)
+                entries.append(("CasADi GN-SQP qrqp (MS, <= 3 it.)", X, U, cpu, None, 0, None, None))
+        ip = next((e for e in entries if e[0].startswith("CasADi IPOPT")), None)
+        ip_med = float(np.median(ip[3][1:])) if ip else None
+        ip_cost = cl_cost(ip[1], ip[2], model.Q, model.R) if ip else None
+        for name, X, U, cpu, act, flags, tb, tq in entries:
+            t = cpu[1:] * 1e6
+            cost = cl_cost(X, U, model.Q, model.R)
+            row = {"scenario": key, "title": title, "controller": name, "median_us": float(np.median(t)),
+                   "p95_us": float(np.percentile(t, 95)), "cost": cost, "fallbacks": flags,
+                   "ratio_ipopt": (ip_med * 1e6 / float(np.median(t))) if ip else None,
+                   "gap_ipopt_pct": (100.0 * (cost / ip_cost - 1.0)) if ip else None,
+                   "build_us": None if tb is None else tb * 1e6, "qp_us": None if tq is None else tq * 1e6}
+            if act is not None and act[1:].any():
+                ta = cpu[1:][act[1:]] * 1e6
+                row["active_steps"] = int(act.sum())
+                row["active_median_us"] = float(np.median(ta))
+            rows.append(row)
+    up1 = open("/proc/loadavg").read().split()[:3] if os.path.exists("/proc/loadavg") else os.getloadavg()
+    _table(rows, K, N, plant_kind, up0, up1)
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump({"steps": K, "horizon": N, "x0": x0.tolist(), "plant": plant_kind,
-                       "loadavg_start": load0, "loadavg_end": load1, "rows": rows}, fh, indent=1)
+            json.dump({"steps": K, "horizon": N, "plant": plant_kind, "loadavg_start": up0,
+                       "loadavg_end": up1, "rows": rows}, fh, indent=1)
     return rows
 
 
-def _fmt(r):
-    c, w = r["cpu"], r["wall"]
-    return (f"{r['controller']:<48s} cpu med {c['median_us']:8.0f} p95 {c['p95_us']:8.0f} max {c['max_us']:8.0f} us | "
-            f"wall med {w['median_us']:8.0f} p95 {w['p95_us']:8.0f} max {w['max_us']:8.0f} us | "
-            f"cost {r['cost']:.7g} fallbacks {r['fallbacks']}")
-
-
-def _compare(rows):
-    by = {r["controller"]: r for r in rows}
-    ip = {k: by.get(n) for k, n in (("tc", "IPOPT NMPC, ellipsoid"), ("free", "IPOPT NMPC, no terminal constr."))}
-    sqp = by.get("CasADi GN-SQP (qrqp), no terminal constr.")
+def _table(rows, K, N, plant_kind, up0, up1):
+    print(f"ADIP qLMPC, N = {N}, {K} steps; per-step thread CPU time of the controller call (first step left out); "
+          f"plant {plant_kind}; load average {' '.join(map(str, up0))} -> {' '.join(map(str, up1))} "
+          f"on {os.cpu_count()} CPUs")
+    hdr = (f"{'':3s}{'controller':36s}{'median us':>10s}{'p95 us':>9s}{'x IPOPT':>9s}{'cl. cost':>12s}"
+           f"{'gap %':>9s}{'build us':>9s}{'qp us':>8s}  notes")
+    print(hdr)
+    print("-" * len(hdr))
+    last = None
     for r in rows:
-        if not r["controller"].startswith("qLMPC"):
-            continue
-        ref = ip.get(r["kind"])
-        parts = [r["controller"]]
-        if ref:
-            parts.append(f"{ref['cpu']['median_us'] / r['cpu']['median_us']:.0f}x faster than IPOPT (cpu median), "
-                         f"cost {100 * (r['cost'] / ref['cost'] - 1):+.3f}% vs IPOPT")
-        if sqp:
-            parts.append(f"{sqp['cpu']['median_us'] / r['cpu']['median_us']:.1f}x faster than GN-SQP (cpu median)")
-        print(" | ".join(parts))
+        if r["scenario"] != last:
+            print(f"({r['scenario']}) {r['title']}")
+            last = r["scenario"]
+        ratio = f"{r['ratio_ipopt']:.0f}" if r["ratio_ipopt"] is not None else "-"
+        gap = f"{r['gap_ipopt_pct']:+.3f}" if r["gap_ipopt_pct"] is not None else "-"
+        tb = f"{r['build_us']:.0f}" if r.get("build_us") is not None else "-"
+        tq = f"{r['qp_us']:.0f}" if r.get("qp_us") is not None else "-"
+        notes = []
+        if "active_steps" in r:
+            notes.append(f"ellipsoid active on {r['active_steps']} steps, median {r['active_median_us']:.0f} us there")
+        if r["fallbacks"]:
+            notes.append(f"{r['fallbacks']} fallbacks")
+        print(f"{'':3s}{r['controller']:36s}{r['median_us']:10.0f}{r['p95_us']:9.0f}{ratio:>9s}{r['cost']:12.6g}"
+              f"{gap:>9s}{tb:>9s}{tq:>8s}  {'; '.join(notes)}")
 
 
 if __name__ == "__main__":
