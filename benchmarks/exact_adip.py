@@ -9,7 +9,8 @@ discretization, Ts = 0.01), the same cost (Q, R of the model file, terminal weig
 Riccati solution at rho = 0), N = 40, no constraints (the model's [input_bounds] removed):
 
   exact qLMPC     lpvcert.runtime.exact.ExactController: Gauss-Newton SQP iterations with the
-                  Jacobians of the qLPV map, iterated to convergence (max |X^l - X^{l-1}| <= 1e-8,
+                  Jacobians of the qLPV map and the exact Hessian of the condensed cost (Newton-SQP),
+                  iterated to convergence (max |X^l - X^{l-1}| <= 1e-8 or |grad J|_inf <= 1e-6,
                   at most 100), compiled loop (numba)
   standard qLMPC  lpvcert.runtime.Controller: frozen scheduling (Figure 3.1a), iterated to the
                   same tolerance (its fixed point)
@@ -124,6 +125,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--theta1", type=float, default=np.pi / 3)
     ap.add_argument("--horizon", type=int, default=40)
+    ap.add_argument("--kkt-tol", type=float, default=1e-6, help="exact qLMPC also stops at |grad J|_inf <= this")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     from runtime_adip import casadi_dynamics
@@ -146,7 +148,7 @@ def main(argv=None):
             return r.u, (lambda: {"kkt": kkt(x, r.U), "it": r.iterations, "flag": r.flag})
         return step
 
-    exact = ExactController.uncertified(m, N, iterations=100, tol=1e-8, P=P)
+    exact = ExactController.uncertified(m, N, iterations=100, tol=1e-8, P=P, kkt_tol=a.kkt_tol)
     exact.step(x0)                                   # compile (numba) outside the timed run
     exact.reset()
     std = Controller.uncertified(m, N, iterations=100, tol=1e-8, P=P)

@@ -324,93 +324,158 @@ def _scratch_nl():
     return (np.empty(NX), np.empty(NX * (NX + NU)))
 
 
-def _hess_qlpv(x, u, lam, M):
-    """M = d2/dz2 (lam' f(z)), z = (x, u), f = [A B](rho(z)) z:
+def _hess_scratch():
+    nab = NX * NX + NX * NU
+    nz = NX + NU
+    R1 = max(NR, 1)
+    return (np.empty(R1), np.empty(nab), np.empty(R1 * nab), np.empty(R1 * R1 * nab), np.empty(R1 * nz),
+            np.empty(R1 * nz * nz), np.empty((NX, NX)), np.empty((NX, NU)), np.empty((R1, NX, NX)),
+            np.empty((R1, NX, NU)), np.empty((R1, R1, NX, NX)), np.empty((R1, R1, NX, NU)),
+            np.empty(NX), np.empty(NX), np.empty((R1, NX)), np.empty((R1, R1, NX)), np.empty((R1, NX)),
+            np.empty((R1, R1, NX)), np.empty(NX), np.empty(NX), np.empty((R1, NX)), np.empty((R1, NX)),
+            np.empty(NX), np.empty(R1), np.empty((R1, R1)), np.empty((R1, nz)))
+
+
+def _hess_qlpv(x, u, lam, M, sc):
+    """M = d2/dz2 (lam' f(z)), z = (x, u), f = x + T S(rho) (Ac x + Bc u) (S Ac = Ac S: the
+    Taylor map (3.25); discrete: f = A x + B u), rho = rho(z):
     M = sum_j (w_j g_j' + g_j w_j') + sum_jl b_jl g_j g_l' + sum_j a_j d2rho_j,
-    w_j = (d[A B]/drho_j)' lam, a_j = lam' d[A B]/drho_j z, b_jl = lam' d2[A B]/drho_j drho_l z,
-    g_j = grad rho_j; second derivatives of the Horner recursion by forward differentiation."""
+    a_j = lam' df/drho_j, b_jl = lam' d2f/drho_j drho_l (forward Horner on vectors),
+    w_j = grad_z (lam' df/drho_j) = T ([Ac Bc]' dmu_j + [dAc_j dBc_j]' mu), mu = S' lam,
+    g_j = grad rho_j."""
+    (rho, ab, dab, d2ab, dsc, d2sc, Ac, Bc, dAc, dBc, d2Ac, d2Bc, z, h, dz, d2z, dh, d2h, t1, mu, dmu, t3,
+     t2, a, b, w) = sc
     nz = NX + NU
     nab = NX * NX + NX * NU
-    rho = np.empty(NR)
     _sch(x, u, rho)
-    ab = np.empty(nab)
     _ab(rho, ab)
-    dab = np.empty(NR * nab)
     _dab(rho, dab)
-    d2ab = np.empty(NR * NR * nab)
     _d2ab(rho, d2ab)
-    dsc = np.empty(NR * nz)
     _dsch(x, u, dsc)
-    d2sc = np.empty(NR * nz * nz)
     _d2sch(x, u, d2sc)
-    Ac = ab[:NX * NX].copy().reshape(NX, NX)
-    Bc = ab[NX * NX:].copy().reshape(NX, NU)
-    dAc = np.empty((NR, NX, NX))
-    dBc = np.empty((NR, NX, NU))
-    d2Ac = np.empty((NR, NR, NX, NX))
-    d2Bc = np.empty((NR, NR, NX, NU))
+    for i in range(NX):
+        for k in range(NX):
+            Ac[i, k] = ab[i * NX + k]
+        for k in range(NU):
+            Bc[i, k] = ab[NX * NX + i * NU + k]
     for j in range(NR):
-        dAc[j] = dab[j * nab:j * nab + NX * NX].copy().reshape(NX, NX)
-        dBc[j] = dab[j * nab + NX * NX:(j + 1) * nab].copy().reshape(NX, NU)
+        for i in range(NX):
+            for k in range(NX):
+                dAc[j, i, k] = dab[j * nab + i * NX + k]
+            for k in range(NU):
+                dBc[j, i, k] = dab[j * nab + NX * NX + i * NU + k]
         for l in range(NR):
             o0 = (j * NR + l) * nab
-            d2Ac[j, l] = d2ab[o0:o0 + NX * NX].copy().reshape(NX, NX)
-            d2Bc[j, l] = d2ab[o0 + NX * NX:o0 + nab].copy().reshape(NX, NU)
-    dA = np.empty((NR, NX, NX))
-    dB = np.empty((NR, NX, NU))
-    d2A = np.empty((NR, NR, NX, NX))
-    d2B = np.empty((NR, NR, NX, NU))
-    if CONT:
-        I = np.eye(NX)
-        c = TS / ORDER if ORDER >= 2 else 0.0
-        S = I + c * Ac
-        dS = np.empty((NR, NX, NX))
-        d2S = np.empty((NR, NR, NX, NX))
+            for i in range(NX):
+                for k in range(NX):
+                    d2Ac[j, l, i, k] = d2ab[o0 + i * NX + k]
+                for k in range(NU):
+                    d2Bc[j, l, i, k] = d2ab[o0 + NX * NX + i * NU + k]
+    # z = Ac x + Bc u and its rho-derivatives (x, u fixed)
+    for i in range(NX):
+        s0 = 0.0
+        for k in range(NX):
+            s0 += Ac[i, k] * x[k]
+        for k in range(NU):
+            s0 += Bc[i, k] * u[k]
+        z[i] = s0
+        h[i] = s0
+        mu[i] = lam[i]
         for j in range(NR):
-            dS[j] = c * dAc[j]
+            s1 = 0.0
+            for k in range(NX):
+                s1 += dAc[j, i, k] * x[k]
+            for k in range(NU):
+                s1 += dBc[j, i, k] * u[k]
+            dz[j, i] = s1
+            dh[j, i] = s1
+            dmu[j, i] = 0.0
             for l in range(NR):
-                d2S[j, l] = c * d2Ac[j, l]
-        for o in range(ORDER - 1, 1, -1):
+                s2 = 0.0
+                for k in range(NX):
+                    s2 += d2Ac[j, l, i, k] * x[k]
+                for k in range(NU):
+                    s2 += d2Bc[j, l, i, k] * u[k]
+                d2z[j, l, i] = s2
+                d2h[j, l, i] = s2
+    T = TS if CONT else 1.0
+    if CONT:
+        for o in range(ORDER, 1, -1):
             c = TS / o
-            n2 = np.empty((NR, NR, NX, NX))
-            n1 = np.empty((NR, NX, NX))
+            # d2h_jl <- d2z_jl + c (d2Ac_jl h + dAc_j dh_l + dAc_l dh_j + Ac d2h_jl)   (old h, dh)
             for j in range(NR):
                 for l in range(NR):
-                    n2[j, l] = c * (d2Ac[j, l] @ S + dAc[j] @ dS[l] + dAc[l] @ dS[j] + Ac @ d2S[j, l])
-                n1[j] = c * (dAc[j] @ S + Ac @ dS[j])
-            d2S = n2
-            dS = n1
-            S = I + c * (Ac @ S)
-        for j in range(NR):
-            dA[j] = TS * (dAc[j] @ S + Ac @ dS[j])
-            dB[j] = TS * (dS[j] @ Bc + S @ dBc[j])
-            for l in range(NR):
-                d2A[j, l] = TS * (d2Ac[j, l] @ S + dAc[j] @ dS[l] + dAc[l] @ dS[j] + Ac @ d2S[j, l])
-                d2B[j, l] = TS * (d2S[j, l] @ Bc + dS[j] @ dBc[l] + dS[l] @ dBc[j] + S @ d2Bc[j, l])
-    else:
-        dA[:] = dAc
-        dB[:] = dBc
-        d2A[:] = d2Ac
-        d2B[:] = d2Bc
-    M[:, :] = 0.0
+                    for i in range(NX):
+                        s2 = 0.0
+                        for k in range(NX):
+                            s2 += (d2Ac[j, l, i, k] * h[k] + dAc[j, i, k] * dh[l, k] + dAc[l, i, k] * dh[j, k]
+                                   + Ac[i, k] * d2h[j, l, k])
+                        t1[i] = d2z[j, l, i] + c * s2
+                    for i in range(NX):
+                        d2h[j, l, i] = t1[i]
+            # dh_j <- dz_j + c (dAc_j h + Ac dh_j);  dmu_j <- c (dAc_j' mu + Ac' dmu_j)
+            for j in range(NR):
+                for i in range(NX):
+                    s1 = 0.0
+                    s3 = 0.0
+                    for k in range(NX):
+                        s1 += dAc[j, i, k] * h[k] + Ac[i, k] * dh[j, k]
+                        s3 += dAc[j, k, i] * mu[k] + Ac[k, i] * dmu[j, k]
+                    t3[j, i] = dz[j, i] + c * s1
+                    t2[i] = c * s3
+                for i in range(NX):
+                    dh[j, i] = t3[j, i]
+                    dmu[j, i] = t2[i]
+            # h <- z + c Ac h;  mu <- lam + c Ac' mu
+            for i in range(NX):
+                s1 = 0.0
+                s3 = 0.0
+                for k in range(NX):
+                    s1 += Ac[i, k] * h[k]
+                    s3 += Ac[k, i] * mu[k]
+                t1[i] = z[i] + c * s1
+                t2[i] = lam[i] + c * s3
+            for i in range(NX):
+                h[i] = t1[i]
+                mu[i] = t2[i]
     for j in range(NR):
-        w = np.concatenate((dA[j].T @ lam, dB[j].T @ lam))
-        a = lam @ (dA[j] @ x + dB[j] @ u)
-        for p in range(nz):
-            gp = dsc[j * nz + p]
-            for q in range(nz):
-                M[p, q] += w[p] * dsc[j * nz + q] + gp * w[q] + a * d2sc[(j * nz + p) * nz + q]
+        s1 = 0.0
+        for i in range(NX):
+            s1 += lam[i] * dh[j, i]
+        a[j] = T * s1
         for l in range(NR):
-            b = lam @ (d2A[j, l] @ x + d2B[j, l] @ u)
-            for p in range(nz):
-                for q in range(nz):
-                    M[p, q] += b * dsc[j * nz + p] * dsc[l * nz + q]
+            s2 = 0.0
+            for i in range(NX):
+                s2 += lam[i] * d2h[j, l, i]
+            b[j, l] = T * s2
+        for p in range(nz):
+            s1 = 0.0
+            for i in range(NX):
+                if p < NX:
+                    s1 += Ac[i, p] * dmu[j, i] + dAc[j, i, p] * mu[i]
+                else:
+                    s1 += Bc[i, p - NX] * dmu[j, i] + dBc[j, i, p - NX] * mu[i]
+            w[j, p] = T * s1
+    for p in range(nz):
+        for q in range(nz):
+            s0 = 0.0
+            for j in range(NR):
+                gp = dsc[j * nz + p]
+                gq = dsc[j * nz + q]
+                s0 += w[j, p] * gq + gp * w[j, q] + a[j] * d2sc[(j * nz + p) * nz + q]
+                for l in range(NR):
+                    s0 += b[j, l] * gp * dsc[l * nz + q]
+            M[p, q] = s0
 
 
-def _hess_nonlinear(x, u, lam, M):
+def _hess_scratch_nl():
+    return (np.empty(NX * (NX + NU) * (NX + NU)),)
+
+
+def _hess_nonlinear(x, u, lam, M, sc):
     """M = d2/dz2 (lam' f(z)) of the [nonlinear] map (Euler: x + Ts f_c)."""
     nz = NX + NU
-    d2 = np.empty(NX * nz * nz)
+    d2 = sc[0]
     _d2fn(x, u, d2)
     for p in range(nz):
         for q in range(nz):
@@ -431,9 +496,10 @@ def newton_term(x0, X, U, Jx, Ju, Q, P, xs, G, Hc):
     Hc[:, :] = 0.0
     M = np.empty((nz, nz))
     T = np.zeros((nz, nv))
+    sc = _hess_scr()
     for i in range(N - 1, -1, -1):
         xi = x0 if i == 0 else X[i - 1]
-        _hess(xi, U[i], lam, M)
+        _hess(xi, U[i], lam, M, sc)
         T[:, :] = 0.0
         if i > 0:
             T[:NX, :] = G[(i - 1) * NX:i * NX, :]
@@ -534,7 +600,7 @@ def condensed(x0, X, U, Jx, Ju, Q, R, P, xs, us, G, H, g, free):
     return c
 
 
-def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info, newton):
+def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info, newton, ktol):
     """Unconstrained exact qLMPC iterations from U (N, m), to convergence: each iteration the
     condensed Gauss-Newton QP at (X, U) (exact Jacobians), its minimizer U* = -H^-1 g, an
     Armijo backtracking step U + t (U* - U) on J, X its rollout.  U, X are updated in place;
@@ -556,7 +622,11 @@ def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info, newton):
     delta = np.inf
     gnorm = np.inf
     it = 0
+    gk = np.empty(nv)
     while it < maxit:
+        if ktol > 0.0 and adjoint_gradient(x0, X, U, Jx, Ju, Q, R, P, xs, us, gk) <= ktol:
+            gnorm = np.max(np.abs(gk))          # a KKT point to ktol: stop (SQP's own criterion)
+            break
         condensed(x0, X, U, Jx, Ju, Q, R, P, xs, us, G, H, g, free)
         Uf = U.reshape(nv)
         grad = H @ Uf + g                       # = grad J(U) (exact Jacobians)
@@ -653,10 +723,11 @@ class ExactPrediction:
         ns["_point"] = ns["_point_qlpv" if q else "_point_nonlinear"]
         ns["_scratch"] = ns["_scratch_qlpv" if q else "_scratch_nl"]
         ns["_hess"] = ns["_hess_qlpv" if q else "_hess_nonlinear"]
+        ns["_hess_scr"] = ns["_hess_scratch" if q else "_hess_scratch_nl"]
         if backend == "numba":
             import numba
             names = (["_ab", "_dab", "_d2ab", "_sch", "_dsch", "_d2sch"] if q else ["_fn", "_dfn", "_d2fn"])
-            for k in names + ["_point", "_scratch", "_hess", "_matmul", "trajectory", "cost", "condensed",
+            for k in names + ["_point", "_scratch", "_hess", "_hess_scr", "_matmul", "trajectory", "cost", "condensed",
                               "newton_term", "adjoint_gradient", "gauss_newton"]:
                 ns[k] = numba.njit(ns[k])
         self._ns = ns
@@ -732,7 +803,7 @@ class ExactPrediction:
         X = self.rollout(x0, U)
         return pred.cost(np.asarray(x0, float), X, np.asarray(U, float).reshape(-1, self.m), Q, R, P, xs, us)
 
-    def solve(self, x0, U0, Q, R, P, xs=None, us=None, maxit=50, tol=1e-10, hessian="exact"):
+    def solve(self, x0, U0, Q, R, P, xs=None, us=None, maxit=50, tol=1e-10, hessian="exact", kkt_tol=0.0):
         """Unconstrained exact qLMPC iterated from U0 (the compiled loop; ``hessian`` "exact":
         Newton-SQP, the Gauss-Newton Hessian where the exact one is not positive definite;
         "gauss-newton").  Returns (U, X, info) with info {iterations, cost, delta, grad_inf,
@@ -744,7 +815,7 @@ class ExactPrediction:
         us = np.zeros(self.m) if us is None else np.asarray(us, float)
         self._ns["gauss_newton"](np.asarray(x0, float).copy(), U, X, np.ascontiguousarray(Q, float),
                                  np.ascontiguousarray(R, float), np.ascontiguousarray(P, float),
-                                 xs, us, int(maxit), float(tol), info, _newton(hessian))
+                                 xs, us, int(maxit), float(tol), info, _newton(hessian), float(kkt_tol or 0.0))
         return U, X, {"iterations": int(info[0]), "cost": float(info[1]), "delta": float(info[2]),
                       "grad_inf": float(info[3]), "gn_fallbacks": int(info[4])}
 
@@ -785,6 +856,7 @@ class ExactEngine(E.NumpyEngine):
         self.unconstrained = unconstrained
         self.hessian = hessian
         self.newton = _newton(hessian)
+        self.kkt_tol = 0.0
 
     def fast(self, x):
         ws = self.ws
@@ -805,7 +877,7 @@ class ExactEngine(E.NumpyEngine):
             iv[E.IV_HAS_JC] = 1
         info = np.empty(5)
         p._ns["gauss_newton"](ws.x.copy(), U, ws.X, ws.Q, ws.R, ws.P, ws.xs.copy(), ws.us.copy(),
-                              int(iv[E.IV_L]), float(sc[E.SC_TOL]), info, self.newton)
+                              int(iv[E.IV_L]), float(sc[E.SC_TOL]), info, self.newton, self.kkt_tol)
         iv[E.IV_IT] = iv[E.IV_USED] = int(info[0])
         sc[E.SC_J] = info[1]
         sc[E.SC_DELTA] = info[2]
@@ -925,19 +997,23 @@ class ExactController(Controller):
     derivative-consistent prediction of ``source`` ("qlpv": the model's own discrete qLPV map,
     or "nonlinear": its [nonlinear] equations).  Same options as :class:`Controller`
     (``backend`` selects the compiled point functions: None/"numba" or "numpy"/"python").
+    ``hessian``: "exact" (Newton-SQP; the Gauss-Newton Hessian where the exact one is not
+    positive definite) or "gauss-newton".  ``kkt_tol``: the unconstrained compiled loop also
+    stops when |grad J|_inf <= kkt_tol (None: only the runtime's tol on max |X^l - X^{l-1}|).
     With a VerifiedCertificate the terminal weight, controller and set are the certificate's
     (only the prediction changes) and the status says which prediction is used."""
 
-    def __init__(self, model, horizon, *, source="qlpv", hessian="exact", backend=None, **options):
+    def __init__(self, model, horizon, *, source="qlpv", hessian="exact", kkt_tol=None, backend=None, **options):
         pbackend = {"numpy": "python", "python": "python", "numba": "numba", None: None}.get(backend, backend)
         _newton(hessian)
         super().__init__(model, horizon, backend="numpy", **options)
         self.prediction = prediction_for(model, source, pbackend)
         self.source, self.hessian = source, hessian
-        self._options.update(backend=backend, hessian=hessian)
+        self._options.update(backend=backend, hessian=hessian, kkt_tol=kkt_tol)
         unconstrained = (not np.isfinite(self.lb).any() and not np.isfinite(self.ub).any()
                          and not self.use_terminal_set and not self.constraints)
         self.engine = ExactEngine(self.kernel, self.ws, self._terminal_into, self.prediction, unconstrained, hessian)
+        self.engine.kkt_tol = float(kkt_tol or 0.0)
         self._fast = self.engine.fast
         self.reset()
 
