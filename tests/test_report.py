@@ -287,3 +287,147 @@ def test_input_output_certificates(tmp_path, method):
         assert "θ₁(k−1)" in html and "Admissible set points R" in html
     finally:
         report.close(doc)
+
+
+# ---------------------------------------------------------------- figures (issue 15)
+def axes_with_ellipses(fig):
+    return [ax for ax in fig.axes if any((ln.get_gid() or "").startswith("ellipse:") for ln in ax.lines)]
+
+
+def test_constant_certificate_has_no_uniform_bound_maps(c31):
+    """Constant F and Z: the input- and state-bound margins are one number; no blank blocks,
+    the caption states their value instead."""
+    path, cert, model, alpha = c31
+    doc = build(path)
+    try:
+        figs = figures_named(doc)
+        kinds = figs["margin-maps"].lpvcert["kinds"]
+        assert "input" not in kinds and "state" not in kinds and "decrease" in kinds
+        for kind in kinds:
+            assert not FG.is_uniform(MG.state_space_margins(
+                cert, model, ingr.Ingredients(cert, model.parameters),
+                ingr.report_grid(model, budget=1681)[1])[kind])
+        cap = [b["caption"] for s in doc["sections"] for b in s["blocks"] if b.get("name") == "margin-maps"][0]
+        assert "Not drawn" in cap and "input-bound margin" in cap and "constant ingredients" in cap
+    finally:
+        report.close(doc)
+
+
+def test_parameter_dependent_certificate_keeps_its_bound_maps():
+    cert, model, alpha = data.affine_certificate()
+    ing = ingr.Ingredients(cert, model.parameters)
+    m = MG.state_space_margins(cert, model, ing, ingr.report_grid(model, per_axis=9)[1])
+    fig = FG.margin_maps(m, ["rho1", "rho2"])
+    assert {"input", "state"} <= set(fig.lpvcert["kinds"])
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+
+
+def test_binding_marker_inside_the_axes_at_a_corner():
+    from lpvcert.params import grid, param_box
+    cert, model, _ = data.lti_certificate()
+    pts = grid(param_box(model), 9)
+    vals = 1.0 + pts[:, 0] + pts[:, 1]                 # smallest at the corner (-0.2, -0.2)
+    fig = FG.margin_maps({"points": pts, "decrease": vals}, ["rho1", "rho2"])
+    ax = fig.axes[0]
+    (mk,) = [ln for ln in ax.lines if ln.get_gid() == "binding"]
+    x, y = mk.get_xdata()[0], mk.get_ydata()[0]
+    assert (x, y) == (pytest.approx(-0.2), pytest.approx(-0.2))
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    assert x0 < x - 0.04 * (x1 - x0) and y0 < y - 0.04 * (y1 - y0)       # a marker's width inside
+    import matplotlib.pyplot as plt
+    plt.close(fig)
+
+
+@pytest.mark.parametrize("which", ["c31", "affine", "t71", "io"])
+def test_every_ellipse_axis_has_equal_aspect(tmp_path, which):
+    if which == "c31":
+        cert, model, _ = data.lti_certificate()
+    elif which == "affine":
+        cert, model, _ = data.affine_certificate()
+    elif which == "t71":
+        cert, model, _, _ = data.dissipation_certificate()
+    else:
+        cert, model, _ = data.io_certificate("theorem-5.1-tracking")
+    path = tmp_path / "c.json"
+    C.write(path, cert)
+    run = data.run_file(model, cert) if which in ("c31", "affine") else None
+    doc = build(path, [dict(run, _path="run.json")] if run else [])
+    try:
+        checked = 0
+        for name, fig in figures_named(doc).items():
+            fig.canvas.draw()
+            for ax in axes_with_ellipses(fig):
+                assert ax.get_aspect() == 1.0, name
+                (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+                bb = ax.get_window_extent()
+                # one data unit is as long on screen along x as along y
+                assert (bb.width / (x1 - x0)) == pytest.approx(bb.height / (y1 - y0), rel=0.02), name
+                checked += 1
+        assert checked >= 1
+    finally:
+        report.close(doc)
+
+
+def io_run(model, cert, steps=60):
+    """A made-up input-output run: outputs approaching a switching reference."""
+    l, n, m = model.l, model.n, model.m
+    r = np.array([[0.5, 0.2]] * (steps // 2) + [[-0.3, 0.4]] * (steps - steps // 2))
+    y = np.zeros((steps + 1, l))
+    for k in range(steps):
+        y[k + 1] = y[k] + 0.2 * (r[k] - y[k])
+    return {"schema": C.RUN_SCHEMA, "certificate": None, "model": {"name": model.name, "sha256": model.sha256},
+            "Ts": float(model.Ts or 1.0), "t": (np.arange(steps) * float(model.Ts or 1.0)).tolist(),
+            "x": np.zeros((steps + 1, n)).tolist(), "y": y.tolist(), "u": np.zeros((steps, m)).tolist(),
+            "reference": {"r": r.tolist(), "applied": r.tolist()}, "flags": [""] * steps,
+            "monitors": {"terminal_ok": [True] * steps}}
+
+
+def test_io_report_has_output_vs_reference(tmp_path):
+    cert, model, _ = data.io_certificate("theorem-5.1-tracking")
+    path = tmp_path / "io.json"
+    C.write(path, cert)
+    run = io_run(model, cert)
+    doc = build(path, [dict(run, _path="io.run.json")])
+    try:
+        fig = figures_named(doc)["outputs-reference"]
+        for i in range(model.l):
+            (yl,) = [ln for ax in fig.axes for ln in ax.lines if ln.get_gid() == f"output:0:{i}"]
+            (rl,) = [ln for ax in fig.axes for ln in ax.lines if ln.get_gid() == f"reference:0:{i}"]
+            assert np.allclose(yl.get_ydata(), np.asarray(run["y"])[:, i])
+            assert np.allclose(rl.get_ydata(), np.asarray(run["reference"]["applied"])[:, i])
+    finally:
+        report.close(doc)
+    cert, model, _ = data.lti_certificate()            # a state-space run has no such figure
+    C.write(path, cert)
+    doc = build(path, [dict(data.run_file(model, cert), _path="r.json")])
+    try:
+        assert "outputs-reference" not in figures_named(doc)
+    finally:
+        report.close(doc)
+
+
+def test_theorem_7_1_closed_loop_draws_the_level_set(tmp_path):
+    cert, model, P, level = data.dissipation_certificate()
+    path = tmp_path / "t71.json"
+    C.write(path, cert)
+    x = [np.array([0.02, -0.02])]
+    for _ in range(20):
+        x.append(0.8 * x[-1])
+    run = {"schema": C.RUN_SCHEMA, "certificate": None, "model": {"name": model.name, "sha256": model.sha256},
+           "Ts": 1.0, "horizon": 4, "x": np.array(x).tolist(), "u": [[0.0]] * 20, "flags": [""] * 20,
+           "predictions": {"X": [(np.array(x[1:5])).tolist()]}}
+    doc = build(path, [dict(run, _path="t71.run.json")])
+    try:
+        figs = figures_named(doc)
+        (name,) = [k for k in figs if k.startswith("prediction-")]
+        fig = figs[name]
+        Pi = np.linalg.inv(P)
+        (ln,) = [ln for ax in fig.axes for ln in ax.lines if ln.get_gid() == "ellipse:0:0:1"]
+        assert fig.lpvcert["levels"]["region"] == pytest.approx(level, rel=1e-9)
+        half = (ln.get_xdata().max() - ln.get_xdata().min()) / 2
+        assert half == pytest.approx(np.sqrt(level * Pi[0, 0]), rel=1e-4)
+        cap = [b["caption"] for s in doc["sections"] for b in s["blocks"] if b.get("name") == name][0]
+        assert "terminal set" not in cap and "level set" in cap
+    finally:
+        report.close(doc)

@@ -536,13 +536,22 @@ def certificate_figures(cert, model, ing, margins, context):
     if _kind(method) == "input-output-tracking" and ing.has_set and getattr(model, "reference_set", None) is not None:
         out.append(_tracking_figure(model, ing, names, bounds))
     if margins:
-        out.append(D.figure(FG.margin_maps(margins, [MF.plain_name(p) for p in model.parameters],
-                                           (cert.get("settings") or {}).get("grid_points")),
-                            "Margins over the parameter grid, recomputed by the report in numpy with the "
-                            "verification's definitions (worst over the rate pairs, inputs and states at each "
-                            "point, and over the other parameters if there are more than two); a condition holds "
-                            "where its margin is ≥ 0. Black line: the zero level; ✕: the binding point; dots: "
-                            "synthesis grid. " + _maps_legend(margins), "margin-maps"))
+        uniform = FG.uniform_maps(margins)
+        drawn = {k: v for k, v in margins.items() if k not in uniform}
+        fig = FG.margin_maps(margins, [MF.plain_name(p) for p in model.parameters],
+                             (cert.get("settings") or {}).get("grid_points"))
+        flat = ("" if not uniform else
+                " Not drawn, because they are the same at every parameter point (" +
+                ("constant ingredients" if ing.constant else "they do not depend on ρ") + "): " +
+                ", ".join(f"{MAPS[k]} {D.num(v)}" for k, v in uniform.items()) + ".")
+        if fig is not None:
+            out.append(D.figure(fig, "Margins over the parameter grid, recomputed by the report in numpy with the "
+                                "verification's definitions (worst over the rate pairs, inputs and states at each "
+                                "point, and over the other parameters if there are more than two); a condition "
+                                "holds where its margin is ≥ 0. Black line: the zero level; ✕: the binding point; "
+                                "dots: synthesis grid. " + _maps_legend(drawn) + flat, "margin-maps"))
+        elif uniform:
+            out.append(D.text("Margin maps: not needed." + flat))
     return out
 
 

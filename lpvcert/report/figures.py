@@ -31,6 +31,26 @@ def _grid_shape(count):
     return (count + cols - 1) // cols, cols
 
 
+def equal_aspect(ax, max_ratio=6.0):
+    """One unit is as long on both axes (ellipses look like themselves): the axes box shrinks
+    to the limits' ratio, or, when that ratio is extreme, the limits grow instead."""
+    (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
+    ratio = abs(y1 - y0) / max(abs(x1 - x0), 1e-300)
+    ax.set_aspect("equal", adjustable="box" if 1 / max_ratio <= ratio <= max_ratio else "datalim")
+
+
+def mark_binding(ax, x, y=None, pad=0.05):
+    """The binding-point marker (gid "binding"), with the limits widened so that it lies well
+    inside the axes, never clipped at a corner."""
+    (ln,) = ax.plot([x], [y], "x", color="black", ms=8, mew=2, zorder=5, clip_on=False)
+    ln.set_gid("binding")
+    for get, setl, v in ((ax.get_xlim, ax.set_xlim, x), (ax.get_ylim, ax.set_ylim, y)):
+        lo, hi = get()
+        d = pad * (hi - lo if hi > lo else 1.0)
+        setl(min(lo, v - d), max(hi, v + d))
+    return ln
+
+
 # ---------------------------------------------------------------- terminal sets
 def plot_planes(n, priority, limit=4):
     """Planes (i, j) to project on: pairs of the first `limit` coordinates in priority order
@@ -85,6 +105,7 @@ def terminal_sets(ing, names, bounds, family, family_labels, planes, center=None
         ax.set_xlim(-lim[0] + c[i], lim[0] + c[i]) if np.isfinite(lim[0]) and lim[0] > 0 else None
         ax.set_ylim(-lim[1] + c[j], lim[1] + c[j]) if np.isfinite(lim[1]) and lim[1] > 0 else None
         ax.plot([c[i]], [c[j]], "k+", ms=6)
+        equal_aspect(ax)
         _zoom_if_tiny(ax, E, c, i, j, lim)
         ax.set_xlabel(names[i])
         ax.set_ylabel(names[j])
@@ -110,6 +131,7 @@ def _zoom_if_tiny(ax, E, c, i, j, lim, ratio=0.08):
         ins.plot(pts[:, 0], pts[:, 1], lw=1.6 if k == len(E) - 1 else 0.9, color=COLORS[k % len(COLORS)])
     ins.set_xlim(c[i] - 1.15 * ext[0], c[i] + 1.15 * ext[0])
     ins.set_ylim(c[j] - 1.15 * ext[1], c[j] + 1.15 * ext[1])
+    equal_aspect(ins)
     ins.tick_params(labelsize=5.5)
     ins.ticklabel_format(style="sci", scilimits=(-2, 2))
     ins.xaxis.get_offset_text().set_fontsize(5.5)
@@ -138,6 +160,7 @@ def translated_family(ing, names, plane, centers, ref_box, bounds):
     _box_lines(ax, i, j, bounds, "admissible set Pᵧ")
     ax.set_xlabel(names[i])
     ax.set_ylabel(names[j])
+    equal_aspect(ax)
     _shared_legend(fig, ax)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
     fig.lpvcert = {"plane": plane, "centers": [np.asarray(r) for r in centers], "shape_matrix": S}
@@ -158,14 +181,14 @@ def _shared_legend(fig, ax):
 def margin_maps(margins, params, synth_points=None):
     """Heat maps over the first two parameters (worst over the others) of each margin
     (>= 0 holds): red where a condition fails, the zero level as a black line."""
-    kinds = [k for k in MAPS if k in margins]
+    kinds = [k for k in MAPS if k in margins and not is_uniform(margins[k])]
     pts = np.asarray(margins["points"], float)
     d = pts.shape[1]
     if not kinds or d == 0:
         return None
     rows, cols = (2, 2) if len(kinds) == 4 else _grid_shape(len(kinds))
     fig, axes = new_figure(rows, cols, cell=2.9 if cols == 3 else 3.2)
-    fig.lpvcert = {"kinds": kinds, "worst": {}}
+    fig.lpvcert = {"kinds": kinds, "worst": {}, "uniform": uniform_maps(margins)}
     for ax, kind in zip(axes.flat, kinds):
         vals = np.asarray(margins[kind], float)
         w = worst_point(vals)
@@ -174,8 +197,8 @@ def margin_maps(margins, params, synth_points=None):
             ax.plot(pts[order, 0], vals[order], color=COLORS[0])
             ax.axhline(0.0, **BOUND)
             ax.set_xlabel(params[0])
-            if w is not None:
-                ax.plot(pts[w, 0], vals[w], "kx", ms=7)
+            if w is not None and np.isfinite(vals[w]):
+                mark_binding(ax, pts[w, 0], vals[w])
         else:
             xs, ys, Z = _reduce_2d(pts, vals)
             mesh = ax.pcolormesh(xs, ys, Z.T, shading="nearest", **_colors(Z))
@@ -186,8 +209,8 @@ def margin_maps(margins, params, synth_points=None):
             if synth_points is not None and len(synth_points):
                 sp = np.asarray(synth_points, float)
                 ax.plot(sp[:, 0], sp[:, 1], ".", color="white", ms=3.5, mec="black", mew=0.4)
-            if w is not None and np.ptp(vals[np.isfinite(vals)]) > 1e-9 * max(1.0, np.nanmax(np.abs(vals))):
-                ax.plot(pts[w, 0], pts[w, 1], "x", color="black", ms=8, mew=2)
+            if w is not None and not is_uniform(vals):
+                mark_binding(ax, pts[w, 0], pts[w, 1])
             ax.set_xlabel(params[0])
             ax.set_ylabel(params[1])
             ax.grid(False)
@@ -198,6 +221,20 @@ def margin_maps(margins, params, synth_points=None):
         ax.set_visible(False)
     fig.tight_layout()
     return fig
+
+
+def uniform_maps(margins):
+    """{kind: value} of the margins that are the same at every parameter point (e.g. the input-
+    and state-bound margins of constant ingredients): not drawn, their value is stated."""
+    return {k: float(np.nanmin(np.asarray(margins[k], float))) for k in MAPS
+            if k in margins and is_uniform(margins[k])}
+
+
+def is_uniform(vals, rel=1e-9):
+    """A map with (numerically) one value everywhere: drawn, it would be a blank block."""
+    v = np.asarray(vals, float)
+    v = v[np.isfinite(v)]
+    return v.size == 0 or float(np.ptp(v)) <= rel * max(1.0, float(np.max(np.abs(v))))
 
 
 def _colors(Z):
@@ -267,7 +304,11 @@ def closed_loop_inputs(runs, labels, input_names, input_bounds):
     if not runs:
         return None
     m = np.asarray(runs[0]["u"]).shape[-1] if np.ndim(runs[0]["u"]) == 2 else 1
-    fig, axes = new_figure(m + 2, 1, cell=1.7)
+    strip = max(monitor_rows(r) for r in runs)
+    heights = [1.7] * (m + 1) + [max(1.2, 0.26 * strip + 0.6)]     # 0.26 in per monitor row: readable labels
+    fig, axes = plt.subplots(m + 2, 1, figsize=(7.2, sum(heights) + 0.6), squeeze=False,
+                             gridspec_kw={"height_ratios": heights})
+    fig.lpvcert = {"monitor_rows": strip}
     for r, (run, lab) in enumerate(zip(runs, labels)):
         t, tx, x, u = _steps(run)
         col = COLORS[r % len(COLORS)]
@@ -295,16 +336,75 @@ def closed_loop_inputs(runs, labels, input_names, input_bounds):
     return fig
 
 
+def outputs_vs_reference(runs, labels, output_names, output_bounds=None):
+    """Input-output runs: each measured output y_i against its reference r_i (the set point
+    applied), one panel per output; None when no run has outputs and a reference."""
+    runs_l = [(r, lab) for r, lab in zip(runs, labels) if _output_reference(r) is not None]
+    if not runs_l:
+        return None
+    l = _output_reference(runs_l[0][0])[2].shape[1]
+    fig, axes = plt.subplots(l, 1, figsize=(7.2, 1.9 * l + 0.7), squeeze=False, sharex=True)
+    data = {"outputs": l, "runs": []}
+    for q, (run, lab) in enumerate(runs_l):
+        t, tx, y, r = _output_reference(run)
+        col = COLORS[q % len(COLORS)]
+        for i in range(l):
+            ax = axes[i, 0]
+            ly, = ax.plot(tx[:len(y)], y[:, i], color=col, lw=1.3, label=f"output y ({lab})" if len(runs_l) > 1
+                          else "measured output y")
+            ly.set_gid(f"output:{q}:{i}")
+            lr, = ax.step(t[:len(r)], r[:, i], where="post", color="#444444" if q == 0 else col, ls="--", lw=1.1,
+                          label="reference r" if q == 0 else None)
+            lr.set_gid(f"reference:{q}:{i}")
+        data["runs"].append({"y": y, "r": r})
+    for i in range(l):
+        axes[i, 0].set_ylabel(output_names[i] if i < len(output_names) else f"y{i + 1}")
+        if output_bounds is not None and i < len(output_bounds):
+            for v in output_bounds[i]:
+                if np.isfinite(v):
+                    axes[i, 0].axhline(v, color="#2e8b57", lw=0.8, ls=":")
+    axes[-1, 0].set_xlabel("t")
+    _shared_legend(fig, axes[0, 0])
+    fig.tight_layout(rect=(0, 0, 1, 1 - 0.35 / fig.get_size_inches()[1]))
+    fig.lpvcert = data
+    return fig
+
+
+def _output_reference(run):
+    """(t, tx, y (K+1, l), r (K, l)) of a run with outputs and a per-step reference, else None."""
+    ref = run.get("reference")
+    r = ref.get("applied") or ref.get("r") if isinstance(ref, dict) else None
+    if run.get("y") is None or not isinstance(r, list) or not r:
+        return None
+    try:
+        y = np.atleast_2d(np.asarray(run["y"], float))
+        r = np.asarray(r, float)
+    except (TypeError, ValueError):
+        return None
+    if r.ndim != 2 or y.ndim != 2 or r.shape[1] != y.shape[1]:
+        return None
+    t, tx, _, _ = _steps(run)
+    return t, tx, y, r
+
+
 def is_check(name):
     """A boolean monitor that must hold (…_ok, rho_in_P); others (e.g. terminal_active) only inform."""
     return name.endswith("_ok") or "_in_" in name or name == "fallback flag"
 
 
+def _bool_names(mon):
+    return [k for k, v in (mon or {}).items() if isinstance(v, list) and any(isinstance(e, bool) for e in v)
+            and all(isinstance(e, bool) or e is None for e in v)]
+
+
+def monitor_rows(run):
+    return len(_bool_names(run.get("monitors"))) + (1 if run.get("flags") else 0)
+
+
 def _bool_monitors(ax, t, mon, flags, r, count):
     """One row per boolean monitor (and the fallback flags): checks green when they hold and
     red when violated; informative flags grey where true."""
-    names = [k for k, v in mon.items() if isinstance(v, list) and any(isinstance(e, bool) for e in v)
-             and all(isinstance(e, bool) or e is None for e in v)]
+    names = _bool_names(mon)
     rows = names + (["fallback flag"] if flags else [])
     for q, name in enumerate(rows):
         vals = [not bool(f) for f in flags] if name == "fallback flag" else mon[name]
@@ -318,7 +418,7 @@ def _bool_monitors(ax, t, mon, flags, r, count):
         else:
             ax.plot(tt[good], np.full(good.sum(), y), ".", color="#6c757d", ms=4)
     ax.set_yticks(range(len(rows)))
-    ax.set_yticklabels(rows)
+    ax.set_yticklabels([n.replace("_", " ") for n in rows], fontsize=7.5)
     ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
     ax.grid(False)
     ax.set_title("monitors (| holds, x violated; grey dot: flag true)", loc="left")
@@ -348,13 +448,42 @@ def predicted_trajectory(ing, run, names, bounds, plane, rho_of):
         ln, = ax.plot(pts[:, 0], pts[:, 1], color=COLORS[1], lw=1.8, label="terminal set at ρ(x_N)")
         ln.set_gid(f"ellipse:0:{i}:{j}")
         data["shape_matrix"] = E
+    elif ing.P_const is not None:                   # Theorem 7.1: no terminal set; V = x'Px
+        P = ing.P_const(np.zeros((1, len(ing.parameters))))[0]
+        data["levels"] = _level_sets(ax, P, bounds, x[0], i, j)
     _box_lines(ax, i, j, bounds, "admissible set")
     ax.set_xlabel(names[i])
     ax.set_ylabel(names[j])
+    equal_aspect(ax)
     _shared_legend(fig, ax)
     fig.tight_layout(rect=(0, 0, 1, 0.88))
     fig.lpvcert = data
     return fig
+
+
+def region_level(P, bounds):
+    """The largest c with {x : x'Px <= c} inside the box |x_j| <= bounds[j] (None without bounds)."""
+    Pi = np.linalg.inv(P)
+    idx = [j for j in bounds if np.isfinite(bounds[j]) and j < len(Pi)]
+    return min(bounds[j] ** 2 / Pi[j, j] for j in idx) if idx else None
+
+
+def _level_sets(ax, P, bounds, x0, i, j):
+    """Theorem 7.1's sets on plane (i, j): the largest level set of V = x'Px inside the
+    certified region (solid, gid ellipse:0) and the level set through x(0) (dotted, ellipse:1)."""
+    Pi = np.linalg.inv(P)
+    out = {}
+    c = region_level(P, bounds)
+    v0 = float(np.asarray(x0) @ P @ np.asarray(x0))
+    for k, (level, lab, style) in enumerate(((c, "largest level set of V in the region", "-"),
+                                             (v0, "level set of V through x(0)", ":"))):
+        if level is None or not level > 0:
+            continue
+        pts = ingr.ellipse_points(level * Pi[np.ix_([i, j], [i, j])])
+        ln, = ax.plot(pts[:, 0], pts[:, 1], style, color=COLORS[1 + k], lw=1.6 if k == 0 else 1.2, label=lab)
+        ln.set_gid(f"ellipse:{k}:{i}:{j}")
+        out["region" if k == 0 else "x0"] = level
+    return out
 
 
 def prediction_k0(run):
@@ -398,6 +527,7 @@ def translated_sets(ing, run, names, plane, centers):
         data["centers"].append(c)
     ax.set_xlabel(names[i])
     ax.set_ylabel(names[j])
+    equal_aspect(ax)
     _shared_legend(fig, ax)
     fig.tight_layout(rect=(0, 0, 1, 0.9))
     fig.lpvcert = data
@@ -411,8 +541,7 @@ def dissipation_region(P, names, bounds, planes):
     if not planes:
         return None
     Pi = np.linalg.inv(P)
-    idx = [j for j in bounds if np.isfinite(bounds[j])]
-    c = min(bounds[j] ** 2 / Pi[j, j] for j in idx) if idx else None
+    c = region_level(P, bounds)
     rows, cols = _grid_shape(len(planes))
     fig, axes = new_figure(rows, cols, cell=2.8 if cols == 3 else 3.4)
     fig.lpvcert = {"level": c, "planes": planes}
@@ -426,8 +555,12 @@ def dissipation_region(P, names, bounds, planes):
             pts = ingr.ellipse_points(c * Pi[np.ix_([i, j], [i, j])])
             ln, = ax.plot(pts[:, 0], pts[:, 1], color=COLORS[0], lw=1.6, label="largest level set of V inside")
             ln.set_gid(f"ellipse:0:{i}:{j}")
+        if np.isfinite(bi) and np.isfinite(bj):
+            ax.set_xlim(-1.08 * bi, 1.08 * bi)
+            ax.set_ylim(-1.08 * bj, 1.08 * bj)
         ax.set_xlabel(names[i])
         ax.set_ylabel(names[j])
+        equal_aspect(ax)
     for ax in list(axes.flat)[len(planes):]:
         ax.set_visible(False)
     _shared_legend(fig, axes.flat[0])

@@ -137,6 +137,10 @@ def run_section(runs, cert, model, ing, context):
     inames = [CT.MF.plain_name(s) for s in getattr(model, "inputs", [])]
     blocks.append(D.figure(FG.closed_loop_states(runs, labels, xnames, xbounds),
                            "Closed-loop states (dashed: the admissible set's bounds Pₓ).", "closed-loop-states"))
+    onames = [CT.MF.plain_name(s) for s in getattr(model, "outputs", None) or []]
+    blocks.append(D.figure(FG.outputs_vs_reference(runs, labels, onames, getattr(model, "reference_set", None)),
+                           "Measured outputs (solid) against the reference applied at each step (dashed); "
+                           "dotted: the admissible set points R.", "outputs-reference"))
     blocks.append(D.figure(FG.closed_loop_inputs(runs, labels, inames, ib),
                            "Applied inputs with their bounds, the cost monitor J(k), and the boolean monitors "
                            "(cost decrease, terminal-set membership, …) and fallback steps of each run.",
@@ -168,8 +172,11 @@ def _phase_figures(runs, labels, cert, model, ing, names, bounds):
         if FG.prediction_k0(run) is None and not ing.has_set:
             continue
         fig = FG.predicted_trajectory(ing, run, names, bounds, plane, _rho_of(model))
-        out.append(D.figure(fig, f"{lab}: the prediction at k = 0 and the terminal set it must reach, with the "
-                                 "closed-loop path (Figure 3.8b style).", f"prediction-{lab}"))
+        what = ("the terminal set it must reach" if ing.has_set else
+                "the largest level set of V = xᵀPx in the certified region (solid) and the level set of V "
+                "through x(0) (dotted)")
+        out.append(D.figure(fig, f"{lab}: the prediction at k = 0 and {what}, with the closed-loop path "
+                                 "(Figure 3.8b style).", f"prediction-{lab}"))
     for run in refs:
         lab = labels[runs.index(run)]
         fig = FG.translated_sets(ing, run, names, plane, _centers(run, ing))
