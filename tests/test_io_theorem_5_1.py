@@ -170,3 +170,22 @@ def test_remark_5_3_objective_above_threshold_verifies(robot):
     assert out.settings["objective"]["threshold"] < 150
     assert out.result["objective_value"] < 0
     assert cert["verification"]["status"] == "verified"
+
+
+def test_synthesized_certificates_are_proven_over_the_box(tracking, regulation, robot):
+    """The method's prover (prove_io) closes every cell of the freshly synthesized certificates
+    (a coarser grid than the shipped ones), well inside the default budget."""
+    from lpvcert.verify.proof_io import prove_io
+    for (cert, _), trk in ((tracking, True), (regulation, False)):
+        rep = prove_io(copy.deepcopy(cert), robot, tracking=trk)
+        assert rep["status"] == "proven", (trk, rep["failed"], rep["conditions"]["decrease"].get("worst_bound"))
+        assert rep["cells"] < 50_000
+
+
+@pytest.mark.parametrize("name", ["X perturbed", "Y x 2, alpha / 2"])
+def test_tampered_decrease_is_not_proven(tracking, robot, name):
+    from lpvcert.verify.proof_io import prove_io
+    edit, _ = TAMPER[name]
+    rep = prove_io(_tampered(tracking[0], edit), robot, tracking=True, max_cells=2000, time_budget_s=60)
+    assert rep["status"] == "sampled"
+    assert rep["conditions"]["decrease"]["status"] == "violated"
