@@ -12,3 +12,4 @@ run examples/adip.toml --method corollary-3.1 --basis affine --grid 9 --objectiv
 run examples/example_7_4.toml --method theorem-7.1 --min-horizon 20 --out certificates/example_7_4.theorem-7.1.json
 run examples/robot_io.toml --method theorem-5.1 --out certificates/robot_io.theorem-5.1.json
 run examples/robot_io.toml --method theorem-5.1-tracking --out certificates/robot_io.theorem-5.1-tracking.json
+run examples/robot_velocity.toml --method theorem-4.1 --out certificates/robot_velocity.theorem-4.1.json

@@ -78,6 +78,10 @@ def _build_controller(args):
     if not os.path.exists(src):
         raise CLIError(f"{src}: no such file")
     if src.endswith(".toml"):
+        from .velocity import model_controller
+        vc = model_controller(args)          # velocity model files run uncertified (lpvcert.cli.velocity)
+        if vc is not None:
+            return vc, None
         return _build_io_controller(args)
     try:
         verified = load_verified(src, grid=args.grid, prove=not args.sampled)
@@ -184,8 +188,12 @@ def run(args):
         print(f"lpvcert simulate: refused: {refused}", file=sys.stderr)
         return 1
     from ..runtime.dissipative import DissipativeController
+    from ..runtime.velocity import VelocityController
     if isinstance(ctrl, DissipativeController):
         return _run_theorem_7_1(args, ctrl)
+    if isinstance(ctrl, VelocityController):
+        from .velocity import run_velocity
+        return run_velocity(args, ctrl)
     if getattr(ctrl.model, "type", None) == "input-output":
         return _run_io(args, ctrl)
     model = ctrl.model

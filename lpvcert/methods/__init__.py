@@ -301,3 +301,25 @@ register(Method(
     terminal_set=False,
     derivable=("iterations", "tol", "backend"),     # the certified N only (Theorem 7.1 is for one N)
 ))
+register(Method(
+    name="theorem-4.1",
+    requires=("cells", "alpha", "P"),
+    title="Theorem 4.1 — velocity-form qLMPC: assumptions A.1 and A.2 on the scheduling set",
+    summary="A.1: a bisection tree of P, per cell a gain K_c and Lyapunov matrix L_c with "
+            "(A + B K_c)ᵀL_c(A + B K_c) < γ_c²L_c on the whole cell (interval cell proof); A.2: l ≤ m; P = αQ₁",
+    claim=("the velocity model (4.10) of “{name}” is stabilizable at every ρ in the scheduling set P (A.1, with the "
+           "certified decay margin) and has no more outputs than inputs (A.2); with P = αQ₁ the velocity-form MPC "
+           "(4.16) with the terminal velocity equality δx(k+N) = 0 is then recursively feasible and makes the "
+           "output converge to the set point (or the closest admissible one) from every state feasible at k = 0, "
+           "for every horizon N (Theorem 4.1), provided A.3 (a continuous locus of forced equilibria, not checked) "
+           "holds, the scheduling stays in P and the online problem is solved exactly (Remark 4.1)."),
+    model_type="velocity",
+    synthesis="lpvcert.synthesis.theorem_4_1:synthesize",
+    grid_check="lpvcert.verify.velocity:verify",
+    prover="lpvcert.verify.velocity:prove_theorem_4_1",
+    controller_factory="lpvcert.runtime.velocity:controller_from_verified",
+    report_kind="velocity",
+    options=("horizon",),
+    terminal_set=False,
+    derivable=("horizon", "iterations", "tol"),
+))

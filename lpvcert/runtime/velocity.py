@@ -120,6 +120,19 @@ class VelocityController:
         return cls(model, horizon=N, iterations=iterations, tol=tol, constraints=constraints, P=P,
                    certificate=verified)
 
+    @property
+    def status(self):
+        """What the controller is worth: certified (today's verdict of its Theorem 4.1 certificate) or not."""
+        if self.certificate is None:
+            return {"certified": False, "status": "uncertified",
+                    "message": f"UNCERTIFIED: velocity-form qLMPC (4.16) of model '{self.model.name}' without a "
+                               "theorem-4.1 certificate (Assumptions A.1, A.2 not checked)"}
+        v = self.certificate
+        return {"certified": True, "status": v.status, "method": v.method, "sha256": v.sha256,
+                "message": f"{'PROVEN' if v.proven else 'SAMPLED'} {v.method} certificate of model "
+                           f"'{self.model.name}': A.1 and A.2 hold on the scheduling set; velocity-form qLMPC "
+                           f"(4.16), N = {self.N}, P = alpha Q1"}
+
     def reset(self):
         self._DU = None           # last optimal DU (N, m)
         self._X = None            # its predicted states x_{k+1..k+N}
@@ -368,6 +381,49 @@ def simulate_velocity(ctrl, x0, steps, u0=None, setpoints=None, observer=None, n
             "y": mdl.h(X), "y_meas": np.array(Yp), "y_sp": np.array(Ysp), "x_sub": np.array(Xsub),
             "monitors": mon, "flags": flags, "step_time_s": wall, "step_cpu_s": cpu,
             "horizon": ctrl.N, "iterations": ctrl.L, "certified": ctrl.certified}
+
+
+def run_file(run, ctrl, steps_meta=None):
+    """The run file (lpvcert.run/1 layout) of a :func:`simulate_velocity` run, with its summary:
+    fallbacks, cost-decrease violations (J_k > J_{k-1} at an unchanged set point, relative
+    1e-9), terminal-velocity violations (|delta x_N| > 1e-6), rho outside P, inputs within
+    bounds, constraint violations of the predictions, the tracking error at the end."""
+    mdl = ctrl.model
+    x, u = np.asarray(run["x"]), np.asarray(run["u"])
+    mon = run["monitors"]
+    K = len(u)
+    rho = mdl.schedule(x[:K], u) if K else np.zeros((0, mdl.n_rho))
+    box = mdl.parameter_set
+    outside = int(np.sum(np.any((rho < box[:, 0] - 1e-12) | (rho > box[:, 1] + 1e-12), axis=1))) if K else 0
+    ub = mdl.input_bounds
+    within = bool(np.all((u >= ub[:, 0] - 1e-9) & (u <= ub[:, 1] + 1e-9))) if K else True
+    dec = [d for d in mon["cost_decrease"] if d is not None]
+    J = [c for c in mon["cost"]]
+    cdv = int(sum(1 for k, d in enumerate(mon["cost_decrease"])
+                  if d is not None and d < -1e-9 * max(1.0, abs(J[k - 1]) if k else 1.0)))
+    fallbacks = int(sum(1 for f in run["flags"] if f))
+    tv = int(sum(1 for v in mon["terminal_violation"] if v > 1e-6)) if "terminal_violation" in mon else \
+        int(sum(1 for v in mon["terminal_velocity"] if v > 1e-6))
+    y = np.asarray(run["y"])
+    err = (y[-1] - np.asarray(run["y_sp"])[-1]).tolist() if K else []
+    summary = {"steps": K, "green": fallbacks == 0 and cdv == 0 and tv == 0 and outside == 0 and within,
+               "fallbacks": fallbacks, "cost_decrease_violations": cdv, "terminal_violations": tv,
+               "rho_outside_P": outside, "inputs_within_bounds": within,
+               "prediction_constraint_violation_max": float(max(mon["violation"], default=0.0)),
+               "final_tracking_error": err, "closed_loop_cost": closed_loop_cost(run, ctrl) if K else 0.0,
+               "median_step_cpu_s": float(np.median(run["step_cpu_s"])) if K else None,
+               "cost_decrease_count": len(dec)}
+    info = None
+    if ctrl.certificate is not None:
+        c = ctrl.certificate
+        info = {"path": c.certificate.path, "sha256": c.sha256, "method": c.method, "status": c.status,
+                "checked": c.checked}
+    return {"schema": "lpvcert.run/1", "kind": "velocity", "model": mdl.name, "certified": ctrl.certified,
+            "certificate": info, "status": ctrl.status, "states": list(mdl.states), "inputs": list(mdl.inputs),
+            "outputs": list(mdl.outputs), "horizon": ctrl.N, "iterations": ctrl.L, "Ts": mdl.Ts,
+            "t": run["t"], "x": x, "u": u, "y": y, "y_sp": np.asarray(run["y_sp"]),
+            "monitors": {k: list(v) for k, v in mon.items()}, "flags": run["flags"],
+            "step_time_s": run["step_time_s"], "step_cpu_s": run["step_cpu_s"], "summary": summary}
 
 
 def closed_loop_cost(run, ctrl):
