@@ -33,6 +33,11 @@ The absolute state, which the scheduling and the state constraints (4.16c) need 
 prediction, is carried as x(k+1) = x_k + Ax(rho_k) xi_k + Bx(rho_k) Du_k: the same discretization
 applied to the output h(x) = x (continuous: Ax = [0, S], S = Ts I (Euler) or
 sum_{i<=k} Ts^i Fx^(i-1) / i!, Bx = S Fu (Taylor; 0 for Euler); discrete: Ax = [0, Fx], Bx = Fu).
+
+Theorem 4.1's assumptions on the box ``scheduling_set`` (A.1: (4.10) stabilizable at every rho;
+A.2: l <= m) are certified by the theorem-4.1 method (lpvcert.synthesis.theorem_4_1 proposes
+per-cell gains, lpvcert.verify.velocity proves them on every cell; docs/velocity.md says what
+the certificate proves and what it does not).
 """
 from __future__ import annotations
 
