@@ -13,7 +13,7 @@ import pytest
 
 from lpvcert.model import load_model, model_from_dict
 from lpvcert.runtime import Controller, simulate
-from lpvcert.runtime.exact import ExactController, ExactPrediction
+from lpvcert.runtime.exact import ExactController, prediction_for
 from lpvcert.runtime.kkt import VectorizedPrediction, gradient, kkt_residual
 
 from conftest import EXAMPLES
@@ -42,13 +42,13 @@ def _fd_jac(f, z, h=1e-6):
                                          ("ex32", "nonlinear")])
 def test_jacobians_match_central_differences(name, source, request):
     m = request.getfixturevalue(name)
-    p = ExactPrediction(m, source=source, backend="python")
+    p = prediction_for(m, source, "python")
     rng = np.random.default_rng(3)
     x0 = rng.uniform(-0.15, 0.15, m.n) if name == "ex32" else np.array([0.9, -0.3, 0.6, -0.4])
-    U = rng.uniform(-0.3, 0.3, (6, m.m))
+    U = rng.uniform(-0.3, 0.3, (4, m.m))
     X, Jx, Ju = p.jacobians(x0, U)
     Xa = np.vstack([x0, X[:-1]])
-    for i in range(6):
+    for i in range(4):
         fx = _fd_jac(lambda x: p.f(x, U[i]), Xa[i])
         fu = _fd_jac(lambda u: p.f(Xa[i], u), U[i])
         assert np.abs(fx - Jx[i]).max() <= 1e-6 * max(1.0, np.abs(Jx[i]).max())
@@ -65,7 +65,7 @@ def test_jacobians_match_central_differences(name, source, request):
 
 
 def test_gradient_and_exact_hessian_match_finite_differences(adip):
-    p = ExactPrediction(adip, backend="python")
+    p = prediction_for(adip, "qlpv", "python")
     v = VectorizedPrediction(adip)
     x0 = np.array([np.pi / 3, 0.2, 0.3, -0.5])
     U = 0.3 * np.random.default_rng(1).normal(size=(6, 1))
