@@ -69,7 +69,7 @@ def test_scheduling_is_found_from_the_jacobians():
 
 def test_euler_matrices_are_4_20_and_taylor_is_the_exponential():
     spec = spec_of(CART)
-    m = model_from_dict(spec)
+    m = with_(spec, method="euler", order=1)          # the example itself uses Taylor order 2
     rho = m.schedule([0.3, -1.2, 0.5, -0.4], [0.7, -0.3])
     A, B, C = (M[0] for M in m.matrices(rho)[:3])
     Fx, Fu, Hx = (M[0] for M in m.jacobians(rho))
@@ -84,7 +84,7 @@ def test_euler_matrices_are_4_20_and_taylor_is_the_exponential():
     np.testing.assert_allclose(Bt, E @ np.vstack([np.zeros((2, 2)), Fu]), atol=1e-12)
 
 
-@pytest.mark.parametrize("disc", [{"method": "euler"}, {"method": "taylor", "order": 3}])
+@pytest.mark.parametrize("disc", [{"method": "euler", "order": 1}, {"method": "taylor", "order": 3}])
 def test_velocity_model_reproduces_the_nonlinear_trajectory_to_first_order(disc):
     """Integrating (4.10) open loop along a torque profile reproduces the robot's Cartesian
     trajectory (full nonlinear plant, RK4), with an error that halves with Ts (first order)."""
