@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .controller import ControllerError
 from .qp import _daqp
 
 
-class VelocityControllerError(ValueError):
+class VelocityControllerError(ControllerError):
     """A velocity-form controller cannot be built (bad settings, or a refused certificate)."""
 
 
