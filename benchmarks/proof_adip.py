@@ -3,7 +3,10 @@ corollary-3.1 --basis B` does (the model file's [synthesis] defaults, the proof 
 refinement until proven or a budget is spent), timed per phase, for both bases in one run.
 
     python benchmarks/proof_adip.py [--basis constant,affine] [--margin 1e-4,1e-3] [--out results.json]
-                                    [--objective A1,A2] [--grid K] [--time 900]
+                                    [--objective A1,A2|thesis] [--bound-margin B] [--grid K] [--time 900]
+
+(the margin trade-off of lpvcert/synthesis/corollary_3_1.py:
+    python benchmarks/proof_adip.py --objective thesis --margin 1e-5,1e-4,1e-3,2e-3,3e-3,5e-3)
 
 Prints one row per (basis, margin): refinement rounds, final synthesis points, synthesis wall
 (and CPU) seconds summed over the rounds, verification (grid check + proof) seconds, proof
@@ -22,6 +25,9 @@ import time
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 sys.path.insert(0, ROOT)
+
+
+THESIS_OBJECTIVE = {"constant": "0.5,1e4", "affine": "5,1e4"}     # Section 3.5.1 (Remark 3.7 weights)
 
 
 def fmt(v, spec=".3g"):
@@ -95,7 +101,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--basis", default="constant,affine")
     ap.add_argument("--margin", default="", help="comma-separated decrease margins (default: the synthesis default)")
-    ap.add_argument("--objective", help="A1,A2 (default: the model file's)")
+    ap.add_argument("--objective", help="A1,A2, or 'thesis' for Section 3.5.1's (constant 0.5,1e4; affine 5,1e4) "
+                                        "(default: the model file's)")
     ap.add_argument("--bound-margin", type=float, help="shrink of the input/state bounds (default: the synthesis default)")
     ap.add_argument("--grid", type=int, help="starting grid (default: the model file's)")
     ap.add_argument("--time", type=float, default=900.0, help="time budget per run (s), as the CLI's --time-budget")
@@ -107,7 +114,8 @@ def main(argv=None):
     results = []
     for b in args.basis.split(","):
         for mg in margins:
-            x = run(b.strip(), mg, args.objective, args.grid, args.time, args.verbose, args.bound_margin)
+            obj = THESIS_OBJECTIVE.get(b.strip()) if args.objective == "thesis" else args.objective
+            x = run(b.strip(), mg, obj, args.grid, args.time, args.verbose, args.bound_margin)
             results.append(x)
             if args.verbose:
                 print(HEAD + "\n" + row(x), flush=True)
