@@ -14,6 +14,7 @@ from lpvcert.cli import main
 from lpvcert.report import figures as FG
 from lpvcert.report import ingredients as ingr
 from lpvcert.report import margins as MG
+from lpvcert.report import mathfmt, pdf  # noqa: F401  (report.pdf, report.mathfmt)
 
 try:
     from . import test_report_data as data
@@ -431,3 +432,62 @@ def test_theorem_7_1_closed_loop_draws_the_level_set(tmp_path):
         assert "terminal set" not in cap and "level set" in cap
     finally:
         report.close(doc)
+
+
+def test_pdf_text_is_typeset_for_people(tmp_path):
+    """pdftotext of the PDF: numbers to 4 significant digits (no 0.500000000000000, no run of
+    more than 10 digits outside the sha256 hashes), proportional text, each heading on the page
+    of its first block."""
+    import shutil
+    import subprocess
+    if shutil.which("pdftotext") is None:
+        pytest.skip("pdftotext not installed (Debian package poppler-utils)")
+    from lpvcert.model import load_model
+    model = load_model(data.ROOT / "examples" / "adip.toml")        # definitions with long decimals
+    doc = {"title": "t", "subtitle": "s", "status": "sampled", "sections": [
+        {"id": "m", "title": "Model", "blocks": [
+            report.mathfmt.equations_block("definitions", report.mathfmt.written_definitions(model.spec)),
+            report.mathfmt.numeric_matrix_block("P", "P", [[0.5, 1 / 3], [1 / 3, 118.86123456789]]),
+            report.doc.table([["b", 0.5], ["c", 2.2e-5]], header=["name", "value"])]}]}
+    out = tmp_path / "t.pdf"
+    report.pdf.render_pdf(doc, out)
+    text = subprocess.run(["pdftotext", str(out), "-"], capture_output=True, text=True, check=True).stdout
+    assert "0.500000000000000" not in text and "0.001300" not in text
+    assert not re.search(r"\d{11,}", text), re.search(r"\d{11,}", text)
+    assert "118.9" in text and "0.3333" in text
+    for lit in re.findall(r"\d+\.\d+", text):                    # at most 4 significant digits
+        assert len(lit.replace(".", "").lstrip("0")) <= 4, lit
+
+
+def test_pdf_headings_stay_with_their_first_block(monkeypatch):
+    """A heading near the bottom of a page moves to the next page with its first block."""
+    drawn = []
+    from lpvcert.report import pdf as PDF
+    real = PDF.Pager.heading
+
+    def spy(self, title):
+        drawn.append((title, self.pages, self.y))
+        real(self, title)
+    monkeypatch.setattr(PDF.Pager, "heading", spy)
+    filler = [report.doc.text("word " * 40)] * 17
+    doc = {"title": "t", "subtitle": "s", "status": "ok", "sections": [
+        {"id": "a", "title": "A", "blocks": filler},
+        {"id": "b", "title": "B", "blocks": [report.doc.table([[str(k), "x" * 5] for k in range(12)],
+                                                              header=["k", "v"], caption="twelve rows")]}]}
+    import io as _io
+    pages = []
+    monkeypatch.setattr(PDF.Pager, "finish", lambda self, real=PDF.Pager.finish: (pages.append(self.y), real(self)))
+    PDF.render_pdf(doc, _io.BytesIO())
+    (b,) = [d for d in drawn if d[0] == "B"]
+    assert b[2] + PDF.HEADING_H + 0.5 < PDF.PAGE_H - PDF.BOTTOM     # room for the caption and rows below it
+
+
+def test_pdf_table_columns_fit_the_page():
+    from lpvcert.report import pdf as PDF
+    cells = [["condition", "details"], ["decrease", "points: 169; rule: margin > 0; definition: " * 4]]
+    w = PDF.column_widths(cells, PDF.WIDTH, 7.5, ["bold", "normal"])
+    assert sum(w) <= PDF.WIDTH + 1e-9
+    assert w[0] >= PDF.text_width("condition", 7.5, "bold")           # the short column is not wrapped
+    wide = [[f"column_{k}" for k in range(14)], [f"{k}.123" for k in range(14)]]
+    assert PDF.column_widths(wide, PDF.WIDTH, 7.5, ["bold", "normal"]) is None or \
+        sum(PDF.column_widths(wide, PDF.WIDTH, 7.5, ["bold", "normal"])) <= PDF.WIDTH + 1e-9

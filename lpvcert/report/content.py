@@ -291,7 +291,7 @@ def _dynamics(model):
         expr_ok = all(len(sp.srepr(e)) < 4000 for e in nl)
         if expr_ok:
             out.append(MF.equations_block("plant ([nonlinear] equations, used in simulation)",
-                                          [(a, MF.round_floats(e, 5)) for a, e in zip(lhs, nl)]))
+                                          [(a, MF.round_floats(e, 4)) for a, e in zip(lhs, nl)]))
         else:
             out.append(D.text("The model has [nonlinear] plant equations (used in closed-loop simulation)."))
     return out
@@ -325,7 +325,7 @@ def _boxes(model):
     return out
 
 
-def _matrix(label, lhs, M, digits=5):
+def _matrix(label, lhs, M, digits=4):
     return MF.numeric_matrix_block(label, lhs, M, digits)
 
 
@@ -399,8 +399,9 @@ def _matrices(res, ing, model):
         if pd is None or pd.constant:
             continue
         for s, Mi in zip(pd.strings, pd.coefficients):
-            out.append(_matrix(f"{key}(ρ): coefficient of the basis function {s}",
-                               f"{key}[{MF.plain_name(s) if s.isidentifier() else s}]", Mi))
+            shown = MF.basis_text(s)
+            out.append(_matrix(f"{key}(ρ): coefficient of the basis function {shown}",
+                               f"{key}[{shown}]", Mi))
     return out
 
 

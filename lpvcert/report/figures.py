@@ -35,8 +35,14 @@ def equal_aspect(ax, max_ratio=6.0):
     """One unit is as long on both axes (ellipses look like themselves): the axes box shrinks
     to the limits' ratio, or, when that ratio is extreme, the limits grow instead."""
     (x0, x1), (y0, y1) = ax.get_xlim(), ax.get_ylim()
-    ratio = abs(y1 - y0) / max(abs(x1 - x0), 1e-300)
-    ax.set_aspect("equal", adjustable="box" if 1 / max_ratio <= ratio <= max_ratio else "datalim")
+    wx, wy = abs(x1 - x0), abs(y1 - y0)
+    if wy > max_ratio * wx:
+        c, h = (x0 + x1) / 2, wy / max_ratio / 2
+        ax.set_xlim(c - h, c + h)
+    elif wx > max_ratio * wy:
+        c, h = (y0 + y1) / 2, wx / max_ratio / 2
+        ax.set_ylim(c - h, c + h)
+    ax.set_aspect("equal", adjustable="box")
 
 
 def mark_binding(ax, x, y=None, pad=0.05):

@@ -51,6 +51,61 @@ def round_floats(expr, digits=4):
     return expr.xreplace({f: sp.Float(f, digits) for f in expr.atoms(sp.Float)})
 
 
+_FLOAT = re.compile(r"(?<![\w.])\d+\.\d+(?:e[-+]?\d+)?(?![\w.])")
+_SUP = str.maketrans("-+0123456789", "⁻⁺⁰¹²³⁴⁵⁶⁷⁸⁹")
+
+
+def people_number(v, digits=4):
+    """4 significant digits, trailing zeros dropped, 2.2·10⁻⁵ outside [1e-3, 1e4)."""
+    v = float(v)
+    if v == 0 or not np.isfinite(v):
+        return str(v) if v else "0"
+    if 1e-3 <= abs(v) < 1e4:
+        out = f"{v:.{digits}g}"
+        return out
+    m, e = f"{v:.{digits - 1}e}".split("e")
+    m = m.rstrip("0").rstrip(".") if "." in m else m
+    return f"{m}·10{str(int(e)).translate(_SUP)}"
+
+
+def people_text(text, digits=4):
+    """Every decimal literal of a printed expression (0.00130000000000000, 2.200e-5) as
+    people_number (0.0013, 2.2·10⁻⁵)."""
+    return _FLOAT.sub(lambda m: people_number(float(m.group(0)), digits), str(text))
+
+
+def latex_name(name):
+    """theta1dot -> \\dot{\\theta}_{1}: a symbol name as matplotlib mathtext."""
+    m = _NAME.fullmatch(name)
+    if not m:
+        return name.replace("_", r"\_")
+    base, digits, dots = m.groups()
+    b = ("\\" + base) if base in GREEK else (base if len(base) == 1 else r"\mathrm{" + base + "}")
+    if dots:
+        b = r"\%s{%s}" % (dots, b)
+    return b + ("_{" + digits + "}" if digits else "")
+
+
+def mathtext_of(expr, digits=4):
+    """An expression as matplotlib mathtext (for the PDF), numbers to `digits` digits."""
+    e = round_floats(sp.sympify(expr), digits)
+    names = {s: latex_name(s.name) for s in e.free_symbols if isinstance(s, sp.Symbol)}
+    return sp.latex(e, symbol_names=names, mul_symbol="dot")
+
+
+def pdf_rows(lhs, expr, digits=4):
+    """The PDF's layout of `lhs = expr`: a matrix as rows of cells, otherwise one expression;
+    each with a plain-text fallback for what mathtext cannot draw."""
+    e = sp.sympify(expr)
+    if isinstance(e, sp.MatrixBase):
+        cells = [[mathtext_of(e[i, j], digits) for j in range(e.cols)] for i in range(e.rows)]
+        plain = [[_plain(_pretty_symbols(round_floats(e[i, j], digits))) for j in range(e.cols)]
+                 for i in range(e.rows)]
+        return {"lhs": lhs, "matrix": cells, "plain": plain}
+    return {"lhs": lhs, "expr": mathtext_of(e, digits),
+            "plain": _plain(_pretty_symbols(round_floats(e, digits)))}
+
+
 _COMBINING = re.compile(r"<mi>([^<]*?)&#(775|776);</mi>")
 
 
@@ -60,7 +115,7 @@ def _mathml(expr):
     return _COMBINING.sub(lambda m: f'<mover accent="true"><mi>{m.group(1)}</mi><mo>{"˙" if m.group(2) == "775" else "¨"}</mo></mover>', out)
 
 
-def number_mathml(v, digits=5):
+def number_mathml(v, digits=4):
     """A number as MathML: 1.617·10⁵ as <mn>1.617</mn><mo>·</mo><msup>10 5</msup>."""
     if v == 0:
         return "<mn>0</mn>"
@@ -76,39 +131,69 @@ def number_mathml(v, digits=5):
     return ("<mrow><mo>−</mo><mn>" + s[1:] + "</mn></mrow>") if s.startswith("-") else f"<mn>{s}</mn>"
 
 
-def number_text(v, digits=5):
+def number_text(v, digits=4):
     if v == int(v) and abs(v) < 1e6:
         return str(int(v))
-    return f"{v:.{digits}g}"
+    return people_number(v, digits)
 
 
-def numeric_matrix_block(label, lhs, M, digits=5):
+def _num_mathtext(v, digits=4):
+    if v == int(v) and abs(v) < 1e6:
+        return str(int(v))
+    if v == 0 or 1e-3 <= abs(v) < 1e4:
+        return f"{v:.{digits}g}"
+    m, e = f"{v:.{digits - 1}e}".split("e")
+    m = m.rstrip("0").rstrip(".")
+    return rf"{m} \cdot 10^{{{int(e)}}}"
+
+
+def basis_text(s):
+    """A basis function string ('0.95492965855137192*rho1') for people ('0.9549·ρ₁')."""
+    try:
+        e = sp.sympify(s)
+    except (sp.SympifyError, TypeError, SyntaxError):
+        return people_text(s)
+    if isinstance(e, sp.Symbol):
+        return plain_name(e.name)
+    subs = {v: sp.Symbol(plain_name(v.name)) for v in e.free_symbols}
+    return _plain(round_floats(e.xreplace(subs), 4))
+
+
+def _plain(expr):
+    return people_text(sp.sstr(expr)).replace("**", "^").replace("*", "·")
+
+
+def numeric_matrix_block(label, lhs, M, digits=4):
     """A numeric matrix, each entry to `digits` significant digits."""
     M = np.atleast_2d(np.asarray(M, float))
     rows = "".join("<mtr>" + "".join(f"<mtd>{number_mathml(v, digits)}</mtd>" for v in row) + "</mtr>" for row in M)
     mathml = (f'<math display="block"><mrow><mi>{html.escape(lhs)}</mi><mo>=</mo><mrow><mo>[</mo>'
               f'<mtable columnalign="right">{rows}</mtable><mo>]</mo></mrow></mrow></math>')
     cells = [[number_text(v, digits) for v in row] for row in M]
+    pdf = [{"lhs": lhs, "matrix": [[_num_mathtext(v, digits) for v in row] for row in M],
+            "plain": [[number_text(v, digits) for v in row] for row in M]}]
     w = max(len(c) for r in cells for c in r)
     lines = ["[" + "  ".join(c.rjust(w) for c in r) + "]" for r in cells]
     text = _prefix("\n".join(lines), f"{lhs} = ")
     latex = f"{lhs} = " + r"\begin{bmatrix}" + r" \\ ".join(" & ".join(r) for r in cells) + r"\end{bmatrix}"
-    return {"kind": "math", "label": label, "mathml": mathml, "text": text, "latex": latex}
+    return {"kind": "math", "label": label, "mathml": mathml, "text": text, "latex": latex, "pdf": pdf}
 
 
-def math_block(label, lhs, expr, digits=None):
-    """An equation `lhs = expr`; lhs is a display string (e.g. "A(ρ)")."""
+def math_block(label, lhs, expr, digits=4):
+    """An equation `lhs = expr`; lhs is a display string (e.g. "A(ρ)"); numbers to `digits`
+    significant digits."""
+    pdf = [pdf_rows(lhs, expr, digits)]
     e = _pretty_symbols(sp.sympify(expr))
     if digits:
         e = round_floats(e, digits)
     lhs_ml = f"<mi>{html.escape(lhs)}</mi>" if lhs else ""
     eq = "<mo>=</mo>" if lhs else ""
     mathml = f'<math display="block"><mrow>{lhs_ml}{eq}{_mathml(e)}</mrow></math>'
-    text = sp.pretty(e, use_unicode=True, wrap_line=False)
+    text = people_text(sp.pretty(e, use_unicode=True, wrap_line=False))
     if lhs:
         text = _prefix(text, f"{lhs} = ")
     return {"kind": "math", "label": label, "mathml": mathml, "text": text,
-            "latex": (f"{lhs} = " if lhs else "") + sp.latex(e)}
+            "latex": (f"{lhs} = " if lhs else "") + sp.latex(e), "pdf": pdf}
 
 
 def _prefix(text, prefix):
@@ -119,18 +204,19 @@ def _prefix(text, prefix):
     return "\n".join((prefix if i == mid else pad) + ln for i, ln in enumerate(lines))
 
 
-def equations_block(label, lines):
+def equations_block(label, lines, digits=4):
     """Several short equations given as (lhs, sympy expr) pairs, one per row."""
-    rows, texts, latex = [], [], []
+    rows, texts, latex, pdf = [], [], [], []
     for lhs, expr in lines:
-        e = _pretty_symbols(sp.sympify(expr))
+        pdf.append(pdf_rows(lhs, expr, digits))
+        e = round_floats(_pretty_symbols(sp.sympify(expr)), digits)
         rows.append(f"<mtr><mtd><mi>{html.escape(lhs)}</mi></mtd><mtd><mo>=</mo></mtd>"
                     f"<mtd>{_mathml(e)}</mtd></mtr>")
-        texts.append(_prefix(sp.pretty(e, use_unicode=True, wrap_line=False), f"{lhs} = "))
+        texts.append(_prefix(people_text(sp.pretty(e, use_unicode=True, wrap_line=False)), f"{lhs} = "))
         latex.append(f"{lhs} = {sp.latex(e)}")
     mathml = f'<math display="block"><mtable columnalign="right center left">{"".join(rows)}</mtable></math>'
     return {"kind": "math", "label": label, "mathml": mathml, "text": "\n".join(texts),
-            "latex": r" \\ ".join(latex)}
+            "latex": r" \\ ".join(latex), "pdf": pdf}
 
 
 def text_math(label, mathml_inner, text):

@@ -1,42 +1,101 @@
-"""The PDF report: the same doc as the HTML, laid out on A4 pages with matplotlib's PdfPages
-(no dependency beyond matplotlib).  Text flows top to bottom with simple wrapping; tables and
-equations are set in a monospaced font; figures are placed in the flow as 150-dpi images."""
+"""The PDF report: the same doc as the HTML, typeset on A4 pages with matplotlib's PdfPages
+(no dependency beyond matplotlib).
+
+Text is set in a proportional font (DejaVu Sans) and wrapped on its measured width; tables get
+column widths measured from their cells (each column at least its longest word, the rest of
+the line shared in proportion to what the cells need, as a browser does); formulas are drawn
+with matplotlib's mathtext, matrices as cells between drawn brackets; a section heading always
+stays with the first lines of its first block; figures are placed in the flow as 150-dpi
+images."""
 from __future__ import annotations
 
+import functools
 import io
 import os
 import tempfile
-import textwrap
 
 import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.image as mpimg  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.backends.backend_agg import RendererAgg  # noqa: E402
 from matplotlib.backends.backend_pdf import PdfPages  # noqa: E402
+from matplotlib.font_manager import FontProperties  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
 PAGE_W, PAGE_H = 8.27, 11.69          # A4, inches
 LEFT, RIGHT, TOP, BOTTOM = 0.75, 0.75, 0.7, 0.75
 WIDTH = PAGE_W - LEFT - RIGHT
-SANS, MONO = "DejaVu Sans", "DejaVu Sans Mono"
+SANS = "DejaVu Sans"
+INK, MUTED, RULE = "#1d2433", "#5b6475", "#d9dee7"
 COLORS = {"ok": ("#1e7b45", "#e7f5ec"), "bad": ("#b42318", "#fdecea"), "warn": ("#a15c00", "#fff4e0")}
 STATUS_CLASS = {"proven": "ok", "sampled": "warn", "failed": "bad"}
 FIG_DPI = 150
+CELL_PAD = 0.09                        # inches between table columns
+_RENDERER = RendererAgg(10, 10, 72)    # 72 dpi: text extents in points
 
 
-def _chars(size, mono=False, width=WIDTH):
-    """How many characters fit on a line of `width` inches at font `size` (points)."""
-    return max(20, int(width * 72 / (size * (0.61 if mono else 0.56))))
+# ---------------------------------------------------------------- measuring
+@functools.lru_cache(maxsize=65536)
+def text_width(s, size, weight="normal", math=False):
+    """Width in inches of `s` set at `size` points (mathtext when `math`)."""
+    if not s:
+        return 0.0
+    prop = FontProperties(family=SANS, size=size, weight=weight)
+    w, _, _ = _RENDERER.get_text_width_height_descent(s, prop, ismath=math)
+    return w / 72.0
+
+
+@functools.lru_cache(maxsize=16384)
+def math_extent(s, size):
+    """(width, height, descent) in inches of mathtext `$s$`, or None when mathtext cannot draw it."""
+    try:
+        prop = FontProperties(family=SANS, size=size)
+        w, h, d = _RENDERER.get_text_width_height_descent(f"${s}$", prop, ismath=True)
+    except Exception:  # noqa: BLE001 - any parse failure: the caller draws the plain text
+        return None
+    return w / 72.0, h / 72.0, d / 72.0
 
 
 def _lh(size):
-    return size * 1.38 / 72
+    return size * 1.36 / 72
 
 
+def wrap(s, width, size=9, weight="normal"):
+    """Lines of `s` no wider than `width` inches at `size` points (words broken only when a
+    single word is wider than the line)."""
+    out = []
+    for para in str(s).split("\n"):
+        words = para.split(" ")
+        line = ""
+        for w in words:
+            cand = w if not line else line + " " + w
+            if text_width(cand, size, weight) <= width:
+                line = cand
+                continue
+            if line:
+                out.append(line)
+            while text_width(w, size, weight) > width and len(w) > 1:     # a word wider than the line
+                k = len(w)
+                while k > 1 and text_width(w[:k], size, weight) > width:
+                    k -= 1
+                out.append(w[:k])
+                w = w[k:]
+            line = w
+        out.append(line)
+    return out
+
+
+def longest_word(s, size, weight="normal"):
+    return max((text_width(w, size, weight) for w in str(s).split()), default=0.0)
+
+
+# ---------------------------------------------------------------- pages
 class Pager:
     def __init__(self, pdf, title):
         self.pdf, self.title, self.fig, self.y, self.pages = pdf, title, None, 0.0, 0
+        self.pending = None            # a heading waiting for its first block
         self.new_page()
 
     def new_page(self):
@@ -48,8 +107,8 @@ class Pager:
     def finish(self):
         if self.fig is None:
             return
-        self.fig.text(LEFT / PAGE_W, 0.4 / PAGE_H, self.title, fontsize=7, color="#5b6475", family=SANS)
-        self.fig.text(1 - RIGHT / PAGE_W, 0.4 / PAGE_H, f"page {self.pages}", fontsize=7, color="#5b6475",
+        self.fig.text(LEFT / PAGE_W, 0.4 / PAGE_H, self.title, fontsize=7, color=MUTED, family=SANS)
+        self.fig.text(1 - RIGHT / PAGE_W, 0.4 / PAGE_H, f"page {self.pages}", fontsize=7, color=MUTED,
                       ha="right", family=SANS)
         self.pdf.savefig(self.fig)
         plt.close(self.fig)
@@ -59,24 +118,47 @@ class Pager:
         return PAGE_H - BOTTOM - self.y
 
     def need(self, h):
-        """Start a new page unless `h` inches fit (a block taller than a page starts a page)."""
-        if h > self.room() and self.y > TOP + 1e-9:
+        """Start a new page unless `h` inches (and a pending heading) fit; then draw the
+        pending heading.  Returns the height available (a block taller than a page gets a page)."""
+        head = HEADING_H if self.pending else 0.0
+        if h + head > self.room() and self.y > TOP + 1e-9:
             self.new_page()
+        if self.pending:
+            title, self.pending = self.pending, None
+            self.heading(title)
         return min(h, self.room())
 
-    def line(self, s, size=9, mono=False, weight="normal", color="#1d2433", x=0.0):
-        self.fig.text((LEFT + x) / PAGE_W, 1 - self.y / PAGE_H, s, fontsize=size, family=MONO if mono else SANS,
-                      weight=weight, color=color, va="top", ha="left")
+    def heading(self, title):
+        self.y += 0.1
+        self.line(title, 12.5, weight="bold")
+        self.rule("#b0b8c6", 0.9)
+        self.y += 0.1
+
+    def text(self, s, x, y, size=9, weight="normal", color=INK, math=False, **kw):
+        self.fig.text((LEFT + x) / PAGE_W, 1 - y / PAGE_H, f"${s}$" if math else s, fontsize=size,
+                      family=SANS, weight=weight, color=color, va=kw.pop("va", "top"), ha=kw.pop("ha", "left"),
+                      **kw)
+
+    def line(self, s, size=9, weight="normal", color=INK, x=0.0):
+        self.text(s, x, self.y, size, weight, color)
         self.y += _lh(size)
 
-    def lines(self, items, size=9, mono=False, weight="normal", color="#1d2433", x=0.0):
+    def lines(self, items, size=9, weight="normal", color=INK, x=0.0):
         for s in items:
             self.need(_lh(size))
-            self.line(s, size, mono, weight, color, x)
+            self.line(s, size, weight, color, x)
 
-    def rule(self, color="#d9dee7", lw=0.6):
+    def rule(self, color=RULE, lw=0.6, x0=0.0, x1=WIDTH):
         y = 1 - self.y / PAGE_H
-        self.fig.add_artist(plt.Line2D([LEFT / PAGE_W, 1 - RIGHT / PAGE_W], [y, y], color=color, lw=lw))
+        self.fig.add_artist(plt.Line2D([(LEFT + x0) / PAGE_W, (LEFT + x1) / PAGE_W], [y, y], color=color, lw=lw))
+
+    def vline(self, x, y0, y1, color=INK, lw=0.8):
+        self.fig.add_artist(plt.Line2D([(LEFT + x) / PAGE_W] * 2, [1 - y0 / PAGE_H, 1 - y1 / PAGE_H],
+                                       color=color, lw=lw, solid_capstyle="butt"))
+
+    def hseg(self, x0, x1, y, color=INK, lw=0.8):
+        self.fig.add_artist(plt.Line2D([(LEFT + x0) / PAGE_W, (LEFT + x1) / PAGE_W], [1 - y / PAGE_H] * 2,
+                                       color=color, lw=lw, solid_capstyle="butt"))
 
     def box(self, height, face, edge):
         y0 = 1 - (self.y + height) / PAGE_H
@@ -94,122 +176,214 @@ class Pager:
         self.y += h_in
 
 
-def wrap(s, width, indent=""):
-    out = []
-    for para in str(s).split("\n"):
-        out += textwrap.wrap(para, width=width, subsequent_indent=indent, break_long_words=True,
-                             break_on_hyphens=False) or [""]
-    return out
+HEADING_H = 0.2 + _lh(12.5)
 
 
 # ---------------------------------------------------------------- blocks
-def put_text(pg, b):
-    pg.lines(wrap(b["text"], _chars(9)), 9)
+def put_text(pg, b, size=9):
+    ls = wrap(b["text"], WIDTH, size)
+    pg.need(_lh(size) * min(len(ls), 3))         # a heading keeps at least three lines
+    pg.lines(ls, size)
     pg.y += 0.06
 
 
 def put_note(pg, b):
     edge, face = COLORS.get(b.get("level", "warn"), COLORS["warn"])
-    ls = wrap(b["text"], _chars(9, width=WIDTH - 0.3))
+    ls = wrap(b["text"], WIDTH - 0.3, 9)
     h = len(ls) * _lh(9) + 0.12
-    pg.need(h)
-    pg.box(h, face, edge)
+    pg.box(pg.need(h), face, edge)
     pg.y += 0.06
     pg.lines(ls, 9, x=0.15)
     pg.y += 0.12
 
 
+def _bulleted(pg, items, size, x):
+    for item in items:
+        ls = wrap(item, WIDTH - x - 0.2, size)
+        pg.need(_lh(size) * min(len(ls), 2))
+        pg.text("•", x, pg.y, size)
+        pg.lines(ls, size, x=x + 0.17)
+
+
 def put_list(pg, b):
     if b.get("title"):
         put_text(pg, {"text": b["title"]})
-    for item in b["items"]:
-        ls = wrap(item, _chars(9, width=WIDTH - 0.25))
-        pg.need(_lh(9) * len(ls))
-        pg.line("•", 9, x=0.05)
-        pg.y -= _lh(9)
-        pg.lines(ls, 9, x=0.22)
+    pg.need(_lh(9) * 2)
+    _bulleted(pg, b["items"], 9, 0.05)
     pg.y += 0.06
 
 
 def put_verdict(pg, b):
     edge, face = COLORS[STATUS_CLASS.get(b["status"], "warn")]
-    head = wrap(b["headline"], _chars(10, width=WIDTH - 0.35))
-    items = [wrap(p, _chars(8.5, width=WIDTH - 0.6)) for p in b["points"]]
+    head = wrap(b["headline"], WIDTH - 0.35, 10, "bold")
+    items = [wrap(p, WIDTH - 0.62, 8.5) for p in b["points"]]
     h = len(head) * _lh(10) + sum(len(i) for i in items) * _lh(8.5) + 0.3
     pg.box(pg.need(h), face, edge)
     pg.y += 0.1
     pg.lines(head, 10, weight="bold", x=0.18)
     pg.y += 0.05
     for ls in items:
-        pg.need(_lh(8.5) * len(ls))
-        pg.line("•", 8.5, x=0.25)
-        pg.y -= _lh(8.5)
+        pg.text("•", 0.25, pg.y, 8.5)
         pg.lines(ls, 8.5, x=0.42)
     pg.y += 0.2
 
 
-def put_table(pg, b, size=7.5):
-    rows = [list(map(str, r)) for r in b["rows"]]
-    header = list(map(str, b["header"])) if b.get("header") else None
+# ---------------------------------------------------------------- tables
+def column_widths(cells, total, size, weights):
+    """Widths (inches) of the columns of `cells` (rows of strings) within `total`: the natural
+    width when everything fits, else each column its longest word plus a share of the rest in
+    proportion to what it still needs.  None when even the longest words do not fit."""
+    ncol = len(cells[0])
+    natural = [max(text_width(r[c], size, weights[k]) for k, r in enumerate(cells)) + CELL_PAD
+               for c in range(ncol)]
+    if sum(natural) <= total:
+        return natural
+    least = [natural[c] if natural[c] <= 0.12 * total else       # narrow columns are never wrapped
+             min(natural[c], max(longest_word(r[c], size, weights[k]) for k, r in enumerate(cells)) + CELL_PAD)
+             for c in range(ncol)]
+    if sum(least) > total:
+        return None
+    spare = total - sum(least)
+    want = [n - m for n, m in zip(natural, least)]
+    tot = sum(want) or 1.0
+    return [m + spare * w / tot for m, w in zip(least, want)]
+
+
+def put_table(pg, b):
+    rows = [[str(c) for c in r] for r in b["rows"]]
+    header = [str(h) for h in b["header"]] if b.get("header") else None
     ncol = max(len(r) for r in rows + ([header] if header else []))
     rows = [r + [""] * (ncol - len(r)) for r in rows]
-    total = _chars(size, mono=True)
-    widths = _col_widths(([header] if header else []) + rows, ncol, total - 2 * ncol)
-    if b.get("caption"):
-        pg.need(_lh(8) + _lh(size) * 2)
-        pg.lines(wrap(b["caption"], _chars(8)), 8, weight="bold", color="#5b6475")
     if header:
-        _table_row(pg, header, widths, size, weight="bold")
-        pg.rule()
-    for r in rows:
-        _table_row(pg, r, widths, size, color_first=b.get("cls") == "kv")
+        header = header + [""] * (ncol - len(header))
+    cells = ([header] if header else []) + rows
+    weights = (["bold"] if header else []) + ["normal"] * len(rows)
+    size, widths = 7.5, None
+    while widths is None and size >= 5.5:
+        widths = column_widths(cells, WIDTH, size, weights)
+        if widths is None:
+            size -= 0.5
+    if widths is None:                         # words broken inside the cells
+        size = 5.5
+        widths = [WIDTH / ncol] * ncol
+    lay = [[wrap(c, w - CELL_PAD, size, wt) for c, w in zip(r, widths)] for r, wt in zip(cells, weights)]
+    heights = [max(len(c) for c in r) * _lh(size) + 0.03 for r in lay]
+    cap = wrap(b["caption"], WIDTH, 8, "bold") if b.get("caption") else []
+    first = len(cap) * _lh(8) + sum(heights[:3])
+    pg.need(first)
+    if cap:
+        pg.lines(cap, 8, weight="bold", color=MUTED)
+        pg.y += 0.02
+    kv = b.get("cls") == "kv"
+    for k, (r, h) in enumerate(zip(lay, heights)):
+        is_head = header is not None and k == 0
+        pg.need(h)
+        if header is not None and k > 0 and pg.y == TOP:        # a new page repeats the header
+            _row(pg, lay[0], widths, size, "bold", heights[0], kv=False)
+            pg.rule()
+        _row(pg, r, widths, size, "bold" if is_head else "normal", h, kv=kv)
+        if is_head:
+            pg.rule()
+        elif not kv and k < len(lay) - 1:
+            pg.rule("#eef1f5", 0.4, 0.0, sum(widths))
     pg.y += 0.12
 
 
-def _col_widths(rows, ncol, total):
-    need = [max(len(r[c]) for r in rows) for c in range(ncol)]
-    if sum(need) <= total:
-        return need
-    w = [min(n, max(8, total // ncol)) for n in need]
-    spare = total - sum(w)
-    for c in sorted(range(ncol), key=lambda c: need[c] - w[c]):
-        extra = min(need[c] - w[c], spare)
-        if extra > 0:
-            w[c] += extra
-            spare -= extra
-    return w
-
-
-def _table_row(pg, r, widths, size, weight="normal", color_first=False):
-    cells = [wrap(c, w) or [""] for c, w in zip(r, widths)]
-    height = max(len(c) for c in cells)
-    pg.need(height * _lh(size))
-    y0 = pg.y
+def _row(pg, cells, widths, size, weight, h, kv=False):
+    y0 = pg.y + 0.015
     x = 0.0
     for k, (c, w) in enumerate(zip(cells, widths)):
-        pg.y = y0
-        color = "#5b6475" if (color_first and k == 0) else "#1d2433"
-        for s in c:
-            pg.line(s, size, mono=True, weight=weight, color=color, x=x)
-        x += (w + 2) * size * 0.61 / 72
-    pg.y = y0 + height * _lh(size)
+        color = MUTED if (kv and k == 0) else INK
+        for q, s in enumerate(c):
+            pg.text(s, x, y0 + q * _lh(size), size, weight, color)
+        x += w
+    pg.y += h
+
+
+# ---------------------------------------------------------------- formulas
+def _cell(pg, s, plain, size):
+    """(width, height, draw(x, y_top)) of a formula cell: mathtext, else plain text."""
+    ext = math_extent(s, size) if s else None
+    if ext is not None:
+        w, h, d = ext
+        return w, max(h, _lh(size)), lambda x, y: pg.text(s, x, y + (max(h, _lh(size)) - h) / 2, size, math=True)
+    w = text_width(plain, size)
+    return w, _lh(size), lambda x, y: pg.text(plain, x, y, size)
+
+
+def _formula_layout(pg, item, size):
+    """Width, height and a draw(x, y) of one `lhs = expr` row of a math block."""
+    lhs = (item.get("lhs") or "") and f"{item['lhs']} = "
+    lw = text_width(lhs, size) if lhs else 0.0
+    if "matrix" in item:
+        cells = [[_cell(pg, s, p, size) for s, p in zip(row, prow)]
+                 for row, prow in zip(item["matrix"], item.get("plain") or item["matrix"])]
+        ncol = max(len(r) for r in cells)
+        colw = [max(r[c][0] for r in cells if c < len(r)) for c in range(ncol)]
+        rowh = [max(c[1] for c in r) + 0.04 for r in cells]
+        gap, br = 0.16, 0.07
+        w = lw + br + sum(colw) + gap * (ncol - 1) + 2 * br + 0.04
+        h = sum(rowh) + 0.04
+
+        def draw(x, y):
+            if lhs:
+                pg.text(lhs, x, y + h / 2, size, va="center")
+            x0 = x + lw
+            x1 = x0 + br + sum(colw) + gap * (ncol - 1) + br
+            for xb, tick in ((x0, br * 0.6), (x1, -br * 0.6)):       # the brackets, drawn
+                pg.vline(xb, y, y + h, lw=0.8)
+                pg.hseg(xb, xb + tick, y, lw=0.8)
+                pg.hseg(xb, xb + tick, y + h, lw=0.8)
+            yy = y + 0.02
+            for r, rh in zip(cells, rowh):
+                xx = x0 + br
+                for (cw, ch, dr), wcol in zip(r, colw):
+                    dr(xx + (wcol - cw), yy + (rh - ch) / 2)              # right-aligned numbers
+                    xx += wcol + gap
+                yy += rh
+        return w, h, draw
+    w, h, dr = _cell(pg, item.get("expr"), item.get("plain") or "", size)
+
+    def draw1(x, y):
+        if lhs:
+            pg.text(lhs, x, y + h / 2, size, va="center")
+        dr(x + lw, y)
+    return lw + w, h, draw1
 
 
 def put_math(pg, b):
-    ls = str(b["text"]).split("\n")
-    longest = max(len(s) for s in ls) or 1
-    size = 8.0
-    while size > 4.5 and longest > _chars(size, mono=True, width=WIDTH - 0.3):
+    items = b.get("pdf")
+    if not items:                       # hand-written equations: their plain text, proportional
+        items = [{"lhs": "", "expr": None, "plain": s} for s in str(b["text"]).split("\n") if s.strip()]
+    avail = WIDTH - 0.3
+    size = 9.0
+    while True:
+        lays = [_formula_layout(pg, it, size) for it in items]
+        if max(w for w, _, _ in lays) <= avail or size <= 6.0:
+            break
         size -= 0.5
-    width = _chars(size, mono=True, width=WIDTH - 0.3)
-    if longest > width:
-        ls = [s[i:i + width] for s in ls for i in range(0, max(len(s), 1), width)]
-    h = _lh(7.5) + len(ls) * _lh(size) + 0.12
+    rows = []
+    for it, lay in zip(items, lays):
+        if lay[0] <= avail:
+            rows.append(lay)
+            continue
+        plain = it.get("plain")                # too wide even small: the plain text, wrapped
+        if isinstance(plain, list):
+            plain = "[" + "; ".join(", ".join(r) for r in plain) + "]"
+        text = (f"{it['lhs']} = " if it.get("lhs") else "") + str(plain)
+        ls = wrap(text, avail, 7.5)
+        rows.append((avail, len(ls) * _lh(7.5),
+                     lambda x, y, ls=ls: [pg.text(s, x, y + q * _lh(7.5), 7.5) for q, s in enumerate(ls)]))
+    gap = 0.06
+    h = _lh(7.5) + sum(r[1] for r in rows) + gap * len(rows) + 0.1
     pg.box(pg.need(h), "#f5f7fa", "#d9dee7")
     pg.y += 0.04
-    pg.line(b["label"], 7.5, color="#5b6475", x=0.15)
-    pg.lines(ls, size, mono=True, x=0.15)
-    pg.y += 0.14
+    pg.line(b["label"], 7.5, color=MUTED, x=0.15)
+    for w, hh, draw in rows:
+        pg.need(hh)
+        draw(0.15, pg.y)
+        pg.y += hh + gap
+    pg.y += 0.1
 
 
 def put_figure(pg, b):
@@ -221,14 +395,14 @@ def put_figure(pg, b):
     h_px, w_px = arr.shape[:2]
     w_in = min(WIDTH, w_px / FIG_DPI)
     h_in = w_in * h_px / w_px
-    cap = wrap(b["caption"], _chars(8))
-    max_h = PAGE_H - TOP - BOTTOM - len(cap) * _lh(8) - 0.2
+    cap = wrap(b["caption"], WIDTH, 8)
+    max_h = PAGE_H - TOP - BOTTOM - len(cap) * _lh(8) - 0.2 - HEADING_H
     if h_in > max_h:
         h_in, w_in = max_h, max_h * w_px / h_px
     pg.need(h_in + _lh(8) * min(len(cap), 3))
     pg.image(arr, w_in, h_in)
     pg.y += 0.05
-    pg.lines(cap, 8, color="#5b6475")
+    pg.lines(cap, 8, color=MUTED)
     pg.y += 0.15
 
 
@@ -261,15 +435,13 @@ def _pages(doc, target):
     with PdfPages(target, metadata={"Title": doc["title"], "Subject": doc["subtitle"],
                                     "Creator": "lpvcert report"}) as pdf:
         pg = Pager(pdf, doc["title"])
-        pg.lines(wrap(doc["title"], _chars(15)), 15, weight="bold")
-        pg.lines([f"{doc['subtitle']}  —  status: {doc.get('status')}"], 10, color="#5b6475")
+        pg.lines(wrap(doc["title"], WIDTH, 15, "bold"), 15, weight="bold")
+        pg.lines([f"{doc['subtitle']}  —  status: {doc.get('status')}"], 10, color=MUTED)
         pg.y += 0.15
         for s in doc["sections"]:
-            pg.need(0.9)
-            pg.y += 0.1
-            pg.line(s["title"], 12.5, weight="bold")
-            pg.rule("#b0b8c6", 0.9)
-            pg.y += 0.1
+            pg.pending = s["title"]
             for b in s["blocks"]:
                 PUT[b["kind"]](pg, b)
+            if pg.pending:                      # a section without blocks
+                pg.need(0.0)
         pg.finish()
