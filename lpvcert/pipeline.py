@@ -18,7 +18,8 @@ verifies (and, with ``proof``, is proven) or a budget (rounds, points, time) is 
 * a proof with open (or violated) cells of conditions more points can repair adds only the
   points the proof needs: the rho-centre of the worst open cell in each bin of the proof's
   32-per-axis summary of P (violated cells first; at most MAX_OPEN_CELLS points, none closer
-  than MIN_SEPARATION grid spacings to a synthesis point or to each other);
+  than MIN_SEPARATION grid spacings to a synthesis point or to each other, closer only when
+  every open cell is that close to a point: SEPARATIONS);
 * it stops early when more points cannot help: nothing new to add, the open conditions are
   not grid effects, the proof did not improve (open cells and worst bound) for
   STALL_ROUNDS rounds, or the next round (estimated from the last one) would not fit the time
@@ -46,7 +47,8 @@ from .verify import FAILED, PROVEN, SAMPLED
 GRID_CONDITIONS = ("positivity", "decrease", "invariance", "input_bound", "state_bound", "containment")
 PROOF_DEFAULTS = {"max_cells": 200_000, "time_budget_s": 300.0}
 MAX_OPEN_CELLS = 64        # open-cell bins (the proof's open_bins) turned into points per round
-MIN_SEPARATION = 0.05      # new points closer than this many starting-grid spacings to a point are dropped
+MIN_SEPARATION = 0.05      # new points closer than this many starting-grid spacings to a point are dropped ...
+SEPARATIONS = (MIN_SEPARATION, MIN_SEPARATION / 8, MIN_SEPARATION / 64)   # ... unless no point is that far
 STALL_ROUNDS = 2           # stop when the proof has not improved for this many rounds
 
 
@@ -139,12 +141,19 @@ class _Rounds:
 
     def run(self, rnd, added, grid_k=None, **options):
         t_round, c_round = time.perf_counter(), time.process_time()
-        outcome = self.method.synthesize(self.model, progress=self.say, **options)
+        said = []
+
+        def live(msg, *a, **kw):
+            said.append(msg)
+            self.say(msg, *a, **kw)
+        outcome = self.method.synthesize(self.model, progress=live, **options)
         t_syn, c_syn = time.perf_counter() - t_round, time.process_time() - c_round
         if grid_k is not None:       # refined point sets keep the starting grid's verification density
             outcome.settings["grid"] = grid_k
-        for line in outcome.log:
-            self.say(line)
+        shown = set(said)
+        for line in outcome.log:     # what the method logged without saying it live (said once, not twice)
+            if line not in shown:
+                self.say(line)
         cert = build(self.method.name, self.model, outcome.settings, outcome.result, {"status": "pending"},
                      outcome.solver)
         self.say("verifying independently on a denser grid" + (" and proving on the whole box"
@@ -272,7 +281,11 @@ def certify(model, method=None, refine=True, max_rounds=8, max_points=4000, time
         if new is None:
             say(f"refinement: {why}; stop")
             break
-        new = _separated(new, pts, spacing0)
+        cand = new
+        for sep in SEPARATIONS:            # closer points only when the proof fails that close to a point
+            new = _separated(cand, pts, spacing0, sep)
+            if len(new):
+                break
         elapsed = time.perf_counter() - t0
         last = run.rounds[-1]["timing"]["round_s"]
         grow = (len(pts) + len(new)) / max(len(pts), 1)

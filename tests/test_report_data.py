@@ -144,3 +144,30 @@ def dissipation_certificate():
            "conditions": {"lmi_7_16": {"min_margin": 1e-4, "where": None, "ok": True}}, "failed": []}
     cert = C.build("theorem-7.1", model, {"horizon": 4}, result, ver, {"name": "CLARABEL", "status": "optimal"})
     return cert, model, P, level
+
+
+# ---------------------------------------------------------------- console (issue 15)
+def test_progress_eta_and_people_numbers(capsys):
+    from lpvcert.cli._common import Progress
+    p = Progress()
+    line = p("repetitions {'rho1': 2, 'rho2': 1}, margin None, t 0.000123456789  [1/4]")
+    assert "{" not in line and "None" not in line and "0.0001235" in line
+    assert "(1 of 4)" in line and "25 %" in line and "ETA" in line
+    assert "100 %" in p("last", fraction=1.0) and "ETA" not in p("plain line")
+    assert capsys.readouterr().err.count("\n") == 3
+    assert "50 %" in Progress(quiet=True)("x", fraction=0.5)
+
+
+def test_not_green_is_explained_in_one_line():
+    from lpvcert.cli.simulate import monitors_line
+    run = {"summary": {"steps": 20, "green": False, "fallbacks": 3, "rho_outside_P": 3, "outside_region": 4,
+                       "not_covered": 3, "inputs_within_bounds": True},
+           "monitors": {"in_region": [False, False, True]}}
+    line = monitors_line(run)
+    assert line.startswith("monitors: NOT green: fallbacks 3 of 20 steps") and "\n" not in line
+    assert "likely cause: x0 outside the certified region" in line
+    run = {"summary": {"steps": 50, "green": False, "cost_decrease_violations": 7, "cost_decrease_unexplained": 0,
+                       "max_mismatch": 0.0037, "fallbacks": 0}}
+    line = monitors_line(run)
+    assert "cost-decrease violations 7 of 50 steps" in line and "plant/model mismatch" in line and "0.0037" in line
+    assert monitors_line({"summary": {"green": True, "fallbacks": 0}}).startswith("monitors: green")

@@ -1,19 +1,81 @@
 """Shared bits of the subcommands: progress display, number formatting, the verdict summary."""
 from __future__ import annotations
 
+import re
 import sys
 import time
 
 
 class Progress:
-    """Progress lines on stderr with elapsed time (silent with --quiet)."""
+    """Progress lines on stderr with elapsed time (silent with --quiet).
+
+    ``progress(text)`` prints a line; ``progress(text, fraction=f)`` (0 < f <= 1, the fraction
+    of the current task done) or a text ending in ``[k/n]`` (k of n steps done, e.g. the
+    Theorem 7.1 horizon scan) adds the percentage and an ETA.  A task starts at its first
+    fractional line (or when the fraction drops).  Lines are for people: raw Python reprs
+    (dicts, None) and long decimals are rewritten, numbers to 4 significant digits."""
+
+    _STEP = re.compile(r"\s*\[(\d+)/(\d+)\]\s*$")
 
     def __init__(self, quiet=False):
         self.quiet, self.t0 = quiet, time.perf_counter()
+        self.task_t0, self.last_fraction, self._prev_t = None, None, None
 
-    def __call__(self, text):
+    def __call__(self, text, fraction=None):
+        text = str(text) if isinstance(text, str) else fmt(text)
+        m = self._STEP.search(text)
+        if fraction is None and m and int(m.group(2)) > 0:
+            fraction = int(m.group(1)) / int(m.group(2))
+            text = text[:m.start()] + f" ({m.group(1)} of {m.group(2)})"
+        line = people(text) + self._eta(fraction)
         if not self.quiet:
-            print(f"[{time.perf_counter() - self.t0:7.1f} s] {text}", file=sys.stderr, flush=True)
+            print(f"[{time.perf_counter() - self.t0:7.1f} s] {line}", file=sys.stderr, flush=True)
+        self._prev_t = time.perf_counter()
+        return line
+
+    def _eta(self, fraction):
+        now = time.perf_counter()
+        if fraction is None:
+            return ""
+        f = min(max(float(fraction), 0.0), 1.0)
+        if self.task_t0 is None or self.last_fraction is None or f < self.last_fraction:
+            self.task_t0 = self._prev_t or self.t0              # the task began after the line before
+        self.last_fraction = f
+        spent = now - self.task_t0
+        if f >= 1.0:
+            self.task_t0, self.last_fraction = None, None
+            return f"  (100 %, {duration(spent)})"
+        if f <= 0.0:
+            return "  (0 %)"
+        return f"  ({100 * f:.0f} %, ETA {duration(spent * (1 - f) / f)})"
+
+
+def duration(s):
+    """Seconds for people: 4.2 s, 3 min 10 s, 1 h 05 min."""
+    s = float(s)
+    if s < 60:
+        return f"{s:.2g} s" if s < 10 else f"{s:.0f} s"
+    if s < 3600:
+        return f"{int(s // 60)} min {int(s % 60):02d} s"
+    return f"{int(s // 3600)} h {int(s % 3600 // 60):02d} min"
+
+
+_DICT = re.compile(r"\{('[^'{}]*'|\"[^\"{}]*\"|[^{}'\"]+)?(\s*:\s*[^{}]*)?\}")
+_LONG = re.compile(r"(?<![\w.])-?\d+\.\d{5,}(?:e[-+]?\d+)?(?![\w.])|(?<![\w.])-?\d+(?:\.\d+)?e[-+]?\d+(?![\w.])")
+
+
+def people(text):
+    """A console line for people: {'a': 1, 'b': 2} -> a 1, b 2; None -> -; 0.12345678 -> 0.1235."""
+    def d(m):
+        try:
+            import ast
+            obj = ast.literal_eval(m.group(0))
+        except (ValueError, SyntaxError):
+            return m.group(0)
+        return fmt(obj) if isinstance(obj, dict) else m.group(0)
+    text = _DICT.sub(d, text)
+    text = re.sub(r"\bNone\b", "-", text)
+    return _LONG.sub(lambda m: fmt(float(m.group(0))), text)
 
 
 def fmt(v):
@@ -26,6 +88,8 @@ def fmt(v):
         return "[" + ", ".join(fmt(float(x)) if isinstance(x, float) else str(x) for x in v) + "]"
     if isinstance(v, dict):
         return ", ".join(f"{k} {fmt(x)}" for k, x in v.items())
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(fmt(x) for x in v) + "]"
     return str(v)
 
 

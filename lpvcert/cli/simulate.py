@@ -24,6 +24,7 @@ import os
 import sys
 
 from . import CLIError
+from ._common import fmt
 from .options import finite_arg, grid_arg, horizon_arg, iterations_arg, number, positive_arg, steps_arg
 
 
@@ -232,15 +233,10 @@ def run(args):
                     "median_step_time_s": _median(runf["step_time_s"])})
         if not args.json:
             s = runf["summary"]
-            print(ctrl.status["message"])
-            print(f"{s['steps']} steps, N = {ctrl.N}, {ctrl.L} iteration(s): final state "
-                  + " ".join(f"{v:.4g}" for v in runf["x"][-1]))
-            print(f"monitors: {'green' if s['green'] else 'NOT green'} (fallbacks {s['fallbacks']}, "
-                  f"cost-decrease violations {s['cost_decrease_violations']}, terminal violations "
-                  f"{s['terminal_violations']}, rho outside P {s['rho_outside_P']}, inputs within bounds "
-                  f"{s['inputs_within_bounds']}); median step {1e6 * out['median_step_time_s']:.0f} us")
-            if args.out:
-                print(f"run file: {args.out}")
+            print_run_summary(ctrl.status["message"], runf, ctrl.N, ctrl.L, "final state", runf["x"][-1],
+                              [f"cost-decrease violations {fmt(s.get('cost_decrease_violations'))}",
+                               f"terminal violations {fmt(s.get('terminal_violations'))}"],
+                              out["median_step_time_s"], args.out)
         if args.json:
             from ..certificate import dumps
             print(dumps(out))
@@ -270,6 +266,60 @@ def failed_monitors(summary):
         elif isinstance(v, (int, float)) and v:
             bad.append(f"{what} {v:g}")
     return bad
+
+
+def print_run_summary(message, run, N, L, final_what, final, extra, median_s, out):
+    """The same summary for every kind of run (state-space, input-output, Theorem 7.1):
+    status, what ran, the monitors' verdict (when NOT green: which monitors, how often, the
+    likely cause, in one line), the other numbers, the step time and the run file."""
+    s = run.get("summary") or {}
+    plant = run.get("plant")
+    print(message)
+    print(f"{fmt(s.get('steps'))} steps, N = {fmt(N)}, {fmt(L)} iteration(s)" + (f", plant {plant}" if plant else "")
+          + f": {final_what} " + " ".join(fmt(float(v)) for v in final))
+    print(monitors_line(run))
+    for line in extra:
+        print(f"  {line}")
+    t = f"median step {fmt(1e6 * median_s)} us" if median_s == median_s else "median step -"
+    print(f"  {t}" + (f"; run file: {out}" if out else ""))
+
+
+def monitors_line(run):
+    """'monitors: green' or 'monitors: NOT green: <monitor count of K steps>, ...; likely cause: ...'."""
+    s = run.get("summary") or {}
+    if s.get("green"):
+        watched = [w for k, w in _MONITORS if k in s and k != "inputs_within_bounds"]
+        return "monitors: green (no " + ", ".join(watched) + ")" if watched else "monitors: green"
+    steps = s.get("steps")
+    bad = [b + (f" of {steps} steps" if steps and b[-1:].isdigit() else "") for b in failed_monitors(s)]
+    return f"monitors: NOT green: {', '.join(bad) or 'green is false'}; likely cause: {likely_cause(run)}"
+
+
+def likely_cause(run):
+    """The most likely reason a run is not green, from its summary's counts."""
+    s = run.get("summary") or {}
+    mon = run.get("monitors") or {}
+    first = lambda key: isinstance(mon.get(key), list) and bool(mon[key]) and mon[key][0] is False  # noqa: E731
+    if first("in_region") or first("rho_in_P") or (s.get("outside_region") and first("covered")):
+        return "x0 outside the certified region (the certificate says nothing about this run)"
+    if s.get("rho_outside_P") or s.get("outside_region") or s.get("not_covered"):
+        return ("the trajectory leaves the certified region (rho outside P): x0 too far out, or plant/model "
+                "mismatch")
+    if s.get("fallbacks"):
+        return ("the online problem was infeasible at some steps (x0 outside the feasible region of horizon N: "
+                "try --horizon-scan or a longer --horizon)")
+    mismatch = s.get("max_mismatch")
+    unexplained = s.get("cost_decrease_unexplained")
+    if (s.get("cost_decrease_violations") or s.get("terminal_violations") or s.get("V_decrease_violations")) \
+            and (unexplained == 0 or (isinstance(mismatch, (int, float)) and mismatch > 1e-9)):
+        return (f"plant/model mismatch (the plant is not the qLPV model; max |plant - model| "
+                f"{fmt(float(mismatch)) if isinstance(mismatch, (int, float)) else '-'})"
+                + ("; the certified decrease at the model's prediction holds" if unexplained == 0 else ""))
+    if s.get("inputs_within_bounds") is False:
+        return "inputs outside their bounds"
+    if s.get("cost_decrease_violations") or s.get("V_decrease_violations"):
+        return "the qLMPC iterations stopped before convergence (try more --iterations)"
+    return "see the run file's monitors"
 
 
 def _strict(args, summary):
@@ -439,23 +489,16 @@ def _run_io(args, ctrl):
         out.update({"run": args.out, "summary": s, "y_final": runf["y"][-1],
                     "median_step_time_s": _median(runf["step_time_s"])})
         if not args.json:
-            print(ctrl.status["message"])
-            print(f"{s['steps']} steps, N = {ctrl.N}, {ctrl.L} iteration(s), plant {runf['plant']}: final output "
-                  + " ".join(f"{v:.4g}" for v in runf["y"][-1]))
-            print(f"monitors: {'green' if s['green'] else 'NOT green'} (fallbacks {s['fallbacks']}, terminal "
-                  f"violations {s['terminal_violations']}, rho outside P {s['rho_outside_P']}, candidate violations "
-                  f"{s['candidate_violations']}, set-point changes {s['switches']} (feasible at once "
-                  f"{s['switches_feasible']}, deferred {s['switches_deferred']}), inputs within bounds "
-                  f"{s['inputs_within_bounds']})")
-            print(f"cost decrease at the measured output: {s['cost_decrease_violations']} violation(s)"
-                  + (f" (worst {s['cost_decrease_worst_relative_violation']:.3g} of J(k-1)); the certified decrease "
-                     f"at the model's prediction fails at {s['cost_decrease_unexplained']} of them; plant/model "
-                     f"mismatch max |y - y_model| {s['max_mismatch']:.3g}" if s["cost_decrease_violations"] else ""))
-            print("RMS tracking error " + " ".join(f"{v:.4g}" for v in s["rms_error"])
-                  + "; max |u| " + " ".join(f"{v:.4g}" for v in s["max_abs_u"])
-                  + f"; median step {1e6 * out['median_step_time_s']:.0f} us")
-            if args.out:
-                print(f"run file: {args.out}")
+            extra = [f"set-point changes {fmt(s.get('switches'))} (feasible at once {fmt(s.get('switches_feasible'))}, "
+                     f"deferred {fmt(s.get('switches_deferred'))})",
+                     f"cost decrease at the measured output: {fmt(s.get('cost_decrease_violations'))} violation(s)"
+                     + (f" (worst {fmt(s.get('cost_decrease_worst_relative_violation'))} of J(k-1); the certified "
+                        f"decrease at the model's prediction fails at {fmt(s.get('cost_decrease_unexplained'))})"
+                        if s.get("cost_decrease_violations") else ""),
+                     "RMS tracking error " + " ".join(fmt(float(v)) for v in s.get("rms_error") or [])
+                     + "; max |u| " + " ".join(fmt(float(v)) for v in s.get("max_abs_u") or [])]
+            print_run_summary(ctrl.status["message"], runf, ctrl.N, ctrl.L, "final output", runf["y"][-1], extra,
+                              out["median_step_time_s"], args.out)
         if args.json:
             from ..certificate import dumps
             print(dumps(out))
@@ -491,9 +534,13 @@ def _run_theorem_7_1(args, ctrl):
     if args.json:
         print(json.dumps({"status": ctrl.status, "summary": {k: summ.get(k) for k in keys}, "out": args.out}, default=str))
     else:
-        print(ctrl.status.get("message", ""))
-        for k in keys:
-            print(f"  {k:<22} {summ.get(k)}")
-        if args.out:
-            print(f"run written: {args.out}")
+        extra = [f"V = x'Px from {fmt(summ.get('V0'))} to {fmt(summ.get('V_final'))}",
+                 f"V-decrease violations {fmt(summ.get('V_decrease_violations'))}, V-bound violations "
+                 f"{fmt(summ.get('V_bound_violations'))}, steps outside the region {fmt(summ.get('outside_region'))}, "
+                 f"not covered {fmt(summ.get('not_covered'))}, zero-input steps {fmt(summ.get('zero_input_steps'))}",
+                 "converged after " + (f"{fmt(summ.get('steps_to_converge'))} steps"
+                                       if summ.get("steps_to_converge") is not None else "- steps (not converged)")]
+        print_run_summary(ctrl.status.get("message", ""), run, ctrl.N if hasattr(ctrl, "N") else run.get("horizon"),
+                          getattr(ctrl, "L", run.get("iterations")), "final state", run["x"][-1], extra,
+                          _median(run.get("step_time_s") or []), args.out)
     return _strict(args, summ)

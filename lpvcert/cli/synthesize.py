@@ -144,8 +144,9 @@ def run(args):
                     "refinement": rounds, "verification": {k: verdict.report.get(k) for k in
                                                            ("status", "points", "min_margin", "failed")}})
     else:
-        print(f"{model.name}: {M.name}, {fmt(outcome.summary.get('points', '-'))} synthesis points, "
-              f"solver {outcome.solver.get('name')} ({outcome.solver.get('status')}), "
+        pts = outcome.summary.get("points")
+        print(f"{model.name}: {M.name}, " + (f"{fmt(pts)} synthesis points, " if pts is not None else "")
+              + f"solver {outcome.solver.get('name')} ({outcome.solver.get('status')}), "
               f"{fmt(outcome.summary.get('time_s', 0.0))} s")
         for k, v in outcome.summary.items():
             if k not in ("time_s", "points"):

@@ -410,8 +410,8 @@ def scan(model, n_max, n_min=1, plant_parameter="shared", factorization="thesis"
     for N in range(int(n_min), int(n_max) + 1):
         row = solve_horizon(model, N, plant_parameter, factorization, weights, step, solver)
         rows.append(row)
-        if progress:
-            progress(format_row(row))
+        if progress:            # "[k/n]": the progress display's fraction done (lpvcert.cli._common)
+            progress(format_row(row) + f"  [{N - int(n_min) + 1}/{int(n_max) - int(n_min) + 1}]")
         if row["feasible"] and stop_at_first:
             break
     return rows
