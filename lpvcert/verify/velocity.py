@@ -269,8 +269,8 @@ def verify(cert, model, grid=None, **_options):
     conds["coverage"] = {"ok": not why, "min_margin": 0.0 if not why else -1.0, "cells": len(cells),
                          "note": why or "the cells tile P", "definition": "the cells form a complete bisection tree of P"}
     k = int(grid) if grid else 3
-    axes = [np.linspace(lo, hi, k) for lo, hi in box]
-    pts = np.array(np.meshgrid(*axes, indexing="ij")).reshape(d, -1).T if d else np.zeros((1, 0))
+    from ..params import Box, grid as _grid        # k^d points, at most MAX_GRID_POINTS in total
+    pts = _grid(Box(box), k) if d else np.zeros((1, 0))
     lo, hi = boxes([c[0] for c in cells], box)
     # the first cell containing each point (closed cells: a face point belongs to both)
     inside = np.all((pts[:, None, :] >= lo[None] ) & (pts[:, None, :] <= hi[None]), axis=2) if len(pts) * len(cells) < 5e7 \
