@@ -301,7 +301,8 @@ def _boxes(model):
     out = []
     params = getattr(model, "parameters", [])
     if params:
-        rates = np.asarray(model.rate_set, float)
+        rates = getattr(model, "rate_set", None)        # velocity models have no rate box
+        rates = np.full((len(params), 2), [-np.inf, np.inf]) if rates is None else np.asarray(rates, float)
         rows = [[MF.plain_name(p), D.num(lo), D.num(hi),
                  D.num(rlo) if np.isfinite(rlo) else "unbounded", D.num(rhi) if np.isfinite(rhi) else "unbounded"]
                 for p, (lo, hi), (rlo, rhi) in zip(params, model.parameter_set, rates)]
