@@ -254,6 +254,47 @@ def test_active_terminal_set_is_enforced_exactly():
     assert res.cost == pytest.approx(prob.value + cc, rel=1e-5)
 
 
+def test_rho_in_P_checks_the_whole_predicted_scheduling():
+    """An oscillating IO model (y(k) = 1.6 y(k-1) - 0.9 y(k-2) + ...) from rest at 0.8 with
+    p = y(k-1) in [-0.3, 1]: the predicted outputs swing below -0.3 mid-horizon and come back,
+    varrho(xi_N) and varrho(xi_N+1) lie in P; the step and the run are flagged."""
+    spec = small_spec()
+    spec["matrices"].update(A0=[["1"]], A1=[["1.6 + 0.0*p"]], A2=[["-0.9 + 0.0*q"]])
+    spec["parameter_set"]["p"] = [-0.3, 1]
+    spec["cost"] = {"Q": [[1.0]], "R": [[100.0]], "P": [[3.0]]}
+    m = model_from_dict(spec)
+    c = IOController(m, 10, terminal=None)
+    c.initialize_at_rest([0.8])
+    r = c.step(np.array([0.8]), np.array([0.0]))
+    p = r.rho[:, 0]
+    assert -0.3 <= p[0] <= 1 and -0.3 <= r.rho_N[0] <= 1 and p.min() < -0.33
+    k_out = int(np.argmax(p < -0.3))
+    assert r.rho_in_P is False and r.rho_first_outside == k_out and 0 < k_out < c.N
+    assert r.rho_outside_count == int((p < -0.3).sum()) >= 1
+    run = simulate_io(c, [0.8], 4, reference=[0.0], plant="model")
+    mon, s = run["monitors"], run["summary"]
+    assert mon["rho_in_P"][0] is False and mon["rho_first_outside"][0] == k_out
+    assert s["rho_outside_P"] >= 1 and not s["green"] and not any(run["flags"])
+    c.initialize_at_rest([0.05])
+    small = c.step(np.array([0.05]), np.array([0.0]))
+    assert small.rho_in_P is True and small.rho_outside_count == 0 and small.rho_first_outside is None
+
+
+def test_step_0_cost_decrease_is_null(ctrl):
+    """Step 0 of a run has no J(k-1): null in the run file, and the summary skips it."""
+    from lpvcert.runtime.io import io_summary
+    run = simulate_io(ctrl, [0.0, 0.0], 4, reference=[0.05, 0.02], plant="model")
+    mon = json.loads(json.dumps(run))["monitors"]
+    for key in ("cost_decrease_ok", "cost_decrease_margin", "nominal_decrease_ok", "nominal_decrease_margin"):
+        assert mon[key][0] is None, key
+    assert all(isinstance(v, bool) for v in mon["cost_decrease_ok"][1:])
+    mon["cost_decrease_ok"][0] = False                      # a legacy run file
+    s = io_summary(mon, run["flags"], run["u"], run["y"][:4], run["reference"]["r"],
+                   np.asarray(ctrl.model.input_bounds, float), ctrl.cost_tol)
+    assert s["cost_decrease_violations"] == 0 and s["cost_decrease_unexplained"] == 0
+    assert s["green"] == run["summary"]["green"]
+
+
 # ------------------------------------------------------------------ safety
 def test_failed_qp_applies_the_certified_candidate(ctrl, monkeypatch):
     c = ctrl.with_horizon(25)

@@ -363,7 +363,8 @@ def test_compiled_and_numpy_engines_agree(adip, terminal_constraint):
         assert np.allclose(ra.X, rb.X, atol=1e-6)
         assert np.allclose(ra.rho, rb.rho, atol=1e-6) and np.allclose(ra.rho_N, rb.rho_N, atol=1e-6)
         assert np.isclose(ra.cost, rb.cost, rtol=1e-6) and np.isclose(ra.stage_cost, rb.stage_cost, rtol=1e-9)
-        for key in ("iterations", "terminal_ok", "rho_in_P", "terminal_active", "cost_decrease_ok", "candidate_ok"):
+        for key in ("iterations", "terminal_ok", "rho_in_P", "rho_outside_count", "rho_first_outside",
+                    "terminal_active", "cost_decrease_ok", "candidate_ok"):
             assert getattr(ra, key) == getattr(rb, key), (k, key)
         for key in ("terminal_value", "mismatch", "cost_decrease_margin", "delta"):
             va, vb = getattr(ra, key), getattr(rb, key)
@@ -374,6 +375,46 @@ def test_compiled_and_numpy_engines_agree(adip, terminal_constraint):
         active += ra.terminal_active
         x = adip.plant_step(x, ra.u)
     assert active >= (1 if terminal_constraint else 0)
+
+
+def _mid_horizon_controller(ex32, backend):
+    """Example 3.2 (rho = x, P = [-0.2, 0.2]^2) from x0 = (0.19, -0.19): x0 and the end of the
+    prediction lie in P, x_1..x_4 (0.38 and more) do not."""
+    c = Controller.uncertified(ex32, 15, terminal=lqr_terminal(ex32, alpha=0.01), terminal_constraint=False,
+                               iterations=2, backend=backend)
+    assert c.kernel.name == backend
+    return c
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rho_in_P_checks_the_whole_predicted_scheduling(ex32, backend):
+    from lpvcert.runtime.engine import in_box
+    c = _mid_horizon_controller(ex32, backend)
+    box = np.asarray(ex32.parameter_set, float).reshape(-1, 2)
+    r = c.step(np.array([0.19, -0.19]))
+    assert not r.flag
+    assert in_box(r.rho[0], box) and in_box(r.rho_N, box)       # rho_0, rho_N in P: the old check passed
+    assert not in_box(r.rho[1], box) and np.abs(r.X[0]).max() > 0.3
+    assert r.rho_in_P is False and r.rho_first_outside == 1
+    out = sum(not in_box(v, box) for v in r.rho) + (not in_box(r.rho_N, box))
+    assert r.rho_outside_count >= out >= 3 and r.rho_outside_count <= c.N + 2
+    inside = c.step(np.array([0.02, 0.01]))                        # a small state: all of it in P
+    assert inside.rho_in_P is True and inside.rho_outside_count == 0 and inside.rho_first_outside is None
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not installed")
+def test_engines_agree_on_the_predicted_scheduling_monitor(ex32):
+    a, b = (_mid_horizon_controller(ex32, be) for be in ("numpy", "numba"))
+    x = np.array([0.19, -0.19])
+    seen = set()
+    for k in range(8):
+        ra, rb = a.step(x), b.step(x)
+        assert (ra.rho_in_P, ra.rho_outside_count, ra.rho_first_outside) == \
+            (rb.rho_in_P, rb.rho_outside_count, rb.rho_first_outside), k
+        assert np.allclose(ra.U, rb.U, atol=1e-6)
+        seen.add(ra.rho_in_P)
+        x = ex32.plant_step(x, ra.u)
+    assert seen == {True, False}                                   # it leaves P, then returns
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

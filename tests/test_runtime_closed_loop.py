@@ -131,3 +131,48 @@ def test_adip_wide_swing_without_terminal_constraint(backend):
     assert np.abs(X[:, 1]).max() < 0.3
     us = np.array(run["reference"]["us"])
     assert np.isclose(np.abs(us).max(), 0.2558, atol=2e-3)          # gravity torque at 0.8 rad
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_run_leaving_P_mid_horizon_is_not_green(backend):
+    """Example 3.2 from x0 = (0.19, -0.19) (uncertified, no terminal set): the predicted x_1..x_4
+    leave P while x0 and x_N lie in it; every step whose prediction leaves P is flagged and
+    the run is not green (before, only rho_N and rho_{N+1} were checked: it stayed green)."""
+    from lpvcert.runtime.closedloop import MONITORS
+    ex32 = load_model(Path(__file__).resolve().parent.parent / "examples" / "example_3_2.toml")
+    ctrl = Controller.uncertified(ex32, 15, terminal=lqr_terminal(ex32, alpha=0.01), terminal_constraint=False,
+                                  iterations=2, backend=backend)
+    run = simulate(ctrl, [0.19, -0.19], 8, plant="qlpv")
+    mon, s = run["monitors"], run["summary"]
+    assert {"rho_outside_count", "rho_first_outside"} <= set(MONITORS) <= set(mon)
+    assert mon["rho_in_P"][0] is False and mon["rho_first_outside"][0] == 1
+    assert 0 < mon["rho_first_outside"][0] < ctrl.N and mon["rho_outside_count"][0] >= 3
+    bad = [k for k, v in enumerate(mon["rho_in_P"]) if v is False]
+    assert s["rho_outside_P"] == len(bad) >= 1 and not s["green"]
+    assert all((mon["rho_outside_count"][k] > 0) == (k in bad) for k in range(len(bad)))
+    assert all(mon["rho_first_outside"][k] is None for k in range(8) if k not in bad)
+    assert not any(run["flags"])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_step_0_cost_decrease_is_null(ex32_cert, backend):
+    """Step 0 of a run has no J(k-1): cost_decrease_ok and its margin are null, also when the
+    controller is not reset before the run, and the summary counts skip it."""
+    import json
+
+    from lpvcert.runtime.closedloop import summarize
+    ctrl = Controller.from_certificate(ex32_cert, horizon=10, iterations=3, backend=backend)
+    x0 = [-0.05, -0.1]
+    first = simulate(ctrl, x0, 3)
+    again = simulate(ctrl, first["x"][-1], 3, reset=False)          # the controller has a J(k-1)
+    for run in (first, again):
+        mon = json.loads(json.dumps(run))["monitors"]
+        assert mon["cost_decrease_ok"][0] is None and mon["cost_decrease_margin"][0] is None
+        assert all(isinstance(v, bool) for v in mon["cost_decrease_ok"][1:])
+    mon = {k: list(v) for k, v in first["monitors"].items()}
+    mon["cost_decrease_ok"][0] = False                              # a legacy run file
+    s = summarize(mon, first["flags"], first["u"], np.asarray(ctrl.model.input_bounds, float))
+    assert s["cost_decrease_violations"] == 0 and s["green"] == first["summary"]["green"]
+    mon["cost_decrease_ok"][1] = False
+    s = summarize(mon, first["flags"], first["u"], np.asarray(ctrl.model.input_bounds, float))
+    assert s["cost_decrease_violations"] == 1 and not s["green"]

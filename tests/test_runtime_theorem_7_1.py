@@ -109,6 +109,9 @@ def test_simulate_from_the_certificate_file_gives_a_run_file(tmp_path):
     for key in ("V", "V_next", "V_decrease_ok", "V_bound_ok", "in_region", "covered", "rho_in_P"):
         assert len(run["monitors"][key]) == 40
     assert run["summary"]["green"]
+    mon = run["monitors"]
+    assert mon["cost_decrease_ok"][0] is None and mon["mpc_cost_decrease_ok"][0] is None   # step 0: null
+    assert "rho_outside_count" not in mon and "rho_first_outside" not in mon               # rho_in_P: rho_k
     C.atomic_write_json(tmp_path / "run.json", run)                  # plain JSON data
     assert json.loads((tmp_path / "run.json").read_text())["summary"]["green"]
 

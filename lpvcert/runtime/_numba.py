@@ -446,7 +446,7 @@ if numba is not None:
             xN1[r] = s
 
     @njit(cache=True)
-    def _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rhoN, rhoN1, pbox, Q, R,
+    def _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rho, rhof, rhoN, rhoN1, pbox, Q, R,
                      Up, Xp, uNp, xN1p, rN1p, ulo, uhi, d):
         """Monitors and the solution kept for the next step (as lpvcert.runtime.engine.finish)."""
         N, m = U.shape
@@ -469,7 +469,26 @@ if numba is not None:
             sc[4] = t                                # SC_TVAL
         else:
             sc[4] = np.nan
-        iv[13] = 1 if (_in_box(rhoN, pbox, 1e-9) and _in_box(rhoN1, pbox, 1e-9)) else 0
+        # the whole predicted scheduling (as lpvcert.runtime.engine.rho_box): k = 0..N-1 rho[k]
+        # (the last QP's) and rhof[k] (the final prediction's), k = N rho[N] and rho_N, k = N+1
+        cnt = 0
+        first = -1
+        for k in range(N + 2):
+            if k < N:
+                inside = _in_box(rho[k], pbox, 1e-9) and _in_box(rhof[k], pbox, 1e-9)
+            elif k == N:
+                inside = _in_box(rho[N], pbox, 1e-9) and _in_box(rhoN, pbox, 1e-9)
+            else:
+                inside = _in_box(rhoN1, pbox, 1e-9)
+            if not inside:
+                cnt += 1
+                if first < 0:
+                    first = k
+        for j in range(rhoN.shape[0]):
+            rhof[N, j] = rhoN[j]
+        iv[20] = cnt                                 # IV_RHO_OUT
+        iv[21] = first                               # IV_RHO_FIRST
+        iv[13] = 1 if cnt == 0 else 0                # IV_IN_P
         stage = 0.0
         for r in range(n):
             for q in range(n):
@@ -667,6 +686,7 @@ assert (_E.SC_C, _E.SC_J, _E.SC_JC, _E.SC_DELTA, _E.SC_TVAL, _E.SC_STAGE, _E.SC_
         _E.SC_JP, _E.SC_STAGEP, _E.SC_TOL, _E.SC_COST_TOL, _E.SC_BUILD, _E.SC_SOLVE, _E.SC_TBOX,
         _E.SC_ACT_TOL) == tuple(range(16))
 assert (_E.SC_CVIOL, _E.SC_TERM, _E.SC_MU, _E.SC_R2, _E.IV_TERM_ITERS) == (16, 17, 18, 19, 19)
+assert (_E.IV_RHO_OUT, _E.IV_RHO_FIRST, _E.IV_SIZE) == (20, 21, 22)
 assert (_E.START, _E.SCHED, _E.BUILD, _E.POST, _E.FINISH, _E.FINISH2) == tuple(range(6))
 assert (_E.DONE, _E.NEED_QP, _E.NEED_SOC, _E.FAIL, _E.NEED_TERM, _E.NEED_TERM_FINISH) == tuple(range(6))
 
@@ -906,6 +926,7 @@ def _tpl_steps(F, I, O, tk, entry):
     Ub = F[O[_E.F_Ub]:O[_E.F_Ub] + Nm]
     vn = F[O[_E.F_vn]:O[_E.F_vn] + Nm]
     dn = F[O[_E.F_dn]:O[_E.F_dn] + 2 * n]
+    rhof = F[O[_E.F_rhof]:O[_E.F_rhof] + (N + 1) * nr].reshape((N + 1, nr))
     if entry == 0:                                           # START
         _core_start(iv, sc, x, xs, us, Up, Xp, uNp, xN1p, U, X, uN, Uc, Xc, uNc, Fc, ulo, uhi,
                     lb, ub, act)
@@ -973,7 +994,10 @@ def _tpl_steps(F, I, O, tk, entry):
             abd1(rhoN, AN, BN)
             _core_tail(AN, BN, X[N - 1], uN, xN1)
             sched1(xN1, uN, rhoN1)
-            _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rhoN, rhoN1, pbox, Q, R,
+            sched1(x, U[0], rhof[0])                         # the final prediction's scheduling
+            for i in range(1, N):
+                sched1(X[i - 1], U[i], rhof[i])
+            _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rho, rhof, rhoN, rhoN1, pbox, Q, R,
                          Up, Xp, uNp, xN1p, rN1p, ulo, uhi, t1)
             return 0                                         # DONE
         return 3

@@ -17,7 +17,7 @@ import numpy as np
 RUN_SCHEMA = "lpvcert.run/1"
 
 MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok",
-            "terminal_value", "terminal_active", "rho_in_P", "candidate_ok", "mismatch", "iterations", "delta",
+            "terminal_value", "terminal_active", "rho_in_P", "rho_outside_count", "rho_first_outside", "candidate_ok", "mismatch", "iterations", "delta",
             "build_s", "solve_s", "time_build_s", "time_qp_s", "time_terminal_s", "kkt_residual")
 # every time figure (step_cpu_s, build_s, solve_s, time_*_s) is thread CPU time of the controller
 # thread (time.thread_time; inside compiled code clock_gettime(CLOCK_THREAD_CPUTIME_ID));
@@ -60,6 +60,8 @@ def simulate(ctrl, x0, steps, reference=None, substeps=10, keep_predictions=True
         cpu.append(c1 - c0)
         for key in MONITORS:
             mon[key].append(getattr(res, key))
+        if k == 0:                       # step 0 of the run has no J(k-1) to compare with
+            mon["cost_decrease_ok"][0] = mon["cost_decrease_margin"][0] = None
         flags.append(res.flag)
         if keep_predictions:
             preds["k"].append(k); preds["X"].append(res.X.tolist()); preds["U"].append(res.U.tolist())
@@ -102,7 +104,8 @@ def simulate(ctrl, x0, steps, reference=None, substeps=10, keep_predictions=True
 def summarize(mon, flags, u, bounds):
     """Counts for the printed summary: are the monitors green?"""
     def count_false(key):
-        return int(sum(1 for v in mon[key] if v is False))
+        vals = mon[key][1:] if key == "cost_decrease_ok" else mon[key]      # step 0: nothing to compare
+        return int(sum(1 for v in vals if v is False))
 
     U = np.asarray(u, float).reshape(len(u), -1) if u else np.zeros((0, len(bounds)))
     within = bool(np.all(U >= bounds[:, 0] - 1e-12) and np.all(U <= bounds[:, 1] + 1e-12))

@@ -154,7 +154,10 @@ class StepResult:
     x_{k+1..k+N}; rho (N, n_rho) the scheduling of the last QP; rho_N that of the terminal
     state; cost J(k); stage_cost l(x_k, u_k); iterations; delta max |X^l - X^{l-1}| of the last
     iteration; flag "" or why the step fell back; terminal_value x_N' W(rho_N) x_N (None
-    without a terminal set), terminal_ok; rho_in_P (rho_N and rho_{N+1} in P);
+    without a terminal set), terminal_ok; rho_in_P: the whole predicted scheduling in P (k = 0..N-1
+    the last QP's rho_k and varrho(x_k, u_k) of the final prediction, rho_N, rho_{N+1});
+    rho_outside_count how many of k = 0..N+1 left P (None without a prediction),
+    rho_first_outside the first such k (None when all are in P);
     cost_decrease_ok, cost_decrease_margin J(k-1) - l(k-1) - J(k) (None at the first step);
     terminal_active; mismatch max |x_k - x_k predicted at k-1| (plant/model); candidate_ok
     J(k) <= cost of the warm-start candidate (Remark 3.3); build_s, solve_s; info."""
@@ -182,7 +185,18 @@ class StepResult:
     stage_cost = property(lambda self: float(self._s[E.SC_STAGE]))
     iterations = property(lambda self: self._iv(E.IV_USED))
     delta = property(lambda self: float(self._s[E.SC_DELTA]))
-    rho_in_P = property(lambda self: bool(self._iv(E.IV_IN_P)))
+    rho_in_P = property(lambda self: bool(self._iv(E.IV_IN_P)),
+                        doc="every predicted rho_k, k = 0..N+1, in P")
+
+    @property
+    def rho_outside_count(self):
+        c = self._iv(E.IV_RHO_OUT)
+        return None if c < 0 else c
+
+    @property
+    def rho_first_outside(self):
+        k = self._iv(E.IV_RHO_FIRST)
+        return None if k < 0 else k
     terminal_active = property(lambda self: bool(self._iv(E.IV_ACTIVE)))
     solve_s = property(lambda self: float(self._s[E.SC_SOLVE]) + float(self._s[E.SC_TERM]),
                        doc="thread CPU time of the QP solves (box QP and terminal set)")
@@ -705,6 +719,8 @@ class Controller:
             sc[E.SC_STAGE] = float(dx @ ws.Q @ dx + du @ ws.R @ du)
             for k in (E.IV_USED, E.IV_ACTIVE, E.IV_HAS_JC, E.IV_IN_P, E.IV_BAD_U):
                 iv[k] = 0
+            iv[E.IV_RHO_OUT] = -1               # no prediction: nothing was checked
+            iv[E.IV_RHO_FIRST] = -1
             iv[E.IV_COST_OK] = -1
             iv[E.IV_HAVE_PREV] = 0              # nothing to warm-start from: the next step starts cold
             iv[E.IV_HAVE_J] = 0                 # and the cost monitor restarts

@@ -574,6 +574,10 @@ def annotate_run(run, ctrl, x0, inside):
     mon["applied"] = [e[6] for e in log]
     if "mpc_cost_decrease_ok" not in mon:
         mon["mpc_cost_decrease_ok"] = [None] * K
+    if K:                                # step 0 of the run has no J(k-1) to compare with
+        mon["mpc_cost_decrease_ok"][0] = None
+    for key in ("rho_outside_count", "rho_first_outside"):
+        mon.pop(key, None)               # the inner qLMPC's prediction; rho_in_P here is rho_k in P
     s = run["summary"]
 
     def false(key):

@@ -12,7 +12,10 @@ the controller (lpvcert.runtime.controller) then does that and resumes it:
              rows G_N of Gamma; the cost of the candidate (iteration 0)
     (QP)     the box QP; if its x_N leaves the terminal set, the exact SOC QP (in Python)
     POST     clip, X^l, delta = max |X^l - X^{l-1}|, u_N = F(rho_N) x_N, J; next iteration or
-    FINISH   monitors: rho_N and rho_{N+1} = varrho(A(rho_N) x_N + B(rho_N) u_N, u_N) in P,
+    FINISH   monitors: the whole predicted scheduling in P (rho_in_P): for k = 0..N-1 both the
+             rho_k the last QP's model was evaluated at and varrho(x_k, u_k) of the final
+             prediction, for k = N rho_N, and rho_{N+1} = varrho(A(rho_N) x_N + B(rho_N) u_N,
+             u_N) (IV_RHO_OUT: how many of k = 0..N+1 left P, IV_RHO_FIRST: the first, -1);
              x_N' W(rho_N) x_N <= 1, stage cost, cost decrease; the solution kept for k+1
 
 Engines: :class:`NumpyEngine` here (lean vectorized numpy, the QP always external: DAQP), and the
@@ -38,7 +41,6 @@ DONE, NEED_QP, NEED_SOC, FAIL, NEED_TERM, NEED_TERM_FINISH = 0, 1, 2, 3, 4, 5
 IV_IT, IV_L, IV_HAVE_PREV, IV_HAVE_J, IV_USE_SET, IV_HAS_W, IV_HAS_F, IV_CONST_TERM, \
     IV_EXTERNAL_QP, IV_QP_MAXIT, IV_QP_ITERS, IV_USED, IV_ACTIVE, IV_IN_P, IV_HAS_JC, \
     IV_BAD_U, IV_QP_STATUS, IV_TIMED, IV_COST_OK = range(19)
-IV_SIZE = 20
 # float state sc[...]
 SC_C, SC_J, SC_JC, SC_DELTA, SC_TVAL, SC_STAGE, SC_MARGIN, SC_MISMATCH, SC_JP, SC_STAGEP, \
     SC_TOL, SC_COST_TOL, SC_BUILD, SC_SOLVE, SC_TBOX, SC_ACT_TOL = range(16)
@@ -51,6 +53,9 @@ SC_TERM = 17                       # thread CPU time of the terminal-set solves 
 SC_MU = 18                         # multiplier of the terminal constraint (last active solve)
 SC_R2 = 19                         # (1 - soc_margin)^2: the squared radius the active set is solved to
 IV_TERM_ITERS = 19                 # box-QP iterations of the terminal multiplier search
+IV_RHO_OUT = 20                    # how many of the predicted rho_k, k = 0..N+1, lie outside P (-1: none computed)
+IV_RHO_FIRST = 21                  # the first such k (-1: none)
+IV_SIZE = 22
 
 
 def _float_fields(N, n, m, nr):
@@ -70,7 +75,8 @@ def _float_fields(N, n, m, nr):
             ("Up", (N, m)), ("Uc", (N, m)), ("Xp", (N, n)), ("Xc", (N, n)), ("free", (N, n)),
             ("A", (N, n, n)), ("B", (N, n, m)), ("Wb", (N, m, n)),
             ("GG", (2, n, Nm)), ("GN", (n, Nm)), ("H", (Nm, Nm)), ("Lf", (Nm, Nm)), ("Gam", (N * n, Nm)),
-            ("Hm", (Nm, Nm)), ("Km", (Nm, Nm)), ("gm", (Nm,)), ("kc", (Nm,)), ("Ub", (Nm,)), ("vn", (Nm,)), ("dn", (2 * n,)))
+            ("Hm", (Nm, Nm)), ("Km", (Nm, Nm)), ("gm", (Nm,)), ("kc", (Nm,)), ("Ub", (Nm,)), ("vn", (Nm,)), ("dn", (2 * n,)),
+            ("rhof", (N + 1, nr)))
 
 
 FLOAT_FIELDS = tuple(name for name, _ in _float_fields(1, 1, 1, 1))
@@ -377,6 +383,31 @@ class NumpyEngine:
             self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
 
 
+def rho_box(ws):
+    """IV_IN_P, IV_RHO_OUT, IV_RHO_FIRST from the predicted scheduling: k = 0..N-1 outside P when
+    ws.rho[k] (the last QP's) or ws.rhof[k] (the final prediction's) is, k = N when ws.rho[N] or
+    rho_N is, k = N + 1 when rho_{N+1} is (nan counts as outside).  ws.rhof[:N] is filled."""
+    iv, N = ws.iv, ws.N
+    pb = ws.pbox
+    lo, hi = pb[:, 0] - 1e-9, pb[:, 1] + 1e-9
+    ws.rhof[N] = ws.rhoN
+    bad = np.empty(N + 2, bool)
+    bad[:N + 1] = ~(((ws.rho >= lo) & (ws.rho <= hi)).all(axis=1) & ((ws.rhof >= lo) & (ws.rhof <= hi)).all(axis=1))
+    bad[N + 1] = not bool(((ws.rhoN1 >= lo) & (ws.rhoN1 <= hi)).all())
+    cnt = int(bad.sum())
+    iv[IV_RHO_OUT] = cnt
+    iv[IV_RHO_FIRST] = int(np.argmax(bad)) if cnt else -1
+    iv[IV_IN_P] = int(cnt == 0)
+
+
+def _final_points(ws):
+    """(x_0..x_{N-1}, u_0..u_{N-1}) of the final prediction, as two (N, .) arrays."""
+    Xall = np.empty((ws.N, ws.n))
+    Xall[0] = ws.x
+    Xall[1:] = ws.X[:-1]
+    return Xall, np.ascontiguousarray(ws.U)
+
+
 def finish_lean(ws, kernel, terminal_at=None):
     """:func:`finish` with the one-point evaluations in Python floats (the same numbers)."""
     iv, sc = ws.iv, ws.sc
@@ -400,10 +431,12 @@ def finish_lean(ws, kernel, terminal_at=None):
     ws.BN[:] = B
     np.add(A @ xN, B @ ws.uN, out=ws.xN1)
     kernel.schedule1(ws.xN1, ws.uN, ws.rhoN1)
-    pb = ws.pbox
-    lo, hi = pb[:, 0] - 1e-9, pb[:, 1] + 1e-9
-    iv[IV_IN_P] = int(bool((ws.rhoN >= lo).all() and (ws.rhoN <= hi).all()
-                           and (ws.rhoN1 >= lo).all() and (ws.rhoN1 <= hi).all()))
+    Xall, Uall = _final_points(ws)
+    if ws.N > 1:
+        kernel.schedule_into(Xall, Uall, ws.rhof[:ws.N])
+    else:
+        kernel.schedule1(Xall[0], Uall[0], ws.rhof[0])
+    rho_box(ws)
     dx = ws.x - ws.xs
     du = u - ws.us
     stage = float(dx @ ws.Q @ dx) + float(du @ ws.R @ du)
@@ -450,7 +483,9 @@ def finish(ws, kernel, terminal_at=None):
     ws.BN[:] = B[0]
     ws.xN1[:] = A[0] @ xN + B[0] @ ws.uN
     ws.rhoN1[:] = kernel.schedule(ws.xN1[None, :], ws.uN[None, :])[0]
-    iv[IV_IN_P] = int(in_box(ws.rhoN, ws.pbox) and in_box(ws.rhoN1, ws.pbox))
+    Xall, Uall = _final_points(ws)
+    ws.rhof[:ws.N] = kernel.schedule(Xall, Uall)
+    rho_box(ws)
     dx = ws.x - ws.xs
     du = u - ws.us
     stage = float(dx @ ws.Q @ dx + du @ ws.R @ du)

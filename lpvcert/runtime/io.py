@@ -80,7 +80,7 @@ from .controller import (CertificateRefused, ControllerError, _require_verified,
 from .qp import BoxQP, SOCSolver
 
 IO_MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok", "terminal_value",
-               "terminal_active", "rho_in_P", "candidate_ok", "mismatch", "iterations", "delta", "build_s",
+               "terminal_active", "rho_in_P", "rho_outside_count", "rho_first_outside", "candidate_ok", "mismatch", "iterations", "delta", "build_s",
                "solve_s", "switch", "switch_feasible", "deferred", "nominal_decrease_ok", "nominal_decrease_margin",
                "mismatch_cost")
 LAMBDAS = (0.5, 0.25, 0.125, 0.0625)
@@ -256,8 +256,10 @@ class IOStepResult:
     """One step.  u (m,) applied; U (N, m), Y (N, l) = y(k+1..k+N), X (N, n) the latent states
     xi_1..xi_N; rho (N, n_rho) the scheduling of the last QP; rho_N = varrho(xi_N); cost J(k);
     stage_cost l(y(k) - r, u(k) - u_s); iterations; delta; terminal_value (xi_N - x_r)' W
-    (xi_N - x_r) (None without a terminal set), terminal_ok, terminal_active; rho_in_P
-    (varrho(xi_N), varrho(xi_N+1) in P); cost_decrease_ok/margin J(k-1) - l(k-1) - J(k) (None at
+    (xi_N - x_r) (None without a terminal set), terminal_ok, terminal_active; rho_in_P: the whole
+    predicted scheduling in P (k = 0..N-1 the last QP's varrho(xi_k) and the final prediction's,
+    varrho(xi_N), varrho(xi_N+1)), rho_outside_count how many of k = 0..N+1 left P (None without
+    a prediction), rho_first_outside the first such k (None when all are in P); cost_decrease_ok/margin J(k-1) - l(k-1) - J(k) (None at
     a new target); candidate_ok J(k) <= cost of the warm-start candidate; mismatch max |y(k) -
     y_nom(k)|, y_nom(k) the model's one-step prediction from the measured past and u(k-1) (the
     plant/model mismatch; 0 when the plant is the model); nominal_decrease_ok/margin
@@ -267,7 +269,8 @@ class IOStepResult:
     deferred (Remark 5.5); build_s, solve_s; flag "" or why it fell back; info."""
 
     __slots__ = ("u", "U", "Y", "X", "rho", "rho_N", "cost", "stage_cost", "iterations", "delta",
-                 "terminal_value", "terminal_ok", "terminal_active", "rho_in_P", "cost_decrease_ok",
+                 "terminal_value", "terminal_ok", "terminal_active", "rho_in_P", "rho_outside_count",
+                 "rho_first_outside", "cost_decrease_ok",
                  "cost_decrease_margin", "candidate_ok", "mismatch", "reference", "reference_requested", "u_s",
                  "x_r", "switch", "switch_feasible", "deferred", "nominal_decrease_ok", "nominal_decrease_margin",
                  "mismatch_cost", "build_s", "solve_s", "flag", "info")
@@ -826,7 +829,6 @@ class IOController:
         yN, xN1 = self.kernel.advance(xN, uN)
         rhoN1 = self.kernel.schedule(xN1[None, :])[0]
         yN1 = self.kernel.output(xN1[None, :])[0]
-        in_P = bool(_in_box(rhoN, self.pbox) and _in_box(rhoN1, self.pbox))
         tval = tok = None
         if self.use_terminal_set:
             d = xN - tgt.xr
@@ -850,6 +852,14 @@ class IOController:
             cand_ok = bool(J <= sol["Jc"] + self.cost_tol * max(1.0, abs(sol["Jc"])))
         N = self.N
         Xi = self._guess_latent(yk, self._up[:self.ndu - 1], Y, U, uN)[:N]
+        # the whole predicted scheduling: k = 0..N-1 the last QP's varrho(xi_k) and that of the
+        # final prediction, k = N varrho(xi_N), k = N + 1 varrho(xi_N+1)
+        bad = [not (_in_box(a, self.pbox) and _in_box(b, self.pbox))
+               for a, b in zip(np.asarray(sol["rho"], float).reshape(N, -1), self.kernel.schedule(Xi))]
+        bad += [not _in_box(rhoN, self.pbox), not _in_box(rhoN1, self.pbox)]
+        n_out = int(sum(bad))
+        in_P = n_out == 0
+        first_out = bad.index(True) if n_out else None
         # keep for the next step
         Yg = np.vstack([Y[1:], yN1[None, :]])        # y(k+2) .. y(k+N+1), the guess of the next step
         if N >= 2:
@@ -862,6 +872,7 @@ class IOController:
         return {"u": u, "U": U, "Y": Y, "X": Xi, "rho": sol["rho"], "rho_N": rhoN, "cost": J, "stage_cost": stage,
                 "iterations": int(sol["it"]), "delta": float(sol["delta"]), "terminal_value": tval,
                 "terminal_ok": tok, "terminal_active": bool(sol["active"]), "rho_in_P": in_P,
+                "rho_outside_count": n_out, "rho_first_outside": first_out,
                 "cost_decrease_ok": ok, "cost_decrease_margin": margin, "candidate_ok": cand_ok,
                 "nominal_decrease_ok": nok, "nominal_decrease_margin": nmargin, "mismatch_cost": mismatch_cost,
                 "mismatch": mismatch, "u_s": tgt.us[0].copy(), "x_r": None if tgt.xr is None else tgt.xr.copy()}
@@ -1037,6 +1048,9 @@ def simulate_io(ctrl, y0, steps, reference=None, plant=None, keep_predictions="s
         for key in IO_MONITORS:
             v = getattr(res, key)
             mon[key].append(v.item() if isinstance(v, np.generic) else v)
+        if k == 0:                       # step 0 of the run has no J(k-1) to compare with
+            for key in ("cost_decrease_ok", "cost_decrease_margin", "nominal_decrease_ok", "nominal_decrease_margin"):
+                mon[key][0] = None
         flags.append(res.flag)
         refs["r"].append((rk[0] if preview else rk).tolist())
         refs["applied"].append(res.reference.tolist())
@@ -1113,7 +1127,7 @@ def io_summary(mon, flags, u, y, r, bounds, cost_tol=1e-6):
     def false(key):
         return [i for i, v in enumerate(mon[key]) if v is False]
 
-    raw = false("cost_decrease_ok")
+    raw = [i for i in false("cost_decrease_ok") if i]                # step 0: nothing to compare
     unexplained = [i for i in raw if mon["nominal_decrease_ok"][i] is not True]
     worst = max((-mon["cost_decrease_margin"][i] / max(1.0, abs(mon["cost"][i - 1])) for i in raw if i), default=0.0)
     sw = [v for v in mon["switch"] if v]
