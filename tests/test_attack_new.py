@@ -113,3 +113,96 @@ def test_velocity_proof_budget_gives_not_proven():
     cert = Certificate.from_json(d)
     v = methods.of(cert).verify(cert, prove=True, proof_budget={"max_cells": 5, "time_budget_s": 5})
     assert v.status != "proven"
+
+
+# ------------------------------------------------------------------ Theorem 7.1 forgeries (with the proof)
+def _r71(f):
+    d = load(C71)
+    f(d["result"], d)
+    return d
+
+
+def _scale(path, c):
+    def f(r, d):
+        obj = r
+        for k in path[:-1]:
+            obj = obj[k]
+        obj[path[-1]] = (c * np.array(obj[path[-1]], float)).tolist()
+    return f
+
+
+F71 = {
+    "horizon+1": lambda r, d: (r.__setitem__("horizon", 8), d["settings"].__setitem__("horizon", 8)),
+    "horizon-bool": lambda r, d: r.__setitem__("horizon", True),
+    "plant-independent": lambda r, d: r.__setitem__("plant_parameter", "independent"),
+    "factorization-trajectory": lambda r, d: r.__setitem__("factorization", "trajectory"),
+    "box-shrunk": lambda r, d: r.__setitem__("box", [[-0.01, 0.01], [-0.1, 0.1]]),
+    "box-grown": lambda r, d: r.__setitem__("box", [[-0.5, 0.5], [-0.1, 0.1]]),
+    "P_terminal*2": _scale(["weights", "P_terminal"], 2.0),
+    "Q*2": _scale(["weights", "Q"], 2.0),
+    # found: R*2 was PROVEN (the LMI holds for the QP with 2R) although the model's cost is R:
+    # verify said "proven" for a controller the runtime refuses; now the 'weights' condition fails
+    "R*2": _scale(["weights", "R"], 2.0),
+    "R*0.5": _scale(["weights", "R"], 0.5),
+    "tau-negative": lambda r, d: r.__setitem__("tau", -r["tau"]),
+    "tau-nan-string": lambda r, d: r.__setitem__("tau", "nan"),
+    "P*0.5": _scale(["P"], 0.5),
+    "P-nan-strings": lambda r, d: r.__setitem__("P", [["nan", "nan"], ["nan", "nan"]]),
+    "blocks-fewer-repetitions": lambda r, d: r["lft"]["blocks"].__setitem__(2, [2, 2]),
+    "blocks-swapped": lambda r, d: r["lft"]["blocks"].__setitem__(slice(0, 2), r["lft"]["blocks"][1::-1]),
+    "blocks-other-parameter": lambda r, d: r["lft"]["blocks"].__setitem__(0, [1, 1]),
+    "blocks-bool": lambda r, d: r["lft"]["blocks"].__setitem__(0, [True, 1]),
+    # found: [0, 1.5] was read as [0, 1] (int() truncation) and PROVEN; now a format error
+    "blocks-float-repetition": lambda r, d: r["lft"]["blocks"].__setitem__(0, [0, 1.5]),
+    "blocks-huge-repetition": lambda r, d: r["lft"]["blocks"].__setitem__(0, [0, 10 ** 9]),
+    "blocks-negative-index": lambda r, d: r["lft"]["blocks"].__setitem__(0, [-1, 1]),
+    "blocks-string": lambda r, d: r["lft"].__setitem__("blocks", "ab"),
+    "multiplier-D-negative": lambda r, d: r["multiplier"]["blocks"][0].__setitem__("D", [[-1.0]]),
+    "multiplier-G-not-skew": lambda r, d: r["multiplier"]["blocks"][2].__setitem__(
+        "G", (np.array(r["multiplier"]["blocks"][2]["G"]) + 1e-3 * np.eye(3)).tolist()),
+    "multiplier-one-less": lambda r, d: r["multiplier"]["blocks"].pop(),
+    "multiplier-size": lambda r, d: r["multiplier"]["blocks"][0].__setitem__("D", [[1.0, 0.0], [0.0, 1.0]]),
+    "M-perturbed": lambda r, d: r["lft"]["M"][-1].__setitem__(0, r["lft"]["M"][-1][0] + 1e-3),
+    "M-nan-string": lambda r, d: r["lft"]["M"][0].__setitem__(0, "nan"),
+    "no-lft": lambda r, d: r.pop("lft"),
+    "no-box": lambda r, d: r.pop("box"),
+    "no-weights": lambda r, d: r.pop("weights"),
+    "no-multiplier": lambda r, d: r.pop("multiplier"),
+    "model-box-edited": lambda r, d: d["model"]["spec"]["parameter_set"].__setitem__("rho1", [-0.5, 0.5]),
+}
+
+
+@pytest.mark.parametrize("name", sorted(F71))
+def test_theorem_7_1_forgery_not_proven(name):
+    assert status_of(_r71(F71[name])) in ("failed", "refused"), name
+
+
+def test_theorem_7_1_untouched_is_proven():
+    assert status_of(load(C71)) == "proven"
+
+
+# ------------------------------------------------------------------ IO forgeries (with the proof)
+def _io(f, path=CIOT):
+    d = load(path)
+    f(d["result"], d)
+    return d
+
+
+FIO = {
+    "alpha*2": lambda r, d: r.__setitem__("alpha", 2 * r["alpha"]),
+    "alpha*1.01": lambda r, d: r.__setitem__("alpha", 1.01 * r["alpha"]),
+    "Y*2": _scale(["Y", "coefficients"], 2.0),
+    "X*0": _scale(["X", "coefficients"], 0.0),
+    "latent-swap": lambda r, d: r.__setitem__("latent_state", r["latent_state"][::-1]),
+    "bounds-u*10": _scale(["bounds", "u"], 10.0),
+    "tracking-missing": lambda r, d: r.pop("tracking"),
+    "reference-grid-huge": lambda r, d: d["settings"].__setitem__("reference_grid", 10 ** 6),
+    "horizon-huge": lambda r, d: d["settings"].__setitem__("horizon", 10 ** 6),
+    "model-reference-set-grown": lambda r, d: d["model"]["spec"].__setitem__(
+        "reference_set", {k: [3 * v[0], 3 * v[1]] for k, v in d["model"]["spec"]["reference_set"].items()}),
+}
+
+
+@pytest.mark.parametrize("name", sorted(FIO))
+def test_io_forgery_not_proven(name):
+    assert status_of(_io(FIO[name])) in ("failed", "refused"), name

@@ -106,6 +106,8 @@ def read_certificate(cert, model):
     n_lift = (N + (plant == "independent")) * d
     try:
         blocks = [(int(i), int(r)) for i, r in lft["blocks"]]
+        if any(isinstance(v, bool) or not isinstance(v, int) for b in lft["blocks"] for v in b):
+            raise ValueError
     except (TypeError, ValueError):
         raise CertificateError("result.lft.blocks: must be [[parameter index, repetitions], ...]") from None
     if any(not 0 <= i < n_lift or r < 1 for i, r in blocks):
@@ -397,6 +399,11 @@ def verify(cert, model, grid=None, samples=4000, max_vertices=2 ** 16, seed=0, c
     box_ok = np.allclose(data["box"], model.parameter_set, rtol=0, atol=1e-12)
     conditions["box"] = {"ok": bool(box_ok), "box": data["box"].tolist(),
                          **({} if box_ok else {"reason": "result.box is not the model's parameter box"})}
+    # the LMI is about the QP with the certificate's Q, R; the runtime runs the model's cost
+    w_ok = all(np.shape(A) == np.shape(B) and np.allclose(A, B, rtol=1e-12, atol=1e-14)
+               for A, B in ((model.Q, data["Q"]), (model.R, data["R"])))
+    conditions["weights"] = {"ok": bool(w_ok), "definition": "result.weights Q, R are the model's cost Q, R",
+                             **({} if w_ok else {"reason": "result.weights.Q/R differ from the model's cost"})}
 
     # ---- (7.16) with the stored multiplier
     st = multiplier_structure(data)
