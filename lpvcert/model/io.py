@@ -47,6 +47,7 @@ import numpy as np
 import sympy as sp
 
 from . import register_model_type
+from ._names import ModelNames
 from .errors import ModelError, ResourceLimit, clip, echo
 from .expr import ExpressionError, MatrixFunction, check_total, parse_definitions, parse_expression
 from .statespace import (_box, _check_model_total, _check_synthesis, _contains_origin, _names, _numeric_matrix, _symbolic_matrix, _text,
@@ -226,7 +227,7 @@ def _parse_plant(nl, outputs, inputs, Ts_names, src):
 
 # ------------------------------------------------------------------------------ the model
 @dataclass
-class IOModel:
+class IOModel(ModelNames):
     """An input-output quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
     :func:`io_model`.  Evaluations are vectorized over parameter points (K, n_rho)."""
 
@@ -263,35 +264,15 @@ class IOModel:
         return len(self.outputs)
 
     @property
-    def m(self):
-        return len(self.inputs)
-
-    @property
     def n(self):
         """Size of the latent state (5.14): l*ndy + m*ndu."""
         return self.l * self.ndy + self.m * self.ndu
-
-    @property
-    def n_rho(self):
-        return len(self.parameters)
 
     @property
     def states(self):
         """Latent-state names in the order of (5.14): outputs lag 1..ndy, then inputs lag 1..ndu."""
         return ([lag_name(o, i) for i in range(1, self.ndy + 1) for o in self.outputs]
                 + [lag_name(u, j) for j in range(1, self.ndu + 1) for u in self.inputs])
-
-    @property
-    def rho_symbols(self):
-        return [sp.Symbol(p) for p in self.parameters]
-
-    @property
-    def x_symbols(self):
-        return [sp.Symbol(s) for s in self.states]
-
-    @property
-    def sha256(self):
-        return spec_sha256(self.spec)
 
     @property
     def state_bounds(self):

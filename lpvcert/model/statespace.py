@@ -17,6 +17,7 @@ import numpy as np
 import sympy as sp
 
 from .errors import ModelError, ResourceLimit, clip, echo
+from ._names import ModelNames
 from .expr import (MAX_MODEL_NODES, ExpressionError, MatrixFunction, check_total, parse_definitions,
                    parse_expression)
 
@@ -255,7 +256,7 @@ def _contains_origin(box, names, src, key, what):
 
 # ------------------------------------------------------------------------------ the model
 @dataclass
-class StateSpaceModel:
+class StateSpaceModel(ModelNames):
     """A state-space quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
     :func:`ss_model`.  All numeric evaluations are vectorized over parameter points."""
 
@@ -291,30 +292,6 @@ class StateSpaceModel:
     @property
     def n(self):
         return len(self.states)
-
-    @property
-    def m(self):
-        return len(self.inputs)
-
-    @property
-    def n_rho(self):
-        return len(self.parameters)
-
-    @property
-    def rho_symbols(self):
-        return [sp.Symbol(p) for p in self.parameters]
-
-    @property
-    def x_symbols(self):
-        return [sp.Symbol(s) for s in self.states]
-
-    @property
-    def u_symbols(self):
-        return [sp.Symbol(s) for s in self.inputs]
-
-    @property
-    def sha256(self):
-        return spec_sha256(self.spec)
 
     # ---- construction
     @classmethod

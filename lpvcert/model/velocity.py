@@ -48,6 +48,7 @@ from typing import Any, Mapping
 import numpy as np
 import sympy as sp
 
+from ._names import ModelNames
 from .errors import ModelError, clip, echo
 from .expr import ExpressionError, MatrixFunction, parse_definitions, parse_expression
 from .statespace import (_box, _check_model_total, _check_synthesis, _interval, _names, _number, _numeric_matrix,
@@ -81,7 +82,7 @@ class NonlinearConstraint:
 
 
 @dataclass
-class VelocityModel:
+class VelocityModel(ModelNames):
     """A nonlinear model and its velocity-based qLPV form (module docstring).  Sizes: ``nx``
     plant states, ``m`` inputs, ``l`` outputs, ``n = l + nx`` the augmented state xi of (4.10),
     ``n_rho`` scheduled variables (``parameters``: their names, states first)."""
@@ -118,36 +119,12 @@ class VelocityModel:
         return len(self.states)
 
     @property
-    def m(self):
-        return len(self.inputs)
-
-    @property
     def l(self):  # noqa: E743  (the thesis's name for the number of outputs)
         return len(self.outputs)
 
     @property
     def n(self):
         return self.l + self.nx
-
-    @property
-    def n_rho(self):
-        return len(self.parameters)
-
-    @property
-    def rho_symbols(self):
-        return [sp.Symbol(p) for p in self.parameters]
-
-    @property
-    def x_symbols(self):
-        return [sp.Symbol(s) for s in self.states]
-
-    @property
-    def u_symbols(self):
-        return [sp.Symbol(s) for s in self.inputs]
-
-    @property
-    def sha256(self):
-        return spec_sha256(self.spec)
 
     @property
     def Q1(self):
