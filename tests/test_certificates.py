@@ -22,14 +22,20 @@ def test_committed_certificate_verifies_against_its_example(path):
     assert cert["model"]["sha256"] in example, f"{path.name}: no example model with this hash"
     report = verify_certificate(cert, model)
     assert report["status"] in ("verified", "proven"), report.get("failed")
-    assert report["min_margin"] > 0
+    assert report["min_margin"] >= 0          # 0 only for exact conditions that hold with equality (A.2: l = m)
+    assert all(c.get("ok") is not False for c in report["conditions"].values())
 
 
-def test_adip_certificates_are_proven_over_the_box():
-    for name in ("adip.corollary-3.1.constant.json", "adip.corollary-3.1.affine.json"):
-        cert = json.loads((ROOT / "certificates" / name).read_text())
-        proof = cert["verification"]["proof"]
-        assert cert["verification"]["status"] == "proven" and proof["open"] == 0
+@pytest.mark.parametrize("path", CERTS, ids=[p.stem for p in CERTS])
+def test_committed_certificate_is_proven_now(path):
+    """Every committed certificate is proven over its whole parameter box by today's verifier
+    (the verdict is computed here, not read from the file), and its record says so too."""
+    from lpvcert import methods
+    verdict = methods.verify_file(path)
+    proof = verdict.report.get("proof") or {}
+    assert verdict.status == "proven", (verdict.failed, proof.get("failed"), proof.get("open"))
+    assert proof.get("open", 0) == 0 and proof.get("worst_bound", 1.0) > 0
+    assert json.loads(path.read_text())["verification"]["status"] == "proven"     # regenerated with the proof
 
 
 def test_runs_refer_to_committed_certificates():
