@@ -16,7 +16,7 @@ from hypothesis import given, settings, strategies as st
 from lpvcert import certificate as C
 from lpvcert.certificate import CertificateError
 from lpvcert.model import load_model, model_from_dict
-from lpvcert.verify import verify_certificate
+from lpvcert.methods import grid_report as verify_certificate
 from lpvcert.verify.ingredients import load_ingredients, terminal_ingredients
 from lpvcert.verify.terminal_ss import verification_grid, verify
 from lpvcert.params import param_box
@@ -353,7 +353,7 @@ def _synthesis_available(name):
 
 
 def _synthesize(method, **options):
-    from lpvcert.synthesis import synthesize
+    from lpvcert.methods import synthesize
     m = load_model(EXAMPLE_3_2)
     out = synthesize(m, method, **options)
     return m, C.build(method, m, out.settings, out.result, {}, out.solver)
