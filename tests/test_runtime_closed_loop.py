@@ -67,6 +67,19 @@ def test_example_3_2_horizon_scan_and_convergence(ex32_cert, backend):
     assert all(abs(u[0]) <= 0.1 for u in run["u"])
 
 
+def _green_but_rho(run):
+    """Every monitor green except possibly rho_in_P: from x0 = (0.3, 0, 0, 0) the predictions of
+    the first steps leave P mid-horizon (the second link's velocity, |x3| > 1 at k ~ 17 of 40),
+    which rho_in_P over the whole prediction flags (issue 15; before, only rho_N, rho_{N+1}
+    were checked and these runs were green)."""
+    s, mon = run["summary"], run["monitors"]
+    assert s["fallbacks"] == 0 and s["cost_decrease_violations"] == 0 and s["terminal_violations"] == 0, s
+    assert s["candidate_violations"] == 0 and s["inputs_within_bounds"], s
+    assert s["green"] == (s["rho_outside_P"] == 0)
+    first = [k for k in mon["rho_first_outside"] if k is not None]
+    assert len(first) == s["rho_outside_P"] and all(0 <= k <= run["horizon"] + 1 for k in first)
+
+
 def _adip_regulation(cert_path, backend, x0):
     """Green monitors against the certified model (qLPV plant); against the full equations of
     motion everything stays green except that the strict cost decrease may miss by the
@@ -77,11 +90,11 @@ def _adip_regulation(cert_path, backend, x0):
     ok, r0 = ctrl.feasible_at(x0)
     assert ok                                              # ... but feasible
     qlpv = simulate(ctrl, x0, 250, keep_predictions=False, plant="qlpv")
-    assert qlpv["summary"]["green"], qlpv["summary"]
+    _green_but_rho(qlpv)
     run = simulate(ctrl, x0, 250, keep_predictions=False)
     s, mon = run["summary"], run["monitors"]
     assert run["plant"] == "nonlinear"
-    assert s["fallbacks"] == 0 and s["terminal_violations"] == 0 and s["rho_outside_P"] == 0
+    assert s["fallbacks"] == 0 and s["terminal_violations"] == 0
     assert s["candidate_violations"] == 0 and s["inputs_within_bounds"]
     for ok, margin, J in zip(mon["cost_decrease_ok"], mon["cost_decrease_margin"], mon["cost"]):
         if ok is False:
@@ -109,7 +122,7 @@ def test_adip_pd_certificate_loads(adip_pd_cert):
     assert ctrl.status["certified"] and not ctrl.terminal.constant
     x0 = np.array([0.3, 0.0, 0.0, 0.0])
     run = simulate(ctrl, x0, 60, keep_predictions=False, plant="qlpv")
-    assert run["summary"]["green"], run["summary"]
+    _green_but_rho(run)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
