@@ -376,7 +376,7 @@ def test_rose_without_terminal_constraint_shortened():
     assert not run["certified"] and not run["terminal_constraint"] and "Section 5.4.2" in run["status"]
     s, tr = run["summary"], run["tracking"]
     assert s["steps"] == 150 and s["fallbacks"] == 0 and s["rho_outside_P"] == 0 and s["inputs_within_bounds"]
-    assert s["max_abs_u"][1] == 5.0              # the start from rest saturates tau2 briefly
+    assert s["max_abs_u"][1] == pytest.approx(5.0, rel=1e-12)   # the start from rest saturates tau2 briefly
     # measured: joints 4.15e-3, 4.61e-3 rad; Cartesian 1.57 mm RMS, 5.8 mm max (at the cusp, 0.4 s)
     np.testing.assert_allclose(tr["rms_joint_rad"], [4.15e-3, 4.61e-3], rtol=0.1)
     assert tr["rms_cartesian_norm_m"] == pytest.approx(1.57e-3, rel=0.1)
