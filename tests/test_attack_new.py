@@ -206,3 +206,60 @@ FIO = {
 @pytest.mark.parametrize("name", sorted(FIO))
 def test_io_forgery_not_proven(name):
     assert status_of(_io(FIO[name])) in ("failed", "refused"), name
+
+
+# ------------------------------------------------------------------ campaign and report --campaign
+CAMPAIGN = ["--sampled", "--quiet", "--workers", "0", "--steps", "3"]
+
+
+@pytest.fixture
+def camp(tmp_path):
+    shutil.copy(C71, tmp_path / "c71.json")
+    (tmp_path / "x.txt").write_text("0.01 0.01\n")
+    return tmp_path
+
+
+@pytest.mark.parametrize("outs", [
+    ["--out", "a.csv", "--figure", "a.csv"],            # found: the PNG replaced the results table (exit 0)
+    ["--out", "a.png"],                                 # found: the default figure a.png replaced the table
+    ["--out", "a.csv", "--figure", "a.meta.json"],
+    ["--out", "a.csv", "--figure", "./a.traj.jsonl"],
+    ["--out", "a.csv", "--figure", "x.txt"],            # found: the x0 file (an input) was overwritten
+])
+def test_campaign_outputs_never_overwrite_each_other_or_inputs(camp, outs):
+    before = snapshot(camp)
+    res = run_cli(["campaign", "c71.json", "--x0", "g=file:x.txt", *outs, *CAMPAIGN], cwd=camp)
+    check_contract(res, BAD)
+    assert snapshot(camp) == before
+
+
+@pytest.mark.parametrize("spec", ["file:nonexistent", "file:/dev/zero", "grid:100000", "region:10000000",
+                                  "box*nan", "1,2,3", "file:c71.json"])
+def test_campaign_hostile_x0(camp, spec):
+    res = run_cli(["campaign", "c71.json", "--x0", spec, "--out", "a.csv", "--no-figure", *CAMPAIGN], cwd=camp)
+    check_contract(res, BAD)
+
+
+@pytest.mark.parametrize("extra", [["--horizons", "1-100000000"], ["--horizons", "5-1"],
+                                   ["--disturbance", "const:nan"], ["--disturbance", "noise:-1"],
+                                   ["--saturation", "0"], ["--saturation", "x-1"]])
+def test_campaign_hostile_axes(camp, extra):
+    res = run_cli(["campaign", "c71.json", "--x0", "0.01,0.01", "--out", "a.csv", "--no-figure", *extra, *CAMPAIGN],
+                  cwd=camp)
+    check_contract(res, BAD)
+
+
+def test_report_campaign_from_devices_and_fifos(camp):
+    """found: `report --campaign /dev/zero` read without bound (killed); a FIFO blocked open()."""
+    import os
+    os.mkfifo(camp / "ff.csv")
+    for src in ["/dev/zero", "ff.csv"]:
+        res = run_cli(["report", "c71.json", "--campaign", src, "--sampled", "--out", "z.html"], cwd=camp)
+        check_contract(res, BAD, contains="regular file")
+    res = run_cli(["campaign", "c71.json", "--x0", "0.01,0.01", "--out", "a.csv", *CAMPAIGN], cwd=camp)
+    check_contract(res, OK)
+    os.symlink("/dev/zero", camp / "a.traj.jsonl.tmp")
+    os.replace(camp / "a.meta.json", camp / "a.meta.json.bak")
+    os.symlink("/dev/zero", camp / "a.meta.json")
+    res = run_cli(["report", "c71.json", "--campaign", "a.csv", "--sampled", "--out", "z.html"], cwd=camp)
+    check_contract(res, BAD, contains="regular file")

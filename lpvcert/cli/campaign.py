@@ -154,9 +154,16 @@ def _run(args, C):
                       tol=args.tol, uncertified=args.uncertified, converged_tol=args.converged,
                       diverged_tol=args.diverged, plant=args.plant, kernel=args.kernel, prove=not args.sampled)
         from ..certificate import check_output
-        for out in (args.out, C.traj_path(args.out), C.meta_path(args.out), args.figure, args.parquet):
-            if out:
-                check_output(out, [args.source], "campaign output")
+        fig_path = None if args.no_figure else (args.figure or os.path.splitext(args.out)[0] + ".png")
+        x0_files = [sp.split("=", 1)[-1][5:] for sp in args.x0 if sp.split("=", 1)[-1].startswith("file:")]
+        outs = [o for o in (args.out, C.traj_path(args.out), C.meta_path(args.out), fig_path, args.parquet) if o]
+        for i, out in enumerate(outs):         # no output may overwrite another one (e.g. --figure = --out)
+            check_output(out, [args.source] + x0_files, "campaign output")
+            for prev in outs[:i]:
+                if os.path.abspath(out) == os.path.abspath(prev) or (os.path.exists(out) and os.path.exists(prev)
+                                                                     and os.path.samefile(out, prev)):
+                    raise CLIError(f"{out}: is also the campaign output {prev}; choose distinct --out, --figure "
+                                   "and --parquet paths")
     ex = C.executor(args.workers, args.scheduler)
     try:
         verdict = None

@@ -13,6 +13,7 @@ import io
 import itertools
 import json
 import os
+import stat
 
 import numpy as np
 
@@ -72,13 +73,28 @@ def header_line():
     return ",".join(COLUMNS) + "\n"
 
 
-def read_results(path):
-    """The rows of a results file (a torn last line is ignored); CampaignError when it is not one."""
+def _bounded_text(path, **kw):
+    """The text of a regular file of at most MAX_CAMPAIGN_BYTES (a device such as /dev/zero, a
+    pipe or a larger file is refused before it is read to the end)."""
     try:
-        with open(path, newline="") as fh:
-            text = fh.read()
+        if not stat.S_ISREG(os.stat(path).st_mode):         # before open(): a FIFO would block it
+            raise CampaignError(f"{path}: not a regular file (a device or a pipe)")
+        with open(path, **kw) as fh:
+            if not stat.S_ISREG(os.fstat(fh.fileno()).st_mode):
+                raise CampaignError(f"{path}: not a regular file (a device or a pipe)")
+            text = fh.read(MAX_CAMPAIGN_BYTES + 1)
     except OSError as exc:
         raise CampaignError(f"{path}: {exc.strerror or exc}") from None
+    except UnicodeDecodeError:
+        raise CampaignError(f"{path}: not UTF-8 text") from None
+    if len(text) > MAX_CAMPAIGN_BYTES:
+        raise CampaignError(f"{path}: more than the {MAX_CAMPAIGN_BYTES} bytes a campaign file may have")
+    return text
+
+
+def read_results(path):
+    """The rows of a results file (a torn last line is ignored); CampaignError when it is not one."""
+    text = _bounded_text(path, newline="")
     if not text.endswith("\n"):
         text = text[:text.rfind("\n") + 1]
     rd = csv.reader(io.StringIO(text))
@@ -289,16 +305,15 @@ def load(path):
     if not rows:
         raise CampaignError(f"{path}: no runs")
     try:
-        with open(meta_path(path)) as fh:
-            meta = json.load(fh)
-    except FileNotFoundError:
-        meta = {}
-    except (OSError, ValueError) as exc:
+        meta = json.loads(_bounded_text(meta_path(path))) if os.path.lexists(meta_path(path)) else {}
+    except CampaignError:
+        raise
+    except (ValueError, RecursionError) as exc:
         raise CampaignError(f"{meta_path(path)}: {exc}") from None
     if not isinstance(meta, dict) or meta.get("schema", SCHEMA) != SCHEMA:
         raise CampaignError(f"{meta_path(path)}: not an lpvcert campaign description")
     tp = traj_path(path)
-    big = os.path.exists(tp) and os.path.getsize(tp) > MAX_CAMPAIGN_BYTES
+    big = os.path.exists(tp) and (os.path.getsize(tp) > MAX_CAMPAIGN_BYTES or not os.path.isfile(tp))
     trajs = {} if big else read_trajectories(tp, {r["run_id"] for r in rows})
     return rows, meta, trajs
 
