@@ -263,3 +263,16 @@ def test_report_campaign_from_devices_and_fifos(camp):
     os.symlink("/dev/zero", camp / "a.meta.json")
     res = run_cli(["report", "c71.json", "--campaign", "a.csv", "--sampled", "--out", "z.html"], cwd=camp)
     check_contract(res, BAD, contains="regular file")
+
+
+def test_theorem_7_1_settings_horizon_must_equal_the_certified_horizon(tmp_path):
+    import json as _json
+    from lpvcert import methods as _methods
+    from lpvcert.certificate import Certificate as _C
+    c = _json.loads(open("certificates/example_7_4.theorem-7.1.json").read())
+    c["settings"]["horizon"] = c["result"]["horizon"] + 2
+    p = tmp_path / "h.json"
+    p.write_text(_json.dumps(c))
+    cert = _C.read(p)
+    v = _methods.of(cert).verify(cert, prove=False)
+    assert v.status == "failed" and "format" in v.failed

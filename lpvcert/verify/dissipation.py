@@ -395,6 +395,10 @@ def verify(cert, model, grid=None, samples=4000, max_vertices=2 ** 16, seed=0, c
         return _failed_format(str(exc))
     n = model.n
     conditions = {}
+    sN = (cert.get("settings") or {}).get("horizon")
+    if sN is not None and (isinstance(sN, bool) or not isinstance(sN, (int, float)) or sN != data["N"]):
+        return _failed_format(f"settings.horizon {str(sN)[:20]} differs from result.horizon {data['N']}: "
+                              "a certificate is for one horizon")
     bounds = lifted_box(model, data["N"], data["plant"])
     box_ok = np.allclose(data["box"], model.parameter_set, rtol=0, atol=1e-12)
     conditions["box"] = {"ok": bool(box_ok), "box": data["box"].tolist(),
