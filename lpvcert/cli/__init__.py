@@ -63,6 +63,14 @@ def main(argv=None):
     debug = "--debug" in argv
     name = next((a for a in argv if a in COMMANDS), None)
     prog = f"lpvcert {name}" if name else "lpvcert"
+    if not debug:
+        # hostile states overflow inside numpy on purpose-built paths that check finiteness
+        # themselves (a step then falls back, flagged); the user sees that one line, not numpy's
+        import warnings
+
+        import numpy as np
+        np.seterr(all="ignore")
+        warnings.simplefilter("ignore", RuntimeWarning)
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
