@@ -58,3 +58,13 @@ def test_lpvcert_check(capsys, tmp_path):
     rep = json.loads(capsys.readouterr().out)
     assert rc == 1 and rep["checks"]["stabilizable"]["ok"] is False
     assert rep["checks"]["stabilizable"]["min_margin"] < 1e-8
+
+
+def test_terminal_set_membership_is_at_the_scheduling_of_x():
+    """X(rho) of a parameter-dependent certificate is taken at rho = varrho(x, F x) by default."""
+    c = Certificate.read("certificates/adip.corollary-3.1.affine.json")
+    m, ts = c.model, c.terminal_set
+    x = np.array([0.012, 0.0, -0.05, 0.3])
+    rho = m.schedule(x, c.F(np.zeros(m.n_rho)) @ x)
+    assert ts.value(x) == pytest.approx(ts.value(x, rho), rel=1e-12)
+    assert c.contains(x) == (x @ c.P(rho) @ x <= c.alpha)

@@ -533,7 +533,8 @@ class Certificate:
         return None
 
     def contains(self, x, rho=None):
-        """x in the terminal set X(rho) (False when there is none)."""
+        """x in the terminal set X(rho) (False when there is none); ``rho`` defaults to the
+        scheduling at x, varrho(x, F x) (state-space models)."""
         ts = self.terminal_set
         return bool(ts is not None and ts.contains(x, rho))
 
@@ -550,8 +551,22 @@ class TerminalSet:
         return np.linalg.inv(self.cert._eval("Z", rho))
 
     def value(self, x, rho=None):
+        """x' W(rho) x; ``rho`` defaults to the scheduling at x (varrho(x, F x) of a
+        state-space model, where the terminal controller acts), else the box centre."""
         x = np.asarray(x, float)
+        if rho is None:
+            rho = self._rho_at(x)
         return float(x @ self.W(rho) @ x)
+
+    def _rho_at(self, x):
+        model = self.cert.model
+        box = np.asarray(getattr(model, "parameter_set", np.zeros((0, 2))), float)
+        centre = box.mean(axis=1) if box.size else None
+        if getattr(model, "type", None) != "state-space" or not hasattr(model, "schedule"):
+            return centre
+        F = self.cert.F(centre)
+        rho = np.asarray(model.schedule(x, F @ x if F is not None else None), float).reshape(-1)
+        return rho
 
     def contains(self, x, rho=None):
         return self.value(x, rho) <= 1.0
