@@ -63,7 +63,7 @@ def _region_problem(ctx, F_pts, margin):
             cons.append(Zk[k][j, j] <= xb ** 2)
         cons.append(cp.log_det(Zk[k]) >= s)
     prob = cp.Problem(cp.Maximize(s), cons)
-    info = solve(prob, solver=ctx["solver"])
+    info = solve(prob, solver=ctx["solver"], say=ctx.get("say"))
     if not ok_status(info["status"]):
         return None, info
     return [np.asarray(Z.value) for Z in Zc], info
@@ -102,7 +102,7 @@ def _gain_problem(ctx, Yc, Zc, margin):
             cons.append(sym(cp.bmat([[cp.reshape(eta * ctx["umax"][i] ** 2, (1, 1), order="C"), FZ],
                                      [FZ.T, Zk[k]]])) >> 0)              # (3.13c) scaled by eta
     prob = cp.Problem(cp.Minimize(eta), cons)
-    info = solve(prob, solver=ctx["solver"])
+    info = solve(prob, solver=ctx["solver"], say=ctx.get("say"))
     if not ok_status(info["status"]) or eta.value is None:
         return None, info
     info["eta"] = float(eta.value)
@@ -137,7 +137,7 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_
     rho, rho_next, idx = rate_pairs(pts, box, model.rate_set, constant=bas.is_constant)
     A, B = model.AB(pts)
     umax = model.symmetric_input_bounds()
-    ctx = {"n": n, "m": m, "bas": bas, "pts": pts, "rho": rho, "idx": idx, "solver": solver,
+    ctx = {"n": n, "m": m, "bas": bas, "pts": pts, "rho": rho, "idx": idx, "solver": solver, "say": say,
            "bv": bas(pts), "bn": bas(rho_next), "tx": tx,
            "As": A / tx[None, :, None] * tx[None, None, :], "Bs": B / tx[None, :, None] * tu[None, None, :],
            "L": chol_factor(model.Q) @ Tx, "Rh": np.linalg.cholesky(model.R).T @ Tu,
@@ -263,7 +263,7 @@ def _lyapunov_for_F(ctx, Fp, margin):
     for k in range(len(ctx["pts"])):
         cons.append(Yk[k] >> t * np.eye(n))
     prob = cp.Problem(cp.Maximize(t), cons)
-    info = solve(prob, solver=ctx["solver"])
+    info = solve(prob, solver=ctx["solver"], say=ctx.get("say"))
     if not ok_status(info["status"]) or t.value is None or t.value <= 0:
         return None
     return [np.asarray(Y.value) for Y in Yc]

@@ -48,7 +48,7 @@ import scipy.linalg as sla
 
 from ..params import Box, grid as make_grid, make_basis, param_box
 from . import SynthesisError, SynthesisOutcome
-from ._lmi import LMIFamily, chol_factor, diagnose, ok_status, sym
+from ._lmi import LMIFamily, chol_factor, diagnose, fallback_notice, ok_status, sym
 
 METHOD = "Theorem 5.1"             # label in messages (the registry names the method)
 METHOD_TRACKING = "Theorem 5.1 with (5.19)"
@@ -288,6 +288,8 @@ def _attempt(data, scalings, obj, margin, solver, cost, say, tag, fallback=True)
     attempts, last, first = [], None, None
     plan = [(solver, S) for S in scalings] + ([("SCS", None)] if fallback and solver != "SCS" else [])
     for name, S in plan:
+        if attempts and name != attempts[-1]["name"]:
+            say(f"  {tag}: " + fallback_notice(attempts[-1]["name"], attempts[-1]["status"], name))
         S = first if S is None else (S() if callable(S) else S)
         if S is None:
             continue
