@@ -71,6 +71,7 @@ lower eigenvalue bounds are verified by a Cholesky factorization with Higham's e
 """
 from __future__ import annotations
 
+import inspect
 import itertools
 import time
 from dataclasses import dataclass, field
@@ -765,8 +766,8 @@ def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK, cell_ma
     for s in states:
         s.D = s.lo.shape[1]
     pairs = any(s.cond.layout == "pair" for s in states)
-    say(f"proof: {len(conds)} conditions on P{' x V (rate pairs)' if pairs else ''}; "
-        f"budget {budget.max_cells} cells, {budget.time_budget_s:.0f} s")
+    _tell(say, f"proof: {len(conds)} conditions on P{' x V (rate pairs)' if pairs else ''}; "
+          f"budget {budget.max_cells} cells, {budget.time_budget_s:.0f} s", 0.0)
     it = 0
     while any(len(s.lo) for s in states):
         it += 1
@@ -774,9 +775,30 @@ def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK, cell_ma
         for s, done in zip(states, pre):
             if len(s.lo):
                 _iterate(p, s, budget, min_width, chunk, done)
-        say(f"  proof pass {it}: {budget.cells} cells, frontier {sum(len(s.lo) for s in states)}, "
-            f"open {sum(len(s.open) for s in states)}, {budget.elapsed():.1f} s")
+        _tell(say, f"  proof pass {it}: {budget.cells} cells, frontier {sum(len(s.lo) for s in states)}, "
+              f"open {sum(len(s.open) for s in states)}, {budget.elapsed():.1f} s", _used(budget))
     return _report(p, states, notes, budget)
+
+
+def _used(budget):
+    """The fraction of the budget used: of the cells or of the time, whichever is larger (<= 1)."""
+    cells = budget.cells / budget.max_cells if budget.max_cells else 1.0
+    secs = budget.elapsed() / budget.time_budget_s if budget.time_budget_s else 1.0
+    return min(1.0, max(cells, secs, 0.0))
+
+
+def _tell(say, text, fraction):
+    """``say(text, fraction=f)`` when the callback takes a ``fraction`` (lpvcert.cli._common.Progress
+    shows a percentage and an ETA), else ``say(text)`` (a plain one-argument callable)."""
+    try:
+        params = inspect.signature(say).parameters.values()
+        takes = any(q.name == "fraction" or q.kind is q.VAR_KEYWORD for q in params)
+    except (TypeError, ValueError):
+        takes = False
+    if takes:
+        say(text, fraction=fraction)
+    else:
+        say(text)
 
 
 def _evaluate_pass(states, budget, chunk, cell_map):
