@@ -77,6 +77,24 @@ def atomic_write_text(path, text, inputs=(), what="output"):
 
 
 def atomic_write_json(path, obj, inputs=(), what="output"):
+    """Write ``obj`` as JSON (numpy values converted, non-finite floats as strings) atomically.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output file.
+    obj : object
+        JSON-like data.
+    inputs : sequence of paths
+        The command's inputs, never overwritten.
+    what : str
+        What the file is, named in error messages.
+
+    Raises
+    ------
+    OutputError
+        When the path is refused (an input, a symlink, a device, a folder) or the write fails.
+    """
     return atomic_write_text(path, dumps(obj) + "\n", inputs=inputs, what=what)
 
 

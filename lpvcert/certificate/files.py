@@ -68,6 +68,24 @@ def check_output(path, inputs=(), what="output"):
 
 
 def atomic_write_bytes(path, data, inputs=(), what="output"):
+    """Write bytes to ``path`` atomically: a temporary file in the same folder, then a rename.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output file (checked by :func:`check_output`).
+    data : bytes
+        The content.
+    inputs : sequence of paths
+        The command's inputs, never overwritten.
+    what : str
+        What the file is, named in error messages.
+
+    Raises
+    ------
+    OutputError
+        When the path is refused or the write fails (a full disk is named as such).
+    """
     path = check_output(path, inputs, what)
     folder = os.path.dirname(os.path.abspath(path))
     try:

@@ -383,11 +383,48 @@ class Certificate:
     # -------------------------------------------------------------- construction
     @classmethod
     def read(cls, path):
+        """Read and validate a certificate file (types, shapes, finiteness, sizes, depth).
+
+        Parameters
+        ----------
+        path : str or path-like
+            The certificate file.
+
+        Returns
+        -------
+        Certificate
+            Validated once, immutable; its ``record`` is never a verdict (lpvcert.verify decides).
+
+        Raises
+        ------
+        CertificateError
+            When the file cannot be read or is not a valid certificate.
+        """
         obj, digest = read_json_file(path)
         return cls.from_json(obj, path=os.fspath(path), sha256=digest)
 
     @classmethod
     def from_json(cls, obj, path=None, sha256=None):
+        """Validate certificate data already parsed from JSON (see :meth:`read`).
+
+        Parameters
+        ----------
+        obj : dict
+            The certificate data.
+        path : str, optional
+            The file it came from, named in error messages.
+        sha256 : str, optional
+            The file's hash, if read from a file.
+
+        Returns
+        -------
+        Certificate
+
+        Raises
+        ------
+        CertificateError
+            When the data is not a valid certificate.
+        """
         where = path or "<certificate>"
         _dict(obj, where)
         if obj.get("schema") != SCHEMA:
@@ -447,11 +484,11 @@ class Certificate:
     def _part(self, key):
         return self.to_dict()[key]
 
-    settings = property(lambda self: self._part("settings"))
-    result = property(lambda self: self._part("result"))
+    settings = property(lambda self: self._part("settings"), doc="the synthesis settings (a fresh copy)")
+    result = property(lambda self: self._part("result"), doc="the result block: ingredients and reported numbers (a fresh copy)")
     record = property(lambda self: self._part("verification"),
                       doc="the verification block stored in the file: a record, never trusted")
-    solver = property(lambda self: self._part("solver"))
+    solver = property(lambda self: self._part("solver"), doc="what the solver reported (a fresh copy)")
 
     def __repr__(self):
         return (f"Certificate({self.method}, model {self.model_name!r}, "
@@ -546,6 +583,7 @@ class TerminalSet:
         self.cert, self.kind = cert, kind
 
     def W(self, rho=None):
+        """The set's matrix W(rho): the set is {x : x' W(rho) x <= 1} (P/alpha or Z^-1)."""
         if self.kind == "sublevel":
             return self.cert.P(rho) / self.cert.alpha
         return np.linalg.inv(self.cert._eval("Z", rho))
@@ -569,6 +607,19 @@ class TerminalSet:
         return rho
 
     def contains(self, x, rho=None):
+        """Whether x lies in the terminal set at ``rho`` (default: the scheduling at x, see :meth:`value`).
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            The state.
+        rho : array_like, shape (n_rho,), optional
+            The scheduling parameter at which the set is taken.
+
+        Returns
+        -------
+        bool
+        """
         return self.value(x, rho) <= 1.0
 
     def __repr__(self):

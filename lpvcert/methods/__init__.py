@@ -116,6 +116,7 @@ class Method:
 
     @property
     def provable(self):
+        """Whether the method has a prover (a proof over the whole box) that imports here."""
         return _resolve(self.prover) is not None
 
     def verify(self, cert, grid=None, prove=True, proof_budget=None, progress=None):
@@ -140,6 +141,7 @@ class Method:
         return fn(verified, **options)
 
     def claim_text(self, model_name, horizon=None):
+        """The method's claim for a model (and horizon N, "?" when not given), for summaries and reports."""
         return self.claim.format(name=model_name, N=horizon if horizon is not None else "?")
 
 
@@ -159,6 +161,22 @@ def register(method: Method):
 
 
 def get(name) -> Method:
+    """The registered method called ``name``.
+
+    Parameters
+    ----------
+    name : str
+        A method name (see :func:`names`).
+
+    Returns
+    -------
+    Method
+
+    Raises
+    ------
+    UnknownMethod
+        When no method of that name is registered (the message lists those that are).
+    """
     try:
         return _REGISTRY[name]
     except (KeyError, TypeError):
@@ -166,6 +184,7 @@ def get(name) -> Method:
 
 
 def names():
+    """The names of the registered methods, in registration order."""
     return list(_REGISTRY)
 
 

@@ -48,6 +48,18 @@ def _restore(cls, state, args):
 
 
 class ModelError(ValueError):
+    """A model file or spec is bad: one line naming the source, the field and the problem.
+
+    Parameters
+    ----------
+    source : str
+        The file (or "<dict>") the model came from.
+    field : str
+        The table or key at fault, e.g. "matrices.A".
+    problem : str
+        What is wrong, in one line.
+    """
+
     def __init__(self, source, field, problem):
         self.source, self.field, self.problem = source, field, _one_line(problem)
         super().__init__(self._message())

@@ -291,11 +291,30 @@ class StateSpaceModel(ModelNames):
     # ---- sizes and symbols
     @property
     def n(self):
+        """The number of states."""
         return len(self.states)
 
     # ---- construction
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any], source: str = "<dict>") -> "StateSpaceModel":
+        """Build a model from a spec (the data of a model file, already parsed).
+
+        Parameters
+        ----------
+        spec : mapping
+            The tables and keys of docs/model-file.md.
+        source : str
+            Where the spec came from, named in error messages.
+
+        Returns
+        -------
+        StateSpaceModel
+
+        Raises
+        ------
+        ModelError
+            When a table or key is missing, malformed or out of its limits.
+        """
         src = source
         spec = clean_spec(spec, src)  # a private, JSON-clean copy (dates etc. refused by field)
         unknown = set(spec) - SS_KEYS
@@ -515,6 +534,7 @@ class StateSpaceModel(ModelNames):
         return self._fA(rho)
 
     def Bc(self, rho):
+        """B(rho) as written in the model file (continuous time: before discretization)."""
         return self._fB(rho)
 
     def AB(self, rho):
@@ -526,12 +546,15 @@ class StateSpaceModel(ModelNames):
         return discretize(A, B, self.Ts, self.discretization["method"], self.discretization["order"])
 
     def A(self, rho):
+        """The discrete-time A(rho) (see :meth:`AB`)."""
         return self.AB(rho)[0]
 
     def B(self, rho):
+        """The discrete-time B(rho) (see :meth:`AB`)."""
         return self.AB(rho)[1]
 
     def C(self, rho=None):
+        """The output matrix C(rho) of the model's ``[outputs]``, or None when it has none."""
         if self.C_expr is None:
             return None
         f = self._compiled("C", lambda: MatrixFunction(self.C_expr, self.rho_symbols))
@@ -669,6 +692,7 @@ class StateSpaceModel(ModelNames):
                           self.Ts if self.Ts else True)
 
     def summary(self):
+        """One line for people: name, kind, time, sizes and parameters."""
         return (f"{self.name}: state-space qLPV, {self.time}-time, n={self.n}, m={self.m}, "
                 f"n_rho={self.n_rho} ({', '.join(self.parameters)})")
 

@@ -68,6 +68,24 @@ def close(doc):
 
 
 def write(doc, path, fmt=None, inputs=()):
+    """Write a report document (see :func:`build`) as HTML or PDF, atomically.
+
+    Parameters
+    ----------
+    doc : object
+        What :func:`build` returns.
+    path : str or path-like
+        The output file.
+    fmt : {"html", "pdf"}, optional
+        The format; default from the path's extension, else html.
+    inputs : sequence of paths
+        The command's inputs, never overwritten.
+
+    Raises
+    ------
+    lpvcert.certificate.OutputError
+        When the path is refused or the write fails.
+    """
     fmt = fmt or os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "html"
     from ..certificate import atomic_write_bytes, atomic_write_text, check_output
     check_output(path, inputs, "report")

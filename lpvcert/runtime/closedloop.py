@@ -131,6 +131,20 @@ def closed_loop_cost(run, Q, R, xs=None):
 
 
 def write_run(path, run):
+    """Write a run (what :func:`simulate` returns, schema lpvcert.run/1) as JSON, atomically.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The run file (never an input, a symlink, a device or a folder).
+    run : dict
+        The run.
+
+    Raises
+    ------
+    lpvcert.certificate.OutputError
+        When the path is refused or the write fails.
+    """
     from ..certificate import atomic_write_json
     atomic_write_json(path, run)
 
@@ -151,6 +165,20 @@ def run_csv_text(run):
 
 
 def write_csv(path, run):
+    """Write a run as CSV, one row per step (k, t, states, inputs, monitors, times, flag), atomically.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The CSV file.
+    run : dict
+        The run (what :func:`simulate` returns).
+
+    Raises
+    ------
+    lpvcert.certificate.OutputError
+        When the path is refused or the write fails.
+    """
     from ..certificate import atomic_write_text
     atomic_write_text(path, run_csv_text(run))
 

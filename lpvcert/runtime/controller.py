@@ -351,6 +351,7 @@ class Controller:
     # iterations and tolerance (also changed temporarily by feasible_at) live in the workspace
     @property
     def L(self):
+        """The number of qLMPC iterations per step (settable)."""
         return self._L
 
     @L.setter
@@ -360,6 +361,7 @@ class Controller:
 
     @property
     def tol(self):
+        """The iteration tolerance on max |X^l - X^(l-1)| (settable)."""
         return self._tol
 
     @tol.setter
@@ -455,10 +457,13 @@ class Controller:
     # ------------------------------------------------------------------ status
     @property
     def certified(self):
+        """Whether the controller runs what a verified certificate covers (terminal constraint on)."""
         return self.certificate is not None and self.use_terminal_set
 
     @property
     def status(self):
+        """{certified, message, certificate, verdict, terminal_constraint, horizon, iterations,
+        kernel}: what the controller is, in every output (uncertified ones say why)."""
         if self.certified:
             msg = (f"certified ({self.verified.status}): {self.certificate['method']} certificate "
                    f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; "
@@ -479,6 +484,7 @@ class Controller:
 
     # ------------------------------------------------------------------ state
     def reset(self):
+        """Forget the previous step: the next step starts cold and the cost monitor restarts."""
         ws = self.ws
         ws.iv[E.IV_HAVE_PREV] = 0     # no previous solution: the next step starts cold
         ws.iv[E.IV_HAVE_J] = 0        # no previous cost: the cost monitor restarts

@@ -354,14 +354,17 @@ class DissipativeController:
     # ---- what simulate() and the CLI read
     @property
     def L(self):
+        """The number of qLMPC iterations per step."""
         return self.inner.L
 
     @property
     def certified(self):
+        """Always True: a DissipativeController is built only from a verified Theorem 7.1 certificate."""
         return True
 
     @property
     def status(self):
+        """{certified, message, certificate, method, verdict, horizon, region, lmi_margin, ...}."""
         ct = self.cert
         reg = ("region {x'Px <= %.4g}" % ct.region["level"]) if ct.region else "no region recorded (rho_k in P monitored)"
         sched = ("predicted scheduling clipped into P" if self.clipping
@@ -377,6 +380,7 @@ class DissipativeController:
                 "region": ct.region, "lmi_margin": ct.margin}
 
     def reset(self):
+        """Forget the previous step (warm start, the V monitor and the log)."""
         self.inner.reset()
         self._prev = None               # (V, |x|^2) of the previous step
         self._replaced = False
@@ -384,6 +388,7 @@ class DissipativeController:
 
     # ---- one step
     def V(self, x):
+        """V(x) = x' P x of the certificate (monitored along a run)."""
         x = np.asarray(x, float)
         return float(x @ self.cert.P @ x)
 

@@ -390,10 +390,12 @@ class IOController:
     # ------------------------------------------------------------------ status
     @property
     def certified(self):
+        """Whether the controller runs what a verified certificate covers (terminal constraint on)."""
         return self.certificate is not None and self.use_terminal_set
 
     @property
     def status(self):
+        """{certified, message, ...}: what the controller is, in every output (uncertified ones say why)."""
         if self.certified:
             msg = (f"certified ({self.verified.status}): {self.certificate['method']} certificate "
                    f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; "

@@ -44,18 +44,22 @@ class VerifiedCertificate:
 
     @property
     def proven(self):
+        """Whether the verdict was proven (not only sampled on the grid)."""
         return self.status == PROVEN
 
     @property
     def method(self):
+        """The certificate's method name."""
         return self.certificate.method
 
     @property
     def model(self):
+        """The model the certificate embeds (hash checked)."""
         return self.certificate.model
 
     @property
     def sha256(self):
+        """The SHA-256 of the certificate file that was verified."""
         return self.certificate.sha256
 
     def __repr__(self):
@@ -75,6 +79,7 @@ class Verdict:
 
     @property
     def ok(self):
+        """Whether the certificate holds (proven or sampled): a VerifiedCertificate was made."""
         return self.verified is not None
 
     def __repr__(self):
