@@ -245,7 +245,32 @@ def certify(model, method=None, refine=True, max_rounds=8, max_points=4000, time
     ``method``: a name or :class:`lpvcert.methods.Method` (default: the model type's first).
     ``proof``: True (default: the proof's open cells drive the refinement), False (grid check
     only: the status is "sampled" at best), or options of the prover (max_cells,
-    time_budget_s)."""
+    time_budget_s).
+
+    Parameters
+    ----------
+    model : StateSpaceModel or IOModel
+        The model to certify.
+    method : str or Method, optional
+        The result of the thesis to use.
+    refine : bool
+        Add synthesis points where a condition fails or a proof cell stays open, and re-solve.
+    max_rounds, max_points, time_budget_s : int, int, float
+        Budgets of the refinement.
+    verify_grid : int, optional
+        Points per axis of the verification grid (default: 3x denser than the synthesis grid).
+    progress : callable, optional
+        Called with progress lines (``progress(text)``; ``fraction=`` when it takes one).
+    proof : bool or dict
+        See above.
+    **options
+        Synthesis options of the method (``grid``, ``basis``, ``objective``, ...).
+
+    Returns
+    -------
+    Certified
+        ``cert``, ``verdict``, ``outcome``, ``rounds`` and ``status``.
+    """
     from .params import param_box
 
     M = method if isinstance(method, _methods.Method) else (

@@ -50,7 +50,23 @@ def _toml_line(exc):
 
 def load_model(path):
     """Read a TOML model file (docs/model-file.md); every problem is one ModelError line
-    ``<file>: <field>: <problem>``.  The size is checked before reading (MAX_MODEL_FILE_BYTES)."""
+    ``<file>: <field>: <problem>``.  The size is checked before reading (MAX_MODEL_FILE_BYTES).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The model file.
+
+    Returns
+    -------
+    StateSpaceModel or IOModel
+        An IOModel for ``type = "input-output"``.
+
+    Raises
+    ------
+    ModelError
+        When the file cannot be read or a table or key is bad.
+    """
     try:
         path = os.fspath(path)
     except TypeError:
