@@ -43,6 +43,7 @@ def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None, campai
         CT.results_section(cert, model, ing, ctx),
         CT.verification_section(cert, margins, ctx),
     ]
+    sections += CT.kind_sections(cert, model, ing, ctx, runs)
     figs = CT.certificate_figures(cert, model, ing, margins, ctx)
     if figs:
         sections.append(D.section("figures", "Figures", figs))

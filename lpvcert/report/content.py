@@ -496,6 +496,16 @@ def provenance_section(cert, cert_path, cert_sha, model):
     return D.section("provenance", "Provenance", [D.kv(rows)])
 
 
+# ---------------------------------------------------------------- sections of a report kind
+def kind_sections(cert, model, ing, context, runs=()):
+    """The sections a report kind has of its own (dispatch on the Method's report_kind):
+    velocity-form certificates get lpvcert.report.velocity's section (with the runs' figures)."""
+    if _kind(cert["method"]) == "velocity":
+        from . import velocity as VL
+        return [VL.section(cert, model, runs)]
+    return []
+
+
 # ---------------------------------------------------------------- figures of the certificate
 def certificate_figures(cert, model, ing, margins, context):
     out = []

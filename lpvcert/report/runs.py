@@ -94,7 +94,8 @@ def check_against(run, cert_sha, model_sha, model):
     if m is None and name is not None and name != getattr(model, "name", name):
         raise RunError(f"{path}: model.name: the run is of model {str(name)[:60]!r}, not {model.name!r}")
     n = np.shape(run["x"])[-1]
-    sizes = {getattr(model, "n", None), len(getattr(model, "outputs", None) or [])} - {None, 0}
+    sizes = {getattr(model, "n", None), getattr(model, "nx", None),      # nx: a velocity model's plant states
+             len(getattr(model, "outputs", None) or [])} - {None, 0}
     if sizes and n not in sizes:
         raise RunError(f"{path}: x: {n} columns; the certified model has {getattr(model, 'n', '?')} states")
     m_in = getattr(model, "m", None)
