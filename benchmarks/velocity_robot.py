@@ -26,7 +26,10 @@ its setup, left out), IPOPT's median over the row's, the closed-loop cost
 sub-steps (min of b - h_c over every sub-step, b the imposed bound with its 5 mm back-off; for
 the ceiling also l_c - max p_z with the true l_c = 0.55 m; for the circle min |p - c| - r with
 r = 0.4 m), the final tracking error and the fallback/failure count.  `uptime` (load average)
-is printed at the start and the end: on a shared machine absolute times are inflated; the
+is printed at the start and the end.  An unsuccessful IPOPT solve (its return statuses are
+printed) still applies IPOPT's returned iterate, as a deployed NMPC would; while the arm slides
+along the ceiling the nonlinear NLP is reported infeasible on many steps (the plant sits up to
+0.01 mm past b at the samples), which inflates IPOPT's p95.  Load average: on a shared machine absolute times are inflated; the
 ratio within one run is the comparable figure.  Never used as a timed test.
 """
 from __future__ import annotations
