@@ -10,6 +10,7 @@ from lpvcert.certificate import CertificateError
 from lpvcert.model import load_model, model_from_dict
 from lpvcert.methods import synthesize
 from lpvcert.synthesis import SynthesisError
+from lpvcert.synthesis._lmi import ok_status
 from lpvcert.methods import grid_report as verify_certificate
 
 B4, B5 = 0.3264, 0.3957
@@ -189,3 +190,65 @@ def test_tampered_decrease_is_not_proven(tracking, robot, name):
     rep = prove_io(_tampered(tracking[0], edit), robot, tracking=True, max_cells=2000, time_budget_s=60)
     assert rep["status"] == "sampled"
     assert rep["conditions"]["decrease"]["status"] == "violated"
+
+
+# ------------------------------------------------------------------ native assembly (_conic)
+def _same_problem_both_ways(robot, tracking, basis, obj):
+    """(5.18) / (5.19) on a 3x3 grid in one scaling (Y^1/2 of the native solution), built by
+    cvxpy (_build) and natively (_build_native), both solved by Clarabel."""
+    from lpvcert.params import grid as make_grid, make_basis, param_box
+    from lpvcert.synthesis import theorem_5_1 as T
+    method = "theorem-5.1-tracking" if tracking else "theorem-5.1"
+    out = synthesize(robot, method, grid=3, basis=basis)     # for the scaling only (either path)
+    box = param_box(robot)
+    bas = make_basis(basis, robot.parameters, box)
+    data = T._problem_data(robot, make_grid(box, 3), bas, T._bounds(robot, tracking, 5, 1e-3, method), 1e-4)
+    S = T._sqrtm(np.array(out.result["Y"]["coefficients"][0]))
+    obj = obj or out.settings["objective"]
+    prob, _, _, unpack = T._build(data, S, obj, 1e-3)
+    assert T._solve(prob, "CLARABEL")["status"] == "optimal"
+    run, unpack_native = T._build_native(data, S, obj, 1e-3)
+    assert run("CLARABEL")["status"] == "optimal"
+    return unpack(), unpack_native(), obj
+
+
+@pytest.mark.parametrize("tracking", [False, True])
+@pytest.mark.parametrize("basis,obj", [("affine", None), ("constant", None),
+                                       ("affine", {"kind": "remark-5.3", "a1": 1.0, "a2": 150.0})])
+def test_native_and_cvxpy_assemblies_are_the_same_problem(robot, tracking, basis, obj):
+    v_cvx, v_nat, obj = _same_problem_both_ways(robot, tracking, basis, obj)
+    goal = (lambda v: obj["a1"] * v["alpha_tilde"] - obj["a2"] * v["t"]) if obj["kind"] == "remark-5.3" \
+        else (lambda v: v["alpha_tilde"])
+    assert goal(v_nat) == pytest.approx(goal(v_cvx), rel=1e-6)
+    assert v_nat["t"] == pytest.approx(v_cvx["t"], rel=1e-6)
+
+
+def test_native_and_cvxpy_synthesis_agree(robot, monkeypatch):
+    """The whole tracking synthesis (coarse rescaling, two passes) both ways: the objectives
+    agree to the solvers' accuracy (the cvxpy regulation problem on a 3x3 grid fails in the
+    LQR scaling, so only tracking is compared end to end)."""
+    from lpvcert.synthesis import theorem_5_1 as T
+    nat = synthesize(robot, "theorem-5.1-tracking", grid=3)
+    monkeypatch.setattr(T, "NATIVE", False)
+    cvx = synthesize(robot, "theorem-5.1-tracking", grid=3)
+    assert nat.solver["backend"] == "native" and "backend" not in cvx.solver
+    assert nat.result["objective_value"] == pytest.approx(cvx.result["objective_value"], rel=1e-5)
+
+
+def test_native_failure_falls_back_to_cvxpy(robot, monkeypatch):
+    from lpvcert.synthesis import theorem_5_1 as T
+    monkeypatch.setattr(T, "SOLVER_OPTIONS_NATIVE", {"CLARABEL": {"max_iter": 2}})
+    said = []
+    out = synthesize(robot, "theorem-5.1-tracking", grid=3, progress=said.append)
+    notice = [s for s in said if "native assembly" in s]
+    assert len(notice) == 1 and "trying the cvxpy path" in notice[0], said
+    assert out.solver["attempts"][0]["backend"] == "native" and "backend" not in out.solver
+    assert ok_status(out.solver["status"])
+
+
+@pytest.mark.parametrize("method", ["theorem-5.1", "theorem-5.1-tracking"])
+def test_native_certificate_is_proven(robot, method):
+    from lpvcert.pipeline import certify as certify_pipeline
+    run = certify_pipeline(robot, method, grid=3)
+    assert run.status == "proven"
+    assert run.outcome.solver["backend"] == "native"

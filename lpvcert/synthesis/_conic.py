@@ -209,11 +209,12 @@ class ConicProblem:
         c = np.concatenate([np.zeros(nz), np.ones(n_slack)]) if slack else self.c.copy()
         return c, A, b, n_nonneg, psd_dims
 
-    def solve(self, solver="CLARABEL", slack=False, verbose=False, max_iter=400):
+    def solve(self, solver="CLARABEL", slack=False, verbose=False, max_iter=400, fallback=True):
+        """``fallback``: try the other solver when ``solver`` fails (False: ``solver`` only)."""
         t0 = time.perf_counter()
         c, A, b, n_nonneg, psd_dims = self._assemble(slack=slack)
         t_asm = time.perf_counter() - t0
-        order = [solver] + [s for s in ("CLARABEL", "SCS") if s != solver]
+        order = [solver] + ([s for s in ("CLARABEL", "SCS") if s != solver] if fallback else [])
         attempts = []
         z = None
         for name in order:

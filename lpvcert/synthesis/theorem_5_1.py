@@ -36,6 +36,13 @@ The problem is solved in scaled coordinates x = S x_s, u = T_u u_s, which makes 
 conditioned: S = Y^1/2 of the same problem on a 3-per-axis grid (itself solved with
 S = P_LQR^-1/2), falling back to P_LQR^-1/2, then a second pass with S = Y^1/2 of the first
 solution.  SCS is the last resort; points with an indefinite Y are rejected.
+
+Assembly.  With Clarabel (the default) the LMIs are first assembled natively, vectorized over
+the grid (:func:`_build_native`, lpvcert.synthesis._conic: no cvxpy compilation, and a t fixed
+by the objective is a constant rather than an equality); when that path fails (every scaling,
+either pass), the progress callback says so and the cvxpy path (:func:`_build`: Clarabel,
+then SCS, and the per-family diagnosis of an infeasible problem) solves the same problem
+from the start.  ``NATIVE = False`` keeps to the cvxpy path.
 """
 from __future__ import annotations
 
@@ -48,10 +55,12 @@ import scipy.linalg as sla
 
 from ..params import Box, grid as make_grid, make_basis, param_box
 from . import SynthesisError, SynthesisOutcome
+from ._conic import ConicProblem, Layout
 from ._lmi import LMIFamily, chol_factor, diagnose, fallback_notice, ok_status, sym
 
 METHOD = "Theorem 5.1"             # label in messages (the registry names the method)
 METHOD_TRACKING = "Theorem 5.1 with (5.19)"
+NATIVE = True              # the native assembly (_conic) first; False: the cvxpy path only
 REFINE = 4                 # reference grid refinement for the tightened bounds
 
 
@@ -254,7 +263,85 @@ def _build(data, S, obj, margin, cost=True):
     return cp.Problem(cp.Minimize(goal), cons), fams, extra, unpack
 
 
+def _build_native(data, S, obj, margin, cost=True):
+    """The same problem as :func:`_build`, assembled natively (lpvcert.synthesis._conic): every
+    LMI family vectorized over the grid.  A t fixed by the objective (pmax, threshold) is a
+    constant, not a variable with an equality.  Returns (run(solver) -> info, unpack)."""
+    n, m, nb, tu = data["n"], data["m"], data["bv"].shape[1], data["tu"]
+    sc = _scaled(data, S)
+    bv, P = data["bv"], len(data["pts"])
+    lay = Layout()
+    lay.sym("Y", n)
+    for i in range(nb):
+        lay.full(f"X{i}", (m, n))
+    lay.scalar("alpha_tilde")
+    t_fixed = {"threshold": 1.0, "pmax": sc["sigma"] / obj["p_max"] if obj["kind"] == "pmax" else None}.get(obj["kind"])
+    if t_fixed is None:
+        lay.scalar("t")
+    tval = (lambda v: t_fixed) if t_fixed is not None else (lambda v: v["t"])  # noqa: E731
+    Xs = lambda v: np.einsum("pi,irc->prc", bv, np.array([v[f"X{i}"] for i in range(nb)]))  # noqa: E731
+    shrink = (1 - data["backoff"]) ** 2 / sc["sigma"]
+    LQ, LR = sc["LQ"], sc["LR"]
+    rq, rr = LQ.shape[0], LR.shape[0]
+
+    def decrease(v):                                              # (5.18b)
+        Y = np.broadcast_to(v["Y"], (P, n, n))
+        AYBX = sc["A"] @ Y + sc["B"] @ Xs(v)
+        T = lambda M: np.swapaxes(M, 1, 2)  # noqa: E731
+        if not cost:
+            return np.block([[Y, T(AYBX)], [AYBX, Y]])
+        Z = lambda a, b: np.zeros((P, a, b))  # noqa: E731
+        I = lambda a: np.broadcast_to(np.eye(a), (P, a, a))  # noqa: E731
+        LY, RY = LQ @ Y, LR @ Y
+        k = 1.0 - margin
+        return np.block([[k * Y, T(AYBX), T(LY), T(RY)],
+                         [AYBX, k * Y, Z(n, rq), Z(n, rr)],
+                         [LY, Z(rq, n), k * I(rq), Z(rq, rr)],
+                         [RY, Z(rr, n), Z(rr, rq), k * I(rr)]])
+
+    def input_bound(i):                                           # (5.18c)
+        def f(v):
+            Xi = Xs(v)[:, i:i + 1, :]
+            a = np.broadcast_to(v["alpha_tilde"] * (data["ubar"][i] ** 2 * shrink / tu[i] ** 2), (P, 1, 1))
+            return np.block([[a, Xi], [np.swapaxes(Xi, 1, 2), np.broadcast_to(v["Y"], (P, n, n))]])
+        return f
+
+    rows = [(S.T @ c, b ** 2 / sc["sigma"]) for _, _, c, b in data["rows"]]
+    prob = ConicProblem(lay)
+    wk = [{"rho": rho.tolist()} for rho in data["pts"]]
+    prob.add_psd("decrease (5.18b)", decrease, wk)
+    for i in np.flatnonzero(np.isfinite(data["ubar"])):
+        prob.add_psd("input bound (5.18c)", input_bound(i), [{**w, "input": data["inputs"][i]} for w in wk])
+    if rows:                                                      # (5.18d), (5.18e)
+        prob.add_nonneg("projection bound (5.18d)/(5.18e)",
+                        lambda v: np.array([v["alpha_tilde"] * q - cs @ v["Y"] @ cs for cs, q in rows]),
+                        [{"kind": kind, **label} for kind, label, _, _ in data["rows"]])
+    prob.add_psd("Y >= t I (5.18f)", lambda v: (v["Y"] - tval(v) * (sc["Pref"] / sc["sigma"]))[None], [{}])
+    prob.add_nonneg("alpha_tilde >= 0", lambda v: np.atleast_1d(v["alpha_tilde"]), [{}])
+    if t_fixed is None:
+        prob.add_nonneg("t >= 0", lambda v: np.atleast_1d(v["t"]), [{}])
+        prob.set_objective(lambda v: obj["a1"] * v["alpha_tilde"] - obj["a2"] * v["t"])
+    else:
+        prob.set_objective(lambda v: v["alpha_tilde"])
+    held = {}
+
+    def run(solver):
+        t0 = time.perf_counter()
+        z, info = prob.solve(solver=solver, fallback=False, **SOLVER_OPTIONS_NATIVE.get(solver, {}))
+        held["z"] = z
+        return {"name": solver, "status": info["status"], "time_s": time.perf_counter() - t0,
+                "iterations": info["iterations"], "backend": "native",
+                "assembly_time_s": info["assembly_time_s"], "size": info["size"]}
+
+    def unpack():
+        v = lay.unpack(held["z"])
+        return {"Y": S @ v["Y"] @ S.T, "X": [(tu[:, None] * v[f"X{i}"]) @ S.T for i in range(nb)],
+                "alpha_tilde": float(v["alpha_tilde"]) / sc["sigma"], "t": float(tval(v)) / sc["sigma"]}
+    return run, unpack
+
+
 SOLVER_OPTIONS = {"CLARABEL": {"max_iter": 400}, "SCS": {"eps_abs": 1e-7, "eps_rel": 1e-7, "max_iters": 50000}}
+SOLVER_OPTIONS_NATIVE = {"CLARABEL": {"max_iter": 400}}
 
 
 def _solve(prob, solver):
@@ -281,11 +368,13 @@ def _valid(vals):
     return bool(w.min() > 1e-14 * w.max())
 
 
-def _attempt(data, scalings, obj, margin, solver, cost, say, tag, fallback=True):
+def _attempt(data, scalings, obj, margin, solver, cost, say, tag, fallback=True, native=False):
     """``solver`` in each scaling in turn (a scaling may be a callable giving one, or None, on
     demand), then SCS in the first; returns (values, info, attempts, (families, extra) of the
-    last build).  Points with an indefinite Y are rejected."""
+    last build).  Points with an indefinite Y are rejected.  ``native``: the problem assembled
+    by :func:`_build_native` (no SCS, no families: the cvxpy path is the fallback)."""
     attempts, last, first = [], None, None
+    fallback = fallback and not native
     plan = [(solver, S) for S in scalings] + ([("SCS", None)] if fallback and solver != "SCS" else [])
     for name, S in plan:
         if attempts and name != attempts[-1]["name"]:
@@ -294,10 +383,14 @@ def _attempt(data, scalings, obj, margin, solver, cost, say, tag, fallback=True)
         if S is None:
             continue
         first = S if first is None else first
-        prob, fams, extra, unpack = _build(data, S, obj, margin, cost)
-        info = _solve(prob, name)
+        if native:
+            run, unpack = _build_native(data, S, obj, margin, cost)
+            info = run(name)
+        else:
+            prob, fams, extra, unpack = _build(data, S, obj, margin, cost)
+            info = _solve(prob, name)
+            last = (fams, extra)
         attempts.append(info)
-        last = (fams, extra)
         if ok_status(info["status"]):
             vals = unpack()
             if not _valid(vals):
@@ -314,15 +407,17 @@ def _attempt(data, scalings, obj, margin, solver, cost, say, tag, fallback=True)
     return None, None, attempts, last
 
 
-def _solve_passes(data, scalings, obj, margin, solver, say, cost=True, fallback=True):
+def _solve_passes(data, scalings, obj, margin, solver, say, cost=True, fallback=True, native=False):
     """Pass 1 in the given scalings (LQR first, then e.g. a coarse-grid solution's Y^1/2), pass 2
     rescaled by the first solution's Y^1/2 (a pass-2 'infeasible' in the better scaling
     overrules pass 1).  Returns (values, info of the kept pass, all attempts, (families, extra)
     of a failure)."""
-    vals, info, attempts, last = _attempt(data, scalings, obj, margin, solver, cost, say, "pass 1", fallback)
+    vals, info, attempts, last = _attempt(data, scalings, obj, margin, solver, cost, say, "pass 1", fallback,
+                                          native)
     if vals is None:
         return None, None, attempts, last
-    v2, i2, a2, last2 = _attempt(data, [_sqrtm(vals["Y"])], obj, margin, solver, cost, say, "pass 2", False)
+    v2, i2, a2, last2 = _attempt(data, [_sqrtm(vals["Y"])], obj, margin, solver, cost, say, "pass 2", False,
+                                 native)
     attempts += a2
     if v2 is None and any(a["status"] in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE) for a in a2):
         return None, None, attempts, last2
@@ -331,7 +426,7 @@ def _solve_passes(data, scalings, obj, margin, solver, say, cost=True, fallback=
     return vals, info, attempts, None
 
 
-def _coarse_scaling(model, box, bas, bounds, backoff, obj, margin, solver, S0, say, npts):
+def _coarse_scaling(model, box, bas, bounds, backoff, obj, margin, solver, S0, say, npts, native=False):
     """A callable: Y^1/2 of the same problem on the 3-per-axis grid (None when that fails or
     the grid is no coarser)."""
     def get():
@@ -340,7 +435,8 @@ def _coarse_scaling(model, box, bas, bounds, backoff, obj, margin, solver, S0, s
             return None
         say("  rescaling from a coarse grid (3 points per axis)")
         data = _problem_data(model, pts, bas, bounds, backoff)
-        vals, _, _, _ = _solve_passes(data, [S0], obj, margin, solver, lambda s: say("  " + s), fallback=False)
+        vals, _, _, _ = _solve_passes(data, [S0], obj, margin, solver, lambda s: say("  " + s), fallback=False,
+                                      native=native)
         return _sqrtm(vals["Y"]) if vals is not None else None
     return get
 
@@ -391,13 +487,30 @@ def synthesize(model, grid=5, basis="affine", objective=None, pmax=None, margin=
     S0 = _sqrtm(np.linalg.inv(P_lqr)) if P_lqr is not None else np.eye(model.n)
     say(f"{method}: {len(pts)} grid points, basis {bas.strings}, latent n = {model.n}, "
         f"{2 * model.n + model.l + model.m}x{2 * model.n + model.l + model.m} LMIs, objective {obj}")
-    threshold, scalings = None, [S0]
-    if obj["kind"] == "remark-5.3":
-        threshold, scalings = _well_posed(data, S0, obj, solver, say, method)
-    scalings.insert(0, _coarse_scaling(model, box, bas, bounds, backoff, obj, margin, solver, scalings[0], say,
-                                       len(pts)))
 
-    vals, info, attempts, failed = _solve_passes(data, scalings, obj, margin, solver, say)
+    def run(native):
+        threshold, scalings = None, [S0]
+        if obj["kind"] == "remark-5.3":
+            threshold, scalings = _well_posed(data, S0, obj, solver, say, method, native)
+        scalings.insert(0, _coarse_scaling(model, box, bas, bounds, backoff, obj, margin, solver, scalings[0], say,
+                                           len(pts), native))
+        return (threshold, *_solve_passes(data, scalings, obj, margin, solver, say, native=native))
+
+    # the native assembly first (lpvcert.synthesis._conic: no cvxpy compilation); the cvxpy path
+    # (Clarabel, then SCS, and its per-family diagnosis) when that fails
+    native = NATIVE and solver == "CLARABEL"
+    threshold, vals, info, attempts, failed = None, None, None, [], None
+    if native:
+        try:
+            threshold, vals, info, attempts, failed = run(True)
+        except (ValueError, np.linalg.LinAlgError, ImportError) as exc:   # assembly trouble: the cvxpy path
+            attempts = [{"name": solver, "status": f"solver error: {str(exc)[:160]}", "backend": "native"}]
+    if vals is None:
+        if native:
+            last = attempts[-1] if attempts else {"name": solver, "status": "no solution"}
+            say("  native assembly: " + fallback_notice(last["name"], last["status"], "the cvxpy path"))
+        threshold, vals, info, more, failed = run(False)
+        attempts = attempts + more
     if vals is None:
         say("  infeasible or failed: diagnosing with a slack-relaxed re-solve")
         fams, extra = failed
@@ -475,9 +588,9 @@ def _problem_data(model, pts, bas, bounds, backoff):
             "rows": _bound_rows(model, bounds, backoff)}
 
 
-def _well_posed(data, S0, obj, solver, say, method):
+def _well_posed(data, S0, obj, solver, say, method, native=False):
     """The Remark 5.3 threshold a*; raise when a2/a1 <= a*.  Returns (a*, scalings to try)."""
-    threshold, S_t = _threshold(data, S0, solver, say)
+    threshold, S_t = _threshold(data, S0, solver, say, native)
     ratio = obj["a2"] / obj["a1"]
     obj["threshold"] = threshold
     if threshold is not None and not ratio > threshold * (1 + 1e-3):
@@ -497,10 +610,10 @@ def synthesize_tracking(model, **options):
     return synthesize(model, tracking=True, **options)
 
 
-def _threshold(data, S0, solver, say):
+def _threshold(data, S0, solver, say, native=False):
     """a* = inf alpha_tilde / lambda_min(Y) over the cost-free problem (homogeneous: t = 1);
     also the scaling Y^1/2 of its solution (a good start for the Remark 5.3 problem)."""
-    vals, _, _, _ = _solve_passes(data, [S0], {"kind": "threshold"}, 0.0, solver, say, cost=False)
+    vals, _, _, _ = _solve_passes(data, [S0], {"kind": "threshold"}, 0.0, solver, say, cost=False, native=native)
     if vals is None:
         return None, None
     return vals["alpha_tilde"] / vals["t"], _sqrtm(vals["Y"])
