@@ -130,3 +130,50 @@ def test_unreachable_set_fails_cleanly():
 
     U, mu, status = terminal_qp(H, g, W, c, G, R2, box_solve)
     assert U is None and isinstance(status, str) and status    # a failure with a reason, no exception
+
+
+@pytest.mark.skipif(not numba_available(), reason="numba not available")
+def test_numpy_engine_active_steps_match_compiled_on_adip(monkeypatch):
+    """The numpy engine's active-ellipsoid steps on the ADIP: the multiplier search finishes
+    them (no Clarabel fallback), in few box QPs (not bisecting on DAQP's rounding noise), and
+    the input sequence agrees with the compiled engine's in-kernel search to 1e-7."""
+    from lpvcert.runtime import Controller, load_verified
+    import lpvcert.runtime.qp as qp
+
+    calls = {"clarabel": 0, "search": 0, "box": 0}
+    soc_solve, search = qp.SOCSolver.solve, qp.terminal_qp
+
+    def counted_soc(self, *a, **k):
+        calls["clarabel"] += 1
+        return soc_solve(self, *a, **k)
+
+    def counted_search(H, g, W, c, G, r2, box_solve, **k):
+        calls["search"] += 1
+
+        def counted_box(Hm, gm):
+            calls["box"] += 1
+            return box_solve(Hm, gm)
+        return search(H, g, W, c, G, r2, counted_box, **k)
+
+    monkeypatch.setattr(qp.SOCSolver, "solve", counted_soc)
+    monkeypatch.setattr(qp, "terminal_qp", counted_search)
+    v = load_verified("certificates/adip.corollary-3.1.constant.json", prove=False)
+    ctrl = {b: Controller(v.model, 40, certificate=v, iterations=2, backend=b) for b in ("numpy", "numba")}
+    active = 0
+    for x0 in ([0.7, 0.0, 0.0, 0.0], [0.5, 0.2, 0.0, 0.1]):
+        for c in ctrl.values():
+            c.reset()
+        x = np.array(x0, float)
+        for _ in range(12):
+            r, rb = ctrl["numpy"].step(x), ctrl["numba"].step(x)
+            assert r.terminal_active == rb.terminal_active
+            if r.terminal_active:
+                active += 1
+                assert not r.flag and not rb.flag
+                assert np.abs(np.asarray(r.U) - np.asarray(rb.U)).max() <= 1e-7
+                assert np.abs(np.asarray(r.u) - np.asarray(rb.u)).max() <= 1e-7
+            x = np.asarray(v.model.plant_step(x, rb.u)).ravel()
+    assert active >= 4
+    assert calls["clarabel"] == 0                      # neither engine needed the conic solve
+    assert calls["search"] >= active
+    assert calls["box"] <= 15 * calls["search"]        # was ~20 per search (noise bisection)

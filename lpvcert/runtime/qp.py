@@ -287,7 +287,7 @@ class SOCSolver:
         return U, "optimal"
 
 
-def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100):
+def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100, t_tol=1e-8, mu_tol=1e-9):
     """The QP with the terminal ellipsoid, min 1/2 U'HU + g'U s.t. the box (and the linear rows
     of ``box_solve``) and t(U) = (c + G U)' W (c + G U) <= r2, without a conic solver: the
     numpy twin of lpvcert.runtime._numba._soc_qp.  The optimum minimizes the Lagrangian
@@ -296,7 +296,9 @@ def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100):
     with dt/dmu = -4 v_F' (H_mu)_FF^-1 v_F, v = G'W x_N, F the free variables (bisection when
     the step leaves the bracket).  ``box_solve(Hm, gm) -> (U, free mask or None, status)``
     (warm-started by the caller).  Returns (U, mu, status); U None on failure; a returned U
-    satisfies t(U) <= r2."""
+    satisfies t(U) <= r2.  Stops at the first feasible t >= r2 (1 - t_tol) or when the bracket
+    of mu is narrower than mu_tol * mu: the box QPs of an ill-conditioned H + 2 mu K (cond ~1e8
+    on the ADIP) give t only to ~1e-8, so a tighter window only bisects on rounding noise."""
     Wc = W @ c
     WG = W @ G
     K = G.T @ WG
@@ -354,11 +356,11 @@ def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100):
             return None, mu, status
         if t <= r2:
             hi, best = mu, U
-            if t >= r2 * (1.0 - 1e-10):             # (the rounding floor of t is ~1e-11)
+            if t >= r2 * (1.0 - t_tol):              # (at the rounding floor of t)
                 break
         else:
             lo = mu
-        if best is not None and hi - lo <= 1e-13 * hi:
+        if best is not None and hi - lo <= mu_tol * hi:
             break
         if best is None and mu > 1e30 * mu0:
             return None, mu, "terminal set: no input sequence reaches it"
