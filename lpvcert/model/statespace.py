@@ -416,25 +416,8 @@ class StateSpaceModel(ModelNames):
 
         Ts, disc = None, {}
         if time == "continuous":
-            disc = spec.get("discretization")
-            if not isinstance(disc, dict):
-                raise ModelError(src, "discretization", "continuous-time models need [discretization] with method and Ts")
-            for k in disc:
-                if k not in ("method", "order", "Ts"):
-                    raise ModelError(src, f"discretization.{k}", "unknown field (method, order, Ts)")
-            method = disc.get("method", "taylor")
-            if method not in ("euler", "taylor"):
-                raise ModelError(src, "discretization.method", f"'{method}' must be 'euler' or 'taylor'")
-            order = disc.get("order", 4 if method == "taylor" else 1)
-            if not isinstance(order, int) or isinstance(order, bool) or not 1 <= order <= 12:
-                raise ModelError(src, "discretization.order", "must be an integer from 1 to 12")
-            if method == "euler" and order != 1:
-                raise ModelError(src, "discretization.order", "Euler discretization has order 1")
-            Ts = disc.get("Ts")
-            if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not (Ts > 0 and math.isfinite(Ts)):
-                raise ModelError(src, "discretization.Ts", "must be a positive number (seconds)")
-            disc = {"method": method, "order": order, "Ts": float(Ts)}
-            Ts = float(Ts)
+            method, order, Ts = parse_discretization(spec, src, default="taylor")
+            disc = {"method": method, "order": order, "Ts": Ts}
         elif "discretization" in spec:
             raise ModelError(src, "discretization", "only continuous-time models are discretized")
         else:
@@ -695,6 +678,29 @@ class StateSpaceModel(ModelNames):
         """One line for people: name, kind, time, sizes and parameters."""
         return (f"{self.name}: state-space qLPV, {self.time}-time, n={self.n}, m={self.m}, "
                 f"n_rho={self.n_rho} ({', '.join(self.parameters)})")
+
+
+def parse_discretization(spec, src, default):
+    """(method, order, Ts) of a continuous-time model's [discretization] table (Section 3.5.1:
+    Euler = order 1, Taylor of order 1..12), every field checked; ``default`` method when absent."""
+    disc = spec.get("discretization")
+    if not isinstance(disc, dict):
+        raise ModelError(src, "discretization", "continuous-time models need [discretization] with method and Ts")
+    for k in disc:
+        if k not in ("method", "order", "Ts"):
+            raise ModelError(src, f"discretization.{k}", "unknown field (method, order, Ts)")
+    method = disc.get("method", default)
+    if method not in ("euler", "taylor"):
+        raise ModelError(src, "discretization.method", f"{echo(method, 30)} must be 'euler' or 'taylor'")
+    order = disc.get("order", 4 if method == "taylor" else 1)
+    if not isinstance(order, int) or isinstance(order, bool) or not 1 <= order <= 12:
+        raise ModelError(src, "discretization.order", "must be an integer from 1 to 12")
+    if method == "euler" and order != 1:
+        raise ModelError(src, "discretization.order", "Euler discretization has order 1")
+    Ts = disc.get("Ts")
+    if isinstance(Ts, bool) or not isinstance(Ts, (int, float)) or not (Ts > 0 and math.isfinite(Ts)):
+        raise ModelError(src, "discretization.Ts", f"must be a positive number (seconds), got {echo(Ts, 30)}")
+    return method, order, float(Ts)
 
 
 def discretize(Ac, Bc, Ts, method="taylor", order=4):

@@ -51,7 +51,7 @@ import sympy as sp
 from ._names import ModelNames
 from .errors import ModelError, clip, echo
 from .expr import ExpressionError, MatrixFunction, parse_definitions, parse_expression
-from .statespace import (_box, _check_model_total, _check_synthesis, _interval, _names, _number, _numeric_matrix,
+from .statespace import (parse_discretization, _box, _check_model_total, _check_synthesis, _interval, _names, _number, _numeric_matrix,
                          _text, clean_spec, spec_sha256)
 
 _NUMPY = [{"sinc": lambda x: np.sinc(np.asarray(x) / np.pi)}, "numpy"]   # sympy's sinc(x) = sin(x)/x
@@ -188,21 +188,7 @@ class VelocityModel(ModelNames):
 
         disc, Ts = {}, None
         if time == "continuous":
-            disc = spec.get("discretization")
-            if not isinstance(disc, dict):
-                raise ModelError(src, "discretization", "continuous-time models need [discretization] with method and Ts")
-            for k in disc:
-                if k not in ("method", "order", "Ts"):
-                    raise ModelError(src, f"discretization.{k}", "unknown field (method, order, Ts)")
-            method = disc.get("method", "euler")
-            if method not in ("euler", "taylor"):
-                raise ModelError(src, "discretization.method", f"{echo(method, 30)} must be 'euler' or 'taylor'")
-            order = disc.get("order", 4 if method == "taylor" else 1)
-            if not isinstance(order, int) or isinstance(order, bool) or not 1 <= order <= 12:
-                raise ModelError(src, "discretization.order", "must be an integer from 1 to 12")
-            if method == "euler" and order != 1:
-                raise ModelError(src, "discretization.order", "Euler discretization has order 1")
-            Ts = disc.get("Ts")
+            method, order, Ts = parse_discretization(spec, src, default="euler")     # (4.20) by default
             disc = {"method": method, "order": order}
         elif "discretization" in spec:
             raise ModelError(src, "discretization", "only continuous-time models are discretized")
