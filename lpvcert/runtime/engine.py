@@ -437,27 +437,7 @@ def finish_lean(ws, kernel, terminal_at=None):
     else:
         kernel.schedule1(Xall[0], Uall[0], ws.rhof[0])
     rho_box(ws)
-    dx = ws.x - ws.xs
-    du = u - ws.us
-    stage = float(dx @ ws.Q @ dx) + float(du @ ws.R @ du)
-    sc[SC_STAGE] = stage
-    J = sc[SC_J]
-    if iv[IV_HAVE_J]:
-        margin = sc[SC_JP] - sc[SC_STAGEP] - J
-        sc[SC_MARGIN] = margin
-        iv[IV_COST_OK] = int(margin >= -sc[SC_COST_TOL] * max(1.0, sc[SC_JP]))
-    else:
-        sc[SC_MARGIN] = np.nan
-        iv[IV_COST_OK] = -1
-    ws.Up[:] = ws.U
-    ws.Xp[:] = ws.X
-    ws.uNp[:] = ws.uN
-    ws.xN1p[:] = ws.xN1
-    ws.rN1p[:] = ws.rhoN1
-    sc[SC_JP] = J
-    sc[SC_STAGEP] = stage
-    iv[IV_HAVE_PREV] = 1
-    iv[IV_HAVE_J] = 1
+    _close_step(ws, u)
 
 
 def finish(ws, kernel, terminal_at=None):
@@ -486,9 +466,16 @@ def finish(ws, kernel, terminal_at=None):
     Xall, Uall = _final_points(ws)
     ws.rhof[:ws.N] = kernel.schedule(Xall, Uall)
     rho_box(ws)
+    _close_step(ws, u)
+
+
+def _close_step(ws, u):
+    """Stage cost l(x_k, u_k), the cost-decrease monitor J(k) <= J(k-1) - l(k-1) (proof of
+    Theorem 3.1; none at the first step), and the solution kept for the next warm start."""
+    iv, sc = ws.iv, ws.sc
     dx = ws.x - ws.xs
     du = u - ws.us
-    stage = float(dx @ ws.Q @ dx + du @ ws.R @ du)
+    stage = float(dx @ ws.Q @ dx) + float(du @ ws.R @ du)
     sc[SC_STAGE] = stage
     J = sc[SC_J]
     if iv[IV_HAVE_J]:
