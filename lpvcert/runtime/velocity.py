@@ -70,7 +70,7 @@ class VelocityController:
     explicitly ``certified=None`` (uncertified)."""
 
     def __init__(self, model, horizon=20, iterations=5, tol=1e-6, constraints=None, P=None, Q=None, R=None,
-                 certificate=None):
+                 certificate=None, backend=None):
         if getattr(model, "type", None) != "velocity":
             raise VelocityControllerError("a VelocityController needs a velocity model (model type 'velocity')")
         if not isinstance(horizon, int) or horizon < 1:
@@ -98,12 +98,64 @@ class VelocityController:
         self.certificate = certificate
         self.certified = certificate is not None
         self.y_sp = np.asarray(model.simulation.get("y_sp", np.zeros(l)), float)
+        self.kernel = self._make_kernel(backend)
+        self.backend = "numba" if self.kernel is not None else "numpy"
+        self.kernel_fallbacks = 0
         self.reset()
+
+    def _make_kernel(self, backend):
+        """The compiled step (lpvcert.runtime._numba_velocity) or None (the numpy/DAQP path).
+
+        Parameters
+        ----------
+        backend : {None, "numpy", "numba"}
+            None: LPVCERT_KERNEL if set, else the compiled step when numba imports; an explicit
+            "numba" that cannot be built raises, the default falls back with a notice on stderr.
+
+        Returns
+        -------
+        VelocityKernel or None
+        """
+        import os
+
+        from .controller import select_backend
+        explicit = backend is not None or bool(os.environ.get("LPVCERT_KERNEL"))
+        try:
+            name = select_backend(backend)
+        except ControllerError as exc:
+            raise VelocityControllerError(str(exc)) from None
+        if name != "numba":
+            return None
+        from ._numba_velocity import VelocityKernel
+        k = VelocityKernel(self.model, self.constraints, self.N, self.L, self.tol, self.Q1, self.Q2, self.R, self.P)
+        if k.exact:
+            return k
+        if explicit:
+            raise VelocityControllerError(f"backend 'numba': the compiled velocity step of {self.model.name} is "
+                                          f"unusable ({k.error})")
+        import sys
+        print(f"lpvcert: compiled velocity step unusable for {self.model.name} ({k.error}); running numpy/DAQP",
+              file=sys.stderr)
+        return None
 
     # ------------------------------------------------------------------ construction
     @classmethod
-    def from_certificate(cls, verified, horizon=None, iterations=5, tol=1e-6, constraints=None, **kw):
-        """The controller of a verified Theorem 4.1 certificate (VerifiedCertificate only)."""
+    def from_certificate(cls, verified, horizon=None, iterations=5, tol=1e-6, constraints=None, backend=None, **kw):
+        """The controller of a verified Theorem 4.1 certificate (VerifiedCertificate only).
+
+        Parameters
+        ----------
+        verified : lpvcert.verify.VerifiedCertificate
+            Today's verdict of a theorem-4.1 certificate.
+        horizon, iterations, tol, constraints
+            What a certified controller may choose (the certificate's N by default).
+        backend : {None, "numpy", "numba"}
+            The step's implementation (same problem, same results to rounding).
+
+        Returns
+        -------
+        VelocityController
+        """
         from ..verify import VerifiedCertificate
         if not isinstance(verified, VerifiedCertificate):
             raise VelocityControllerError("a certified velocity-form controller takes a VerifiedCertificate "
@@ -119,7 +171,7 @@ class VelocityController:
             raise VelocityControllerError("the certificate's P is not alpha Q1 (Theorem 4.1)")
         N = int(horizon or cert.settings.get("horizon") or model.synthesis_defaults.get("horizon") or 20)
         return cls(model, horizon=N, iterations=iterations, tol=tol, constraints=constraints, P=P,
-                   certificate=verified)
+                   certificate=verified, backend=backend)
 
     @property
     def status(self):
@@ -139,6 +191,9 @@ class VelocityController:
         self._X = None            # its predicted states x_{k+1..k+N}
         self._J = None
         self._ysp_last = None
+        if getattr(self, "kernel", None) is not None:
+            self.kernel.reset()
+            self.kernel._DU_warm = False
 
     def set_point(self, y_sp):
         y = np.asarray(y_sp, float).reshape(-1)
@@ -237,7 +292,10 @@ class VelocityController:
         sense[:len(q["e"])] = 5                                     # equality rows (4.16e)
         H = np.ascontiguousarray(0.5 * (q["H"] + q["H"].T), float)
         try:
-            DU, _, flag, info = daqp.solve(H, np.ascontiguousarray(q["g"], float), A, bu, bl, sense)
+            # primal_tol 1e-9 (DAQP's default 1e-6 lets a prediction cross an obstacle row by up to
+            # 1e-6 for a lower cost): the feasibility tolerance of the compiled solve as well
+            DU, _, flag, info = daqp.solve(H, np.ascontiguousarray(q["g"], float), A, bu, bl, sense,
+                                           primal_tol=1e-9)
         except Exception as exc:   # a solver crash is a failed step, never an exception online
             return None, f"daqp error: {exc}"
         if flag not in (1, 2):
@@ -275,6 +333,12 @@ class VelocityController:
         Us = u_prev + np.cumsum(DU.reshape(N, mu), axis=0)
         Us = np.vstack([Us, Us[-1:]])
         candidate = DU.copy()
+        Ylin0 = np.tile(xi[:mdl.l] if mdl.time == "continuous" else mdl.h(x), (N, 1))
+        if self.kernel is not None:
+            r = self._step_compiled(xi, x, u_prev, DU, Xs, Ylin0, t0)
+            if r is not None:
+                return r
+            self.kernel_fallbacks += 1          # the compiled QP did not finish: numpy/DAQP
         flag, status, delta, it = "", "optimal", np.inf, 0
         build = solve = 0.0
         q = None
@@ -283,7 +347,7 @@ class VelocityController:
             tb = time.perf_counter()
             mats = self._matrices(Xs, Us)
             if Ylin is None:
-                Ylin = np.tile(xi[:mdl.l] if mdl.time == "continuous" else mdl.h(x), (N, 1))
+                Ylin = Ylin0
             q = self._qp(mats, xi, x, u_prev, Xs[1:], Ylin)
             ts = time.perf_counter()
             new, status = self._solve(q)
@@ -309,20 +373,62 @@ class VelocityController:
         XI, X, Y = self._trajectory(q, DU, x)
         cost = float(0.5 * DU @ q["H"] @ DU + q["g"] @ DU + q["c0"])
         DUm = DU.reshape(N, mu)
-        U = u_prev + np.cumsum(DUm, axis=0)
         viol = 0.0
         for c, h, _ in self._cfun:
             vals = h(X[1:] if c.on == "states" else Y[1:])[:, 0]
             viol = max(viol, float(np.max(vals - c.upper, initial=0.0)))
+        return self._finish(DUm, u_prev, XI, X, Y, cost, it, delta, float(np.max(np.abs(XI[-1][mdl.l:]))), viol,
+                            flag, status, build, solve, t0, {})
+
+    def _step_compiled(self, xi, x, u_prev, DU, Xs, Ylin0, t0):
+        """The step in one compiled call (lpvcert.runtime._numba_velocity); None when its QP
+        did not finish (the caller then runs the numpy/DAQP path from the same warm start).
+
+        Parameters
+        ----------
+        xi, x, u_prev : ndarray
+            xi_k, x_k, u_{k-1}.
+        DU, Xs, Ylin0 : ndarray
+            The warm start (Step I), its states, the first linearization of output constraints.
+        t0 : float
+            perf_counter at the start of the step.
+
+        Returns
+        -------
+        VelocityStep or None
+        """
+        k = self.kernel
+        if k._DU_warm:
+            k.shift()
+        DUw = np.array(DU, float)
+        Xw = np.ascontiguousarray(Xs, float).copy()
+        try:
+            st, res, XI, X, Y = k.step(np.ascontiguousarray(xi, float), np.ascontiguousarray(x, float),
+                                       np.ascontiguousarray(u_prev, float), np.ascontiguousarray(self.y_sp, float),
+                                       DUw, Xw, np.ascontiguousarray(Ylin0, float))
+        except Exception:           # never an exception online: the numpy path takes the step
+            st = -1
+        if st != 0:
+            k.reset()
+            k._DU_warm = False
+            return None
+        k._DU_warm = True
+        DUm = DUw.reshape(self.N, self.model.m)
+        info = {"qp_iterations": int(res[6]), "active_rows": int(res[7])}
+        return self._finish(DUm, u_prev, XI.copy(), X.copy(), Y.copy(), float(res[3]), int(res[1]), float(res[2]),
+                            float(res[5]), float(res[4]), "", "optimal", 0.0, 0.0, t0, info)
+
+    def _finish(self, DUm, u_prev, XI, X, Y, cost, it, delta, tv, viol, flag, status, build, solve, t0, info):
+        """The VelocityStep, the kept solution (warm start of the next step) and the cost monitor."""
+        U = u_prev + np.cumsum(DUm, axis=0)
         self._DU, self._X = DUm.copy(), X.copy()
-        info = {}
         if self._J is not None and self._ysp_last is not None and np.array_equal(self._ysp_last, self.y_sp):
             info["cost_decrease"] = self._J - cost
         self._J, self._ysp_last = cost, self.y_sp.copy()
         return VelocityStep(u=U[0].copy(), du=DUm[0].copy(), DU=DUm, U=U, Y=Y, X=X, XI=XI, cost=cost,
-                            iterations=it, delta=delta, terminal_velocity=float(np.max(np.abs(XI[-1][mdl.l:]))),
+                            iterations=it, delta=delta, terminal_velocity=tv,
                             violation=viol, flag=flag, qp_status=status, build_s=build, solve_s=solve,
-                            info={**info, "step_s": time.perf_counter() - t0})
+                            info={**info, "step_s": time.perf_counter() - t0, "backend": self.backend})
 
 
 def controller_from_verified(verified, **options):
