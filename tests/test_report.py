@@ -154,8 +154,9 @@ def test_html_has_every_part(tmp_path, method):
                  "where it binds", "Rate-consistency", "Provenance", "sha256", "Closed loop", "future_field",
                  "<math", "mtable"):
         assert part in html, part
-    figs = re.findall(r'<img src="data:image/png;base64,', html)
-    assert len(figs) >= 5                       # sets, maps, states, inputs, prediction
+    figs = re.findall(r'<figure id="fig-[^"]*"><svg ', html)
+    assert len(figs) >= 5                       # sets, maps, states, inputs, prediction (vector)
+    assert "<img" not in html
     if method == "corollary-3.1":
         assert "α (terminal level)" in html
     else:
@@ -168,7 +169,9 @@ def test_html_is_self_contained(c31, tmp_path):
     assert "<script" not in html.lower()
     assert not re.search(r'(src|href)\s*=\s*"(?!data:|#)', html)       # only data: URIs and anchors
     assert "http://" not in html and "https://" not in html
-    assert "@import" not in html and "url(" not in html
+    assert "@import" not in html
+    assert not re.search(r"url\((?!#[A-Za-z0-9_-]+\))", html)             # only the svg's own clip paths
+    assert "<svg " in html and "<foreignObject" not in html
     assert 'name="viewport"' in html and "@media print" in html
     assert "Content-Security-Policy" in html
 

@@ -57,6 +57,104 @@ def mark_binding(ax, x, y=None, pad=0.05):
     return ln
 
 
+# ---------------------------------------------------------------- output
+DENSE = 2000            # a collection with more elements is rasterized in vector output
+
+
+def prepare(fig):
+    """Make a report figure ready for vector output (SVG, PDF), in place and idempotent:
+    dense collections (heat maps, scatter clouds with more than DENSE elements) rasterized,
+    and on every linear axis fewer ticks where the tick labels would overlap.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The same figure.
+    """
+    for ax in _all_axes(fig):
+        for coll in ax.collections:
+            if _size(coll) > DENSE:
+                coll.set_rasterized(True)
+    uncrowd_ticks(fig)
+    return fig
+
+
+def _all_axes(fig):
+    out = []
+    for ax in fig.axes:
+        out += [ax] + list(getattr(ax, "child_axes", []))
+    return out
+
+
+def _size(coll):
+    offsets = coll.get_offsets()
+    return max(len(coll.get_paths()), len(offsets) if offsets is not None else 0)
+
+
+def uncrowd_ticks(fig, pad=2.0, tries=4):
+    """Where tick labels overlap (measured on a draw), the axis gets fewer ticks: a
+    MaxNLocator with fewer bins, until the labels stand apart (linear axes only).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure (drawn without output to measure its labels).
+    pad : float
+        The least gap between two labels, points.
+    tries : int
+        At most this many reductions per axis.
+
+    Returns
+    -------
+    int
+        The number of axes whose ticks were reduced.
+    """
+    from matplotlib.ticker import AutoLocator, MaxNLocator
+    changed = set()
+    for _ in range(tries):
+        fig.draw_without_rendering()
+        renderer = fig.canvas.get_renderer()
+        crowded = [(ax, axis) for ax in _all_axes(fig) if ax.get_visible()
+                   for axis in (ax.xaxis, ax.yaxis)
+                   if axis.get_scale() == "linear" and isinstance(axis.get_major_locator(), (AutoLocator, MaxNLocator))
+                   and _overlap(axis, renderer, pad * fig.dpi / 72.0)]
+        if not crowded:
+            break
+        for ax, axis in crowded:
+            shown = len(_shown_labels(axis, renderer))
+            axis.set_major_locator(MaxNLocator(nbins=max(1, shown - 2), steps=[1, 2, 2.5, 5, 10],
+                                               min_n_ticks=2 if shown > 3 else 1))
+            changed.add(id(ax))
+    return len(changed)
+
+
+def _shown_labels(axis, renderer):
+    lo, hi = sorted(axis.get_view_interval())
+    tol = 1e-9 * max(1.0, abs(hi - lo))
+    boxes = []
+    for tick in axis.get_major_ticks():
+        lab = tick.label1
+        if lo - tol <= tick.get_loc() <= hi + tol and lab.get_visible() and lab.get_text():
+            boxes.append(lab.get_window_extent(renderer))
+    return boxes
+
+
+def _overlap(axis, renderer, pad):
+    """Two neighbouring tick labels of `axis` closer than `pad` pixels."""
+    boxes = _shown_labels(axis, renderer)
+    horizontal = axis.axis_name == "x"
+    boxes.sort(key=lambda b: b.x0 if horizontal else b.y0)
+    for a, b in zip(boxes, boxes[1:]):
+        if (b.x0 - a.x1 if horizontal else b.y0 - a.y1) < pad:
+            return True
+    return False
+
+
 # ---------------------------------------------------------------- terminal sets
 def plot_planes(n, priority, limit=4):
     """Planes (i, j) to project on: pairs of the first `limit` coordinates in priority order
@@ -111,7 +209,7 @@ def terminal_sets(ing, names, bounds, family, family_labels, planes, center=None
         ax.set_xlim(-lim[0] + c[i], lim[0] + c[i]) if np.isfinite(lim[0]) and lim[0] > 0 else None
         ax.set_ylim(-lim[1] + c[j], lim[1] + c[j]) if np.isfinite(lim[1]) and lim[1] > 0 else None
         ax.plot([c[i]], [c[j]], "k+", ms=6)
-        equal_aspect(ax)
+        equal_aspect(ax, max_ratio=2.0)                 # a narrow axis still has room for its ticks
         _zoom_if_tiny(ax, E, c, i, j, lim)
         ax.set_xlabel(names[i])
         ax.set_ylabel(names[j])
@@ -207,7 +305,7 @@ def margin_maps(margins, params, synth_points=None):
                 mark_binding(ax, pts[w, 0], vals[w])
         else:
             xs, ys, Z = _reduce_2d(pts, vals)
-            mesh = ax.pcolormesh(xs, ys, Z.T, shading="nearest", **_colors(Z))
+            mesh = ax.pcolormesh(xs, ys, Z.T, shading="nearest", rasterized=True, **_colors(Z))  # an image
             cb = fig.colorbar(mesh, ax=ax, fraction=0.046, pad=0.03, format="%.3g")
             cb.ax.tick_params(labelsize=7)
             if np.nanmin(Z) < 0.0 < np.nanmax(Z):
@@ -249,7 +347,9 @@ def _colors(Z):
     lo, hi = np.nanmin(Z), np.nanmax(Z)
     if lo < 0:
         return {"cmap": "RdYlGn", "norm": TwoSlopeNorm(vmin=lo, vcenter=0.0, vmax=max(hi, 1e-12 + abs(lo) * 1e-3))}
-    return {"cmap": "YlGn", "vmin": 0.0, "vmax": hi if hi > 0 else 1.0}
+    # all holds: the colours span the map's own range (a margin that varies by 2 % is not one
+    # dark block); the colour bar and the title give the values
+    return {"cmap": "YlGn", "vmin": lo, "vmax": hi if hi > lo else lo + max(abs(lo), 1.0) * 1e-9}
 
 
 def _reduce_2d(pts, vals):
@@ -407,27 +507,60 @@ def monitor_rows(run):
     return len(_bool_names(run.get("monitors"))) + (1 if run.get("flags") else 0)
 
 
+def runs_of(mask):
+    """(start, stop) index pairs of the maximal runs of True in a boolean sequence.
+
+    Parameters
+    ----------
+    mask : array_like of bool
+        The sequence.
+
+    Returns
+    -------
+    list of tuple of int
+        Half-open index ranges [start, stop), in order.
+    """
+    m = np.concatenate([[False], np.asarray(mask, bool), [False]])
+    edges = np.flatnonzero(np.diff(m.astype(np.int8)))
+    return list(zip(edges[::2].tolist(), edges[1::2].tolist()))
+
+
+def _spans(ax, tt, dt, mask, y, height, color):
+    """Bars over the steps where `mask` holds (one rectangle per run of steps, each step
+    [t_k, t_k + dt)); returns the number of bars."""
+    bars = [(tt[a], tt[b - 1] + dt - tt[a]) for a, b in runs_of(mask)]
+    if bars:
+        ax.broken_barh(bars, (y - height / 2, height), facecolors=color, edgecolors="none")
+    return len(bars)
+
+
 def _bool_monitors(ax, t, mon, flags, r, count):
-    """One row per boolean monitor (and the fallback flags): checks green when they hold and
-    red when violated; informative flags grey where true."""
+    """One row per boolean monitor (and the fallback flags): checks green where they hold and
+    red (with a x at each violated step when there are few) where violated; informative flags
+    grey where true.  Runs of equal steps are drawn as one bar each (a 600-step run stays a few
+    dozen shapes, not thousands of markers)."""
     names = _bool_names(mon)
     rows = names + (["fallback flag"] if flags else [])
+    dt = float(np.median(np.diff(t))) if len(t) > 1 else 1.0
+    band = 0.8 / max(count, 1)
     for q, name in enumerate(rows):
         vals = [not bool(f) for f in flags] if name == "fallback flag" else mon[name]
-        y = q + (r - (count - 1) / 2) * 0.8 / max(count, 1)
+        y = q + (r - (count - 1) / 2) * band
         good = np.array([v is True for v in vals])
         bad = np.array([v is False for v in vals])
         tt = t[:len(vals)]
         if is_check(name):
-            ax.plot(tt[good], np.full(good.sum(), y), "|", color="#2e8b57", ms=6)
-            ax.plot(tt[bad], np.full(bad.sum(), y), "x", color="#c0392b", ms=6)
+            _spans(ax, tt, dt, good, y, 0.35 * band, "#2e8b57")
+            _spans(ax, tt, dt, bad, y, 0.75 * band, "#c0392b")
+            if 0 < bad.sum() <= 40:
+                ax.plot(tt[bad] + dt / 2, np.full(bad.sum(), y), "x", color="#7a1d12", ms=5, mew=1.2)
         else:
-            ax.plot(tt[good], np.full(good.sum(), y), ".", color="#6c757d", ms=4)
+            _spans(ax, tt, dt, good, y, 0.35 * band, "#9aa1ab")
     ax.set_yticks(range(len(rows)))
     ax.set_yticklabels([n.replace("_", " ") for n in rows], fontsize=7.5)
     ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
     ax.grid(False)
-    ax.set_title("monitors (| holds, x violated; grey dot: flag true)", loc="left")
+    ax.set_title("monitors (green: holds; red ×: violated; grey: flag true; blank: not evaluated)", loc="left")
 
 
 def predicted_trajectory(ing, run, names, bounds, plane, rho_of):

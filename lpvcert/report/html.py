@@ -1,14 +1,20 @@
-"""One self-contained HTML file: inline CSS, figures as base64 PNG, equations as MathML (with
-their plain text and LaTeX under a disclosure), no scripts, no network, no external fonts.
+"""One self-contained HTML file: inline CSS, figures as inline SVG (vector; text as paths, so no
+fonts are needed; dense heat maps rasterized inside the SVG as PNG data), equations as MathML
+(with their plain text and LaTeX under a disclosure), no scripts, no network, no external fonts.
 Readable on a phone (fluid layout, tables and equations scroll sideways), printable (print CSS).
 """
 from __future__ import annotations
 
-import base64
 import html
 import io
+import re
 
-DPI = 130
+import matplotlib
+
+from . import figures as FG
+
+RASTER_DPI = 150        # the artists a figure rasterizes on purpose (heat maps)
+SHOWN_DPI = 130         # CSS pixels per figure inch (shrunk to the column's width when narrower)
 
 CSS = """
 :root{--fg:#1d2433;--muted:#5b6475;--line:#d9dee7;--bg:#ffffff;--soft:#f5f7fa;
@@ -52,7 +58,7 @@ math[display=block]{margin:.3rem 0;overflow-x:auto;overflow-y:hidden;max-width:1
 details{font-size:.8rem;color:var(--muted)}
 details pre{white-space:pre;overflow-x:auto;font-size:.8rem;background:#fff;padding:.4rem;border:1px solid var(--line)}
 figure{margin:1rem 0 1.6rem}
-figure img{display:block;max-width:100%;height:auto;margin:0 auto;border:1px solid var(--line);border-radius:.2rem}
+figure svg{display:block;max-width:100%;height:auto;margin:0 auto;border:1px solid var(--line);border-radius:.2rem}
 figcaption{font-size:.85rem;color:var(--muted);margin-top:.4rem}
 footer{color:var(--muted);font-size:.8rem;border-top:1px solid var(--line);padding:1rem;text-align:center}
 @media (max-width:40rem){body{font-size:15px} header.top h1{font-size:1.2rem} nav.toc ol{columns:1}
@@ -73,12 +79,37 @@ def esc(s):
     return html.escape(str(s), quote=True)
 
 
-def png_base64(fig):
+def svg_inline(fig, name, label):
+    """The figure as an inline ``<svg>`` element: vector paths (text as paths), ids made
+    unique per figure (its name salts matplotlib's id hashes), no date and no metadata
+    (reproducible files); the namespace declarations are dropped (HTML puts inline svg and
+    xlink:href in their namespaces itself).
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure (prepared for vector output by :func:`lpvcert.report.figures.prepare`).
+    name : str
+        The figure's name in the report (unique within a report).
+    label : str
+        Its accessible label (the caption).
+
+    Returns
+    -------
+    str
+        The ``<svg ...>...</svg>`` markup.
+    """
+    FG.prepare(fig)
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI)
-    data = buf.getvalue()
-    w, h = fig.get_size_inches() * DPI
-    return base64.b64encode(data).decode("ascii"), int(round(w)), int(round(h))
+    with matplotlib.rc_context({"svg.hashsalt": f"lpvcert-{name}", "svg.fonttype": "path", "svg.image_inline": True}):
+        fig.savefig(buf, format="svg", dpi=RASTER_DPI, metadata={"Date": None})
+    text = buf.getvalue().decode("utf-8")
+    svg = text[text.index("<svg"):]
+    svg = re.sub(r"<metadata>.*?</metadata>\s*", "", svg, count=1, flags=re.S)
+    svg = re.sub(r'\s+xmlns(:xlink)?="[^"]*"', "", svg[:svg.index(">") + 1], count=2) + svg[svg.index(">") + 1:]
+    w, h = fig.get_size_inches() * SHOWN_DPI
+    svg = re.sub(r'width="[0-9.]+pt" height="[0-9.]+pt"', f'width="{w:.0f}" height="{h:.0f}"', svg, count=1)
+    return svg.replace("<svg ", f'<svg role="img" aria-label="{esc(label)}" ', 1).strip()
 
 
 def render_block(b):
@@ -103,9 +134,8 @@ def render_block(b):
                 f'<div class="scroll">{b["mathml"]}</div>'
                 f"<details><summary>text</summary><pre>{alt}{latex}</pre></details></div>")
     if kind == "figure":
-        data, w, h = png_base64(b["figure"])
-        return (f'<figure id="fig-{esc(b["name"])}"><img src="data:image/png;base64,{data}" width="{w}" '
-                f'height="{h}" alt="{esc(b["caption"])}"><figcaption>{esc(b["caption"])}</figcaption></figure>')
+        svg = svg_inline(b["figure"], b["name"], b["caption"])
+        return f'<figure id="fig-{esc(b["name"])}">{svg}<figcaption>{esc(b["caption"])}</figcaption></figure>'
     raise ValueError(f"unknown block kind {kind!r}")
 
 

@@ -1,28 +1,33 @@
-"""The PDF report: the same doc as the HTML, typeset on A4 pages with matplotlib's PdfPages
+"""The PDF report: the same doc as the HTML, typeset on A4 pages with matplotlib's PDF backend
 (no dependency beyond matplotlib).
 
 Text is set in a proportional font (DejaVu Sans) and wrapped on its measured width; tables get
 column widths measured from their cells (each column at least its longest word, the rest of
 the line shared in proportion to what the cells need, as a browser does); formulas are drawn
 with matplotlib's mathtext, matrices as cells between drawn brackets; a section heading always
-stays with the first lines of its first block; figures are placed in the flow as 150-dpi
-images."""
+stays with the first lines of its first block, a figure with its whole caption.
+
+Figures are vector graphics: each report figure is drawn by matplotlib's own PDF renderer into
+the content stream of the page, translated and scaled into its slot (``_draw_figure``), so its
+lines, text and markers stay paths; only artists a figure rasterizes on purpose (heat maps,
+``rasterized=True``) become images, at RASTER_DPI."""
 from __future__ import annotations
 
 import functools
-import io
 import os
 import tempfile
 
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.image as mpimg  # noqa: E402
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.backends.backend_agg import RendererAgg  # noqa: E402
-from matplotlib.backends.backend_pdf import PdfPages  # noqa: E402
+from matplotlib.backends.backend_mixed import MixedModeRenderer  # noqa: E402
+from matplotlib.backends.backend_pdf import Op, PdfFile, RendererPdf  # noqa: E402
 from matplotlib.font_manager import FontProperties  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
+
+from . import figures as FG  # noqa: E402
 
 PAGE_W, PAGE_H = 8.27, 11.69          # A4, inches
 LEFT, RIGHT, TOP, BOTTOM = 0.75, 0.75, 0.7, 0.75
@@ -31,7 +36,8 @@ SANS = "DejaVu Sans"
 INK, MUTED, RULE = "#1d2433", "#5b6475", "#d9dee7"
 COLORS = {"ok": ("#1e7b45", "#e7f5ec"), "bad": ("#b42318", "#fdecea"), "warn": ("#a15c00", "#fff4e0")}
 STATUS_CLASS = {"proven": "ok", "sampled": "warn", "failed": "bad"}
-FIG_DPI = 150
+RASTER_DPI = 200                       # artists rasterized on purpose (heat maps)
+FIG_SHRINK = 0.8                       # a figure may shrink to this to fill the rest of a page
 CELL_PAD = 0.09                        # inches between table columns
 _RENDERER = RendererAgg(10, 10, 72)    # 72 dpi: text extents in points
 
@@ -71,14 +77,14 @@ def wrap(s, width, size=9, weight="normal"):
         line = ""
         for w in words:
             cand = w if not line else line + " " + w
-            if text_width(cand, size, weight) <= width:
+            if text_width(cand, size, weight) <= width + 1e-6:          # a cell's own width, rounded
                 line = cand
                 continue
             if line:
                 out.append(line)
-            while text_width(w, size, weight) > width and len(w) > 1:     # a word wider than the line
+            while text_width(w, size, weight) > width + 1e-6 and len(w) > 1:     # a word wider than the line
                 k = len(w)
-                while k > 1 and text_width(w[:k], size, weight) > width:
+                while k > 1 and text_width(w[:k], size, weight) > width + 1e-6:
                     k -= 1
                 out.append(w[:k])
                 w = w[k:]
@@ -93,26 +99,44 @@ def longest_word(s, size, weight="normal"):
 
 # ---------------------------------------------------------------- pages
 class Pager:
+    """The page being set: a matplotlib figure for its text and rules, the report figures placed
+    on it (drawn as vectors when the page is written), and the vertical position ``y`` (inches
+    from the top edge).
+
+    Parameters
+    ----------
+    pdf : matplotlib.backends.backend_pdf.PdfFile
+        The open PDF file the pages go to.
+    title : str
+        The running footer of every page.
+    """
+
     def __init__(self, pdf, title):
         self.pdf, self.title, self.fig, self.y, self.pages = pdf, title, None, 0.0, 0
+        self.placed = []               # (figure, x, y, scale) of the report figures on this page
         self.pending = None            # a heading waiting for its first block
         self.new_page()
 
     def new_page(self):
+        """Write the current page (if any) and start an empty one."""
         self.finish()
         self.fig = plt.figure(figsize=(PAGE_W, PAGE_H))
+        self.fig.patch.set_visible(False)          # the placed figures lie under the page's text
         self.pages += 1
         self.y = TOP
 
     def finish(self):
+        """Add the footer and write the page with its placed figures to the PDF."""
         if self.fig is None:
             return
         self.fig.text(LEFT / PAGE_W, 0.4 / PAGE_H, self.title, fontsize=7, color=MUTED, family=SANS)
         self.fig.text(1 - RIGHT / PAGE_W, 0.4 / PAGE_H, f"page {self.pages}", fontsize=7, color=MUTED,
                       ha="right", family=SANS)
-        self.pdf.savefig(self.fig)
-        plt.close(self.fig)
-        self.fig = None
+        try:
+            write_page(self.pdf, self.fig, self.placed)
+        finally:
+            plt.close(self.fig)
+            self.fig, self.placed = None, []
 
     def room(self):
         return PAGE_H - BOTTOM - self.y
@@ -167,13 +191,77 @@ class Pager:
         self.fig.add_artist(Rectangle((LEFT / PAGE_W, y0), 0.05 / PAGE_W, height / PAGE_H,
                                       transform=self.fig.transFigure, facecolor=edge, edgecolor="none", zorder=-1))
 
-    def image(self, arr, w_in, h_in):
-        self.need(h_in)
-        ax = self.fig.add_axes([(LEFT + (WIDTH - w_in) / 2) / PAGE_W, 1 - (self.y + h_in) / PAGE_H,
-                                w_in / PAGE_W, h_in / PAGE_H])
-        ax.imshow(arr, interpolation="none")
-        ax.set_axis_off()
+    def place(self, fig, w_in):
+        """Place the report figure `fig`, `w_in` inches wide (its aspect kept) and centred, at
+        the current position; it is drawn as vector graphics when the page is written.
+
+        Parameters
+        ----------
+        fig : matplotlib.figure.Figure
+            The figure (left unchanged).
+        w_in : float
+            Its width on the page, inches.
+
+        Returns
+        -------
+        float
+            Its height on the page, inches.
+        """
+        fw, fh = fig.get_size_inches()
+        scale = w_in / fw
+        h_in = fh * scale
+        self.placed.append((fig, LEFT + (WIDTH - w_in) / 2, PAGE_H - (self.y + h_in), scale))
         self.y += h_in
+        return h_in
+
+
+# ---------------------------------------------------------------- vector output
+def write_page(pdf, page, placed):
+    """One page of the PDF: the placed report figures first (each in its own graphics state),
+    then the page figure (text, rules, boxes; transparent background) on top.
+
+    Parameters
+    ----------
+    pdf : matplotlib.backends.backend_pdf.PdfFile
+        The open file.
+    page : matplotlib.figure.Figure
+        The page (A4) with its text.
+    placed : list of (Figure, float, float, float)
+        Each figure with the lower-left corner of its slot (inches from the page's lower-left
+        corner) and its scale.
+    """
+    pdf.newPage(PAGE_W, PAGE_H)
+    try:
+        for fig, x, y, scale in placed:
+            _draw_figure(pdf, fig, x * 72.0, y * 72.0, scale, clip=True)
+        _draw_figure(pdf, page, 0.0, 0.0, 1.0, clip=False)
+    finally:
+        pdf.endStream()
+
+
+def _draw_figure(pdf, fig, x, y, scale, clip):
+    """Draw `fig` with matplotlib's PDF renderer into the current page, its lower-left corner
+    at (x, y) points and scaled by `scale` (a ``q cm ... Q`` group, clipped to its slot).
+
+    The renderer culls and clips against the file's page size, so the file's size is the
+    figure's while it draws; the figure's dpi is 72 (PDF points) as in matplotlib's own savefig.
+    """
+    w, h = fig.get_size_inches()
+    pdf.output(Op.gsave)
+    pdf.output(scale, 0, 0, scale, x, y, Op.concat_matrix)
+    if clip:
+        pdf.output(0, 0, w * 72.0, h * 72.0, Op.rectangle, Op.clip, Op.endpath)
+    page_size, dpi = (pdf.width, pdf.height), fig.dpi
+    pdf.width, pdf.height = w, h
+    fig.dpi = 72
+    try:
+        renderer = MixedModeRenderer(fig, w, h, RASTER_DPI, RendererPdf(pdf, RASTER_DPI, h, w))
+        fig.draw(renderer)
+        renderer.finalize()
+    finally:
+        fig.dpi = dpi
+        pdf.width, pdf.height = page_size
+        pdf.output(Op.grestore)
 
 
 HEADING_H = 0.2 + _lh(12.5)
@@ -229,16 +317,39 @@ def put_verdict(pg, b):
 
 
 # ---------------------------------------------------------------- tables
-def column_widths(cells, total, size, weights):
-    """Widths (inches) of the columns of `cells` (rows of strings) within `total`: the natural
-    width when everything fits, else each column its longest word plus a share of the rest in
-    proportion to what it still needs.  None when even the longest words do not fit."""
+def column_widths(cells, total, size, weights, keep=()):
+    """Widths (inches) of the columns of `cells` (rows of strings) within `total`.
+
+    The natural widths when everything fits; else each column gets its longest word plus a
+    share of the rest in proportion to what it still needs.  Narrow columns, and the columns
+    in `keep` (e.g. the keys of a key/value table) while they take at most 40 % of the line,
+    are never wrapped.
+
+    Parameters
+    ----------
+    cells : list of list of str
+        The rows (header first, if any), all of one length.
+    total : float
+        The line width, inches.
+    size : float
+        The font size, points.
+    weights : list of str
+        The font weight of each row.
+    keep : sequence of int
+        Columns kept at their natural width when they are not too wide.
+
+    Returns
+    -------
+    list of float or None
+        The widths, or None when even the longest words do not fit.
+    """
     ncol = len(cells[0])
     natural = [max(text_width(r[c], size, weights[k]) for k, r in enumerate(cells)) + CELL_PAD
                for c in range(ncol)]
     if sum(natural) <= total:
         return natural
-    least = [natural[c] if natural[c] <= 0.12 * total else       # narrow columns are never wrapped
+    whole = [natural[c] <= 0.12 * total or (c in keep and natural[c] <= 0.4 * total) for c in range(ncol)]
+    least = [natural[c] if whole[c] else
              min(natural[c], max(longest_word(r[c], size, weights[k]) for k, r in enumerate(cells)) + CELL_PAD)
              for c in range(ncol)]
     if sum(least) > total:
@@ -249,6 +360,54 @@ def column_widths(cells, total, size, weights):
     return [m + spare * w / tot for m, w in zip(least, want)]
 
 
+def table_layout(cells, weights, keep=(), sizes=(7.5, 7.0, 6.5, 6.0)):
+    """The font size and column widths of a table: the largest size in `sizes` at which no
+    word is broken, else None.
+
+    Parameters
+    ----------
+    cells : list of list of str
+        The rows (header first, if any).
+    weights : list of str
+        The font weight of each row.
+    keep : sequence of int
+        Columns not to wrap (see :func:`column_widths`).
+    sizes : sequence of float
+        The font sizes to try, largest first.
+
+    Returns
+    -------
+    tuple or None
+        (size, widths), or None.
+    """
+    for size in sizes:
+        widths = column_widths(cells, WIDTH, size, weights, keep)
+        if widths is not None:
+            return size, widths
+    return None
+
+
+def transposed(header, rows):
+    """A table of records (one row each) turned so that each record is a column and each
+    field a row: a scan of 7 horizons with 15 fields reads as 15 rows of 8 cells instead of
+    15 columns broken word by word.
+
+    Parameters
+    ----------
+    header : list of str
+        The field names.
+    rows : list of list of str
+        The records.
+
+    Returns
+    -------
+    tuple
+        (header, rows) of the turned table: the header is "" and the records' first fields.
+    """
+    cols = [[h] + [r[k] for r in rows] for k, h in enumerate(header)]
+    return [header[0]] + [r[0] for r in rows], cols[1:]
+
+
 def put_table(pg, b):
     rows = [[str(c) for c in r] for r in b["rows"]]
     header = [str(h) for h in b["header"]] if b.get("header") else None
@@ -256,16 +415,23 @@ def put_table(pg, b):
     rows = [r + [""] * (ncol - len(r)) for r in rows]
     if header:
         header = header + [""] * (ncol - len(header))
+    kv = b.get("cls") == "kv"
+    keep = (0,) if kv else ()
     cells = ([header] if header else []) + rows
     weights = (["bold"] if header else []) + ["normal"] * len(rows)
-    size, widths = 7.5, None
-    while widths is None and size >= 5.5:
-        widths = column_widths(cells, WIDTH, size, weights)
-        if widths is None:
-            size -= 0.5
-    if widths is None:                         # words broken inside the cells
+    lay = table_layout(cells, weights, keep)
+    if lay is None and header and len(rows) + 1 < ncol:     # many fields, few records: turned
+        th, tr = transposed(header, rows)
+        tcells = [th] + tr
+        tlay = table_layout(tcells, ["bold"] + ["normal"] * len(tr), keep=(0,))
+        if tlay is not None:
+            header, rows, cells, lay, keep = th, tr, tcells, tlay, (0,)
+            weights = ["bold"] + ["normal"] * len(rows)
+    if lay is None:                            # words broken inside the cells
         size = 5.5
-        widths = [WIDTH / ncol] * ncol
+        widths = column_widths(cells, WIDTH, size, weights, keep) or [WIDTH / ncol] * ncol
+    else:
+        size, widths = lay
     lay = [[wrap(c, w - CELL_PAD, size, wt) for c, w in zip(r, widths)] for r, wt in zip(cells, weights)]
     heights = [max(len(c) for c in r) * _lh(size) + 0.03 for r in lay]
     cap = wrap(b["caption"], WIDTH, 8, "bold") if b.get("caption") else []
@@ -274,14 +440,13 @@ def put_table(pg, b):
     if cap:
         pg.lines(cap, 8, weight="bold", color=MUTED)
         pg.y += 0.02
-    kv = b.get("cls") == "kv"
     for k, (r, h) in enumerate(zip(lay, heights)):
         is_head = header is not None and k == 0
         pg.need(h)
         if header is not None and k > 0 and pg.y == TOP:        # a new page repeats the header
             _row(pg, lay[0], widths, size, "bold", heights[0], kv=False)
             pg.rule()
-        _row(pg, r, widths, size, "bold" if is_head else "normal", h, kv=kv)
+        _row(pg, r, widths, size, "bold" if is_head else "normal", h, kv=kv or bool(keep))
         if is_head:
             pg.rule()
         elif not kv and k < len(lay) - 1:
@@ -386,23 +551,50 @@ def put_math(pg, b):
     pg.y += 0.1
 
 
-def put_figure(pg, b):
-    fig = b["figure"]
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=FIG_DPI)
-    buf.seek(0)
-    arr = mpimg.imread(buf, format="png")
-    h_px, w_px = arr.shape[:2]
-    w_in = min(WIDTH, w_px / FIG_DPI)
-    h_in = w_in * h_px / w_px
-    cap = wrap(b["caption"], WIDTH, 8)
-    max_h = PAGE_H - TOP - BOTTOM - len(cap) * _lh(8) - 0.2 - HEADING_H
+def figure_size(fig, caption_h, room):
+    """Width and height (inches) of a figure on the page: at most the text width and a page
+    less its caption; shrunk (not below FIG_SHRINK) to the `room` left on the page when that
+    saves a page break.
+
+    Parameters
+    ----------
+    fig : matplotlib.figure.Figure
+        The figure.
+    caption_h : float
+        The height of its caption, inches (kept on the figure's page).
+    room : float
+        The height left on the current page, inches.
+
+    Returns
+    -------
+    tuple of float
+        (width, height) in inches, the figure's aspect kept.
+    """
+    fw, fh = fig.get_size_inches()
+    w_in = min(WIDTH, fw)
+    h_in = w_in * fh / fw
+    max_h = PAGE_H - TOP - BOTTOM - caption_h - HEADING_H
     if h_in > max_h:
-        h_in, w_in = max_h, max_h * w_px / h_px
-    pg.need(h_in + _lh(8) * min(len(cap), 3))
-    pg.image(arr, w_in, h_in)
+        h_in, w_in = max_h, max_h * fw / fh
+    fit = room - caption_h
+    if fit < h_in <= fit / FIG_SHRINK:
+        h_in, w_in = fit, fit * fw / fh
+    return w_in, h_in
+
+
+def put_figure(pg, b):
+    fig = FG.prepare(b["figure"])
+    cap = wrap(b["caption"], WIDTH, 8)
+    cap_h = 0.05 + len(cap) * _lh(8)
+    room = pg.room() - (HEADING_H if pg.pending else 0.0)
+    w_in, h_in = figure_size(fig, cap_h, room)
+    if h_in + cap_h > room:                       # the next page: full size again
+        w_in, h_in = figure_size(fig, cap_h, PAGE_H - TOP - BOTTOM - (HEADING_H if pg.pending else 0.0))
+    pg.need(h_in + cap_h)                         # the whole caption stays with its figure
+    pg.place(fig, w_in)
     pg.y += 0.05
-    pg.lines(cap, 8, color=MUTED)
+    for s in cap:
+        pg.line(s, 8, color=MUTED)
     pg.y += 0.15
 
 
@@ -432,8 +624,9 @@ def render_pdf(doc, path):
 
 
 def _pages(doc, target):
-    with PdfPages(target, metadata={"Title": doc["title"], "Subject": doc["subtitle"],
-                                    "Creator": "lpvcert report"}) as pdf:
+    pdf = PdfFile(target, metadata={"Title": doc["title"], "Subject": doc["subtitle"],
+                                    "Creator": "lpvcert report"})
+    try:
         pg = Pager(pdf, doc["title"])
         pg.lines(wrap(doc["title"], WIDTH, 15, "bold"), 15, weight="bold")
         pg.lines([f"{doc['subtitle']}  —  status: {doc.get('status')}"], 10, color=MUTED)
@@ -445,3 +638,6 @@ def _pages(doc, target):
             if pg.pending:                      # a section without blocks
                 pg.need(0.0)
         pg.finish()
+        pdf.finalize()
+    finally:
+        pdf.close()
