@@ -41,6 +41,7 @@ import math
 import numpy as np
 
 from . import engine as E
+from . import _numba_exact as _nx
 from . import prediction as pred
 from .controller import Controller, ControllerError
 
@@ -730,6 +731,7 @@ class ExactPrediction:
             for k in names + ["_point", "_scratch", "_hess", "_hess_scr", "_matmul", "trajectory", "cost", "condensed",
                               "newton_term", "adjoint_gradient", "gauss_newton"]:
                 ns[k] = numba.njit(ns[k])
+        _nx.install(ns, source, backend)          # the whole step in one call (Riccati recursion)
         self._ns = ns
 
     # ---- numpy-facing API
@@ -819,6 +821,46 @@ class ExactPrediction:
         return U, X, {"iterations": int(info[0]), "cost": float(info[1]), "delta": float(info[2]),
                       "grad_inf": float(info[3]), "gn_fallbacks": int(info[4])}
 
+    def rollout_jac(self, x0, U, Q, R, P, xs=None, us=None):
+        """(X, J_x, J_u, J) by the compiled step's point function (vector Horner recursion of
+        lpvcert.runtime._numba_exact) and J(U) summed along the rollout."""
+        U = _f(U).reshape(-1, self.m)
+        N, n, m = U.shape[0], self.n, self.m
+        xs = np.zeros(n) if xs is None else _f(xs)
+        us = np.zeros(m) if us is None else _f(us)
+        X, Jx, Ju = np.empty((N, n)), np.empty((N, n, n)), np.empty((N, n, m))
+        ns = self._ns
+        J = ns["rollout_cost"](_f(x0), U, True, X, Jx, Ju, _f(Q), _f(R), _f(P), xs, us, ns["_scr_j"]())
+        return X, Jx, Ju, float(J)
+
+    def sqp_direction(self, x0, U, Q, R, P, xs=None, us=None, hessian="exact"):
+        """The step of one SQP iteration at U by the Riccati recursion (the compiled step's
+        ``sqp_step``): (dU (N, m), grad J(U) (N, m), the Hessian used: "exact", or
+        "gauss-newton" when asked for or when a Newton Q_uu is not positive definite);
+        dU is None if the recursion failed.  Equals -H^-1 grad J with H of :meth:`qp`."""
+        U = _f(U).reshape(-1, self.m)
+        N, n, m = U.shape[0], self.n, self.m
+        xs = np.zeros(n) if xs is None else _f(xs)
+        us = np.zeros(m) if us is None else _f(us)
+        X, Jx, Ju, _ = self.rollout_jac(x0, U, Q, R, P, xs, us)
+        ns = self._ns
+        lamS, grad, dU, kf = np.empty((N, n)), np.empty((N, m)), np.empty((N, m)), np.empty((N, m))
+        Mz, Kg, dxN = np.empty((N, n + m, n + m)), np.empty((N, m, n)), np.empty(n)
+        st, _ = ns["sqp_step"](_f(x0), U, X, Jx, Ju, _f(Q), _f(R), _f(P), xs, us, _newton(hessian), 0.0, lamS, grad,
+                               Mz, Kg, kf, dU, dxN, ns["_riccati_scratch"](), ns["_hess_scr"]())
+        what = {2: "exact", 1: "gauss-newton"}.get(int(st))
+        return (dU if what else None), grad, what
+
+
+def _f(a):
+    return np.ascontiguousarray(a, float)
+
+
+def _step_kind(step):
+    if step not in ("riccati", "condensed"):
+        raise ControllerError(f"step must be 'riccati' or 'condensed', got {step!r}")
+    return step
+
 
 def _newton(hessian):
     if hessian not in ("exact", "gauss-newton"):
@@ -850,17 +892,25 @@ class ExactEngine(E.NumpyEngine):
 
     name = "exact"
 
-    def __init__(self, kernel, ws, terminal_at, prediction, unconstrained, hessian="exact"):
+    def __init__(self, kernel, ws, terminal_at, prediction, unconstrained, hessian="exact", step="riccati",
+                 state_constraints=False):
         super().__init__(kernel, ws, terminal_at)
         self.prediction = prediction
         self.unconstrained = unconstrained
         self.hessian = hessian
         self.newton = _newton(hessian)
         self.kkt_tol = 0.0
+        self.step = _step_kind(step)
+        self.riccati = self.step == "riccati" and not state_constraints
+        self.wk = np.zeros(_nx.work_size(ws.N, ws.n, ws.m))
+        self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
 
     def fast(self, x):
+        """One step at x: the snapshot array (its last entry the code for the controller)."""
         ws = self.ws
         ws.x[:] = x
+        if self.riccati and ws.iv[E.IV_CONST_TERM]:
+            return self._riccati_step(x)
         if not (self.unconstrained and ws.iv[E.IV_CONST_TERM]):
             return ws.snapshot(self.run(E.START))
         iv, sc = ws.iv, ws.sc
@@ -887,6 +937,27 @@ class ExactEngine(E.NumpyEngine):
         sc[E.SC_BUILD] = E.thread_time() - t0
         self.finish()
         return ws.snapshot(E.DONE)
+
+    def _riccati_step(self, x):
+        """The whole step in one compiled call (lpvcert.runtime._numba_exact.exact_step); a
+        cold start first takes the frozen-scheduling guess (:meth:`frozen_start`).  When an
+        unconstrained step would leave the box or the terminal set, the step is run again by
+        the condensed-QP iterations (the runtime's box QP and exact terminal-set solve)."""
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        t0 = E.thread_time()
+        cold = not iv[E.IV_HAVE_PREV]
+        if cold:
+            self.start()
+            self.frozen_start()
+        code = self.prediction._ns["exact_step"](ws.fbuf, ws.ibuf, ws.offsets_array, self.wk, self.newton,
+                                                 self.kkt_tol, int(not cold))
+        if code == _nx.NEED_PY:
+            self.handbacks += 1
+            ws.x[:] = x
+            return ws.snapshot(self.run(E.START))
+        sc[E.SC_BUILD] = E.thread_time() - t0
+        return ws.snapshot(E.FAIL if code else E.DONE)
 
     def frozen_start(self, iterations=50, tol=1e-8):
         """A cold start (k = 0, no previous solution): standard qLMPC iterations on the frozen
@@ -1003,16 +1074,19 @@ class ExactController(Controller):
     With a VerifiedCertificate the terminal weight, controller and set are the certificate's
     (only the prediction changes) and the status says which prediction is used."""
 
-    def __init__(self, model, horizon, *, source="qlpv", hessian="exact", kkt_tol=None, backend=None, **options):
+    def __init__(self, model, horizon, *, source="qlpv", hessian="exact", kkt_tol=None, step="riccati", backend=None,
+                 **options):
         pbackend = {"numpy": "python", "python": "python", "numba": "numba", None: None}.get(backend, backend)
         _newton(hessian)
+        _step_kind(step)
         super().__init__(model, horizon, backend="numpy", **options)
         self.prediction = prediction_for(model, source, pbackend)
-        self.source, self.hessian = source, hessian
-        self._options.update(backend=backend, hessian=hessian, kkt_tol=kkt_tol)
+        self.source, self.hessian, self.step_kind = source, hessian, step
+        self._options.update(backend=backend, hessian=hessian, kkt_tol=kkt_tol, step=step)
         unconstrained = (not np.isfinite(self.lb).any() and not np.isfinite(self.ub).any()
                          and not self.use_terminal_set and not self.constraints)
-        self.engine = ExactEngine(self.kernel, self.ws, self._terminal_into, self.prediction, unconstrained, hessian)
+        self.engine = ExactEngine(self.kernel, self.ws, self._terminal_into, self.prediction, unconstrained, hessian,
+                                  step, bool(self.constraints))
         self.engine.kkt_tol = float(kkt_tol or 0.0)
         self._fast = self.engine.fast
         self.reset()
