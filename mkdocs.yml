@@ -3,7 +3,7 @@
 site_name: lpvcert
 site_description: Offline certification of quasi-LPV model predictive control, and a runtime that runs only what is certified
 docs_dir: docs
-site_dir: site
+site_dir: build/site          # build/ is git-ignored
 use_directory_urls: false
 strict: true
 theme:

@@ -108,7 +108,7 @@ def casadi_velocity(model):
 class IpoptVelocity:
     """(4.16) as an NLP, multiple shooting over w = (xi_0..N, x_0..N, Du_0..N-1)."""
 
-    def __init__(self, model, N, constraints, y_sp):
+    def __init__(self, model, N, constraints, y_sp, penalty=1e6):
         import casadi as ca
         from runtime_adip import _to_casadi
 
@@ -116,6 +116,10 @@ class IpoptVelocity:
         nx, m, l = model.nx, model.m, model.l
         self.N, self.n, self.nx, self.m = N, n, nx, m
         XI, X, DU = ca.SX.sym("XI", n, N + 1), ca.SX.sym("X", nx, N + 1), ca.SX.sym("DU", m, N)
+        first = 2 if model.discretization["method"] == "euler" else 1
+        hs = list(constraints)
+        soft = penalty is not None and penalty > 0
+        SL = ca.SX.sym("SL", len(hs) * (N + 1 - first)) if soft else ca.SX.zeros(0)
         p = ca.SX.sym("p", n + nx + m)          # xi_k, x_k, u_{k-1}
         xi0, x0, up = p[:n], p[n:n + nx], p[n + nx:]
         Q1, Q2, R = ca.DM(model.Q1), ca.DM(model.Q2), ca.DM(model.R)
@@ -123,7 +127,6 @@ class IpoptVelocity:
         g, lbg, ubg = [XI[:, 0] - xi0, X[:, 0] - x0], [np.zeros(n + nx)], [np.zeros(n + nx)]
         J, u = 0, up
         ib = np.asarray(model.input_bounds, float)
-        hs = list(constraints)
         for i in range(N):
             u = u + DU[:, i]
             A, B, Ax, Bx = f(X[:, i], u)
@@ -141,18 +144,28 @@ class IpoptVelocity:
         g.append(XI[l:, N]); lbg.append(np.zeros(nx)); ubg.append(np.zeros(nx))   # (4.16e)
         # the obstacle, nonlinear, on x_1..x_N; under Euler (Bx = 0) x_1 is fixed by the current
         # state, and lpvcert drops those rows (reported as a violation), so they are dropped here too
-        first = 2 if model.discretization["method"] == "euler" else 1
+        # soft: h_c(x_i) - s_i <= b, s_i >= 0, + penalty * sum s_i (an exact L1 penalty: the hard
+        # solution whenever the hard NLP is feasible and penalty exceeds its multipliers)
+        k = 0
         for c in hs:
             for i in range(first, N + 1):
                 sub = {s: X[j, i] for j, s in enumerate(model.x_symbols)}
-                g.append(_to_casadi(c.expr, sub))
+                g.append(_to_casadi(c.expr, sub) - (SL[k] if soft else 0))
                 lbg.append([-np.inf]); ubg.append([c.upper])
-        w = ca.vertcat(ca.vec(XI), ca.vec(X), ca.vec(DU))
+                k += 1
+        if soft:
+            J += penalty * ca.sum1(SL)
+        self.n_slack = int(SL.shape[0])
+        w = ca.vertcat(ca.vec(XI), ca.vec(X), ca.vec(DU), SL)
         self.solver = ca.nlpsol("ipopt", "ipopt", {"x": w, "f": J, "g": ca.vertcat(*g), "p": p},
                                 {"print_time": False, "ipopt": {"print_level": 0, "tol": 1e-8, "sb": "yes",
                                                                 "warm_start_init_point": "yes", "mu_init": 1e-6,
                                                                 "max_iter": 500}})
         self.lbg, self.ubg = np.concatenate([np.ravel(v) for v in lbg]), np.concatenate([np.ravel(v) for v in ubg])
+        nw = int(w.shape[0])
+        self.lbx, self.ubx = np.full(nw, -np.inf), np.full(nw, np.inf)
+        self.lbx[nw - self.n_slack:] = 0.0
+        self.slack_steps, self.slack_max = 0, 0.0
         self.model, self.w0, self.lam_g, self.lam_x = model, None, None, None
         self.failures = 0
         self.statuses = {}
@@ -161,10 +174,11 @@ class IpoptVelocity:
         N, n, nx, m = self.N, self.n, self.nx, self.m
         xi = self.model.velocity_state(x, u_prev)
         if self.w0 is None:
-            w0, kw = np.concatenate([np.tile(xi, N + 1), np.tile(x, N + 1), np.zeros(m * N)]), {}
+            w0, kw = np.concatenate([np.tile(xi, N + 1), np.tile(x, N + 1), np.zeros(m * N + self.n_slack)]), {}
         else:
             w0, kw = self.w0, {"lam_g0": self.lam_g, "lam_x0": self.lam_x}
-        sol = self.solver(x0=w0, p=np.concatenate([xi, x, u_prev]), lbg=self.lbg, ubg=self.ubg, **kw)
+        sol = self.solver(x0=w0, p=np.concatenate([xi, x, u_prev]), lbg=self.lbg, ubg=self.ubg, lbx=self.lbx,
+                          ubx=self.ubx, **kw)
         st = self.solver.stats()
         if not st.get("success", False):
             self.failures += 1
@@ -172,9 +186,13 @@ class IpoptVelocity:
         w = np.asarray(sol["x"]).ravel()
         XI = w[:n * (N + 1)].reshape(N + 1, n)
         X = w[n * (N + 1):(n + nx) * (N + 1)].reshape(N + 1, nx)
-        DU = w[(n + nx) * (N + 1):].reshape(N, m)
+        DU = w[(n + nx) * (N + 1):(n + nx) * (N + 1) + N * m].reshape(N, m)
+        sl = w[(n + nx) * (N + 1) + N * m:]
+        if sl.size and sl.max() > 1e-9:
+            self.slack_steps += 1
+            self.slack_max = max(self.slack_max, float(sl.max()))
         self.w0 = np.concatenate([np.vstack([XI[1:], XI[-1:]]).ravel(), np.vstack([X[1:], X[-1:]]).ravel(),
-                                  np.vstack([DU[1:], np.zeros((1, m))]).ravel()])
+                                  np.vstack([DU[1:], np.zeros((1, m))]).ravel(), np.zeros(sl.size)])
         self.lam_g, self.lam_x = np.asarray(sol["lam_g"]).ravel(), np.asarray(sol["lam_x"]).ravel()
         ib = self.model.input_bounds
         return np.clip(u_prev + DU[0], ib[:, 0], ib[:, 1])
@@ -198,16 +216,17 @@ def closed_loop(step, model, x0, K):
 
 
 def clearance(run, cons, which):
-    """min over the plant's sub-steps of (b - h_c) for the imposed constraints, and of the true obstacle."""
+    """(min over the plant's sub-steps of b - h_c for the imposed constraints, the number of
+    sub-steps with h_c > b, min clearance of the true obstacle)."""
     Xs = run["x_sub"].reshape(-1, run["x_sub"].shape[-1])
-    imposed = min(float(np.min(c.upper - h(Xs)[:, 0])) for c, h, _ in cons)
+    gaps = np.min([c.upper - h(Xs)[:, 0] for c, h, _ in cons], axis=0)
     P = end_effector(Xs)
     if which == "ceiling":
         true = TRUE["ceiling"] - float(P[:, 1].max())
     else:
         cx, cz, r = TRUE["circle"]
         true = float(np.hypot(P[:, 0] - cx, P[:, 1] - cz).min()) - r
-    return imposed, true
+    return float(gaps.min()), int(np.sum(gaps < 0)), true
 
 
 def main(argv=None):
@@ -216,6 +235,10 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=20)
     ap.add_argument("--iterations", type=int, default=5)
     ap.add_argument("--constraint", choices=["ceiling", "circle"], default="ceiling")
+    ap.add_argument("--penalty", type=float, default=1e6,
+                    help="IPOPT's exact L1 penalty on the obstacle slacks (0: hard rows, the NLP of earlier runs)")
+    ap.add_argument("--ipopt-hard", action="store_true", help="also run IPOPT with hard obstacle rows")
+    ap.add_argument("--no-numpy", action="store_true", help="leave out lpvcert's numpy/DAQP row")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     K, N = args.steps, args.horizon
@@ -226,60 +249,82 @@ def main(argv=None):
     model = model_from_dict(spec, source=ROBOT)
     x0 = np.asarray(model.simulation["x0"], float)
     up0 = uptime()
-    ctrl = VelocityController(model, horizon=N, iterations=args.iterations, tol=1e-5, constraints=(args.constraint,))
+    backends = ["numba"] + ([] if args.no_numpy else ["numpy"])
+    ctrls = {b: VelocityController(model, horizon=N, iterations=args.iterations, tol=1e-5,
+                                   constraints=(args.constraint,), backend=b) for b in backends}
+    ctrl = ctrls["numba"]
     ysp = ctrl.y_sp.copy()
     cons = ctrl._cfun
-    fallbacks = []
+    runs = []
+    for b, c in ctrls.items():
+        fb = []
 
-    def lpv_step(x, u_prev):
-        r = ctrl.step(x, u_prev)
-        if r.flag:
-            fallbacks.append(r.flag)
-        return r.u
-
-    rows = []
-    runs = [("lpvcert velocity qLMPC (DAQP, <= %d it.)" % args.iterations, lpv_step, lambda: len(fallbacks))]
+        def lpv_step(x, u_prev, c=c, fb=fb):
+            r = c.step(x, u_prev)
+            if r.flag:
+                fb.append(r.flag)
+            return r.u
+        label = ("lpvcert compiled (numba, GI QP)" if b == "numba" else "lpvcert numpy (DAQP)") + f", <= {args.iterations} it."
+        runs.append((label, lpv_step, (lambda c=c, fb=fb: f"{len(fb)}/{c.kernel_fallbacks}"), None))
+    ips = []
     try:
-        ip = IpoptVelocity(model, N, [c for c, _, _ in cons], ysp)
-        runs.append(("CasADi IPOPT (same NLP, MS, warm)", ip, lambda: ip.failures))
+        variants = [args.penalty] + ([0.0] if args.ipopt_hard and args.penalty else [])
+        for pen in variants:
+            ip = IpoptVelocity(model, N, [c for c, _, _ in cons], ysp, penalty=pen)
+            ips.append(ip)
+            name = "CasADi IPOPT (same NLP, " + (f"L1 slack {pen:.0e})" if pen else "hard rows)")
+            runs.append((name, ip, (lambda ip=ip: f"{ip.failures}"), ip))
     except ImportError:
-        print("casadi not installed: the IPOPT row is skipped (pip install casadi)")
-    for name, step, nfail in runs:
+        print("casadi not installed: the IPOPT rows are skipped (pip install casadi)")
+    rows = []
+    for name, step, nfail, ip in runs:
         run = closed_loop(step, model, x0, K)
         run["y_sp"] = np.tile(ysp, (K, 1))
         t = run["cpu"][1:] * 1e6
-        imp, true = clearance(run, cons, args.constraint)
+        imp, nviol, true = clearance(run, cons, args.constraint)
         err = float(np.abs(model.h(run["x"][-1]) - ysp).max())
         rows.append({"controller": name, "median_us": float(np.median(t)), "p95_us": float(np.percentile(t, 95)),
                      "cost": closed_loop_cost(run, ctrl), "clearance_imposed_mm": 1e3 * imp,
-                     "clearance_true_mm": 1e3 * true, "final_error": err, "failures": int(nfail()),
-                     "umax": float(np.abs(run["u"]).max())})
+                     "substeps_past_b": nviol, "substeps": int(run["x_sub"].shape[0] * run["x_sub"].shape[1]),
+                     "clearance_true_mm": 1e3 * true, "final_error": err, "failures": nfail(),
+                     "umax": float(np.abs(run["u"]).max()),
+                     "slack_steps": None if ip is None else ip.slack_steps,
+                     "slack_max_mm": None if ip is None else 1e3 * ip.slack_max,
+                     "ipopt_statuses": None if ip is None else dict(ip.statuses), "u": run["u"]})
     up1 = uptime()
-    if len(runs) > 1 and ip.statuses:
-        print("IPOPT unsuccessful returns:", ", ".join(f"{k} x{v}" for k, v in sorted(ip.statuses.items())))
+    for ip, r in zip(ips, [r for r in rows if r["ipopt_statuses"] is not None]):
+        if ip.statuses:
+            print(f"{r['controller']}: unsuccessful returns:", ", ".join(f"{k} x{v}" for k, v in sorted(ip.statuses.items())))
+        if ip.n_slack:
+            print(f"{r['controller']}: slack > 1e-9 on {ip.slack_steps} steps, largest {1e3 * ip.slack_max:.4f} mm")
     ref = next((r for r in rows if r["controller"].startswith("CasADi")), None)
     print(f"robot velocity-form qLMPC, N = {N}, {K} steps (Ts = {model.Ts} s), obstacle: {args.constraint}; "
           "per-step thread CPU time of the controller call (first step left out); clearance on the plant's "
           f"{model.substeps} RK4 sub-steps per sample")
     print(f"uptime at start: {up0}")
     print(f"uptime at end:   {up1}")
-    hdr = (f"{'controller':40s}{'median us':>10s}{'p95 us':>9s}{'x IPOPT':>8s}{'cl. cost':>11s}{'gap %':>8s}"
-           f"{'clr b mm':>9s}{'clr obst mm':>12s}{'|e_K|':>9s}{'max|u|':>7s}{'fail':>5s}")
+    hdr = (f"{'controller':42s}{'median us':>10s}{'p95 us':>9s}{'x IPOPT':>8s}{'cl. cost':>11s}{'gap %':>8s}"
+           f"{'clr b mm':>9s}{'#>b':>6s}{'clr obst mm':>12s}{'|e_K|':>9s}{'max|u|':>7s}{'fail':>7s}")
     print(hdr)
     print("-" * len(hdr))
     for r in rows:
         ratio = f"{ref['median_us'] / r['median_us']:.1f}" if ref else "-"
-        gap = f"{100 * (r['cost'] / ref['cost'] - 1):+.2f}" if ref else "-"
-        print(f"{r['controller']:40s}{r['median_us']:10.0f}{r['p95_us']:9.0f}{ratio:>8s}{r['cost']:11.5g}{gap:>8s}"
-              f"{r['clearance_imposed_mm']:9.2f}{r['clearance_true_mm']:12.2f}{r['final_error']:9.2e}"
-              f"{r['umax']:7.3f}{r['failures']:5d}")
-    print("clr b: min of b - h_c on the sub-steps (b: the imposed bound, with the 5 mm back-off); clr obst: "
+        gap = f"{100 * (r['cost'] / ref['cost'] - 1):+.3f}" if ref else "-"
+        print(f"{r['controller']:42s}{r['median_us']:10.0f}{r['p95_us']:9.0f}{ratio:>8s}{r['cost']:11.6g}{gap:>8s}"
+              f"{r['clearance_imposed_mm']:9.3f}{r['substeps_past_b']:6d}{r['clearance_true_mm']:12.2f}"
+              f"{r['final_error']:9.2e}{r['umax']:7.3f}{r['failures']:>7s}")
+    if len(rows) > 1 and not args.no_numpy:
+        print(f"max |u_compiled - u_numpy| over the run: {np.abs(rows[0]['u'] - rows[1]['u']).max():.2e}")
+    print("clr b: min of b - h_c on the sub-steps (b: the imposed bound, with the 5 mm back-off); #>b: sub-steps "
+          f"(of {rows[0]['substeps']}) with h_c > b; clr obst: "
           + ("l_c - max p_z, l_c = 0.55 m" if args.constraint == "ceiling" else "min |p - c| - r, r = 0.4 m")
-          + "; |e_K|: max |y_K - y_sp| at the end; fail: lpvcert fallback steps / IPOPT unsuccessful solves")
+          + "; |e_K|: max |y_K - y_sp| at the end; fail: lpvcert fallback steps/steps handed from the compiled "
+            "QP to DAQP, IPOPT unsuccessful solves")
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"steps": K, "horizon": N, "constraint": args.constraint, "uptime_start": up0,
-                       "uptime_end": up1, "rows": rows}, fh, indent=1)
+                       "uptime_end": up1, "rows": [{k: v for k, v in r.items() if k != "u"} for r in rows]},
+                      fh, indent=1)
     return rows
 
 

@@ -2,9 +2,10 @@
 
 Usage: ``python docs/make_api.py [OUT]`` (default: docs/api.md next to this script).  Only the
 standard library (inspect, importlib): for each listed object its signature, the first paragraph
-of its docstring and its numpydoc sections (Parameters, Returns, Yields, Raises) when present;
-classes with their public methods and properties.  tests/test_api_docs.py checks that the
-committed page equals what this script writes and that every listed object has a docstring.
+of its docstring and its numpydoc sections (Parameters, Returns, Yields, Raises, Examples) when
+present; classes with their public methods and properties.  tests/test_api_docs.py checks that
+the committed page equals what this script writes and that every listed object has a docstring;
+tests/test_docs_examples.py runs every Examples section as a doctest.
 """
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ import inspect
 import re
 import sys
 from pathlib import Path
+
+# document this checkout, not whatever lpvcert happens to be installed
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 # module -> the public objects the page lists (a class brings its public methods and properties)
 API = [
@@ -36,7 +40,7 @@ API = [
 # the classes whose public methods and properties are listed one by one (the others: the class)
 MEMBERS = {"StateSpaceModel", "Certificate", "TerminalSet", "Method", "Verdict", "VerifiedCertificate",
            "Controller", "IOController", "DissipativeController"}
-SECTIONS = ("Parameters", "Returns", "Yields", "Raises")
+SECTIONS = ("Parameters", "Returns", "Yields", "Raises", "Examples")
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")
 
 
@@ -110,8 +114,21 @@ def summary(doc):
     return " ".join(para)
 
 
-def sections(doc):
-    """{section name: its text} for the numpydoc sections of a docstring."""
+def sections(doc, names=SECTIONS):
+    """The numpydoc sections of a docstring.
+
+    Parameters
+    ----------
+    doc : str
+        A cleaned docstring (``inspect.cleandoc``).
+    names : tuple of str, optional
+        The section titles to keep (default: those the page shows).
+
+    Returns
+    -------
+    dict
+        ``{section title: its text}`` in the order of the docstring.
+    """
     lines, out, cur = doc.splitlines(), {}, None
     for i, line in enumerate(lines):
         nxt = lines[i + 1] if i + 1 < len(lines) else ""
@@ -123,7 +140,7 @@ def sections(doc):
             continue
         if cur is not None:
             out[cur].append(line)
-    return {k: "\n".join(v).strip("\n") for k, v in out.items() if k in SECTIONS}
+    return {k: "\n".join(v).strip("\n") for k, v in out.items() if k in names}
 
 
 def constant_text(obj):
@@ -151,13 +168,14 @@ def render():
         out += [f"{level} `{qual}` ({label})", ""]
         sig = signature(obj, kind)
         if sig:
-            out += ["```python", f"{qual.rsplit('.', 1)[-1]}{sig}", "```", ""]
+            out += ["```text", f"{qual.rsplit('.', 1)[-1]}{sig}", "```", ""]      # a signature, not a script
         if kind == "constant":
             out += [constant_text(obj), ""]
             continue
         out += [summary(doc), ""]
         for name, text in sections(doc).items():
-            out += [f"**{name}**", "", "```text", text, "```", ""]
+            fence = "```pycon" if name == "Examples" else "```text"          # Examples: doctests
+            out += [f"**{name}**", "", fence, text, "```", ""]
     return "\n".join(out).rstrip("\n") + "\n"
 
 

@@ -224,13 +224,29 @@ def _next_points(verdict, box, spacing):
 class Certified:
     """What :func:`certify` made: ``cert`` (JSON dict, its ``verification`` block the record of
     today's verdict), ``verdict`` (lpvcert.verify.Verdict), ``outcome`` (last synthesis),
-    ``rounds`` (refinement record), ``method`` (lpvcert.methods.Method)."""
+    ``rounds`` (refinement record), ``method`` (lpvcert.methods.Method).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data, its ``verification`` block the record of today's verdict.
+    verdict : lpvcert.verify.Verdict
+        The verdict computed by the last verification.
+    outcome : SynthesisOutcome
+        The last synthesis.
+    rounds : list of dict
+        One entry per refinement round.
+    method : lpvcert.methods.Method
+        The method that was certified.
+    """
 
     def __init__(self, cert, verdict, outcome, rounds, method):
         self.cert, self.verdict, self.outcome, self.rounds, self.method = cert, verdict, outcome, rounds, method
 
     @property
     def status(self):
+        """The verdict's status: "proven", "sampled" or "failed".
+        """
         return self.verdict.status
 
     def __iter__(self):          # cert, outcome, rounds = certify(...) as before
@@ -270,6 +286,21 @@ def certify(model, method=None, refine=True, max_rounds=8, max_points=4000, time
     -------
     Certified
         ``cert``, ``verdict``, ``outcome``, ``rounds`` and ``status``.
+
+    Raises
+    ------
+    lpvcert.synthesis.SynthesisError
+        When the LMIs are infeasible (with a diagnosis).
+    lpvcert.methods.UnknownMethod
+        When ``method`` is not a registered method name.
+
+    Examples
+    --------
+    >>> from lpvcert.model import load_model
+    >>> from lpvcert.pipeline import certify
+    >>> res = certify(load_model("examples/example_3_2.toml"), "corollary-3.1", grid=5, progress=None)
+    >>> res.status, res.verdict.verified is not None
+    ('proven', True)
     """
     from .params import param_box
 
@@ -343,7 +374,39 @@ def _where(where):
 
 def write(path, certified, allow_sampled=False, inputs=()):
     """Write the certificate of a :class:`Certified` atomically, only when today's verdict is
-    "proven", or "sampled" with ``allow_sampled``; never over one of ``inputs``."""
+    "proven", or "sampled" with ``allow_sampled``; never over one of ``inputs``.
+
+    Parameters
+    ----------
+    path : str or path-like
+        Where to write the certificate.
+    certified : Certified
+        What :func:`certify` returned.
+    allow_sampled : bool, optional
+        Also write a certificate that holds on the grid but is not proven (marked sampled).
+    inputs : sequence of path-like, optional
+        Files the certificate must never overwrite (the model file, ...).
+
+    Returns
+    -------
+    str
+        The path written.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When the verdict is "failed", or "sampled" without ``allow_sampled``; nothing is written.
+    lpvcert.certificate.OutputError
+        When ``path`` is one of ``inputs``, a symbolic link, a device or a folder.
+
+    Examples
+    --------
+    >>> from lpvcert.model import load_model
+    >>> from lpvcert.pipeline import certify, write
+    >>> res = certify(load_model("examples/example_3_2.toml"), "corollary-3.1", grid=5, progress=None)
+    >>> write("example_3_2.cert.json", res)
+    'example_3_2.cert.json'
+    """
     st = certified.verdict.status
     if st == FAILED:
         raise CertificateError(f"{path}: the certificate did not verify ({', '.join(certified.verdict.failed)}); "

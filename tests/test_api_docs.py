@@ -2,14 +2,14 @@
 
 * docs/api.md is what ``python docs/make_api.py`` writes now (regenerated in a temp dir);
 * every object the page lists (lpvcert's public API) has a docstring with a summary line;
-* every ```python block of README.md and docs/*.md marked ``<!-- run -->`` (the line right
-  before the fence) runs without error in a temporary working directory, with the
-  repository's examples/ and certificates/ linked into it.
+* the page is generated from this checkout (not from an installed copy).
+
+The examples of the documentation (README.md, docs/*.md and the docstrings' Examples sections)
+are run by tests/test_docs_examples.py.
 """
 from __future__ import annotations
 
 import importlib.util
-import os
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +18,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs"
-MARK = "<!-- run -->"
 
 
 def _make_api():
@@ -52,36 +51,10 @@ def test_readme_links_the_api_page():
     assert "](docs/api.md)" in (ROOT / "README.md").read_text()
 
 
-def _runnable():
-    out = []
-    for path in [ROOT / "README.md"] + sorted(DOCS.glob("*.md")):
-        lines = path.read_text().splitlines()
-        for i, line in enumerate(lines):
-            if line.strip() == "```python" and i > 0 and lines[i - 1].strip() == MARK:
-                j = i + 1
-                while j < len(lines) and lines[j].strip() != "```":
-                    j += 1
-                out.append(pytest.param("\n".join(lines[i + 1:j]) + "\n",
-                                        id=f"{path.relative_to(ROOT)}:{i + 1}"))
-    return out
+def test_the_page_documents_this_checkout(tmp_path):
+    """make_api.py imports lpvcert from the repository it lives in, whatever is installed."""
+    A = _make_api()
+    import lpvcert.model
 
-
-RUNNABLE = _runnable()
-
-
-def test_the_readme_and_internals_have_runnable_examples():
-    ids = [p.id for p in RUNNABLE]
-    assert any(i.startswith("README.md:") for i in ids)
-    assert any(i.startswith(os.path.join("docs", "internals.md") + ":") for i in ids)
-
-
-@pytest.mark.parametrize("code", RUNNABLE)
-def test_runnable_example_executes(code, tmp_path):
-    for name in ("examples", "certificates"):
-        (tmp_path / name).symlink_to(ROOT / name, target_is_directory=True)
-    script = tmp_path / "example.py"
-    script.write_text(code)
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")])))
-    r = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True,
-                       text=True, timeout=300)
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert Path(A.objects()[0][1].__file__).resolve().is_relative_to(ROOT)
+    assert Path(lpvcert.model.__file__).resolve().is_relative_to(ROOT)

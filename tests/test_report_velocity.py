@@ -61,7 +61,15 @@ def robot_run():
 def test_run_gets_the_path_figure_with_the_obstacle(tmp_path, monkeypatch, robot_run):
     doc, html = _build(tmp_path, monkeypatch, runs=[robot_run])
     figs = {b["name"]: b["figure"] for b in _section(doc, "velocity")["blocks"] if b.get("kind") == "figure"}
-    assert {"velocity-joints-run-1", "velocity-path-run-1", "velocity-constraints-run-1"} <= set(figs)
+    assert set(figs) == {"velocity-path-run-1", "velocity-constraints-run-1"}
+    # the outputs against the set point and the inputs: once, in the closed-loop section
+    names = [b["name"] for sec in doc["sections"] for b in sec["blocks"] if b and b.get("kind") == "figure"]
+    assert len(names) == len(set(names))
+    loop = {b["name"]: b["figure"] for b in _section(doc, "closed-loop")["blocks"] if b.get("kind") == "figure"}
+    assert {"outputs-reference", "closed-loop-inputs"} <= set(loop)
+    ref = loop["outputs-reference"].lpvcert["runs"][0]
+    np.testing.assert_allclose(ref["r"], np.tile([0.0, np.pi / 2], (30, 1)), atol=1e-12)
+    np.testing.assert_allclose(ref["y"], robot_run["x"][:, :2], atol=1e-12)
     geo = figs["velocity-path-run-1"].lpvcert
     assert geo["coordinates"] == ("px", "pz") and geo["substeps"]
     ceiling = next(o for o in geo["obstacles"] if o["name"] == "ceiling")
@@ -81,4 +89,28 @@ def test_no_cartesian_definitions_no_path_figure(robot_run):
     m.spec = {k: v for k, v in m.spec.items() if k != "definitions"}
     assert VL.cartesian(m) is None
     names = [b["name"] for b in VL.run_figures(robot_run, m, "r")]
-    assert names == ["velocity-joints-r", "velocity-constraints-r"]
+    assert names == ["velocity-constraints-r"]
+
+
+def test_run_file_of_the_certificate_attaches(tmp_path, monkeypatch):
+    """A run file of the certified controller references the certificate like the other run
+    files (sha256, verdict, path) and `report CERT --run RUN.json` attaches it as this
+    certificate's run."""
+    import json
+
+    from lpvcert.runtime import load_verified, write_run
+    from lpvcert.runtime.velocity import run_file
+    v = load_verified(CERT, prove=False)
+    ctrl = VelocityController.from_certificate(v, horizon=10, iterations=2)
+    m = ctrl.model
+    rf = run_file(simulate_velocity(ctrl, np.asarray(m.simulation["x0"], float), 5), ctrl)
+    path = tmp_path / "v.run.json"
+    write_run(str(path), rf)
+    data = json.loads(path.read_text())
+    assert data["certificate"] == v.sha256 and data["verdict"] == v.status and data["certified"] is True
+    assert data["velocity"]["certificate"] == v.certificate.path and data["model"]["sha256"] == m.sha256
+    assert len(data["x_sub"]) == 5 and len(data["reference"]["r"]) == 5
+    doc, _ = _build(tmp_path, monkeypatch, runs=[str(path)])
+    rows = dict(next(b for b in _section(doc, "closed-loop")["blocks"] if b.get("cls") == "kv")["rows"])
+    assert rows["certificate"] == "this certificate" and rows["model"] == "the certified model"
+    report.close(doc)

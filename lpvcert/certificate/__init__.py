@@ -26,17 +26,49 @@ RUN_SCHEMA = "lpvcert.run/1"
 
 
 def lpvcert_version():
+    """The version of lpvcert recorded in certificates.
+
+    Returns
+    -------
+    str
+        ``lpvcert.__version__``.
+    """
     from .. import __version__
     return __version__
 
 
 def utc_now():
+    """The current UTC time, to the second, as ISO 8601 with a ``Z`` suffix.
+
+    Returns
+    -------
+    str
+        For example ``2026-01-01T12:00:00Z``.
+    """
     return _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat().replace("+00:00", "Z")
 
 
 # ---------------------------------------------------------------- parameter-dependent matrices
 def encode_pd(basis_strings, coefficients):
-    """{"basis": [...], "coefficients": [M0, M1, ...]} from a list of arrays."""
+    """{"basis": [...], "coefficients": [M0, M1, ...]} from a list of arrays.
+
+    Parameters
+    ----------
+    basis_strings : sequence of str
+        The basis functions of the parameter dependence (``basis.strings``).
+    coefficients : sequence of array-like
+        One coefficient matrix per basis function.
+
+    Returns
+    -------
+    dict
+        ``{"basis": [...], "coefficients": [...]}`` as JSON data.
+
+    Raises
+    ------
+    ValueError
+        When the numbers of basis functions and matrices differ.
+    """
     coeffs = [np.asarray(c, float).tolist() for c in coefficients]
     if len(coeffs) != len(basis_strings):
         raise ValueError("one coefficient matrix per basis function")
@@ -44,6 +76,18 @@ def encode_pd(basis_strings, coefficients):
 
 
 def encode_const(M):
+    """A constant matrix in the parameter-dependent encoding (the basis ``["1"]``).
+
+    Parameters
+    ----------
+    M : array-like
+        The matrix.
+
+    Returns
+    -------
+    dict
+        ``{"basis": ["1"], "coefficients": [M]}``.
+    """
     return encode_pd(["1"], [M])
 
 
@@ -67,12 +111,47 @@ def _clean(obj):
 
 
 def dumps(obj) -> str:
+    """The JSON text of ``obj`` as lpvcert writes it (numpy values converted, non-finite floats as strings).
+
+    Parameters
+    ----------
+    obj : object
+        JSON-like data (dicts, lists, numbers, strings, numpy arrays).
+
+    Returns
+    -------
+    str
+        Indented JSON text.
+    """
     return json.dumps(_clean(obj), indent=1, allow_nan=False)
 
 
 def atomic_write_text(path, text, inputs=(), what="output"):
     """Write text to path atomically (see lpvcert.certificate.files): never half-written, never
-    over an input, a symlink, a device or a folder."""
+    over an input, a symlink, a device or a folder.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output file (checked by :func:`check_output`).
+    text : str
+        The content (written as UTF-8).
+    inputs : sequence of path-like, optional
+        The command's inputs, never overwritten.
+    what : str, optional
+        What the file is, named in error messages.
+
+    Returns
+    -------
+    str
+        The path written.
+
+    Raises
+    ------
+    OutputError
+        When the path is an input, a symbolic link, a device or a folder, or the write fails
+        (a full disk is named as such); nothing is left half-written.
+    """
     return _atomic_write_text(path, text, inputs=inputs, what=what)
 
 
@@ -94,11 +173,28 @@ def atomic_write_json(path, obj, inputs=(), what="output"):
     ------
     OutputError
         When the path is refused (an input, a symlink, a device, a folder) or the write fails.
+
+    Returns
+    -------
+    str
+        The path written.
     """
     return atomic_write_text(path, dumps(obj) + "\n", inputs=inputs, what=what)
 
 
 def file_sha256(path):
+    """The SHA-256 of a file's bytes, in hex.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+
+    Returns
+    -------
+    str
+        64 hexadecimal digits.
+    """
     with open(path, "rb") as fh:
         return hashlib.sha256(fh.read()).hexdigest()
 
@@ -106,7 +202,23 @@ def file_sha256(path):
 # ---------------------------------------------------------------- certificates
 def build(method, model, settings, result, verification, solver):
     """Assemble the certificate dictionary (plain JSON data); ``method`` is a registered name
-    (lpvcert.methods validates it)."""
+    (lpvcert.methods validates it).
+
+    Parameters
+    ----------
+    method : str
+        The method name.
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model; its spec is embedded with its hash.
+    settings, result, verification, solver : dict
+        The sections of the certificate (certificate.md): the synthesis settings, the
+        certified ingredients, the record of today's verification and the solver record.
+
+    Returns
+    -------
+    dict
+        The certificate as JSON data (schema ``lpvcert.certificate/1``).
+    """
     return _clean({
         "schema": SCHEMA,
         "method": str(method),
@@ -122,19 +234,80 @@ def build(method, model, settings, result, verification, solver):
 
 def write(path, cert, inputs=()):
     """Write a certificate dict atomically.  Whether it may be written (what its verdict is) is
-    decided by the caller from a verdict computed now (lpvcert.pipeline), never from the dict."""
+    decided by the caller from a verdict computed now (lpvcert.pipeline), never from the dict.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The certificate file (checked by :func:`check_output`).
+    cert : dict
+        The certificate (from :func:`build`).
+    inputs : sequence of path-like, optional
+        The command's inputs, never overwritten.
+
+    Returns
+    -------
+    str
+        The path written.
+
+    Raises
+    ------
+    OutputError
+        When the path is an input, a symbolic link, a device or a folder, or the write fails.
+    """
     return atomic_write_json(path, cert, inputs=inputs, what="certificate")
 
 
 def read(path):
     """Load a certificate file -> :class:`Certificate` (validated; the model hash is checked by
-    the verifier: ``Certificate.hash_ok``)."""
+    the verifier: ``Certificate.hash_ok``).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The certificate file.
+
+    Returns
+    -------
+    Certificate
+        Validated once, immutable.
+
+    Raises
+    ------
+    CertificateError
+        When the file cannot be read or is not a valid certificate.
+
+    Examples
+    --------
+    >>> from lpvcert.certificate import read
+    >>> c = read("certificates/example_3_2.corollary-3.1.json")
+    >>> c.method, c.hash_ok
+    ('corollary-3.1', True)
+    """
     return Certificate.read(path)
 
 
 def read_dict(path):
     """(plain JSON dict, model) of a certificate file, for scripts that work on the data; raises
-    ModelHashMismatch when the embedded model no longer matches its hash."""
+    ModelHashMismatch when the embedded model no longer matches its hash.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The certificate file.
+
+    Returns
+    -------
+    tuple of (dict, StateSpaceModel or IOModel or VelocityModel)
+        The certificate as JSON data and its model rebuilt from the embedded spec.
+
+    Raises
+    ------
+    CertificateError
+        When the file is not a valid certificate.
+    ModelHashMismatch
+        When the embedded model does not match its hash.
+    """
     c = Certificate.read(path)
     if not c.hash_ok:
         raise ModelHashMismatch(f"{path}: model.sha256: the embedded model does not match its hash: the model "

@@ -8,7 +8,17 @@ class CertificateError(ValueError):
 
 class ModelHashMismatch(CertificateError):
     """The embedded model does not match its recorded sha256: it was changed after certification.
-    ``cert`` and ``model`` (rebuilt from the embedded spec as it is now) are attached."""
+    ``cert`` and ``model`` (rebuilt from the embedded spec as it is now) are attached.
+
+    Parameters
+    ----------
+    message : str
+        The one-line message.
+    cert : Certificate, optional
+        The certificate that was read.
+    model : StateSpaceModel or IOModel or VelocityModel, optional
+        The model rebuilt from the embedded spec as it is now.
+    """
 
     def __init__(self, message, cert=None, model=None):
         super().__init__(message)

@@ -37,7 +37,28 @@ def _same_file(a, b):
 
 
 def check_output(path, inputs=(), what="output"):
-    """Refuse an output path that would destroy an input or is not a plain file to replace."""
+    """Refuse an output path that would destroy an input or is not a plain file to replace.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output path.
+    inputs : sequence of path-like, optional
+        The command's inputs (compared by their real paths).
+    what : str, optional
+        What the file is, named in error messages.
+
+    Returns
+    -------
+    str or path-like
+        ``path``, unchanged.
+
+    Raises
+    ------
+    OutputError
+        When the path is empty, one of ``inputs``, a symbolic link, a device, a folder, or its
+        folder does not exist.
+    """
     path = os.fspath(path)
     if not path:
         raise OutputError(f"{what}: empty path")
@@ -85,6 +106,11 @@ def atomic_write_bytes(path, data, inputs=(), what="output"):
     ------
     OutputError
         When the path is refused or the write fails (a full disk is named as such).
+
+    Returns
+    -------
+    str or path-like
+        ``path``.
     """
     path = check_output(path, inputs, what)
     folder = os.path.dirname(os.path.abspath(path))
@@ -113,6 +139,29 @@ def atomic_write_bytes(path, data, inputs=(), what="output"):
 
 
 def atomic_write_text(path, text, inputs=(), what="output"):
+    """Write text to ``path`` atomically, as UTF-8 (see :func:`atomic_write_bytes`).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output file.
+    text : str
+        The content.
+    inputs : sequence of path-like, optional
+        The command's inputs, never overwritten.
+    what : str, optional
+        What the file is, named in error messages.
+
+    Returns
+    -------
+    str or path-like
+        ``path``.
+
+    Raises
+    ------
+    OutputError
+        When the path is refused or the write fails.
+    """
     return atomic_write_bytes(path, text.encode("utf-8"), inputs=inputs, what=what)
 
 

@@ -81,7 +81,25 @@ def _reject_constant(name):
 
 
 def read_json_file(path, what="certificate"):
-    """Read a JSON file of bounded size; every failure is a CertificateError naming the file."""
+    """Read a JSON file of bounded size; every failure is a CertificateError naming the file.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The file.
+    what : str, optional
+        What the file is, named in error messages.
+
+    Returns
+    -------
+    tuple of (object, str)
+        The parsed JSON data and the SHA-256 of the file's bytes.
+
+    Raises
+    ------
+    CertificateError
+        When the file is missing, a folder, too large, not UTF-8 or not valid (bounded) JSON.
+    """
     path = os.fspath(path)
     try:
         size = os.stat(path).st_size
@@ -166,7 +184,25 @@ def matrix(obj, where, square=False, max_dim=MAX_DIM):
 
 
 def decode_pd(obj, where="matrix"):
-    """{"basis": [...], "coefficients": [M0, M1, ...]} -> (basis strings, (nb, r, c) array)."""
+    """{"basis": [...], "coefficients": [M0, M1, ...]} -> (basis strings, (nb, r, c) array).
+
+    Parameters
+    ----------
+    obj : dict
+        ``{"basis": [...], "coefficients": [...]}`` as stored in a certificate.
+    where : str, optional
+        The field, for error messages.
+
+    Returns
+    -------
+    tuple of (list of str, numpy.ndarray)
+        The basis strings and the (nb, r, c) coefficient array.
+
+    Raises
+    ------
+    CertificateError
+        When the structure, the sizes or the numbers are invalid (non-finite, ragged, too many).
+    """
     if not isinstance(obj, dict) or "basis" not in obj or "coefficients" not in obj:
         raise _err(where, "expected {basis, coefficients}")
     basis = obj["basis"]
@@ -366,7 +402,20 @@ class Certificate:
     ``sha256`` (of the file bytes, or of the canonical JSON when built in memory),
     ``lpvcert_version``, ``created``.  ``settings``, ``result``, ``record`` (the file's
     verification block: a record, never a verdict), ``solver`` and ``to_dict()`` return fresh
-    copies, so nothing a caller does changes the certificate."""
+    copies, so nothing a caller does changes the certificate.
+
+    Parameters
+    ----------
+    *_, **__
+        Refused: a Certificate is made by :meth:`Certificate.read` or :meth:`Certificate.from_json`.
+
+    Examples
+    --------
+    >>> from lpvcert.certificate import Certificate
+    >>> c = Certificate.read("certificates/example_3_2.corollary-3.1.json")
+    >>> c.method, c.model.n, c.P([0.0, 0.0]).shape
+    ('corollary-3.1', 2, (2, 2))
+    """
 
     __slots__ = ("_data", "method", "model", "model_name", "model_sha256", "hash_ok", "path",
                  "sha256", "lpvcert_version", "created", "_cache")
@@ -399,6 +448,13 @@ class Certificate:
         ------
         CertificateError
             When the file cannot be read or is not a valid certificate.
+
+        Examples
+        --------
+        >>> from lpvcert.certificate import Certificate
+        >>> c = Certificate.read("certificates/example_3_2.corollary-3.1.json")
+        >>> c.method, c.hash_ok
+        ('corollary-3.1', True)
         """
         obj, digest = read_json_file(path)
         return cls.from_json(obj, path=os.fspath(path), sha256=digest)
@@ -478,7 +534,13 @@ class Certificate:
 
     # -------------------------------------------------------------- data (fresh copies)
     def to_dict(self):
-        """The certificate as plain JSON data (a fresh copy)."""
+        """The certificate as plain JSON data (a fresh copy).
+
+        Returns
+        -------
+        dict
+            A copy; changing it does not change the certificate.
+        """
         return json.loads(self._data)
 
     def _part(self, key):
@@ -521,12 +583,34 @@ class Certificate:
         return M[0] if np.ndim(rho) <= 1 else M
 
     def Y(self, rho=None):
-        """Y(rho) (P(rho) = Y(rho)^-1), or None."""
+        """Y(rho) (P(rho) = Y(rho)^-1), or None.
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            A parameter point (n_rho,) or points (K, n_rho); default: rho = 0.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            (n, n) at one point, (K, n, n) at K points; None when the certificate stores no Y.
+        """
         return self._eval("Y", rho)
 
     def P(self, rho=None):
         """The terminal weight P(rho) = Y(rho)^-1 (or the constant P of a certificate that
-        stores P itself, e.g. Theorem 7.1)."""
+        stores P itself, e.g. Theorem 7.1).
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            A parameter point (n_rho,) or points (K, n_rho); default: rho = 0.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            (n, n) at one point, (K, n, n) at K points; None when the certificate has no terminal weight.
+        """
         Y = self.Y(rho)
         if Y is not None:
             return np.linalg.inv(Y)
@@ -534,7 +618,18 @@ class Certificate:
         return matrix(res["P"], "result.P") if "P" in res else None
 
     def F(self, rho=None):
-        """The terminal controller F(rho) = X(rho) Y(rho)^-1 (a stored F takes precedence)."""
+        """The terminal controller F(rho) = X(rho) Y(rho)^-1 (a stored F takes precedence).
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            A parameter point (n_rho,) or points (K, n_rho); default: rho = 0.
+
+        Returns
+        -------
+        numpy.ndarray or None
+            (m, n) at one point, (K, m, n) at K points; None when there is no terminal controller.
+        """
         F = self._eval("F", rho)
         if F is not None:
             return F
@@ -545,7 +640,18 @@ class Certificate:
 
     def terminal_controller(self, rho=None):
         """The terminal controller u = F(rho) x as a static-gain ``control.StateSpace`` (no
-        states; D = F(rho)), sampled like the model."""
+        states; D = F(rho)), sampled like the model.
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            The parameter point where F is frozen (default: rho = 0).
+
+        Returns
+        -------
+        control.StateSpace or None
+            The static gain D = F(rho); None when the certificate has no terminal controller.
+        """
         import control
         F = self.F(rho)
         if F is None:
@@ -571,26 +677,71 @@ class Certificate:
 
     def contains(self, x, rho=None):
         """x in the terminal set X(rho) (False when there is none); ``rho`` defaults to the
-        scheduling at x, varrho(x, F x) (state-space models)."""
+        scheduling at x, varrho(x, F x) (state-space models).
+
+        Parameters
+        ----------
+        x : array-like
+            A state (n,).
+        rho : array-like, optional
+            The parameter point (default: the scheduling at x).
+
+        Returns
+        -------
+        bool
+            True when x lies in X(rho).
+        """
         ts = self.terminal_set
         return bool(ts is not None and ts.contains(x, rho))
 
 
 class TerminalSet:
-    """X(rho) = {x : x' W(rho) x <= 1}: W = P(rho)/alpha (sublevel set, (3.15)) or Z(rho)^-1 (Theorem 3.2)."""
+    """X(rho) = {x : x' W(rho) x <= 1}: W = P(rho)/alpha (sublevel set, (3.15)) or Z(rho)^-1 (Theorem 3.2).
+
+    Parameters
+    ----------
+    cert : Certificate
+        The certificate whose terminal set this is.
+    kind : str
+        ``"sublevel"`` (P/alpha) or ``"Z"`` (Z^-1).
+    """
 
     def __init__(self, cert, kind):
         self.cert, self.kind = cert, kind
 
     def W(self, rho=None):
-        """The set's matrix W(rho): the set is {x : x' W(rho) x <= 1} (P/alpha or Z^-1)."""
+        """The set's matrix W(rho): the set is {x : x' W(rho) x <= 1} (P/alpha or Z^-1).
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            A parameter point (n_rho,) or points (K, n_rho); default: rho = 0.
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, n) at one point, (K, n, n) at K points.
+        """
         if self.kind == "sublevel":
             return self.cert.P(rho) / self.cert.alpha
         return np.linalg.inv(self.cert._eval("Z", rho))
 
     def value(self, x, rho=None):
         """x' W(rho) x; ``rho`` defaults to the scheduling at x (varrho(x, F x) of a
-        state-space model, where the terminal controller acts), else the box centre."""
+        state-space model, where the terminal controller acts), else the box centre.
+
+        Parameters
+        ----------
+        x : array-like
+            A state (n,).
+        rho : array-like, optional
+            The parameter point (default: the scheduling at x).
+
+        Returns
+        -------
+        float
+            x' W(rho) x (the set is where it is at most 1).
+        """
         x = np.asarray(x, float)
         if rho is None:
             rho = self._rho_at(x)

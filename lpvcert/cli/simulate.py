@@ -92,7 +92,7 @@ def _build_controller(args):
             opts["terminal_constraint"] = not args.no_terminal_constraint
         elif args.no_terminal_constraint:
             pass                                  # it has none anyway
-        if verified.model.type == "state-space":
+        if verified.model.type in ("state-space", "velocity"):
             opts["backend"] = args.kernel
         elif args.kernel == "numba":
             raise CLIError("--kernel numba: the input-output runtime is numpy only")

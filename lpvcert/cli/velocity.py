@@ -1,6 +1,8 @@
 """lpvcert simulate for velocity-form qLMPC (Chapter 4): theorem-4.1 certificates and velocity
 model files (uncertified), dispatched from lpvcert.cli.simulate.
 
+``--kernel numba|numpy`` chooses the step's implementation (default: the compiled one when
+numba imports, lpvcert.runtime._numba_velocity; same results to rounding).
 ``--x0`` is the plant's state (at rest: the input before k = 0 is its equilibrium input),
 ``--reference`` the output set point y_sp (default: the model's [simulation] y_sp), ``--steps``
 (default: the model's [simulation] steps, else 100).  The summary has the layout of the other
@@ -15,7 +17,18 @@ from . import CLIError
 
 
 def model_controller(args):
-    """An uncertified VelocityController for a velocity model file, or None for other model files."""
+    """An uncertified VelocityController for a velocity model file.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The options of ``lpvcert simulate`` (source, horizon, iterations, tol, kernel).
+
+    Returns
+    -------
+    VelocityController or None
+        None for other model files.
+    """
     from ..model import load_model
     from ..runtime.velocity import VelocityController, VelocityControllerError
 
@@ -24,12 +37,27 @@ def model_controller(args):
         return None
     N = args.horizon or int(model.synthesis_defaults.get("horizon") or 20)
     try:
-        return VelocityController(model, horizon=N, iterations=args.iterations, tol=args.tol)
+        return VelocityController(model, horizon=N, iterations=args.iterations, tol=args.tol,
+                                  backend=getattr(args, "kernel", None))
     except VelocityControllerError as exc:
         raise CLIError(str(exc)) from None
 
 
 def run_velocity(args, ctrl):
+    """Run a velocity-form controller in closed loop and write/print what was asked.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The options of ``lpvcert simulate``.
+    ctrl : VelocityController
+        The controller (certified or not).
+
+    Returns
+    -------
+    int
+        The exit code (1 with ``--strict`` when the run is not green).
+    """
     import numpy as np
 
     from ..certificate import dumps
@@ -42,8 +70,8 @@ def run_velocity(args, ctrl):
                        (args.horizon_scan, "--horizon-scan"), (args.terminal_weight_scale, "--terminal-weight-scale")):
         if flag:
             raise CLIError(f"{name} is not available for velocity-form qLMPC (its terminal equality (4.16e) stays)")
-    if args.kernel == "numba" or args.plant == "model":
-        raise CLIError("velocity-form runs use the numpy QP and the model's nonlinear plant")
+    if args.plant == "model":
+        raise CLIError("velocity-form runs simulate the model's nonlinear plant (--plant model is not available)")
     x0 = args.x0 if args.x0 is not None else model.simulation.get("x0")
     if x0 is None:
         raise CLIError(f"--x0 is required: {model.nx} numbers ({', '.join(model.states)})")
@@ -77,7 +105,8 @@ def run_velocity(args, ctrl):
         print(f"monitors: {'green' if s['green'] else 'NOT green'} (fallbacks {s['fallbacks']}, "
               f"cost-decrease violations {s['cost_decrease_violations']}, terminal violations "
               f"{s['terminal_violations']}, rho outside P {s['rho_outside_P']}, inputs within bounds "
-              f"{s['inputs_within_bounds']}); median step {1e6 * med:.0f} us")
+              f"{s['inputs_within_bounds']}); median step {1e6 * med:.0f} us ({ctrl.backend}"
+              + (f", {ctrl.kernel_fallbacks} step(s) handed to DAQP" if ctrl.kernel_fallbacks else "") + ")")
         print("final tracking error " + " ".join(f"{v:.3g}" for v in s["final_tracking_error"])
               + f"; closed-loop cost {s['closed_loop_cost']:.4g}")
         if args.out:

@@ -31,7 +31,19 @@ class UnknownMethod(CertificateError):
 # ------------------------------------------------------------------------------ options
 @dataclass(frozen=True)
 class Option:
-    """A synthesis option: its Python keyword, command-line flag and argparse settings."""
+    """A synthesis option: its Python keyword, command-line flag and argparse settings.
+
+    Parameters
+    ----------
+    name : str
+        The Python keyword of the synthesis function.
+    flag : str
+        The command-line flag (``--grid``).
+    kwargs : dict, optional
+        The argparse settings of the flag (type, choices, metavar).
+    help : str, optional
+        The flag's help line.
+    """
 
     name: str                       # keyword of the synthesis function
     flag: str                       # command-line flag
@@ -74,7 +86,44 @@ def _resolve(target):
 # ------------------------------------------------------------------------------ the method
 @dataclass(frozen=True)
 class Method:
-    """A result of the thesis as lpvcert uses it (see the module docstring)."""
+    """A result of the thesis as lpvcert uses it (see the module docstring).
+
+    Parameters
+    ----------
+    name : str
+        The registered name (e.g. ``"corollary-3.1"``).
+    title, summary, claim : str
+        One line with the result's number; what is solved; what a verified certificate
+        guarantees (a format string with ``{name}`` and ``{N}``).
+    model_type : str
+        ``"state-space"``, ``"input-output"`` or ``"velocity"``.
+    synthesis, grid_check, controller_factory : str
+        ``"module:function"`` of the synthesis, the grid verifier and the controller factory
+        (imported on first use).
+    prover : str or None
+        ``"module:function"`` of the proof over the box; None when the method has none.
+    report_kind : str
+        Which report sections render the certificate.
+    requires : tuple of str, optional
+        The result fields a certificate of this method must have.
+    options : tuple of str, optional
+        The synthesis options it accepts (names in :data:`OPTIONS`).
+    check_options : dict, optional
+        Options passed to the grid verifier and the prover.
+    refinable : bool, optional
+        Whether more synthesis points can repair a failed condition.
+    terminal_set : bool, optional
+        Whether the guarantee rests on terminal ingredients.
+    derivable : tuple of str, optional
+        What a controller derived from a verified certificate may change and stay certified.
+
+    Examples
+    --------
+    >>> from lpvcert import methods
+    >>> M = methods.get("corollary-3.1")
+    >>> M.model_type, M.terminal_set, "horizon" in M.derivable
+    ('state-space', True, True)
+    """
 
     name: str
     title: str                       # one line, with the result's number
@@ -96,7 +145,27 @@ class Method:
 
     # -------------------------------------------------------------- parts
     def synthesize(self, model, **options):
-        """Solve the method's LMIs -> lpvcert.synthesis.SynthesisOutcome (never a verdict)."""
+        """Solve the method's LMIs -> lpvcert.synthesis.SynthesisOutcome (never a verdict).
+
+        Parameters
+        ----------
+        model : StateSpaceModel or IOModel or VelocityModel
+            A model of the method's type.
+        **options
+            Synthesis options (those in ``Method.options``: ``grid``, ``basis``, ...).
+
+        Returns
+        -------
+        lpvcert.synthesis.SynthesisOutcome
+            The settings, result, solver record and summary of the solve.
+
+        Raises
+        ------
+        ValueError
+            When the model is of another type than the method's.
+        lpvcert.synthesis.SynthesisError
+            When the LMIs are infeasible.
+        """
         fn = _resolve(self.synthesis)
         if fn is None:
             raise ImportError(f"{self.name}: synthesis {self.synthesis} is not available")
@@ -107,7 +176,18 @@ class Method:
         return outcome
 
     def check_fields(self, cert):
-        """A certificate of this method has the method's result fields (else it is not one)."""
+        """A certificate of this method has the method's result fields (else it is not one).
+
+        Parameters
+        ----------
+        cert : lpvcert.certificate.Certificate
+            The certificate.
+
+        Raises
+        ------
+        lpvcert.certificate.CertificateError
+            When a result field the method requires is missing.
+        """
         res = cert.result
         missing = [k for k in self.requires if k not in res]
         if missing:
@@ -121,7 +201,40 @@ class Method:
 
     def verify(self, cert, grid=None, prove=True, proof_budget=None, progress=None):
         """Today's verdict on ``cert`` (lpvcert.verify.check): the grid check and, unless
-        ``prove`` is False, the proof over the box."""
+        ``prove`` is False, the proof over the box.
+
+        Parameters
+        ----------
+        cert : lpvcert.certificate.Certificate
+            A certificate of this method.
+        grid : int, optional
+            Verification points per parameter axis (default: 3x denser than the synthesis grid).
+        prove : bool, optional
+            Prove over the box (default) or run the grid check only.
+        proof_budget : dict, optional
+            ``max_cells`` and ``time_budget_s`` of the proof.
+        progress : callable, optional
+            Called with progress lines.
+
+        Returns
+        -------
+        lpvcert.verify.Verdict
+            Computed now.
+
+        Raises
+        ------
+        TypeError
+            When ``cert`` is not a Certificate.
+        ValueError
+            When the certificate is of another method.
+
+        Examples
+        --------
+        >>> from lpvcert import methods
+        >>> cert = methods.read("certificates/example_3_2.corollary-3.1.json")
+        >>> methods.of(cert).verify(cert, prove=False).status
+        'sampled'
+        """
         if not isinstance(cert, Certificate):
             raise TypeError("Method.verify takes a Certificate")
         if cert.method != self.name:
@@ -134,14 +247,41 @@ class Method:
                      grid=grid, prove=prove, proof_budget=proof_budget, progress=progress)
 
     def controller(self, verified, **options):
-        """The online controller of a :class:`lpvcert.verify.VerifiedCertificate`."""
+        """The online controller of a :class:`lpvcert.verify.VerifiedCertificate`.
+
+        Parameters
+        ----------
+        verified : lpvcert.verify.VerifiedCertificate
+            A certificate of this method, verified now.
+        **options
+            Controller options (``horizon``, ``iterations``, ...; what ``derivable`` allows keeps the
+            controller certified).
+
+        Returns
+        -------
+        object
+            The method's controller (lpvcert.runtime.Controller, IOController, ...).
+        """
         fn = _resolve(self.controller_factory)
         if fn is None:
             raise ImportError(f"{self.name}: controller {self.controller_factory} is not available")
         return fn(verified, **options)
 
     def claim_text(self, model_name, horizon=None):
-        """The method's claim for a model (and horizon N, "?" when not given), for summaries and reports."""
+        """The method's claim for a model (and horizon N, "?" when not given), for summaries and reports.
+
+        Parameters
+        ----------
+        model_name : str
+            The model's name.
+        horizon : int, optional
+            The horizon N, when the claim names one.
+
+        Returns
+        -------
+        str
+            The claim in one sentence.
+        """
         return self.claim.format(name=model_name, N=horizon if horizon is not None else "?")
 
 
@@ -150,7 +290,23 @@ _REGISTRY: dict = {}
 
 
 def register(method: Method):
-    """Add a method (a new result: one call here, nothing else to change)."""
+    """Add a method (a new result: one call here, nothing else to change).
+
+    Parameters
+    ----------
+    method : Method
+        The method to add; its options must be names in :data:`OPTIONS`.
+
+    Returns
+    -------
+    Method
+        ``method``.
+
+    Raises
+    ------
+    ValueError
+        When the name is registered already or an option is unknown.
+    """
     if method.name in _REGISTRY:
         raise ValueError(f"method {method.name} is registered already")
     for o in method.options:
@@ -176,6 +332,12 @@ def get(name) -> Method:
     ------
     UnknownMethod
         When no method of that name is registered (the message lists those that are).
+
+    Examples
+    --------
+    >>> from lpvcert import methods
+    >>> methods.get("theorem-7.1").terminal_set
+    False
     """
     try:
         return _REGISTRY[name]
@@ -184,16 +346,51 @@ def get(name) -> Method:
 
 
 def names():
-    """The names of the registered methods, in registration order."""
+    """The names of the registered methods, in registration order.
+
+    Returns
+    -------
+    list of str
+        The names.
+
+    Examples
+    --------
+    >>> from lpvcert import methods
+    >>> "corollary-3.1" in methods.names() and "theorem-7.1" in methods.names()
+    True
+    """
     return list(_REGISTRY)
 
 
 def all_methods():
+    """The registered methods, in registration order.
+
+    Returns
+    -------
+    list of Method
+        The methods.
+    """
     return list(_REGISTRY.values())
 
 
 def default_for(model) -> Method:
-    """The method used when none is asked for: the first registered one for the model's type."""
+    """The method used when none is asked for: the first registered one for the model's type.
+
+    Parameters
+    ----------
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model.
+
+    Returns
+    -------
+    Method
+        The first registered method for ``model.type``.
+
+    Raises
+    ------
+    UnknownMethod
+        When no method takes models of that type.
+    """
     for m in _REGISTRY.values():
         if m.model_type == model.type:
             return m
@@ -201,7 +398,23 @@ def default_for(model) -> Method:
 
 
 def of(cert) -> Method:
-    """The method of a certificate (a Certificate, VerifiedCertificate or its JSON dict)."""
+    """The method of a certificate (a Certificate, VerifiedCertificate or its JSON dict).
+
+    Parameters
+    ----------
+    cert : Certificate or VerifiedCertificate or dict
+        The certificate.
+
+    Returns
+    -------
+    Method
+        The registered method named by the certificate.
+
+    Raises
+    ------
+    UnknownMethod
+        When the certificate names a method that is not registered.
+    """
     name = getattr(cert, "method", None)
     if name is None and isinstance(cert, dict):
         name = cert.get("method")
@@ -209,27 +422,108 @@ def of(cert) -> Method:
 
 
 def synthesize(model, method, **options):
-    """``get(method).synthesize(model, **options)``."""
+    """``get(method).synthesize(model, **options)``.
+
+    Parameters
+    ----------
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model.
+    method : str
+        A registered method name.
+    **options
+        The method's synthesis options.
+
+    Returns
+    -------
+    lpvcert.synthesis.SynthesisOutcome
+        The outcome of the solve (never a verdict).
+    """
     return get(method).synthesize(model, **options)
 
 
 def grid_report(cert, model, grid=None, **options):
     """The grid check of a certificate's method on plain JSON data (no verdict, no proof): for
-    scripts and tests that study margins.  A verdict comes only from :meth:`Method.verify`."""
+    scripts and tests that study margins.  A verdict comes only from :meth:`Method.verify`.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    grid : int, optional
+        Points per parameter axis.
+    **options
+        Options of the grid checker (added to the method's ``check_options``).
+
+    Returns
+    -------
+    dict
+        The grid report: per condition its margin and where it binds.
+    """
     M = of(cert)
     fn = _resolve(M.grid_check)
     return fn(cert, model, grid=grid, **{**M.check_options, **options})
 
 
 def read(path) -> Certificate:
-    """Read and validate a certificate file whose method is registered."""
+    """Read and validate a certificate file whose method is registered.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The certificate file.
+
+    Returns
+    -------
+    lpvcert.certificate.Certificate
+        Validated, with the fields its method requires.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When the file is not a valid certificate or lacks its method's fields.
+    UnknownMethod
+        When its method is not registered.
+    """
     cert = Certificate.read(path)
     get(cert.method).check_fields(cert)
     return cert
 
 
 def verify_file(path, grid=None, prove=True, proof_budget=None, progress=None):
-    """Read ``path`` and verify it now -> lpvcert.verify.Verdict."""
+    """Read ``path`` and verify it now -> lpvcert.verify.Verdict.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The certificate file.
+    grid : int, optional
+        Verification points per parameter axis.
+    prove : bool, optional
+        Prove over the box (default) or the grid check only.
+    proof_budget : dict, optional
+        ``max_cells`` and ``time_budget_s`` of the proof.
+    progress : callable, optional
+        Called with progress lines.
+
+    Returns
+    -------
+    lpvcert.verify.Verdict
+        Computed now.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When the file cannot be read or is not a certificate of a registered method.
+
+    Examples
+    --------
+    >>> from lpvcert import methods
+    >>> verdict = methods.verify_file("certificates/example_3_2.corollary-3.1.json", prove=False)
+    >>> verdict.status, verdict.failed
+    ('sampled', [])
+    """
     cert = read(path)
     return get(cert.method).verify(cert, grid=grid, prove=prove, proof_budget=proof_budget, progress=progress)
 

@@ -17,7 +17,15 @@ _BUILDERS = {"state-space": StateSpaceModel.from_dict}
 
 
 def register_model_type(name, builder):
-    """Model types other than state-space (e.g. input-output) register their builder here."""
+    """Model types other than state-space (e.g. input-output) register their builder here.
+
+    Parameters
+    ----------
+    name : str
+        The value of the model file's ``type`` key (e.g. ``"input-output"``).
+    builder : callable
+        ``builder(spec, source=...)`` returning the model of a parsed model-file dictionary.
+    """
     _BUILDERS[name] = builder
 
 
@@ -25,7 +33,35 @@ MAX_MODEL_FILE_BYTES = 2 * 1024 * 1024   # a model file is read only below this 
 
 
 def model_from_dict(spec, source="<dict>"):
-    """Build a model from a parsed model-file dictionary (the `spec` of a certificate)."""
+    """Build a model from a parsed model-file dictionary (the `spec` of a certificate).
+
+    Parameters
+    ----------
+    spec : dict
+        The parsed model file (TOML tables as dicts), or a certificate's ``model.spec``.
+    source : str, optional
+        The name used in error messages.
+
+    Returns
+    -------
+    StateSpaceModel or IOModel or VelocityModel
+        The model of the spec's ``type``.
+
+    Raises
+    ------
+    ModelError
+        When the spec is not a table, names an unknown type, is nested too deeply or has a bad
+        table or key.
+
+    Examples
+    --------
+    >>> import tomllib
+    >>> from lpvcert.model import model_from_dict
+    >>> with open("examples/example_3_2.toml", "rb") as f:
+    ...     m = model_from_dict(tomllib.load(f), source="example_3_2.toml")
+    >>> m.n, m.m, m.n_rho
+    (2, 1, 2)
+    """
     if not isinstance(spec, dict):
         raise ModelError(source, None, "a model must be a table")
     kind = spec.get("type", "state-space")
@@ -66,6 +102,13 @@ def load_model(path):
     ------
     ModelError
         When the file cannot be read or a table or key is bad.
+
+    Examples
+    --------
+    >>> from lpvcert.model import load_model
+    >>> m = load_model("examples/example_3_2.toml")
+    >>> m.states, m.parameter_set.shape
+    (['x1', 'x2'], (2, 2))
     """
     try:
         path = os.fspath(path)
@@ -119,7 +162,47 @@ def ss_model(name, states, inputs, parameters, A, B, scheduling, parameter_set, 
     ``A``, ``B`` are nested lists of expression strings (or numbers); boxes are dicts
     name -> [lo, hi]; ``Q``, ``R`` nested lists or arrays; further keywords as in the file
     (``C``, ``definitions``, ``rate_set``, ``input_bounds``, ``time``, ``discretization``,
-    ``nonlinear``, ``P``, ``synthesis``)."""
+    ``nonlinear``, ``P``, ``synthesis``).
+
+    Parameters
+    ----------
+    name : str
+        The model's name.
+    states, inputs, parameters : list of str
+        The names of the states, inputs and scheduling parameters.
+    A, B : nested lists of str or float
+        The entries of A(rho) (n x n) and B(rho) (n x m) as expressions in the parameters.
+    scheduling : dict
+        parameter name -> expression in the states and inputs (rho = varrho(x, u)).
+    parameter_set : dict
+        parameter name -> [lo, hi], the box P.
+    Q, R : array-like
+        The stage-cost weights (n x n, m x m).
+    **kw
+        Further model-file keys (``C``, ``definitions``, ``rate_set``, ``input_bounds``, ``time``,
+        ``discretization``, ``nonlinear``, ``P``, ``synthesis``).
+
+    Returns
+    -------
+    StateSpaceModel
+        The model, exactly as if read from the equivalent model file.
+
+    Raises
+    ------
+    TypeError
+        When a keyword is not a model-file key.
+    ModelError
+        When an entry is invalid (one line naming the field).
+
+    Examples
+    --------
+    >>> from lpvcert.model import ss_model
+    >>> m = ss_model("toy", ["x1", "x2"], ["u"], ["rho"], A=[[1, 0.1], [0, "1 + 0.1*rho"]], B=[[0], [0.1]],
+    ...              scheduling={"rho": "x1"}, parameter_set={"rho": [-1, 1]}, Q=[[1, 0], [0, 1]], R=[[1]])
+    >>> m.AB([0.5])[0]
+    array([[1.  , 0.1 ],
+           [0.  , 1.05]])
+    """
     import numpy as np
 
     tolist = lambda M: np.asarray(M, dtype=float).tolist() if not isinstance(M, list) else M  # noqa: E731

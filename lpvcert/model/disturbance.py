@@ -38,7 +38,26 @@ MAX_DISTURBANCES = 100
 
 @dataclass(frozen=True)
 class DisturbanceModel:
-    """The parsed ``[disturbance]`` table of a state-space model (see the module docstring)."""
+    """The parsed ``[disturbance]`` table of a state-space model (see the module docstring).
+
+    Parameters
+    ----------
+    input, output : tuple of str
+        The names of the input disturbances (columns of B_d) and the output disturbances
+        (columns of C_d).
+    Bd_expr : sympy.Matrix
+        B_d,in(rho), n x n_in (continuous-time models: before discretization).
+    Bd_text : tuple
+        The entries of B_d as written (rows of strings).
+    Cd_out : numpy.ndarray
+        C_d,out, p x n_out.
+    Qe, Re : numpy.ndarray
+        The Kalman filter covariances on the augmented state and on the measurement.
+    Qs, Rs : numpy.ndarray
+        The weights of the target selector (3.19).
+    input_bias, output_bias : numpy.ndarray
+        What the simulated plant adds (``[disturbance.simulation]``); never seen by the controller.
+    """
 
     input: tuple                 # names of the input disturbances (columns of B_d)
     output: tuple                # names of the output disturbances (columns of C_d)
@@ -54,14 +73,24 @@ class DisturbanceModel:
 
     @property
     def names(self):
+        """The names of all disturbances, the input ones first.
+        """
         return list(self.input) + list(self.output)
 
     @property
     def nd(self):
+        """The number of disturbances n_d = n_in + n_out.
+        """
         return len(self.input) + len(self.output)
 
     def Cd(self):
-        """C_d of (3.23), p x nd: [0  C_d,out]."""
+        """C_d of (3.23), p x nd: [0  C_d,out].
+
+        Returns
+        -------
+        numpy.ndarray
+            The p x n_d matrix C_d.
+        """
         p = self.Cd_out.shape[0]
         return np.hstack([np.zeros((p, len(self.input))), self.Cd_out])
 
@@ -147,7 +176,29 @@ def _bias(tab, names, src, where):
 def parse_disturbance(tab, model, names, src):
     """The :class:`DisturbanceModel` of a ``[disturbance]`` table (None when absent); ``names``
     maps the parameters and definitions usable in B_d.  Every problem is one ModelError line
-    naming the file and the field."""
+    naming the file and the field.
+
+    Parameters
+    ----------
+    tab : dict or None
+        The ``[disturbance]`` table of the model file.
+    model : StateSpaceModel
+        The model without the table.
+    names : mapping of str to sympy.Expr
+        The identifiers usable in B_d.
+    src : str
+        The file name, for error messages.
+
+    Returns
+    -------
+    DisturbanceModel or None
+        None when the table is absent.
+
+    Raises
+    ------
+    ModelError
+        When a key or an entry of the table is bad.
+    """
     if tab is None:
         return None
     if not isinstance(tab, dict):
@@ -279,7 +330,18 @@ def _check_detectable(model, dist, src):
 
 # ------------------------------------------------------------------------------ derived models
 def base_spec(spec):
-    """The model file without ``[disturbance]``: the model a certificate certifies."""
+    """The model file without ``[disturbance]``: the model a certificate certifies.
+
+    Parameters
+    ----------
+    spec : dict
+        A model file's spec.
+
+    Returns
+    -------
+    dict
+        The same spec without its ``disturbance`` key.
+    """
     return {k: v for k, v in spec.items() if k != "disturbance"}
 
 
@@ -322,7 +384,18 @@ def augmented_spec(model):
 
 
 def augmented_model(model):
-    """The disturbance-augmented model (3.23) as a StateSpaceModel (cached on the model)."""
+    """The disturbance-augmented model (3.23) as a StateSpaceModel (cached on the model).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        A model with a ``[disturbance]`` table.
+
+    Returns
+    -------
+    StateSpaceModel
+        The model of the augmented state [x; d].
+    """
     from .statespace import StateSpaceModel
 
     cache = model._cache

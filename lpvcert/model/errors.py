@@ -14,7 +14,20 @@ MAX_ECHO = 60          # characters of user text echoed in a message (then an el
 
 
 def echo(text, limit: int = MAX_ECHO) -> str:
-    """``repr`` of user text, cut to about ``limit`` characters with an ellipsis."""
+    """``repr`` of user text, cut to about ``limit`` characters with an ellipsis.
+
+    Parameters
+    ----------
+    text : object
+        The user's text (converted with ``str``).
+    limit : int, optional
+        About how many characters to keep.
+
+    Returns
+    -------
+    str
+        The quoted, possibly shortened text.
+    """
     s = text if isinstance(text, str) else str(text)
     s = " ".join(s.split())                 # one line
     if len(s) > limit:
@@ -23,7 +36,20 @@ def echo(text, limit: int = MAX_ECHO) -> str:
 
 
 def clip(text, limit: int = 30) -> str:
-    """User text used as a field name: one line, cut to ``limit`` characters (no quotes)."""
+    """User text used as a field name: one line, cut to ``limit`` characters (no quotes).
+
+    Parameters
+    ----------
+    text : object
+        The user's text (converted with ``str``).
+    limit : int, optional
+        How many characters to keep.
+
+    Returns
+    -------
+    str
+        The text on one line, shortened with ``...`` beyond ``limit``.
+    """
     s = "".join(c if c.isprintable() else "?" for c in str(text))
     return s if len(s) <= limit else s[:limit] + "..."
 
@@ -72,7 +98,20 @@ class ModelError(ValueError):
         return _restore, (type(self), dict(self.__dict__), self.args)
 
     def at(self, source, field=None):
-        """The same error located in ``source`` (and ``field`` when the error has none)."""
+        """The same error located in ``source`` (and ``field`` when the error has none).
+
+        Parameters
+        ----------
+        source : str
+            The file (or ``<dict>``) the error is in.
+        field : str, optional
+            The field, used only when the error names none.
+
+        Returns
+        -------
+        ModelError
+            The same kind of error with the location filled in.
+        """
         e = _clone(self)
         e.source = source if source else self.source
         if field and not self.field:
@@ -82,14 +121,34 @@ class ModelError(ValueError):
 
 
 class ExpressionError(ModelError):
-    """An expression in a model could not be parsed (the message says where and why)."""
+    """An expression in a model could not be parsed (the message says where and why).
+
+    Parameters
+    ----------
+    where : str
+        The field of the model file (e.g. ``matrices.A[1][0]``).
+    problem : str
+        What is wrong, in one line.
+    """
 
     def __init__(self, where, problem):
         super().__init__(None, where, problem)
 
 
 class ResourceLimit(ExpressionError):
-    """An input exceeds a size limit; ``value`` and ``limit`` are the numbers compared."""
+    """An input exceeds a size limit; ``value`` and ``limit`` are the numbers compared.
+
+    Parameters
+    ----------
+    where : str
+        The field of the model file.
+    problem : str
+        What is wrong, in one line.
+    value, limit : int, optional
+        The size found and the limit it exceeds.
+    limit_name : str, optional
+        The name of the limit (a ``MAX_...`` constant, documented in docs/model-file.md).
+    """
 
     def __init__(self, where, problem, value=None, limit=None, limit_name=None):
         self.value, self.limit, self.limit_name = value, limit, limit_name

@@ -175,6 +175,35 @@ def parse_expression(text, names: Mapping[str, sp.Expr], where: str = "expressio
 
     ``names`` maps every admissible identifier (symbols and definitions) to its sympy value.
     ``where`` names the place in the model file for error messages.
+
+    Parameters
+    ----------
+    text : str or int or float
+        The expression as written in the model file.
+    names : mapping of str to sympy.Expr
+        Every identifier the expression may use (symbols and definitions) and its value.
+    where : str, optional
+        The field of the model file, for error messages.
+
+    Returns
+    -------
+    sympy.Expr
+        The parsed expression.
+
+    Raises
+    ------
+    ExpressionError
+        When the text is not in the closed expression language or names an unknown identifier.
+    ResourceLimit
+        When the text or its tree exceeds a size limit.
+
+    Examples
+    --------
+    >>> import sympy as sp
+    >>> from lpvcert.model.expr import parse_expression
+    >>> rho = sp.Symbol("rho")
+    >>> parse_expression("1 + 0.5*cos(rho)", {"rho": rho})
+    0.5*cos(rho) + 1
     """
     return _parse(text, names, where, {})
 
@@ -387,7 +416,29 @@ def _node_value(e, vals):
 
 
 def check_total(exprs, where, limit=MAX_MATRIX_NODES, limit_name="MAX_MATRIX_NODES"):
-    """Refuse a list of expressions whose tree sizes sum to more than ``limit``."""
+    """Refuse a list of expressions whose tree sizes sum to more than ``limit``.
+
+    Parameters
+    ----------
+    exprs : iterable of sympy.Expr
+        The expressions.
+    where : str
+        The field of the model file, for the error message.
+    limit : int, optional
+        The largest admissible sum of tree sizes.
+    limit_name : str, optional
+        The name of the limit in the error message.
+
+    Returns
+    -------
+    int
+        The total number of nodes.
+
+    Raises
+    ------
+    ResourceLimit
+        When the total exceeds ``limit``.
+    """
     total = sum(measure(e, where)[0] for e in exprs)
     if total > limit:
         raise ResourceLimit(where, f"the expressions have {total} nodes in all after substituting definitions, "
@@ -398,7 +449,29 @@ def check_total(exprs, where, limit=MAX_MATRIX_NODES, limit_name="MAX_MATRIX_NOD
 def parse_definitions(defs: Mapping[str, object], base: Mapping[str, sp.Expr], where: str) -> dict:
     """Parse a table of named definitions; each may use the others (resolved in dependency
     order, so the order of the table does not matter; cycles are an error).  Each text is
-    parsed once and the order is found once (Kahn's algorithm): linear in the table."""
+    parsed once and the order is found once (Kahn's algorithm): linear in the table.
+
+    Parameters
+    ----------
+    defs : mapping of str to str or number
+        The ``[definitions]`` table: name -> expression.
+    base : mapping of str to sympy.Expr
+        The identifiers the definitions may use besides each other.
+    where : str
+        The table's field name, for error messages.
+
+    Returns
+    -------
+    dict of str to sympy.Expr
+        Every definition in terms of the ``base`` identifiers.
+
+    Raises
+    ------
+    ExpressionError
+        When a name is invalid or taken, an expression is bad, or the definitions form a cycle.
+    ResourceLimit
+        When the table has too many definitions.
+    """
     if len(defs) > MAX_DEFINITIONS:
         raise ResourceLimit(where, f"{len(defs)} definitions, the limit is {MAX_DEFINITIONS} (MAX_DEFINITIONS)",
                             len(defs), MAX_DEFINITIONS, "MAX_DEFINITIONS")
@@ -461,6 +534,13 @@ class MatrixFunction:
 
     ``f(values)`` with ``values`` of shape (K, nvars) returns an array of shape (K, r, c);
     a 1-D ``values`` of length nvars returns (r, c).
+
+    Parameters
+    ----------
+    matrix : sympy.Matrix
+        The r x c matrix of expressions.
+    variables : sequence of sympy.Symbol
+        The symbols, in the order of the columns of ``values``.
     """
 
     def __init__(self, matrix: sp.Matrix, variables: Sequence[sp.Symbol]):

@@ -6,9 +6,10 @@ scheduling set P, the worst gamma and its decay rate -ln(gamma)/Ts; A.2: l <= m;
 what they do not (A.3, the scheduling staying in P, an exact online solution, the obstacles),
 and, when closed-loop runs of the velocity-form controller are attached (run dicts of
 lpvcert.runtime.velocity.simulate_velocity or run files with x, u, t), the figures of
-Section 4.4 (Figures 4.4-4.6 style):
+Section 4.4 (Figures 4.5-4.6 style; the outputs against the set point and the inputs, Figure 4.4
+style, are drawn once, by the closed-loop section of lpvcert.report.runs, from the run's
+``reference.r``):
 
-* the tracking outputs (joint angles) against the set point, and the inputs with their bounds;
 * the Cartesian path of the end effector with the obstacles, when the model file defines the
   end-effector coordinates (definitions ``px`` and ``pz`` (or ``py``) of the states) and the
   constraint expressions are written in them (e.g. ``pz <= 0.545``, a circle in px, pz);
@@ -24,7 +25,6 @@ import sympy as sp
 
 from . import doc as D
 from . import figures as FG
-from . import mathfmt as MF
 
 CARTESIAN = (("px", "pz"), ("px", "py"))     # definition names of the end-effector coordinates
 
@@ -154,10 +154,25 @@ def _cartesian_constraints(model, pair):
 
 
 def run_figures(run, model, label):
+    """The velocity-specific figures of one run: the end-effector path with the obstacles and
+    the constraint evaluation.  The outputs against the set point and the inputs with their
+    bounds (Figure 4.4 style) are the closed-loop section's (lpvcert.report.runs), drawn once.
+
+    Parameters
+    ----------
+    run : dict
+        A run of simulate_velocity or a velocity run file.
+    model : VelocityModel
+        The certified model.
+    label : str
+        The run's label in figure names.
+
+    Returns
+    -------
+    list of dict
+        Figure blocks.
+    """
     out = []
-    fig = joints(run, model)
-    out.append(D.figure(fig, f"{label}: tracking outputs against the set point (dashed), and the inputs with their "
-                             "bounds (Figure 4.4 style).", f"velocity-joints-{label}"))
     cart = cartesian(model)
     if cart is not None:
         fig = path(run, model, cart)
@@ -171,37 +186,6 @@ def run_figures(run, model, label):
                                     " at the samples") + ", against its bound (dashed) (Figure 4.6 style).",
                             f"velocity-constraints-{label}"))
     return out
-
-
-def joints(run, model):
-    x, u = np.asarray(run["x"], float), np.asarray(run["u"], float)
-    Ts = float(run.get("Ts") or model.Ts)
-    y = np.asarray(run["y"], float) if run.get("y") is not None else model.h(x)
-    ty = np.arange(len(y)) * Ts
-    tu = _time(run, len(u), Ts)
-    ysp = run.get("y_sp")
-    l, m = y.shape[1], u.shape[1]
-    fig, axes = FG.new_figure(2, max(l, m), cell=2.1)
-    for j in range(l):
-        ax = axes[0, j]
-        ax.plot(ty, y[:, j], color=FG.COLORS[0], lw=1.3, label="output")
-        if ysp is not None and len(ysp):
-            ax.step(tu, np.asarray(ysp, float)[:, j], where="post", ls="--", color="black", lw=1.0, label="set point")
-        ax.set_ylabel(MF.plain_name(model.outputs[j]))
-    for j in range(m):
-        ax = axes[1, j]
-        ax.step(tu, u[:, j], where="post", color=FG.COLORS[1], lw=1.2)
-        for b in model.input_bounds[j]:
-            if np.isfinite(b):
-                ax.axhline(b, **FG.BOUND)
-        ax.set_ylabel(MF.plain_name(model.inputs[j]))
-        ax.set_xlabel("t [s]")
-    for ax in list(axes[0, l:]) + list(axes[1, m:]):
-        ax.set_visible(False)
-    axes[0, 0].legend(loc="best")
-    fig.tight_layout()
-    fig.lpvcert = {"y": y, "u": u}
-    return fig
 
 
 def path(run, model, cart):

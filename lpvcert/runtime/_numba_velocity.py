@@ -275,7 +275,8 @@ def _cost_terms(C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, YG, WYG, D2):
 # ---------------------------------------------------------------------- the QP (Goldfarb-Idnani)
 @njit(cache=True)
 def _chol_J(H, Lw, J):
-    """H = L L' (Lw lower), J = L^-T (upper); False when a pivot is not positive."""
+    """H = L L' (Lw lower) and J' = L^-1 into J (the transpose of J = L^-T is stored: its
+    columns are contiguous rows); False when a pivot is not positive."""
     n = H.shape[0]
     for j in range(n):
         s = H[j, j]
@@ -290,33 +291,36 @@ def _chol_J(H, Lw, J):
             for k in range(j):
                 t -= Lw[i, k] * Lw[j, k]
             Lw[i, j] = t / d
-    # J = L^-T: column c of L^-1 by forward substitution, stored as row c of J'
-    for c in range(n):
-        for r in range(n):
+    # Jt = J' = L^-1 (lower): row b of Jt is column b of J = L^-T; column c of L^-1 by forward
+    # substitution, kept in the scratch rows of Lw's upper part would alias: use Jt directly
+    for r in range(n):
+        for c in range(n):
             J[r, c] = 0.0
     for c in range(n):
         for r in range(c, n):                                # (L^-1)[r, c]
             s = 1.0 if r == c else 0.0
             for k in range(c, r):
-                s -= Lw[r, k] * J[c, k]
-            J[c, r] = s / Lw[r, r]
+                s -= Lw[r, k] * J[k, c]
+            J[r, c] = s / Lw[r, r]
     return True
 
 
 @njit(cache=True)
 def _gi_direction(J, Rm, q, nvec, d, z, r):
-    """d = J' n, z = J[:, q:] d[q:], r = R^-1 d[:q]; returns z.n = |d[q:]|^2 and |d|^2."""
+    """d = J' n, z = J[:, q:] d[q:], r = R^-1 d[:q] (``J`` holds J'); returns z.n = |d[q:]|^2
+    and |d|^2."""
     n = J.shape[0]
     for a in range(n):
         s = 0.0
         for b in range(n):
-            s += J[b, a] * nvec[b]
+            s += J[a, b] * nvec[b]
         d[a] = s
     for a in range(n):
-        s = 0.0
-        for b in range(q, n):
-            s += J[a, b] * d[b]
-        z[a] = s
+        z[a] = 0.0
+    for b in range(q, n):
+        db = d[b]
+        for a in range(n):
+            z[a] += J[b, a] * db
     for a in range(q - 1, -1, -1):
         s = d[a]
         for b in range(a + 1, q):
@@ -345,9 +349,9 @@ def _gi_add(J, Rm, q, d):
         d[j - 1] = h
         d[j] = 0.0
         for k in range(n):
-            x1, x2 = J[k, j - 1], J[k, j]
-            J[k, j - 1] = c * x1 + s * x2
-            J[k, j] = -s * x1 + c * x2
+            x1, x2 = J[j - 1, k], J[j, k]
+            J[j - 1, k] = c * x1 + s * x2
+            J[j, k] = -s * x1 + c * x2
     for a in range(q + 1):
         Rm[a, q] = d[a]
     return q + 1
@@ -373,9 +377,9 @@ def _gi_drop(J, Rm, q, k, act, u):
             Rm[j, col] = c * x1 + s * x2
             Rm[j + 1, col] = -s * x1 + c * x2
         for t in range(n):
-            x1, x2 = J[t, j], J[t, j + 1]
-            J[t, j] = c * x1 + s * x2
-            J[t, j + 1] = -s * x1 + c * x2
+            x1, x2 = J[j, t], J[j + 1, t]
+            J[j, t] = c * x1 + s * x2
+            J[j + 1, t] = -s * x1 + c * x2
     return q - 1
 
 
@@ -401,13 +405,14 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
     for a in range(n):                                       # x = -H^-1 g = -J J' g
         s = 0.0
         for b in range(n):
-            s += J[b, a] * g[b]
+            s += J[a, b] * g[b]
         d[a] = s
     for a in range(n):
-        s = 0.0
-        for b in range(n):
-            s += J[a, b] * d[b]
-        x[a] = -s
+        x[a] = 0.0
+    for b in range(n):
+        db = d[b]
+        for a in range(n):
+            x[a] -= J[b, a] * db
     q = 0
     for k in range(meq):                                     # (4.16e) first, never dropped
         s = -e[k]
@@ -946,6 +951,7 @@ class VelocityKernel:
                       self.sidx, self.iv, self.fv)
         self.res = np.zeros(8)
         self.warm = np.zeros((nrow, 2), np.int8)
+        self._src = None
         z = np.zeros
         self.work = (z((N + 1, n, n)), z((N + 1, n, m)), z((N + 1, l, n)), z((N + 1, nx, n)), z((N + 1, nx, m)),
                      z((N + 1, n)), z((N + 1, n, nv)), z((N + 1, nx)), z((N + 1, nx, nv)),
@@ -996,13 +1002,19 @@ class VelocityKernel:
     # ---- the step
     def shift(self):
         """The warm-start active set of the next step: stage i takes stage i+1's flags."""
-        o = 0
-        for kind, rows in self.blocks:
-            blk = self.warm[o:o + rows]
-            per = blk.reshape(self.N, -1, 2)
-            per[:-1] = per[1:].copy()
-            per[-1] = 0
-            o += rows
+        if self._src is None:
+            src, o = [], 0
+            for kind, rows in self.blocks:
+                per = rows // self.N
+                for r in range(rows):
+                    stage, j = (r // per, r % per) if kind == "inputs" else (r, 0)
+                    nxt = (stage + 1) * per + j if kind == "inputs" else r + 1
+                    src.append(o + nxt if stage + 1 < self.N else len(self.warm))
+                o += rows
+            self._src = np.array(src, np.int64)
+            self._pad = np.zeros((len(self.warm) + 1, 2), np.int8)
+        self._pad[:-1] = self.warm
+        self.warm[:] = self._pad[self._src]
 
     def reset(self):
         """Forget the warm-start active set."""

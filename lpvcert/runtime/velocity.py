@@ -196,7 +196,7 @@ class VelocityController:
             self.kernel._DU_warm = False
 
     def set_point(self, y_sp):
-        y = np.asarray(y_sp, float).reshape(-1)
+        y = np.ascontiguousarray(np.asarray(y_sp, float).reshape(-1))
         if y.shape != (self.model.l,) or not np.all(np.isfinite(y)):
             raise VelocityControllerError(f"the set point needs {self.model.l} finite numbers")
         self.y_sp = y
@@ -324,21 +324,25 @@ class VelocityController:
             xi = mdl.velocity_state(x, u_prev, x_prev=x_prev)
         xi = np.asarray(xi, float)
         # warm start (Step I of Theorem 4.1): shifted DU*, Du_{k+N} = 0; its states shifted
+        DU = np.zeros(N * mu)
+        Xs = np.empty((N + 1, mdl.nx))
+        Xs[0] = x
         if self._DU is not None:
-            DU = np.vstack([self._DU[1:], np.zeros((1, mu))]).ravel()
-            Xs = np.vstack([x, self._X[2:], self._X[-1:]])          # x_k, x_{k+1..k+N} (last repeated)
+            DU[:-mu] = self._DU[1:].ravel()
+            Xs[1:-1] = self._X[2:]                                   # x_k, x_{k+1..k+N} (last repeated)
+            Xs[-1] = self._X[-1]
         else:
-            DU = np.zeros(N * mu)
-            Xs = np.tile(x, (N + 1, 1))
-        Us = u_prev + np.cumsum(DU.reshape(N, mu), axis=0)
-        Us = np.vstack([Us, Us[-1:]])
+            Xs[1:] = x
         candidate = DU.copy()
-        Ylin0 = np.tile(xi[:mdl.l] if mdl.time == "continuous" else mdl.h(x), (N, 1))
+        Ylin0 = np.empty((N, mdl.l))
+        Ylin0[:] = xi[:mdl.l] if mdl.time == "continuous" else mdl.h(x)
         if self.kernel is not None:
             r = self._step_compiled(xi, x, u_prev, DU, Xs, Ylin0, t0)
             if r is not None:
                 return r
             self.kernel_fallbacks += 1          # the compiled QP did not finish: numpy/DAQP
+        Us = u_prev + np.cumsum(DU.reshape(N, mu), axis=0)
+        Us = np.vstack([Us, Us[-1:]])
         flag, status, delta, it = "", "optimal", np.inf, 0
         build = solve = 0.0
         q = None
@@ -399,13 +403,11 @@ class VelocityController:
         """
         k = self.kernel
         if k._DU_warm:
-            k.shift()
-        DUw = np.array(DU, float)
-        Xw = np.ascontiguousarray(Xs, float).copy()
+            k.shift()                      # the previous step's active set, one stage on
+        DUw = DU.copy()
         try:
             st, res, XI, X, Y = k.step(np.ascontiguousarray(xi, float), np.ascontiguousarray(x, float),
-                                       np.ascontiguousarray(u_prev, float), np.ascontiguousarray(self.y_sp, float),
-                                       DUw, Xw, np.ascontiguousarray(Ylin0, float))
+                                       np.ascontiguousarray(u_prev, float), self.y_sp, DUw, Xs.copy(), Ylin0)
         except Exception:           # never an exception online: the numpy path takes the step
             st = -1
         if st != 0:
@@ -486,15 +488,36 @@ def simulate_velocity(ctrl, x0, steps, u0=None, setpoints=None, observer=None, n
     X = np.array(X)
     return {"t": (np.arange(steps) * mdl.Ts).tolist(), "Ts": mdl.Ts, "x": X, "u": np.array(U),
             "y": mdl.h(X), "y_meas": np.array(Yp), "y_sp": np.array(Ysp), "x_sub": np.array(Xsub),
+            "reference": {"r": [list(map(float, v)) for v in Ysp]},
             "monitors": mon, "flags": flags, "step_time_s": wall, "step_cpu_s": cpu,
-            "horizon": ctrl.N, "iterations": ctrl.L, "certified": ctrl.certified}
+            "horizon": ctrl.N, "iterations": ctrl.L, "certified": ctrl.certified, "kernel": ctrl.backend}
 
 
 def run_file(run, ctrl, steps_meta=None):
-    """The run file (lpvcert.run/1 layout) of a :func:`simulate_velocity` run, with its summary:
+    """The run file (lpvcert.run/1, docs/run-file.md) of a :func:`simulate_velocity` run.
+
+    The certificate is referenced as in the other run files: ``certificate`` its sha256 (null
+    uncertified), ``verdict`` today's verdict, and the section ``velocity`` its path, method,
+    verdict and when it was checked; ``reference.r`` the set point per step; ``x_sub`` the
+    plant's RK4 sub-steps (the report evaluates the constraints on them).  The summary counts
     fallbacks, cost-decrease violations (J_k > J_{k-1} at an unchanged set point, relative
     1e-9), terminal-velocity violations (|delta x_N| > 1e-6), rho outside P, inputs within
-    bounds, constraint violations of the predictions, the tracking error at the end."""
+    bounds, constraint violations of the predictions, the tracking error at the end.
+
+    Parameters
+    ----------
+    run : dict
+        The result of :func:`simulate_velocity`.
+    ctrl : VelocityController
+        The controller that ran it.
+    steps_meta : None
+        Unused (kept for callers).
+
+    Returns
+    -------
+    dict
+        The run file's content (numpy arrays where the writer converts them).
+    """
     mdl = ctrl.model
     x, u = np.asarray(run["x"]), np.asarray(run["u"])
     mon = run["monitors"]
@@ -520,15 +543,20 @@ def run_file(run, ctrl, steps_meta=None):
                "final_tracking_error": err, "closed_loop_cost": closed_loop_cost(run, ctrl) if K else 0.0,
                "median_step_cpu_s": float(np.median(run["step_cpu_s"])) if K else None,
                "cost_decrease_count": len(dec)}
-    info = None
-    if ctrl.certificate is not None:
-        c = ctrl.certificate
-        info = {"path": c.certificate.path, "sha256": c.sha256, "method": c.method, "status": c.status,
-                "checked": c.checked}
-    return {"schema": "lpvcert.run/1", "kind": "velocity", "model": mdl.name, "certified": ctrl.certified,
-            "certificate": info, "status": ctrl.status, "states": list(mdl.states), "inputs": list(mdl.inputs),
+    c = ctrl.certificate
+    section = {"certificate": None if c is None else c.certificate.path,
+               "method": None if c is None else c.method, "verdict": None if c is None else c.status,
+               "checked": None if c is None else c.checked, "constraints": [k.name for k in ctrl.constraints],
+               "kernel_fallbacks": int(ctrl.kernel_fallbacks)}
+    ysp = np.asarray(run["y_sp"])
+    return {"schema": "lpvcert.run/1", "kind": "velocity", "model": {"name": mdl.name, "sha256": mdl.sha256},
+            "certified": ctrl.certified, "certificate": None if c is None else c.sha256,
+            "verdict": None if c is None else c.status, "status": ctrl.status["message"],
+            "velocity": section, "kernel": ctrl.backend, "plant": "nonlinear", "terminal_constraint": True,
+            "states": list(mdl.states), "inputs": list(mdl.inputs),
             "outputs": list(mdl.outputs), "horizon": ctrl.N, "iterations": ctrl.L, "Ts": mdl.Ts,
-            "t": run["t"], "x": x, "u": u, "y": y, "y_sp": np.asarray(run["y_sp"]),
+            "t": run["t"], "x": x, "u": u, "y": y, "y_sp": ysp, "reference": {"r": ysp},
+            "x_sub": np.asarray(run["x_sub"]) if run.get("x_sub") is not None else None,
             "monitors": {k: list(v) for k, v in mon.items()}, "flags": run["flags"],
             "step_time_s": run["step_time_s"], "step_cpu_s": run["step_cpu_s"], "summary": summary}
 

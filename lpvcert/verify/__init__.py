@@ -29,7 +29,13 @@ CERTIFIED = (PROVEN, SAMPLED)      # the statuses of a VerifiedCertificate
 class VerifiedCertificate:
     """A :class:`lpvcert.certificate.Certificate` together with today's verdict: ``status``
     ("proven" | "sampled"), ``report`` (margins, where they bind, the proof), ``checked``
-    (UTC time of the check).  Made only by :func:`check`; immutable."""
+    (UTC time of the check).  Made only by :func:`check`; immutable.
+
+    Parameters
+    ----------
+    *_, **__
+        Refused: a VerifiedCertificate is made only by :func:`check`.
+    """
 
     __slots__ = ("certificate", "status", "report", "checked", "checks")
 
@@ -69,7 +75,21 @@ class VerifiedCertificate:
 class Verdict:
     """The outcome of :func:`check`: ``status`` (proven | sampled | failed), ``report``,
     ``failed`` (names of the failed checks), ``certificate`` and ``verified`` (the
-    :class:`VerifiedCertificate`, or None when it failed)."""
+    :class:`VerifiedCertificate`, or None when it failed).
+
+    Parameters
+    ----------
+    status : str
+        ``PROVEN``, ``SAMPLED`` or ``FAILED``.
+    report : dict
+        The verification report (grid margins, where they bind, the proof).
+    failed : list of str
+        The names of the failed checks.
+    certificate : lpvcert.certificate.Certificate
+        The certificate that was checked.
+    verified : VerifiedCertificate or None
+        None when the status is ``FAILED``.
+    """
 
     __slots__ = ("status", "report", "failed", "certificate", "verified")
 
@@ -115,7 +135,46 @@ def check(cert, grid_check, grid_options=None, prover=None, prover_options=None,
     condition on a dense grid; ``prover(cert_dict, model, progress=..., **prover_options,
     **proof_budget) -> proof report`` (or None when the method has no proof) proves them on the
     whole box.  ``prove=False`` runs the grid check only (the status can then be "sampled" at
-    best).  Returns a :class:`Verdict`."""
+    best).  Returns a :class:`Verdict`.
+
+    Parameters
+    ----------
+    cert : lpvcert.certificate.Certificate
+        The certificate, read and validated.
+    grid_check : callable
+        The method's grid checker (from the registry).
+    grid_options : dict, optional
+        Options of ``grid_check``.
+    prover : callable, optional
+        The method's prover; None when the method has no proof.
+    prover_options : dict, optional
+        Options of ``prover``.
+    grid : int, optional
+        Verification points per parameter axis (default: 3x denser than the synthesis grid).
+    prove : bool, optional
+        Prove the conditions over the box (default) or run the grid check only.
+    proof_budget : dict, optional
+        ``max_cells`` and ``time_budget_s`` of the proof.
+    progress : callable, optional
+        Called with progress lines.
+
+    Returns
+    -------
+    Verdict
+        Computed now; ``verified`` is a :class:`VerifiedCertificate` unless the status is "failed".
+
+    Examples
+    --------
+    The grid check of a Corollary 3.1 certificate (the registry's Method.verify supplies the
+    checker, the prover and their options):
+
+    >>> from lpvcert.certificate import Certificate
+    >>> from lpvcert.verify import check
+    >>> from lpvcert.verify.terminal_ss import verify as grid_check
+    >>> cert = Certificate.read("certificates/example_3_2.corollary-3.1.json")
+    >>> check(cert, grid_check, prove=False).status
+    'sampled'
+    """
     from ..certificate import Certificate
     if not isinstance(cert, Certificate):
         raise TypeError("lpvcert.verify.check takes a Certificate (lpvcert.certificate.Certificate.read)")

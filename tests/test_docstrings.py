@@ -1,0 +1,193 @@
+"""numpydoc docstrings on lpvcert's public API, read with ast (no module is imported).
+
+Public, in a covered module (a module file without a leading underscore, or a package
+``__init__``):
+
+* a top-level function or class whose name has no leading underscore and that is defined in a
+  package ``__init__`` or a top-level module (lpvcert/pipeline.py, lpvcert/campaign.py), or is
+  used by another lpvcert module (imported by name, read as ``module.name``, or named as
+  ``"lpvcert.module:name"`` in the method registry), or is a class (its instances are handed out);
+* every method and property of such a class whose name has no leading underscore.
+
+Each must have a summary line; a function or method with parameters (besides self/cls), and a
+class whose constructor or dataclass fields take some, must have a ``Parameters`` section
+(numpydoc: a title line, then a line of dashes).  Properties need a summary only.
+"""
+from __future__ import annotations
+
+import ast
+import functools
+import re
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+PKG = ROOT / "lpvcert"
+
+COVERED = ["certificate", "methods", "pipeline.py", "report/examples.py"]
+
+# Pending: other sessions are writing numpydoc for these folders while they edit them; the lead
+# moves each entry to COVERED when its docstrings are complete (the test below then checks it).
+PENDING = ["runtime", "synthesis", "cli", "report/doc.py", "report/figures.py", "report/html.py",
+           "report/ingredients.py", "report/margins.py", "report/mathfmt.py", "report/pdf.py",
+           "report/runs.py", "report/velocity.py",
+           # issue 15 item 1, being completed (same session as this test): move to COVERED when done
+           "model", "params", "verify", "campaign.py", "report/__init__.py", "report/content.py",
+           "report/campaign.py"]
+
+SECTION = re.compile(r"^\s*{}\s*\n\s*-{{3,}}\s*$")
+
+
+def _module_name(path):
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _files(entries):
+    out = []
+    for entry in entries:
+        p = PKG / entry
+        if p.is_dir():
+            out += [f for f in sorted(p.glob("*.py")) if f.name == "__init__.py" or not f.name.startswith("_")]
+        else:
+            out.append(p)
+    return out
+
+
+REGISTRY_NAME = re.compile(r"^(lpvcert(?:\.\w+)+):(\w+)$")
+
+
+@functools.lru_cache(maxsize=1)
+def _uses():
+    """{(module, name)} of the names other lpvcert modules import from a module, read from it as
+    an attribute or name in a "module:function" string, with the modules that do."""
+    uses = {}
+    for path in PKG.rglob("*.py"):
+        me = _module_name(path)
+        pkg = me.split(".") if path.name == "__init__.py" else me.split(".")[:-1]
+        tree = ast.parse(path.read_text())
+        aliases = {}
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ImportFrom):
+                base = pkg[:len(pkg) - node.level + 1] if node.level else []
+                mod = ".".join(base + ([node.module] if node.module else []))
+                for a in node.names:
+                    uses.setdefault((mod, a.name), set()).add(me)
+                    aliases[a.asname or a.name] = f"{mod}.{a.name}"
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    aliases[a.asname or a.name.split(".")[0]] = a.asname and a.name or a.name.split(".")[0]
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Constant) and isinstance(node.value, str) and REGISTRY_NAME.match(node.value):
+                uses.setdefault(REGISTRY_NAME.match(node.value).groups(), set()).add(me)
+            if isinstance(node, ast.Attribute):
+                parts, v = [node.attr], node.value
+                while isinstance(v, ast.Attribute):
+                    parts.append(v.attr)
+                    v = v.value
+                if isinstance(v, ast.Name) and v.id in aliases:
+                    full = aliases[v.id].split(".") + parts[::-1]
+                    uses.setdefault((".".join(full[:-1]), full[-1]), set()).add(me)
+    return uses
+
+
+def _params(fn):
+    a = fn.args
+    names = [x.arg for x in a.posonlyargs + a.args + a.kwonlyargs]
+    names += [x.arg for x in (a.vararg, a.kwarg) if x]
+    return [n for n in names if n not in ("self", "cls")]
+
+
+def _has(doc, title):
+    return re.search(SECTION.pattern.format(title), doc, flags=re.M) is not None
+
+
+def _is_property(fn):
+    return any(isinstance(d, ast.Name) and d.id in ("property", "cached_property") or
+               isinstance(d, ast.Attribute) and d.attr in ("setter", "cached_property") for d in fn.decorator_list)
+
+
+def _class_takes_parameters(cls):
+    init = next((s for s in cls.body if isinstance(s, ast.FunctionDef) and s.name == "__init__"), None)
+    if init is not None:
+        return bool(_params(init)), ast.get_docstring(init) or ""
+    dataclass = any("dataclass" in ast.unparse(d) for d in cls.decorator_list)
+    fields = [s for s in cls.body if isinstance(s, ast.AnnAssign) and "ClassVar" not in ast.unparse(s.annotation)]
+    return dataclass and bool(fields), ""
+
+
+def public_api(entries, uses=None):
+    """(where, qualified name, node) of the public functions, classes, methods and properties of
+    the modules under ``entries`` (paths relative to lpvcert/)."""
+    uses = _uses() if uses is None else uses
+    out = []
+    for path in _files(entries):
+        mod = _module_name(path)
+        pkg = mod if path.name == "__init__.py" else mod.rsplit(".", 1)[0]
+        top = path.name == "__init__.py" or path.parent == PKG
+        for node in ast.parse(path.read_text()).body:
+            if not isinstance(node, (ast.FunctionDef, ast.ClassDef)) or node.name.startswith("_"):
+                continue
+            users = (uses.get((mod, node.name), set()) | uses.get((pkg, node.name), set())) - {mod}
+            if not (top or users or isinstance(node, ast.ClassDef)):
+                continue
+            where = f"{path.relative_to(ROOT)}:{node.lineno}"
+            out.append((where, f"{mod}.{node.name}", node))
+            if isinstance(node, ast.ClassDef):
+                out += [(f"{path.relative_to(ROOT)}:{s.lineno}", f"{mod}.{node.name}.{s.name}", s)
+                        for s in node.body if isinstance(s, ast.FunctionDef) and not s.name.startswith("_")]
+    return out
+
+
+def problems(api):
+    """One line per public object whose docstring lacks a summary or a needed Parameters section."""
+    out = []
+    for where, qual, node in api:
+        doc = ast.get_docstring(node) or ""
+        if not doc.strip() or not doc.strip().splitlines()[0].strip():
+            out.append(f"{where} {qual}: no summary line")
+            continue
+        if isinstance(node, ast.FunctionDef) and not _is_property(node) and _params(node) and not _has(doc, "Parameters"):
+            out.append(f"{where} {qual}: parameters {_params(node)} but no Parameters section")
+        if isinstance(node, ast.ClassDef):
+            takes, init_doc = _class_takes_parameters(node)
+            if takes and not (_has(doc, "Parameters") or _has(init_doc, "Parameters")):
+                out.append(f"{where} {qual}: its constructor takes parameters but there is no Parameters section")
+    return out
+
+
+def test_covered_and_pending_are_disjoint_and_exist():
+    assert not set(COVERED) & set(PENDING)
+    for entry in COVERED + PENDING:
+        assert (PKG / entry).exists(), entry
+
+
+def test_the_walk_finds_the_public_api():
+    names = {q for _, q, _ in public_api(COVERED + PENDING[-7:])}
+    for must in ("lpvcert.model.load_model", "lpvcert.model.statespace.StateSpaceModel.AB",
+                 "lpvcert.certificate.schema.Certificate.read", "lpvcert.verify.check", "lpvcert.pipeline.certify",
+                 "lpvcert.methods.Method", "lpvcert.verify.proof.prove", "lpvcert.campaign.run"):
+        assert must in names, must
+    assert len(names) > 80
+
+
+def test_the_check_catches_a_missing_section(tmp_path):
+    bad = ast.parse('def f(x):\n    """Summary only."""\n\n'
+                    'class C:\n    """A class."""\n\n    def __init__(self, a):\n        pass\n\n'
+                    '    def m(self):\n        """A method without parameters."""\n\n'
+                    '    @property\n    def p(self):\n        """A property."""\n\n'
+                    'def g():\n    pass\n')
+    api = [("x.py", n.name, n) for n in bad.body]
+    api += [("x.py", f"C.{s.name}", s) for s in bad.body[1].body if isinstance(s, ast.FunctionDef)]
+    found = problems(api)
+    assert any(line.startswith("x.py f:") for line in found)
+    assert any(line.startswith("x.py C:") for line in found)
+    assert any(line.startswith("x.py g:") for line in found)
+    assert not any("C.m" in line or "C.p" in line for line in found)
+
+
+@pytest.mark.parametrize("entry", COVERED)
+def test_public_api_has_numpydoc(entry):
+    found = problems(public_api([entry]))
+    assert not found, f"{len(found)} docstrings to complete:\n" + "\n".join(found)
