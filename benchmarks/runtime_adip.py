@@ -13,12 +13,21 @@ full ADIP equations of motion, same x0, same K):
   (b) x0 = [0.7, 0, 0, 0], the certified exact terminal ellipsoid (certificate loaded with
       load_verified(..., prove=False)), 2 iterations: lpvcert numba, lpvcert numpy, IPOPT with
       the same ellipsoid.  With N = 40 the ellipsoid is active on the first steps only; the
-      notes give the median over those steps.
+      notes give the median over those steps;
+  (c) examples/adip_full.toml: the ADIP's full equations of motion as an exact qLPV model with
+      4 states and 4 scheduling parameters (rho = x), x0 = [1.0, 0, 0, 0] (a large swing of
+      the arm), no input bounds, terminal weight the Riccati solution at rho = 0, the qLMPC
+      iterated to convergence (max |X^l - X^(l-1)| <= 1e-6, at most 50 iterations; the plain
+      reference likewise), GN-SQP to convergence (at most 50 QPs): lpvcert numba, lpvcert
+      numpy, plain numpy qLMPC, IPOPT, GN-SQP; the notes give the mean iterations per step
+      and the time per iteration.
 
 Columns: median and p95 thread CPU time of the controller call per step (the first step, with
 its setup, left out), IPOPT's median over the row's (x IPOPT), the closed-loop cost
 sum_k x_k' Q x_k + u_k' R u_k and its gap to IPOPT's, and for lpvcert the medians of the
-per-step time_build_s and time_qp_s + time_terminal_s.  Every lpvcert controller runs the full
+per-step time_build_s, time_qp_s + time_terminal_s and time_monitors_s (the compiled kernel
+times its phases by the monotonic clock, scaled to the step's thread CPU time: see
+docs/run-file.md).  Every lpvcert controller runs the full
 monitors (no lean mode).  The load average (/proc/loadavg) at the start and the end is printed
 with the numbers: on a shared machine the absolute times are inflated, the ratios in one run
 are the comparable figures.
@@ -270,12 +279,13 @@ class GaussNewtonSQP:
         self.w = None
         self.lam_a = None
         self.nw = nw
+        self.iterations = []
 
     def __call__(self, x):
         n, m, N = self.n, self.m, self.N
         w = np.concatenate([np.tile(x, N + 1), np.zeros(m * N)]) if self.w is None else self.w.copy()
         w[:n] = x
-        for _ in range(self.iters):
+        for it in range(self.iters):
             H, grad, g, Jg = self.lin(w, x)
             kw = {} if self.lam_a is None else {"lam_a0": self.lam_a}
             sol = self.qp(h=H, g=grad, a=Jg, lba=-g, uba=-g, lbx=self.lbw - w, ubx=self.ubw - w, **kw)
@@ -284,6 +294,7 @@ class GaussNewtonSQP:
             w = w + dw
             if np.max(np.abs(dw)) <= self.tol:
                 break
+        self.iterations.append(it + 1)
         Xs = w[:n * (N + 1)].reshape(N + 1, n)
         Us = w[n * (N + 1):].reshape(N, m)
         self.w = np.concatenate([np.vstack([Xs[1:], Xs[-1:]]).ravel(), np.vstack([Us[1:], Us[-1:]]).ravel()])
@@ -295,15 +306,17 @@ class PlainQLMPC:
     step on the scheduling of the shifted previous solution (Figure 3.1a with 1 iteration),
     Gamma row by row in a Python loop, H = 2 (Gamma' Qhat Gamma + Rhat), no monitors."""
 
-    def __init__(self, model, N, P, iterations=1):
+    def __init__(self, model, N, P, iterations=1, tol=None):
         import daqp
 
         from lpvcert.runtime.kernel import ModelKernel
         self.daqp, self.k, self.N, self.L = daqp, ModelKernel(model), N, iterations
         self.n, self.m = model.n, model.m
         self.Q, self.R, self.P = np.asarray(model.Q, float), np.asarray(model.R, float), np.asarray(P, float)
-        ib = np.asarray(model.input_bounds, float)
+        ib = np.clip(np.asarray(model.input_bounds, float), -1e30, 1e30)     # daqp: finite bounds
         self.lb, self.ub = np.tile(ib[:, 0], N), np.tile(ib[:, 1], N)
+        self.tol = tol
+        self.iterations = []
         self.Qh = np.kron(np.eye(N), self.Q)
         self.Qh[-self.n:, -self.n:] = self.P
         self.Rh = np.kron(np.eye(N), self.R)
@@ -314,7 +327,7 @@ class PlainQLMPC:
         N, n, m = self.N, self.n, self.m
         X = np.tile(x, (N, 1)) if self.X is None else self.X
         U = self.U
-        for _ in range(self.L):
+        for it in range(self.L):
             rho = self.k.schedule(np.vstack([x, X[:-1]]), U)
             A, B = self.k.AB(rho)
             G = np.zeros((N * n, N * m))
@@ -331,7 +344,12 @@ class PlainQLMPC:
             Uv, _, flag, _ = self.daqp.solve(H, g, np.zeros((0, N * m)), self.ub.copy(), self.lb.copy(),
                                              np.zeros(N * m, np.int32))
             U = np.asarray(Uv).reshape(N, m)
-            X = (free.ravel() + G @ Uv).reshape(N, n)
+            Xn = (free.ravel() + G @ Uv).reshape(N, n)
+            delta = float(np.abs(Xn - X).max())
+            X = Xn
+            if self.tol is not None and delta <= self.tol:
+                break
+        self.iterations.append(it + 1)
         self.U = np.vstack([U[1:], U[-1:]])
         self.X = np.vstack([X[1:], X[-1:]])
         return U[0]
@@ -349,6 +367,7 @@ def main(argv=None):
     ap.add_argument("--horizon", type=int, default=40)
     ap.add_argument("--plant", choices=["compiled", "python"], default="compiled")
     ap.add_argument("--no-nmpc", action="store_true", help="qLMPC rows only")
+    ap.add_argument("--no-full", action="store_true", help="skip scenario (c)")
     ap.add_argument("--json", default=None)
     args = ap.parse_args(argv)
     from lpvcert.runtime import load_verified
@@ -391,32 +410,20 @@ def main(argv=None):
             act = np.array([r.terminal_active for r in log])
             entries.append((f"lpvcert {be}", X, U, cpu, act, sum(bool(r.flag) for r in log),
                             float(np.median([r.time_build_s for r in log[1:]])),
-                            float(np.median([r.time_qp_s + r.time_terminal_s for r in log[1:]]))))
+                            float(np.median([r.time_qp_s + r.time_terminal_s for r in log[1:]])),
+                            float(np.median([r.time_monitors_s for r in log[1:]])), None))
         if not tc:
             X, U, cpu = _run(PlainQLMPC(model, N, P), plant, x0, K)
-            entries.append(("plain numpy qLMPC + daqp", X, U, cpu, None, 0, None, None))
+            entries.append(("plain numpy qLMPC + daqp", X, U, cpu, None, 0, None, None, None, None))
         if have_casadi:
             X, U, cpu = _run(IpoptMPC(f, model, N, P, W if tc else None), plant, x0, K)
-            entries.append(("CasADi IPOPT NMPC (MS, warm)", X, U, cpu, None, 0, None, None))
+            entries.append(("CasADi IPOPT NMPC (MS, warm)", X, U, cpu, None, 0, None, None, None, None))
             if not tc:
                 X, U, cpu = _run(GaussNewtonSQP(f, model, N, P), plant, x0, K)
-                entries.append(("CasADi GN-SQP qrqp (MS, <= 3 it.)", X, U, cpu, None, 0, None, None))
-        ip = next((e for e in entries if e[0].startswith("CasADi IPOPT")), None)
-        ip_med = float(np.median(ip[3][1:])) if ip else None
-        ip_cost = cl_cost(ip[1], ip[2], model.Q, model.R) if ip else None
-        for name, X, U, cpu, act, flags, tb, tq in entries:
-            t = cpu[1:] * 1e6
-            cost = cl_cost(X, U, model.Q, model.R)
-            row = {"scenario": key, "title": title, "controller": name, "median_us": float(np.median(t)),
-                   "p95_us": float(np.percentile(t, 95)), "cost": cost, "fallbacks": flags,
-                   "ratio_ipopt": (ip_med * 1e6 / float(np.median(t))) if ip else None,
-                   "gap_ipopt_pct": (100.0 * (cost / ip_cost - 1.0)) if ip else None,
-                   "build_us": None if tb is None else tb * 1e6, "qp_us": None if tq is None else tq * 1e6}
-            if act is not None and act[1:].any():
-                ta = cpu[1:][act[1:]] * 1e6
-                row["active_steps"] = int(act.sum())
-                row["active_median_us"] = float(np.median(ta))
-            rows.append(row)
+                entries.append(("CasADi GN-SQP qrqp (MS, <= 3 it.)", X, U, cpu, None, 0, None, None, None, None))
+        rows += _rows(key, title, entries, model)
+    if not args.no_full:
+        rows += scenario_c(args, K, N, have_casadi)
     up1 = open("/proc/loadavg").read().split()[:3] if os.path.exists("/proc/loadavg") else os.getloadavg()
     _table(rows, K, N, plant_kind, up0, up1)
     if args.json:
@@ -426,12 +433,84 @@ def main(argv=None):
     return rows
 
 
+def _rows(key, title, entries, model):
+    """The table rows of one scenario (ratios and cost gaps against its IPOPT row)."""
+    rows = []
+    ip = next((e for e in entries if e[0].startswith("CasADi IPOPT")), None)
+    ip_med = float(np.median(ip[3][1:])) if ip else None
+    ip_cost = cl_cost(ip[1], ip[2], model.Q, model.R) if ip else None
+    for name, X, U, cpu, act, flags, tb, tq, tm, its in entries:
+        t = cpu[1:] * 1e6
+        cost = cl_cost(X, U, model.Q, model.R)
+        row = {"scenario": key, "title": title, "controller": name, "median_us": float(np.median(t)),
+               "p95_us": float(np.percentile(t, 95)), "cost": cost, "fallbacks": flags,
+               "ratio_ipopt": (ip_med * 1e6 / float(np.median(t))) if ip else None,
+               "gap_ipopt_pct": (100.0 * (cost / ip_cost - 1.0)) if ip else None,
+               "build_us": None if tb is None else tb * 1e6, "qp_us": None if tq is None else tq * 1e6,
+               "monitors_us": None if tm is None else tm * 1e6}
+        if act is not None and act[1:].any():
+            ta = cpu[1:][act[1:]] * 1e6
+            row["active_steps"] = int(act.sum())
+            row["active_median_us"] = float(np.median(ta))
+        if its is not None and len(its) > 1:
+            its = np.asarray(its[1:], float)
+            row["mean_iterations"] = float(its.mean())
+            row["us_per_iteration"] = float(np.median(t / its))
+        rows.append(row)
+    return rows
+
+
+def scenario_c(args, K, N, have_casadi):
+    """(c): the 4-state, 4-parameter exact qLPV ADIP, large swing, unconstrained, iterated to
+    convergence (see the module docstring)."""
+    from scipy.linalg import solve_discrete_are
+
+    from lpvcert.model import load_model
+
+    model = load_model(os.path.join(HERE, "..", "examples", "adip_full.toml"))
+    plant, _ = make_plant(model, args.plant)
+    A0, B0 = model.AB(np.zeros(model.n_rho))
+    P = solve_discrete_are(A0, B0, model.Q, model.R)
+    P = 0.5 * (P + P.T)
+    x0 = np.array([1.0, 0.0, 0.0, 0.0])
+    L, tol = 50, 1e-6
+    entries = []
+    for be in (["numba"] if numba_available() else []) + ["numpy"]:
+        ctrl = Controller.uncertified(model, N, P=P, iterations=L, tol=tol, backend=be)
+        ctrl.step(x0)
+        ctrl.reset()
+        log = []
+
+        def step(x, ctrl=ctrl, log=log):
+            r = ctrl.step(x)
+            log.append(r)
+            return r.u
+
+        X, U, cpu = _run(step, plant, x0, K)
+        entries.append((f"lpvcert {be}", X, U, cpu, None, sum(bool(r.flag) for r in log),
+                        float(np.median([r.time_build_s for r in log[1:]])),
+                        float(np.median([r.time_qp_s + r.time_terminal_s for r in log[1:]])),
+                        float(np.median([r.time_monitors_s for r in log[1:]])), [r.iterations for r in log]))
+    plain = PlainQLMPC(model, N, P, iterations=L, tol=tol)
+    X, U, cpu = _run(plain, plant, x0, K)
+    entries.append(("plain numpy qLMPC + daqp", X, U, cpu, None, 0, None, None, None, plain.iterations))
+    if have_casadi:
+        f = casadi_dynamics(model)
+        X, U, cpu = _run(IpoptMPC(f, model, N, P), plant, x0, K)
+        entries.append(("CasADi IPOPT NMPC (MS, warm)", X, U, cpu, None, 0, None, None, None, None))
+        gn = GaussNewtonSQP(f, model, N, P, iters=L, tol=tol)
+        X, U, cpu = _run(gn, plant, x0, K)
+        entries.append(("CasADi GN-SQP qrqp (MS, to conv.)", X, U, cpu, None, 0, None, None, None, gn.iterations))
+    return _rows("c", "ADIP full eq. (4 states, 4 params), x0 = [1, 0, 0, 0], unconstr., to conv.",
+                 entries, model)
+
+
 def _table(rows, K, N, plant_kind, up0, up1):
     print(f"ADIP qLMPC, N = {N}, {K} steps; per-step thread CPU time of the controller call (first step left out); "
           f"plant {plant_kind}; load average {' '.join(map(str, up0))} -> {' '.join(map(str, up1))} "
           f"on {os.cpu_count()} CPUs")
     hdr = (f"{'':3s}{'controller':36s}{'median us':>10s}{'p95 us':>9s}{'x IPOPT':>9s}{'cl. cost':>12s}"
-           f"{'gap %':>9s}{'build us':>9s}{'qp us':>8s}  notes")
+           f"{'gap %':>9s}{'build us':>9s}{'qp us':>8s}{'mon us':>8s}  notes")
     print(hdr)
     print("-" * len(hdr))
     last = None
@@ -443,13 +522,16 @@ def _table(rows, K, N, plant_kind, up0, up1):
         gap = f"{r['gap_ipopt_pct']:+.3f}" if r["gap_ipopt_pct"] is not None else "-"
         tb = f"{r['build_us']:.0f}" if r.get("build_us") is not None else "-"
         tq = f"{r['qp_us']:.0f}" if r.get("qp_us") is not None else "-"
+        tm = f"{r['monitors_us']:.1f}" if r.get("monitors_us") is not None else "-"
         notes = []
+        if "mean_iterations" in r:
+            notes.append(f"{r['mean_iterations']:.2f} it./step, {r['us_per_iteration']:.0f} us/it.")
         if "active_steps" in r:
             notes.append(f"ellipsoid active on {r['active_steps']} steps, median {r['active_median_us']:.0f} us there")
         if r["fallbacks"]:
             notes.append(f"{r['fallbacks']} fallbacks")
         print(f"{'':3s}{r['controller']:36s}{r['median_us']:10.0f}{r['p95_us']:9.0f}{ratio:>9s}{r['cost']:12.6g}"
-              f"{gap:>9s}{tb:>9s}{tq:>8s}  {'; '.join(notes)}")
+              f"{gap:>9s}{tb:>9s}{tq:>8s}{tm:>8s}  {'; '.join(notes)}")
 
 
 if __name__ == "__main__":

@@ -237,6 +237,7 @@ if numba is not None:
         sc[13] = 0.0                    # SC_SOLVE
         sc[17] = 0.0                    # SC_TERM
         sc[18] = 0.0                    # SC_MU
+        sc[20] = 0.0                    # SC_MON
         iv[19] = 0                      # IV_TERM_ITERS
         if iv[2]:                       # IV_HAVE_PREV
             mm = 0.0
@@ -646,11 +647,512 @@ if numba is not None:
             u[i] = ub_[i]
         return True, hi, its
 
+    # ------------------------------------------------------------------ the exact terminal ellipsoid
+    # min 1/2 u'Hu + g'u  s.t.  lb <= u <= ub,  ||ct + Gt u||^2 <= r2     (Gt = L'G_N, ct = L'c,
+    # W = L L': the terminal set x_N' W x_N <= 1 of (3.10) with x_N = free_N + G_N u, (3.5)).
+    # On a working set (u_A at their bounds, F free) the Lagrangian's minimizer at the
+    # multiplier mu is, by the Woodbury identity with the Cholesky factor of H_FF alone (never
+    # of the ill-conditioned H + 2 mu G'WG):
+    #     u_F(mu) = y0 - 2 mu Yt' e(mu),   e(mu) = (I + 2 mu T)^-1 e0,   t(mu) = ||e(mu)||^2,
+    # y0 = -H_FF^-1 (g_F + H_FA u_A), Yt' = H_FF^-1 Gt_F', T = Gt_F H_FF^-1 Gt_F' (n x n), e0 =
+    # ct + Gt_A u_A + Gt_F y0.  So on one working set the multiplier is the root of a scalar
+    # secular equation in n x n algebra; the working set itself comes from box-QP iterations at
+    # a fixed mu (the same formulas), the multiplier bracketed by the true t of those solves.
+
+    @njit(cache=True)
+    def _chol_small(A, n):
+        """In-place lower Cholesky factor of the n x n block of A; False if not PD."""
+        for j in range(n):
+            s = A[j, j]
+            for k in range(j):
+                s -= A[j, k] * A[j, k]
+            if not (s > 0.0):
+                return False
+            d = np.sqrt(s)
+            A[j, j] = d
+            for i in range(j + 1, n):
+                s = A[i, j]
+                for k in range(j):
+                    s -= A[i, k] * A[j, k]
+                A[i, j] = s / d
+        return True
+
+    @njit(cache=True)
+    def _eig_sym(T, V, lam):
+        """T = V diag(lam) V' by cyclic Jacobi rotations (T: a small symmetric n x n matrix,
+        overwritten); the eigenvalues lam clamped at 0 (T is PSD, rounding may not be)."""
+        n = T.shape[0]
+        for i in range(n):
+            for j in range(n):
+                V[i, j] = 1.0 if i == j else 0.0
+        for sweep in range(50):
+            off = 0.0
+            dia = 0.0
+            for i in range(n):
+                dia += T[i, i] * T[i, i]
+                for j in range(i + 1, n):
+                    off += T[i, j] * T[i, j]
+            if off <= 1e-32 * dia or off == 0.0:
+                break
+            for p in range(n):
+                for q in range(p + 1, n):
+                    apq = T[p, q]
+                    if apq == 0.0:
+                        continue
+                    theta = (T[q, q] - T[p, p]) / (2.0 * apq)
+                    tt = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                    cc = 1.0 / np.sqrt(tt * tt + 1.0)
+                    ss = tt * cc
+                    for k in range(n):                   # T <- J' T J, V <- V J
+                        akp = T[k, p]
+                        akq = T[k, q]
+                        T[k, p] = cc * akp - ss * akq
+                        T[k, q] = ss * akp + cc * akq
+                    for k in range(n):
+                        apk = T[p, k]
+                        aqk = T[q, k]
+                        T[p, k] = cc * apk - ss * aqk
+                        T[q, k] = ss * apk + cc * aqk
+                    for k in range(n):
+                        vkp = V[k, p]
+                        vkq = V[k, q]
+                        V[k, p] = cc * vkp - ss * vkq
+                        V[k, q] = ss * vkp + cc * vkq
+        for i in range(n):
+            lam[i] = max(T[i, i], 0.0)
+
+    @njit(cache=True)
+    def _secular(lam, f, r2):
+        """The multiplier of one working set: the root mu >= 0 of t(mu) = sum_i f_i^2 /
+        (1 + 2 mu lam_i)^2 = r2 (0 if t(0) <= r2), by Newton on phi(mu) = 1/sqrt(t(mu)) -
+        1/sqrt(r2): phi is concave and increasing (as in trust-region methods), so Newton from
+        mu = 0 climbs monotonically to the root in a few steps (phi is nearly linear).
+        Returns -1.0 when the working set cannot reach the set (t stays above r2)."""
+        n = f.shape[0]
+        rr = 1.0 / np.sqrt(r2)
+        tinf = 0.0
+        for i in range(n):
+            if not (lam[i] > 0.0):
+                tinf += f[i] * f[i]
+        if tinf >= r2:
+            return -1.0
+        mu = 0.0
+        for k in range(100):
+            t = 0.0
+            dt = 0.0
+            for i in range(n):
+                d = 1.0 / (1.0 + 2.0 * mu * lam[i])
+                q = f[i] * f[i] * d * d
+                t += q
+                dt -= 4.0 * lam[i] * q * d
+            if t <= r2:
+                return mu
+            if not (dt < 0.0):
+                return -1.0
+            st = np.sqrt(t)
+            step = (1.0 / st - rr) / (0.5 * dt / (t * st))
+            if not (step > 1e-15 * mu) or not np.isfinite(step):
+                return mu                            # at the rounding floor of the root
+            mu += step
+        return mu
+
+    @njit(cache=True)
+    def _e_at(mu, V, lam, f, e):
+        """e(mu) = (I + 2 mu T)^-1 e0 = V diag(1 / (1 + 2 mu lam)) f (f = V'e0); returns ||e||^2."""
+        n = f.shape[0]
+        for i in range(n):
+            s = 0.0
+            for k in range(n):
+                s += V[i, k] * f[k] / (1.0 + 2.0 * mu * lam[k])
+            e[i] = s
+        t = 0.0
+        for i in range(n):
+            t += e[i] * e[i]
+        return t
+
+    @njit(cache=True)
+    def _spectral(T, e0, Am, V, lam, f):
+        """V, lam of T (copied into Am first) and f = V'e0."""
+        n = e0.shape[0]
+        for i in range(n):
+            for j in range(n):
+                Am[i, j] = T[i, j]
+        _eig_sym(Am, V, lam)
+        for k in range(n):
+            s = 0.0
+            for i in range(n):
+                s += V[i, k] * e0[i]
+            f[k] = s
+
+    @njit(cache=True)
+    def _piece(H, g, Gt, ct, u, act, refactor, Uf, idx, jdx, y0, Yt, T, e0):
+        """The working-set data of the secular equation (see above) for act, u_A at their bounds;
+        refactor False reuses Uf (the upper factor of H_FF of this act).  Returns nf (the free
+        variables in idx[:nf], the fixed in jdx), or -1 when H_FF is not positive definite."""
+        nv = g.shape[0]
+        n = ct.shape[0]
+        nf = 0
+        na = 0
+        for i in range(nv):
+            if act[i] == 0:
+                idx[nf] = i
+                nf += 1
+            else:
+                jdx[na] = i
+                na += 1
+        if nf > 0 and refactor:
+            if not _chol_sub(H, idx, nf, Uf):
+                return -1
+        for a in range(nf):
+            i = idx[a]
+            s = g[i]
+            for b in range(na):
+                j = jdx[b]
+                s += H[i, j] * u[j]
+            y0[a] = -s
+        for p in range(n):
+            s = ct[p]
+            for b in range(na):
+                j = jdx[b]
+                s += Gt[p, j] * u[j]
+            e0[p] = s
+            for a in range(nf):
+                Yt[p, a] = Gt[p, idx[a]]
+        if nf > 0:
+            _chol_solve(Uf, nf, y0)
+            for p in range(n):
+                _chol_solve(Uf, nf, Yt[p])
+        for p in range(n):
+            s = e0[p]
+            for a in range(nf):
+                s += Gt[p, idx[a]] * y0[a]
+            e0[p] = s
+            for q in range(p + 1):
+                s = 0.0
+                for a in range(nf):
+                    s += Gt[p, idx[a]] * Yt[q, a]
+                T[p, q] = s
+                T[q, p] = s
+        return nf
+
+    @njit(cache=True)
+    def _piece_point(mu, nf, idx, y0, Yt, e, z):
+        """z[:nf] = u_F(mu) = y0 - 2 mu Yt' e (e = e(mu))."""
+        n = e.shape[0]
+        for a in range(nf):
+            s = y0[a]
+            for p in range(n):
+                s -= 2.0 * mu * Yt[p, a] * e[p]
+            z[a] = s
+
+    @njit(cache=True)
+    def _worst_bound(H, g, Gt, ct, mu, u, act, nf, jdx, ev, tol):
+        """The fixed variable whose bound multiplier has the wrong sign at (u, mu) (the
+        Lagrangian's gradient H u + g + 2 mu Gt'(ct + Gt u) must be >= 0 at a lower and <= 0
+        at an upper bound), or -1; tol is relative to the gradient's terms."""
+        nv = g.shape[0]
+        n = ct.shape[0]
+        for p in range(n):
+            s = ct[p]
+            for j in range(nv):
+                s += Gt[p, j] * u[j]
+            ev[p] = s
+        worst = 0.0
+        rel = -1
+        for b in range(nv - nf):
+            i = jdx[b]
+            s = g[i]
+            sc = abs(g[i])
+            for j in range(nv):
+                s += H[i, j] * u[j]
+                sc = max(sc, abs(H[i, j] * u[j]))
+            s2 = 0.0
+            for p in range(n):
+                s2 += Gt[p, i] * ev[p]
+            s += 2.0 * mu * s2
+            sc = max(sc, abs(2.0 * mu * s2))
+            viol = -s if act[i] < 0 else s
+            if viol > tol * (1.0 + sc) and viol > worst:
+                worst, rel = viol, i
+        return rel
+
+    @njit(cache=True)
+    def _inside(z, nf, idx, lb, ub):
+        for a in range(nf):
+            i = idx[a]
+            if z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])) or z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
+                return False
+        return True
+
+    @njit(cache=True)
+    def _box_qp_mu(H, g, Gt, ct, mu, lb, ub, u, act, maxit, Uf, z, idx, jdx, y0, Yt, T, e0, e, ev, Am, V, lam, f,
+                   fresh):
+        """The box QP of the Lagrangian at a fixed multiplier mu (min 1/2 u'(H + 2 mu G'WG)u +
+        (g + 2 mu G'Wc)'u over the box), the primal active-set method of _box_qp with the
+        equality-constrained steps by the Woodbury form (Cholesky of H_FF only); ``fresh``: the
+        working-set data of the incoming act are already computed (u_A at its bounds).  On return
+        (status 0) y0, Yt, T, e0, Uf and V, lam, f hold the working-set data of the final act.  Returns
+        (status, nf, iterations): 0 optimal, 1 not positive definite, 2 iteration limit."""
+        nv = g.shape[0]
+        for i in range(nv):
+            if act[i] < 0:
+                u[i] = lb[i]
+            elif act[i] > 0:
+                u[i] = ub[i]
+            else:
+                u[i] = min(max(u[i], lb[i]), ub[i])
+        nf = 0
+        for a in range(nv):
+            if act[a] == 0:
+                nf += 1
+        for it in range(maxit):
+            if it > 0 or not fresh:
+                nf = _piece(H, g, Gt, ct, u, act, True, Uf, idx, jdx, y0, Yt, T, e0)
+                if nf < 0:
+                    return 1, 0, it + 1
+                _spectral(T, e0, Am, V, lam, f)
+            _e_at(mu, V, lam, f, e)
+            _piece_point(mu, nf, idx, y0, Yt, e, z)
+            alpha = 1.0
+            block = -1
+            side = 0
+            for a in range(nf):
+                i = idx[a]
+                p = z[a] - u[i]
+                if p > 0.0 and z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])):
+                    s = (ub[i] - u[i]) / p
+                    if s < alpha:
+                        alpha, block, side = s, i, 1
+                elif p < 0.0 and z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
+                    s = (lb[i] - u[i]) / p
+                    if s < alpha:
+                        alpha, block, side = s, i, -1
+            if block >= 0:
+                alpha = max(alpha, 0.0)
+                for a in range(nf):
+                    i = idx[a]
+                    u[i] = min(max(u[i] + alpha * (z[a] - u[i]), lb[i]), ub[i])
+                act[block] = side
+                u[block] = ub[block] if side > 0 else lb[block]
+                continue
+            for a in range(nf):
+                i = idx[a]
+                u[i] = min(max(z[a], lb[i]), ub[i])
+            rel = _worst_bound(H, g, Gt, ct, mu, u, act, nf, jdx, ev, 1e-10)
+            if rel < 0:
+                return 0, nf, it + 1
+            act[rel] = 0
+        return 2, 0, maxit
+
+    @njit(cache=True)
+    def _ell_qp(H, g, GN, W, cN, xs, r2, lb, ub, u, act, maxit, Uf, z, idx, jdx, at_zero):
+        """The QP with the exact terminal ellipsoid (see above), in the compiled kernel.
+
+        ``at_zero`` True: u, act, Uf are the box-QP solution at mu = 0 and it violates the set
+        (t > r2); False: act is only a warm start (the previous solution's working set, with the
+        set active there), tried first by one secular solve, and the box QP at mu = 0 is solved
+        here when that guess is not optimal.  Then, with the bracket [lo, hi] of the multiplier
+        (t > r2 at lo, t <= r2 at hi, from true box-QP solves): the secular root of the current
+        working set; if its point is feasible for the box and the bound multipliers have the
+        right sign it is the optimum (KKT of the convex QP, unique); otherwise the box QP at
+        that multiplier (bisection when the root leaves the bracket) gives the next working set.
+
+        Parameters
+        ----------
+        H, g : the condensed QP (3.7), 1/2 u'Hu + g'u.
+        GN, W, cN, xs : x_N - x_s = cN - xs + GN u; the set (x_N - x_s)' W (x_N - x_s) <= r2.
+        r2 : the squared radius solved to ((1 - soc_margin)^2).
+        lb, ub : the box.
+        u, act : in: the start (see at_zero); out: the solution and its working set.
+        maxit : iteration limit of each box QP.
+        Uf, z, idx, jdx : scratch of the box-QP solver (nv x nv, nv, nv, nv).
+        at_zero : see above.
+
+        Returns
+        -------
+        (status, mu, iterations): status 1 solved with the set active (t(u) = r2 to rounding),
+        0 solved with the set inactive (mu = 0: only when at_zero is False), -1 failed (u, act
+        unusable: the caller falls back); iterations counts factorizations of H_FF.
+        """
+        nv = g.shape[0]
+        n = cN.shape[0]
+        L = np.empty((n, n))
+        for i in range(n):
+            for j in range(n):
+                L[i, j] = W[i, j]
+        if not _chol_small(L, n):
+            return -1, 0.0, 0
+        Gt = np.zeros((n, nv))                       # Gt = L'G_N, ct = L'(cN - xs)
+        ct = np.zeros(n)
+        for p in range(n):
+            s = 0.0
+            for r in range(p, n):
+                s += L[r, p] * (cN[r] - xs[r])
+            ct[p] = s
+            for r in range(p, n):
+                lrp = L[r, p]
+                for j in range(nv):
+                    Gt[p, j] += lrp * GN[r, j]
+        y0 = np.empty(nv)
+        Yt = np.empty((n, max(nv, 1)))
+        T = np.empty((n, n))
+        Am = np.empty((n, n))
+        e0 = np.empty(n)
+        e = np.empty(n)
+        V = np.empty((n, n))
+        lam = np.empty(n)
+        f = np.empty(n)
+        ev = np.empty(n)
+        Za = np.empty((nv, n))
+        ga0 = np.empty(nv)
+        its = 0
+        if not at_zero:                              # the warm working set: optimal as it is?
+            for i in range(nv):
+                if act[i] < 0:
+                    u[i] = lb[i]
+                elif act[i] > 0:
+                    u[i] = ub[i]
+            nf = _piece(H, g, Gt, ct, u, act, True, Uf, idx, jdx, y0, Yt, T, e0)
+            its += 1
+            fresh = nf >= 0
+            if fresh:
+                _spectral(T, e0, Am, V, lam, f)
+                _path_data(H, g, Gt, u, nf, idx, jdx, y0, Yt, Za, ga0)
+                mu = _secular(lam, f, r2)
+                if mu >= 0.0 and _on_path(mu, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub) < 0:
+                    _set_point(u, z, nf, idx, lb, ub)
+                    return (1 if mu > 0.0 else 0), mu, its
+            status, nf, k = _box_qp_mu(H, g, Gt, ct, 0.0, lb, ub, u, act, maxit, Uf, z, idx, jdx,
+                                       y0, Yt, T, e0, e, ev, Am, V, lam, f, fresh)
+            its += k
+            if status != 0:
+                return -1, 0.0, its
+            t = 0.0
+            for p in range(n):
+                t += e0[p] * e0[p]
+            if t <= r2:
+                return 0, 0.0, its
+        else:
+            nf = _piece(H, g, Gt, ct, u, act, False, Uf, idx, jdx, y0, Yt, T, e0)
+            if nf < 0:
+                return -1, 0.0, its
+            _spectral(T, e0, Am, V, lam, f)
+        hmax = 0.0
+        tmax = 0.0
+        for i in range(nv):
+            hmax = max(hmax, abs(H[i, i]))
+        for p in range(n):
+            for j in range(nv):
+                tmax = max(tmax, Gt[p, j] * Gt[p, j])
+        mu0 = 1e-6 * max(hmax, 1e-300) / max(tmax, 1e-300)
+        # the solution path u(mu) of the box QP of the Lagrangian, one working set (piece) at a
+        # time: valid on [mua, breakpoint], t(u(mu)) non-increasing; stop at t = r2
+        mua = 0.0
+        for k in range(4 * nv + 20):
+            _path_data(H, g, Gt, u, nf, idx, jdx, y0, Yt, Za, ga0)
+            mr = _secular(lam, f, r2)
+            if mr >= mua and _on_path(mr, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub) < 0:
+                _set_point(u, z, nf, idx, lb, ub)
+                return 1, mr, its
+            hiv = mr if mr > mua else np.inf         # the piece leaves the path before its root
+            if hiv == np.inf:
+                hiv = max(2.0 * mua, mu0)
+                while _on_path(hiv, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub) < 0:
+                    hiv *= 8.0
+                    if hiv > 1e300:
+                        return -1, mua, its          # this piece never reaches the set: none does
+            lov = mua
+            for b in range(200):                     # the breakpoint, bracketed to 1e-10
+                if hiv - lov <= 1e-10 * hiv:
+                    break
+                mid = np.sqrt(lov * hiv) if lov > 0.0 and hiv > 16.0 * lov else 0.5 * (lov + hiv)
+                if _on_path(mid, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub) < 0:
+                    lov = mid
+                else:
+                    hiv = mid
+            ev_i = _on_path(hiv, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub)
+            side = 0
+            if ev_i >= 0 and act[ev_i] == 0:         # the event: a free variable reaches a bound
+                for a in range(nf):
+                    if idx[a] == ev_i:
+                        side = 1 if z[a] > ub[ev_i] else -1
+            _on_path(lov, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub)
+            _set_point(u, z, nf, idx, lb, ub)        # the path point at the breakpoint
+            if ev_i >= 0:
+                if side != 0:
+                    act[ev_i] = side
+                    u[ev_i] = ub[ev_i] if side > 0 else lb[ev_i]
+                else:
+                    act[ev_i] = 0                    # or a bound multiplier changes sign
+            status, nf, kk = _box_qp_mu(H, g, Gt, ct, hiv, lb, ub, u, act, maxit, Uf, z, idx, jdx,
+                                        y0, Yt, T, e0, e, ev, Am, V, lam, f, False)
+            its += kk
+            if status != 0:
+                return -1, hiv, its
+            mua = hiv
+        return -1, mua, its
+
+    @njit(cache=True)
+    def _set_point(u, z, nf, idx, lb, ub):
+        for a in range(nf):
+            i = idx[a]
+            u[i] = min(max(z[a], lb[i]), ub[i])
+
+    @njit(cache=True)
+    def _path_data(H, g, Gt, u, nf, idx, jdx, y0, Yt, Za, ga0):
+        """For the fixed variables of a piece, the Lagrangian's gradient along it,
+        grad_A(mu) = ga0 + 2 mu Za e(mu): ga0 = (H u0 + g)_A at u0 = (y0 on F, u_A), Za = Gt_A' -
+        H_AF Yt' (u_F(mu) - y0 = -2 mu Yt' e)."""
+        nv = g.shape[0]
+        n = Gt.shape[0]
+        for b in range(nv - nf):
+            i = jdx[b]
+            s = g[i]
+            for c in range(nv - nf):
+                j = jdx[c]
+                s += H[i, j] * u[j]
+            for a in range(nf):
+                s += H[i, idx[a]] * y0[a]
+            ga0[b] = s
+            for p in range(n):
+                s = Gt[p, i]
+                for a in range(nf):
+                    s -= H[i, idx[a]] * Yt[p, a]
+                Za[b, p] = s
+
+    @njit(cache=True)
+    def _on_path(mu, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub):
+        """Is the piece's minimizer at mu the box QP's (free variables inside their bounds,
+        bound multipliers of the right sign)?  -1 if so, else the first offending index; z[:nf]
+        is the point."""
+        n = f.shape[0]
+        _e_at(mu, V, lam, f, e)
+        _piece_point(mu, nf, idx, y0, Yt, e, z)
+        for a in range(nf):
+            i = idx[a]
+            if z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])) or z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
+                return i
+        for b in range(act.shape[0] - nf):
+            i = jdx[b]
+            s = 0.0
+            for p in range(n):
+                s += Za[b, p] * e[p]
+            s *= 2.0 * mu
+            gr = ga0[b] + s
+            viol = -gr if act[i] < 0 else gr
+            if viol > 1e-10 * (1.0 + abs(ga0[b]) + abs(s)):
+                return i
+        return -1
+
     # ------------------------------------------------------------------ the clock
-    # thread CPU time of the calling thread (clock_gettime(CLOCK_THREAD_CPUTIME_ID) bound by
-    # symbol name, so that every function calling it stays cacheable on disk): the one clock
-    # of every timing figure of the runtime (= time.thread_time in Python)
-    _CLOCK_ID = int(getattr(__import__("time"), "CLOCK_THREAD_CPUTIME_ID", 3))
+    # The phases of a compiled step are timed by clock_gettime(CLOCK_MONOTONIC) (bound by
+    # symbol name, so that every function calling it stays cacheable on disk).  A read of the
+    # thread CPU clock is a system call (about 2 us on a virtual machine, five of them were a
+    # fifth of a step); the monotonic clock is read in user space (vDSO, ~40 ns).  Inside one
+    # compiled call the thread is rarely preempted, so the monotonic intervals are its CPU
+    # time; StepResult scales them down when they sum to more than the step's thread CPU time
+    # (time.thread_time around the step), so the phases never exceed the step.
+    _CLOCK_ID = int(getattr(__import__("time"), "CLOCK_MONOTONIC", 1))
     _clock_gettime = numba.types.ExternalFunction(
         "clock_gettime", numba.types.int32(numba.types.int32, numba.types.CPointer(numba.types.int64)))
 
@@ -664,7 +1166,7 @@ if numba is not None:
         return 0.0
 
     def _clock_works():
-        """Is the compiled clock the thread CPU clock of Python (checked once per process)?"""
+        """Is the compiled clock Python's time.monotonic (checked once per process)?"""
         import ctypes
         import time as _time
 
@@ -674,7 +1176,7 @@ if numba is not None:
             t = _now(np.zeros(2, np.int64))
         except Exception:  # pragma: no cover - no clock_gettime symbol
             return False
-        return abs(t - _time.thread_time()) < 0.05
+        return abs(t - _time.monotonic()) < 0.05
 
 # consistency of the hard-coded workspace indices above with lpvcert.runtime.engine
 from . import engine as _E  # noqa: E402
@@ -686,7 +1188,7 @@ assert (_E.SC_C, _E.SC_J, _E.SC_JC, _E.SC_DELTA, _E.SC_TVAL, _E.SC_STAGE, _E.SC_
         _E.SC_JP, _E.SC_STAGEP, _E.SC_TOL, _E.SC_COST_TOL, _E.SC_BUILD, _E.SC_SOLVE, _E.SC_TBOX,
         _E.SC_ACT_TOL) == tuple(range(16))
 assert (_E.SC_CVIOL, _E.SC_TERM, _E.SC_MU, _E.SC_R2, _E.IV_TERM_ITERS) == (16, 17, 18, 19, 19)
-assert (_E.IV_RHO_OUT, _E.IV_RHO_FIRST, _E.IV_SIZE) == (20, 21, 22)
+assert (_E.IV_RHO_OUT, _E.IV_RHO_FIRST, _E.IV_SIZE, _E.SC_MON, _E.SC_SIZE) == (20, 21, 22, 20, 21)
 assert (_E.START, _E.SCHED, _E.BUILD, _E.POST, _E.FINISH, _E.FINISH2) == tuple(range(6))
 assert (_E.DONE, _E.NEED_QP, _E.NEED_SOC, _E.FAIL, _E.NEED_TERM, _E.NEED_TERM_FINISH) == tuple(range(6))
 
@@ -927,58 +1429,85 @@ def _tpl_steps(F, I, O, tk, entry):
     vn = F[O[_E.F_vn]:O[_E.F_vn] + Nm]
     dn = F[O[_E.F_dn]:O[_E.F_dn] + 2 * n]
     rhof = F[O[_E.F_rhof]:O[_E.F_rhof] + (N + 1) * nr].reshape((N + 1, nr))
+    t = now(tk)                                              # the open phase began at t
+    warm = iv[12] != 0 and iv[4] != 0                        # the set was active in the last solve
     if entry == 0:                                           # START
         _core_start(iv, sc, x, xs, us, Up, Xp, uNp, xN1p, U, X, uN, Uc, Xc, uNc, Fc, ulo, uhi,
                     lb, ub, act)
         entry = 1
     while True:
         if entry == 1:                                       # SCHED
-            t0 = now(tk)
             sched1(x, U[0], rho[0])
             for i in range(1, N):
                 sched1(X[i - 1], U[i], rho[i])
             sched1(X[N - 1], uN, rho[N])
-            sc[12] += now(tk) - t0
             if iv[7] == 0:                                   # terminal not constant
+                sc[12] += now(tk) - t
                 return 4                                     # NEED_TERM
             entry = 2
         if entry == 2:                                       # BUILD (+ QP)
-            t0 = now(tk)
             for i in range(N):
                 abd1(rho[i], A[i], B[i])
             build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG,
                   lam, lamn, M, MA, Ai, Wi)
             t3 = now(tk)
-            sc[12] += t3 - t0
+            sc[12] += t3 - t                                 # warm start, scheduling, A, B, H, g (+ last rollout)
             iv[12] = 0                                       # IV_ACTIVE
             if iv[8]:                                        # IV_EXTERNAL_QP
                 return 1                                     # NEED_QP
             for j in range(Nm):
                 Unew[j] = U[j // m, j % m]
-            status, its = _box_qp(H, g, lb, ub, Unew, act, iv[9], Lf, z, idx0, idx1)
-            iv[10] += its
-            iv[16] = status
-            if status != 0:
-                sc[13] += now(tk) - t3
-                return 1                                     # NEED_QP (the external solver)
-            t4 = now(tk)
-            sc[13] += t4 - t3
-            if iv[4]:                                        # IV_USE_SET: x_N in X(rho_N)?
-                tv = _terminal_value(free, GN, Unew, xs, W, t1)
-                sc[14] = tv
-                if not (tv <= 1.0):                          # active: the exact terminal QP
-                    ok, mu, its = _soc_qp(H, g, GN, W, free[N - 1], xs, sc[19], lb, ub, Unew, act, iv[9],
-                                          Lf, z, idx0, idx1, Hm, Km, gm, kc, Ub, vn, dn)
-                    iv[19] += its
-                    sc[18] = mu
-                    sc[17] += now(tk) - t4
-                    if not ok:
-                        return 2                             # NEED_SOC (the conic solver)
-                    iv[12] = 1                               # IV_ACTIVE
+            done = False
+            if warm:                                         # active before: the ellipsoid QP at once,
+                st, mu, its = _ell_qp(H, g, GN, W, free[N - 1], xs, sc[19], lb, ub, Unew, act, iv[9],
+                                      Lf, z, idx0, idx1, False)       # from the warm working set
+                iv[19] += its
+                if st >= 0:
+                    tv = _terminal_value(free, GN, Unew, xs, W, t1)
+                    if tv <= 1.0:
+                        sc[14] = tv
+                        sc[18] = mu
+                        iv[12] = 1 if st == 1 else 0         # IV_ACTIVE
+                        warm = st == 1
+                        done = True
+                if not done:                                 # (rare) the general path from the warm start
+                    for j in range(Nm):
+                        Unew[j] = U[j // m, j % m]
+                    _act_from(act, Unew, lb, ub, sc[15])
+                t4 = now(tk)
+                sc[17] += t4 - t3
+                t3 = t4
+                t = t4
+            if not done:
+                status, its = _box_qp(H, g, lb, ub, Unew, act, iv[9], Lf, z, idx0, idx1)
+                iv[10] += its
+                iv[16] = status
+                if status != 0:
+                    sc[13] += now(tk) - t3
+                    return 1                                 # NEED_QP (the external solver)
+                t4 = now(tk)
+                sc[13] += t4 - t3
+                t = t4
+                warm = False
+                if iv[4]:                                    # IV_USE_SET: x_N in X(rho_N)?
+                    tv = _terminal_value(free, GN, Unew, xs, W, t1)
+                    sc[14] = tv
+                    if not (tv <= 1.0):                      # active: the exact terminal QP in-kernel
+                        st, mu, its = _ell_qp(H, g, GN, W, free[N - 1], xs, sc[19], lb, ub, Unew, act,
+                                              iv[9], Lf, z, idx0, idx1, True)
+                        iv[19] += its
+                        sc[18] = mu
+                        t = now(tk)
+                        sc[17] += t - t4
+                        if st != 1 or not (_terminal_value(free, GN, Unew, xs, W, t1) <= 1.0):
+                            return 2                         # NEED_SOC (the Python path: DAQP search, Clarabel)
+                        iv[12] = 1                           # IV_ACTIVE
+                        warm = True
             entry = 3
         if entry == 3:                                       # POST
             if not post(iv, sc, x, xs, us, A, B, Q, R, P, Unew, U, X, uN, Fk, ulo, uhi, lb, ub,
                         act, t1, t2):
+                sc[12] += now(tk) - t
                 return 3                                     # FAIL
             if sc[3] <= sc[10] or iv[0] >= iv[1]:
                 entry = 4
@@ -986,8 +1515,12 @@ def _tpl_steps(F, I, O, tk, entry):
                 entry = 1
                 continue
         if entry == 4:                                       # FINISH
+            t5 = now(tk)
+            sc[12] += t5 - t                                 # the rollout of the last iterate
+            t = t5
             sched1(X[N - 1], uN, rhoN)
             if iv[7] == 0:
+                sc[20] += now(tk) - t
                 return 5                                     # NEED_TERM_FINISH
             entry = 5
         if entry == 5:
@@ -999,17 +1532,26 @@ def _tpl_steps(F, I, O, tk, entry):
                 sched1(X[i - 1], U[i], rhof[i])
             _core_finish(iv, sc, x, xs, us, U, X, uN, u, W, xN1, rho, rhof, rhoN, rhoN1, pbox, Q, R,
                          Up, Xp, uNp, xN1p, rN1p, ulo, uhi, t1)
+            sc[20] += now(tk) - t                            # SC_MON: the monitors
             return 0                                         # DONE
         return 3
 
 def _tpl_run(F, I, O, tk, entry, x):
     """One step from ``entry`` (x: the measured state, used at START); returns a new array:
-    the step's result (F[:O[N_RESULT]]), the integer state iv (as floats), the code."""
+    the step's result (F[:O[N_RESULT]]), the integer state iv (as floats), the code.  A state
+    that is not finite returns FAIL at once, the workspace untouched (the controller's
+    emergency input)."""
+    code = 3                                     # FAIL
+    ok = True
     if entry == 0:
-        o = O[_E.F_x]
         for r in range(n):
-            F[o + r] = x[r]
-    code = steps(F, I, O, tk, entry)
+            ok = ok and np.isfinite(x[r])
+        if ok:
+            o = O[_E.F_x]
+            for r in range(n):
+                F[o + r] = x[r]
+    if ok:
+        code = steps(F, I, O, tk, entry)
     nres = O[_E.N_RESULT]
     snap = np.empty(nres + _E.IV_SIZE + 1)
     for j in range(nres):
@@ -1184,7 +1726,7 @@ def _c(a):
 
 
 # ---------------------------------------------------------------------- the generated module
-_CORES = ("_core_start", "_box_qp", "_soc_qp", "_terminal_value", "_core_tail", "_core_finish",
+_CORES = ("_core_start", "_box_qp", "_soc_qp", "_ell_qp", "_terminal_value", "_core_tail", "_core_finish",
           "_terminal_input", "_act_from", "_rollout_cost", "_lpv_sincq")
 
 

@@ -18,10 +18,11 @@ RUN_SCHEMA = "lpvcert.run/1"
 
 MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok",
             "terminal_value", "terminal_active", "rho_in_P", "rho_outside_count", "rho_first_outside", "candidate_ok", "mismatch", "iterations", "delta",
-            "build_s", "solve_s", "time_build_s", "time_qp_s", "time_terminal_s", "kkt_residual")
+            "build_s", "solve_s", "time_build_s", "time_qp_s", "time_terminal_s", "time_monitors_s",
+            "kkt_residual")
 # every time figure (step_cpu_s, build_s, solve_s, time_*_s) is thread CPU time of the controller
-# thread (time.thread_time; inside compiled code clock_gettime(CLOCK_THREAD_CPUTIME_ID));
-# step_time_s alone is wall time
+# thread (time.thread_time; the compiled kernel's phases by the monotonic clock, scaled to the
+# step: docs/run-file.md); step_time_s alone is wall time
 
 
 def simulate(ctrl, x0, steps, reference=None, substeps=10, keep_predictions=True, reset=True, plant=None):

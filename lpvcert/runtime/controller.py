@@ -198,11 +198,23 @@ class StepResult:
         k = self._iv(E.IV_RHO_FIRST)
         return None if k < 0 else k
     terminal_active = property(lambda self: bool(self._iv(E.IV_ACTIVE)))
-    solve_s = property(lambda self: float(self._s[E.SC_SOLVE]) + float(self._s[E.SC_TERM]),
-                       doc="thread CPU time of the QP solves (box QP and terminal set)")
-    time_qp_s = property(lambda self: float(self._s[E.SC_SOLVE]), doc="thread CPU time of the box QPs")
-    time_terminal_s = property(lambda self: float(self._s[E.SC_TERM]),
-                               doc="thread CPU time of the exact terminal-set solves (active set)")
+
+    def _phase(self, k):
+        """Phase k of the step's time split (SC_BUILD, SC_SOLVE, SC_TERM, SC_MON), scaled down
+        when the phases sum to more than the step's thread CPU time (the compiled kernel times
+        its phases by the monotonic clock: a preempted phase would count the wait)."""
+        s = self._s
+        tot = float(s[E.SC_BUILD]) + float(s[E.SC_SOLVE]) + float(s[E.SC_TERM]) + float(s[E.SC_MON])
+        v = float(s[k])
+        return v * (self._elapsed / tot) if tot > self._elapsed > 0.0 else v
+
+    solve_s = property(lambda self: self._phase(E.SC_SOLVE) + self._phase(E.SC_TERM),
+                       doc="time of the QP solves (box QP and terminal set), s")
+    time_qp_s = property(lambda self: self._phase(E.SC_SOLVE), doc="time of the box QPs, s")
+    time_terminal_s = property(lambda self: self._phase(E.SC_TERM),
+                               doc="time of the exact terminal-set solves (active set), s")
+    time_monitors_s = property(lambda self: self._phase(E.SC_MON),
+                               doc="time of the monitors and the kept solution (FINISH), s")
     kernel = property(lambda self: self._lay["kernel"], doc="the engine that ran the step")
 
     @property
@@ -249,7 +261,7 @@ class StepResult:
     @property
     def build_s(self):
         if self._iv(E.IV_TIMED) or self._lay["kernel"] != "numba":
-            return float(self._s[E.SC_BUILD])
+            return self._phase(E.SC_BUILD)
         return self._elapsed - self.solve_s       # no clock inside compiled code
 
     @property
@@ -332,10 +344,13 @@ class Controller:
         self.kernel = _make_kernel(model, backend)
         self.pbox = np.asarray(model.parameter_set, float).reshape(-1, 2)
         self._workspace(qp)
+        self._kref = None
+        self._kernel_checks_x = False
         if self.kernel.name == "numba":
             from ._numba import CompiledEngine
             self.engine = CompiledEngine(self.kernel, self.ws, self._terminal_into)
             self._fast = self.engine.fast
+            self._kernel_checks_x = True
         else:
             self.engine = NumpyEngine(self.kernel, self.ws, self._terminal_into)
             self.engine.need_gamma = bool(self.constraints)      # Gamma only for state-constraint rows
@@ -416,6 +431,7 @@ class Controller:
             ws.Fc[:] = d["F"]
             return
         ws.P[:] = d["P"]
+        self._kref = None                 # the (P, xs, us) copies of kkt_residual are stale
         ws.F[:] = d["F"]
         if d["W"] is not None:
             ws.W[:] = d["W"]
@@ -491,6 +507,7 @@ class Controller:
         self._ref = None              # the reference (xs, us) of the last step, or None
         ws.xs[:] = 0.0
         ws.us[:] = 0.0
+        self._kref = None
 
     # ------------------------------------------------------------------ pieces (analysis, tests)
     def _terminal_at(self, rho_N):
@@ -540,33 +557,43 @@ class Controller:
         if xs is not None or us is not None or self._ref is not None:
             self._reference(xs, us)
         self._term_note = ""
-        s = x.sum()
-        if s - s != 0.0 and not np.isfinite(x).all():
-            self.ws.x[:] = x
-            flag = self._emergency("state not finite")
-            snap = self.ws.snapshot()
+        # the compiled kernel checks x itself (returns FAIL before any work when x is not finite)
+        if not self._kernel_checks_x and not np.isfinite(x).all():
+            snap = None
         else:
             try:
                 snap = self._fast(x)                  # the whole step when nothing needs Python
                 code = snap[-1]
                 if code:
-                    flag = self._complete(int(code))
-                    snap = self.ws.snapshot()
+                    if code == E.FAIL and not np.isfinite(x).all():
+                        snap = None
+                    else:
+                        flag = self._complete(int(code))
+                        snap = self.ws.snapshot()
                 else:
                     flag = ""
             except Exception as exc:                  # any numerical failure: flagged, never raised
                 flag = self._safe_fallback(f"step failed ({_one_line(exc)})")
                 snap = self.ws.snapshot()
+        if snap is None:
+            self.ws.x[:] = x
+            flag = self._emergency("state not finite")
+            snap = self.ws.snapshot()
         if snap[self.ws.n_result + E.IV_BAD_U]:
             flag = (flag + "; " if flag else "") + "non-finite input replaced"
         if self._term_note:
             flag = (flag + "; " if flag else "") + self._term_note
         res = StepResult(snap, flag, self._lay, thread_time() - t_start)
-        res._kkt = (self, x.copy(), self.ws.P.copy(), self.ws.xs.copy(), self.ws.us.copy())   # kkt_residual
+        kr = self._kref
+        if kr is None:                                # P, xs, us as of this step (copied when they change)
+            ws = self.ws
+            kr = self._kref = (ws.P.copy(), ws.xs.copy(), ws.us.copy())
+        res._kkt = (self, x.copy()) + kr              # what kkt_residual needs
         return res
 
     def _reference(self, xs, us):
         ws = self.ws
+        self._kref = None
         if xs is None and us is None:
             self._ref = None
             ws.xs[:] = 0.0
@@ -600,8 +627,10 @@ class Controller:
             if not (np.isfinite(ws.g).all() and np.isfinite(ws.H).all()
                     and (C is None or (np.isfinite(C).all() and np.isfinite(d).all()))):
                 return self._safe_fallback("qp data not finite")
+            U0 = None                                # the box QP's optimum (the terminal QP starts there)
             if code == E.NEED_QP:
                 Unew, status = self.box.solve(ws.H, ws.g, C, d, warm=ws.act)
+                U0 = Unew
                 if Unew is None or not np.isfinite(Unew).all():
                     return self._safe_fallback(f"qp failed ({status if Unew is None else 'non-finite solution'})")
                 iv[E.IV_ACTIVE] = 0
@@ -612,7 +641,7 @@ class Controller:
             t1 = thread_time()
             sc[E.SC_SOLVE] += t1 - t0
             if code == E.NEED_SOC:                   # the terminal constraint is active
-                Unew, status = self._terminal_qp(C, d)
+                Unew, status = self._terminal_qp(C, d, U0)
                 sc[E.SC_TERM] += thread_time() - t1
                 if Unew is None:
                     return self._safe_fallback(f"qp failed ({status})")
@@ -622,9 +651,10 @@ class Controller:
             if code == E.DONE and self.constraints:
                 sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
 
-    def _terminal_qp(self, C, d):
-        """The QP with the active terminal ellipsoid: the multiplier search over warm-started
-        DAQP solves (lpvcert.runtime.qp.terminal_qp), Clarabel's conic solve if that fails."""
+    def _terminal_qp(self, C, d, U0=None):
+        """The QP with the active terminal ellipsoid: the exact multiplier homotopy from the box
+        QP's optimum U0 (box-only QPs), else the multiplier search over warm-started DAQP
+        solves (lpvcert.runtime.qp.terminal_qp), Clarabel's conic solve if both fail."""
         from .qp import terminal_qp
 
         ws = self.ws
@@ -639,7 +669,8 @@ class Controller:
             return U, free, status
 
         c = ws.free[-1] - ws.xs
-        U, mu, status = terminal_qp(ws.H, ws.g, ws.W, c, ws.GN, float(ws.sc[E.SC_R2]), box_solve)
+        U, mu, status = terminal_qp(ws.H, ws.g, ws.W, c, ws.GN, float(ws.sc[E.SC_R2]), box_solve,
+                                    box=None if C is not None else (self.lb, self.ub, U0))
         if U is not None:
             U = np.clip(U, self.lb, self.ub)
             dN = c + ws.GN @ U
