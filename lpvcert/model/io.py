@@ -134,7 +134,25 @@ def _psd(M, src, where, strict=False):
 @dataclass
 class IOPlant:
     """The [nonlinear] plant of an IO model: its own state z, z+ = f(z, u) or dz/dt = f(z, u),
-    outputs y = h(z), and the state at rest for a given output."""
+    outputs y = h(z), and the state at rest for a given output.
+
+    Parameters
+    ----------
+    time : str
+        ``"discrete"`` or ``"continuous"``.
+    states : list of str
+        The names of the plant's state z.
+    substeps : int
+        RK4 sub-steps per sample (continuous time).
+    f : MatrixFunction
+        (z, u) -> the next z, or dz/dt.
+    h : MatrixFunction
+        z -> y.
+    rest : MatrixFunction
+        y -> the plant state at rest with that output.
+    m : int
+        The number of inputs.
+    """
 
     time: str
     states: list
@@ -146,16 +164,47 @@ class IOPlant:
 
     @property
     def nz(self):
+        """The dimension of the plant state z.
+        """
         return len(self.states)
 
     def rhs(self, z, u):
+        """f(z, u): the next plant state (discrete) or dz/dt (continuous).
+
+        Parameters
+        ----------
+        z : array-like
+            Plant state(s), (nz,) or (K, nz).
+        u : array-like
+            Input(s), (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shaped like ``z``.
+        """
         z2, u2 = np.atleast_2d(z), np.atleast_2d(u)
         u2 = np.broadcast_to(u2, (z2.shape[0], self.m))
         out = self.f(np.hstack([z2, u2]))[..., 0]
         return out[0] if np.ndim(z) == 1 else out
 
     def step(self, z, u, Ts):
-        """One sample: the discrete map, or RK4 sub-steps over Ts with u held."""
+        """One sample: the discrete map, or RK4 sub-steps over Ts with u held.
+
+        Parameters
+        ----------
+        z : array-like
+            Plant state(s), (nz,) or (K, nz).
+        u : array-like
+            Input(s), (m,) or (K, m), held over the sample.
+        Ts : float
+            The sampling time.
+
+        Returns
+        -------
+        numpy.ndarray
+            The plant state one sample later, shaped like ``z``.
+        """
         if self.time == "discrete":
             return self.rhs(z, u)
         h = Ts / self.substeps
@@ -169,11 +218,35 @@ class IOPlant:
         return z
 
     def output(self, z):
+        """The plant output y = h(z).
+
+        Parameters
+        ----------
+        z : array-like
+            Plant state(s), (nz,) or (K, nz).
+
+        Returns
+        -------
+        numpy.ndarray
+            (l,) or (K, l).
+        """
         z2 = np.atleast_2d(z)
         out = self.h(z2)[..., 0]
         return out[0] if np.ndim(z) == 1 else out
 
     def at_rest(self, y):
+        """The plant state at rest with output y.
+
+        Parameters
+        ----------
+        y : array-like
+            Output(s), (l,) or (K, l).
+
+        Returns
+        -------
+        numpy.ndarray
+            (nz,) or (K, nz).
+        """
         y2 = np.atleast_2d(y)
         out = self.rest(y2)[..., 0]
         return out[0] if np.ndim(y) == 1 else out
@@ -229,7 +302,43 @@ def _parse_plant(nl, outputs, inputs, Ts_names, src):
 @dataclass
 class IOModel(ModelNames):
     """An input-output quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
-    :func:`io_model`.  Evaluations are vectorized over parameter points (K, n_rho)."""
+    :func:`io_model`.  Evaluations are vectorized over parameter points (K, n_rho).
+
+    Parameters
+    ----------
+    name : str
+        The model's name.
+    outputs, inputs, parameters : list of str
+        The names of the outputs y, inputs u and scheduling parameters.
+    ndy, ndu : int
+        The numbers of past outputs and inputs in the recursion (5.1).
+    A0_expr : sympy.Matrix or None
+        A0(rho) (None: the identity).
+    A_exprs, B_exprs : list of sympy.Matrix
+        A_1..A_ndy and B_1..B_ndu in the parameters.
+    scheduling : list of sympy.Expr
+        varrho_i(x) in the latent-state names (past values ``<signal>_<lag>``).
+    parameter_set, rate_set : numpy.ndarray
+        (n_rho, 2); the rate set is +-inf where unbounded.
+    input_bounds : numpy.ndarray
+        (m, 2).
+    reference_set : numpy.ndarray or None
+        (l, 2): the admissible set points R (Section 5.3.1).
+    Q, R : numpy.ndarray
+        The weights on outputs (l, l) and inputs (m, m) of (5.7).
+    P_cost : numpy.ndarray or None
+        The output terminal weight P_y (Section 5.4.2).
+    Ts : float
+        The sampling time.
+    plant : IOPlant or None
+        The ``[nonlinear]`` plant.
+    synthesis_defaults : dict
+        The ``[synthesis]`` table.
+    spec : dict
+        The canonical spec the model was built from.
+    source : str, optional
+        The file name, for error messages.
+    """
 
     name: str
     outputs: list
@@ -261,6 +370,8 @@ class IOModel(ModelNames):
     # ---- sizes and names
     @property
     def l(self):
+        """The number of outputs l.
+        """
         return len(self.outputs)
 
     @property
@@ -276,15 +387,38 @@ class IOModel(ModelNames):
 
     @property
     def state_bounds(self):
+        """(n, 2) bounds of the latent state: unbounded (+-inf) for input-output models.
+        """
         return np.tile([-np.inf, np.inf], (self.n, 1))
 
     @property
     def nonlinear(self):
+        """The ``[nonlinear]`` plant (an :class:`IOPlant`), or None.
+        """
         return self.plant
 
     # ---- construction
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any], source: str = "<dict>") -> "IOModel":
+        """Build an input-output model from a parsed model file.
+
+        Parameters
+        ----------
+        spec : mapping
+            The parsed model file (``type = "input-output"``).
+        source : str, optional
+            The file name, for error messages.
+
+        Returns
+        -------
+        IOModel
+            The model.
+
+        Raises
+        ------
+        ModelError
+            When a table or key is missing, unknown or invalid.
+        """
         src = source
         spec = clean_spec(spec, src)
         if "states" in spec:
@@ -519,7 +653,18 @@ class IOModel(ModelNames):
         return rho.ndim == 1, np.atleast_2d(rho)
 
     def coefficients(self, rho):
-        """(A0, A, B) as written: A0 (K, l, l), A (K, ndy, l, l), B (K, ndu, l, m)."""
+        """(A0, A, B) as written: A0 (K, l, l), A (K, ndy, l, l), B (K, ndu, l, m).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A0, A, B; without the K axis for a 1-D rho.
+        """
         single, r = self._rho2(rho)
         K, l, m = r.shape[0], self.l, self.m
         A0 = self._f("A0")(r)
@@ -528,10 +673,33 @@ class IOModel(ModelNames):
         return (A0[0], A[0], B[0]) if single else (A0, A, B)
 
     def A0(self, rho):
+        """A0(rho) of (5.1): (l, l), or (K, l, l) at K points.
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            A0(rho).
+        """
         return self.coefficients(rho)[0]
 
     def normalized(self, rho):
-        """A_tilde_i = A0^-1 A_i, B_tilde_j = A0^-1 B_j (Section 5.4, convention of (5.1))."""
+        """A_tilde_i = A0^-1 A_i, B_tilde_j = A0^-1 B_j (Section 5.4, convention of (5.1)).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A_tilde (K, ndy, l, l) and B_tilde (K, ndu, l, m); without the K axis for a 1-D rho.
+        """
         single, r = self._rho2(rho)
         A0, A, B = self.coefficients(r)
         At = np.linalg.solve(A0[:, None], A)
@@ -540,7 +708,18 @@ class IOModel(ModelNames):
 
     def AB(self, rho):
         """Latent-state matrices A_hat(rho) (K, n, n) and B_hat (K, n, m) of Section 5.3:
-        x(k+1) = A_hat(rho_k) x(k) + B_hat u(k) with x as in (5.14)."""
+        x(k+1) = A_hat(rho_k) x(k) + B_hat u(k) with x as in (5.14).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A_hat(rho) and B_hat; without the K axis for a 1-D rho.
+        """
         single, r = self._rho2(rho)
         K, l, m, ndy, ndu = r.shape[0], self.l, self.m, self.ndy, self.ndu
         At, Bt = self.normalized(r)
@@ -555,21 +734,69 @@ class IOModel(ModelNames):
         return (Ah[0], Bh[0]) if single else (Ah, Bh)
 
     def A_hat(self, rho):
+        """The latent-state A_hat(rho) of Section 5.3 (see :meth:`AB`).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, n) or (K, n, n).
+        """
         return self.AB(rho)[0]
 
     def B_hat(self, rho=None):
+        """The latent-state B_hat of Section 5.3 (see :meth:`AB`).
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            A parameter point (default: rho = 0).
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, m) or (K, n, m).
+        """
         return self.AB(np.zeros(self.n_rho) if rho is None else rho)[1]
 
     # ---- the latent state and the recursion
     def latent_state(self, y_past, u_past):
         """x (5.14) from y_past (ndy, l) = [y(k-1), ..., y(k-ndy)] and u_past (ndu, m) =
-        [u(k-1), ..., u(k-ndu)] (most recent first); leading axes are batch axes."""
+        [u(k-1), ..., u(k-ndu)] (most recent first); leading axes are batch axes.
+
+        Parameters
+        ----------
+        y_past : array-like
+            (..., ndy, l), most recent first.
+        u_past : array-like
+            (..., ndu, m), most recent first.
+
+        Returns
+        -------
+        numpy.ndarray
+            The latent state x, (..., n).
+        """
         y_past, u_past = np.asarray(y_past, float), np.asarray(u_past, float)
         lead = y_past.shape[:-2]
         return np.concatenate([y_past.reshape(*lead, -1), u_past.reshape(*lead, -1)], axis=-1)
 
     def split_latent(self, x):
-        """Inverse of latent_state: (y_past (..., ndy, l), u_past (..., ndu, m))."""
+        """Inverse of latent_state: (y_past (..., ndy, l), u_past (..., ndu, m)).
+
+        Parameters
+        ----------
+        x : array-like
+            Latent state(s), (..., n).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            y_past and u_past.
+        """
         x = np.asarray(x, float)
         ny = self.l * self.ndy
         lead = x.shape[:-1]
@@ -577,7 +804,20 @@ class IOModel(ModelNames):
 
     def schedule(self, x, u=None):
         """rho = varrho(x) on latent states x (K, n) or (n,) (``u`` is ignored: the parameter
-        depends on past values only)."""
+        depends on past values only).
+
+        Parameters
+        ----------
+        x : array-like
+            Latent state(s), (n,) or (K, n).
+        u : array-like, optional
+            Ignored.
+
+        Returns
+        -------
+        numpy.ndarray
+            rho, (n_rho,) or (K, n_rho).
+        """
         x = np.asarray(x, dtype=float)
         single = x.ndim == 1
         x2 = np.atleast_2d(x)
@@ -586,7 +826,20 @@ class IOModel(ModelNames):
         return out[0] if single else out
 
     def output_step(self, y_past, u_past):
-        """y(k) from the recursion A0 y(k) = sum A_i y(k-i) + sum B_j u(k-j), rho = varrho(x(k))."""
+        """y(k) from the recursion A0 y(k) = sum A_i y(k-i) + sum B_j u(k-j), rho = varrho(x(k)).
+
+        Parameters
+        ----------
+        y_past : array-like
+            (ndy, l) or (K, ndy, l), most recent first.
+        u_past : array-like
+            (ndu, m) or (K, ndu, m), most recent first (u(k-1) first).
+
+        Returns
+        -------
+        numpy.ndarray
+            y(k), (l,) or (K, l).
+        """
         x = self.latent_state(y_past, u_past)
         single = x.ndim == 1
         x2 = np.atleast_2d(x)
@@ -597,18 +850,60 @@ class IOModel(ModelNames):
         return y[0] if single else y
 
     def latent_step(self, x, u):
-        """x(k+1) = A_hat(rho(x)) x + B_hat u (the qLPV form of the recursion)."""
+        """x(k+1) = A_hat(rho(x)) x + B_hat u (the qLPV form of the recursion).
+
+        Parameters
+        ----------
+        x : array-like
+            Latent state(s), (n,) or (K, n).
+        u : array-like
+            Input(s), (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            x(k+1), shaped like ``x``.
+        """
         x2, u2 = np.atleast_2d(x), np.atleast_2d(u)
         Ah, Bh = self.AB(self.schedule(x2))
         out = np.einsum("kij,kj->ki", Ah, x2) + np.einsum("kij,kj->ki", Bh, np.broadcast_to(u2, (x2.shape[0], self.m)))
         return out[0] if np.ndim(x) == 1 else out
 
     def qlpv_rhs(self, x, u):
+        """The qLPV map of the latent state, x(k+1) = A_hat(rho(x)) x + B_hat u (see :meth:`latent_step`).
+
+        Parameters
+        ----------
+        x : array-like
+            Latent state(s), (n,) or (K, n).
+        u : array-like
+            Input(s), (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            x(k+1), shaped like ``x``.
+        """
         return self.latent_step(x, u)
 
     def simulate(self, y_init, u_init, u_seq):
         """Run the recursion: y_init (ndy, l) = [y(-1), ..., y(-ndy)], u_init (ndu, m) =
-        [u(-1), ..., u(-ndu)], u_seq (K, m) = u(0..K-1).  Returns y (K+1, l) = y(0..K)."""
+        [u(-1), ..., u(-ndu)], u_seq (K, m) = u(0..K-1).  Returns y (K+1, l) = y(0..K).
+
+        Parameters
+        ----------
+        y_init : array-like
+            (ndy, l), most recent first.
+        u_init : array-like
+            (ndu, m), most recent first.
+        u_seq : array-like
+            (K, m), the inputs u(0..K-1).
+
+        Returns
+        -------
+        numpy.ndarray
+            (K+1, l), the outputs y(0..K).
+        """
         yp, up = np.array(y_init, float), np.array(u_init, float)
         ys = []
         for u in list(np.atleast_2d(u_seq)) + [None]:
@@ -626,7 +921,19 @@ class IOModel(ModelNames):
         for y(k+t+1)): A_f Y = A_p Y_p + B_p U_p + B_f U with Y = [y(k+1); ...; y(k+N)],
         U = [u(k); ...; u(k+N-1)], Y_p = [y(k); ...; y(k-ndy+1)], U_p = [u(k-1); ...;
         u(k-ndu+1)].  Returns dict Af, Ap, Bp, Bf, Phi, Phi_u, Gamma (Y = Phi Y_p + Phi_u U_p
-        + Gamma U, (5.11))."""
+        + Gamma U, (5.11)).
+
+        Parameters
+        ----------
+        rho_seq : array-like
+            (N, n_rho), the frozen parameters along the horizon.
+
+        Returns
+        -------
+        dict
+            ``Af``, ``Ap``, ``Bp``, ``Bf`` of the stacked recursion and ``Phi``, ``Phi_u``, ``Gamma``
+            with Y = Phi Y_p + Phi_u U_p + Gamma U.
+        """
         rho_seq = np.atleast_2d(np.asarray(rho_seq, float))
         N, l, m, ndy, ndu = rho_seq.shape[0], self.l, self.m, self.ndy, self.ndu
         A0, A, B = self.coefficients(rho_seq)
@@ -675,7 +982,20 @@ class IOModel(ModelNames):
         return self._cache["sched_map"]
 
     def steady_latent(self, r, u_s):
-        """x_r = [r; ...; r; u_s; ...; u_s] (the augmented reference of Section 5.3.1)."""
+        """x_r = [r; ...; r; u_s; ...; u_s] (the augmented reference of Section 5.3.1).
+
+        Parameters
+        ----------
+        r : array-like
+            Set point(s), (l,) or (K, l).
+        u_s : array-like
+            The steady input(s), (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            x_r, (n,) or (K, n).
+        """
         r, u_s = np.asarray(r, float), np.asarray(u_s, float)
         return np.concatenate([np.repeat(r[..., None, :], self.ndy, -2).reshape(*r.shape[:-1], -1),
                                np.repeat(u_s[..., None, :], self.ndu, -2).reshape(*u_s.shape[:-1], -1)], -1)
@@ -686,7 +1006,20 @@ class IOModel(ModelNames):
         sum_j B_j(rho_s) u_s = (A0 - sum_i A_i)(rho_s) r with rho_s = varrho(x_r): solved
         exactly when square and invertible, else the minimum u'Ru solution (input bounds are not
         imposed here: a v(r) outside U shows as a non-positive tightened bound in (5.19)).  When
-        varrho depends on past inputs the fixed point in u_s is iterated.  Returns (u_s, rho_s)."""
+        varrho depends on past inputs the fixed point in u_s is iterated.  Returns (u_s, rho_s).
+
+        Parameters
+        ----------
+        r : array-like
+            Set point(s), (l,) or (K, l).
+        iterations : int, optional
+            Fixed-point iterations on rho_s = varrho(x_r).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            u_s and rho_s, (m,) and (n_rho,) (or with a K axis).
+        """
         r = np.asarray(r, float)
         single = r.ndim == 1
         r2 = np.atleast_2d(r)
@@ -738,22 +1071,94 @@ class IOModel(ModelNames):
         return self.plant
 
     def plant_step(self, z, u):
-        """One sample of the [nonlinear] plant (plant state z, input held over Ts)."""
+        """One sample of the [nonlinear] plant (plant state z, input held over Ts).
+
+        Parameters
+        ----------
+        z : array-like
+            The plant state, (nz,) or (K, nz).
+        u : array-like
+            The input, (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            The plant state one sample later.
+
+        Raises
+        ------
+        ModelError
+            When the model has no ``[nonlinear]`` plant.
+        """
         return self._need_plant().step(z, u, self.Ts)
 
     def plant_output(self, z):
+        """The output y = h(z) of the ``[nonlinear]`` plant.
+
+        Parameters
+        ----------
+        z : array-like
+            The plant state, (nz,) or (K, nz).
+
+        Returns
+        -------
+        numpy.ndarray
+            (l,) or (K, l).
+        """
         return self._need_plant().output(z)
 
     def plant_at_rest(self, y):
+        """The ``[nonlinear]`` plant's state at rest with output y.
+
+        Parameters
+        ----------
+        y : array-like
+            The output, (l,) or (K, l).
+
+        Returns
+        -------
+        numpy.ndarray
+            (nz,) or (K, nz).
+        """
         return self._need_plant().at_rest(y)
 
     def nonlinear_rhs(self, z, u):
+        """f(z, u) of the ``[nonlinear]`` plant: its next state, or dz/dt.
+
+        Parameters
+        ----------
+        z : array-like
+            The plant state, (nz,) or (K, nz).
+        u : array-like
+            The input, (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shaped like ``z``.
+        """
         return self._need_plant().rhs(z, u)
 
     def check_embedding(self, steps=200, seed=0, amplitude=None):
         """One-step prediction error of the IO model along a plant trajectory driven from rest
         (at the centre of the reference set, or 0) by random inputs inside the input bounds held
-        for 10 samples.  Returns {'max_abs_error', 'max_rel_error', 'rms_error', 'steps'}."""
+        for 10 samples.  Returns {'max_abs_error', 'max_rel_error', 'rms_error', 'steps'}.
+
+        Parameters
+        ----------
+        steps : int, optional
+            The length of the trajectory.
+        seed : int, optional
+            The seed of the random inputs.
+        amplitude : float or array-like, optional
+            The amplitude of the random inputs, per input (default: a fifth of the half-width of
+            the input bounds).
+
+        Returns
+        -------
+        dict
+            ``max_abs_error``, ``max_rel_error``, ``rms_error``, ``steps``.
+        """
         plant = self._need_plant()
         rng = np.random.default_rng(seed)
         y0 = self.reference_set.mean(axis=1) if self.reference_set is not None else np.zeros(self.l)
@@ -779,6 +1184,13 @@ class IOModel(ModelNames):
                 "max_rel_error": float(err.max() / scale)}
 
     def summary(self):
+        """One line describing the model (sizes, lags, latent dimension).
+
+        Returns
+        -------
+        str
+            The line.
+        """
         return (f"{self.name}: input-output qLPV, l={self.l}, m={self.m}, ndy={self.ndy}, ndu={self.ndu}, "
                 f"latent n={self.n}, n_rho={self.n_rho} ({', '.join(self.parameters)})")
 
@@ -788,7 +1200,35 @@ def io_model(name, outputs, inputs, parameters, matrices, scheduling, parameter_
     ``matrices`` maps "A0"/"A1"/.../"B1"/... to nested lists of expression strings or numbers;
     boxes are dicts name -> [lo, hi]; further keywords as in the file (``definitions``,
     ``rate_set``, ``input_bounds``, ``reference_set``, ``P``, ``Ts``, ``nonlinear``,
-    ``synthesis``, ``description``)."""
+    ``synthesis``, ``description``).
+
+    Parameters
+    ----------
+    name : str
+        The model's name.
+    outputs, inputs, parameters : list of str
+        The names of the outputs, inputs and scheduling parameters.
+    matrices : dict
+        ``"A0"``, ``"A1"``, ..., ``"B1"``, ... -> nested lists of expressions or numbers.
+    scheduling : dict
+        parameter name -> expression in past values ``<signal>_<lag>``.
+    parameter_set : dict
+        parameter name -> [lo, hi].
+    Q, R : array-like
+        The weights on outputs and inputs.
+    **kw
+        Further model-file keys.
+
+    Returns
+    -------
+    IOModel
+        The model, as if read from the equivalent model file.
+
+    Raises
+    ------
+    ModelError
+        When an entry is invalid.
+    """
     tolist = lambda M: M if isinstance(M, list) else np.asarray(M, dtype=float).tolist()  # noqa: E731
     spec = {"name": name, "type": "input-output", "time": "discrete", "outputs": list(outputs),
             "inputs": list(inputs), "parameters": list(parameters),

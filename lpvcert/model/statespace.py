@@ -27,10 +27,34 @@ SS_KEYS = {"name", "type", "time", "states", "inputs", "outputs", "parameters", 
 
 
 def canonical_json(obj) -> str:
+    """The canonical JSON text of a spec: sorted keys, no blanks, ASCII only (what is hashed).
+
+    Parameters
+    ----------
+    obj : object
+        JSON data.
+
+    Returns
+    -------
+    str
+        The canonical text.
+    """
     return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
 def spec_sha256(spec: Mapping) -> str:
+    """The SHA-256 of a model spec's canonical JSON: the model hash a certificate records.
+
+    Parameters
+    ----------
+    spec : mapping
+        The model spec (JSON data).
+
+    Returns
+    -------
+    str
+        64 hexadecimal digits.
+    """
     return hashlib.sha256(canonical_json(spec).encode()).hexdigest()
 
 
@@ -44,7 +68,27 @@ MAX_HORIZON = 10_000         # [synthesis] horizon, min_horizon
 def clean_spec(spec, src):
     """A private JSON-data copy of a model table, built iteratively: only tables with string
     keys, arrays, strings, numbers and booleans; anything else (a TOML date, a Python object) is
-    refused naming its field.  Nesting and size are bounded (MAX_SPEC_DEPTH, MAX_SPEC_ITEMS)."""
+    refused naming its field.  Nesting and size are bounded (MAX_SPEC_DEPTH, MAX_SPEC_ITEMS).
+
+    Parameters
+    ----------
+    spec : mapping
+        The parsed model file.
+    src : str
+        The file name, for error messages.
+
+    Returns
+    -------
+    dict
+        The copy.
+
+    Raises
+    ------
+    ModelError
+        When the spec is not a table or holds a value of another type.
+    ResourceLimit
+        When the nesting or the number of items exceeds its limit.
+    """
     if not isinstance(spec, dict):
         raise ModelError(src, None, "a model must be a table")
     root = {}
@@ -258,7 +302,43 @@ def _contains_origin(box, names, src, key, what):
 @dataclass
 class StateSpaceModel(ModelNames):
     """A state-space quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
-    :func:`ss_model`.  All numeric evaluations are vectorized over parameter points."""
+    :func:`ss_model`.  All numeric evaluations are vectorized over parameter points.
+
+    Parameters
+    ----------
+    name : str
+        The model's name.
+    states, inputs, parameters, outputs : list of str
+        The names of the states, inputs, scheduling parameters and outputs.
+    time : str
+        ``"discrete"`` or ``"continuous"``.
+    A_expr, B_expr : sympy.Matrix
+        A(rho), B(rho) as written (continuous time: Ac(rho), Bc(rho)).
+    C_expr : sympy.Matrix or None
+        The output matrix C(rho), when the model has outputs.
+    scheduling : list of sympy.Expr
+        varrho_i(x, u), one per parameter.
+    parameter_set : numpy.ndarray
+        The box P, (n_rho, 2) rows [lo, hi].
+    rate_set, input_bounds, state_bounds : numpy.ndarray
+        (n_rho, 2), (m, 2), (n, 2); +-inf where unbounded.
+    Q, R : numpy.ndarray
+        The stage-cost weights.
+    P_cost : numpy.ndarray or None
+        The terminal weight of the uncertified runtime, when given.
+    Ts : float or None
+        The sampling time.
+    discretization : dict
+        ``method`` and ``order`` of a continuous-time model (Section 3.5.1).
+    nonlinear : list of sympy.Expr or None
+        The ``[nonlinear]`` plant: next state (discrete) or dx/dt (continuous).
+    synthesis_defaults : dict
+        The ``[synthesis]`` table.
+    spec : dict
+        The canonical spec (JSON data) the model was built from.
+    source : str, optional
+        The file name, for error messages.
+    """
 
     name: str
     states: list
@@ -513,15 +593,56 @@ class StateSpaceModel(ModelNames):
         return self._compiled("B", lambda: MatrixFunction(self.B_expr, self.rho_symbols))
 
     def Ac(self, rho):
-        """Continuous-time A_c(rho) (the matrix written in the model), vectorized."""
+        """Continuous-time A_c(rho) (the matrix written in the model), vectorized.
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, n) at one point, (K, n, n) at K points.
+        """
         return self._fA(rho)
 
     def Bc(self, rho):
-        """B(rho) as written in the model file (continuous time: before discretization)."""
+        """B(rho) as written in the model file (continuous time: before discretization).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, m) at one point, (K, n, m) at K points.
+        """
         return self._fB(rho)
 
     def AB(self, rho):
-        """Discrete-time (A(rho), B(rho)); rho of shape (K, n_rho) gives (K, n, n), (K, n, m)."""
+        """Discrete-time (A(rho), B(rho)); rho of shape (K, n_rho) gives (K, n, n), (K, n, m).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A(rho) (K, n, n) and B(rho) (K, n, m); (n, n) and (n, m) for a 1-D rho.
+
+        Examples
+        --------
+        >>> from lpvcert.model import load_model
+        >>> m = load_model("examples/example_3_2.toml")
+        >>> A, B = m.AB([[0.0, 0.0], [0.1, -0.1]])
+        >>> A.shape, B.shape
+        ((2, 2, 2), (2, 2, 1))
+        """
         rho = np.asarray(rho, dtype=float)
         A, B = self._fA(rho), self._fB(rho)
         if self.time == "discrete":
@@ -529,22 +650,69 @@ class StateSpaceModel(ModelNames):
         return discretize(A, B, self.Ts, self.discretization["method"], self.discretization["order"])
 
     def A(self, rho):
-        """The discrete-time A(rho) (see :meth:`AB`)."""
+        """The discrete-time A(rho) (see :meth:`AB`).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, n) or (K, n, n).
+        """
         return self.AB(rho)[0]
 
     def B(self, rho):
-        """The discrete-time B(rho) (see :meth:`AB`)."""
+        """The discrete-time B(rho) (see :meth:`AB`).
+
+        Parameters
+        ----------
+        rho : array-like
+            A parameter point (n_rho,) or K points (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, m) or (K, n, m).
+        """
         return self.AB(rho)[1]
 
     def C(self, rho=None):
-        """The output matrix C(rho) of the model's ``[outputs]``, or None when it has none."""
+        """The output matrix C(rho) of the model's ``[outputs]``, or None when it has none.
+
+        Parameters
+        ----------
+        rho : array-like, optional
+            A parameter point (default: rho = 0).
+
+        Returns
+        -------
+        numpy.ndarray or None
+            (p, n) (or (K, p, n)); None when the model has no outputs.
+        """
         if self.C_expr is None:
             return None
         f = self._compiled("C", lambda: MatrixFunction(self.C_expr, self.rho_symbols))
         return f(np.zeros(self.n_rho) if rho is None else rho)
 
     def schedule(self, x, u=None):
-        """rho = varrho(x, u); x (K, n) or (n,), u (K, m) or (m,)."""
+        """rho = varrho(x, u); x (K, n) or (n,), u (K, m) or (m,).
+
+        Parameters
+        ----------
+        x : array-like
+            A state (n,) or K states (K, n).
+        u : array-like
+            An input (m,) or K inputs (K, m).
+            Optional when the scheduling does not depend on the inputs.
+
+        Returns
+        -------
+        numpy.ndarray
+            rho, (n_rho,) for one state, (K, n_rho) for K states.
+        """
         f = self._compiled("sched", lambda: MatrixFunction(sp.Matrix(self.scheduling), self.x_symbols + self.u_symbols)
                            if self.scheduling else None)
         x = np.asarray(x, dtype=float)
@@ -558,7 +726,20 @@ class StateSpaceModel(ModelNames):
         return out[0] if single else out
 
     def qlpv_rhs(self, x, u):
-        """A(rho) x + B(rho) u with rho = varrho(x, u) (continuous: Ac x + Bc u)."""
+        """A(rho) x + B(rho) u with rho = varrho(x, u) (continuous: Ac x + Bc u).
+
+        Parameters
+        ----------
+        x : array-like
+            A state (n,) or K states (K, n).
+        u : array-like
+            An input (m,) or K inputs (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            The next state (discrete) or dx/dt (continuous), shaped like ``x``.
+        """
         x2, u2 = np.atleast_2d(x), np.atleast_2d(u)
         rho = self.schedule(x2, u2)
         A, B = (self._fA(rho), self._fB(rho)) if self.time == "continuous" else self.AB(rho)
@@ -566,7 +747,25 @@ class StateSpaceModel(ModelNames):
         return out[0] if np.ndim(x) == 1 else out
 
     def nonlinear_rhs(self, x, u):
-        """The [nonlinear] equations: next state (discrete) or dx/dt (continuous)."""
+        """The [nonlinear] equations: next state (discrete) or dx/dt (continuous).
+
+        Parameters
+        ----------
+        x : array-like
+            A state (n,) or K states (K, n).
+        u : array-like
+            An input (m,) or K inputs (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            Shaped like ``x``.
+
+        Raises
+        ------
+        ModelError
+            When the model has no ``[nonlinear]`` table.
+        """
         if self.nonlinear is None:
             raise ModelError(self.source, "nonlinear", "the model has no [nonlinear] section")
         f = self._compiled("nl", lambda: MatrixFunction(sp.Matrix(self.nonlinear), self.x_symbols + self.u_symbols))
@@ -576,7 +775,24 @@ class StateSpaceModel(ModelNames):
 
     def plant_step(self, x, u, substeps=10, use_nonlinear=None):
         """One sample of the plant: the [nonlinear] equations if present (else the qLPV model
-        with its scheduling); continuous-time plants are integrated by RK4 sub-steps."""
+        with its scheduling); continuous-time plants are integrated by RK4 sub-steps.
+
+        Parameters
+        ----------
+        x : array-like
+            A state (n,) or K states (K, n).
+        u : array-like
+            An input (m,) or K inputs (K, m).
+        substeps : int, optional
+            RK4 sub-steps per sample (continuous-time plants).
+        use_nonlinear : bool, optional
+            Force (True) or skip (False) the ``[nonlinear]`` equations; default: use them when present.
+
+        Returns
+        -------
+        numpy.ndarray
+            The state one sample later, shaped like ``x``.
+        """
         use_nl = (self.nonlinear is not None) if use_nonlinear is None else use_nonlinear
         rhs = self.nonlinear_rhs if use_nl else self.qlpv_rhs
         if self.time == "discrete":
@@ -634,7 +850,28 @@ class StateSpaceModel(ModelNames):
     def check_embedding(self, samples=2000, seed=0, box=None):
         """Compare the [nonlinear] equations with the qLPV form at random states and inputs.
 
-        Returns {'max_abs_error', 'max_rel_error', 'worst_x', 'worst_u', 'samples'}."""
+        Returns {'max_abs_error', 'max_rel_error', 'worst_x', 'worst_u', 'samples'}.
+
+        Parameters
+        ----------
+        samples : int, optional
+            How many random (x, u) to compare.
+        seed : int, optional
+            The seed of the samples.
+        box : array-like, optional
+            (n, 2) bounds of the sampled states (default: the state box implied by the parameter set
+            and ``[state_bounds]``).
+
+        Returns
+        -------
+        dict
+            ``max_abs_error``, ``max_rel_error``, ``worst_x``, ``worst_u``, ``samples``.
+
+        Raises
+        ------
+        ModelError
+            When the model has no ``[nonlinear]`` table.
+        """
         if self.nonlinear is None:
             raise ModelError(self.source, "nonlinear", "the model has no [nonlinear] section to check against")
         rng = np.random.default_rng(seed)
@@ -656,7 +893,18 @@ class StateSpaceModel(ModelNames):
         """The frozen (LTI) model at one parameter value as a ``control.StateSpace``: the
         discrete-time A(rho), B(rho) the synthesis and the runtime use (continuous-time models
         discretized as in Section 3.5.1), C(rho) (identity when the model has no outputs),
-        D = 0, dt = Ts (True when the model has no sampling time)."""
+        D = 0, dt = Ts (True when the model has no sampling time).
+
+        Parameters
+        ----------
+        rho : array-like
+            One parameter point (n_rho,).
+
+        Returns
+        -------
+        control.StateSpace
+            The frozen discrete-time model.
+        """
         import control
         rho = np.asarray(rho, float).reshape(self.n_rho)
         A, B = self.AB(rho[None, :])
@@ -666,7 +914,20 @@ class StateSpaceModel(ModelNames):
 
     def frozen_closed_loop(self, rho, F):
         """x+ = (A(rho) + B(rho) F) x + B(rho) v at one rho, as a ``control.StateSpace`` with
-        the state as output: the terminal controller's loop Phi = A + B F of Theorem 3.1."""
+        the state as output: the terminal controller's loop Phi = A + B F of Theorem 3.1.
+
+        Parameters
+        ----------
+        rho : array-like
+            One parameter point (n_rho,).
+        F : array-like
+            A state feedback (m, n), e.g. a certificate's F(rho).
+
+        Returns
+        -------
+        control.StateSpace
+            The closed loop with input v and output x.
+        """
         import control
         rho = np.asarray(rho, float).reshape(self.n_rho)
         A, B = self.AB(rho[None, :])
@@ -682,7 +943,27 @@ class StateSpaceModel(ModelNames):
 
 def parse_discretization(spec, src, default):
     """(method, order, Ts) of a continuous-time model's [discretization] table (Section 3.5.1:
-    Euler = order 1, Taylor of order 1..12), every field checked; ``default`` method when absent."""
+    Euler = order 1, Taylor of order 1..12), every field checked; ``default`` method when absent.
+
+    Parameters
+    ----------
+    spec : mapping
+        The model spec.
+    src : str
+        The file name, for error messages.
+    default : str
+        The method used when the table names none.
+
+    Returns
+    -------
+    tuple of (str, int, float)
+        The method (``"euler"`` or ``"taylor"``), its order and the sampling time Ts.
+
+    Raises
+    ------
+    ModelError
+        When the table is missing or a field is invalid.
+    """
     disc = spec.get("discretization")
     if not isinstance(disc, dict):
         raise ModelError(src, "discretization", "continuous-time models need [discretization] with method and Ts")
@@ -705,7 +986,24 @@ def parse_discretization(spec, src, default):
 
 def discretize(Ac, Bc, Ts, method="taylor", order=4):
     """A = sum_{i<=k} (Ts Ac)^i / i!,  B = sum_{1<=i<=k} Ts^i Ac^{i-1} Bc / i!  (Section 3.5.1);
-    Euler is order 1.  Works on stacks (K, n, n)."""
+    Euler is order 1.  Works on stacks (K, n, n).
+
+    Parameters
+    ----------
+    Ac, Bc : numpy.ndarray
+        The continuous-time matrices, (n, n) and (n, m) or stacks (K, n, n) and (K, n, m).
+    Ts : float
+        The sampling time.
+    method : str, optional
+        ``"taylor"`` or ``"euler"``.
+    order : int, optional
+        The order k of the Taylor series (Euler: 1).
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        The discrete-time A and B, shaped like ``Ac`` and ``Bc``.
+    """
     if method == "euler":
         order = 1
     n = Ac.shape[-1]

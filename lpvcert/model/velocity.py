@@ -64,7 +64,23 @@ CONSTRAINT_KEYS = {"expr", "upper", "on", "active", "description"}
 @dataclass(frozen=True)
 class NonlinearConstraint:
     """h_c(v) <= upper on the predicted states (on = "states", v = x) or outputs (on = "outputs",
-    v = y), brought to qLPV form by (3.21)/(3.22) at the previous iteration's prediction."""
+    v = y), brought to qLPV form by (3.21)/(3.22) at the previous iteration's prediction.
+
+    Parameters
+    ----------
+    name : str
+        The constraint's name in the model file.
+    expr : sympy.Expr
+        h_c(v).
+    upper : float
+        The bound h_c(v) <= upper.
+    on : str
+        ``"states"`` or ``"outputs"``.
+    active : bool
+        Whether the runtime imposes it.
+    variables : tuple of sympy.Symbol
+        The symbols of v.
+    """
 
     name: str
     expr: sp.Expr
@@ -85,7 +101,45 @@ class NonlinearConstraint:
 class VelocityModel(ModelNames):
     """A nonlinear model and its velocity-based qLPV form (module docstring).  Sizes: ``nx``
     plant states, ``m`` inputs, ``l`` outputs, ``n = l + nx`` the augmented state xi of (4.10),
-    ``n_rho`` scheduled variables (``parameters``: their names, states first)."""
+    ``n_rho`` scheduled variables (``parameters``: their names, states first).
+
+    Parameters
+    ----------
+    name : str
+        The model's name.
+    time : str
+        ``"discrete"`` or ``"continuous"``.
+    states, inputs, outputs : list of str
+        The names of the plant states x, inputs u and outputs y.
+    f_expr, h_expr : list of sympy.Expr
+        f(x, u) (dx/dt or x(k+1)) and h(x).
+    Ts : float
+        The sampling time.
+    discretization : dict
+        ``method`` and ``order`` (continuous time).
+    parameters : list of str
+        The scheduled states and inputs.
+    parameter_set : numpy.ndarray
+        (n_rho, 2).
+    input_bounds, state_bounds : numpy.ndarray
+        (m, 2) and (nx, 2).
+    constraints : list of NonlinearConstraint
+        Nonlinear constraints on predicted states or outputs.
+    Q, R : numpy.ndarray
+        Q = blkdiag(Q1, Q2) (n, n) of (4.11) and R (m, m).
+    alpha : float
+        The terminal weight P = alpha Q1 (Theorem 4.1).
+    substeps : int
+        RK4 sub-steps of the simulated plant.
+    simulation : dict
+        The ``[simulation]`` table.
+    synthesis_defaults : dict
+        The ``[synthesis]`` table.
+    spec : dict
+        The canonical spec the model was built from.
+    source : str, optional
+        The file name, for error messages.
+    """
 
     name: str
     time: str
@@ -116,22 +170,32 @@ class VelocityModel(ModelNames):
     # ---- sizes and symbols
     @property
     def nx(self):
+        """The number of plant states nx.
+        """
         return len(self.states)
 
     @property
     def l(self):  # noqa: E743  (the thesis's name for the number of outputs)
+        """The number of outputs l.
+        """
         return len(self.outputs)
 
     @property
     def n(self):
+        """The dimension n = l + nx of the velocity state xi of (4.10).
+        """
         return self.l + self.nx
 
     @property
     def Q1(self):
+        """The output block Q1 (l, l) of Q = blkdiag(Q1, Q2) (4.11).
+        """
         return self.Q[:self.l, :self.l]
 
     @property
     def Q2(self):
+        """The state-increment block Q2 (nx, nx) of Q = blkdiag(Q1, Q2) (4.11).
+        """
         return self.Q[self.l:, self.l:]
 
     @property
@@ -141,12 +205,33 @@ class VelocityModel(ModelNames):
 
     @property
     def linear_output(self):
+        """Whether h(x) is linear in x (then C of (4.10) is constant).
+        """
         return self._cache.setdefault("linout", all(not sp.Matrix([e]).jacobian(self.x_symbols).free_symbols
                                                     for e in self.h_expr))
 
     # ---- construction
     @classmethod
     def from_dict(cls, spec: Mapping[str, Any], source: str = "<dict>") -> "VelocityModel":
+        """Build a velocity-form model from a parsed model file.
+
+        Parameters
+        ----------
+        spec : mapping
+            The parsed model file (``type = "velocity"``).
+        source : str, optional
+            The file name, for error messages.
+
+        Returns
+        -------
+        VelocityModel
+            The model.
+
+        Raises
+        ------
+        ModelError
+            When a table or key is missing, unknown or invalid.
+        """
         src = source
         spec = clean_spec(spec, src)
         unknown = set(spec) - VELOCITY_KEYS
@@ -346,7 +431,18 @@ class VelocityModel(ModelNames):
         return self._get("jac", make)
 
     def jacobians(self, rho):
-        """(Fx (K, nx, nx), Fu (K, nx, m), Hx (K, l, nx)) at rho (K, n_rho)."""
+        """(Fx (K, nx, nx), Fu (K, nx, m), Hx (K, l, nx)) at rho (K, n_rho).
+
+        Parameters
+        ----------
+        rho : array-like
+            Scheduled values, (n_rho,) or (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            Fx, Fu and Hx.
+        """
         shapes = self._get("jshapes", lambda: [M.shape for M in self.jacobian_exprs])
         exprs = lambda: [e for M in self.jacobian_exprs for e in M]  # noqa: E731
         ne = sum(r * c for r, c in shapes)
@@ -379,19 +475,45 @@ class VelocityModel(ModelNames):
 
     @property
     def Bbar_expr(self):
+        """B of (4.10) as a sympy matrix: [0; df/du].
+        """
         Fx, Fu, Hx = self.jacobian_exprs
         return sp.Matrix.vstack(sp.zeros(self.l, self.m), Fu)
 
     # ---- the augmented model (4.10)
     def schedule(self, x, u):
-        """rho = the scheduled entries of [x; u]; x (K, nx), u (K, m)."""
+        """rho = the scheduled entries of [x; u]; x (K, nx), u (K, m).
+
+        Parameters
+        ----------
+        x : array-like
+            Plant states, (K, nx).
+        u : array-like
+            Inputs, (K, m) or (m,).
+
+        Returns
+        -------
+        numpy.ndarray
+            rho, (K, n_rho).
+        """
         x, u = np.atleast_2d(np.asarray(x, float)), np.atleast_2d(np.asarray(u, float))
         idx = self._get("sidx", lambda: [(self.states + self.inputs).index(p) for p in self.parameters])
         return np.hstack([x, np.broadcast_to(u, (x.shape[0], self.m))])[:, idx]
 
     def matrices(self, rho):
         """A (K, n, n), B (K, n, m), C (K, l, n), Ax (K, nx, n), Bx (K, nx, m) of (4.10) and of the
-        absolute-state update x(k+1) = x_k + Ax xi_k + Bx Du_k (module docstring)."""
+        absolute-state update x(k+1) = x_k + Ax xi_k + Bx Du_k (module docstring).
+
+        Parameters
+        ----------
+        rho : array-like
+            Scheduled values, (n_rho,) or (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A, B, C, Ax and Bx.
+        """
         Fx, Fu, Hx = self.jacobians(rho)
         K, l, nx, m = Fx.shape[0], self.l, self.nx, self.m
         n = l + nx
@@ -436,12 +558,37 @@ class VelocityModel(ModelNames):
         return A, B, C, Ax, Bx
 
     def AB(self, rho):
+        """A(rho), B(rho) of the velocity form (4.10) (see :meth:`matrices`).
+
+        Parameters
+        ----------
+        rho : array-like
+            Scheduled values, (n_rho,) or (K, n_rho).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A (K, n, n) and B (K, n, m).
+        """
         A, B = self.matrices(rho)[:2]
         return A, B
 
     # ---- the nonlinear plant
     def f(self, x, u):
-        """f(x, u) of (4.2)/(4.6); x (nx,) or (K, nx)."""
+        """f(x, u) of (4.2)/(4.6); x (nx,) or (K, nx).
+
+        Parameters
+        ----------
+        x : array-like
+            Plant state(s), (nx,) or (K, nx).
+        u : array-like
+            Input(s), (m,) or (K, m).
+
+        Returns
+        -------
+        numpy.ndarray
+            dx/dt (continuous) or x(k+1) (discrete), shaped like ``x``.
+        """
         if np.ndim(x) == 1 and np.ndim(u) == 1:
             fn = self._compiled("f", lambda: self.f_expr, lambda: self.x_symbols + self.u_symbols, scalar=True)
             return np.array(fn(*np.asarray(x, float).tolist(), *np.asarray(u, float).tolist()), float)
@@ -452,7 +599,18 @@ class VelocityModel(ModelNames):
         return np.column_stack([np.broadcast_to(v, (x2.shape[0],)) for v in vals])
 
     def h(self, x):
-        """h(x); x (nx,) or (K, nx)."""
+        """h(x); x (nx,) or (K, nx).
+
+        Parameters
+        ----------
+        x : array-like
+            Plant state(s), (nx,) or (K, nx).
+
+        Returns
+        -------
+        numpy.ndarray
+            (l,) or (K, l).
+        """
         if np.ndim(x) == 1:
             fn = self._compiled("h", lambda: self.h_expr, lambda: self.x_symbols, scalar=True)
             return np.array(fn(*np.asarray(x, float).tolist()), float)
@@ -463,7 +621,22 @@ class VelocityModel(ModelNames):
 
     def plant_trajectory(self, x, u, substeps=None):
         """The plant over one sample with u held: (substeps + 1, nx) states (RK4 sub-steps;
-        discrete time: [x, f(x, u)])."""
+        discrete time: [x, f(x, u)]).
+
+        Parameters
+        ----------
+        x : array-like
+            The plant state (nx,).
+        u : array-like
+            The input (m,), held over the sample.
+        substeps : int, optional
+            RK4 sub-steps (default: the model's).
+
+        Returns
+        -------
+        numpy.ndarray
+            (substeps + 1, nx), from x to the state one sample later.
+        """
         x = np.asarray(x, float)
         if self.time == "discrete":
             return np.vstack([x, self.f(x, u)])
@@ -480,11 +653,49 @@ class VelocityModel(ModelNames):
         return np.array(out)
 
     def plant_step(self, x, u, substeps=None):
+        """The plant state one sample later (the last row of :meth:`plant_trajectory`).
+
+        Parameters
+        ----------
+        x : array-like
+            The plant state (nx,).
+        u : array-like
+            The input (m,), held over the sample.
+        substeps : int, optional
+            RK4 sub-steps (default: the model's).
+
+        Returns
+        -------
+        numpy.ndarray
+            (nx,).
+        """
         return self.plant_trajectory(x, u, substeps)[-1]
 
     def velocity_state(self, x, u_prev, x_prev=None, y_prev=None):
         """xi_k of (4.10) from the plant: continuous [h(x_k); f(x_k, u_{k-1})]; discrete
-        [h(x_k); x_k - x_{k-1}] (4.8) or [h(x_{k-1}); x_k - x_{k-1}] (4.9)."""
+        [h(x_k); x_k - x_{k-1}] (4.8) or [h(x_{k-1}); x_k - x_{k-1}] (4.9).
+
+        Parameters
+        ----------
+        x : array-like
+            x_k (nx,).
+        u_prev : array-like
+            u_{k-1} (m,).
+        x_prev : array-like, optional
+            x_{k-1}; needed in discrete time.
+        y_prev : array-like, optional
+            y_{k-1} (the form (4.9)).
+
+        Returns
+        -------
+        numpy.ndarray
+            xi_k (n,).
+
+        Raises
+        ------
+        ValueError
+            When a discrete-time model is given no ``x_prev``.
+        """
         x = np.asarray(x, float)
         if self.time == "continuous":
             return np.concatenate([self.h(x), self.f(x, u_prev)])
@@ -495,7 +706,22 @@ class VelocityModel(ModelNames):
         return np.concatenate([y, dx])
 
     def equilibrium_input(self, x, u0=None, iterations=50):
-        """u with f(x, u) = 0 (continuous) or f(x, u) = x (discrete): Gauss-Newton in u."""
+        """u with f(x, u) = 0 (continuous) or f(x, u) = x (discrete): Gauss-Newton in u.
+
+        Parameters
+        ----------
+        x : array-like
+            The state (nx,).
+        u0 : array-like, optional
+            The starting guess (default: 0).
+        iterations : int, optional
+            Gauss-Newton iterations.
+
+        Returns
+        -------
+        numpy.ndarray
+            u (m,).
+        """
         x = np.asarray(x, float)
         u = np.zeros(self.m) if u0 is None else np.asarray(u0, float).copy()
         target = np.zeros(self.nx) if self.time == "continuous" else x
@@ -511,6 +737,13 @@ class VelocityModel(ModelNames):
         return u
 
     def summary(self):
+        """One line describing the model (kind, time, sizes).
+
+        Returns
+        -------
+        str
+            The line.
+        """
         return (f"{self.name}: velocity-form qLPV (4.10) of a {self.time}-time nonlinear model, n_x={self.nx}, "
                 f"m={self.m}, l={self.l}, n_rho={self.n_rho} ({', '.join(self.parameters)})")
 

@@ -25,7 +25,26 @@ def _mib(nbytes):
 
 def check_size(field, value, limit, hint="", nbytes=None):
     """Refuse ``value > limit`` with one line naming the field, the value, the limit and (when
-    given) the memory it would take; raises ResourceLimit (a ModelError)."""
+    given) the memory it would take; raises ResourceLimit (a ModelError).
+
+    Parameters
+    ----------
+    field : str
+        The field or option the value comes from.
+    value : int
+        The size asked for.
+    limit : int
+        The largest admissible size.
+    hint : str, optional
+        Added to the message (what to do instead).
+    nbytes : int, optional
+        The memory the request would take, named in the message.
+
+    Raises
+    ------
+    lpvcert.model.ResourceLimit
+        When ``value > limit``.
+    """
     if value <= limit:
         return
     mem = f", about {_mib(nbytes)} of memory" if nbytes is not None else ""
@@ -35,23 +54,50 @@ def check_size(field, value, limit, hint="", nbytes=None):
 
 @dataclass(frozen=True)
 class Box:
-    """An axis-aligned box; rows are [lower, upper]."""
+    """An axis-aligned box; rows are [lower, upper].
+
+    Parameters
+    ----------
+    bounds : numpy.ndarray
+        (d, 2), rows [lower, upper].
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lpvcert.params import Box, grid
+    >>> box = Box(np.array([[-1.0, 1.0], [0.0, 2.0]]))
+    >>> box.center, grid(box, 3).shape
+    (array([0., 1.]), (9, 2))
+    """
 
     bounds: np.ndarray
 
     @property
     def dim(self):
+        """The dimension d of the box.
+        """
         return self.bounds.shape[0]
 
     @property
     def center(self):
+        """The centre of the box, (d,).
+        """
         return self.bounds.mean(axis=1)
 
     @property
     def halfwidth(self):
+        """Half the edge lengths, (d,).
+        """
         return 0.5 * (self.bounds[:, 1] - self.bounds[:, 0])
 
     def vertices(self):
+        """The 2^d vertices of the box.
+
+        Returns
+        -------
+        numpy.ndarray
+            (2^d, d); (1, 0) for a box of dimension 0.
+        """
         if self.dim == 0:
             return np.zeros((1, 0))
         check_size("vertices", 2 ** self.dim, MAX_GRID_POINTS, f"2^{self.dim} vertices of the parameter box, "
@@ -59,19 +105,74 @@ class Box:
         return np.array(list(itertools.product(*self.bounds)), dtype=float)
 
     def normalize(self, rho):
-        """Affine map of the box onto [-1, 1]^d."""
+        """Affine map of the box onto [-1, 1]^d.
+
+        Parameters
+        ----------
+        rho : array-like
+            Point(s) in the box, (d,) or (K, d).
+
+        Returns
+        -------
+        numpy.ndarray
+            The normalized point(s), in [-1, 1]^d inside the box.
+        """
         return (np.asarray(rho, float) - self.center) / self.halfwidth
 
     def denormalize(self, z):
+        """The inverse of :meth:`normalize`: [-1, 1]^d onto the box.
+
+        Parameters
+        ----------
+        z : array-like
+            Normalized point(s), (d,) or (K, d).
+
+        Returns
+        -------
+        numpy.ndarray
+            The point(s) in the box's coordinates.
+        """
         return self.center + np.asarray(z, float) * self.halfwidth
 
     def contains(self, rho, tol=1e-12):
+        """Which points lie in the box (up to ``tol``).
+
+        Parameters
+        ----------
+        rho : array-like
+            Points, (K, d).
+        tol : float, optional
+            The tolerance on each bound.
+
+        Returns
+        -------
+        numpy.ndarray of bool
+            (K,).
+        """
         rho = np.atleast_2d(rho)
         return np.all((rho >= self.bounds[:, 0] - tol) & (rho <= self.bounds[:, 1] + tol), axis=1)
 
 
 def grid(box: Box, k) -> np.ndarray:
-    """k points per axis (an int, or one per axis), vertices always included: (k^d, d)."""
+    """k points per axis (an int, or one per axis), vertices always included: (k^d, d).
+
+    Parameters
+    ----------
+    box : Box
+        The box.
+    k : int or sequence of int
+        Points per axis (at least 2).
+
+    Returns
+    -------
+    numpy.ndarray
+        (prod k, d), the grid points; (1, 0) for a box of dimension 0.
+
+    Raises
+    ------
+    lpvcert.model.ModelError
+        When ``k`` is not an integer >= 2 (per axis) or the grid would exceed its size limit.
+    """
     if box.dim == 0:
         return np.zeros((1, 0))
     try:
@@ -95,7 +196,18 @@ def grid(box: Box, k) -> np.ndarray:
 
 def rate_offsets(rate_box: np.ndarray) -> np.ndarray:
     """drho at the vertices of V, and 0.  Unbounded axes (inf) give +-inf offsets, which the
-    clipping into P below turns into the box's own bounds (any rho' in P)."""
+    clipping into P below turns into the box's own bounds (any rho' in P).
+
+    Parameters
+    ----------
+    rate_box : numpy.ndarray
+        The rate set V, (d, 2).
+
+    Returns
+    -------
+    numpy.ndarray
+        Every combination of {lo_i, 0, hi_i} per axis (up to 3^d rows, duplicates merged per axis).
+    """
     rb = np.asarray(rate_box, float)
     axes = []
     for lo, hi in rb:
@@ -111,6 +223,31 @@ def rate_pairs(points: np.ndarray, box: Box, rate_box: np.ndarray, constant=Fals
     a basis affine in rho checking them covers every admissible successor parameter.
     Returns (rho (K, d), rho_next (K, d), index of rho in ``points`` (K,)).
     Duplicates are removed.  With ``constant`` (a parameter-independent Y) only drho = 0.
+
+    Parameters
+    ----------
+    points : numpy.ndarray
+        The parameter points rho, (K, d).
+    box : Box
+        The parameter set P.
+    rate_box : numpy.ndarray
+        The rate set V, (d, 2) (+-inf where unbounded).
+    constant : bool, optional
+        True when the ingredients are constant (no pairs needed: each point paired with itself).
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        rho (K', d), rho_next (K', d) and idx (K',), the index of each pair's rho in ``points``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lpvcert.params import Box, rate_pairs
+    >>> box = Box(np.array([[-1.0, 1.0]]))
+    >>> rho, rho_next, idx = rate_pairs(np.array([[0.0]]), box, np.array([[-0.1, 0.1]]))
+    >>> sorted(rho_next[:, 0].tolist())
+    [-0.1, 0.0, 0.1]
     """
     points = np.atleast_2d(points)
     if constant or box.dim == 0:
@@ -144,6 +281,13 @@ class Basis:
     ``exprs`` are sympy expressions in the model's parameter names, already normalized so that
     each non-constant function ranges over about [-1, 1] on the box (coefficients stay well
     scaled).  The first function is always 1.
+
+    Parameters
+    ----------
+    exprs : list of sympy.Expr
+        The basis functions, the constant 1 first.
+    parameters : list of str
+        The model's parameter names.
     """
 
     exprs: list
@@ -151,14 +295,20 @@ class Basis:
 
     @property
     def size(self):
+        """The number of basis functions.
+        """
         return len(self.exprs)
 
     @property
     def is_constant(self):
+        """Whether the basis is the constant 1 only.
+        """
         return self.size == 1
 
     @property
     def strings(self):
+        """The basis functions as strings (full precision), as stored in certificates.
+        """
         return [sp.sstr(e, full_prec=True) for e in self.exprs]
 
     def __call__(self, rho) -> np.ndarray:
@@ -172,7 +322,25 @@ class Basis:
     @classmethod
     def from_strings(cls, strings, parameters):
         """Rebuild a basis from its strings (e.g. a certificate's): bounded like model
-        expressions (lpvcert.model.expr limits) and in number (MAX_BASIS_SIZE)."""
+        expressions (lpvcert.model.expr limits) and in number (MAX_BASIS_SIZE).
+
+        Parameters
+        ----------
+        strings : sequence of str
+            The basis functions (``Basis.strings``).
+        parameters : sequence of str
+            The model's parameter names.
+
+        Returns
+        -------
+        Basis
+            The basis.
+
+        Raises
+        ------
+        lpvcert.model.ModelError
+            When the list is empty or too long or an expression is invalid.
+        """
         if not isinstance(strings, (list, tuple)) or not strings:
             raise ModelError(None, "basis", "must be a non-empty list of expression strings")
         check_size("basis", len(strings), MAX_BASIS_SIZE, "functions, MAX_BASIS_SIZE")
@@ -186,11 +354,36 @@ def _num(v):
 
 
 def constant_basis(parameters):
+    """The constant basis {1}: parameter-independent ingredients.
+
+    Parameters
+    ----------
+    parameters : sequence of str
+        The model's parameter names.
+
+    Returns
+    -------
+    Basis
+        The basis [1].
+    """
     return Basis([sp.Integer(1)], list(parameters))
 
 
 def affine_basis(parameters, box: Box):
-    """1 and the normalized parameters (rho_i - c_i)/h_i, i.e. affine in rho."""
+    """1 and the normalized parameters (rho_i - c_i)/h_i, i.e. affine in rho.
+
+    Parameters
+    ----------
+    parameters : sequence of str
+        The model's parameter names.
+    box : Box
+        The parameter set P.
+
+    Returns
+    -------
+    Basis
+        1 + n_rho functions.
+    """
     syms = [sp.Symbol(p) for p in parameters]
     exprs = [sp.Integer(1)]
     for s, c, h in zip(syms, box.center, box.halfwidth):
@@ -200,7 +393,29 @@ def affine_basis(parameters, box: Box):
 
 def user_basis(strings, parameters, box: Box, samples=9):
     """User-given sympy expressions; each is normalized to [-1, 1] on the box (estimated on a
-    samples^d grid); a constant 1 is prepended when missing."""
+    samples^d grid); a constant 1 is prepended when missing.
+
+    Parameters
+    ----------
+    strings : sequence of str
+        The functions, as expressions in the parameter names.
+    parameters : sequence of str
+        The model's parameter names.
+    box : Box
+        The parameter set P.
+    samples : int, optional
+        Points per axis of the grid estimating each function's range.
+
+    Returns
+    -------
+    Basis
+        The normalized basis.
+
+    Raises
+    ------
+    lpvcert.model.ModelError
+        When the list is empty, an expression is invalid or constant on the box.
+    """
     if not strings:
         raise ModelError(None, "basis", "an empty list of basis functions")
     check_size("basis", len(strings) + 1, MAX_BASIS_SIZE, "functions with the constant 1, MAX_BASIS_SIZE")
@@ -226,7 +441,35 @@ def user_basis(strings, parameters, box: Box, samples=9):
 
 
 def make_basis(kind, parameters, box: Box):
-    """'constant', 'affine', or a list of expression strings."""
+    """'constant', 'affine', or a list of expression strings.
+
+    Parameters
+    ----------
+    kind : str or sequence of str
+        ``"constant"``, ``"affine"``, or a list of expression strings.
+    parameters : sequence of str
+        The model's parameter names.
+    box : Box
+        The parameter set P.
+
+    Returns
+    -------
+    Basis
+        The basis.
+
+    Raises
+    ------
+    lpvcert.model.ModelError
+        When ``kind`` is unknown or an expression is invalid.
+
+    Examples
+    --------
+    >>> from lpvcert.model import load_model
+    >>> from lpvcert.params import make_basis, param_box
+    >>> m = load_model("examples/example_3_2.toml")
+    >>> make_basis("affine", m.parameters, param_box(m)).size
+    3
+    """
     if isinstance(kind, (list, tuple)):
         return user_basis(kind, parameters, box)
     if kind == "constant":
@@ -238,4 +481,16 @@ def make_basis(kind, parameters, box: Box):
 
 
 def param_box(model) -> Box:
+    """The parameter set P of a model as a :class:`Box`.
+
+    Parameters
+    ----------
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model.
+
+    Returns
+    -------
+    Box
+        ``Box(model.parameter_set)``.
+    """
     return Box(np.asarray(model.parameter_set, float))

@@ -44,7 +44,19 @@ RANK_TOL = 1e-10
 # ------------------------------------------------------------------------------- the object
 @dataclass(frozen=True)
 class LFT:
-    """F_u(M, Theta); rows of M are (d, y), columns (e, u); ``blocks`` = ((param, r), ...)."""
+    """F_u(M, Theta); rows of M are (d, y), columns (e, u); ``blocks`` = ((param, r), ...).
+
+    Parameters
+    ----------
+    M : numpy.ndarray
+        (nd + p, nd + q), the constant matrix [[M11, M12], [M21, M22]].
+    blocks : tuple of (int, int)
+        (parameter index, repetitions) of each diagonal block of Theta.
+    p, q : int
+        The numbers of outputs and inputs.
+    n_delta : int
+        The length of the (normalized) parameter vector delta.
+    """
 
     M: np.ndarray
     blocks: tuple
@@ -54,22 +66,32 @@ class LFT:
 
     @property
     def nd(self):
+        """The size of Theta (the sum of the block repetitions).
+        """
         return int(sum(r for _, r in self.blocks))
 
     @property
     def M11(self):
+        """The block of M from Theta's outputs to its inputs, (nd, nd).
+        """
         return self.M[:self.nd, :self.nd]
 
     @property
     def M12(self):
+        """The block of M from the external inputs to Theta's inputs, (nd, q).
+        """
         return self.M[:self.nd, self.nd:]
 
     @property
     def M21(self):
+        """The block of M from Theta's outputs to the external outputs, (p, nd).
+        """
         return self.M[self.nd:, :self.nd]
 
     @property
     def M22(self):
+        """The constant part of the map, (p, q) (its value at delta = 0).
+        """
         return self.M[self.nd:, self.nd:]
 
     @property
@@ -81,7 +103,18 @@ class LFT:
         return out
 
     def theta(self, delta):
-        """Diagonal of Theta at points delta (K, n_delta) -> (K, nd)."""
+        """Diagonal of Theta at points delta (K, n_delta) -> (K, nd).
+
+        Parameters
+        ----------
+        delta : array-like
+            Normalized parameter points, (K, n_delta).
+
+        Returns
+        -------
+        numpy.ndarray
+            (K, nd), the diagonal of Theta(delta) at each point.
+        """
         delta = np.atleast_2d(np.asarray(delta, float))
         idx = np.concatenate([np.full(r, i, dtype=int) for i, r in self.blocks]) if self.blocks \
             else np.zeros(0, dtype=int)
@@ -99,6 +132,13 @@ class LFT:
         return self.M22[None] + (self.M21[None] * th[:, None, :]) @ Y
 
     def sizes(self):
+        """The sizes of the LFT as JSON data (p, q, nd, n_delta, blocks), for certificates.
+
+        Returns
+        -------
+        dict
+            ``p``, ``q``, ``nd``, ``n_delta`` and ``blocks``.
+        """
         return {"p": self.p, "q": self.q, "nd": self.nd, "n_delta": self.n_delta,
                 "blocks": [[int(i), int(r)] for i, r in self.blocks]}
 
@@ -172,7 +212,18 @@ def right(F, R):
 
 
 def transpose(F):
-    """F' = F_u(M', Theta) (push-through: (I - Theta M11')^{-1} Theta = Theta (I - M11' Theta)^{-1})."""
+    """F' = F_u(M', Theta) (push-through: (I - Theta M11')^{-1} Theta = Theta (I - M11' Theta)^{-1}).
+
+    Parameters
+    ----------
+    F : LFT
+        An LFT of a (p, q) matrix.
+
+    Returns
+    -------
+    LFT
+        The LFT of its (q, p) transpose, with the same Theta.
+    """
     return _make(F.M11.T, F.M21.T, F.M12.T, F.M22.T, F.blocks, F.n_delta)
 
 
@@ -219,7 +270,22 @@ def block(rows):
 
 
 def relabel(F, index_map, n_delta):
-    """The same LFT over another parameter vector: parameter i becomes index_map[i]."""
+    """The same LFT over another parameter vector: parameter i becomes index_map[i].
+
+    Parameters
+    ----------
+    F : LFT
+        The LFT.
+    index_map : sequence of int
+        The new index of each parameter.
+    n_delta : int
+        The length of the new parameter vector.
+
+    Returns
+    -------
+    LFT
+        The relabelled LFT (M shared by copy).
+    """
     return LFT(F.M.copy(), tuple((int(index_map[i]), r) for i, r in F.blocks), F.p, F.q, int(n_delta))
 
 
@@ -312,6 +378,27 @@ def interconnect(components, Lb, Lu, Rb, Ru, tol=RANK_TOL, do_reduce=True):
     outputs are   a = Lb b + Lu u,   y = Rb b + Ru u.   Returns the LFT u -> y whose Theta is the
     block-diagonal of the components' Thetas (merged by parameter, reduced).  Needs
     I - Lb M22 invertible (the loop is well posed at delta = 0, e.g. strictly causal).
+
+    Parameters
+    ----------
+    components : sequence of LFT
+        The component LFTs F_k.
+    Lb, Lu, Rb, Ru : numpy.ndarray
+        The interconnection matrices of a = Lb b + Lu u and y = Rb b + Ru u.
+    tol : float, optional
+        The rank tolerance of the reduction.
+    do_reduce : bool, optional
+        Reduce the result (default) or only bring it to canonical form.
+
+    Returns
+    -------
+    LFT
+        The closed interconnection u -> y.
+
+    Raises
+    ------
+    LFTError
+        When I - Lb M22 is singular (the loop is not well posed).
     """
     F = block_diagonal(components)
     Lb, Lu, Rb, Ru = (np.atleast_2d(np.asarray(X, float)) for X in (Lb, Lu, Rb, Ru))
@@ -383,7 +470,22 @@ def model_step_lft(model, box=None, tol=RANK_TOL):
     """LFT of the discrete-time one-step map [A(rho) B(rho)] (n x (n+m)) over the model's
     normalized parameters.  Continuous-time models: the Taylor/Euler discretization of
     Section 3.5.1 built in LFT arithmetic,  [A B] = [I 0] + Ts W [Ac Bc],
-    W = I + T/2 (I + T/3 (... (I + T/k))),  T = Ts Ac."""
+    W = I + T/2 (I + T/3 (... (I + T/k))),  T = Ts Ac.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The model.
+    box : Box, optional
+        The parameter box normalized to [-1, 1] (default: the model's parameter set).
+    tol : float, optional
+        The rank tolerance of the reduction.
+
+    Returns
+    -------
+    LFT
+        The LFT of [A(rho) B(rho)], n x (n + m).
+    """
     from . import param_box
     box = param_box(model) if box is None else box
     syms = model.rho_symbols
@@ -406,7 +508,30 @@ def model_step_lft(model, box=None, tol=RANK_TOL):
 def reproduction_error(F, direct, box, samples=200, factor=1.0, seed=0, vertices=True):
     """max |F_u(M, Theta(delta)) - direct(rho)| / max(1, |direct|) over random rho in the box
     scaled by ``factor`` about its centre (and its vertices).  ``direct(rho)`` takes (K, d)
-    physical parameters and returns (K, p, q)."""
+    physical parameters and returns (K, p, q).
+
+    Parameters
+    ----------
+    F : LFT
+        The LFT over the normalized parameters of ``box``.
+    direct : callable
+        ``direct(rho)`` with rho (K, d) returning the matrices (K, p, q).
+    box : Box
+        The parameter box.
+    samples : int, optional
+        The number of random points.
+    factor : float, optional
+        The scaling of the box about its centre.
+    seed : int, optional
+        The seed of the random points.
+    vertices : bool, optional
+        Also compare at the vertices of the (scaled) box.
+
+    Returns
+    -------
+    float
+        The largest relative deviation.
+    """
     rng = np.random.default_rng(seed)
     d = F.n_delta
     delta = rng.uniform(-factor, factor, size=(samples, d))
