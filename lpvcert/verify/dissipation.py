@@ -67,7 +67,25 @@ def _matrix(obj, where, shape=None):
 
 
 def read_certificate(cert, model):
-    """The Theorem 7.1 data of a certificate dict, shapes and types checked against ``model``."""
+    """The Theorem 7.1 data of a certificate dict, shapes and types checked against ``model``.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+
+    Returns
+    -------
+    dict
+        N, P, tau, Q, R, Pf, the plant parameter mode, the factorization, the LFT data, ...
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When a field is missing, of the wrong shape or not finite.
+    """
     res = cert.get("result") if isinstance(cert, dict) else None
     if not isinstance(res, dict):
         raise CertificateError("result: missing or not an object")
@@ -136,7 +154,22 @@ def read_certificate(cert, model):
 
 # ------------------------------------------------------------------------------ the thesis's matrices
 def lifted_box(model, N, plant):
-    """The lifted box of Section 7.2.2: every rho^(j) (and rho_plant) in P independently."""
+    """The lifted box of Section 7.2.2: every rho^(j) (and rho_plant) in P independently.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The model.
+    N : int
+        The horizon.
+    plant : str
+        ``"shared"`` or ``"independent"`` (an extra rho_plant).
+
+    Returns
+    -------
+    numpy.ndarray
+        (reps * n_rho, 2), the parameter set repeated once per lifted parameter.
+    """
     reps = N + (1 if plant == "independent" else 0)
     return np.vstack([np.asarray(model.parameter_set, float)] * reps)
 
@@ -173,7 +206,22 @@ def transition_predictions(A, B):
 
 
 def stacked_weights(Q, R, Pf, N):
-    """Qhat = diag(Q, ..., Q, Pf) (N blocks), Rhat = diag(R, ..., R) of (7.10)."""
+    """Qhat = diag(Q, ..., Q, Pf) (N blocks), Rhat = diag(R, ..., R) of (7.10).
+
+    Parameters
+    ----------
+    Q, R : numpy.ndarray
+        The stage weights.
+    Pf : numpy.ndarray
+        The terminal weight of the prediction.
+    N : int
+        The horizon.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        Qhat and Rhat.
+    """
     n, m = Q.shape[0], R.shape[0]
     Qh = np.zeros((N * n, N * n))
     Rh = np.zeros((N * m, N * m))
@@ -242,7 +290,20 @@ def lmi_terms(data, n):
 
 def supply_rows(data, n):
     """Row blocks of z and the sign pattern of sigma(z) = z' M_z z (7.13) as a list of
-    (weight, i-block, j-block, matrix): sigma = sum weight * z_i' matrix z_j."""
+    (weight, i-block, j-block, matrix): sigma = sum weight * z_i' matrix z_j.
+
+    Parameters
+    ----------
+    data : dict
+        What :func:`read_certificate` returned.
+    n : int
+        The state dimension.
+
+    Returns
+    -------
+    tuple of (list of int, list of tuple)
+        The sizes of the row blocks of z and the terms (weight, i, j, matrix).
+    """
     N, m = data["N"], data["R"].shape[0]
     Qh, Rh = stacked_weights(data["Q"], data["R"], data["Pf"], N)
     if data["factorization"] == "thesis":        # z = [v; Gamma w; w]: 2 v'w - 4 |Gw|_Q^2 - 4 |w|_R^2
@@ -256,7 +317,22 @@ def supply_rows(data, n):
 
 def lmi_matrix(data, n, interval=False):
     """The left side of (7.16) as a float matrix, or (interval=True) as an enclosure (m, r) of
-    the exact matrix the stored floats define (every product with its rounding-error bound)."""
+    the exact matrix the stored floats define (every product with its rounding-error bound).
+
+    Parameters
+    ----------
+    data : dict
+        What :func:`read_certificate` returned.
+    n : int
+        The state dimension.
+    interval : bool, optional
+        Return an enclosure (midpoint, radius) instead of a float matrix.
+
+    Returns
+    -------
+    numpy.ndarray or tuple of numpy.ndarray
+        The symmetric matrix, or (m, r) with the exact matrix in [m - r, m + r] entrywise.
+    """
     from ._interval import i_add, i_matmul, i_mul, const
 
     Sx, Sz, Cd, J = lmi_terms(data, n)
@@ -328,7 +404,24 @@ def lft_eval(M, blocks, p, q, delta):
 
 
 def lft_errors(model, data, samples, seed):
-    """max relative error of the stored LFT against direct evaluation: box, vertices, 3x box."""
+    """max relative error of the stored LFT against direct evaluation: box, vertices, 3x box.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The model.
+    data : dict
+        What :func:`read_certificate` returned.
+    samples : int
+        Random points per region.
+    seed : int
+        The seed of the points.
+
+    Returns
+    -------
+    dict
+        The largest relative error in the box, at its vertices and in the 3x box.
+    """
     bounds = lifted_box(model, data["N"], data["plant"])
     centre, half = bounds.mean(axis=1), 0.5 * (bounds[:, 1] - bounds[:, 0])
     rng = np.random.default_rng(seed + 1)
@@ -384,7 +477,36 @@ def _failed_format(msg):
 
 def verify(cert, model, grid=None, samples=4000, max_vertices=2 ** 16, seed=0, chunk=4096,
            tol=1e-9, lft_tol=1e-8, **options):
-    """Verification report of a Theorem 7.1 certificate (see the module docstring)."""
+    """Verification report of a Theorem 7.1 certificate (see the module docstring).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+    grid : int, optional
+        With k, also ``samples`` random points of the k-per-axis grid of the lifted box.
+    samples : int, optional
+        Random lifted parameters of the dissipation check.
+    max_vertices : int, optional
+        The most vertices of the lifted box checked.
+    seed : int, optional
+        The seed of the samples.
+    chunk : int, optional
+        Points per vectorized evaluation.
+    tol : float, optional
+        The tolerance of the margins.
+    lft_tol : float, optional
+        The largest admissible relative error of the stored LFT.
+    **options
+        Refused: an unknown option raises TypeError.
+
+    Returns
+    -------
+    dict
+        The verification report (``status`` "verified" or "failed", the conditions and margins).
+    """
     if options:
         raise TypeError(f"verify: unknown option(s) {', '.join(sorted(options))}")
     if getattr(model, "type", None) != "state-space":

@@ -32,7 +32,17 @@ SYMMETRY_TOL = 1e-8   # relative asymmetry of a stored Y or Z coefficient that i
 
 @dataclass
 class PDMatrix:
-    """M(rho) = sum_i b_i(rho) M_i, decoded from {basis, coefficients}."""
+    """M(rho) = sum_i b_i(rho) M_i, decoded from {basis, coefficients}.
+
+    Parameters
+    ----------
+    name : str
+        The ingredient's name (``Y``, ``X``, ``F``, ``Z``).
+    basis : lpvcert.params.Basis
+        The basis functions.
+    coefficients : numpy.ndarray
+        (nb, r, c).
+    """
 
     name: str
     basis: Basis
@@ -40,6 +50,8 @@ class PDMatrix:
 
     @property
     def shape(self):
+        """The matrix shape (r, c).
+        """
         return self.coefficients.shape[1:]
 
     @property
@@ -111,7 +123,20 @@ def _scalar(result, key):
 
 
 class TerminalIngredients:
-    """Decoded state-space terminal ingredients (Y, X or F, and alpha or Z)."""
+    """Decoded state-space terminal ingredients (Y, X or F, and alpha or Z).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When an ingredient is missing or has the wrong shape.
+    """
 
     def __init__(self, cert, model):
         res = cert.get("result") if isinstance(cert, dict) else None
@@ -146,18 +171,56 @@ class TerminalIngredients:
 
     @property
     def is_affine(self):
+        """Whether every ingredient is affine in rho (then checks at the rate pairs' vertices cover V).
+        """
         return self.Y.is_affine and (self.Z is None or self.Z.is_affine)
 
     # ---- evaluation
     def Y_at(self, rho):
+        """Y(rho) at points rho.
+
+        Parameters
+        ----------
+        rho : array-like
+            (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (K, n, n).
+        """
         return self.Y(rho)
 
     def Z_at(self, rho):
-        """Shape matrix of the terminal ellipsoid {x : x' Z^-1 x <= 1}."""
+        """Shape matrix of the terminal ellipsoid {x : x' Z^-1 x <= 1}.
+
+        Parameters
+        ----------
+        rho : array-like
+            (K, n_rho).
+
+        Returns
+        -------
+        numpy.ndarray
+            (K, n, n): alpha Y(rho) (sublevel set) or Z(rho).
+        """
         return self.alpha * self.Y(rho) if self.Z is None else self.Z(rho)
 
     def F_at(self, rho, Y=None):
-        """F(rho) = X(rho) Y(rho)^-1 (or the stored F)."""
+        """F(rho) = X(rho) Y(rho)^-1 (or the stored F).
+
+        Parameters
+        ----------
+        rho : array-like
+            (K, n_rho).
+        Y : numpy.ndarray, optional
+            Y(rho), when already evaluated.
+
+        Returns
+        -------
+        numpy.ndarray
+            (K, m, n).
+        """
         if self.F is not None:
             return self.F(rho)
         Y = self.Y(rho) if Y is None else Y
@@ -186,6 +249,20 @@ def _sym(M):
 
 
 def load_ingredients(cert, model) -> TerminalIngredients:
+    """Decode the terminal ingredients of a state-space certificate.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+
+    Returns
+    -------
+    TerminalIngredients
+        The decoded ingredients.
+    """
     return TerminalIngredients(cert, model)
 
 

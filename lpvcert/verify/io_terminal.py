@@ -52,7 +52,27 @@ def ingredients(cert, model, tracking=None):
     """Y (n, n), X basis and coefficients, alpha from the certificate (shapes checked).
 
     ``tracking``: the tracking variant (5.19) (the method registry passes it); None reads it
-    from the result (a tracking result records its tightened bounds under ``tracking``)."""
+    from the result (a tracking result records its tightened bounds under ``tracking``).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : IOModel
+        Its model.
+    tracking : bool, optional
+        The tracking variant; None reads it from the result.
+
+    Returns
+    -------
+    dict
+        Y, the X basis and coefficients, alpha, the permutation and, for tracking, the bounds.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When a field is missing or has the wrong shape.
+    """
     res = cert.get("result") if isinstance(cert, dict) else None
     if not isinstance(res, dict):
         raise CertificateError("result: missing or not an object")
@@ -115,6 +135,18 @@ def condition(margins, where, rule, **extra):
 
 
 def selectors(model):
+    """The selectors of the latest output and input in the latent state (5.14).
+
+    Parameters
+    ----------
+    model : IOModel
+        The model.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        Cy (l, n) and Cu (m, n): y(k-1) = Cy x and u(k-1) = Cu x.
+    """
     n, l, m = model.n, model.l, model.m
     Cy = np.zeros((l, n))
     Cy[:, :l] = np.eye(l)
@@ -138,7 +170,18 @@ def gains(ing, rho):
 
 # ------------------------------------------------------------------ bounds from the model
 def bound_rows(model):
-    """(kind, label, row c, index) of (5.18d)/(5.18e): parameters and past inputs."""
+    """(kind, label, row c, index) of (5.18d)/(5.18e): parameters and past inputs.
+
+    Parameters
+    ----------
+    model : IOModel
+        The model.
+
+    Returns
+    -------
+    list of tuple or None
+        The rows; None when the scheduling is not affine in the latent state.
+    """
     rows = []
     sm = model.scheduling_map() if model.n_rho else (np.zeros((0, model.n)), np.zeros(0))
     if sm is None:
@@ -309,7 +352,45 @@ def verify(cert, model, grid=None, tol=TOL, strict=False, reference_grid=None, c
     Options: ``grid`` points per axis of P (int or list); ``reference_grid`` points per axis of
     R (tracking); ``tol``; ``strict`` (margin > 0 everywhere); ``closed_loop_check`` and its
     ``closed_loop_samples`` directions per reference, ``closed_loop_references`` per axis,
-    ``seed``."""
+    ``seed``.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : IOModel
+        Its model.
+    grid : int or list of int, optional
+        Points per axis of P.
+    tol : float, optional
+        The tolerance of the margins.
+    strict : bool, optional
+        Require a positive margin everywhere.
+    reference_grid : int or list of int, optional
+        Points per axis of R (tracking).
+    closed_loop_samples : int, optional
+        Directions per reference of the closed-loop check.
+    closed_loop_references : int, optional
+        References per axis of the closed-loop check.
+    seed : int, optional
+        The seed of the samples.
+    closed_loop_check : bool, optional
+        Run the sampled closed-loop check.
+    tracking : bool, optional
+        The tracking variant; None reads it from the result.
+    **options
+        Refused: an unknown option raises TypeError.
+
+    Returns
+    -------
+    dict
+        The verification report.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When the model is not input-output or its scheduling is not affine in the latent state.
+    """
     if options:
         raise TypeError(f"verify: unknown option(s) {', '.join(sorted(options))}")
     if getattr(model, "type", None) != "input-output":

@@ -2,7 +2,7 @@
 LFT and the model's exact prediction (numpy and sympy only; no code shared with
 lpvcert.params.lft or the synthesis).
 
-``lft_distance(model, data, max_degree=8, target=None) -> report`` proves
+``lft_distance(model, data, degrees=(5, 6, 7), target=None) -> report`` proves
 
     sup_{delta in [-1, 1]^n_lift} max-entry | F_u(M, Theta(delta)) - G(delta) | <= E   (entrywise),
     and   sup ||F_u(M, Theta(delta)) - G(delta)||_2 <= eps = ||E||_2-bound,
@@ -46,6 +46,8 @@ MAX_MONOMIALS = 200_000
 
 
 class NotPolynomial(ValueError):
+    """The model is not polynomial in rho (or its monomials would overflow): the exact LFT bound is not available.
+    """
     pass
 
 
@@ -58,7 +60,18 @@ def _nn_matmul(A, B):
 
 def norm2_rect(E):
     """An upper bound of ||X||_2 for every X with |X| <= E entrywise (E nonnegative, 2-D):
-    the smaller of the Frobenius norm and sqrt(||E||_1 ||E||_inf), rounded up."""
+    the smaller of the Frobenius norm and sqrt(||E||_1 ||E||_inf), rounded up.
+
+    Parameters
+    ----------
+    E : numpy.ndarray
+        A nonnegative (p, q) matrix.
+
+    Returns
+    -------
+    float
+        The bound (0 for an empty matrix, inf when E is not finite).
+    """
     E = np.asarray(E, float)
     if E.size == 0:
         return 0.0
@@ -80,7 +93,20 @@ def _rat_interval(q):
 
 # ------------------------------------------------------------------ monomials
 class Monomials:
-    """Exponent vectors over ``nvar`` variables encoded as integers (base ``D+1`` digits)."""
+    """Exponent vectors over ``nvar`` variables encoded as integers (base ``D+1`` digits).
+
+    Parameters
+    ----------
+    nvar : int
+        The number of variables.
+    D : int
+        The largest degree.
+
+    Raises
+    ------
+    NotPolynomial
+        When the keys would overflow 62 bits.
+    """
 
     def __init__(self, nvar, D):
         self.nvar, self.D, self.base = nvar, D, D + 1
@@ -89,9 +115,33 @@ class Monomials:
         self.pw = np.array([self.base ** i for i in range(nvar)], dtype=np.int64)
 
     def key(self, exps):
+        """The integer key of an exponent vector.
+
+        Parameters
+        ----------
+        exps : sequence of int
+            The exponents, one per variable.
+
+        Returns
+        -------
+        int
+            The key.
+        """
         return int(np.dot(np.asarray(exps, np.int64), self.pw))
 
     def degree(self, keys):
+        """The total degrees of monomials given by their keys.
+
+        Parameters
+        ----------
+        keys : array-like of int
+            Monomial keys.
+
+        Returns
+        -------
+        numpy.ndarray
+            The degrees, shaped like ``keys``.
+        """
         keys = np.asarray(keys, np.int64)
         deg = np.zeros(keys.shape, np.int64)
         k = keys.copy()
@@ -101,10 +151,35 @@ class Monomials:
         return deg
 
     def exponent(self, keys, i):
+        """The exponent of variable ``i`` in monomials given by their keys.
+
+        Parameters
+        ----------
+        keys : array-like of int
+            Monomial keys.
+        i : int
+            The variable.
+
+        Returns
+        -------
+        numpy.ndarray
+            The exponents, shaped like ``keys``.
+        """
         return (np.asarray(keys, np.int64) // self.pw[i]) % self.base
 
     def all_of_degree(self, d):
-        """Sorted keys of every monomial of total degree d."""
+        """Sorted keys of every monomial of total degree d.
+
+        Parameters
+        ----------
+        d : int
+            The total degree.
+
+        Returns
+        -------
+        numpy.ndarray
+            The keys, sorted.
+        """
         if d == 0:
             return np.zeros(1, np.int64)
         combos = np.array(list(itertools.combinations_with_replacement(range(self.nvar), d)), np.int64)
@@ -114,24 +189,69 @@ class Monomials:
 # ------------------------------------------------------------------ interval polynomial matrices
 class PolyMat:
     """sum_alpha [C_alpha] delta^alpha, truncated at degree D, plus a majorant ``prof`` (maxdeg+1,
-    r, c) of the entrywise sums of |coefficients| per degree (all degrees, untruncated)."""
+    r, c) of the entrywise sums of |coefficients| per degree (all degrees, untruncated).
+
+    Parameters
+    ----------
+    mono : Monomials
+        The monomial encoding.
+    keys : numpy.ndarray
+        The keys of the stored monomials, sorted.
+    m, r : numpy.ndarray
+        Midpoints and radii of the coefficient matrices, (len(keys), r, c).
+    prof : numpy.ndarray
+        The majorant per degree, (maxdeg + 1, r, c).
+    """
 
     def __init__(self, mono, keys, m, r, prof):
         self.mono, self.keys, self.m, self.r, self.prof = mono, keys, m, r, prof
 
     @property
     def shape(self):
+        """The shape (r, c) of the matrix.
+        """
         return self.prof.shape[1:]
 
     @classmethod
     def constant(cls, mono, mid, rad=None):
+        """A constant matrix (an interval [mid - rad, mid + rad]) as a PolyMat.
+
+        Parameters
+        ----------
+        mono : Monomials
+            The monomial encoding.
+        mid : array-like
+            The midpoint matrix.
+        rad : array-like, optional
+            The radius (default 0).
+
+        Returns
+        -------
+        PolyMat
+            The constant polynomial.
+        """
         mid = np.atleast_2d(np.asarray(mid, float))
         rad = np.zeros_like(mid) if rad is None else np.asarray(rad, float)
         return cls(mono, np.zeros(1, np.int64), mid[None], rad[None], up(np.abs(mid) + rad)[None])
 
     @classmethod
     def from_terms(cls, mono, shape, terms):
-        """terms: {exponent tuple (over all variables): (mid, rad)} -> PolyMat."""
+        """terms: {exponent tuple (over all variables): (mid, rad)} -> PolyMat.
+
+        Parameters
+        ----------
+        mono : Monomials
+            The monomial encoding.
+        shape : tuple of int
+            The matrix shape (r, c).
+        terms : dict
+            exponent tuple -> (mid, rad) coefficient matrices.
+
+        Returns
+        -------
+        PolyMat
+            The polynomial matrix.
+        """
         maxdeg = max([sum(e) for e in terms] + [0])
         prof = np.zeros((maxdeg + 1,) + shape)
         ks, ms, rs = [], [], []
@@ -148,6 +268,13 @@ class PolyMat:
         return out
 
     def T(self):
+        """The transpose, coefficient by coefficient.
+
+        Returns
+        -------
+        PolyMat
+            The transposed polynomial matrix.
+        """
         return PolyMat(self.mono, self.keys, np.swapaxes(self.m, 1, 2), np.swapaxes(self.r, 1, 2),
                        np.swapaxes(self.prof, 1, 2))
 
@@ -162,7 +289,18 @@ class PolyMat:
         return _accumulate(self.mono, keys, m, r, up(prof))
 
     def scale(self, s):
-        """s * self for a float s (exact: s is a power of two or the rounding is added)."""
+        """s * self for a float s (exact: s is a power of two or the rounding is added).
+
+        Parameters
+        ----------
+        s : float
+            The factor.
+
+        Returns
+        -------
+        PolyMat
+            s times the polynomial, rounding included in the radii.
+        """
         m = self.m * s
         return PolyMat(self.mono, self.keys, m, up(abs(s) * self.r + 2 * U * np.abs(m)),
                        up(abs(s) * self.prof))
@@ -380,7 +518,24 @@ def lft_series(mono, M, blocks, nd):
 
 
 def lft_distance(model, data, degrees=(5, 6, 7), target=None):
-    """The bound of the module doc; tries the degrees in order until eps < target (if given)."""
+    """The bound of the module doc; tries the degrees in order until eps < target (if given).
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The model.
+    data : dict
+        The certificate's LFT data (M, blocks, sizes, the box normalization).
+    degrees : sequence of int, optional
+        The truncation degrees D to try, in order.
+    target : float, optional
+        Stop at the first degree whose bound eps is below it.
+
+    Returns
+    -------
+    dict
+        ``supported`` and, when supported, ``degree``, ``eps``, ``max_entry``, ...; else ``reason``.
+    """
     from .dissipation import lifted_box
     bounds = lifted_box(model, data["N"], data["plant"])
     centre, half = bounds.mean(axis=1), 0.5 * (bounds[:, 1] - bounds[:, 0])

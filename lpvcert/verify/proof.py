@@ -168,7 +168,18 @@ def safe_min_eig(M):
 
 
 def safe_lower(M):
-    """A proven lower bound of lambda_min (see :func:`safe_min_eig`)."""
+    """A proven lower bound of lambda_min (see :func:`safe_min_eig`).
+
+    Parameters
+    ----------
+    M : numpy.ndarray
+        Symmetric matrices, (n, n) or (K, n, n).
+
+    Returns
+    -------
+    numpy.ndarray or float
+        lambda_min(M) minus its rounding error bound, per matrix.
+    """
     lam, err = safe_min_eig(M)
     return lam - err
 
@@ -176,7 +187,18 @@ def safe_lower(M):
 def norm2_bound(E):
     """Upper bounds of ||Delta||_2 for all symmetric Delta with |Delta| <= E entrywise
     (E a stack of nonnegative matrices): the smaller of the Frobenius norm and a
-    Collatz-Wielandt bound max_i (E x)_i / x_i of the spectral radius, both rounded up."""
+    Collatz-Wielandt bound max_i (E x)_i / x_i of the spectral radius, both rounded up.
+
+    Parameters
+    ----------
+    E : numpy.ndarray
+        Nonnegative matrices, (K, n, n).
+
+    Returns
+    -------
+    numpy.ndarray
+        (K,) upper bounds (inf where E is not finite).
+    """
     E = np.asarray(E, float)
     K, n = E.shape[0], E.shape[-1]
     if n == 0:
@@ -278,7 +300,15 @@ class _PD:
 
 
 class Problem:
-    """Everything about a certificate that the cell evaluations share."""
+    """Everything about a certificate that the cell evaluations share.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+    """
 
     def __init__(self, cert, model):
         self.model = model
@@ -309,11 +339,33 @@ class Problem:
         self.constant = ing.is_constant
 
     def depends_on_next(self, name):
+        """Whether the ingredient ``name`` depends on rho, so a condition on it needs the pair (rho, rho+).
+
+        Parameters
+        ----------
+        name : str
+            ``"Y"``, ``"X"`` or ``"Z"``.
+
+        Returns
+        -------
+        bool
+            True when the ingredient is stored and not constant.
+        """
         return name in self.pd and not self.pd[name].constant
 
 
 class Eval:
-    """Lazily built jets of one batch: A, B, Y, X, F, Z at rho (and Y, Z at rho+)."""
+    """Lazily built jets of one batch: A, B, Y, X, F, Z at rho (and Y, Z at rho+).
+
+    Parameters
+    ----------
+    p : Problem
+        The shared data of the certificate.
+    z : Jet
+        The cell's point(s): rho (layout ``"rho"``) or rho and rho+ stacked (layout ``"pair"``).
+    layout : str
+        ``"rho"`` or ``"pair"``.
+    """
 
     def __init__(self, p: Problem, z, layout):
         self.p = p
@@ -327,6 +379,13 @@ class Eval:
         return self._c[key]
 
     def AB(self):
+        """The jets of the discrete-time A(rho), B(rho) (continuous models discretized as in Section 3.5.1).
+
+        Returns
+        -------
+        tuple of Jet
+            A and B.
+        """
         def make():
             A, B = self.p.fA(self.rho), self.p.fB(self.rho)
             if self.p.model.time == "continuous":
@@ -336,9 +395,35 @@ class Eval:
         return self._get("AB", make)
 
     def pd(self, name, nxt=False):
+        """The jet of a stored parameter-dependent ingredient at rho (or rho+).
+
+        Parameters
+        ----------
+        name : str
+            ``"Y"``, ``"X"``, ``"F"`` or ``"Z"``.
+        nxt : bool, optional
+            At rho+ instead of rho.
+
+        Returns
+        -------
+        Jet
+            The ingredient's jet.
+        """
         return self._get((name, nxt), lambda: self.p.pd[name](self.nxt if nxt else self.rho))
 
     def Y(self, nxt=False):
+        """The jet of Y(rho) (or Y(rho+)).
+
+        Parameters
+        ----------
+        nxt : bool, optional
+            At rho+ instead of rho.
+
+        Returns
+        -------
+        Jet
+            Y.
+        """
         return self.pd("Y", nxt)
 
     def X(self):
@@ -348,12 +433,38 @@ class Eval:
         return self.pd("X")
 
     def F(self):
+        """The jet of the terminal controller F(rho).
+
+        Returns
+        -------
+        Jet
+            F.
+        """
         return self.pd("F")
 
     def Z(self, nxt=False):
+        """The jet of Z(rho) (or Z(rho+)) of Theorem 3.2.
+
+        Parameters
+        ----------
+        nxt : bool, optional
+            At rho+ instead of rho.
+
+        Returns
+        -------
+        Jet
+            Z.
+        """
         return self.pd("Z", nxt)
 
     def Phi(self):
+        """The jet of the terminal loop Phi(rho) = A(rho) + B(rho) F(rho) (Theorem 3.1).
+
+        Returns
+        -------
+        Jet
+            Phi.
+        """
         A, B = self.AB()
         return self._get("Phi", lambda: A + B @ self.F())
 
@@ -361,6 +472,23 @@ class Eval:
 # ============================================================== conditions
 @dataclass
 class Condition:
+    """A condition to prove over the box: a symmetric matrix that must be positive semidefinite.
+
+    Parameters
+    ----------
+    group : str
+        The condition's name in reports (e.g. ``"decrease"``).
+    label : str
+        Which instance of the group (an input or state index), or ``""``.
+    layout : str
+        ``"rho"`` (cells of P) or ``"pair"`` (cells of P x V).
+    build : callable
+        ``build(Eval) -> Jet``: the symmetric matrix's jet on a batch of cells.
+    definition : str
+        The condition in words and symbols, for reports.
+    refinable : bool, optional
+        Whether more synthesis points can repair it.
+    """
     group: str
     label: str
     layout: str                       # "rho" | "pair"
@@ -370,6 +498,8 @@ class Condition:
 
     @property
     def name(self):
+        """``group`` or ``group[label]``: the name in reports.
+        """
         return self.group if self.label == "" else f"{self.group}[{self.label}]"
 
 
@@ -508,7 +638,19 @@ def _box_excludes_zero(model, i):
 
 
 def conditions(p: Problem):
-    """The conditions to prove, and the ones that are implied, not applicable or not covered."""
+    """The conditions to prove, and the ones that are implied, not applicable or not covered.
+
+    Parameters
+    ----------
+    p : Problem
+        The certificate's shared data.
+
+    Returns
+    -------
+    tuple of (list of Condition, dict)
+        The conditions, and notes on the others (name -> why it is implied, not applicable or
+        not covered).
+    """
     conds, notes = [], {}
     pairY = "pair" if p.depends_on_next("Y") else "rho"
     conds.append(Condition("positivity", "Y", "rho", _positivity_Y, "lambda_min(S Y S') > 0"))
@@ -575,7 +717,23 @@ def conditions(p: Problem):
 def cell_bounds(J, N, rad):
     """Lower bounds of lambda_min over N cells from the jet J of 2N rows (cells, then centres).
 
-    Returns (bound, upper_at_centre, split_dim)."""
+    Returns (bound, upper_at_centre, split_dim).
+
+    Parameters
+    ----------
+    J : Jet
+        The jet of a condition matrix on 2N rows: N cells, then their N centres.
+    N : int
+        The number of cells.
+    rad : numpy.ndarray
+        (N, D) half-widths of the cells.
+
+    Returns
+    -------
+    tuple of numpy.ndarray
+        The proven lower bounds (N,), the upper bounds at the centres (N,) and the axis to split
+        each cell along (-1: no preference).
+    """
     Jx_m = np.broadcast_to(J.m, (2 * N,) + J.m.shape[1:])[:N]
     Jx_r = np.broadcast_to(J.r, (2 * N,) + J.r.shape[1:])[:N]
     Jc_m = np.broadcast_to(J.m, (2 * N,) + J.m.shape[1:])[N:]
@@ -739,7 +897,32 @@ def prove(cert, model, max_cells=200_000, time_budget_s=300.0, progress=None, mi
     ``max_cells`` bounds the number of cell evaluations (all conditions together),
     ``time_budget_s`` the wall time; ``min_width`` (relative to the box) stops splitting.
     Returns the report {status: proven|sampled, cells, closed, open, worst_bound, time_s,
-    conditions: {name: {...}}, open_cells: [...], ...}.  ``cell_map``: see :func:`run_cells`."""
+    conditions: {name: {...}}, open_cells: [...], ...}.  ``cell_map``: see :func:`run_cells`.
+
+    Parameters
+    ----------
+    cert : dict
+        A state-space terminal-ingredient certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+    max_cells : int, optional
+        The budget of cell evaluations.
+    time_budget_s : float, optional
+        The budget of wall time.
+    progress : callable, optional
+        Called with progress lines.
+    min_width : float, optional
+        The relative cell width below which cells are not split.
+    chunk : int, optional
+        Cells per vectorized evaluation.
+    cell_map : callable, optional
+        Evaluates a pass's chunks elsewhere (see :func:`run_cells`).
+
+    Returns
+    -------
+    dict
+        The proof report; ``status`` "proven" only when every cell closed.
+    """
     say = progress or (lambda s: None)
     budget = _Budget(max_cells, time_budget_s)
     if getattr(model, "type", None) != "state-space":
@@ -761,7 +944,32 @@ def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK, cell_ma
     ``cell_map(jobs) -> results`` (optional; e.g. a process pool or Dask, lpvcert.campaign)
     evaluates a pass's chunks at once: jobs [(condition index, lo, hi)], results in the same
     order, each what :func:`_evaluate` returns or the exception it raised.  The pass is then
-    processed in order exactly as without it, so the verdict and the cells are the same."""
+    processed in order exactly as without it, so the verdict and the cells are the same.
+
+    Parameters
+    ----------
+    p : object
+        The problem: P, V, d, and what the builders read.
+    conds : list of Condition
+        The conditions.
+    notes : dict
+        The conditions that are not proved here, and why.
+    budget : dict
+        ``max_cells`` and ``time_budget_s``.
+    say : callable
+        Called with progress lines.
+    min_width : float, optional
+        The relative cell width below which cells are not split.
+    chunk : int, optional
+        Cells per vectorized evaluation.
+    cell_map : callable, optional
+        ``cell_map(jobs) -> results``.
+
+    Returns
+    -------
+    dict
+        The proof report.
+    """
     states = [_State(cd, 0, *_initial(p, cd.layout)) for cd in conds]
     for s in states:
         s.D = s.lo.shape[1]

@@ -42,7 +42,32 @@ def prove_dissipation(cert, model, samples=4000, seed=0, progress=None, max_cell
         report then stays "sampled", with the sampled discrepancy as information).
     The sampled dissipation inequality of lpvcert.verify.dissipation.verify is the second,
     independent check.  ``max_cells`` and ``time_budget_s`` (the proof budget) are accepted for
-    the common prover interface; the proof is one matrix and a bounded sample."""
+    the common prover interface; the proof is one matrix and a bounded sample.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+    samples : int, optional
+        Random lifted parameters of the sampled part.
+    seed : int, optional
+        The seed of the samples.
+    progress : callable, optional
+        Called with progress lines.
+    max_cells, time_budget_s : optional
+        Accepted for a uniform prover interface.
+    degrees : sequence of int, optional
+        The truncation degrees of the exact LFT bound (lpvcert.verify.lft_exact).
+    **options
+        Refused: an unknown option raises TypeError.
+
+    Returns
+    -------
+    dict
+        The proof report.
+    """
     t0 = time.perf_counter()
     if options:
         raise TypeError(f"prove_dissipation: unknown option(s) {', '.join(sorted(options))}")

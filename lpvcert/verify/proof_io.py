@@ -65,7 +65,17 @@ class _XMatrix:
 
 
 class IOProblem:
-    """Everything the cells of P share for an input-output certificate."""
+    """Everything the cells of P share for an input-output certificate.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : IOModel
+        Its model.
+    tracking : bool
+        The tracking variant (5.19).
+    """
 
     def __init__(self, cert, model, tracking):
         self.model = model
@@ -215,7 +225,17 @@ class DecreaseExpansion:
     every congruence W G_k W' (a rank-one W e_i (e_j' Y W') for the t_ij: no entrywise smearing
     of a dense W over interval radii) is a constant interval matrix computed once.  A zero
     det A0 somewhere in a cell makes the enclosure of 1/det unbounded: the cell stays open (so a
-    proven cell also proves A0 invertible on it)."""
+    proven cell also proves A0 invertible on it).
+
+    Parameters
+    ----------
+    model : IOModel
+        The model.
+    ing : dict
+        The decoded ingredients (lpvcert.verify.io_terminal.ingredients).
+    centre : numpy.ndarray
+        The expansion point rho_c.
+    """
 
     def __init__(self, model, ing, centre):
         l, n = model.l, model.n
@@ -416,7 +436,15 @@ def conditions(p):
 
 # ------------------------------------------------------------------ the reference set (tracking)
 class RefProblem:
-    """Cells of R for the tracking conditions: u_s(r), rho_s(r) keep the room ubar, rhobar."""
+    """Cells of R for the tracking conditions: u_s(r), rho_s(r) keep the room ubar, rhobar.
+
+    Parameters
+    ----------
+    p : IOProblem
+        The problem on P.
+    model : IOModel
+        The model.
+    """
 
     def __init__(self, p, model):
         self.model = model
@@ -519,7 +547,34 @@ def _reference_conditions(q):
 def prove_io(cert, model, tracking=None, max_cells=200_000, time_budget_s=300.0, progress=None, min_width=1e-9,
              chunk=CHUNK, **options):
     """Prove a Theorem 5.1 certificate (``tracking``: the (5.19) variant; None reads it from the
-    result) on the whole parameter box and, for tracking, the reference set (module doc)."""
+    result) on the whole parameter box and, for tracking, the reference set (module doc).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : IOModel
+        Its model.
+    tracking : bool, optional
+        The tracking variant; None reads it from the result.
+    max_cells : int, optional
+        The budget of cell evaluations.
+    time_budget_s : float, optional
+        The budget of wall time.
+    progress : callable, optional
+        Called with progress lines.
+    min_width : float, optional
+        The relative cell width below which cells are not split.
+    chunk : int, optional
+        Cells per vectorized evaluation.
+    **options
+        Refused: an unknown option raises TypeError.
+
+    Returns
+    -------
+    dict
+        The proof report.
+    """
     if options:
         raise TypeError(f"prove_io: unknown option(s) {', '.join(sorted(options))}")
     say = progress or (lambda s: None)

@@ -283,6 +283,41 @@ def verify(cert, model, grid=None, tol=TOL, strict=False, closed_loop=True, clos
     ``closed_loop`` (sampled checks on/off); ``closed_loop_grid`` points per axis for the
     sampled checks; ``directions``/``scales``/``seed`` of the ellipsoid samples;
     ``rate_points`` offsets per axis across V (default: the vertices for affine bases).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel
+        Its model.
+    grid : int or list of int, optional
+        Verification points per axis (default: 3x denser than the synthesis grid).
+    tol : float, optional
+        The tolerance of the margins.
+    strict : bool, optional
+        Require a positive margin everywhere.
+    closed_loop : bool, optional
+        Run the sampled closed-loop checks.
+    closed_loop_grid : int, optional
+        Points per axis of the sampled checks.
+    directions, scales : int or sequence, optional
+        The ellipsoid samples of the closed-loop checks.
+    seed : int, optional
+        The seed of the samples.
+    rate_points : int, optional
+        Offsets per axis across V (default: the vertices for affine bases).
+    **options
+        Refused: an unknown option raises TypeError.
+
+    Returns
+    -------
+    dict
+        The verification report (see ``verification`` in docs/internals.md).
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When the model is not state-space.
     """
     if options:
         raise TypeError(f"verify: unknown option(s) {', '.join(sorted(options))}")

@@ -140,7 +140,13 @@ def boxes(paths, box):
 
 # ------------------------------------------------------------------ the velocity model as jets
 class VelocityJets:
-    """A(rho), B(rho) of (4.10) as jets, from the model's Jacobians (module doc)."""
+    """A(rho), B(rho) of (4.10) as jets, from the model's Jacobians (module doc).
+
+    Parameters
+    ----------
+    model : VelocityModel
+        The model.
+    """
 
     def __init__(self, model):
         Fx, Fu, Hx = model.jacobian_exprs
@@ -180,7 +186,18 @@ class VelocityJets:
                 block([[Jet.constant(np.zeros((l, self.m)))], [Fu]]))
 
     def at(self, rho):
-        """Float A, B at points rho (k, d) (the jets on degenerate boxes)."""
+        """Float A, B at points rho (k, d) (the jets on degenerate boxes).
+
+        Parameters
+        ----------
+        rho : array-like
+            (k, d).
+
+        Returns
+        -------
+        tuple of numpy.ndarray
+            A (k, n, n) and B (k, n, m).
+        """
         z = Jet.variables(np.asarray(rho, float), np.zeros_like(rho, dtype=float))
         A, B = self(z)
         k = len(rho)
@@ -259,7 +276,24 @@ def _rate_unit(model):
 # ------------------------------------------------------------------ the grid check
 def verify(cert, model, grid=None, **_options):
     """Sampled check: coverage, A.1 (float contraction at the points of a grid of P, each with its
-    cell's K, L, gamma), A.2, the terminal weight."""
+    cell's K, L, gamma), A.2, the terminal weight.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : VelocityModel
+        Its model.
+    grid : int, optional
+        Points per axis of P.
+    **_options
+        Ignored.
+
+    Returns
+    -------
+    dict
+        The verification report.
+    """
     t0 = time.perf_counter()
     cells = _cells(cert, model)
     d = model.n_rho
@@ -310,7 +344,28 @@ def verify(cert, model, grid=None, **_options):
 
 # ------------------------------------------------------------------ the proof over the box
 def prove_theorem_4_1(cert, model, max_cells=200_000, time_budget_s=300.0, progress=None, **_options):
-    """The cell proof of A.1 (module doc), with coverage, A.2 and the terminal weight."""
+    """The cell proof of A.1 (module doc), with coverage, A.2 and the terminal weight.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : VelocityModel
+        Its model.
+    max_cells : int, optional
+        The budget of cell evaluations.
+    time_budget_s : float, optional
+        The budget of wall time.
+    progress : callable, optional
+        Called with progress lines.
+    **_options
+        Ignored.
+
+    Returns
+    -------
+    dict
+        The proof report.
+    """
     say = progress or (lambda s: None)
     t0 = time.perf_counter()
     cells = _cells(cert, model)
