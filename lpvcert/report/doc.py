@@ -52,8 +52,30 @@ def _short_list(x):
     return isinstance(x, list) and len(x) <= 4 and all(isinstance(e, (int, float, str)) for e in x)
 
 
+WIDE = 8          # a table of records with more fields than this (and fewer records) is turned
+
+
 def records(v, caption):
+    """A table of records (flat dicts), one row each; with more than WIDE fields and fewer
+    records than fields, turned: one row per field and one column per record (a horizon scan
+    of 7 rows and 15 fields reads without sideways scrolling or words broken in narrow columns).
+
+    Parameters
+    ----------
+    v : list of dict
+        The records.
+    caption : str
+        The table's caption.
+
+    Returns
+    -------
+    dict
+        A table block.
+    """
     keys = list(dict.fromkeys(k for r in v for k in r))
+    if len(keys) > WIDE and len(v) < len(keys):
+        return table([[k] + [r.get(k) for r in v] for k in keys[1:]],
+                     header=[keys[0]] + [fmt(r.get(keys[0])) for r in v], caption=caption, cls="turned")
     return table([[r.get(k) for k in keys] for r in v], header=keys, caption=caption)
 
 

@@ -51,6 +51,7 @@ thead th{background:var(--soft)}
 table.kv th{font-weight:500;color:var(--muted);white-space:nowrap}
 table.kv td{overflow-wrap:anywhere;word-break:break-word}
 table.conditions td:nth-child(4){white-space:nowrap}
+table.turned td:first-child{color:var(--muted);white-space:nowrap}
 .math{margin:.4rem 0 1rem;padding:.4rem .6rem;background:var(--soft);border-radius:.3rem}
 .math .label{font-size:.8rem;color:var(--muted)}
 math{font-family:"STIX Two Math","Cambria Math","Latin Modern Math","DejaVu Math TeX Gyre",math;font-size:1.05rem}

@@ -47,6 +47,12 @@ def _pretty_symbols(expr):
     return expr.xreplace(subs)
 
 
+def _plain_symbols(expr):
+    """Symbols renamed for running text: theta1dot -> θ̇₁ (subscript digits, no underscore)."""
+    subs = {s: sp.Symbol(plain_name(s.name)) for s in expr.free_symbols if isinstance(s, sp.Symbol)}
+    return expr.xreplace(subs)
+
+
 def round_floats(expr, digits=4):
     return expr.xreplace({f: sp.Float(f, digits) for f in expr.atoms(sp.Float)})
 
@@ -99,11 +105,11 @@ def pdf_rows(lhs, expr, digits=4):
     e = sp.sympify(expr)
     if isinstance(e, sp.MatrixBase):
         cells = [[mathtext_of(e[i, j], digits) for j in range(e.cols)] for i in range(e.rows)]
-        plain = [[_plain(_pretty_symbols(round_floats(e[i, j], digits))) for j in range(e.cols)]
+        plain = [[_plain(_plain_symbols(round_floats(e[i, j], digits))) for j in range(e.cols)]
                  for i in range(e.rows)]
         return {"lhs": lhs, "matrix": cells, "plain": plain}
     return {"lhs": lhs, "expr": mathtext_of(e, digits),
-            "plain": _plain(_pretty_symbols(round_floats(e, digits)))}
+            "plain": _plain(_plain_symbols(round_floats(e, digits)))}
 
 
 _COMBINING = re.compile(r"<mi>([^<]*?)&#(775|776);</mi>")
@@ -159,8 +165,26 @@ def basis_text(s):
     return _plain(round_floats(e.xreplace(subs), 4))
 
 
+_POWER = re.compile(r"\*\*(\(-?\d+\)|-?\d+)")
+
+
 def _plain(expr):
-    return people_text(sp.sstr(expr)).replace("**", "^").replace("*", "·")
+    """An expression as one line of text for people: numbers to 4 digits, integer powers as
+    superscripts (θ₁², x⁻¹), products as ·, and the minus sign − (U+2212).
+
+    Parameters
+    ----------
+    expr : sympy.Expr
+        The expression.
+
+    Returns
+    -------
+    str
+        The text.
+    """
+    text = _POWER.sub(lambda m: m.group(1).strip("()").translate(_SUP), sp.sstr(expr))
+    text = people_text(text).replace("**", "^").replace("*", "·")
+    return re.sub(r"(^|[\s(\[,])-", lambda m: m.group(1) + "−", text)
 
 
 def numeric_matrix_block(label, lhs, M, digits=4):

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import os
+import re
 import tempfile
 
 import matplotlib
@@ -416,7 +417,7 @@ def put_table(pg, b):
     if header:
         header = header + [""] * (ncol - len(header))
     kv = b.get("cls") == "kv"
-    keep = (0,) if kv else ()
+    keep = (0,) if kv or b.get("cls") == "turned" else ()
     cells = ([header] if header else []) + rows
     weights = (["bold"] if header else []) + ["normal"] * len(rows)
     lay = table_layout(cells, weights, keep)
@@ -445,10 +446,10 @@ def put_table(pg, b):
         pg.need(h)
         if header is not None and k > 0 and pg.y == TOP:        # a new page repeats the header
             _row(pg, lay[0], widths, size, "bold", heights[0], kv=False)
-            pg.rule()
+            pg.rule(x1=sum(widths))
         _row(pg, r, widths, size, "bold" if is_head else "normal", h, kv=kv or bool(keep))
         if is_head:
-            pg.rule()
+            pg.rule(x1=sum(widths))
         elif not kv and k < len(lay) - 1:
             pg.rule("#eef1f5", 0.4, 0.0, sum(widths))
     pg.y += 0.12
@@ -516,29 +517,74 @@ def _formula_layout(pg, item, size):
     return lw + w, h, draw1
 
 
+MATH_SIZES = (9.0, 8.5, 8.0, 7.5, 7.0, 6.5, 6.0)   # a numeric matrix may go down to 6 pt
+TEXT_MIN = 7.0             # a formula smaller than this is not read: its plain text instead
+FRAC_MIN = 8.5             # an inline fraction's parts are set at ~70 %: not below 6 pt
+
+
+def _row_layout(pg, it, size, avail):
+    """(width, height, draw) of one formula row at `size` when it fits `avail` legibly, else
+    None.  A formula that is a fraction is first tried as a display fraction (\\dfrac: its parts
+    at full size); an inline fraction only at FRAC_MIN points or more."""
+    expr = it.get("expr") or ""
+    if "matrix" not in it and size < TEXT_MIN:
+        return None
+    if "matrix" not in it and re.match(r"-?\s*\\frac", expr):
+        lay = _formula_layout(pg, dict(it, expr=expr.replace(r"\frac", r"\dfrac", 1)), size)
+        if lay[0] <= avail:
+            return lay
+    if "matrix" not in it and r"\frac" in expr and size < FRAC_MIN:
+        return None
+    lay = _formula_layout(pg, it, size)
+    return lay if lay[0] <= avail else None
+
+
+def math_size(pg, items, avail):
+    """The font size of a math block: the largest of MATH_SIZES at which every row that can be
+    set legibly at all is set; the other rows become wrapped plain text.
+
+    Parameters
+    ----------
+    pg : Pager
+        The pager (for the layouts' draw functions).
+    items : list of dict
+        The block's rows ({"lhs", "expr" or "matrix", "plain"}).
+    avail : float
+        The width available, inches.
+
+    Returns
+    -------
+    tuple
+        (size, layouts): the size and each row's (width, height, draw) at that size, None for
+        the rows set as plain text.
+    """
+    possible = [any(_row_layout(pg, it, size, avail) is not None for size in MATH_SIZES) for it in items]
+    lays = [None] * len(items)
+    for size in MATH_SIZES:
+        lays = [_row_layout(pg, it, size, avail) if ok else None for it, ok in zip(items, possible)]
+        if all(lay is not None for lay, ok in zip(lays, possible) if ok):
+            return size, lays
+    return MATH_SIZES[-1], lays
+
+
+def _plain_rows(pg, it, avail, size=7.5):
+    """(width, height, draw) of a formula as its plain text, wrapped."""
+    plain = it.get("plain")
+    if isinstance(plain, list):
+        plain = "[" + "; ".join(", ".join(r) for r in plain) + "]"
+    text = (f"{it['lhs']} = " if it.get("lhs") else "") + str(plain)
+    ls = wrap(text, avail, size)
+    return (avail, len(ls) * _lh(size),
+            lambda x, y, ls=ls: [pg.text(s, x, y + q * _lh(size), size) for q, s in enumerate(ls)])
+
+
 def put_math(pg, b):
     items = b.get("pdf")
     if not items:                       # hand-written equations: their plain text, proportional
         items = [{"lhs": "", "expr": None, "plain": s} for s in str(b["text"]).split("\n") if s.strip()]
     avail = WIDTH - 0.3
-    size = 9.0
-    while True:
-        lays = [_formula_layout(pg, it, size) for it in items]
-        if max(w for w, _, _ in lays) <= avail or size <= 6.0:
-            break
-        size -= 0.5
-    rows = []
-    for it, lay in zip(items, lays):
-        if lay[0] <= avail:
-            rows.append(lay)
-            continue
-        plain = it.get("plain")                # too wide even small: the plain text, wrapped
-        if isinstance(plain, list):
-            plain = "[" + "; ".join(", ".join(r) for r in plain) + "]"
-        text = (f"{it['lhs']} = " if it.get("lhs") else "") + str(plain)
-        ls = wrap(text, avail, 7.5)
-        rows.append((avail, len(ls) * _lh(7.5),
-                     lambda x, y, ls=ls: [pg.text(s, x, y + q * _lh(7.5), 7.5) for q, s in enumerate(ls)]))
+    _, lays = math_size(pg, items, avail)
+    rows = [lay if lay is not None else _plain_rows(pg, it, avail) for it, lay in zip(items, lays)]
     gap = 0.06
     h = _lh(7.5) + sum(r[1] for r in rows) + gap * len(rows) + 0.1
     pg.box(pg.need(h), "#f5f7fa", "#d9dee7")
