@@ -59,7 +59,18 @@ MAX_TRAJECTORY_STEPS = 100_000  # stored samples per run (the run itself is not 
 # ============================================================================ the source
 class Source:
     """A certificate or model file: ``kind`` ("certificate" | "model"), ``path``, ``sha256`` of
-    the file, ``model``, ``certificate`` (lpvcert.certificate.Certificate or None)."""
+    the file, ``model``, ``certificate`` (lpvcert.certificate.Certificate or None).
+
+    Parameters
+    ----------
+    path : str or path-like
+        A certificate (JSON) or model (TOML) file.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When the file cannot be read or is neither a certificate nor a model.
+    """
 
     def __init__(self, path):
         from .certificate import CertificateError
@@ -88,6 +99,8 @@ class Source:
 
     @property
     def method(self):
+        """The certificate's method (lpvcert.methods.Method), or None for a model file.
+        """
         if self.certificate is None:
             return None
         from . import methods
@@ -117,7 +130,29 @@ class Source:
 
 # ============================================================================ the product
 def parse_range(text):
-    """'1-12', '1,3,5', '2-4,8' -> sorted unique positive integers."""
+    """'1-12', '1,3,5', '2-4,8' -> sorted unique positive integers.
+
+    Parameters
+    ----------
+    text : str
+        Ranges and numbers separated by commas.
+
+    Returns
+    -------
+    list of int
+        The numbers.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When the text is not made of positive whole numbers and ranges, or has too many values.
+
+    Examples
+    --------
+    >>> from lpvcert.campaign import parse_range
+    >>> parse_range("2-4,8,3")
+    [2, 3, 4, 8]
+    """
     out = set()
     for part in str(text).split(","):
         part = part.strip()
@@ -191,6 +226,24 @@ def initial_states(specs, source):
                     the plane), scaled by S
     file:PATH       one initial state per line (numbers separated by commas or blanks; # comments)
     X1,X2,...       one point
+
+    Parameters
+    ----------
+    specs : sequence of str
+        The group specifications.
+    source : Source
+        The certificate or model (its state box, region and dimension).
+
+    Returns
+    -------
+    list of tuple
+        (label, list of x0 arrays), one per group.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When a spec is invalid, gives no point or non-finite points, a state needed is unbounded,
+        or two groups share a label.
     """
     n = source.model.n
     groups = []
@@ -262,7 +315,23 @@ def _read_points(path, n):
 
 def parse_saturation(text):
     """'model' (the model's input bounds), a number s (|u_j| <= s for every input) or 'xK' (the
-    model's bounds scaled by K); returned as canonical text."""
+    model's bounds scaled by K); returned as canonical text.
+
+    Parameters
+    ----------
+    text : str
+        The saturation level.
+
+    Returns
+    -------
+    str
+        ``"model"``, ``repr(s)`` or ``"x" + repr(K)``.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When the level is not ``model``, a positive number or ``xK``.
+    """
     t = str(text).strip().lower()
     if t == "model":
         return "model"
@@ -278,7 +347,25 @@ def parse_saturation(text):
 
 def parse_disturbance(text, n):
     """'none', 'const:W1,..,Wn' (added to every x_{k+1}), 'impulse:W1,..,Wn@K' (at step K only),
-    'noise:SIGMA' (Gaussian, seeded by the run's hash); returned as canonical text."""
+    'noise:SIGMA' (Gaussian, seeded by the run's hash); returned as canonical text.
+
+    Parameters
+    ----------
+    text : str
+        The disturbance.
+    n : int
+        The state dimension (the length of W).
+
+    Returns
+    -------
+    str
+        The canonical text.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When the text is not one of the forms or W has the wrong length or is not finite.
+    """
     t = str(text).strip()
     if t == "none":
         return t
@@ -312,7 +399,42 @@ def parse_disturbance(text, n):
 
 
 class Plan:
-    """The runs of a campaign (in order) and its settings (``context``, what every run shares)."""
+    """The runs of a campaign (in order) and its settings (``context``, what every run shares).
+
+    Parameters
+    ----------
+    source : Source or str or path-like
+        The certificate or model file.
+    x0 : sequence of str
+        The initial-state group specs (:func:`initial_states`).
+    horizons : sequence of int or None
+        The horizons N (None: the certified horizon, else the model's).
+    iterations : sequence of int, optional
+        qLMPC iterations per step.
+    saturations : sequence of str, optional
+        Input saturation levels (:func:`parse_saturation`).
+    disturbances : sequence of str, optional
+        Disturbances (:func:`parse_disturbance`).
+    steps : int, optional
+        Samples per run.
+    tol : float, optional
+        The iteration tolerance.
+    uncertified : bool, optional
+        Run what the certificate does not cover uncertified instead of refusing it.
+    converged_tol, diverged_tol : float, optional
+        The outcome thresholds on max|x|.
+    plant : str, optional
+        ``"nonlinear"`` or ``"qlpv"`` (default: nonlinear when present).
+    kernel : str, optional
+        ``"numpy"`` or ``"numba"``.
+    prove : bool, optional
+        Prove the certificate over the box before running (else the grid check only).
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When a setting is invalid or the product has no runs or too many.
+    """
 
     def __init__(self, source, x0, horizons, iterations=(2,), saturations=("model",), disturbances=("none",),
                  steps=100, tol=1e-6, uncertified=False, converged_tol=1e-8, diverged_tol=10.0, plant=None,
@@ -362,6 +484,13 @@ class Plan:
         return r
 
     def meta(self):
+        """The campaign's description for ``RESULTS.meta.json``: source, groups, product axes, settings.
+
+        Returns
+        -------
+        dict
+            JSON data.
+        """
         src = self.source
         return {"schema": SCHEMA, "source": src.path, "source_sha256": src.sha256, "kind": src.kind,
                 "model": src.model.name, "states": list(src.model.states),
@@ -476,7 +605,20 @@ def _disturbance(spec, n, run_id, steps):
 
 
 def run_one(ctx, run):
-    """One closed loop -> (row, trajectory); never raises for a failing controller or plant."""
+    """One closed loop -> (row, trajectory); never raises for a failing controller or plant.
+
+    Parameters
+    ----------
+    ctx : dict
+        The plan's ``context``.
+    run : dict
+        One run of the plan (group, x0, horizon, iterations, saturation, disturbance).
+
+    Returns
+    -------
+    tuple of (dict, dict)
+        The results row and the trajectory.
+    """
     w0, c0 = time.perf_counter(), time.thread_time()
     row = {k: None for k in COLUMNS}
     row.update({k: run[k] for k in ("run_id", "group", "index", "horizon", "iterations", "saturation",
@@ -562,7 +704,18 @@ def _loop(ctx, run, ctrl, x, traj):
 
 
 def run_batch(payload):
-    """Worker entry point: (context, [run, ...]) -> [(row, trajectory), ...]."""
+    """Worker entry point: (context, [run, ...]) -> [(row, trajectory), ...].
+
+    Parameters
+    ----------
+    payload : tuple
+        (context, list of runs).
+
+    Returns
+    -------
+    list of tuple
+        (row, trajectory) per run, in order.
+    """
     ctx, runs = payload
     return [run_one(ctx, r) for r in runs]
 
@@ -574,18 +727,59 @@ class InProcess:
     name, workers = "in-process", 1
 
     def map(self, fn, items):
+        """``[fn(item) for item in items]``, in the order of the items.
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable function of one item.
+        items : iterable
+            The items.
+
+        Returns
+        -------
+        list
+            The results.
+        """
         return [fn(it) for it in items]
 
     def map_unordered(self, fn, items):
+        """``fn(item)`` for every item, yielded as each finishes (in any order).
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable function of one item.
+        items : iterable
+            The items.
+
+        Yields
+        ------
+        object
+            The results.
+        """
         for it in items:
             yield fn(it)
 
     def close(self, cancel=False):
+        """Release the executor's workers.
+
+        Parameters
+        ----------
+        cancel : bool, optional
+            Cancel what has not run yet instead of waiting for it.
+        """
         pass
 
 
 class LocalPool:
-    """concurrent.futures.ProcessPoolExecutor (spawned processes)."""
+    """concurrent.futures.ProcessPoolExecutor (spawned processes).
+
+    Parameters
+    ----------
+    workers : int, optional
+        The number of processes (default: min(2, cores)).
+    """
 
     name = "process pool"
 
@@ -596,20 +790,68 @@ class LocalPool:
         self.pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=mp.get_context("spawn"))
 
     def map(self, fn, items):
+        """``[fn(item) for item in items]``, in the order of the items.
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable function of one item.
+        items : iterable
+            The items.
+
+        Returns
+        -------
+        list
+            The results.
+        """
         return list(self.pool.map(fn, items))
 
     def map_unordered(self, fn, items):
+        """``fn(item)`` for every item, yielded as each finishes (in any order).
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable function of one item.
+        items : iterable
+            The items.
+
+        Yields
+        ------
+        object
+            The results.
+        """
         from concurrent.futures import as_completed
         futs = [self.pool.submit(fn, it) for it in items]
         for f in as_completed(futs):
             yield f.result()
 
     def close(self, cancel=False):
+        """Release the executor's workers.
+
+        Parameters
+        ----------
+        cancel : bool, optional
+            Cancel what has not run yet instead of waiting for it.
+        """
         self.pool.shutdown(wait=True, cancel_futures=cancel)
 
 
 class DaskPool:
-    """A Dask distributed scheduler (``address`` tcp://...; its workers need lpvcert installed)."""
+    """A Dask distributed scheduler (``address`` tcp://...; its workers need lpvcert installed).
+
+    Parameters
+    ----------
+    address : str
+        The scheduler's address, ``tcp://HOST:PORT``.
+    timeout : float, optional
+        Seconds to wait for the connection.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When dask.distributed is not installed or the scheduler cannot be reached.
+    """
 
     name = "dask"
 
@@ -627,10 +869,38 @@ class DaskPool:
         self.name = f"dask {address}"
 
     def map(self, fn, items):
+        """``[fn(item) for item in items]``, in the order of the items.
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable function of one item.
+        items : iterable
+            The items.
+
+        Returns
+        -------
+        list
+            The results.
+        """
         futs = [self.client.submit(fn, it, pure=False) for it in items]
         return self.client.gather(futs)
 
     def map_unordered(self, fn, items):
+        """``fn(item)`` for every item, yielded as each finishes (in any order).
+
+        Parameters
+        ----------
+        fn : callable
+            A picklable function of one item.
+        items : iterable
+            The items.
+
+        Yields
+        ------
+        object
+            The results.
+        """
         from distributed import as_completed
         futs = [self.client.submit(fn, it, pure=False) for it in items]
         try:
@@ -643,11 +913,31 @@ class DaskPool:
                 f.cancel()
 
     def close(self, cancel=False):
+        """Release the executor's workers.
+
+        Parameters
+        ----------
+        cancel : bool, optional
+            Cancel what has not run yet instead of waiting for it.
+        """
         self.client.close()
 
 
 def executor(workers=None, scheduler=None):
-    """Dask given a scheduler address; this process for workers=0; else a local process pool."""
+    """Dask given a scheduler address; this process for workers=0; else a local process pool.
+
+    Parameters
+    ----------
+    workers : int, optional
+        0: this process; K: K spawned processes (default min(2, cores)).
+    scheduler : str, optional
+        A Dask scheduler address (``tcp://...``); takes precedence over ``workers``.
+
+    Returns
+    -------
+    InProcess or LocalPool or DaskPool
+        The executor; close it with ``close()``.
+    """
     if scheduler:
         return DaskPool(scheduler)
     if workers == 0:
@@ -689,7 +979,36 @@ def _batches(runs, workers):
 
 def run(plan, out, ex=None, progress=None, trajectories=True, inputs=()):
     """Run the plan's runs that ``out`` does not have yet; returns (rows in plan order, stats).
-    ``progress(done, total, skipped)`` after every finished batch."""
+    ``progress(done, total, skipped)`` after every finished batch.
+
+    Parameters
+    ----------
+    plan : Plan
+        The campaign.
+    out : str or path-like
+        The results table (CSV); its trajectories and meta files are written beside it.
+    ex : executor, optional
+        Where the runs go (default: this process).
+    progress : callable, optional
+        ``progress(done, total, skipped)``.
+    trajectories : bool, optional
+        Also write the trajectories (``RESULTS.traj.jsonl``).
+    inputs : sequence of path-like, optional
+        Files the outputs must never overwrite.
+
+    Returns
+    -------
+    tuple of (list of dict, dict)
+        The rows in plan order, and stats (runs, ran, skipped, wall_s, counts per outcome).
+
+    Examples
+    --------
+    >>> from lpvcert import campaign as C
+    >>> plan = C.Plan("certificates/example_7_4.theorem-7.1.json", ["box"], [7], steps=150, prove=False)
+    >>> rows, stats = C.run(plan, "campaign.csv", C.executor(workers=0))
+    >>> stats["runs"], sorted({r["outcome"] for r in rows})
+    (8, ['converged'])
+    """
     from .certificate import atomic_write_json, atomic_write_text, check_output
 
     for p in (out, traj_path(out), meta_path(out)):
@@ -757,7 +1076,18 @@ def _proof_problem(text, digest):
 
 def proof_cells(payload):
     """Worker entry point of the proof: (certificate JSON, its hash, [(condition, lo, hi)]) ->
-    what lpvcert.verify.proof._evaluate returns per job (or the exception it raised)."""
+    what lpvcert.verify.proof._evaluate returns per job (or the exception it raised).
+
+    Parameters
+    ----------
+    payload : tuple
+        (certificate JSON, its hash, list of (condition, lo, hi) jobs).
+
+    Returns
+    -------
+    list
+        One result (or exception) per job.
+    """
     text, digest, jobs = payload
     from .verify import proof
     p, conds = _proof_problem(text, digest)
@@ -772,7 +1102,22 @@ def proof_cells(payload):
 
 def cell_map(ex, cert_dict, pieces=None):
     """A ``cell_map`` for lpvcert.verify.proof.prove: every chunk of a pass is cut into pieces
-    spread over the executor's workers, the pieces' results joined back per chunk."""
+    spread over the executor's workers, the pieces' results joined back per chunk.
+
+    Parameters
+    ----------
+    ex : executor
+        The executor.
+    cert_dict : dict
+        The certificate as JSON data.
+    pieces : int, optional
+        Pieces per chunk (default: the executor's workers).
+
+    Returns
+    -------
+    callable
+        ``cell_map(jobs) -> results``.
+    """
     text = json.dumps(cert_dict, sort_keys=True)
     digest = hashlib.sha256(text.encode()).hexdigest()
     pieces = pieces or 2 * ex.workers
@@ -805,7 +1150,31 @@ def _join(rs):
 
 def verify(source, ex=None, prove=True, proof_budget=None, progress=None):
     """Today's verdict on a certificate file (lpvcert.verify via its method), its proof's cells
-    evaluated on the executor when the method's prover takes a ``cell_map`` (others run here)."""
+    evaluated on the executor when the method's prover takes a ``cell_map`` (others run here).
+
+    Parameters
+    ----------
+    source : Source or str or path-like
+        The certificate file.
+    ex : executor, optional
+        Where the proof's cells are evaluated.
+    prove : bool, optional
+        Prove over the box (default) or the grid check only.
+    proof_budget : dict, optional
+        ``max_cells`` and ``time_budget_s``.
+    progress : callable, optional
+        Called with progress lines.
+
+    Returns
+    -------
+    lpvcert.verify.Verdict
+        Today's verdict.
+
+    Raises
+    ------
+    lpvcert.report.campaign.CampaignError
+        When the source is a model file.
+    """
     import inspect
 
     from . import methods

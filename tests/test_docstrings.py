@@ -25,16 +25,14 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "lpvcert"
 
-COVERED = ["model", "params", "certificate", "verify", "methods", "pipeline.py", "report/examples.py"]
+COVERED = ["model", "params", "certificate", "verify", "methods", "pipeline.py", "campaign.py",
+           "report/__init__.py", "report/content.py", "report/campaign.py", "report/examples.py"]
 
 # Pending: other sessions are writing numpydoc for these folders while they edit them; the lead
 # moves each entry to COVERED when its docstrings are complete (the test below then checks it).
 PENDING = ["runtime", "synthesis", "cli", "report/doc.py", "report/figures.py", "report/html.py",
            "report/ingredients.py", "report/margins.py", "report/mathfmt.py", "report/pdf.py",
-           "report/runs.py", "report/velocity.py",
-           # issue 15 item 1, being completed (same session as this test): move to COVERED when done
-           "campaign.py", "report/__init__.py", "report/content.py",
-           "report/campaign.py"]
+           "report/runs.py", "report/velocity.py"]
 
 SECTION = re.compile(r"^\s*{}\s*\n\s*-{{3,}}\s*$")
 
@@ -164,12 +162,12 @@ def test_covered_and_pending_are_disjoint_and_exist():
 
 
 def test_the_walk_finds_the_public_api():
-    names = {q for _, q, _ in public_api(COVERED + PENDING[-4:])}
+    names = {q for _, q, _ in public_api(COVERED)}
     for must in ("lpvcert.model.load_model", "lpvcert.model.statespace.StateSpaceModel.AB",
                  "lpvcert.certificate.schema.Certificate.read", "lpvcert.verify.check", "lpvcert.pipeline.certify",
                  "lpvcert.methods.Method", "lpvcert.verify.proof.prove", "lpvcert.campaign.run"):
         assert must in names, must
-    assert len(names) > 80
+    assert len(names) > 250
 
 
 def test_the_check_catches_a_missing_section(tmp_path):

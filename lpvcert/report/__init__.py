@@ -28,7 +28,30 @@ __all__ = ["build", "write", "make", "close", "RunError", "FORMATS", "default_ou
 
 
 def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None, campaigns=()):
-    """The report of a checked certificate (and run dicts, campaign sections) as a doc (plain data)."""
+    """The report of a checked certificate (and run dicts, campaign sections) as a doc (plain data).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data, its ``verification`` block today's record.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    runs : sequence of dict, optional
+        Checked run dicts.
+    cert_path : str, optional
+        The certificate's path, for the provenance section.
+    cert_sha : str, optional
+        The SHA-256 of the certificate file.
+    grid : int, optional
+        Points per axis of the margin maps.
+    campaigns : sequence of dict, optional
+        Campaign sections (lpvcert.report.campaign.section).
+
+    Returns
+    -------
+    dict
+        The document: title, status, sections of blocks (text, tables, figures).
+    """
     ing = ingr.Ingredients(cert, getattr(model, "parameters", []))
     box, pts = ingr.report_grid(model, per_axis=grid, budget=1681)
     ctx = CT.context_of(cert, model, ing, pts)
@@ -58,11 +81,29 @@ def build(cert, model, runs=(), cert_path=None, cert_sha=None, grid=None, campai
 
 
 def figures_of(doc):
+    """The matplotlib figures of a report document, in order.
+
+    Parameters
+    ----------
+    doc : dict
+        What :func:`build` returns.
+
+    Returns
+    -------
+    list of matplotlib.figure.Figure
+        The figures.
+    """
     return [b["figure"] for s in doc["sections"] for b in s["blocks"] if b.get("kind") == "figure"]
 
 
 def close(doc):
-    """Free the matplotlib figures of a doc."""
+    """Free the matplotlib figures of a doc.
+
+    Parameters
+    ----------
+    doc : dict
+        What :func:`build` returns.
+    """
     import matplotlib.pyplot as plt
     for f in figures_of(doc):
         plt.close(f)
@@ -118,13 +159,67 @@ def _readable(path):
 
 
 def default_out(cert_path, fmt):
+    """The default report path: the certificate's path with the format's extension.
+
+    Parameters
+    ----------
+    cert_path : str or path-like
+        The certificate file.
+    fmt : str
+        ``"html"`` or ``"pdf"``.
+
+    Returns
+    -------
+    str
+        The path beside the certificate.
+    """
     base = os.path.splitext(os.path.basename(os.fspath(cert_path)))[0]
     return os.path.join(os.path.dirname(os.fspath(cert_path)), f"{base}.{fmt}")
 
 
 def make(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None, campaign=None):
     """Verify a certificate now, read its run files (paths or run dicts), write its report;
-    returns the path (:func:`make_with_verdict` also returns today's verdict)."""
+    returns the path (:func:`make_with_verdict` also returns today's verdict).
+
+    Parameters
+    ----------
+    cert_path : str or path-like
+        The certificate file.
+    runs : sequence of path-like or dict, optional
+        Run files (or run dicts) of this certificate or of its model, uncertified.
+    fmt : str, optional
+        ``"html"`` or ``"pdf"``.
+    out : str or path-like, optional
+        The report file (default: the certificate's path with ``.html`` or ``.pdf``).
+    grid : int, optional
+        Points per axis of the report's own margin maps (default: about 40 x 40).
+    prove : bool, optional
+        Prove over the box (default) or the grid check only.
+    progress : callable, optional
+        Called with progress lines.
+    campaign : str or path-like, optional
+        A results file of ``lpvcert campaign`` of this certificate.
+
+    Returns
+    -------
+    str
+        The path of the report.
+
+    Raises
+    ------
+    lpvcert.certificate.CertificateError
+        When the certificate cannot be read.
+    lpvcert.report.runs.RunError
+        When a run file cannot be read or belongs to another certificate or model.
+    lpvcert.certificate.OutputError
+        When the report cannot be written there.
+
+    Examples
+    --------
+    >>> from lpvcert import report
+    >>> report.make("certificates/example_3_2.corollary-3.1.json", out="example_3_2.html", prove=False)
+    'example_3_2.html'
+    """
     return make_with_verdict(cert_path, runs, fmt, out, grid, prove, progress, campaign)[0]
 
 
@@ -132,7 +227,32 @@ HEADLINES = {"proven": "Certified (proven", "sampled": "SAMPLED — not proven",
 
 
 def make_with_verdict(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None, campaign=None):
-    """:func:`make`, returning (path, verdict); ``campaign``: a results file of lpvcert campaign."""
+    """:func:`make`, returning (path, verdict); ``campaign``: a results file of lpvcert campaign.
+
+    Parameters
+    ----------
+    cert_path : str or path-like
+        The certificate file.
+    runs : sequence of path-like or dict, optional
+        Run files (or run dicts) of this certificate or of its model, uncertified.
+    fmt : str, optional
+        ``"html"`` or ``"pdf"``.
+    out : str or path-like, optional
+        The report file (default: the certificate's path with ``.html`` or ``.pdf``).
+    grid : int, optional
+        Points per axis of the report's own margin maps (default: about 40 x 40).
+    prove : bool, optional
+        Prove over the box (default) or the grid check only.
+    progress : callable, optional
+        Called with progress lines.
+    campaign : str or path-like, optional
+        A results file of ``lpvcert campaign`` of this certificate.
+
+    Returns
+    -------
+    tuple of (str, lpvcert.verify.Verdict)
+        The path of the report and today's verdict.
+    """
     from ..certificate import check_output
     out = out or default_out(cert_path, fmt)
     inputs = [cert_path] + [r for r in runs if isinstance(r, (str, os.PathLike))]

@@ -64,12 +64,31 @@ def _parse(col, text):
 
 
 def row_line(row):
+    """One results row as a CSV line (the columns in COLUMNS order; floats by ``repr``).
+
+    Parameters
+    ----------
+    row : dict
+        A results row.
+
+    Returns
+    -------
+    str
+        The line, with its newline.
+    """
     buf = io.StringIO()
     csv.writer(buf, lineterminator="\n").writerow([_cell(c, row.get(c)) for c in COLUMNS])
     return buf.getvalue()
 
 
 def header_line():
+    """The header line of a results file.
+
+    Returns
+    -------
+    str
+        The column names, comma-separated, with a newline.
+    """
     return ",".join(COLUMNS) + "\n"
 
 
@@ -93,7 +112,23 @@ def _bounded_text(path, **kw):
 
 
 def read_results(path):
-    """The rows of a results file (a torn last line is ignored); CampaignError when it is not one."""
+    """The rows of a results file (a torn last line is ignored); CampaignError when it is not one.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The results file (CSV).
+
+    Returns
+    -------
+    list of dict
+        The rows (an empty list for an empty file).
+
+    Raises
+    ------
+    CampaignError
+        When the file is not a campaign results file or a row is malformed.
+    """
     text = _bounded_text(path, newline="")
     if not text.endswith("\n"):
         text = text[:text.rfind("\n") + 1]
@@ -115,15 +150,52 @@ def read_results(path):
 
 
 def traj_path(results):
+    """The trajectory file beside a results file (``RESULTS.traj.jsonl``).
+
+    Parameters
+    ----------
+    results : str
+        The results file's path.
+
+    Returns
+    -------
+    str
+        The trajectory file's path.
+    """
     return os.path.splitext(results)[0] + ".traj.jsonl"
 
 
 def meta_path(results):
+    """The meta file beside a results file (``RESULTS.meta.json``).
+
+    Parameters
+    ----------
+    results : str
+        The results file's path.
+
+    Returns
+    -------
+    str
+        The meta file's path.
+    """
     return os.path.splitext(results)[0] + ".meta.json"
 
 
 def read_trajectories(path, ids=None):
-    """{run_id: (K, n) array} from a trajectory file (torn lines ignored)."""
+    """{run_id: (K, n) array} from a trajectory file (torn lines ignored).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The trajectory file.
+    ids : collection of str, optional
+        Only these runs (default: all).
+
+    Returns
+    -------
+    dict
+        run_id -> (K, n) array of states.
+    """
     out = {}
     if not os.path.exists(path):
         return out
@@ -141,7 +213,18 @@ def read_trajectories(path, ids=None):
 
 
 def outcomes_equal(a, b):
-    """Rows a and b agree in every column but the time columns (bitwise: the CSV texts)."""
+    """Rows a and b agree in every column but the time columns (bitwise: the CSV texts).
+
+    Parameters
+    ----------
+    a, b : dict or list of dict
+        Two rows, or two lists of rows (compared as multisets).
+
+    Returns
+    -------
+    bool
+        True when they agree.
+    """
     def key(rows):
         return sorted(tuple(_cell(c, r.get(c)) for c in COLUMNS if c not in TIME_COLUMNS) for r in rows)
     return key(a) == key(b)
@@ -149,7 +232,20 @@ def outcomes_equal(a, b):
 
 # ============================================================================ tables
 def outcome_table(rows, certified_horizon=None):
-    """{group: [{"N", "converged", "bounded", "diverged", "refused", "left_P", "certified", "runs"}]}."""
+    """{group: [{"N", "converged", "bounded", "diverged", "refused", "left_P", "certified", "runs"}]}.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Results rows (:func:`read_results`).
+    certified_horizon : int, optional
+        The certified N, counted in the ``certified`` column.
+
+    Returns
+    -------
+    dict
+        group -> one dict per horizon N.
+    """
     out = {}
     for g in dict.fromkeys(r["group"] for r in rows):
         sel = [r for r in rows if r["group"] == g]
@@ -165,6 +261,18 @@ def outcome_table(rows, certified_horizon=None):
 
 
 def markdown_tables(rows):
+    """The outcome tables (:func:`outcome_table`) as Markdown, one per initial-state group.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Results rows (:func:`read_results`).
+
+    Returns
+    -------
+    str
+        The tables.
+    """
     parts = []
     for g, lines in outcome_table(rows).items():
         parts.append(f"\n### initial conditions: {g}\n")
@@ -177,7 +285,18 @@ def markdown_tables(rows):
 
 
 def all_converge_from(rows):
-    """Per group: the smallest N from which every run converges (None if none)."""
+    """Per group: the smallest N from which every run converges (None if none).
+
+    Parameters
+    ----------
+    rows : list of dict
+        Results rows (:func:`read_results`).
+
+    Returns
+    -------
+    dict
+        group -> N or None.
+    """
     out = {}
     for g, lines in outcome_table(rows).items():
         Ns = [e["N"] for e in lines]
@@ -190,7 +309,26 @@ def all_converge_from(rows):
 def figure(rows, meta, trajectories=None, saturation=None, horizons=None):
     """Figure 7.5's layout (a matplotlib Figure): phase portraits (one saturation level, two
     states) at the last horizon before every group converges, the first one where all do and the
-    certified one; the fraction of converged runs per horizon and initial-state group."""
+    certified one; the fraction of converged runs per horizon and initial-state group.
+
+    Parameters
+    ----------
+    rows : list of dict
+        Results rows (:func:`read_results`).
+    meta : dict
+        The campaign's meta data (sets, certified horizon, region).
+    trajectories : dict, optional
+        run_id -> states, for the phase portraits.
+    saturation : str, optional
+        The saturation level of the phase portraits (default 1.0 when present, else the first).
+    horizons : sequence of int, optional
+        The horizons of the phase portraits (default: chosen as above).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure.
+    """
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -274,7 +412,28 @@ def _sat_text(sat):
 
 
 def write_figure(path, rows, meta, trajectories=None, saturation=None, inputs=()):
-    """The figure as a PNG file (written atomically)."""
+    """The figure as a PNG file (written atomically).
+
+    Parameters
+    ----------
+    path : str or path-like
+        The PNG file.
+    rows : list of dict
+        Results rows (:func:`read_results`).
+    meta : dict
+        The campaign's meta data.
+    trajectories : dict, optional
+        run_id -> states.
+    saturation : str, optional
+        The saturation level of the phase portraits.
+    inputs : sequence of path-like, optional
+        Files never overwritten.
+
+    Returns
+    -------
+    str or path-like
+        ``path``.
+    """
     import matplotlib.pyplot as plt
 
     from ..certificate import atomic_write_bytes
@@ -330,7 +489,27 @@ def check_against(meta, cert_sha, model_name, path="<campaign>"):
 
 
 def section(path, cert_sha, model_name):
-    """The report section of a campaign: what ran, outcome tables, the figure."""
+    """The report section of a campaign: what ran, outcome tables, the figure.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The campaign's results file.
+    cert_sha : str
+        The SHA-256 of the report's certificate (the campaign must be of it, or of its model).
+    model_name : str
+        The certificate's model name.
+
+    Returns
+    -------
+    dict
+        The report section.
+
+    Raises
+    ------
+    CampaignError
+        When the files cannot be read or the campaign is of another certificate or model.
+    """
     rows, meta, trajs = load(path)
     kind = check_against(meta, cert_sha, model_name, os.fspath(path))
     counts = {o: sum(r["outcome"] == o for r in rows) for o in OUTCOMES}

@@ -40,6 +40,18 @@ GOOD = ("proven", "sampled")      # statuses of a certificate verified today
 
 # ---------------------------------------------------------------- helpers on the model
 def mtype(model):
+    """The model's type (``"state-space"`` when it names none).
+
+    Parameters
+    ----------
+    model : object
+        The model.
+
+    Returns
+    -------
+    str
+        ``model.type``.
+    """
     return getattr(model, "type", "state-space")
 
 
@@ -85,11 +97,41 @@ def set_bounds(cert, model, n):
 
 
 def status_of(cert):
+    """The status recorded in a certificate's verification block (the report's status when it was checked now).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+
+    Returns
+    -------
+    str
+        The status, ``"unknown"`` when there is none.
+    """
     return str((cert.get("verification") or {}).get("status", "unknown"))
 
 
 # ---------------------------------------------------------------- the verdict
 def verdict(cert, model, ing, context):
+    """The verdict block at the top of a report: status, headline, the points that back it.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    ing : lpvcert.report.ingredients.Ingredients
+        The decoded ingredients.
+    context : dict
+        What :func:`context_of` returned.
+
+    Returns
+    -------
+    dict
+        A block of kind ``"verdict"``.
+    """
     method = cert["method"]
     status = status_of(cert)
     ver = cert.get("verification") or {}
@@ -219,6 +261,18 @@ def _rate_check(ver):
 
 # ---------------------------------------------------------------- the model
 def model_section(model):
+    """The report section describing the model (sizes, sets, matrices, cost).
+
+    Parameters
+    ----------
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model.
+
+    Returns
+    -------
+    dict
+        The section (lpvcert.report.doc.section).
+    """
     spec = model.spec
     blocks = [D.kv([
         ("name", model.name), ("type", mtype(model)), ("time", spec.get("time", "discrete")),
@@ -340,6 +394,18 @@ def _weights(model):
 
 # ---------------------------------------------------------------- method and settings
 def method_section(cert):
+    """The report section of the method and its synthesis settings.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+
+    Returns
+    -------
+    dict
+        The section (lpvcert.report.doc.section).
+    """
     method = cert["method"]
     title, lmi = _info(method)
     s = dict(cert.get("settings") or {})
@@ -356,6 +422,24 @@ RESULT_SHOWN = {"Y", "X", "Z", "alpha", "P", "F"}
 
 
 def results_section(cert, model, ing, context):
+    """The report section of the certified numbers (terminal set, eigenvalues, volumes, ...).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    ing : lpvcert.report.ingredients.Ingredients
+        The decoded ingredients.
+    context : dict
+        What :func:`context_of` returned.
+
+    Returns
+    -------
+    dict
+        The section (lpvcert.report.doc.section).
+    """
     res = cert.get("result") or {}
     blocks = []
     rows = []
@@ -408,6 +492,22 @@ def _matrices(res, ing, model):
 
 # ---------------------------------------------------------------- verification
 def verification_section(cert, margins, context):
+    """The report section of the verification: margins, where they bind, the proof.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    margins : dict or None
+        The report's own margin maps.
+    context : dict
+        What :func:`context_of` returned.
+
+    Returns
+    -------
+    dict
+        The section (lpvcert.report.doc.section).
+    """
     ver = cert.get("verification") or {}
     rows = [(k, D.fmt(ver.get(k))) for k in ("status", "method", "grid", "points", "pairs", "min_margin")
             if k in ver]
@@ -449,6 +549,22 @@ def verification_section(cert, margins, context):
 
 # ---------------------------------------------------------------- runs
 def run_rows(run, model, umax):
+    """The summary rows of one closed-loop run for the runs table.
+
+    Parameters
+    ----------
+    run : dict
+        A checked run dict.
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model.
+    umax : array-like
+        The input bounds.
+
+    Returns
+    -------
+    list of tuple
+        (label, text) rows.
+    """
     u = np.asarray(run.get("u", []), float)
     x = np.asarray(run.get("x", []), float)
     rows = [("file", run.get("_path", "—")), ("certificate", run.get("_cert_match")),
@@ -480,6 +596,24 @@ def run_rows(run, model, umax):
 
 # ---------------------------------------------------------------- provenance
 def provenance_section(cert, cert_path, cert_sha, model):
+    """The report section of provenance: files, hashes, versions, solver.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    cert_path : str or None
+        The certificate's path.
+    cert_sha : str or None
+        The SHA-256 of the certificate file.
+    model : StateSpaceModel or IOModel or VelocityModel
+        The model.
+
+    Returns
+    -------
+    dict
+        The section (lpvcert.report.doc.section).
+    """
     import matplotlib
     import scipy
 
@@ -499,7 +633,26 @@ def provenance_section(cert, cert_path, cert_sha, model):
 # ---------------------------------------------------------------- sections of a report kind
 def kind_sections(cert, model, ing, context, runs=()):
     """The sections a report kind has of its own (dispatch on the Method's report_kind):
-    velocity-form certificates get lpvcert.report.velocity's section (with the runs' figures)."""
+    velocity-form certificates get lpvcert.report.velocity's section (with the runs' figures).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    ing : lpvcert.report.ingredients.Ingredients
+        The decoded ingredients.
+    context : dict
+        What :func:`context_of` returned.
+    runs : sequence of dict, optional
+        The checked run dicts.
+
+    Returns
+    -------
+    list of dict
+        The sections (empty for kinds without their own).
+    """
     if _kind(cert["method"]) == "velocity":
         from . import velocity as VL
         return [VL.section(cert, model, runs)]
@@ -508,6 +661,26 @@ def kind_sections(cert, model, ing, context, runs=()):
 
 # ---------------------------------------------------------------- figures of the certificate
 def certificate_figures(cert, model, ing, margins, context):
+    """The figures of the certificate itself: terminal sets, margin maps.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    ing : lpvcert.report.ingredients.Ingredients
+        The decoded ingredients.
+    margins : dict or None
+        The report's own margin maps.
+    context : dict
+        What :func:`context_of` returned.
+
+    Returns
+    -------
+    list of dict
+        Figure blocks.
+    """
     out = []
     names, bounds = context["names"], context["bounds"]
     n = ing.n
@@ -599,7 +772,24 @@ def _scan(cert):
 
 
 def context_of(cert, model, ing, grid_points):
-    """Numbers shared by the sections: names, bounds, eigenvalues, volumes, embedding check."""
+    """Numbers shared by the sections: names, bounds, eigenvalues, volumes, embedding check.
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    ing : lpvcert.report.ingredients.Ingredients
+        The decoded ingredients.
+    grid_points : numpy.ndarray
+        The report grid of the parameter box.
+
+    Returns
+    -------
+    dict
+        The shared numbers.
+    """
     n = ing.n or getattr(model, "n", 0)
     ctx = {"names": state_names(cert, model, n), "bounds": set_bounds(cert, model, n)}
     if ing.Y is not None or ing.P_const is not None:
@@ -616,6 +806,24 @@ def context_of(cert, model, ing, grid_points):
 
 
 def margins_of(cert, model, ing, grid_points):
+    """The report's own margin maps of a state-space certificate on the report grid (None when they cannot be computed).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel or IOModel or VelocityModel
+        Its model.
+    ing : lpvcert.report.ingredients.Ingredients
+        The decoded ingredients.
+    grid_points : numpy.ndarray
+        The report grid of the parameter box.
+
+    Returns
+    -------
+    dict or None
+        The margins per condition and point.
+    """
     try:
         return state_space_margins(cert, model, ing, grid_points)
     except (np.linalg.LinAlgError, ValueError):
