@@ -25,9 +25,14 @@ disagree.
 The step kernel (:class:`CompiledEngine`) runs the state machine of lpvcert.runtime.engine in
 one call: warm start, per iteration schedule, A(rho), B(rho), H, g, the box QP by a primal
 active-set method warm-started from the shifted active set (Cholesky of the free block; exact
-to rounding), the terminal-set check of its x_N, the rollout, and the monitors.  It returns to
-Python only when the terminal set is active (exact SOC by Clarabel), when its QP fails or
-state constraints are present (DAQP), or for parameter-dependent terminal ingredients.
+to rounding), the terminal-set check of its x_N, the exact terminal ellipsoid when it is active
+(:func:`_ell_qp`: per working set the multiplier is the root of a scalar secular equation in
+n x n algebra, by the Woodbury identity on the Cholesky factor of H_FF; the working sets follow
+the solution path in the multiplier; after an active iterate the previous working set is tried
+first, one factorization when it is still optimal), the rollout, and the monitors.  It returns
+to Python only when that fails (the DAQP multiplier search, then Clarabel), when its box QP
+fails or state constraints are present (DAQP), or for parameter-dependent terminal
+ingredients.  The phases are timed by the monotonic clock (see the clock section below).
 Enable with ``Controller(..., backend="numba")`` or LPVCERT_KERNEL=numba.
 """
 from __future__ import annotations
