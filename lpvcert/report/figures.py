@@ -306,7 +306,7 @@ def margin_maps(margins, params, synth_points=None):
         else:
             xs, ys, Z = _reduce_2d(pts, vals)
             mesh = ax.pcolormesh(xs, ys, Z.T, shading="nearest", rasterized=True, **_colors(Z))  # an image
-            cb = fig.colorbar(mesh, ax=ax, fraction=0.046, pad=0.03, format="%.3g")
+            cb = fig.colorbar(mesh, ax=ax, fraction=0.046, pad=0.03, format=bar_format(np.nanmin(Z), np.nanmax(Z)))
             cb.ax.tick_params(labelsize=7)
             if np.nanmin(Z) < 0.0 < np.nanmax(Z):
                 ax.contour(xs, ys, Z.T, levels=[0.0], colors="black", linewidths=1.2)
@@ -325,6 +325,26 @@ def margin_maps(margins, params, synth_points=None):
         ax.set_visible(False)
     fig.tight_layout()
     return fig
+
+
+def bar_format(lo, hi):
+    """A colour bar's tick format with enough significant digits that ticks across [lo, hi]
+    read differently (a margin from 0.76312 to 0.76371 needs 5, not the 3 of "%.3g").
+
+    Parameters
+    ----------
+    lo, hi : float
+        The range shown.
+
+    Returns
+    -------
+    str
+        A printf format, "%.<d>g" with 3 <= d <= 10.
+    """
+    span, size = abs(hi - lo), max(abs(lo), abs(hi))
+    if not (np.isfinite(span) and span > 0 and size > 0):
+        return "%.3g"
+    return f"%.{int(min(10, max(3, np.ceil(np.log10(size / span)) + 2)))}g"
 
 
 def uniform_maps(margins):
@@ -556,6 +576,9 @@ def _bool_monitors(ax, t, mon, flags, r, count):
                 ax.plot(tt[bad] + dt / 2, np.full(bad.sum(), y), "x", color="#7a1d12", ms=5, mew=1.2)
         else:
             _spans(ax, tt, dt, good, y, 0.35 * band, "#9aa1ab")
+            short = [(a, b) for a, b in runs_of(good) if (b - a) * dt < 0.01 * max(dt * len(tt), dt)]
+            if 0 < len(short) <= 40:                   # a flag true for a step or two: visible anyway
+                ax.plot([tt[a] + (b - a) * dt / 2 for a, b in short], [y] * len(short), "o", color="#6c757d", ms=3)
     ax.set_yticks(range(len(rows)))
     ax.set_yticklabels([n.replace("_", " ") for n in rows], fontsize=7.5)
     ax.set_ylim(-0.6, max(len(rows), 1) - 0.4)
