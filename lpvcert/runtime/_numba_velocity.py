@@ -306,13 +306,13 @@ def _chol_J(H, Lw, J):
 
 
 @njit(cache=True)
-def _gi_direction(J, Rm, q, nvec, d, z, r):
+def _gi_direction(J, Rm, q, nvec, d, z, r, nend):
     """d = J' n, z = J[:, q:] d[q:], r = R^-1 d[:q] (``J`` holds J'); returns z.n = |d[q:]|^2
     and |d|^2."""
     n = J.shape[0]
-    for a in range(n):
+    for a in range(n):                                       # nvec[b] = 0 for b >= nend
         s = 0.0
-        for b in range(n):
+        for b in range(nend):
             s += J[a, b] * nvec[b]
         d[a] = s
     for a in range(n):
@@ -384,9 +384,9 @@ def _gi_drop(J, Rm, q, k, act, u):
 
 
 @njit(cache=True)
-def _row_value(Ci, i, x):
+def _row_value(Ci, i, x, end):
     s = 0.0
-    for c in range(x.shape[0]):
+    for c in range(end):
         s += Ci[i, c] * x[c]
     return s
 
@@ -421,7 +421,7 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
         sg = -1.0 if s > 0.0 else 1.0
         for c in range(n):
             nvec[c] = sg * E[k, c]
-        zn, dd = _gi_direction(J, Rm, q, nvec, d, z, r)
+        zn, dd = _gi_direction(J, Rm, q, nvec, d, z, r, n)
         if zn <= 1e-20 * dd:                                 # dependent on the rows already active
             if abs(s) <= tol * (1.0 + abs(e[k])):
                 continue
@@ -436,13 +436,17 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
         q = _gi_add(J, Rm, q, d)
     neq = q
     rn = np.empty(nr)
+    re = np.zeros(nr, np.int64)                              # 1 + the row's last nonzero column
     for a in range(nr):
         if live[a] == 0:
             warm[a, 0] = 0
             warm[a, 1] = 0
         nrm = 0.0
         for c in range(n):
-            nrm += Ci[a, c] * Ci[a, c]
+            v = Ci[a, c]
+            if v != 0.0:
+                nrm += v * v
+                re[a] = c + 1
         rn[a] = math.sqrt(nrm)
     it = 0
     while True:
@@ -454,7 +458,7 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
                     continue
                 if pas == 0 and warm[a, 0] == 0 and warm[a, 1] == 0:
                     continue
-                v = _row_value(Ci, a, x)
+                v = _row_value(Ci, a, x, re[a])
                 nrm = rn[a]
                 for b in range(2):
                     if pas == 0 and warm[a, b] == 0:
@@ -462,9 +466,9 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
                     bound = hi[a] if b == 0 else lo[a]
                     if not math.isfinite(bound):
                         continue
-                    s = bound - v if b == 0 else v - bound
-                    if s < -tol * (1.0 + abs(bound)) and s / nrm < bval:
-                        best, bside, bval = a, b, s / nrm
+                    s = (bound - v if b == 0 else v - bound) / nrm      # a distance in x
+                    if s < -tol * (1.0 + abs(bound) / nrm) and s < bval:
+                        best, bside, bval = a, b, s
             if best >= 0:
                 break
         if best < 0:
@@ -480,11 +484,11 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
             if it > maxit:
                 return QP_MAXIT, it, q - neq
             s = -bp
-            for c in range(n):
+            for c in range(re[p]):
                 s += nvec[c] * x[c]
             if s >= 0.0:                                     # satisfied after partial steps
                 break
-            zn, dd = _gi_direction(J, Rm, q, nvec, d, z, r)
+            zn, dd = _gi_direction(J, Rm, q, nvec, d, z, r, re[p])
             t1, kd = np.inf, -1
             rmax = 0.0
             for a in range(neq, q):

@@ -285,9 +285,12 @@ class VelocityController:
 
     def _solve(self, q):
         daqp = _daqp()
-        A = np.ascontiguousarray(np.vstack([q["E"], q["Ci"]]), float)
-        bu = np.ascontiguousarray(np.concatenate([q["e"], q["du"]]), float)
-        bl = np.ascontiguousarray(np.concatenate([q["e"], q["dl"]]), float)
+        # rows scaled to unit norm: the feasibility tolerance is a distance in DU (the obstacle
+        # rows carry Ts^2-small coefficients; an absolute tolerance would be loose on them)
+        sc = 1.0 / np.linalg.norm(q["Ci"], axis=1) if len(q["Ci"]) else np.zeros(0)
+        A = np.ascontiguousarray(np.vstack([q["E"], q["Ci"] * sc[:, None]]), float)
+        bu = np.ascontiguousarray(np.concatenate([q["e"], q["du"] * sc]), float)
+        bl = np.ascontiguousarray(np.concatenate([q["e"], q["dl"] * sc]), float)
         sense = np.zeros(len(bu), np.int32)
         sense[:len(q["e"])] = 5                                     # equality rows (4.16e)
         H = np.ascontiguousarray(0.5 * (q["H"] + q["H"].T), float)
