@@ -114,6 +114,45 @@ def summary(doc):
     return " ".join(para)
 
 
+def description(doc):
+    """The extended description of a docstring: the paragraphs after the summary, before the
+    first numpydoc section.
+
+    Parameters
+    ----------
+    doc : str
+        A cleaned docstring.
+
+    Returns
+    -------
+    list of str
+        Markdown lines: each prose paragraph on one line, indented or tabular paragraphs as
+        ``text`` blocks.
+    """
+    lines = doc.strip().splitlines()
+    for i, line in enumerate(lines):
+        nxt = lines[i + 1] if i + 1 < len(lines) else ""
+        if line.strip() and re.fullmatch(r"-{3,}", nxt.strip() or "x"):
+            lines = lines[:i]
+            break
+    paras, cur = [], []
+    for line in lines:
+        if line.strip():
+            cur.append(line)
+        elif cur:
+            paras.append(cur)
+            cur = []
+    if cur:
+        paras.append(cur)
+    out = []
+    for para in paras[1:]:                           # paras[0] is the summary
+        if any(line.startswith(" ") for line in para[1:]) or para[0].startswith(" "):
+            out += ["```text", *para, "```", ""]
+        else:
+            out += [" ".join(line.strip() for line in para), ""]
+    return out
+
+
 def sections(doc, names=SECTIONS):
     """The numpydoc sections of a docstring.
 
@@ -172,7 +211,7 @@ def render():
         if kind == "constant":
             out += [constant_text(obj), ""]
             continue
-        out += [summary(doc), ""]
+        out += [summary(doc), ""] + description(doc)
         for name, text in sections(doc).items():
             fence = "```pycon" if name == "Examples" else "```text"          # Examples: doctests
             out += [f"**{name}**", "", fence, text, "```", ""]

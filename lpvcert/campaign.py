@@ -58,7 +58,9 @@ MAX_TRAJECTORY_STEPS = 100_000  # stored samples per run (the run itself is not 
 
 # ============================================================================ the source
 class Source:
-    """A certificate or model file: ``kind`` ("certificate" | "model"), ``path``, ``sha256`` of
+    """A certificate or model file a campaign runs.
+
+    A certificate or model file: ``kind`` ("certificate" | "model"), ``path``, ``sha256`` of
     the file, ``model``, ``certificate`` (lpvcert.certificate.Certificate or None).
 
     Parameters
@@ -122,8 +124,11 @@ class Source:
         return {"P": P.tolist(), "level": c} if np.all(np.isfinite(P)) and c > 0 else None
 
     def state_box(self):
-        """Symmetric bounds per state that keep the scheduling in P (affine scheduling, (3.8))
-        and the model's [state_bounds]; None where a state is unbounded."""
+        """The state box of the campaign's initial states.
+
+        Symmetric bounds per state that keep the scheduling in P (affine scheduling, (3.8))
+        and the model's [state_bounds]; None where a state is unbounded.
+        """
         b = self.model.scheduled_state_bounds()
         return [float(b[j]) if j in b and np.isfinite(b[j]) else None for j in range(self.model.n)]
 
@@ -314,7 +319,9 @@ def _read_points(path, n):
 
 
 def parse_saturation(text):
-    """'model' (the model's input bounds), a number s (|u_j| <= s for every input) or 'xK' (the
+    """Parse an input saturation level.
+
+    'model' (the model's input bounds), a number s (|u_j| <= s for every input) or 'xK' (the
     model's bounds scaled by K); returned as canonical text.
 
     Parameters
@@ -346,7 +353,9 @@ def parse_saturation(text):
 
 
 def parse_disturbance(text, n):
-    """'none', 'const:W1,..,Wn' (added to every x_{k+1}), 'impulse:W1,..,Wn@K' (at step K only),
+    """Parse a disturbance of the simulated plant.
+
+    'none', 'const:W1,..,Wn' (added to every x_{k+1}), 'impulse:W1,..,Wn@K' (at step K only),
     'noise:SIGMA' (Gaussian, seeded by the run's hash); returned as canonical text.
 
     Parameters
@@ -978,7 +987,9 @@ def _batches(runs, workers):
 
 
 def run(plan, out, ex=None, progress=None, trajectories=True, inputs=()):
-    """Run the plan's runs that ``out`` does not have yet; returns (rows in plan order, stats).
+    """Run a campaign.
+
+    Run the plan's runs that ``out`` does not have yet; returns (rows in plan order, stats).
     ``progress(done, total, skipped)`` after every finished batch.
 
     Parameters
@@ -1075,7 +1086,9 @@ def _proof_problem(text, digest):
 
 
 def proof_cells(payload):
-    """Worker entry point of the proof: (certificate JSON, its hash, [(condition, lo, hi)]) ->
+    """Worker entry point of the proof on an executor.
+
+    Worker entry point of the proof: (certificate JSON, its hash, [(condition, lo, hi)]) ->
     what lpvcert.verify.proof._evaluate returns per job (or the exception it raised).
 
     Parameters
@@ -1101,7 +1114,9 @@ def proof_cells(payload):
 
 
 def cell_map(ex, cert_dict, pieces=None):
-    """A ``cell_map`` for lpvcert.verify.proof.prove: every chunk of a pass is cut into pieces
+    """A ``cell_map`` that runs the proof's cells on an executor.
+
+    A ``cell_map`` for lpvcert.verify.proof.prove: every chunk of a pass is cut into pieces
     spread over the executor's workers, the pieces' results joined back per chunk.
 
     Parameters
@@ -1149,7 +1164,9 @@ def _join(rs):
 
 
 def verify(source, ex=None, prove=True, proof_budget=None, progress=None):
-    """Today's verdict on a certificate file (lpvcert.verify via its method), its proof's cells
+    """Today's verdict on a certificate file, its proof run on an executor.
+
+    Today's verdict on a certificate file (lpvcert.verify via its method), its proof's cells
     evaluated on the executor when the method's prover takes a ``cell_map`` (others run here).
 
     Parameters

@@ -222,7 +222,9 @@ def _next_points(verdict, box, spacing):
 
 
 class Certified:
-    """What :func:`certify` made: ``cert`` (JSON dict, its ``verification`` block the record of
+    """What :func:`certify` made.
+
+    What :func:`certify` made: ``cert`` (JSON dict, its ``verification`` block the record of
     today's verdict), ``verdict`` (lpvcert.verify.Verdict), ``outcome`` (last synthesis),
     ``rounds`` (refinement record), ``method`` (lpvcert.methods.Method).
 
@@ -255,7 +257,9 @@ class Certified:
 
 def certify(model, method=None, refine=True, max_rounds=8, max_points=4000, time_budget_s=900.0,
             verify_grid=None, progress=None, proof=True, **options):
-    """Synthesize, verify (grid and proof), refine, until proven or a budget is spent ->
+    """Synthesize, verify, refine and prove a certificate for a model.
+
+    Synthesize, verify (grid and proof), refine, until proven or a budget is spent ->
     :class:`Certified`.  Raises lpvcert.synthesis.SynthesisError when the LMIs are infeasible.
 
     ``method``: a name or :class:`lpvcert.methods.Method` (default: the model type's first).
@@ -373,7 +377,9 @@ def _where(where):
 
 
 def write(path, certified, allow_sampled=False, inputs=()):
-    """Write the certificate of a :class:`Certified` atomically, only when today's verdict is
+    """Write a certified certificate atomically.
+
+    Write the certificate of a :class:`Certified` atomically, only when today's verdict is
     "proven", or "sampled" with ``allow_sampled``; never over one of ``inputs``.
 
     Parameters

@@ -9,7 +9,7 @@ Public, in a covered module (a module file without a leading underscore, or a pa
   ``"lpvcert.module:name"`` in the method registry), or is a class (its instances are handed out);
 * every method and property of such a class whose name has no leading underscore.
 
-Each must have a summary line; a function or method with parameters (besides self/cls), and a
+Each must have a one-line summary (followed by a blank line or nothing); a function or method with parameters (besides self/cls), and a
 class whose constructor or dataclass fields take some, must have a ``Parameters`` section
 (numpydoc: a title line, then a line of dashes).  Properties need a summary only.
 """
@@ -146,6 +146,8 @@ def problems(api):
         if not doc.strip() or not doc.strip().splitlines()[0].strip():
             out.append(f"{where} {qual}: no summary line")
             continue
+        if "\n" in doc.strip().split("\n\n")[0]:
+            out.append(f"{where} {qual}: the summary is not one line (a blank line must follow it)")
         if isinstance(node, ast.FunctionDef) and not _is_property(node) and _params(node) and not _has(doc, "Parameters"):
             out.append(f"{where} {qual}: parameters {_params(node)} but no Parameters section")
         if isinstance(node, ast.ClassDef):
@@ -172,16 +174,18 @@ def test_the_walk_finds_the_public_api():
 
 def test_the_check_catches_a_missing_section(tmp_path):
     bad = ast.parse('def f(x):\n    """Summary only."""\n\n'
+                    'def h():\n    """A summary\n    on two lines."""\n\n'
                     'class C:\n    """A class."""\n\n    def __init__(self, a):\n        pass\n\n'
                     '    def m(self):\n        """A method without parameters."""\n\n'
                     '    @property\n    def p(self):\n        """A property."""\n\n'
                     'def g():\n    pass\n')
     api = [("x.py", n.name, n) for n in bad.body]
-    api += [("x.py", f"C.{s.name}", s) for s in bad.body[1].body if isinstance(s, ast.FunctionDef)]
+    api += [("x.py", f"C.{s.name}", s) for s in bad.body[2].body if isinstance(s, ast.FunctionDef)]
     found = problems(api)
     assert any(line.startswith("x.py f:") for line in found)
     assert any(line.startswith("x.py C:") for line in found)
     assert any(line.startswith("x.py g:") for line in found)
+    assert any(line.startswith("x.py h:") and "one line" in line for line in found)
     assert not any("C.m" in line or "C.p" in line for line in found)
 
 

@@ -127,7 +127,9 @@ def dumps(obj) -> str:
 
 
 def atomic_write_text(path, text, inputs=(), what="output"):
-    """Write text to path atomically (see lpvcert.certificate.files): never half-written, never
+    """Write text to a file atomically.
+
+    Write text to path atomically (see lpvcert.certificate.files): never half-written, never
     over an input, a symlink, a device or a folder.
 
     Parameters
@@ -201,7 +203,9 @@ def file_sha256(path):
 
 # ---------------------------------------------------------------- certificates
 def build(method, model, settings, result, verification, solver):
-    """Assemble the certificate dictionary (plain JSON data); ``method`` is a registered name
+    """Assemble a certificate as JSON data.
+
+    Assemble the certificate dictionary (plain JSON data); ``method`` is a registered name
     (lpvcert.methods validates it).
 
     Parameters
@@ -233,7 +237,9 @@ def build(method, model, settings, result, verification, solver):
 
 
 def write(path, cert, inputs=()):
-    """Write a certificate dict atomically.  Whether it may be written (what its verdict is) is
+    """Write a certificate dict atomically.
+
+    Write a certificate dict atomically.  Whether it may be written (what its verdict is) is
     decided by the caller from a verdict computed now (lpvcert.pipeline), never from the dict.
 
     Parameters
@@ -259,7 +265,9 @@ def write(path, cert, inputs=()):
 
 
 def read(path):
-    """Load a certificate file -> :class:`Certificate` (validated; the model hash is checked by
+    """Read and validate a certificate file.
+
+    Load a certificate file -> :class:`Certificate` (validated; the model hash is checked by
     the verifier: ``Certificate.hash_ok``).
 
     Parameters
@@ -288,7 +296,9 @@ def read(path):
 
 
 def read_dict(path):
-    """(plain JSON dict, model) of a certificate file, for scripts that work on the data; raises
+    """A certificate file's JSON data and model, for scripts.
+
+    (plain JSON dict, model) of a certificate file, for scripts that work on the data; raises
     ModelHashMismatch when the embedded model no longer matches its hash.
 
     Parameters

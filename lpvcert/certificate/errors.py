@@ -7,7 +7,9 @@ class CertificateError(ValueError):
 
 
 class ModelHashMismatch(CertificateError):
-    """The embedded model does not match its recorded sha256: it was changed after certification.
+    """The embedded model does not match its recorded hash.
+
+    The embedded model does not match its recorded sha256: it was changed after certification.
     ``cert`` and ``model`` (rebuilt from the embedded spec as it is now) are attached.
 
     Parameters
@@ -26,5 +28,8 @@ class ModelHashMismatch(CertificateError):
 
 
 class OutputError(CertificateError):
-    """An output path cannot (or must not) be written: it is an input, a symlink, a device, a
-    folder, or the disk is full / not writable.  Nothing was written."""
+    """An output path that cannot or must not be written.
+
+    An output path cannot (or must not) be written: it is an input, a symlink, a device, a
+    folder, or the disk is full / not writable.  Nothing was written.
+    """

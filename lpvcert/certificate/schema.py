@@ -598,7 +598,9 @@ class Certificate:
         return self._eval("Y", rho)
 
     def P(self, rho=None):
-        """The terminal weight P(rho) = Y(rho)^-1 (or the constant P of a certificate that
+        """The terminal weight P(rho).
+
+        The terminal weight P(rho) = Y(rho)^-1 (or the constant P of a certificate that
         stores P itself, e.g. Theorem 7.1).
 
         Parameters
@@ -639,7 +641,9 @@ class Certificate:
         return np.linalg.solve(np.swapaxes(Y, -1, -2), np.swapaxes(X, -1, -2)).swapaxes(-1, -2)
 
     def terminal_controller(self, rho=None):
-        """The terminal controller u = F(rho) x as a static-gain ``control.StateSpace`` (no
+        """The terminal controller u = F(rho) x as a ``control.StateSpace``.
+
+        The terminal controller u = F(rho) x as a static-gain ``control.StateSpace`` (no
         states; D = F(rho)), sampled like the model.
 
         Parameters
@@ -676,7 +680,9 @@ class Certificate:
         return None
 
     def contains(self, x, rho=None):
-        """x in the terminal set X(rho) (False when there is none); ``rho`` defaults to the
+        """Whether x lies in the terminal set X(rho).
+
+        x in the terminal set X(rho) (False when there is none); ``rho`` defaults to the
         scheduling at x, varrho(x, F x) (state-space models).
 
         Parameters
@@ -727,7 +733,9 @@ class TerminalSet:
         return np.linalg.inv(self.cert._eval("Z", rho))
 
     def value(self, x, rho=None):
-        """x' W(rho) x; ``rho`` defaults to the scheduling at x (varrho(x, F x) of a
+        """The value x' W(rho) x (the set is where it is at most 1).
+
+        x' W(rho) x; ``rho`` defaults to the scheduling at x (varrho(x, F x) of a
         state-space model, where the terminal controller acts), else the box centre.
 
         Parameters

@@ -200,7 +200,9 @@ class Method:
         return _resolve(self.prover) is not None
 
     def verify(self, cert, grid=None, prove=True, proof_budget=None, progress=None):
-        """Today's verdict on ``cert`` (lpvcert.verify.check): the grid check and, unless
+        """Today's verdict on a certificate of this method.
+
+        Today's verdict on ``cert`` (lpvcert.verify.check): the grid check and, unless
         ``prove`` is False, the proof over the box.
 
         Parameters
@@ -442,7 +444,9 @@ def synthesize(model, method, **options):
 
 
 def grid_report(cert, model, grid=None, **options):
-    """The grid check of a certificate's method on plain JSON data (no verdict, no proof): for
+    """The grid check of a certificate on plain JSON data (no verdict).
+
+    The grid check of a certificate's method on plain JSON data (no verdict, no proof): for
     scripts and tests that study margins.  A verdict comes only from :meth:`Method.verify`.
 
     Parameters

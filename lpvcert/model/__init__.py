@@ -85,7 +85,9 @@ def _toml_line(exc):
 
 
 def load_model(path):
-    """Read a TOML model file (docs/model-file.md); every problem is one ModelError line
+    """Read and validate a TOML model file.
+
+    Read a TOML model file (docs/model-file.md); every problem is one ModelError line
     ``<file>: <field>: <problem>``.  The size is checked before reading (MAX_MODEL_FILE_BYTES).
 
     Parameters
@@ -158,7 +160,9 @@ def load_model(path):
 
 
 def ss_model(name, states, inputs, parameters, A, B, scheduling, parameter_set, Q, R, **kw):
-    """Build a state-space qLPV model from Python with the vocabulary of the model file:
+    """Build a state-space qLPV model from Python, with the model file's vocabulary.
+
+    Build a state-space qLPV model from Python with the vocabulary of the model file:
     ``A``, ``B`` are nested lists of expression strings (or numbers); boxes are dicts
     name -> [lo, hi]; ``Q``, ``R`` nested lists or arrays; further keywords as in the file
     (``C``, ``definitions``, ``rate_set``, ``input_bounds``, ``time``, ``discretization``,

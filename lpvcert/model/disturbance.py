@@ -174,7 +174,9 @@ def _bias(tab, names, src, where):
 
 
 def parse_disturbance(tab, model, names, src):
-    """The :class:`DisturbanceModel` of a ``[disturbance]`` table (None when absent); ``names``
+    """Parse the ``[disturbance]`` table of a model file.
+
+    The :class:`DisturbanceModel` of a ``[disturbance]`` table (None when absent); ``names``
     maps the parameters and definitions usable in B_d.  Every problem is one ModelError line
     naming the file and the field.
 

@@ -447,7 +447,9 @@ def check_total(exprs, where, limit=MAX_MATRIX_NODES, limit_name="MAX_MATRIX_NOD
 
 
 def parse_definitions(defs: Mapping[str, object], base: Mapping[str, sp.Expr], where: str) -> dict:
-    """Parse a table of named definitions; each may use the others (resolved in dependency
+    """Parse the ``[definitions]`` table: named expressions that may use each other.
+
+    Parse a table of named definitions; each may use the others (resolved in dependency
     order, so the order of the table does not matter; cycles are an error).  Each text is
     parsed once and the order is found once (Kahn's algorithm): linear in the table.
 

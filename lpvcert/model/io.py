@@ -133,7 +133,9 @@ def _psd(M, src, where, strict=False):
 # ------------------------------------------------------------------------------ the plant
 @dataclass
 class IOPlant:
-    """The [nonlinear] plant of an IO model: its own state z, z+ = f(z, u) or dz/dt = f(z, u),
+    """The ``[nonlinear]`` plant of an input-output model, with its own state z.
+
+    The [nonlinear] plant of an IO model: its own state z, z+ = f(z, u) or dz/dt = f(z, u),
     outputs y = h(z), and the state at rest for a given output.
 
     Parameters
@@ -301,7 +303,9 @@ def _parse_plant(nl, outputs, inputs, Ts_names, src):
 # ------------------------------------------------------------------------------ the model
 @dataclass
 class IOModel(ModelNames):
-    """An input-output quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
+    """An input-output quasi-LPV model (5.1).
+
+    An input-output quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
     :func:`io_model`.  Evaluations are vectorized over parameter points (K, n_rho).
 
     Parameters
@@ -707,7 +711,9 @@ class IOModel(ModelNames):
         return (At[0], Bt[0]) if single else (At, Bt)
 
     def AB(self, rho):
-        """Latent-state matrices A_hat(rho) (K, n, n) and B_hat (K, n, m) of Section 5.3:
+        """The latent-state matrices A_hat(rho), B_hat of Section 5.3.
+
+        Latent-state matrices A_hat(rho) (K, n, n) and B_hat (K, n, m) of Section 5.3:
         x(k+1) = A_hat(rho_k) x(k) + B_hat u(k) with x as in (5.14).
 
         Parameters
@@ -765,7 +771,9 @@ class IOModel(ModelNames):
 
     # ---- the latent state and the recursion
     def latent_state(self, y_past, u_past):
-        """x (5.14) from y_past (ndy, l) = [y(k-1), ..., y(k-ndy)] and u_past (ndu, m) =
+        """The latent state x of (5.14) from past outputs and inputs.
+
+        x (5.14) from y_past (ndy, l) = [y(k-1), ..., y(k-ndy)] and u_past (ndu, m) =
         [u(k-1), ..., u(k-ndu)] (most recent first); leading axes are batch axes.
 
         Parameters
@@ -803,7 +811,9 @@ class IOModel(ModelNames):
         return x[..., :ny].reshape(*lead, self.ndy, self.l), x[..., ny:].reshape(*lead, self.ndu, self.m)
 
     def schedule(self, x, u=None):
-        """rho = varrho(x) on latent states x (K, n) or (n,) (``u`` is ignored: the parameter
+        """The scheduling rho = varrho(x) on latent states.
+
+        rho = varrho(x) on latent states x (K, n) or (n,) (``u`` is ignored: the parameter
         depends on past values only).
 
         Parameters
@@ -887,7 +897,9 @@ class IOModel(ModelNames):
         return self.latent_step(x, u)
 
     def simulate(self, y_init, u_init, u_seq):
-        """Run the recursion: y_init (ndy, l) = [y(-1), ..., y(-ndy)], u_init (ndu, m) =
+        """Run the input-output recursion (5.1) from given past values.
+
+        Run the recursion: y_init (ndy, l) = [y(-1), ..., y(-ndy)], u_init (ndu, m) =
         [u(-1), ..., u(-ndu)], u_seq (K, m) = u(0..K-1).  Returns y (K+1, l) = y(0..K).
 
         Parameters
@@ -917,7 +929,9 @@ class IOModel(ModelNames):
 
     # ---- prediction (5.10)-(5.11), A0 on the diagonal of A_f
     def prediction_matrices(self, rho_seq):
-        """For parameters rho_seq (N, n_rho) = rho_k..rho_{k+N-1} (rho_{k+t} in the equation
+        """The stacked prediction of the outputs along a frozen parameter sequence.
+
+        For parameters rho_seq (N, n_rho) = rho_k..rho_{k+N-1} (rho_{k+t} in the equation
         for y(k+t+1)): A_f Y = A_p Y_p + B_p U_p + B_f U with Y = [y(k+1); ...; y(k+N)],
         U = [u(k); ...; u(k+N-1)], Y_p = [y(k); ...; y(k-ndy+1)], U_p = [u(k-1); ...;
         u(k-ndu+1)].  Returns dict Af, Ap, Bp, Bf, Phi, Phi_u, Gamma (Y = Phi Y_p + Phi_u U_p
@@ -963,8 +977,11 @@ class IOModel(ModelNames):
 
     # ---- structure used by Theorem 5.1
     def scheduling_map(self):
-        """(Cmat (n_rho, n), d (n_rho,)) with rho = Cmat x + d when varrho is affine in the
-        latent state (Theorem 5.1, footnote a), else None."""
+        """The affine scheduling rho = Cmat x + d on the latent state, when it is affine.
+
+        (Cmat (n_rho, n), d (n_rho,)) with rho = Cmat x + d when varrho is affine in the
+        latent state (Theorem 5.1, footnote a), else None.
+        """
         if "sched_map" not in self._cache:
             xs = self.x_symbols
             C = np.zeros((self.n_rho, self.n))
@@ -1047,9 +1064,12 @@ class IOModel(ModelNames):
         return (u[0], rho[0]) if single else (u, rho)
 
     def permutation(self):
-        """T of Remark 5.4: reverses the block order within the past outputs and within the past
+        """The permutation T of Remark 5.4 (oldest past values first).
+
+        T of Remark 5.4: reverses the block order within the past outputs and within the past
         inputs, so that T x = [y(k-ndy); ...; y(k-1); u(k-ndu); ...; u(k-1)] (oldest first, the
-        order of Y_k, U_k); P_tilde = T' P T."""
+        order of Y_k, U_k); P_tilde = T' P T.
+        """
         n, l, m, ndy, ndu = self.n, self.l, self.m, self.ndy, self.ndu
         T = np.zeros((n, n))
         for i in range(ndy):
@@ -1140,7 +1160,9 @@ class IOModel(ModelNames):
         return self._need_plant().rhs(z, u)
 
     def check_embedding(self, steps=200, seed=0, amplitude=None):
-        """One-step prediction error of the IO model along a plant trajectory driven from rest
+        """Compare the input-output model with its ``[nonlinear]`` plant along a trajectory.
+
+        One-step prediction error of the IO model along a plant trajectory driven from rest
         (at the centre of the reference set, or 0) by random inputs inside the input bounds held
         for 10 samples.  Returns {'max_abs_error', 'max_rel_error', 'rms_error', 'steps'}.
 

@@ -66,7 +66,9 @@ MAX_HORIZON = 10_000         # [synthesis] horizon, min_horizon
 
 
 def clean_spec(spec, src):
-    """A private JSON-data copy of a model table, built iteratively: only tables with string
+    """A bounded JSON-data copy of a parsed model table.
+
+    A private JSON-data copy of a model table, built iteratively: only tables with string
     keys, arrays, strings, numbers and booleans; anything else (a TOML date, a Python object) is
     refused naming its field.  Nesting and size are bounded (MAX_SPEC_DEPTH, MAX_SPEC_ITEMS).
 
@@ -301,7 +303,9 @@ def _contains_origin(box, names, src, key, what):
 # ------------------------------------------------------------------------------ the model
 @dataclass
 class StateSpaceModel(ModelNames):
-    """A state-space quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
+    """A state-space quasi-LPV model (3.1).
+
+    A state-space quasi-LPV model; build it with :meth:`from_dict`, :func:`load_model` or
     :func:`ss_model`.  All numeric evaluations are vectorized over parameter points.
 
     Parameters
@@ -774,7 +778,9 @@ class StateSpaceModel(ModelNames):
         return out[0] if np.ndim(x) == 1 else out
 
     def plant_step(self, x, u, substeps=10, use_nonlinear=None):
-        """One sample of the plant: the [nonlinear] equations if present (else the qLPV model
+        """One sample of the plant.
+
+        One sample of the plant: the [nonlinear] equations if present (else the qLPV model
         with its scheduling); continuous-time plants are integrated by RK4 sub-steps.
 
         Parameters
@@ -809,8 +815,11 @@ class StateSpaceModel(ModelNames):
 
     # ---- derived bounds
     def scheduled_state_bounds(self):
-        """xbar_j of (3.8) for each state that some parameter is an affine function of:
-        returns {state index: symmetric bound}; also includes finite [state_bounds]."""
+        """The state bounds xbar_j of (3.8) implied by the parameter set.
+
+        xbar_j of (3.8) for each state that some parameter is an affine function of:
+        returns {state index: symmetric bound}; also includes finite [state_bounds].
+        """
         out = {}
         for i, e in enumerate(self.scheduling):
             free = e.free_symbols
@@ -890,7 +899,9 @@ class StateSpaceModel(ModelNames):
 
     # ---------------------------------------------------------------- python-control interop
     def frozen(self, rho):
-        """The frozen (LTI) model at one parameter value as a ``control.StateSpace``: the
+        """The frozen model at one parameter value as a ``control.StateSpace``.
+
+        The frozen (LTI) model at one parameter value as a ``control.StateSpace``: the
         discrete-time A(rho), B(rho) the synthesis and the runtime use (continuous-time models
         discretized as in Section 3.5.1), C(rho) (identity when the model has no outputs),
         D = 0, dt = Ts (True when the model has no sampling time).
@@ -913,7 +924,9 @@ class StateSpaceModel(ModelNames):
         return control.ss(A[0], B[0], C, np.zeros((C.shape[0], self.m)), self.Ts if self.Ts else True)
 
     def frozen_closed_loop(self, rho, F):
-        """x+ = (A(rho) + B(rho) F) x + B(rho) v at one rho, as a ``control.StateSpace`` with
+        """The terminal loop Phi = A + B F at one parameter value as a ``control.StateSpace``.
+
+        x+ = (A(rho) + B(rho) F) x + B(rho) v at one rho, as a ``control.StateSpace`` with
         the state as output: the terminal controller's loop Phi = A + B F of Theorem 3.1.
 
         Parameters
@@ -942,7 +955,9 @@ class StateSpaceModel(ModelNames):
 
 
 def parse_discretization(spec, src, default):
-    """(method, order, Ts) of a continuous-time model's [discretization] table (Section 3.5.1:
+    """Read the ``[discretization]`` table of a continuous-time model.
+
+    (method, order, Ts) of a continuous-time model's [discretization] table (Section 3.5.1:
     Euler = order 1, Taylor of order 1..12), every field checked; ``default`` method when absent.
 
     Parameters
@@ -985,7 +1000,9 @@ def parse_discretization(spec, src, default):
 
 
 def discretize(Ac, Bc, Ts, method="taylor", order=4):
-    """A = sum_{i<=k} (Ts Ac)^i / i!,  B = sum_{1<=i<=k} Ts^i Ac^{i-1} Bc / i!  (Section 3.5.1);
+    """Discretize (Ac, Bc) by the Taylor series of order k (Section 3.5.1).
+
+    A = sum_{i<=k} (Ts Ac)^i / i!,  B = sum_{1<=i<=k} Ts^i Ac^{i-1} Bc / i!  (Section 3.5.1);
     Euler is order 1.  Works on stacks (K, n, n).
 
     Parameters

@@ -63,7 +63,9 @@ CONSTRAINT_KEYS = {"expr", "upper", "on", "active", "description"}
 
 @dataclass(frozen=True)
 class NonlinearConstraint:
-    """h_c(v) <= upper on the predicted states (on = "states", v = x) or outputs (on = "outputs",
+    """A nonlinear constraint h_c(v) <= upper on predicted states or outputs.
+
+    h_c(v) <= upper on the predicted states (on = "states", v = x) or outputs (on = "outputs",
     v = y), brought to qLPV form by (3.21)/(3.22) at the previous iteration's prediction.
 
     Parameters
@@ -99,7 +101,9 @@ class NonlinearConstraint:
 
 @dataclass
 class VelocityModel(ModelNames):
-    """A nonlinear model and its velocity-based qLPV form (module docstring).  Sizes: ``nx``
+    """A nonlinear model and its velocity-based qLPV form (4.10).
+
+    A nonlinear model and its velocity-based qLPV form (module docstring).  Sizes: ``nx``
     plant states, ``m`` inputs, ``l`` outputs, ``n = l + nx`` the augmented state xi of (4.10),
     ``n_rho`` scheduled variables (``parameters``: their names, states first).
 
@@ -501,7 +505,9 @@ class VelocityModel(ModelNames):
         return np.hstack([x, np.broadcast_to(u, (x.shape[0], self.m))])[:, idx]
 
     def matrices(self, rho):
-        """A (K, n, n), B (K, n, m), C (K, l, n), Ax (K, nx, n), Bx (K, nx, m) of (4.10) and of the
+        """The matrices of the velocity form (4.10) and of the absolute-state update.
+
+        A (K, n, n), B (K, n, m), C (K, l, n), Ax (K, nx, n), Bx (K, nx, m) of (4.10) and of the
         absolute-state update x(k+1) = x_k + Ax xi_k + Bx Du_k (module docstring).
 
         Parameters
@@ -620,7 +626,9 @@ class VelocityModel(ModelNames):
         return np.column_stack([np.broadcast_to(v, (x2.shape[0],)) for v in vals])
 
     def plant_trajectory(self, x, u, substeps=None):
-        """The plant over one sample with u held: (substeps + 1, nx) states (RK4 sub-steps;
+        """The plant over one sample with the input held.
+
+        The plant over one sample with u held: (substeps + 1, nx) states (RK4 sub-steps;
         discrete time: [x, f(x, u)]).
 
         Parameters
@@ -672,7 +680,9 @@ class VelocityModel(ModelNames):
         return self.plant_trajectory(x, u, substeps)[-1]
 
     def velocity_state(self, x, u_prev, x_prev=None, y_prev=None):
-        """xi_k of (4.10) from the plant: continuous [h(x_k); f(x_k, u_{k-1})]; discrete
+        """The velocity state xi_k of (4.10) from the plant.
+
+        xi_k of (4.10) from the plant: continuous [h(x_k); f(x_k, u_{k-1})]; discrete
         [h(x_k); x_k - x_{k-1}] (4.8) or [h(x_{k-1}); x_k - x_{k-1}] (4.9).
 
         Parameters

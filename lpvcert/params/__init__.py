@@ -24,7 +24,9 @@ def _mib(nbytes):
 
 
 def check_size(field, value, limit, hint="", nbytes=None):
-    """Refuse ``value > limit`` with one line naming the field, the value, the limit and (when
+    """Refuse a size above its limit, in one line.
+
+    Refuse ``value > limit`` with one line naming the field, the value, the limit and (when
     given) the memory it would take; raises ResourceLimit (a ModelError).
 
     Parameters
@@ -195,7 +197,9 @@ def grid(box: Box, k) -> np.ndarray:
 
 
 def rate_offsets(rate_box: np.ndarray) -> np.ndarray:
-    """drho at the vertices of V, and 0.  Unbounded axes (inf) give +-inf offsets, which the
+    """The offsets drho of the rate pairs: the vertices of V, and 0.
+
+    drho at the vertices of V, and 0.  Unbounded axes (inf) give +-inf offsets, which the
     clipping into P below turns into the box's own bounds (any rho' in P).
 
     Parameters
@@ -321,7 +325,9 @@ class Basis:
 
     @classmethod
     def from_strings(cls, strings, parameters):
-        """Rebuild a basis from its strings (e.g. a certificate's): bounded like model
+        """Rebuild a basis from its strings.
+
+        Rebuild a basis from its strings (e.g. a certificate's): bounded like model
         expressions (lpvcert.model.expr limits) and in number (MAX_BASIS_SIZE).
 
         Parameters
@@ -392,7 +398,9 @@ def affine_basis(parameters, box: Box):
 
 
 def user_basis(strings, parameters, box: Box, samples=9):
-    """User-given sympy expressions; each is normalized to [-1, 1] on the box (estimated on a
+    """A basis of user-given functions of the parameters.
+
+    User-given sympy expressions; each is normalized to [-1, 1] on the box (estimated on a
     samples^d grid); a constant 1 is prepended when missing.
 
     Parameters

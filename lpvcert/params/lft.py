@@ -467,7 +467,9 @@ def _expr_lft(e, leaf, n_delta, tol):
 
 
 def model_step_lft(model, box=None, tol=RANK_TOL):
-    """LFT of the discrete-time one-step map [A(rho) B(rho)] (n x (n+m)) over the model's
+    """The LFT of the one-step map [A(rho) B(rho)] of a model.
+
+    LFT of the discrete-time one-step map [A(rho) B(rho)] (n x (n+m)) over the model's
     normalized parameters.  Continuous-time models: the Taylor/Euler discretization of
     Section 3.5.1 built in LFT arithmetic,  [A B] = [I 0] + Ts W [Ac Bc],
     W = I + T/2 (I + T/3 (... (I + T/k))),  T = Ts Ac.
@@ -506,7 +508,9 @@ def model_step_lft(model, box=None, tol=RANK_TOL):
 
 # ------------------------------------------------------------------------------- checks
 def reproduction_error(F, direct, box, samples=200, factor=1.0, seed=0, vertices=True):
-    """max |F_u(M, Theta(delta)) - direct(rho)| / max(1, |direct|) over random rho in the box
+    """The largest relative deviation of an LFT from direct evaluation.
+
+    max |F_u(M, Theta(delta)) - direct(rho)| / max(1, |direct|) over random rho in the box
     scaled by ``factor`` about its centre (and its vertices).  ``direct(rho)`` takes (K, d)
     physical parameters and returns (K, p, q).
 

@@ -178,7 +178,9 @@ def default_out(cert_path, fmt):
 
 
 def make(cert_path, runs=(), fmt="html", out=None, grid=None, prove=True, progress=None, campaign=None):
-    """Verify a certificate now, read its run files (paths or run dicts), write its report;
+    """Verify a certificate now and write its report.
+
+    Verify a certificate now, read its run files (paths or run dicts), write its report;
     returns the path (:func:`make_with_verdict` also returns today's verdict).
 
     Parameters

@@ -307,7 +307,9 @@ def all_converge_from(rows):
 
 # ============================================================================ the figure
 def figure(rows, meta, trajectories=None, saturation=None, horizons=None):
-    """Figure 7.5's layout (a matplotlib Figure): phase portraits (one saturation level, two
+    """The figure of a campaign in the layout of Figure 7.5.
+
+    Figure 7.5's layout (a matplotlib Figure): phase portraits (one saturation level, two
     states) at the last horizon before every group converges, the first one where all do and the
     certified one; the fraction of converged runs per horizon and initial-state group.
 

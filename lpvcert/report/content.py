@@ -632,7 +632,9 @@ def provenance_section(cert, cert_path, cert_sha, model):
 
 # ---------------------------------------------------------------- sections of a report kind
 def kind_sections(cert, model, ing, context, runs=()):
-    """The sections a report kind has of its own (dispatch on the Method's report_kind):
+    """The sections of a report kind's own.
+
+    The sections a report kind has of its own (dispatch on the Method's report_kind):
     velocity-form certificates get lpvcert.report.velocity's section (with the runs' figures).
 
     Parameters

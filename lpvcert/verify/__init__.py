@@ -27,7 +27,9 @@ CERTIFIED = (PROVEN, SAMPLED)      # the statuses of a VerifiedCertificate
 
 
 class VerifiedCertificate:
-    """A :class:`lpvcert.certificate.Certificate` together with today's verdict: ``status``
+    """A certificate together with the verdict computed now.
+
+    A :class:`lpvcert.certificate.Certificate` together with today's verdict: ``status``
     ("proven" | "sampled"), ``report`` (margins, where they bind, the proof), ``checked``
     (UTC time of the check).  Made only by :func:`check`; immutable.
 
@@ -73,7 +75,9 @@ class VerifiedCertificate:
 
 
 class Verdict:
-    """The outcome of :func:`check`: ``status`` (proven | sampled | failed), ``report``,
+    """The outcome of :func:`check`.
+
+    The outcome of :func:`check`: ``status`` (proven | sampled | failed), ``report``,
     ``failed`` (names of the failed checks), ``certificate`` and ``verified`` (the
     :class:`VerifiedCertificate`, or None when it failed).
 

@@ -289,7 +289,9 @@ def lmi_terms(data, n):
 
 
 def supply_rows(data, n):
-    """Row blocks of z and the sign pattern of sigma(z) = z' M_z z (7.13) as a list of
+    """The supply rate sigma(z) of (7.13) as row blocks and signed terms.
+
+    Row blocks of z and the sign pattern of sigma(z) = z' M_z z (7.13) as a list of
     (weight, i-block, j-block, matrix): sigma = sum weight * z_i' matrix z_j.
 
     Parameters
@@ -316,7 +318,9 @@ def supply_rows(data, n):
 
 
 def lmi_matrix(data, n, interval=False):
-    """The left side of (7.16) as a float matrix, or (interval=True) as an enclosure (m, r) of
+    """The left side of the LMI (7.16), as floats or as an enclosure.
+
+    The left side of (7.16) as a float matrix, or (interval=True) as an enclosure (m, r) of
     the exact matrix the stored floats define (every product with its rounding-error bound).
 
     Parameters

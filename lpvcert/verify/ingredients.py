@@ -62,8 +62,11 @@ class PDMatrix:
 
     @property
     def is_affine(self):
-        """Affine in rho (then a condition linear in M(rho + drho) holds on the box rho + V
-        iff it holds at its vertices)."""
+        """Whether M(rho) is affine in rho.
+
+        Affine in rho (then a condition linear in M(rho + drho) holds on the box rho + V
+        iff it holds at its vertices).
+        """
         syms = [sp.Symbol(p) for p in self.basis.parameters]
         for e, C in zip(self.basis.exprs, self.coefficients):
             if not e.free_symbols or not np.any(C):

@@ -346,7 +346,9 @@ def closed_loop(ing, model, refs, samples, seed):
 # ------------------------------------------------------------------ the verifier
 def verify(cert, model, grid=None, tol=TOL, strict=False, reference_grid=None, closed_loop_samples=200,
            closed_loop_references=5, seed=0, closed_loop_check=True, tracking=None, **options):
-    """Verify a Theorem 5.1 certificate (regulation, or tracking (5.19) with ``tracking=True``;
+    """Verify a Theorem 5.1 certificate on a grid.
+
+    Verify a Theorem 5.1 certificate (regulation, or tracking (5.19) with ``tracking=True``;
     None: read from the result) against ``model``.
 
     Options: ``grid`` points per axis of P (int or list); ``reference_grid`` points per axis of

@@ -59,7 +59,9 @@ def _nn_matmul(A, B):
 
 
 def norm2_rect(E):
-    """An upper bound of ||X||_2 for every X with |X| <= E entrywise (E nonnegative, 2-D):
+    """An upper bound of the spectral norm over an entrywise box of matrices.
+
+    An upper bound of ||X||_2 for every X with |X| <= E entrywise (E nonnegative, 2-D):
     the smaller of the Frobenius norm and sqrt(||E||_1 ||E||_inf), rounded up.
 
     Parameters
@@ -188,7 +190,9 @@ class Monomials:
 
 # ------------------------------------------------------------------ interval polynomial matrices
 class PolyMat:
-    """sum_alpha [C_alpha] delta^alpha, truncated at degree D, plus a majorant ``prof`` (maxdeg+1,
+    """A matrix polynomial in delta with interval coefficients and a degree majorant.
+
+    sum_alpha [C_alpha] delta^alpha, truncated at degree D, plus a majorant ``prof`` (maxdeg+1,
     r, c) of the entrywise sums of |coefficients| per degree (all degrees, untruncated).
 
     Parameters

@@ -185,7 +185,9 @@ def safe_lower(M):
 
 
 def norm2_bound(E):
-    """Upper bounds of ||Delta||_2 for all symmetric Delta with |Delta| <= E entrywise
+    """Upper bounds of the spectral norm over entrywise boxes of symmetric matrices.
+
+    Upper bounds of ||Delta||_2 for all symmetric Delta with |Delta| <= E entrywise
     (E a stack of nonnegative matrices): the smaller of the Frobenius norm and a
     Collatz-Wielandt bound max_i (E x)_i / x_i of the spectral radius, both rounded up.
 
@@ -937,7 +939,9 @@ def prove(cert, model, max_cells=200_000, time_budget_s=300.0, progress=None, mi
 
 
 def run_cells(p, conds, notes, budget, say, min_width=1e-9, chunk=CHUNK, cell_map=None):
-    """The branch and bound over the cells of P (and V) for a list of Conditions; ``p`` provides
+    """The branch and bound over the cells of P (and V).
+
+    The branch and bound over the cells of P (and V) for a list of Conditions; ``p`` provides
     P, V, d (and what the conditions' builders read through ``Eval``, or its own evaluator
     ``p.evaluator(p, z, layout)``).  Returns the report (see the module doc).
 

@@ -205,7 +205,9 @@ def _shifted_expansion(A0q, Nq, Cq, syms, centre):
 
 
 class DecreaseExpansion:
-    """(5.18b) as  M(rho) = M_c + sum_k g_k(rho) M_k  with constant symmetric interval matrices
+    """The decrease condition (5.18b) expanded in scalar functions of rho.
+
+    (5.18b) as  M(rho) = M_c + sum_k g_k(rho) M_k  with constant symmetric interval matrices
     M_k and scalar functions g_k of rho (see :func:`_decrease`).
 
     Top rows of A_hat:  T(rho) = A0^-1 N(rho), N = [A_1 .. A_ndy B_1 .. B_ndu].  With a float
@@ -546,7 +548,9 @@ def _reference_conditions(q):
 # ------------------------------------------------------------------ entry point
 def prove_io(cert, model, tracking=None, max_cells=200_000, time_budget_s=300.0, progress=None, min_width=1e-9,
              chunk=CHUNK, **options):
-    """Prove a Theorem 5.1 certificate (``tracking``: the (5.19) variant; None reads it from the
+    """Prove a Theorem 5.1 certificate over the parameter box (and the reference set).
+
+    Prove a Theorem 5.1 certificate (``tracking``: the (5.19) variant; None reads it from the
     result) on the whole parameter box and, for tracking, the reference set (module doc).
 
     Parameters

@@ -275,7 +275,9 @@ def _rate_unit(model):
 
 # ------------------------------------------------------------------ the grid check
 def verify(cert, model, grid=None, **_options):
-    """Sampled check: coverage, A.1 (float contraction at the points of a grid of P, each with its
+    """Sampled check of a Theorem 4.1 certificate.
+
+    Sampled check: coverage, A.1 (float contraction at the points of a grid of P, each with its
     cell's K, L, gamma), A.2, the terminal weight.
 
     Parameters
