@@ -1,28 +1,43 @@
 """Exact qLMPC iterations on a large ADIP swing, against standard qLMPC and CasADi IPOPT (issue 13).
 
-    python benchmarks/exact_adip.py [--steps K] [--theta1 1.0472] [--horizon 40] [--json OUT.json]
+    python benchmarks/exact_adip.py [--steps K] [--theta1 1.0472] [--horizon 40] [--plant compiled|python]
+                                    [--no-case-b] [--json OUT.json]
 
-Plant: the full [nonlinear] equations of examples/adip.toml (RK4 sub-steps, model.plant_step),
-from x0 = (theta1, 0, 0, 0), theta1 = pi/3 by default.  Every controller predicts with the same
+(a) Plant: the full [nonlinear] equations of examples/adip.toml (RK4 sub-steps), from
+x0 = (theta1, 0, 0, 0), theta1 = pi/3 by default.  Every controller predicts with the same
 discrete model, the ADIP's qLPV map x+ = A(rho(x)) x + B(rho(x)) u (4th-order Taylor
 discretization, Ts = 0.01), the same cost (Q, R of the model file, terminal weight P the LQR
 Riccati solution at rho = 0), N = 40, no constraints (the model's [input_bounds] removed):
 
-  exact qLMPC     lpvcert.runtime.exact.ExactController: Gauss-Newton SQP iterations with the
-                  Jacobians of the qLPV map and the exact Hessian of the condensed cost (Newton-SQP),
-                  iterated to convergence (max |X^l - X^{l-1}| <= 1e-8 or |grad J|_inf <= 1e-6,
-                  at most 100), compiled loop (numba)
+  exact compiled  lpvcert.runtime.exact.ExactController, step="riccati": the whole step in one
+                  compiled call (lpvcert.runtime._numba_exact): SQP iterations with the Jacobians of
+                  the qLPV map, the step by a Riccati recursion, Armijo line search; Newton-SQP
+                  (hessian="exact") or Gauss-Newton; iterated to convergence (max |X^l - X^{l-1}|
+                  <= 1e-8 or |grad J|_inf <= 1e-6, at most 100), or a fixed number of iterations
+  exact condensed the previous path (step="condensed"): the condensed N m x N m QP per iteration
+                  (compiled loop), Newton-SQP, converged
   standard qLMPC  lpvcert.runtime.Controller: frozen scheduling (Figure 3.1a), iterated to the
                   same tolerance (its fixed point)
   IPOPT           CasADi IPOPT, multiple shooting on the same discrete map (built independently
                   from the model's sympy expressions by benchmarks/runtime_adip.casadi_dynamics),
                   exact Hessian, tol 1e-10, primal-dual warm start from the shifted solution
 
+(b) issue 12's case (b): the certified ADIP (certificates/adip.corollary-3.1.constant.json,
+grid check), input bounds |tau| <= 0.5, the exact terminal ellipsoid, x0 = (0.7, 0, 0, 0):
+exact qLMPC with 2 iterations and converged (the compiled step hands a step back to the
+condensed-QP path with the runtime's box QP and terminal-set solve whenever an unconstrained
+SQP step would leave the box or the set), standard qLMPC with 2 iterations, and
+runtime_adip.IpoptMPC with the same ellipsoid and bounds.
+
 Reported: the closed-loop cost sum_k x_k'Qx_k + u_k'Ru_k over the run and its gap to IPOPT's,
 the KKT residual || U - clip(U - grad J(U)) ||_inf of the NMPC problem at every step's U
-(lpvcert.runtime.kkt, the same function for all three), qLMPC iterations, and per-step thread
-CPU time (time.thread_time around the controller call; the first step, with compilation, left
-out).  Machine load is printed.  Not a test (no timing is ever asserted).
+(lpvcert.runtime.kkt, the same function for all rows, evaluated after the run), iterations, and
+per-step thread CPU time (time.thread_time around the controller call; the first step, with
+compilation and the cold start, left out), its median and p95, IPOPT's median over it.  The
+plant between two steps: ``compiled`` (default) integrates the [nonlinear] equations in compiled
+code (benchmarks/runtime_adip.make_plant, checked against model.plant_step), ``python`` is
+model.plant_step (interpreted numpy that evicts the caches between two steps).  Machine load
+is printed.  Not a test (no timing is ever asserted).
 """
 from __future__ import annotations
 
@@ -101,23 +116,76 @@ class Ipopt:
         return self.U[0].copy()
 
 
-def closed_loop(step, model, x0, K):
+def closed_loop(step, plant, x0, K):
+    """K samples of step(x) -> (u, info) and plant(x, u) -> next x; info() is read after the run."""
     x = np.asarray(x0, float)
-    X, U, cpu, extra = [x], [], [], []
+    X, U, cpu, infos = [x], [], [], []
     for _ in range(K):
         c0 = time.thread_time()
         u, info = step(x)
         cpu.append(time.thread_time() - c0)
-        extra.append(info())
+        infos.append(info)
         U.append(np.asarray(u, float).reshape(-1))
-        x = np.asarray(model.plant_step(x, U[-1], substeps=10, use_nonlinear=True), float)
+        x = np.asarray(plant(x, U[-1]), float)
         X.append(x)
-    return np.array(X), np.array(U), np.array(cpu), extra
+    return np.array(X), np.array(U), np.array(cpu), [f() for f in infos]
 
 
 def cl_cost(X, U, Q, R):
     Xk = X[:-1]
     return float(np.einsum("ki,ij,kj->", Xk, Q, Xk) + np.einsum("ki,ij,kj->", U, R, U))
+
+
+def lpv_step(ctrl, kkt):
+    """step(x) -> (u, info) of an lpvcert controller; info() the KKT residual (evaluated later)."""
+    def step(x):
+        r = ctrl.step(x)
+        xk = x.copy()
+        return r.u, (lambda: {"kkt": kkt(xk, r.U), "it": r.iterations, "flag": r.flag})
+    return step
+
+
+def standard(make, x0):
+    """The standard qLMPC controller make(backend), compiled engine, numpy if that cannot be built."""
+    try:
+        c = make(None)
+        c.step(x0)
+    except Exception as exc:                      # report it, run the numpy engine
+        print(f"standard qLMPC: compiled engine unusable ({type(exc).__name__}: {exc}); numpy engine")
+        c = make("numpy")
+        c.step(x0)
+    c.reset()
+    return c
+
+
+def run_rows(entries, plant, x0, K, Q, R):
+    rows = {}
+    for name, step in entries:
+        X, U, cpu, ex = closed_loop(step, plant, x0, K)
+        rows[name] = {"cost": cl_cost(X, U, Q, R), "cpu": cpu[1:], "kkt": np.array([e["kkt"] for e in ex]),
+                      "it": np.array([e["it"] for e in ex], float), "flags": sum(1 for e in ex if e["flag"]),
+                      "theta1_end": float(X[-1, 0]), "theta2_max": float(np.max(np.abs(X[:, 1])))}
+    return rows
+
+
+def print_rows(title, rows, out, key):
+    ref = rows["IPOPT"]["cost"]
+    t_ip = float(np.median(rows["IPOPT"]["cpu"]))
+    print(title)
+    print(f"{'controller':34s} {'closed-loop cost':>16s} {'gap to IPOPT':>13s} {'KKT median':>11s} "
+          f"{'KKT max':>9s} {'iter med/max':>12s} {'CPU med us':>10s} {'p95 us':>8s} {'x IPOPT':>8s} {'flags':>5s}")
+    out[key] = {}
+    for name, r in rows.items():
+        gap = 100.0 * (r["cost"] - ref) / ref
+        med, p95 = float(np.median(r["cpu"])), float(np.percentile(r["cpu"], 95))
+        print(f"{name:34s} {r['cost']:16.6f} {gap:12.4f}% {np.median(r['kkt']):11.2e} {np.max(r['kkt']):9.2e} "
+              f"{int(np.median(r['it'])):5d}/{int(np.max(r['it'])):<6d} {1e6 * med:10.1f} {1e6 * p95:8.1f} "
+              f"{t_ip / med:8.1f} {r['flags']:5d}")
+        out[key][name] = {"cost": r["cost"], "gap_percent": gap, "kkt_median": float(np.median(r["kkt"])),
+                          "kkt_max": float(np.max(r["kkt"])), "cpu_median_s": med, "cpu_p95_s": p95,
+                          "iterations_median": float(np.median(r["it"])), "iterations_max": float(np.max(r["it"])),
+                          "speedup_vs_ipopt": t_ip / med, "flags": r["flags"],
+                          "theta1_end": r["theta1_end"], "theta2_max": r["theta2_max"]}
 
 
 def main(argv=None):
@@ -126,9 +194,11 @@ def main(argv=None):
     ap.add_argument("--theta1", type=float, default=np.pi / 3)
     ap.add_argument("--horizon", type=int, default=40)
     ap.add_argument("--kkt-tol", type=float, default=1e-6, help="exact qLMPC also stops at |grad J|_inf <= this")
+    ap.add_argument("--plant", choices=["compiled", "python"], default="compiled")
+    ap.add_argument("--no-case-b", action="store_true", help="only the unconstrained swing (a)")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
-    from runtime_adip import casadi_dynamics
+    from runtime_adip import casadi_dynamics, make_plant
 
     m = unconstrained_adip()
     P = lqr_P(m)
@@ -136,61 +206,103 @@ def main(argv=None):
     x0 = np.array([a.theta1, 0.0, 0.0, 0.0])
     vp = VectorizedPrediction(m)
     lb, ub = np.full(N * m.m, -np.inf), np.full(N * m.m, np.inf)
+    plant, plant_kind = make_plant(m, a.plant)
 
     def kkt(x, U):
         return kkt_residual(vp, x, U, m.Q, m.R, P, lb, ub)
 
-    rows = {}
+    def exact(**kw):
+        c = ExactController.uncertified(m, N, tol=1e-8, P=P, **kw)
+        c.step(x0)                                   # compile (numba) outside the timed run
+        c.reset()
+        return c
 
-    def lpv(ctrl):
-        def step(x):
-            r = ctrl.step(x)
-            return r.u, (lambda: {"kkt": kkt(x, r.U), "it": r.iterations, "flag": r.flag})
-        return step
-
-    exact = ExactController.uncertified(m, N, iterations=100, tol=1e-8, P=P, kkt_tol=a.kkt_tol)
-    exact.step(x0)                                   # compile (numba) outside the timed run
-    exact.reset()
-    std = Controller.uncertified(m, N, iterations=100, tol=1e-8, P=P)
-    std.step(x0)
-    std.reset()
+    ctrls = [("exact compiled Newton, converged", exact(iterations=100, kkt_tol=a.kkt_tol)),
+             ("exact compiled GN, converged", exact(iterations=100, kkt_tol=a.kkt_tol, hessian="gauss-newton")),
+             ("exact compiled Newton, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol)),
+             ("exact compiled GN, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol, hessian="gauss-newton")),
+             ("exact condensed (old), converged", exact(iterations=100, kkt_tol=a.kkt_tol, step="condensed"))]
+    std = standard(lambda be: Controller.uncertified(m, N, iterations=100, tol=1e-8, P=P, backend=be), x0)
     nl = Ipopt(casadi_dynamics(m), m, N, P)
 
     def ipopt_step(x):
         u = nl(x)
         U = nl.U
-        return u, (lambda: {"kkt": kkt(x, U), "it": nl.stats.get("iter_count"), "flag": "" if nl.stats["success"]
-                            else nl.stats["return_status"]})
+        xk = x.copy()
+        ok, st, it = nl.stats["success"], nl.stats["return_status"], nl.stats.get("iter_count")
+        return u, (lambda: {"kkt": kkt(xk, U), "it": it, "flag": "" if ok else st})
 
     load0 = os.getloadavg()[0]
-    for name, step in (("exact qLMPC", lpv(exact)), ("standard qLMPC", lpv(std)), ("IPOPT", ipopt_step)):
-        X, U, cpu, ex = closed_loop(step, m, x0, K)
-        rows[name] = {"cost": cl_cost(X, U, m.Q, m.R), "cpu": cpu[1:], "kkt": np.array([e["kkt"] for e in ex]),
-                      "it": np.array([e["it"] for e in ex], float), "flags": sum(1 for e in ex if e["flag"]),
-                      "theta1_end": float(X[-1, 0]), "theta2_max": float(np.max(np.abs(X[:, 1])))}
+    entries = [(name, lpv_step(c, kkt)) for name, c in ctrls]
+    entries += [("standard qLMPC, converged", lpv_step(std, kkt)), ("IPOPT", ipopt_step)]
+    rows = run_rows(entries, plant, x0, K, m.Q, m.R)
     load1 = os.getloadavg()[0]
-    ref = rows["IPOPT"]["cost"]
-    t_ip = float(np.median(rows["IPOPT"]["cpu"]))
-    print(f"ADIP, full nonlinear plant, x0 = ({a.theta1:.4f}, 0, 0, 0), N = {N}, {K} steps, no constraints, "
-          f"P = LQR at rho = 0; load {load0:.2f} -> {load1:.2f} (2 cores)")
-    print(f"{'controller':16s} {'closed-loop cost':>16s} {'gap to IPOPT':>13s} {'KKT median':>11s} "
-          f"{'KKT max':>9s} {'iter med/max':>12s} {'CPU med ms':>10s} {'p95 ms':>8s} {'IPOPT/this':>10s} {'flags':>5s}")
-    out = {"x0": x0.tolist(), "N": N, "steps": K, "load": [load0, load1], "rows": {}}
-    for name, r in rows.items():
-        gap = 100.0 * (r["cost"] - ref) / ref
-        med, p95 = float(np.median(r["cpu"])), float(np.percentile(r["cpu"], 95))
-        print(f"{name:16s} {r['cost']:16.6f} {gap:12.4f}% {np.median(r['kkt']):11.2e} {np.max(r['kkt']):9.2e} "
-              f"{int(np.median(r['it'])):5d}/{int(np.max(r['it'])):<6d} {1e3 * med:10.4f} {1e3 * p95:8.4f} "
-              f"{t_ip / med:10.1f} {r['flags']:5d}")
-        out["rows"][name] = {"cost": r["cost"], "gap_percent": gap, "kkt_median": float(np.median(r["kkt"])),
-                             "kkt_max": float(np.max(r["kkt"])), "cpu_median_s": med, "cpu_p95_s": p95,
-                             "iterations_median": float(np.median(r["it"])), "iterations_max": float(np.max(r["it"])),
-                             "speedup_vs_ipopt": t_ip / med, "flags": r["flags"],
-                             "theta1_end": r["theta1_end"], "theta2_max": r["theta2_max"]}
+    out = {"x0": x0.tolist(), "N": N, "steps": K, "plant": plant_kind, "load": [load0, load1]}
+    print_rows(f"(a) ADIP, full nonlinear plant ({plant_kind}), x0 = ({a.theta1:.4f}, 0, 0, 0), N = {N}, {K} steps, "
+               f"no constraints, P = LQR at rho = 0; load {load0:.2f} -> {load1:.2f} ({os.cpu_count()} CPUs)",
+               rows, out, "a")
+    if not a.no_case_b:
+        case_b(a, out, K, N)
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)
     return out
+
+
+def case_b(a, out, K, N):
+    """Issue 12's case (b): certified ADIP, bounds and exact terminal ellipsoid, x0 = [0.7, 0, 0, 0]."""
+    from runtime_adip import CERT, IpoptMPC, casadi_dynamics, make_plant
+
+    from lpvcert.runtime import load_verified
+
+    x0b = np.array([0.7, 0.0, 0.0, 0.0])
+    verified = load_verified(CERT, prove=False)
+    base = standard(lambda be: Controller.from_certificate(verified, horizon=N, iterations=2, backend=be), x0b)
+    m = base.model
+    plant, plant_kind = make_plant(m, a.plant)
+    term = base.terminal.at(np.zeros(m.n_rho))
+    P, W = term["P"], term["W"]
+    x0 = np.array([0.7, 0.0, 0.0, 0.0])
+    vp = VectorizedPrediction(m)
+    lb, ub = base.lb, base.ub
+
+    def kkt(x, U):
+        return kkt_residual(vp, x, U, m.Q, m.R, P, lb, ub)
+
+    def exact(**kw):
+        c = ExactController(m, N, certificate=verified, tol=1e-8, **kw)
+        c.step(x0)
+        c.reset()
+        return c
+
+    ctrls = [("exact compiled Newton, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol)),
+             ("exact compiled Newton, converged", exact(iterations=100, kkt_tol=a.kkt_tol)),
+             ("standard qLMPC, 2 it.", base)]
+    ip = IpoptMPC(casadi_dynamics(m), m, N, P, W)
+
+    def ipopt_step(x):
+        u = ip(x)
+        Us = np.asarray(ip.w0[m.n * (N + 1):], float).reshape(N, m.m)      # the shifted solution
+        U = np.vstack([u[None, :], Us[:-1]])
+        xk = x.copy()
+        return u, (lambda: {"kkt": kkt(xk, U), "it": 0, "flag": ""})
+
+    load0 = os.getloadavg()[0]
+    entries = [(name, lpv_step(c, kkt)) for name, c in ctrls] + [("IPOPT", ipopt_step)]
+    rows = run_rows(entries, plant, x0, K, m.Q, m.R)
+    load1 = os.getloadavg()[0]
+    for name, c in ctrls:
+        if isinstance(c, ExactController):
+            rows[name]["handbacks"] = c.engine.handbacks
+    print()
+    print_rows(f"(b) certified ADIP ({os.path.basename(CERT)}), |tau| <= 0.5, exact terminal ellipsoid, "
+               f"x0 = (0.7, 0, 0, 0), N = {N}, {K} steps; load {load0:.2f} -> {load1:.2f}", rows, out, "b")
+    for name, c in ctrls:
+        if isinstance(c, ExactController):
+            print(f"  {name}: {c.engine.handbacks} of {K} steps handed back to the condensed-QP path "
+                  "(a bound or the terminal set active)")
+    print("  (b) KKT residuals leave out the terminal set's multiplier (lpvcert.runtime.kkt); IPOPT's U is "
+          "its shifted solution")
 
 
 if __name__ == "__main__":

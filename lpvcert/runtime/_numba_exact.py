@@ -20,10 +20,13 @@ One iteration at the iterate (U, X = rollout of f) of the NMPC problem (A.1):
 * the Armijo backtracking line search on J along U + t dU (each trial one rollout with the
   Jacobians, kept for the next iteration when accepted).
 
-Input bounds and the terminal set: the unconstrained step is the solution of the constrained
-QP when it stays in the box and its linearized x_N in the ellipsoid (the QP is convex); when it
-does not, the step returns NEED_PY and the caller runs the condensed-QP iterations instead
-(nothing of the previous step's warm start has been changed then).
+Input bounds: the box QP of each iteration is solved by a primal-dual active-set iteration
+on the same recursion (:func:`box_riccati`: the active inputs held at their bounds, their
+multipliers from the stage-wise gradient Q_uu du + Q_ux dx + q_u).  The terminal set: the box
+QP's solution is that of the QP with the ellipsoid when its linearized x_N lies in the ellipsoid
+(the QP is convex); when it does not (or the active set does not settle in 50 rounds) the step
+returns NEED_PY and the caller runs the condensed-QP iterations with the runtime's exact
+terminal-set solve instead (nothing of the previous step's warm start has been changed then).
 
 The point function ``_point_jac`` evaluates x+ = A(rho) x + B(rho) u of the Taylor
 discretization (3.25) as x + T S(Ac) (Ac x + Bc u) by a Horner recursion on vectors, and
@@ -42,7 +45,9 @@ def _point_jac(x, u, jac, xn, Jx, Ju, s):
     (forward derivative of the vector recursion), A = I + T Ac S, B = T S Bc.  s: one flat
     scratch vector, fields at the offsets W_* (views or a tuple of arrays cost more to make
     and pass than the arithmetic here); Ac[i, j] = ab[i NX + j], Bc[i, j] = ab[NX NX + i NU + j],
-    dAc_r = dab[r nab + ...] as the generated functions write them."""
+    dAc_r = dab[r nab + ...] as the generated functions write them.  The products with Ac, Bc
+    and their derivatives are the generated straight-line _sp_* functions (structural zeros and
+    ones of the model's matrices left out)."""
     nab = NX * NX + NX * NU
     rho = s[W_RHO:W_RHO + max(NR, 1)]
     ab = s[W_AB:W_AB + nab]
@@ -50,46 +55,13 @@ def _point_jac(x, u, jac, xn, Jx, Ju, s):
     dsc = s[W_DSC:W_DSC + max(NR, 1) * (NX + NU)]
     _sch(x, u, rho)
     _ab(rho, ab)
-    for i in range(NX):
-        acc = 0.0
-        for j in range(NX):
-            acc += ab[i * NX + j] * x[j]
-        for j in range(NU):
-            acc += ab[NX * NX + i * NU + j] * u[j]
-        s[W_Z + i] = acc
-        s[W_H + i] = acc
     if jac:
         _dab(rho, dab)
         _dsch(x, u, dsc)
-        for r in range(NR):
-            for i in range(NX):
-                acc = 0.0
-                for j in range(NX):
-                    acc += dab[r * nab + i * NX + j] * x[j]
-                for j in range(NU):
-                    acc += dab[r * nab + NX * NX + i * NU + j] * u[j]
-                s[W_DZ + r * NX + i] = acc
-                s[W_DH + r * NX + i] = acc
+    _sp_z(ab, dab, x, u, s, jac)                      # z, h = z (and dz_r, dh_r = dz_r)
     if CONT:
         for o in range(ORDER, 1, -1):
-            c = TS / o
-            if jac:
-                # dh_j <- dz_j + c (dAc_j h + Ac dh_j)   (with the old h)
-                for r in range(NR):
-                    for i in range(NX):
-                        acc = 0.0
-                        for j in range(NX):
-                            acc += dab[r * nab + i * NX + j] * s[W_H + j] + ab[i * NX + j] * s[W_DH + r * NX + j]
-                        s[W_T + i] = s[W_DZ + r * NX + i] + c * acc
-                    for i in range(NX):
-                        s[W_DH + r * NX + i] = s[W_T + i]
-            for i in range(NX):
-                acc = 0.0
-                for j in range(NX):
-                    acc += ab[i * NX + j] * s[W_H + j]
-                s[W_T + i] = s[W_Z + i] + c * acc
-            for i in range(NX):
-                s[W_H + i] = s[W_T + i]
+            _sp_horner(ab, dab, s, TS / o, jac)       # dh_r <- dz_r + c (dAc_r h + Ac dh_r); h <- z + c Ac h
         for i in range(NX):
             xn[i] = x[i] + TS * s[W_H + i]
     else:
@@ -118,32 +90,15 @@ def _ab_discrete(ab, A, B, s):
             for j in range(NU):
                 B[i, j] = ab[NX * NX + i * NU + j]
         return
+    for k in range(NX * NX):
+        s[W_S + k] = 0.0
     for i in range(NX):
-        for j in range(NX):
-            s[W_S + i * NX + j] = (TS / ORDER) * ab[i * NX + j] if ORDER >= 2 else 0.0
-        s[W_S + i * NX + i] += 1.0
+        s[W_S + i * NX + i] = 1.0
+    if ORDER >= 2:
+        _sp_as(ab, s, TS / ORDER)                     # S = I + (T/k) Ac I
     for o in range(ORDER - 1, 1, -1):
-        for i in range(NX):
-            for j in range(NX):
-                acc = 0.0
-                for k in range(NX):
-                    acc += ab[i * NX + k] * s[W_S + k * NX + j]
-                s[W_T1 + i * NX + j] = (TS / o) * acc
-            s[W_T1 + i * NX + i] += 1.0
-        for k in range(NX * NX):
-            s[W_S + k] = s[W_T1 + k]
-    for i in range(NX):
-        for j in range(NX):
-            acc = 0.0
-            for k in range(NX):
-                acc += ab[i * NX + k] * s[W_S + k * NX + j]
-            A[i, j] = TS * acc
-        A[i, i] += 1.0
-        for j in range(NU):
-            acc = 0.0
-            for k in range(NX):
-                acc += s[W_S + i * NX + k] * ab[NX * NX + k * NU + j]
-            B[i, j] = TS * acc
+        _sp_as(ab, s, TS / o)                         # S <- I + (T/o) Ac S
+    _sp_jab(ab, s, A, B)                              # A = I + T Ac S, B = T S Bc
 
 
 def _scratch_jac():
@@ -170,9 +125,10 @@ def rollout_cost(x0, U, jac, X, Jx, Ju, Q, R, P, xs, us, s):
     return J
 
 
-def _chol_solve(A, L, rhs, out, ncol):
-    """Cholesky A = L L' (NU x NU); out = A^-1 rhs (rhs (NU, ncol)); False if A is not PD."""
-    for i in range(NU):
+def _chol_solve(A, L, rhs, nf, ncol):
+    """Cholesky of the leading nf x nf block of A (= L L'), rhs[:nf, :ncol] <- A^-1 rhs in place;
+    False if that block is not positive definite."""
+    for i in range(nf):
         for j in range(i + 1):
             s = A[i, j]
             for k in range(j):
@@ -184,16 +140,16 @@ def _chol_solve(A, L, rhs, out, ncol):
             else:
                 L[i, j] = s / L[j, j]
     for c in range(ncol):
-        for i in range(NU):
+        for i in range(nf):
             s = rhs[i, c]
             for k in range(i):
-                s -= L[i, k] * out[k, c]
-            out[i, c] = s / L[i, i]
-        for i in range(NU - 1, -1, -1):
-            s = out[i, c]
-            for k in range(i + 1, NU):
-                s -= L[k, i] * out[k, c]
-            out[i, c] = s / L[i, i]
+                s -= L[i, k] * rhs[k, c]
+            rhs[i, c] = s / L[i, i]
+        for i in range(nf - 1, -1, -1):
+            s = rhs[i, c]
+            for k in range(i + 1, nf):
+                s -= L[k, i] * rhs[k, c]
+            rhs[i, c] = s / L[i, i]
     return True
 
 
@@ -231,12 +187,16 @@ def adjoint(x0, X, U, Jx, Ju, Q, R, P, xs, us, lamS, grad):
     return gmax
 
 
-def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, Kg, kf, dU, dxN, rw):
+def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw):
     """The SQP step dU (N, NU) of the stage-wise subproblem (module docstring) by the Riccati
-    recursion; stage Hessians blkdiag(2Q, 2R) + Mz[i] when ``use_m``; dxN the linearized
-    terminal deviation.  False when a Q_uu is not positive definite."""
-    V, Vn, vv, vn, AV, BV, Qxx, Qux, Quu, Lq, qu, rhs, qx = rw
+    recursion, the inputs with fix[i, a] != 0 held at du_i,a = cv[i, a] (the active bounds of
+    the box QP); stage Hessians blkdiag(2Q, 2R) + Mz[i] when ``use_m``.  Outputs: dxN the
+    linearized terminal deviation, gq = the QP's gradient H dU + g (zero on the free inputs; on
+    the held ones the bound multipliers, by the envelope argument: Q_uu du + Q_ux dx + q_u at
+    each stage).  False when a (free-input block of) Q_uu is not positive definite."""
+    V, Vn, vv, vn, AV, BV, Qxx, Qux, Quu, Lq, qu, rhs, qx, Af, Qus, Qxs, qus = rw
     N = U.shape[0]
+    idx = np.empty(NU, np.int64)
     for a in range(NX):
         s = 0.0
         for b in range(NX):
@@ -264,27 +224,47 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, Kg, kf, dU, dxN, rw):
                 for c in range(NX):
                     s += BV[a, c] * B[c, b]
                 Quu[a, b] = s
+                Qus[i, a, b] = s
             for b in range(NX):                              # Q_ux = (M_ux) + B' V A
                 s = Mz[i, NX + a, b] if use_m else 0.0
                 for c in range(NX):
                     s += BV[a, c] * A[c, b]
                 Qux[a, b] = s
+                Qxs[i, a, b] = s
             s = 0.0                                          # q_u = 2R (u_i - us) + B' v
             for b in range(NU):
                 s += 2.0 * R[a, b] * (U[i, b] - us[b])
             for c in range(NX):
                 s += B[c, a] * vv[c]
             qu[a] = s
-        for a in range(NU):                                  # rhs = -[q_u | Q_ux]
-            rhs[a, 0] = -qu[a]
+            qus[i, a] = s
+        nf = 0                                               # the free inputs of the stage
+        for a in range(NU):
+            if fix[i, a] == 0:
+                idx[nf] = a
+                nf += 1
+        for p in range(nf):                                  # Q_uu,FF du_F = -(q_u,F + Q_uu,FC c + Q_ux,F dx)
+            a = idx[p]
+            for q in range(nf):
+                Af[p, q] = Quu[a, idx[q]]
+            s = -qu[a]
+            for b in range(NU):
+                if fix[i, b] != 0:
+                    s -= Quu[a, b] * cv[i, b]
+            rhs[p, 0] = s
             for b in range(NX):
-                rhs[a, 1 + b] = -Qux[a, b]
-        if not _chol_solve(Quu, Lq, rhs, rhs, NX + 1):
+                rhs[p, 1 + b] = -Qux[a, b]
+        if nf > 0 and not _chol_solve(Af, Lq, rhs, nf, NX + 1):
             return False
         for a in range(NU):
-            kf[i, a] = rhs[a, 0]
+            kf[i, a] = cv[i, a]
             for b in range(NX):
-                Kg[i, a, b] = rhs[a, 1 + b]
+                Kg[i, a, b] = 0.0
+        for p in range(nf):
+            a = idx[p]
+            kf[i, a] = rhs[p, 0]
+            for b in range(NX):
+                Kg[i, a, b] = rhs[p, 1 + b]
         if i == 0:
             break
         xi = X[i - 1]
@@ -300,21 +280,32 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, Kg, kf, dU, dxN, rw):
                 for c in range(NX):
                     s += AV[a, c] * A[c, b]
                 Qxx[a, b] = s
-        for a in range(NX):                                  # V = Q_xx + Q_ux' K, v = q_x + Q_ux' k
+        # V = Q_xx + Q_ux' K + K' Q_ux + K' Q_uu K,  v = q_x + Q_ux' k + K' q_u + K' Q_uu k
+        for a in range(NU):                                  # BV <- Q_uu K (scratch), qu <- q_u + Q_uu k
+            for b in range(NX):
+                s = 0.0
+                for c in range(NU):
+                    s += Quu[a, c] * Kg[i, c, b]
+                BV[a, b] = s
+            s = qu[a]
+            for c in range(NU):
+                s += Quu[a, c] * kf[i, c]
+            qu[a] = s
+        for a in range(NX):
             s = qx[a]
             for c in range(NU):
-                s += Qux[c, a] * kf[i, c]
+                s += Qux[c, a] * kf[i, c] + Kg[i, c, a] * qu[c]
             vn[a] = s
             for b in range(NX):
                 s = Qxx[a, b]
                 for c in range(NU):
-                    s += Qux[c, a] * Kg[i, c, b]
+                    s += Qux[c, a] * Kg[i, c, b] + Kg[i, c, a] * (Qux[c, b] + BV[c, b])
                 Vn[a, b] = s
         for a in range(NX):
             vv[a] = vn[a]
             for b in range(NX):
                 V[a, b] = 0.5 * (Vn[a, b] + Vn[b, a])
-    # forward: dx_0 = 0, du_i = k_i + K_i dx_i, dx_{i+1} = A_i dx_i + B_i du_i
+    # forward: dx_0 = 0, du_i = k_i + K_i dx_i, dx_{i+1} = A_i dx_i + B_i du_i; gq_i
     for a in range(NX):
         dxN[a] = 0.0
     for i in range(N):
@@ -323,6 +314,13 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, Kg, kf, dU, dxN, rw):
             for b in range(NX):
                 s += Kg[i, a, b] * dxN[b]
             dU[i, a] = s
+        for a in range(NU):
+            s = qus[i, a]
+            for b in range(NU):
+                s += Qus[i, a, b] * dU[i, b]
+            for b in range(NX):
+                s += Qxs[i, a, b] * dxN[b]
+            gq[i, a] = 0.0 if fix[i, a] == 0 else s
         for a in range(NX):
             s = 0.0
             for b in range(NX):
@@ -335,36 +333,110 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, Kg, kf, dU, dxN, rw):
     return True
 
 
-def _riccati_scratch():
+def box_riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq, rw, maxit):
+    """The box QP min model(dU) s.t. lb <= U + dU <= ub (convex) by a primal-dual active-set
+    iteration on the Riccati recursion: hold the active inputs at their bounds, solve, fix the
+    free inputs that leave the box at the violated bound and free the held ones whose multiplier
+    has the wrong sign, until nothing changes (then primal and dual feasibility and
+    complementarity hold: the QP's KKT point).  ``fix`` comes in as the initial guess (inputs
+    on a bound).  Returns 1 solved, 0 not positive definite, -1 no convergence in maxit."""
+    N = U.shape[0]
+    for it in range(maxit):
+        for i in range(N):
+            for a in range(NU):
+                j = i * NU + a
+                cv[i, a] = (lb[j] - U[i, a]) if fix[i, a] < 0 else ((ub[j] - U[i, a]) if fix[i, a] > 0 else 0.0)
+        if not riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw):
+            return 0
+        gsc = 0.0
+        for i in range(N):
+            for a in range(NU):
+                gsc = max(gsc, abs(gq[i, a]))
+        gtol = 1e-12 * (1.0 + gsc)
+        single = it >= 10                    # after 10 rounds one change at a time (the worst; no cycling)
+        changed = False
+        worst = 0.0
+        wi = -1
+        wv = 0
+        for i in range(N):
+            for a in range(NU):
+                j = i * NU + a
+                v = U[i, a] + dU[i, a]
+                scale = 1e-12 * (1.0 + abs(U[i, a]))
+                new = fix[i, a]
+                size = 0.0
+                if fix[i, a] == 0:
+                    if v < lb[j] - scale:
+                        new, size = -1, lb[j] - v
+                    elif v > ub[j] + scale:
+                        new, size = 1, v - ub[j]
+                elif (fix[i, a] < 0 and gq[i, a] < -gtol) or (fix[i, a] > 0 and gq[i, a] > gtol):
+                    new, size = 0, abs(gq[i, a]) / (1.0 + gsc)
+                if new != fix[i, a]:
+                    changed = True
+                    if single:
+                        if size > worst:
+                            worst, wi, wv = size, j, new
+                    else:
+                        fix[i, a] = new
+        if not changed:
+            return 1
+        if single:
+            fix[wi // NU, wi % NU] = wv
+    return -1
+
+
+def _riccati_scratch(N):
     return (np.empty((NX, NX)), np.empty((NX, NX)), np.empty(NX), np.empty(NX), np.empty((NX, NX)),
             np.empty((NU, NX)), np.empty((NX, NX)), np.empty((NU, NX)), np.empty((NU, NU)), np.empty((NU, NU)),
-            np.empty(NU), np.empty((NU, NX + 1)), np.empty(NX))
+            np.empty(NU), np.empty((NU, NX + 1)), np.empty(NX), np.empty((NU, NU)), np.empty((N, NU, NU)),
+            np.empty((N, NU, NX)), np.empty((N, NU)))
 
 
-def stage_hessians(x0, X, U, lamS, Mz, hs):
+def stage_hessians(x0, X, U, lamS, Mz):
     """Mz[i] = d2/dz2 (lambda_{i+1}' f)(x_i, u_i) (the second-order term of the Newton-SQP
     Hessian of the Lagrangian, Appendix A)."""
     N = U.shape[0]
+    hs = _hess_scr()
     for i in range(N):
         _hess(x0 if i == 0 else X[i - 1], U[i], lamS[i], Mz[i], hs)
 
 
-def sqp_step(x0, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lamS, grad, Mz, Kg, kf, dU, dxN, rw, hs):
-    """One SQP direction at (U, X): grad J by the adjoint, the Riccati step with the Newton
-    Hessian (Gauss-Newton where a Newton Q_uu is not PD).  Returns (status, |grad|_inf):
-    status 2 Newton, 1 Gauss-Newton (asked for or fallen back to), 3 |grad J|_inf <= ktol (no
-    step computed), 0 failed (not finite)."""
+def sqp_step(x0, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lb, ub, bounded, fix, cv, lamS, grad, Mz, Kg, kf,
+             dU, dxN, gq, rw):
+    """One SQP direction at (U, X): grad J by the adjoint, the step of the QP with the Newton
+    Hessian (Gauss-Newton where a Newton Q_uu is not PD) by the Riccati recursion, with the box
+    by :func:`box_riccati` when ``bounded``.  Returns (status, r) with r the KKT residual
+    |U - clip(U - grad J, lb, ub)|_inf (lpvcert.runtime.kkt): status 2 Newton, 1 Gauss-Newton
+    (asked for or fallen back to), 3 r <= ktol (no step computed), 0 failed (not finite),
+    -1 the box QP did not settle (hand back)."""
     gmax = adjoint(x0, X, U, Jx, Ju, Q, R, P, xs, us, lamS, grad)
     if not (gmax < np.inf):
         return 0, gmax
+    if bounded:
+        gmax = 0.0
+        N = U.shape[0]
+        for i in range(N):
+            for a in range(NU):
+                j = i * NU + a
+                gmax = max(gmax, abs(U[i, a] - min(max(U[i, a] - grad[i, a], lb[j]), ub[j])))
     if ktol > 0.0 and gmax <= ktol:
         return 3, gmax
     if newton:
-        stage_hessians(x0, X, U, lamS, Mz, hs)
-        if riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, True, Kg, kf, dU, dxN, rw):
-            return 2, gmax
-    if riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, False, Kg, kf, dU, dxN, rw):
-        return 1, gmax
+        stage_hessians(x0, X, U, lamS, Mz)
+    for use_m in (True, False):
+        if use_m and not newton:
+            continue
+        if bounded:
+            st = box_riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq, rw,
+                             50)
+            if st < 0:
+                return -1, gmax
+            ok = st == 1
+        else:
+            ok = riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
+        if ok:
+            return (2 if use_m else 1), gmax
     return 0, gmax
 
 
@@ -390,8 +462,8 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
     (``shift``: U_c = [u_1..u_{N-1}, u_N], Remark 3.3; else U as given), SQP iterations to
     ws.tol / kkt tolerance ``ktol`` / iv[IV_L], the monitors of engine.finish.  wk: work
     buffer (wk[0] Gauss-Newton fallbacks, wk[1] |grad J|_inf, wk[2] line-search trials).
-    Returns 0 (done), NEED_PY_ (hand back: a bound or the terminal set would be active),
-    3 (a non-finite iterate: FAIL)."""
+    Returns 0 (done), NEED_PY_ (hand back: the terminal set would be active, or the box QP's
+    active set did not settle), 3 (a non-finite iterate: FAIL)."""
     N = (O[F_U + 1] - O[F_U]) // NU
     Nm = N * NU
     iv = I[:IV_SIZE]
@@ -457,9 +529,13 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
     kf = wk[o:o + Nm].reshape((N, NU))
     o += Nm
     dxN = wk[o:o + NX]
+    o += NX
+    cv = wk[o:o + Nm].reshape((N, NU))
+    o += Nm
+    gq = wk[o:o + Nm].reshape((N, NU))
+    fix = np.zeros((N, NU), np.int64)
     s = _scr_j()
-    rw = _riccati_scratch()
-    hs = _hess_scr()
+    rw = _riccati_scratch(N)
     bounded = False
     for j in range(Nm):
         if lb[j] > -np.inf or ub[j] < np.inf:
@@ -502,26 +578,27 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
         iv[IV_HAS_JC] = 1
     if not (J < np.inf):
         return 3
+    atol = sc[SC_ACT_TOL]
+    for i in range(N):                           # the initial active set: U on a bound
+        for a in range(NU):
+            j = i * NU + a
+            fix[i, a] = -1 if U[i, a] <= lb[j] + atol else (1 if U[i, a] >= ub[j] - atol else 0)
     delta = np.inf
     nfall = 0
     trials = 0
     gmax = np.inf
     it = 0
     while it < iv[IV_L]:
-        st, gmax = sqp_step(x, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lamS, grad, Mz, Kg, kf, dU, dxN, rw,
-                            hs)
+        st, gmax = sqp_step(x, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lb, ub, bounded, fix, cv, lamS, grad, Mz,
+                            Kg, kf, dU, dxN, gq, rw)
         if st == 0:
             return 3
+        if st == -1:
+            return NEED_PY_                      # the box QP's active set did not settle
         if st == 3:
             break                                # a KKT point to ktol (SQP's own criterion)
         if newton and st == 1:
             nfall += 1
-        if bounded:
-            for i in range(N):
-                for a in range(NU):
-                    v = U[i, a] + dU[i, a]
-                    if v < lb[i * NU + a] or v > ub[i * NU + a]:
-                        return NEED_PY_
         if use_set:                              # the linearized x_N in the terminal set?
             tv = 0.0
             for a in range(NX):
@@ -534,11 +611,12 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
             for a in range(NU):
                 slope += grad[i, a] * dU[i, a]
         t = 1.0
+        last = it + 1 >= iv[IV_L]                # the last iteration: no Jacobians needed at its point
         while True:                              # Armijo on J (a convex combination stays in the box)
             for i in range(N):
                 for a in range(NU):
-                    Ut[i, a] = U[i, a] + t * dU[i, a]
-            Jt = rollout_cost(x, Ut, True, Xt, Jxt, Jut, Q, R, P, xs, us, s)
+                    Ut[i, a] = min(max(U[i, a] + t * dU[i, a], lb[i * NU + a]), ub[i * NU + a])
+            Jt = rollout_cost(x, Ut, not last, Xt, Jxt, Jut, Q, R, P, xs, us, s)
             trials += 1
             if Jt <= J + 1e-4 * t * slope or t < 1e-6 or -slope <= 1e-10 * (1.0 + abs(J)):
                 break
@@ -550,10 +628,11 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
             for a in range(NX):
                 delta = max(delta, abs(Xt[i, a] - X[i, a]))
                 X[i, a] = Xt[i, a]
-                for b in range(NX):
-                    Jx[i, a, b] = Jxt[i, a, b]
-                for b in range(NU):
-                    Ju[i, a, b] = Jut[i, a, b]
+                if not last:
+                    for b in range(NX):
+                        Jx[i, a, b] = Jxt[i, a, b]
+                    for b in range(NU):
+                        Ju[i, a, b] = Jut[i, a, b]
             for a in range(NU):
                 U[i, a] = Ut[i, a]
         J = Jt
@@ -668,19 +747,105 @@ def _ab_into(r, A, B, s):
     return
 '''
 
-COMPILED = ("_point_jac", "_ab_discrete", "_scratch_jac", "rollout_cost", "_chol_solve", "adjoint", "riccati", "_riccati_scratch",
+COMPILED = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_point_jac", "_ab_discrete", "_scratch_jac", "rollout_cost", "_chol_solve", "adjoint", "riccati",
+            "box_riccati", "_riccati_scratch",
             "stage_hessians", "sqp_step", "_clip_terminal", "_inbox", "_ab_into", "exact_step")
+
+
+def _nonzeros(exprs, rows, cols, off):
+    """[(row, [(col, index into the flat vector, is_one)])] of the entries of a row-major
+    rows x cols block of ``exprs`` (sympy) starting at ``off`` that are not structurally zero."""
+    out = []
+    for i in range(rows):
+        ent = []
+        for j in range(cols):
+            e = exprs[off + i * cols + j]
+            if e != 0:
+                ent.append((j, off + i * cols + j, e == 1))
+        out.append(ent)
+    return out
+
+
+def _dot(vec, ent, arg, shift=""):
+    """sum over ``ent`` of vec[index] * arg[col] (one term per structural nonzero)."""
+    terms = [f"{arg}[{shift}{j}]" if one else f"{vec}[{k}] * {arg}[{shift}{j}]" for j, k, one in ent]
+    return " + ".join(terms) if terms else "0.0"
+
+
+def sparse_source(model, offsets):
+    """Straight-line Python source of the products of _point_jac and _ab_discrete with the
+    model's Ac(rho), Bc(rho) and dAc/drho_r, dBc/drho_r, leaving out their structural zeros
+    (and multiplications by structural ones); ``offsets``: the W_* fields of the scratch."""
+    import sympy as sp
+
+    n, m, nr = model.n, model.m, model.n_rho
+    ab = [sp.sympify(e) for e in list(model.A_expr) + list(model.B_expr)]
+    nab = n * n + n * m
+    dab = [sp.diff(e, r) for r in model.rho_symbols for e in ab]
+    A = _nonzeros(ab, n, n, 0)
+    B = _nonzeros(ab, n, m, n * n)
+    dA = [_nonzeros(dab, n, n, r * nab) for r in range(nr)]
+    dB = [_nonzeros(dab, n, m, r * nab + n * n) for r in range(nr)]
+    W = offsets
+    L = ["def _sp_z(ab, dab, x, u, s, jac):"]
+    for i in range(n):
+        L.append(f"    s[{W['Z'] + i}] = s[{W['H'] + i}] = {_dot('ab', A[i], 'x')} + {_dot('ab', B[i], 'u')}")
+    L.append("    if jac:")
+    for r in range(nr):
+        for i in range(n):
+            L.append(f"        s[{W['DZ'] + r * n + i}] = s[{W['DH'] + r * n + i}] = "
+                     f"{_dot('dab', dA[r][i], 'x')} + {_dot('dab', dB[r][i], 'u')}")
+    L.append("    return 0")
+    L.append("def _sp_horner(ab, dab, s, c, jac):")
+    L.append("    if jac:")
+    for r in range(nr):
+        for i in range(n):
+            L.append(f"        t{i} = s[{W['DZ'] + r * n + i}] + c * ({_dot('dab', dA[r][i], 's', str(W['H']) + ' + ')}"
+                     f" + {_dot('ab', A[i], 's', str(W['DH'] + r * n) + ' + ')})")
+        for i in range(n):
+            L.append(f"        s[{W['DH'] + r * n + i}] = t{i}")
+    for i in range(n):
+        L.append(f"    t{i} = s[{W['Z'] + i}] + c * ({_dot('ab', A[i], 's', str(W['H']) + ' + ')})")
+    for i in range(n):
+        L.append(f"    s[{W['H'] + i}] = t{i}")
+    L.append("    return 0")
+    L.append("def _sp_as(ab, s, c):")               # S <- I + c Ac S, column by column
+    L.append(f"    for j in range({n}):")
+    for i in range(n):
+        terms = [(f"s[{W['S'] + k * n} + j]" if one else f"ab[{kk}] * s[{W['S'] + k * n} + j]") for k, kk, one in A[i]]
+        L.append(f"        t{i} = c * ({' + '.join(terms) if terms else '0.0'})")
+    for i in range(n):
+        L.append(f"        s[{W['S'] + i * n} + j] = t{i} + (1.0 if j == {i} else 0.0)")
+    L.append("    return 0")
+    L.append("def _sp_jab(ab, s, Ja, Jb):")          # Ja = I + T Ac S, Jb = T S Bc
+    L.append(f"    for j in range({n}):")
+    for i in range(n):
+        terms = [(f"s[{W['S'] + k * n} + j]" if one else f"ab[{kk}] * s[{W['S'] + k * n} + j]") for k, kk, one in A[i]]
+        L.append(f"        Ja[{i}, j] = TS * ({' + '.join(terms) if terms else '0.0'}) + (1.0 if j == {i} else 0.0)")
+    for i in range(n):
+        for j in range(m):
+            terms = [(f"s[{W['S'] + i * n + k}]" if one else f"s[{W['S'] + i * n + k}] * ab[{kk}]")
+                     for k, kk, one in [(k, k * m + j + n * n, ab[n * n + k * m + j] == 1)
+                                        for k in range(n) if ab[n * n + k * m + j] != 0]]
+            L.append(f"    Jb[{i}, {j}] = TS * ({' + '.join(terms) if terms else '0.0'})")
+    L.append("    return 0")
+    return "\n".join(L) + "\n"
+
+
+INLINE = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_ab_discrete")   # inlined by numba (small, hot)
 
 
 def work_size(N, n, m):
     """Length of the work buffer of ``exact_step`` (its layout is written out there)."""
-    return 4 + 2 * N * n * n + 2 * N * n * m + N * n + 3 * N * m + N * n + N * (n + m) ** 2 + N * m * n + N * m + n
+    return (4 + 2 * N * n * n + 2 * N * n * m + N * n + 3 * N * m + N * n + N * (n + m) ** 2 + N * m * n + N * m + n
+            + 2 * N * m)
 
 
-def install(ns, source, backend):
-    """Exec the step's source into ``ns`` (the namespace of an ExactPrediction, point functions
-    already there) with the workspace constants of lpvcert.runtime.engine, and compile it with
-    numba when ``backend`` is "numba"."""
+def install(ns, model, source, backend):
+    """Exec the step's source into ``ns`` (the namespace of an ExactPrediction of ``model``,
+    point functions already there) with the workspace constants of lpvcert.runtime.engine and
+    the model's sparse products (:func:`sparse_source`), and compile it with numba when
+    ``backend`` is "numba"."""
     from . import engine as E
 
     for k in dir(E):
@@ -694,11 +859,16 @@ def install(ns, source, backend):
         ns["W_" + name] = o                   # the flat scratch of _point_jac
         o += size
     ns["W_SIZE"] = o
+    if source == "qlpv":
+        W = {k[2:]: v for k, v in ns.items() if k.startswith("W_")}
+        ns["SPARSE_SOURCE"] = src = sparse_source(model, W)
+        exec(compile(src, "<lpvcert.exact sparse products>", "exec"), ns)
     exec(compile(STEP_SOURCE, "<lpvcert.exact step>", "exec"), ns)
     exec(compile(AB_SOURCE_QLPV if source == "qlpv" else AB_SOURCE_NONLINEAR, "<lpvcert.exact ab>", "exec"), ns)
     if backend == "numba":
         import numba
         for k in COMPILED:
-            ns[k] = numba.njit(ns[k])
+            if k in ns:                       # the _sp_* products exist for the qLPV map only
+                ns[k] = numba.njit(ns[k], inline="always" if k in INLINE else "never")
     ns["_pointj"] = ns["_point_jac"] if source == "qlpv" else ns["_point"]
     ns["_scr_j"] = ns["_scratch_jac"] if source == "qlpv" else ns["_scratch"]

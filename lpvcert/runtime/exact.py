@@ -731,7 +731,7 @@ class ExactPrediction:
             for k in names + ["_point", "_scratch", "_hess", "_hess_scr", "_matmul", "trajectory", "cost", "condensed",
                               "newton_term", "adjoint_gradient", "gauss_newton"]:
                 ns[k] = numba.njit(ns[k])
-        _nx.install(ns, source, backend)          # the whole step in one call (Riccati recursion)
+        _nx.install(ns, model, source, backend)          # the whole step in one call (Riccati recursion)
         self._ns = ns
 
     # ---- numpy-facing API
@@ -833,11 +833,23 @@ class ExactPrediction:
         J = ns["rollout_cost"](_f(x0), U, True, X, Jx, Ju, _f(Q), _f(R), _f(P), xs, us, ns["_scr_j"]())
         return X, Jx, Ju, float(J)
 
-    def sqp_direction(self, x0, U, Q, R, P, xs=None, us=None, hessian="exact"):
+    def sqp_direction(self, x0, U, Q, R, P, xs=None, us=None, hessian="exact", lb=None, ub=None):
         """The step of one SQP iteration at U by the Riccati recursion (the compiled step's
-        ``sqp_step``): (dU (N, m), grad J(U) (N, m), the Hessian used: "exact", or
-        "gauss-newton" when asked for or when a Newton Q_uu is not positive definite);
-        dU is None if the recursion failed.  Equals -H^-1 grad J with H of :meth:`qp`."""
+        ``sqp_step``).
+
+        Parameters
+        ----------
+        x0, U, Q, R, P, xs, us : the measured state, the iterate (N, m) and the cost of (A.1)
+        hessian : "exact" (Newton) or "gauss-newton"
+        lb, ub : (N m,) input bounds or None; with finite ones the box QP is solved (active
+            set on the recursion, from the bounds U lies on)
+
+        Returns
+        -------
+        (dU, grad, used) : the step (N, m) (None if the recursion failed), grad J(U) (N, m),
+            the Hessian used ("exact", or "gauss-newton" when asked for or when a Newton Q_uu
+            is not positive definite).  Without bounds dU = -H^-1 grad J with H of :meth:`qp`.
+        """
         U = _f(U).reshape(-1, self.m)
         N, n, m = U.shape[0], self.n, self.m
         xs = np.zeros(n) if xs is None else _f(xs)
@@ -846,8 +858,16 @@ class ExactPrediction:
         ns = self._ns
         lamS, grad, dU, kf = np.empty((N, n)), np.empty((N, m)), np.empty((N, m)), np.empty((N, m))
         Mz, Kg, dxN = np.empty((N, n + m, n + m)), np.empty((N, m, n)), np.empty(n)
-        st, _ = ns["sqp_step"](_f(x0), U, X, Jx, Ju, _f(Q), _f(R), _f(P), xs, us, _newton(hessian), 0.0, lamS, grad,
-                               Mz, Kg, kf, dU, dxN, ns["_riccati_scratch"](), ns["_hess_scr"]())
+        lb = np.full(N * m, -np.inf) if lb is None else _f(lb).ravel()
+        ub = np.full(N * m, np.inf) if ub is None else _f(ub).ravel()
+        bounded = bool(np.isfinite(lb).any() or np.isfinite(ub).any())
+        fix = np.zeros((N, m), np.int64)
+        if bounded:                                 # the initial active set: U on a bound
+            Uf = U.ravel()
+            fix.ravel()[:] = np.where(Uf <= lb, -1, np.where(Uf >= ub, 1, 0))
+        st, _ = ns["sqp_step"](_f(x0), U, X, Jx, Ju, _f(Q), _f(R), _f(P), xs, us, _newton(hessian), 0.0, lb, ub,
+                               bounded, fix, np.zeros((N, m)), lamS, grad, Mz, Kg, kf, dU, dxN, np.empty((N, m)),
+                               ns["_riccati_scratch"](N))
         what = {2: "exact", 1: "gauss-newton"}.get(int(st))
         return (dU if what else None), grad, what
 

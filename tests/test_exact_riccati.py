@@ -1,0 +1,198 @@
+"""The compiled exact-qLMPC step (lpvcert.runtime._numba_exact) against the condensed path.
+
+The Riccati recursion must give the same SQP step as the condensed QP of
+lpvcert.runtime.exact (dU = -H^-1 grad J, H the N m x N m Hessian of ExactPrediction.qp), with
+the Gauss-Newton and the exact (Newton) Hessian, and fall back to Gauss-Newton exactly when
+the condensed Newton Hessian is not positive definite; the vector-Horner point function must
+reproduce the generated matrix-Horner Jacobians; the whole compiled step must run the same
+closed loop as the condensed iterations (with input bounds: its active-set box QP on the
+recursion against DAQP), and hand a step back to them when the terminal set would be active.  Python backend of the generated code (no numba compilation).
+"""
+import tomllib
+
+import numpy as np
+import pytest
+
+from lpvcert.model import load_model, model_from_dict
+from lpvcert.runtime.exact import ExactController, prediction_for
+
+from conftest import EXAMPLES
+
+
+def _free_adip():
+    with open(EXAMPLES / "adip.toml", "rb") as fh:
+        spec = tomllib.load(fh)
+    spec.pop("input_bounds")
+    return model_from_dict(spec)
+
+
+@pytest.fixture(scope="module")
+def adip():
+    return _free_adip()
+
+
+@pytest.fixture(scope="module")
+def ex32():
+    return load_model(EXAMPLES / "example_3_2.toml")
+
+
+def _instance(model, rng, N):
+    n, m = model.n, model.m
+    scale = np.array([1.0, 1.0, 3.0, 3.0]) if n == 4 else np.full(n, 0.2)
+    x0 = rng.uniform(-1.0, 1.0, n) * scale
+    U = rng.normal(size=(N, m)) * (1.0 if n == 4 else 0.1)
+    R = model.R * rng.uniform(0.01, 1.0)
+    P = model.Q * rng.uniform(1.0, 100.0)
+    xs = 0.1 * rng.normal(size=n)
+    us = 0.01 * rng.normal(size=m)
+    return x0, U, model.Q, R, P, xs, us
+
+
+@pytest.mark.parametrize("name,source", [("adip", "qlpv"), ("adip", "nonlinear"), ("ex32", "qlpv")])
+def test_riccati_step_equals_condensed_qp_step(name, source, request):
+    """30 random instances each: the Riccati step equals -H^-1 grad J of the condensed QP to 1e-9
+    (relative), for both Hessians; the Newton Hessian is used exactly when the condensed one is
+    positive definite (both kinds of instance occur)."""
+    model = request.getfixturevalue(name)
+    p = prediction_for(model, source, "python")
+    rng = np.random.default_rng(11)
+    kinds = set()
+    for _ in range(30):
+        N = int(rng.integers(1, 9))
+        x0, U, Q, R, P, xs, us = _instance(model, rng, N)
+        for hess in ("gauss-newton", "exact"):
+            q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+            grad = q["H"] @ U.ravel() + q["g"]                 # = grad J(U) (the condensed model)
+            d = np.linalg.solve(q["H"], -grad)
+            dU, g2, used = p.sqp_direction(x0, U, Q, R, P, xs, us, hessian=hess)
+            assert used == q["hessian"]
+            kinds.add(used)
+            assert np.abs(g2.ravel() - grad).max() <= 1e-9 * np.abs(grad).max()
+            assert np.abs(dU.ravel() - d).max() <= 1e-9 * max(np.abs(d).max(), 1e-12)
+    if name == "adip" and source == "qlpv":
+        assert kinds == {"exact", "gauss-newton"}           # the fallback was exercised
+
+
+@pytest.mark.parametrize("name,source", [("adip", "qlpv"), ("adip", "nonlinear")])
+def test_box_riccati_equals_daqp_on_the_condensed_box_qp(name, source, request):
+    """40 random instances with input bounds (some inputs starting on a bound): the active-set
+    Riccati solution of the box QP equals DAQP's solution of the condensed box QP
+    min 1/2 d'Hd + grad'd, lb - U <= d <= ub - U, to 1e-9, with bounds active."""
+    from lpvcert.runtime.qp import BoxQP
+
+    model = request.getfixturevalue(name)
+    p = prediction_for(model, source, "python")
+    rng = np.random.default_rng(7)
+    active = compared = 0
+    for _ in range(40):
+        N = int(rng.integers(2, 10))
+        x0, _, Q, R, P, xs, us = _instance(model, rng, N)
+        b = rng.uniform(0.05, 0.5)
+        U = rng.uniform(-b, b, (N, 1))
+        U[rng.random(N) < 0.3] = b
+        lb, ub = np.full(N, -b), np.full(N, b)
+        for hess in ("gauss-newton", "exact"):
+            q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+            dU, _, used = p.sqp_direction(x0, U, Q, R, P, xs, us, hessian=hess, lb=lb, ub=ub)
+            if used != q["hessian"]:       # the box may hide an indefinite direction: not comparable
+                continue
+            d, status = BoxQP(N, lb - U.ravel(), ub - U.ravel()).solve(q["H"], q["H"] @ U.ravel() + q["g"], None, None)
+            assert d is not None, status
+            assert np.abs(dU.ravel() - d).max() <= 1e-9 * max(np.abs(d).max(), 1e-12)
+            compared += 1
+            active += int(np.sum(np.isclose(U.ravel() + d, lb, rtol=0, atol=1e-12)
+                                 | np.isclose(U.ravel() + d, ub, rtol=0, atol=1e-12)))
+    assert compared >= 40 and active >= 40
+
+
+@pytest.mark.parametrize("name", ["adip", "ex32"])
+def test_vector_horner_jacobians_equal_the_matrix_recursion(name, request):
+    model = request.getfixturevalue(name)
+    p = prediction_for(model, "qlpv", "python")
+    rng = np.random.default_rng(2)
+    x0, U, Q, R, P, xs, us = _instance(model, rng, 7)
+    X, Jx, Ju = p.jacobians(x0, U)
+    X2, Jx2, Ju2, J = p.rollout_jac(x0, U, Q, R, P, xs, us)
+    assert np.abs(X2 - X).max() <= 1e-12 * max(1.0, np.abs(X).max())
+    assert np.abs(Jx2 - Jx).max() <= 1e-12 * max(1.0, np.abs(Jx).max())
+    assert np.abs(Ju2 - Ju).max() <= 1e-12 * max(1.0, np.abs(Ju).max())
+    assert J == pytest.approx(p.cost(x0, U, Q, R, P, xs, us), rel=1e-13)
+
+
+def _loop(ctrl, model, x0, steps):
+    x, out = np.asarray(x0, float), []
+    for _ in range(steps):
+        r = ctrl.step(x)
+        out.append(r)
+        x = model.plant_step(x, r.u, substeps=10, use_nonlinear=True)
+    return out
+
+
+@pytest.mark.parametrize("hessian", ["exact", "gauss-newton"])
+def test_compiled_step_runs_the_condensed_closed_loop(adip, hessian):
+    """Unconstrained ADIP swing, N = 10, converged: the one-call step and the condensed path
+    give the same inputs, costs and monitors; the converged steps are KKT points."""
+    P = 10.0 * adip.Q
+    runs = {}
+    for step in ("riccati", "condensed"):
+        c = ExactController.uncertified(adip, 10, iterations=60, tol=1e-11, P=P, hessian=hessian, step=step,
+                                        backend="python")
+        runs[step] = _loop(c, adip, [np.pi / 3, 0.0, 0.0, 0.0], 6)
+        if step == "riccati":
+            assert c.engine.handbacks == 0
+    for a, b in zip(runs["riccati"], runs["condensed"]):
+        assert not a.flag and not b.flag
+        assert np.abs(a.U - b.U).max() <= 1e-8 * max(1.0, np.abs(b.U).max())
+        assert a.cost == pytest.approx(b.cost, rel=1e-10)
+        assert a.stage_cost == pytest.approx(b.stage_cost, rel=1e-10)
+        assert np.abs(a.rho_N - b.rho_N).max() <= 1e-8
+        assert (a.rho_in_P, a.rho_outside_count, a.rho_first_outside) == \
+            (b.rho_in_P, b.rho_outside_count, b.rho_first_outside)
+        assert a.cost_decrease_ok == b.cost_decrease_ok
+        if a.mismatch is not None:
+            assert a.mismatch == pytest.approx(b.mismatch, rel=1e-6, abs=1e-12)
+        assert a.kkt_residual <= 1e-7 * max(1.0, a.cost)
+
+
+def test_active_bounds_compiled_box_qp_runs_the_condensed_closed_loop(ex32):
+    """Example 3.2 with |u| <= 0.1 binding, converged: the compiled step's box QP (active set on
+    the Riccati recursion) and the condensed path with DAQP give the same closed loop, within
+    the bounds, at KKT points of the box-constrained NMPC problem."""
+    runs, ctrls = {}, {}
+    for step in ("riccati", "condensed"):
+        c = ExactController.uncertified(ex32, 10, iterations=40, tol=1e-12, P=ex32.Q, step=step, backend="python",
+                                        kkt_tol=1e-10)
+        runs[step] = _loop(c, ex32, [0.2, 0.2], 5)
+        ctrls[step] = c
+    assert ctrls["riccati"].engine.handbacks == 0
+    assert sum(int(np.isclose(np.abs(r.U), 0.1).sum()) for r in runs["riccati"]) >= 3
+    for a, b in zip(runs["riccati"], runs["condensed"]):
+        assert not a.flag
+        assert np.abs(a.U - b.U).max() <= 1e-7
+        assert np.all(np.abs(a.U) <= 0.1 + 1e-12)
+        assert a.kkt_residual <= 1e-9
+
+
+def test_certified_exact_controller_keeps_the_terminal_set(ex32):
+    """With a verified certificate the compiled step keeps the certificate's terminal weight and
+    set: steps whose linearized x_N stays in the set run compiled (bounds binding or not); both
+    end in the terminal set within the bounds."""
+    from lpvcert.runtime import load_verified
+
+    verified = load_verified(EXAMPLES.parent / "certificates" / "example_3_2.corollary-3.1.json", prove=False)
+    c = ExactController(verified.model, 8, certificate=verified, iterations=20, backend="python")
+    assert c.certified and c.use_terminal_set and c.engine.riccati
+    for x, back in (([0.01, 0.0], 0), ([0.2, 0.2], 0)):        # inside the box / a bound binds
+        c.reset()
+        h = c.engine.handbacks
+        r = c.step(np.array(x))
+        assert c.engine.handbacks - h == back
+        assert not r.flag and r.terminal_ok
+        assert np.all(r.U >= c.lb.reshape(r.U.shape) - 1e-12) and np.all(r.U <= c.ub.reshape(r.U.shape) + 1e-12)
+
+
+def test_step_option_is_checked(adip):
+    from lpvcert.runtime.controller import ControllerError
+
+    with pytest.raises(ControllerError, match="step must be"):
+        ExactController.uncertified(adip, 5, step="dense", backend="python")
