@@ -17,6 +17,7 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -206,3 +207,14 @@ def test_every_option_is_documented():
         named = set(OPTION.findall(text))
         missing += [f"lpvcert {command} {o}" for o in sorted(options - {"-h", "--help", "--debug"}) if o not in named]
     assert not missing, "options without documentation: " + "; ".join(missing)
+
+
+def test_the_method_option_names_every_registered_method():
+    from lpvcert import methods
+
+    row = next(line for line in (ROOT / "docs" / "cli.md").read_text().splitlines() if line.startswith("| `--method M`"))
+    named = set(re.findall(r"`([a-z0-9.-]+)`", row.split("|")[2]))
+    assert set(methods.names()) <= named, f"docs/cli.md --method does not name {set(methods.names()) - named}"
+    for kind in {m.model_type for m in methods.all_methods()}:      # the default of every model type
+        default = methods.default_for(SimpleNamespace(type=kind)).name
+        assert f"`{default}`" in row.split("|")[3], f"docs/cli.md --method: the default {default} is not named"
