@@ -80,3 +80,26 @@ def test_wide_records_are_turned_narrow_ones_not():
     assert t["rows"][2] == ["field_2"] + [str(n * 10 + 3) for n in range(1, 8)]     # field_2 is column 3
     few = D.records([{"pass": k, "volume": 0.5 * k} for k in range(5)], "passes")
     assert few["cls"] == "" and few["header"] == ["pass", "volume"] and len(few["rows"]) == 5
+
+
+def test_a_tall_math_block_continues_on_the_next_page(monkeypatch):
+    """40 definitions after half a page of text: the block starts on page 1 (no half-empty
+    page), continues on page 2 in a box of its own, and every row is drawn once."""
+    from lpvcert.report import doc as D
+    boxes, texts = [], []
+    real_box, real_text = PDF.Pager.box, PDF.Pager.text
+    monkeypatch.setattr(PDF.Pager, "box", lambda self, h, f, e: (boxes.append((self.pages, self.y, h)),
+                                                                 real_box(self, h, f, e))[1])
+    monkeypatch.setattr(PDF.Pager, "text", lambda self, s, *a, **k: (texts.append((s, self.pages)),
+                                                                     real_text(self, s, *a, **k))[1])
+    x = sp.symbols("x1:41")
+    block = MF.equations_block("definitions", [(f"zdef{k}", xi + 1) for k, xi in enumerate(x)])
+    doc = {"title": "t", "subtitle": "s", "status": "sampled", "sections": [
+        {"id": "a", "title": "A", "blocks": [D.text("word " * 600), block]}]}
+    PDF.render_pdf(doc, io.BytesIO())
+    pages = sorted({p for p, _, _ in boxes})
+    assert pages == [1, 2], boxes
+    for page, y, h in boxes:
+        assert y + h <= PDF.PAGE_H - PDF.BOTTOM + 1e-9
+    drawn = [s for s, _ in texts if s.startswith("zdef")]
+    assert sorted(drawn) == sorted(f"zdef{k} = " for k in range(40))

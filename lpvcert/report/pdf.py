@@ -579,22 +579,41 @@ def _plain_rows(pg, it, avail, size=7.5):
 
 
 def put_math(pg, b):
+    """A math block: its label and rows in a shaded box; a block taller than the rest of the
+    page continues on the next one (its first rows stay with a pending heading)."""
     items = b.get("pdf")
     if not items:                       # hand-written equations: their plain text, proportional
         items = [{"lhs": "", "expr": None, "plain": s} for s in str(b["text"]).split("\n") if s.strip()]
     avail = WIDTH - 0.3
     _, lays = math_size(pg, items, avail)
     rows = [lay if lay is not None else _plain_rows(pg, it, avail) for it, lay in zip(items, lays)]
-    gap = 0.06
-    h = _lh(7.5) + sum(r[1] for r in rows) + gap * len(rows) + 0.1
-    pg.box(pg.need(h), "#f5f7fa", "#d9dee7")
-    pg.y += 0.04
-    pg.line(b["label"], 7.5, color=MUTED, x=0.15)
-    for w, hh, draw in rows:
-        pg.need(hh)
-        draw(0.15, pg.y)
-        pg.y += hh + gap
-    pg.y += 0.1
+    gap, label_h = 0.06, 0.04 + _lh(7.5)
+    pg.need(label_h + sum(r[1] + gap for r in rows[:3]) + 0.1)      # the label with its first rows
+    k, label = 0, True
+    while k < len(rows):
+        head = label_h if label else 0.04
+        h, j = head + 0.06, k
+        while j < len(rows) and h + rows[j][1] + gap <= pg.room():
+            h += rows[j][1] + gap
+            j += 1
+        if j == k:
+            if pg.y > TOP + 1e-9:                  # not one more row here: the next page
+                pg.new_page()
+                continue
+            h, j = min(h + rows[k][1] + gap, pg.room()), k + 1      # a row taller than a page
+        pg.box(h, "#f5f7fa", "#d9dee7")
+        pg.y += 0.04
+        if label:
+            pg.line(b["label"], 7.5, color=MUTED, x=0.15)
+            label = False
+        for w, hh, draw in rows[k:j]:
+            draw(0.15, pg.y)
+            pg.y += hh + gap
+        pg.y += 0.06
+        k = j
+        if k < len(rows):
+            pg.new_page()
+    pg.y += 0.08
 
 
 def figure_size(fig, caption_h, room):
