@@ -22,12 +22,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 API = [
     ("lpvcert.model", ["load_model", "model_from_dict", "ss_model", "io_model", "ModelError",
                        "StateSpaceModel"]),
+    ("lpvcert.model.io", ["IOModel", "io_model"]),
+    ("lpvcert.model.velocity", ["VelocityModel"]),
+    ("lpvcert.params", ["Box", "grid", "rate_pairs", "Basis", "make_basis", "param_box"]),
     ("lpvcert.certificate", ["Certificate", "TerminalSet", "build", "write", "read", "read_dict",
                              "atomic_write_text", "atomic_write_json", "atomic_write_bytes", "check_output",
                              "CertificateError", "ModelHashMismatch", "OutputError"]),
     ("lpvcert.methods", ["Method", "get", "of", "names", "register", "default_for", "read", "verify_file",
                          "synthesize", "grid_report", "OPTIONS"]),
     ("lpvcert.verify", ["check", "Verdict", "VerifiedCertificate", "PROVEN", "SAMPLED", "FAILED"]),
+    ("lpvcert.verify.proof", ["prove"]),
     ("lpvcert.pipeline", ["certify", "Certified", "write"]),
     ("lpvcert.runtime", ["load_verified", "controller_for", "Controller", "StepResult", "IOController",
                          "DissipativeController", "simulate", "write_run", "write_csv", "horizon_scan",
@@ -38,7 +42,7 @@ API = [
 ]
 
 # the classes whose public methods and properties are listed one by one (the others: the class)
-MEMBERS = {"StateSpaceModel", "Certificate", "TerminalSet", "Method", "Verdict", "VerifiedCertificate",
+MEMBERS = {"StateSpaceModel", "IOModel", "VelocityModel", "Box", "Basis", "Certificate", "TerminalSet", "Method", "Verdict", "VerifiedCertificate",
            "Controller", "IOController", "DissipativeController"}
 SECTIONS = ("Parameters", "Returns", "Yields", "Raises", "Examples")
 _ADDRESS = re.compile(r" at 0x[0-9a-fA-F]+")

@@ -6,13 +6,11 @@
   block preceded by ``<!-- continue -->`` runs after the blocks before it on the same page (one
   script), for listings that build on each other; the scripts run with ``LPVCERT_KERNEL=numpy``
   (the portable engine: no kernel compile inside the docs tests);
-* the ``Examples`` section of every docstring that docs/make_api.py lists (the API page) runs
-  as a doctest, in such a directory too.
+* every docstring example (``>>>``) of lpvcert runs as a doctest, in such a directory too.
 """
 from __future__ import annotations
 
 import doctest
-import importlib.util
 import os
 import re
 import subprocess
@@ -111,20 +109,20 @@ def test_documented_example_runs(code, tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
 
 
-def _make_api():
-    spec = importlib.util.spec_from_file_location("make_api", DOCS / "make_api.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def _docstring_examples():
-    api = _make_api()
-    out = []
-    for qual, obj, kind in api.objects():
-        text = api.sections(api.doc_of(obj, kind), ("Examples",)).get("Examples")
-        if text:
-            out.append(pytest.param(qual, text, id=qual))
+    """One doctest per docstring with ``>>>`` examples, in every lpvcert module that has some."""
+    import importlib
+
+    out, finder = [], doctest.DocTestFinder(exclude_empty=True)
+    for path in sorted((ROOT / "lpvcert").rglob("*.py")):
+        if ">>>" not in path.read_text():
+            continue
+        parts = list(path.relative_to(ROOT).with_suffix("").parts)
+        name = ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+        module = importlib.import_module(name)
+        for test in finder.find(module, name):
+            if test.examples and test.name.startswith(name):
+                out.append(pytest.param(test.name, test.docstring, id=test.name))
     return out
 
 
@@ -133,8 +131,9 @@ EXAMPLES = _docstring_examples()
 
 def test_entry_points_have_examples():
     names = {p.values[0] for p in EXAMPLES}
-    for must in ("lpvcert.model.load_model", "lpvcert.pipeline.certify", "lpvcert.certificate.Certificate.read",
-                 "lpvcert.methods.get", "lpvcert.methods.verify_file", "lpvcert.verify.check"):
+    for must in ("lpvcert.model.load_model", "lpvcert.pipeline.certify", "lpvcert.certificate.schema.Certificate.read",
+                 "lpvcert.methods.get", "lpvcert.methods.verify_file", "lpvcert.verify.check",
+                 "lpvcert.campaign.run", "lpvcert.report.make"):
         assert must in names, f"{must} has no Examples section"
 
 
