@@ -4,8 +4,9 @@
     section {"id", "title", "blocks": [block]}
     block   {"kind": "text" | "list" | "table" | "math" | "figure" | "verdict" | "note", ...}
 
-Figures carry the matplotlib Figure itself (the HTML renderer embeds a PNG of it, the PDF
-renderer draws it as vector graphics).
+Figures carry the matplotlib Figure itself: the HTML renderer inlines it as SVG, the PDF renderer
+draws it into the page with matplotlib's PDF renderer; both vector, after
+lpvcert.report.figures.prepare (dense heat maps rasterized, crowded ticks thinned).
 """
 from __future__ import annotations
 
