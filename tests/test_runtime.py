@@ -461,12 +461,12 @@ def test_condenser_equals_condense_and_qp_matrices(N, n, m, seed, track):
     Phi, Gam = pred.condense(A, B)
     H, g, c, free = pred.qp_matrices(Phi, Gam, x0, Q, R, P, xs, us)
     cd = pred.Condenser(N, n, m)
-    fr = np.empty((N, n))
-    K = cd.build(A, B, x0, xs, Q, P, fr)
-    H2 = 2.0 * K[1:, 1:] + pred.block_diag_R(R, N)
-    g2 = 2.0 * K[1:, 0] - 2.0 * np.tile(R @ us, N)
+    cd.weights(Q, P, R)
+    cd.target(xs, us)
+    K = cd.build(A, B, x0)                                   # S'S: H, g and c at once
+    fr, H2, g2 = cd.free, cd.H, cd.g
     x0d = x0 - xs
-    c2 = x0d @ Q @ x0d + K[0, 0] + N * (us @ R @ us)
+    c2 = x0d @ Q @ x0d + 0.5 * K[0, 0]
     scale = max(1.0, float(np.abs(H).max()))
     assert np.abs(H2 - H).max() <= 1e-12 * scale and np.array_equal(H2, H2.T)
     assert np.abs(g2 - g).max() <= 1e-12 * scale
@@ -474,8 +474,10 @@ def test_condenser_equals_condense_and_qp_matrices(N, n, m, seed, track):
     assert np.abs(fr - free).max() <= 1e-12 * max(1.0, float(np.abs(free).max()))
     assert np.abs(cd.gamma(np.empty_like(Gam)) - Gam).max() <= 1e-12 * max(1.0, float(np.abs(Gam).max()))
     U = rng.normal(size=N * m)
-    X = cd.predict(U, xs, np.empty((N, n)))
+    J = x0d @ Q @ x0d + cd.predict(U)                        # the cost from the weighted residual
+    X = cd.X
     assert np.allclose(X, _rollout(A, B, x0, U.reshape(N, m)), rtol=1e-11, atol=1e-11)
+    assert abs(J - pred.cost(x0, X, U.reshape(N, m), Q, R, P, xs, us)) <= 1e-11 * max(1.0, abs(J))
 
 
 @pytest.mark.parametrize("path", [ADIP, EX32, "examples/example_7_4.toml"])

@@ -51,16 +51,23 @@ def clarabel(H, g, lb, ub, G, W, c):
     return U
 
 
-def numpy_solve(H, g, lb, ub, G, W, c):
+def numpy_solve(H, g, lb, ub, G, W, c, search_only=False):
+    """The numpy engine's path: the exact multiplier homotopy from the box QP's optimum
+    (terminal_active_set); ``search_only`` the fallback multiplier search over box QPs."""
     box = BoxQP(len(g), lb, ub, primal_tol=1e-12)
 
     def box_solve(Hm, gm):
         U, status = box.solve(Hm, gm)
         return U, (None if U is None else box.sense[:len(g)] == 0), status
 
-    U, mu, status = terminal_qp(H, g, W, c, G, R2, box_solve)
+    U0 = None if search_only else box_solve(H, g)[0]
+    U, mu, status = terminal_qp(H, g, W, c, G, R2, box_solve, box=None if search_only else (lb, ub, U0))
     assert U is not None, status
     return U, mu
+
+
+def search_solve(H, g, lb, ub, G, W, c):
+    return numpy_solve(H, g, lb, ub, G, W, c, search_only=True)
 
 
 def numba_solve(H, g, lb, ub, G, W, c):
@@ -81,12 +88,13 @@ def numba_solve(H, g, lb, ub, G, W, c):
     return u, mu
 
 
-SOLVERS = ["numpy"] + (["numba"] if numba_available() else [])
+SOLVERS = ["numpy", "numpy-search"] + (["numba"] if numba_available() else [])
 
 
 @pytest.mark.parametrize("solver", SOLVERS)
 def test_multiplier_search_equals_clarabel(solver):
-    solve = numpy_solve if solver == "numpy" else numba_solve
+    solve = {"numpy": numpy_solve, "numpy-search": search_solve}.get(solver, numba_solve)
+    t_tol = 1e-8 if solver == "numpy-search" else 1e-9     # the search stops at t >= r2 (1 - 1e-8)
     active = 0
     worst_obj = worst_t = 0.0
     for seed in range(INSTANCES):
@@ -102,7 +110,7 @@ def test_multiplier_search_equals_clarabel(solver):
         if mu > 0:
             active += 1
             assert abs(t - tc) <= 1e-8, (seed, t, tc)                # both on the boundary
-            assert abs(t - R2) <= 1e-9                                # complementarity
+            assert abs(t - R2) <= t_tol                               # complementarity
         worst_obj = max(worst_obj, abs(J - Jc) / scale)
         worst_t = max(worst_t, abs(t - tc))
     assert active >= 150                                              # the constraint was active

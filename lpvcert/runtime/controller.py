@@ -627,8 +627,10 @@ class Controller:
             if not (np.isfinite(ws.g).all() and np.isfinite(ws.H).all()
                     and (C is None or (np.isfinite(C).all() and np.isfinite(d).all()))):
                 return self._safe_fallback("qp data not finite")
+            U0 = None                                # the box QP's optimum (the terminal QP starts there)
             if code == E.NEED_QP:
                 Unew, status = self.box.solve(ws.H, ws.g, C, d, warm=ws.act)
+                U0 = Unew
                 if Unew is None or not np.isfinite(Unew).all():
                     return self._safe_fallback(f"qp failed ({status if Unew is None else 'non-finite solution'})")
                 iv[E.IV_ACTIVE] = 0
@@ -639,7 +641,7 @@ class Controller:
             t1 = thread_time()
             sc[E.SC_SOLVE] += t1 - t0
             if code == E.NEED_SOC:                   # the terminal constraint is active
-                Unew, status = self._terminal_qp(C, d)
+                Unew, status = self._terminal_qp(C, d, U0)
                 sc[E.SC_TERM] += thread_time() - t1
                 if Unew is None:
                     return self._safe_fallback(f"qp failed ({status})")
@@ -649,9 +651,10 @@ class Controller:
             if code == E.DONE and self.constraints:
                 sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
 
-    def _terminal_qp(self, C, d):
-        """The QP with the active terminal ellipsoid: the multiplier search over warm-started
-        DAQP solves (lpvcert.runtime.qp.terminal_qp), Clarabel's conic solve if that fails."""
+    def _terminal_qp(self, C, d, U0=None):
+        """The QP with the active terminal ellipsoid: the exact multiplier homotopy from the box
+        QP's optimum U0 (box-only QPs), else the multiplier search over warm-started DAQP
+        solves (lpvcert.runtime.qp.terminal_qp), Clarabel's conic solve if both fail."""
         from .qp import terminal_qp
 
         ws = self.ws
@@ -666,7 +669,8 @@ class Controller:
             return U, free, status
 
         c = ws.free[-1] - ws.xs
-        U, mu, status = terminal_qp(ws.H, ws.g, ws.W, c, ws.GN, float(ws.sc[E.SC_R2]), box_solve)
+        U, mu, status = terminal_qp(ws.H, ws.g, ws.W, c, ws.GN, float(ws.sc[E.SC_R2]), box_solve,
+                                    box=None if C is not None else (self.lb, self.ub, U0))
         if U is not None:
             U = np.clip(U, self.lb, self.ub)
             dN = c + ws.GN @ U

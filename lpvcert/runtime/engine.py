@@ -138,44 +138,62 @@ def in_box(v, box, tol=1e-9):
 
 
 class NumpyEngine:
-    """The pure-numpy path, lean: every array of a step preallocated (here, in the workspace and
-    in a :class:`lpvcert.runtime.prediction.Condenser`), A(rho_i), B(rho_i) for all i in one
-    vectorized evaluation (``kernel.AB_into``), Phi x0 and Gamma by the lag doubling of the
-    Condenser (one batched matmul per level, no Python loop over the horizon), H, g and c from
-    one product K = S'S, the box QP by DAQP (its Model API, warm-started from the shifted
-    active set; in the controller), the one-point evaluations of the monitors in Python floats
-    (``kernel.AB1``, ``kernel.schedule1``).  A kernel whose lean evaluations did not reproduce
-    the model layer (``kernel.lean_ok`` False) runs the reference path of
-    :mod:`lpvcert.runtime.prediction` (``condense`` + ``qp_matrices``) instead."""
+    """The pure-numpy path, lean: every array of a step preallocated (in the workspace, here and
+    in a :class:`lpvcert.runtime.prediction.Condenser`), a fixed number of numpy calls per
+    step, none per prediction step: A(rho_i), B(rho_i) for all i in one vectorized evaluation
+    (``kernel.AB_views``), the condensed QP by the lag doubling of the Condenser (one batched
+    matmul per level), H, g and c from one product K = S'S, the prediction and its cost from
+    one product [Z; S] [1; U], the box QP by the controller (a warm-started KKT step, else
+    DAQP), the one-point evaluations of the monitors in Python floats (``kernel.AB1``,
+    ``kernel.schedule1``).  A kernel whose lean evaluations did not reproduce the model layer
+    (``kernel.lean_ok`` False) runs the reference path of :mod:`lpvcert.runtime.prediction`
+    (``condense`` + ``qp_matrices``) instead.
+
+    Parameters
+    ----------
+    kernel : lpvcert.runtime.kernel.ModelKernel
+        The model's evaluations.
+    ws : Workspace
+        The step's arrays (shared with the controller).
+    terminal_at : callable
+        rho -> writes P, F, W, Lw into ws (parameter-dependent terminal ingredients).
+    """
 
     name = "numpy"
 
     def __init__(self, kernel, ws, terminal_at):
         self.kernel = kernel
         self.ws = ws
-        self.terminal_at = terminal_at          # rho -> writes P, F, W, Lw into ws (non-constant)
+        self.terminal_at = terminal_at
         N, n, m = ws.N, ws.n, ws.m
         self._Xall = np.zeros((N + 1, n))
         self._Uall = np.zeros((N + 1, m))
         self.lean = bool(getattr(kernel, "lean_ok", False))
         self.need_gamma = True                  # ws.Gam for state-constraint rows (the controller says)
         self.cond = pred.Condenser(N, n, m) if self.lean else None
-        self._Xn = np.zeros((N, n))
         self._dX = np.zeros((N, n))
         self._Hu = np.zeros(N * m)
-        self._Rus2 = np.zeros(N * m)
         self._code = np.zeros(1)
-        self._weights_set = False
-        self._D = np.zeros((N, n))
-        self._Y = np.zeros((N, n))
-        self._E = np.zeros((N, m))
-        self._ER = np.zeros((N, m))
+        self._wkey = None                       # the P the Condenser's weights were set with
+        self._tkey = None                       # (xs, us) its target was set from
         self._x0cost = 0.0
+        self._lbt = self._ubt = None            # lb + tol, ub - tol of the active-set test
 
     def fast(self, x):
-        """A step from START at x: the snapshot array (its last entry the code); a step that
-        needs the controller (the external QP) returns only the code (the controller takes the
-        snapshot when the step is done)."""
+        """A step from START at x.
+
+        Parameters
+        ----------
+        x : ndarray
+            The measured state (n,).
+
+        Returns
+        -------
+        ndarray
+            The snapshot array (its last entry the code DONE); a step that needs the
+            controller (the external QP) returns only the code (the controller takes the
+            snapshot when the step is done).
+        """
         self.ws.x[:] = x
         code = self.run(START)
         if code == DONE:
@@ -184,6 +202,8 @@ class NumpyEngine:
         return self._code
 
     def run(self, entry):
+        """Run the step's state machine from ``entry`` until it is done or needs the
+        controller; returns DONE, NEED_QP or FAIL."""
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         if entry == START:
@@ -212,24 +232,18 @@ class NumpyEngine:
 
     # ---- phases
     def start(self):
+        """START: the warm start (Remark 3.3) and the plant/model mismatch."""
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N = ws.N
-        iv[IV_IT] = 0
-        iv[IV_USED] = 0
-        iv[IV_ACTIVE] = 0
-        iv[IV_HAS_JC] = 0
-        iv[IV_BAD_U] = 0
-        iv[IV_QP_ITERS] = 0
+        for k in (IV_IT, IV_USED, IV_ACTIVE, IV_HAS_JC, IV_BAD_U, IV_QP_ITERS, IV_TERM_ITERS):
+            iv[k] = 0
         sc[SC_DELTA] = np.inf
-        sc[SC_BUILD] = 0.0
-        sc[SC_SOLVE] = 0.0
-        sc[SC_TERM] = 0.0
-        sc[SC_MU] = 0.0
-        sc[SC_MON] = 0.0
-        iv[IV_TERM_ITERS] = 0
+        for k in (SC_BUILD, SC_SOLVE, SC_TERM, SC_MU, SC_MON):
+            sc[k] = 0.0
         if iv[IV_HAVE_PREV]:
-            sc[SC_MISMATCH] = float(np.max(np.abs(ws.x - ws.Xp[0])))
+            d = np.subtract(ws.x, ws.Xp[0], out=ws.t1)
+            sc[SC_MISMATCH] = float(np.abs(d, out=d).max())
             ws.U[:N - 1] = ws.Up[1:]
             ws.U[N - 1] = ws.uNp
             ws.X[:N - 1] = ws.Xp[1:]
@@ -248,9 +262,26 @@ class NumpyEngine:
         ws.Uc[:] = ws.U
         ws.Xc[:] = ws.X
         ws.uNc[:] = ws.uN
-        ws.active_set(ws.U.ravel(), sc[SC_ACT_TOL])
+        self._active_set(ws.U.ravel())
+        self._Xall[0] = ws.x
+        d = np.subtract(ws.x, ws.xs, out=ws.t2)
+        self._x0cost = float(d @ ws.Q @ d)              # l(x_0, .) without the input: J and c
+
+    def _active_set(self, U):
+        """ws.act from U (ws.active_set with the thresholds lb + tol, ub - tol kept)."""
+        ws = self.ws
+        tol = ws.sc[SC_ACT_TOL]
+        if self._lbt is None or self._tol_used != tol:
+            self._tol_used = tol
+            self._lbt, self._ubt = ws.lb + tol, ws.ub - tol
+        act = ws.act
+        act[:] = 0
+        act[U <= self._lbt] = -1
+        act[U >= self._ubt] = 1
+        return act
 
     def schedule(self):
+        """SCHED: P^l = varrho([x; X[:-1]], U) and rho_N = varrho(x_N, u_N) into ws.rho."""
         ws = self.ws
         t0 = thread_time()
         self._Xall[0] = ws.x
@@ -263,53 +294,45 @@ class NumpyEngine:
             ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
         ws.sc[SC_BUILD] += thread_time() - t0
 
+    def _condenser_data(self):
+        """Keep the Condenser's weights and target current: Q and R are read at the first
+        build (the workspace sets them once), P(rho_N) again when the terminal ingredients
+        vary, (xs, us) when they change."""
+        ws, cd = self.ws, self.cond
+        if self._wkey is None:
+            cd.weights(ws.Q, ws.P, ws.R)
+            self._wkey = ws.P.copy()
+        elif not ws.iv[IV_CONST_TERM] and not np.array_equal(self._wkey, ws.P):
+            cd.terminal_weight(ws.P)
+            self._wkey = ws.P.copy()
+        if self._tkey is None or cd._track or ws.xs.any() or ws.us.any():
+            if self._tkey is None or not (np.array_equal(self._tkey[0], ws.xs) and np.array_equal(self._tkey[1], ws.us)):
+                cd.target(ws.xs, ws.us)
+                self._tkey = (ws.xs.copy(), ws.us.copy())
+
     def build(self):
+        """BUILD: A(rho_i), B(rho_i) and the condensed QP (3.5)-(3.7) into ws.H, ws.g, SC_C,
+        ws.free, ws.GN (ws.Gam for state constraints); the candidate's cost at iteration 0."""
         if not self.lean:
             return self._build_reference()
         ws = self.ws
         iv, sc = ws.iv, ws.sc
-        N, m = ws.N, ws.m
         t0 = thread_time()
         cd = self.cond
-        self.kernel.AB_into(ws.rho[:N], ws.A, ws.B)
-        if not (self._weights_set and iv[IV_CONST_TERM]):
-            cd.weights(ws.Q, ws.P)
-            self._weights_set = True
-        K = cd.build(ws.A, ws.B, ws.x, ws.xs, ws.Q, ws.P, ws.free)
-        H, g = ws.H, ws.g
-        np.multiply(K[1:, 1:], 2.0, out=H)
-        H += self._Rhat2()
-        np.multiply(K[1:, 0], 2.0, out=g)
-        x0d = ws.x - ws.xs
-        c = float(x0d @ ws.Q @ x0d) + float(K[0, 0])
-        if ws.us.any():
-            Ru = ws.R @ ws.us
-            self._Rus2.reshape(N, m)[:] = 2.0 * Ru
-            g -= self._Rus2
-            c += float(N * (ws.us @ Ru))
-        sc[SC_C] = c
-        ws.GN[:] = cd.Zterm[:, 1:]
+        A, B = self.kernel.AB_views(ws.rho[:ws.N])
+        self._condenser_data()
+        K = cd.build(A, B, ws.x)
+        np.copyto(ws.H, cd.H)
+        np.copyto(ws.g, cd.g)
+        sc[SC_C] = self._x0cost + 0.5 * float(K[0, 0])
+        np.copyto(ws.free, cd.free)
+        np.copyto(ws.GN, cd.GN)
         if self.need_gamma:
             cd.gamma(ws.Gam)
-        self._x0cost = float(x0d @ ws.Q @ x0d)
         if iv[IV_IT] == 0 and iv[IV_HAVE_PREV]:                # the candidate's cost, along its prediction
-            sc[SC_JC] = self._cost(cd.predict(ws.Uc.ravel(), ws.xs, self._Xn), ws.Uc)
+            sc[SC_JC] = self._x0cost + cd.predict(ws.Uc.ravel())
             iv[IV_HAS_JC] = 1
         sc[SC_BUILD] += thread_time() - t0
-
-    def _cost(self, X, U):
-        """J = l(x0, u0) + ... + (x_N - xs)' P (x_N - xs) along X (N, n), U (N, m) (3.6): summed
-        along the prediction, not from 1/2 U'HU + g'U + c (which cancels: c and the quadratic
-        terms of an unstable free response are orders of magnitude above J)."""
-        ws = self.ws
-        cd = self.cond
-        D = np.subtract(X, ws.xs, out=self._D)
-        Y = np.matmul(D, cd.FQ.T, out=self._Y)
-        yN = cd.FP @ D[-1]
-        E = np.subtract(U, ws.us, out=self._E)
-        ER = np.matmul(E, ws.R, out=self._ER)
-        Ys = Y[:-1]
-        return self._x0cost + float(np.vdot(Ys, Ys)) + float(yN @ yN) + float(np.vdot(ER, E))
 
     def _build_reference(self):
         ws = self.ws
@@ -341,7 +364,8 @@ class NumpyEngine:
         return R2
 
     def post(self):
-        """Accept ws.Unew as the iterate; False if it is not finite."""
+        """POST: accept ws.Unew as the iterate (clipped), X^l, delta, u_N, J; False if it is
+        not finite."""
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
@@ -349,52 +373,64 @@ class NumpyEngine:
         s = float(Un.sum())
         if s - s != 0.0:                                   # nan or inf somewhere
             return False
-        np.clip(Un, ws.lb, ws.ub, out=Un)                 # removes solver-tolerance excursions only
+        np.minimum(np.maximum(Un, ws.lb, out=Un), ws.ub, out=Un)   # solver-tolerance excursions only
         if self.lean:
-            Xn = self.cond.predict(Un, ws.xs, self._Xn)
+            sc[SC_J] = self._x0cost + self.cond.predict(Un)   # (3.6) from the weighted residual
+            Xn = self.cond.X
         else:
             Xn = (ws.free.ravel() + ws.Gam @ Un).reshape(N, n)
         dX = np.subtract(Xn, ws.X, out=self._dX)
-        np.abs(dX, out=dX)
-        sc[SC_DELTA] = float(dX.max())
+        sc[SC_DELTA] = float(np.abs(dX, out=dX).max())
         ws.X[:] = Xn
         ws.U.ravel()[:] = Un
         if iv[IV_HAS_F]:
-            u = ws.us + ws.F @ (ws.X[-1] - ws.xs)
+            u = ws.F @ (ws.X[-1] - ws.xs)
+            u += ws.us
             np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
         else:
             np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi, out=ws.uN)
-        if self.lean:
-            sc[SC_J] = self._cost(ws.X, ws.U)
-        else:
+        if not self.lean:
             np.matmul(ws.H, Un, out=self._Hu)
             sc[SC_J] = 0.5 * float(Un @ self._Hu) + float(ws.g @ Un) + sc[SC_C]
-        ws.active_set(Un, sc[SC_ACT_TOL])
+        self._active_set(Un)
         iv[IV_IT] += 1
         iv[IV_USED] = iv[IV_IT]
         return True
 
     def finish(self):
+        """FINISH: the monitors and the solution kept for the next step."""
         ws = self.ws
         const = ws.iv[IV_CONST_TERM]
         t0 = thread_time()
         if self.lean:
-            finish_lean(ws, self.kernel, None if const else self.terminal_at)
+            finish_lean(ws, self.kernel, None if const else self.terminal_at, self._Xall, self._Uall)
         else:
             finish(ws, self.kernel, None if const else self.terminal_at)
         if not const:
             self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
-        ws.sc[SC_MON] += thread_time() - t0
+        ws.sc[SC_MON] += thread_time() - t0             # time_monitors_s
 
 
 def rho_box(ws):
     """IV_IN_P, IV_RHO_OUT, IV_RHO_FIRST from the predicted scheduling: k = 0..N-1 outside P when
     ws.rho[k] (the last QP's) or ws.rhof[k] (the final prediction's) is, k = N when ws.rho[N] or
-    rho_N is, k = N + 1 when rho_{N+1} is (nan counts as outside).  ws.rhof[:N] is filled."""
+    rho_N is, k = N + 1 when rho_{N+1} is (nan counts as outside).  ws.rhof[:N] is filled.
+
+    Parameters
+    ----------
+    ws : Workspace
+        The step's arrays.
+    """
     iv, N = ws.iv, ws.N
     pb = ws.pbox
     lo, hi = pb[:, 0] - 1e-9, pb[:, 1] + 1e-9
     ws.rhof[N] = ws.rhoN
+    if (bool((ws.rho >= lo).all() and (ws.rho <= hi).all() and (ws.rhof >= lo).all() and (ws.rhof <= hi).all())
+            and bool((ws.rhoN1 >= lo).all() and (ws.rhoN1 <= hi).all())):
+        iv[IV_RHO_OUT] = 0                               # the common case: everything in P
+        iv[IV_RHO_FIRST] = -1
+        iv[IV_IN_P] = 1
+        return
     bad = np.empty(N + 2, bool)
     bad[:N + 1] = ~(((ws.rho >= lo) & (ws.rho <= hi)).all(axis=1) & ((ws.rhof >= lo) & (ws.rhof <= hi)).all(axis=1))
     bad[N + 1] = not bool(((ws.rhoN1 >= lo) & (ws.rhoN1 <= hi)).all())
@@ -412,9 +448,24 @@ def _final_points(ws):
     return Xall, np.ascontiguousarray(ws.U)
 
 
-def finish_lean(ws, kernel, terminal_at=None):
-    """:func:`finish` with the one-point evaluations in Python floats (the same numbers)."""
+def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None):
+    """:func:`finish` with fewer numpy calls (the same numbers): the final prediction's
+    scheduling varrho(x_k, u_k), k = 0..N (rho_N its last row), in one evaluation, the
+    one-point evaluations A(rho_N), B(rho_N), rho_{N+1} in Python floats.
+
+    Parameters
+    ----------
+    ws : Workspace
+        The step's arrays.
+    kernel : lpvcert.runtime.kernel.ModelKernel
+        The model's evaluations (``lean_ok``).
+    terminal_at : callable or None
+        rho -> writes P, F, W into ws (None: constant terminal ingredients).
+    Xall, Uall : ndarray, optional
+        (N + 1, n), (N + 1, m) buffers for the final prediction's points.
+    """
     iv, sc = ws.iv, ws.sc
+    N = ws.N
     u = ws.u
     np.minimum(np.maximum(ws.U[0], ws.ulo), ws.uhi, out=u)
     s = float(u.sum())
@@ -422,7 +473,14 @@ def finish_lean(ws, kernel, terminal_at=None):
         u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
         iv[IV_BAD_U] = 1
     xN = ws.X[-1]
-    kernel.schedule1(xN, ws.uN, ws.rhoN)
+    if Xall is None:
+        Xall, Uall = np.empty((N + 1, ws.n)), np.empty((N + 1, ws.m))
+    Xall[0] = ws.x
+    Xall[1:] = ws.X
+    Uall[:N] = ws.U
+    Uall[N] = ws.uN
+    kernel.schedule_into(Xall, Uall, ws.rhof)           # k = 0..N: rho_N is the last row
+    ws.rhoN[:] = ws.rhof[N]
     if terminal_at is not None:
         terminal_at(ws.rhoN)
     if iv[IV_HAS_W]:
@@ -435,11 +493,6 @@ def finish_lean(ws, kernel, terminal_at=None):
     ws.BN[:] = B
     np.add(A @ xN, B @ ws.uN, out=ws.xN1)
     kernel.schedule1(ws.xN1, ws.uN, ws.rhoN1)
-    Xall, Uall = _final_points(ws)
-    if ws.N > 1:
-        kernel.schedule_into(Xall, Uall, ws.rhof[:ws.N])
-    else:
-        kernel.schedule1(Xall[0], Uall[0], ws.rhof[0])
     rho_box(ws)
     _close_step(ws, u)
 

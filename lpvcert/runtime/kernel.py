@@ -32,34 +32,39 @@ def _sinc1(a):
 _MATH_MODULE = [{"sinc": _sinc1}, "math"]
 
 
-class _Taylor:
-    """Horner form of the order-k Taylor discretization of K stacked (Ac, Bc) into preallocated
-    arrays: S = I + (T/k) Ac, S <- I + (T/i) Ac S (i = k-1..2), A = I + T Ac S, B = T S Bc."""
+class _AugTaylor:
+    """The order-k Taylor discretization of K stacked points in preallocated arrays, on the
+    augmented matrix E = Ts [[Ac, Bc], [0, 0]] ((n+m) x (n+m)), whose truncated exponential is
+    [[A, B], [0, I]] (Section 3.5.1), by Horner's rule with the coefficients 1/i!:
 
-    def __init__(self, K, n, m, Ts, order):
-        self.Ts, self.order = float(Ts), int(order)
-        self.S = np.empty((K, n, n))
-        self.tmp = np.empty((K, n, n))
-        self._Sd = self.S.reshape(K, n * n)[:, ::n + 1]
+        Y_k = I / k!,   Y_{i} = E Y_{i+1} + I / i!   (i = k-1 .. 0),   Y_0 = [[A, B], [0, I]]
 
-    def __call__(self, Ac, Bc, A, B):
-        S, tmp, Sd, Ts, k = self.S, self.tmp, self._Sd, self.Ts, self.order
-        n = Ac.shape[-1]
-        if k >= 2:
-            np.multiply(Ac, Ts / k, out=S)
-            Sd += 1.0
-            for i in range(k - 1, 1, -1):            # over the order, not the horizon
-                np.matmul(Ac, S, out=tmp)
-                np.multiply(tmp, Ts / i, out=S)
-                Sd += 1.0
-            np.matmul(Ac, S, out=A)
-            np.matmul(S, Bc, out=B)
-        else:
-            A[:] = Ac
-            B[:] = Bc
-        A *= Ts
-        A.reshape(A.shape[0], n * n)[:, ::n + 1] += 1.0
-        B *= Ts
+    each step ONE batched matmul [E | I] [Y_{i+1}; I / i!] (the identity blocks preset), so
+    k matmuls in all and no scaling or diagonal update.  ``flat`` is the (K, 2 (n+m)^2) view
+    of [E | I] that the caller writes the entries of E into; ``A``, ``B`` are views of Y_0."""
+
+    def __init__(self, K, n, m, order):
+        q = n + m
+        k = int(order)
+        self.EI = np.zeros((K, q, 2 * q))
+        self.EI[:, :, q:] = np.eye(q)
+        self.flat = self.EI.reshape(K, 2 * q * q)
+        self.Ys = []
+        for i in range(k, -1, -1):                      # [Y_i; I / (i-1)!] (the last: Y_0 alone)
+            Y = np.zeros((K, 2 * q, q))
+            Y[:, :q] = np.eye(q) / math.factorial(i) if i == k else 0.0
+            if i >= 1:
+                Y[:, q:] = np.eye(q) / math.factorial(i - 1)
+            self.Ys.append(Y)
+        self.steps = [(self.Ys[j], self.Ys[j + 1][:, :q]) for j in range(k)]
+        Y0 = self.Ys[-1][:, :q]
+        self.A, self.B = Y0[:, :n, :n], Y0[:, :n, n:]
+
+    def __call__(self):
+        EI = self.EI
+        for src, dst in self.steps:                     # over the order, not the horizon
+            np.matmul(EI, src, out=dst)
+        return self.A, self.B
 
 
 def taylor_discretize(Ac, Bc, Ts, order):
@@ -109,11 +114,14 @@ class ModelKernel:
                 const[j] = float(e)
         self._var = np.array(var, np.int64)
         self._const = const
-        self._fABv = (sp.lambdify(model.rho_symbols, [entries[j] for j in var], modules=_NUMPY_MODULE, cse=True)
-                      if var else None)
+        scale = float(model.Ts) if self.continuous else 1.0       # E = Ts [Ac | Bc] (_AugTaylor)
+        self._fABv = (sp.lambdify(model.rho_symbols, [scale * sp.sympify(entries[j]) for j in var],
+                                  modules=_NUMPY_MODULE, cse=True) if var else None)
+        self._scale = scale
         self._lean = {}
         try:
-            self._fAB1 = sp.lambdify(model.rho_symbols, entries, modules=_MATH_MODULE, cse=True)
+            self._fAB1 = sp.lambdify(model.rho_symbols, [scale * sp.sympify(e) for e in entries],
+                                     modules=_MATH_MODULE, cse=True)
             self._fsched1 = (sp.lambdify(xu, list(model.scheduling), modules=_MATH_MODULE, cse=True)
                              if model.scheduling else None)
         except Exception:                            # pragma: no cover - a function math lacks
@@ -145,48 +153,97 @@ class ModelKernel:
 
     # ---- the lean path (preallocated, checked at construction)
     def AB_into(self, rho, A, B):
-        """Discrete-time A(rho), B(rho) for rho (K, n_rho) written into A (K, n, n), B (K, n, m)
-        (contiguous): one call of the lambdified non-constant entries, constants set once,
-        the discretization on stacked arrays in preallocated buffers."""
+        """Discrete-time A(rho), B(rho) of K points into preallocated arrays.
+
+        Parameters
+        ----------
+        rho : ndarray
+            (K, n_rho) scheduling points.
+        A, B : ndarray
+            Outputs (K, n, n) and (K, n, m).
+
+        Returns
+        -------
+        (A, B)
+            The outputs (see :meth:`AB_views`).
+        """
+        Av, Bv = self.AB_views(rho)
+        np.copyto(A, Av)
+        np.copyto(B, Bv)
+        return A, B
+
+    def AB_views(self, rho):
+        """Discrete-time A(rho), B(rho) of K points as views of the kernel's buffers.
+
+        Parameters
+        ----------
+        rho : ndarray
+            (K, n_rho) scheduling points.
+
+        Returns
+        -------
+        (A, B)
+            (K, n, n) and (K, n, m), valid until the next call with K points: one call of the
+            lambdified non-constant entries (scaled by Ts for a continuous model), the
+            constants set once, the Taylor series of :class:`_AugTaylor` on the stacked points.
+        """
         K = rho.shape[0]
         buf = self._lean.get(K)
         if buf is None:
-            flat = np.empty((K, self._nAB))
-            flat[:] = self._const
-            nn = self.n * self.n
-            tay = _Taylor(K, self.n, self.m, self.Ts, self.order) if self.continuous else None
-            buf = self._lean[K] = (flat, flat[:, :nn].reshape(K, self.n, self.n), flat[:, nn:].reshape(K, self.n, self.m),
-                                   tay, np.empty((K, self.n, self.n)), np.empty((K, self.n, self.m)))
-        flat, Acv, Bcv, tay, Ac, Bc = buf
+            buf = self._lean[K] = self._lean_buffers(K)
+        flat, pos, tay, A, B = buf
         if self._fABv is not None:
             vals = self._fABv(*rho.T)
-            flat[:, self._var] = np.array(vals).T if K > 1 else np.array(vals).reshape(1, -1)
-        if tay is None:
-            A[:] = Acv
-            B[:] = Bcv
-        else:
-            np.copyto(Ac, Acv)
-            np.copyto(Bc, Bcv)
-            tay(Ac, Bc, A, B)
+            flat[:, pos] = np.array(vals).T if K > 1 else np.array(vals, float).reshape(1, -1)
+        if tay is not None:
+            tay()
         return A, B
 
+    def _lean_buffers(self, K):
+        """(flat entries, positions of the non-constant entries in it, Taylor or None, A, B)."""
+        n, m = self.n, self.m
+        nn = n * n
+        if not self.continuous:
+            flat = np.empty((K, self._nAB))
+            flat[:] = self._const
+            self._place_all = np.arange(self._nAB)
+            return flat, self._var, None, flat[:, :nn].reshape(K, n, n), flat[:, nn:].reshape(K, n, m)
+        tay = _AugTaylor(K, n, m, self.order)
+        q2 = 2 * (n + m)
+        # entry j of [A | B] (row-major A, then row-major B) -> its place in the flat [E | I]
+        place = np.array([(j // n) * q2 + j % n if j < nn else ((j - nn) // m) * q2 + n + (j - nn) % m
+                          for j in range(self._nAB)], np.int64)
+        tay.flat[:, place] = self._scale * self._const
+        self._place_all = place
+        return tay.flat, place[self._var], tay, tay.A, tay.B
+
     def AB1(self, rho):
-        """(A, B) at one point rho (n_rho,) with the math module (Python floats)."""
+        """(A, B) at one point.
+
+        Parameters
+        ----------
+        rho : ndarray
+            (n_rho,) one scheduling point.
+
+        Returns
+        -------
+        (A, B)
+            (n, n), (n, m): the entries with the math module (Python floats, scaled by Ts for
+            a continuous model), the Taylor series of :class:`_AugTaylor` on one point (views,
+            valid until the next call).
+        """
         if not self.lean_ok:
             A, B = self.AB(np.asarray(rho, float)[None, :])
             return A[0], B[0]
-        vals = np.array(self._fAB1(*rho.tolist()), float)
-        nn = self.n * self.n
-        Ac = vals[:nn].reshape(self.n, self.n)
-        Bc = vals[nn:].reshape(self.n, self.m)
-        if not self.continuous:
-            return Ac, Bc
-        Ts, k = self.Ts, self.order
-        eye = self._eye
-        S = eye + (Ts / k) * Ac if k >= 2 else eye
-        for i in range(k - 1, 1, -1):
-            S = eye + (Ts / i) * (Ac @ S)
-        return eye + Ts * (Ac @ S), Ts * (S @ Bc)
+        vals = self._fAB1(*rho.tolist())
+        one = self._lean.get("one")
+        if one is None:
+            one = self._lean["one"] = self._lean_buffers(1)
+        flat, _, tay, A, B = one
+        flat[0, self._place_all] = vals
+        if tay is not None:
+            tay()
+        return A[0], B[0]
 
     def schedule1(self, x, u, out):
         """varrho(x, u) at one point into out (n_rho,)."""
@@ -236,8 +293,8 @@ class ModelKernel:
             A2, B2 = np.empty_like(A0), np.empty_like(B0)
             self.AB_into(rho, A2, B2)
             self.lean_ok = True
-            A3 = np.array([self.AB1(r)[0] for r in rho])
-            B3 = np.array([self.AB1(r)[1] for r in rho])
+            A3 = np.array([self.AB1(r)[0].copy() for r in rho])     # (AB1 returns views)
+            B3 = np.array([self.AB1(r)[1].copy() for r in rho])
             err2 = max(float(np.abs(A0 - A2).max()), float(np.abs(B0 - B2).max()),
                        float(np.abs(A0 - A3).max()), float(np.abs(B0 - B3).max()))
             if self._fsched is not None:

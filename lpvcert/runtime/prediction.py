@@ -128,67 +128,93 @@ def cost(x0, X, U, Q, R, P, xs=None, us=None):
 
 
 class Condenser:
-    """The condensed QP (3.5)-(3.7) of one scheduling sequence in preallocated arrays (the lean
-    path of the numpy engine; the same numbers as :func:`condense` + :func:`qp_matrices`).
+    """The condensed QP (3.5)-(3.7) of one scheduling sequence in preallocated arrays: the lean
+    path of the numpy engine, the same numbers as :func:`condense` + :func:`qp_matrices` to
+    rounding, in a fixed number of numpy calls (none per prediction step).
 
-    Lag storage by doubling, as :func:`condense`, with each lag block widened to w = m + 1
-    columns: ``G[i, :, d w : (d+1) w] = A_i ... A_{i-d+1} [B_{i-d} | e_{i-d}]`` with e_0 = A_0 x0
-    and e_j = 0 (j > 0), so that the e-column at lag i is the free response Phi_i x0: per level
-    one batched matmul for the new lags and one for the window products
-    T_2L[i] = T_L[i] T_L[i-L] (ceil(log2 N) levels, no loop over the horizon, no Phi).  One
-    gather (a precomputed index) then writes
+    Lag storage, each lag block w = m + 1 columns wide, lag p of step i at block position
+    N - 1 - p (reversed: a row of Gamma is one window), n more columns on the left and N - 1
+    zero blocks on the right:
 
-        Z = [Phi x0 - Xs | Gamma]        rows ordered state-major: (r, i) for i < N-1, then x_N
+        lag p of row i = A_i ... A_{i-p+1} [B_{i-p} | e_{i-p}] = [Gamma[i, i-p] | Phi_i x0 (p = i)]
 
-    and with F'F = Q (F'F = P(rho_N) for the x_N rows; symmetric square roots from eigh, so a
-    semidefinite Q is fine) S = blkdiag(F) Z, one product K = S' S gives Gamma' Qhat Gamma,
-    Gamma' Qhat (Phi x0 - Xs) and the constant of (3.7) at once."""
+    (e_0 = A_0 x0, e_j = 0 for j > 0).  The window product T_L[i] = A_i ... A_{i-L+1} sits
+    in the n columns just left of lag L - 1.  One doubling level is then ONE batched matmul,
+    T_L[i] times [T_L[i-L] | lags L-1 .. 0 of row i-L], written just left of them as
+    [T_2L[i] | lags 2L-1 .. L of row i] (overwriting T_L, which numpy's overlap rule reads
+    first): ceil(log2 N) matmuls in all, no loop over the horizon.  Row i of Gamma is the
+    window of N blocks from position N - 1 - i (the zero blocks are its upper triangle), so
+    two strided copies give
+
+        Z = [Phi x0 | Gamma]        (N n, 1 + N m), rows state-major: (r, i),
+
+    and with F'F = Q (F'F = P for x_N; symmetric square roots from eigh, so a semidefinite Q
+    is fine) and Rh'Rh = R the stacked residual matrix
+
+        S = sqrt(2) [blkdiag(F) (Z - [Xs | 0]);  -Rh Us (x) 1 | I_N (x) Rh]
+
+    (the Q rows one matmul, FQ times Z as (n, N (1 + N m)), then the x_N rows with FP) gives,
+    from the single product K = S'S,  H = K[1:, 1:],  g = K[1:, 0]  and
+    c = |x0 - xs|_Q^2 + K[0, 0] / 2 of (3.7) (2 (Rhat + Gamma' Qhat Gamma) and the rest at
+    once).  ``ZS = [Z; S]`` is one array, so one product ``ZS [1; U]`` gives the prediction
+    X = Phi x0 + Gamma U and the weighted residual r with J = |x0 - xs|_Q^2 + |r|^2 / 2 (3.6)
+    (a sum of squares: no cancellation against the free response)."""
 
     def __init__(self, N, n, m):
         self.N, self.n, self.m = N, n, m
-        Nm = N * m
+        Nm, Nn = N * m, N * n
         w = self.w = m + 1
         self.C = C = Nm + 1
-        self.G = np.zeros((N, n, (N + 1) * w))
-        G = self.G
+        width = n + (2 * N - 1) * w
+        self.buf = np.zeros((N, n, width))
+        buf = self.buf
+
+        def lag(p):                                     # first column of lag block p
+            return n + (N - 1 - p) * w
+
+        self.blkB = buf[:, :, lag(0):lag(0) + m]
+        self.e0 = buf[0, :, lag(0) + m]
+        self.blkA = buf[:, :, lag(0) - n:lag(0)]        # T_1 = A
         self.levels = []
         L = 1
-        T = None                                        # T_1 = A: set per build
         while L < N:
             hi = min(2 * L, N)
-            Tn = np.zeros((N, n, n)) if hi < N else None
-            self.levels.append((L, hi, G[:N - L, :, :(hi - L) * w], G[L:, :, L * w:hi * w], Tn))
+            T = buf[L:, :, lag(L - 1) - n:lag(L - 1)]                     # T_L[i], i >= L
+            t0 = n if hi == 2 * L else 0                                  # carry T_2L along
+            src = buf[:N - L, :, lag(hi - L - 1) - t0:lag(0) + w]         # [T_L |] lags hi-L-1 .. 0
+            dst = buf[L:, :, lag(hi - 1) - t0:lag(L - 1)]                 # [T_2L |] lags hi-1 .. L
+            self.levels.append((T, src, dst))
             L = hi
-        self.lag0_B = G[:, :, :m]
-        self.e0 = G[0, :, m]
-        # gather index: Z[p, 0] = free, Z[p, 1 + j m + a] = Gamma[(i, r), (j, a)] (zero slot above)
-        rows = [(r, i) for r in range(n) for i in range(N - 1)] + [(r, N - 1) for r in range(n)]
-        stride_i, stride_r = n * (N + 1) * w, (N + 1) * w
-        idx = np.empty((N * n, C), np.int64)
-        zero = N * w                                    # lag N of row 0: never written
-        for p, (r, i) in enumerate(rows):
-            base = i * stride_i + r * stride_r
-            idx[p, 0] = base + i * w + m
-            for j in range(N):
-                for a in range(m):
-                    idx[p, 1 + j * m + a] = base + (i - j) * w + a if j <= i else zero + a
-        self.idx = idx
-        self.row_state = np.array([r for r, _ in rows], np.int64)
-        self.free_idx = np.array([[i * stride_i + r * stride_r + i * w + m for r in range(n)]
-                                  for i in range(N)], np.int64)
-        self.Z = np.empty((N * n, C))
-        ns = n * (N - 1)
-        self.Zst = self.Z[:ns].reshape(n, (N - 1) * C)
-        self.Zterm = self.Z[ns:]
-        self.S = np.empty((N * n, C))
-        self.Sst = self.S[:ns].reshape(n, (N - 1) * C)
-        self.Sterm = self.S[ns:]
+        # the windows: win[r, i, j, :] = block N - 1 - i + j of row i = [Gamma[i, j] | e]
+        it = buf.itemsize
+        s_i, s_r = buf.strides[0], buf.strides[1]
+        win = np.lib.stride_tricks.as_strided(buf[0, :, lag(0):], shape=(n, N, N, w),
+                                              strides=(s_r, s_i - w * it, w * it, it), writeable=False)
+        self.ZS = np.zeros((2 * Nn + Nm, C))
+        self.Z = self.ZS[:Nn]
+        Zs = self.Z.reshape(n, N, C)
+        self._copies = ((Zs[:, :, 1:].reshape(n, N, N, m), win[:, :, :, :m]),
+                        (Zs[:, :, 0], win[:, :, 0, m]))
+        self.S = self.ZS[Nn:]
+        self.Sst = self.S[:Nn].reshape(n, N * C)
+        self.SN = self.S[:Nn].reshape(n, N, C)[:, N - 1]
+        self.ZN = Zs[:, N - 1]
+        self.Zst = self.Z.reshape(n, N * C)
+        self.S0 = self.S[:Nn, 0].reshape(n, N)
+        self.SR = self.S[Nn:]
+        self.free = Zs[:, :, 0].T                       # Phi x0 (N, n) (views into Z)
+        self.GN = Zs[:, N - 1, 1:]                      # the rows of x_N in Gamma (n, N m)
         self.K = np.empty((C, C))
-        self.FQ = self.FP = None
-        self._Qsrc = self._Psrc = None
-        self.xsr = np.empty(N * n)
+        self.H = self.K[1:, 1:]
+        self.g = self.K[1:, 0]
+        self.FQ = self.FP = self.Rh = None
+        self.FQ2 = self.FP2 = None                      # sqrt(2) F
+        self.fxs = np.zeros((n, N))
+        self._track = False
         self.Uaug = np.ones(C)
-        self.v = np.empty(N * n)
+        self.v = np.empty(2 * Nn + Nm)
+        self.X = self.v[:Nn].reshape(n, N).T            # the prediction of the last predict()
+        self.r = self.v[Nn:]                            # its weighted residual
 
     @staticmethod
     def _sqrt_factor(M):
@@ -196,48 +222,95 @@ class Condenser:
         lam, V = np.linalg.eigh(0.5 * (M + M.T))
         return np.ascontiguousarray(np.sqrt(np.maximum(lam, 0.0))[:, None] * V.T)
 
-    def weights(self, Q, P):
-        if self._Qsrc is None or not np.array_equal(self._Qsrc, Q):
-            self._Qsrc, self.FQ = Q.copy(), self._sqrt_factor(Q)
-        if self._Psrc is None or not np.array_equal(self._Psrc, P):
-            self._Psrc, self.FP = P.copy(), self._sqrt_factor(P)
+    def weights(self, Q, P, R):
+        """Set the weights.
 
-    def build(self, A, B, x0, xs, Q, P, free):
-        """Z, K for A (N, n, n), B (N, n, m) at x0 (tracking xs); ``free`` (N, n) <- Phi x0."""
-        self.lag0_B[:] = B
+        Parameters
+        ----------
+        Q, P, R : ndarray
+            Stage weight of x_1 .. x_{N-1} (n, n), terminal weight P(rho_N) of x_N (n, n),
+            input weight (m, m); symmetric positive semidefinite.
+        """
+        N, m = self.N, self.m
+        self.FQ = self._sqrt_factor(Q)
+        self.FQ2 = np.sqrt(2.0) * self.FQ
+        self.terminal_weight(P)
+        self.Rh = self._sqrt_factor(np.atleast_2d(R))
+        SR = self.SR.reshape(N, m, self.C)
+        SR[:] = 0.0
+        for j in range(N):                              # once per controller, not per step
+            SR[j, :, 1 + j * m:1 + (j + 1) * m] = np.sqrt(2.0) * self.Rh
+
+    def terminal_weight(self, P):
+        """Set the weight P = P(rho_N) (n, n) of x_N."""
+        self.FP = self._sqrt_factor(P)
+        self.FP2 = np.sqrt(2.0) * self.FP
+        self._fxs()
+
+    def target(self, xs, us):
+        """Set the steady state to track (3.20).
+
+        Parameters
+        ----------
+        xs, us : ndarray
+            State (n,) and input (m,); zeros for regulation.
+        """
+        self._xs = np.array(xs, float)
+        self._track = bool(np.any(xs) or np.any(us))
+        self._fxs()
+        self.SR.reshape(self.N, self.m, self.C)[:, :, 0] = -np.sqrt(2.0) * (self.Rh @ us)
+
+    def _fxs(self):
+        if self._track and self.FQ2 is not None:
+            self.fxs[:] = (self.FQ2 @ self._xs)[:, None]
+            self.fxs[:, -1] = self.FP2 @ self._xs
+
+    def build(self, A, B, x0):
+        """The condensed QP of one scheduling sequence.
+
+        Parameters
+        ----------
+        A, B : ndarray
+            A(rho_i) (N, n, n) and B(rho_i) (N, n, m), i = 0 .. N-1.
+        x0 : ndarray
+            The measured state (n,).
+
+        Returns
+        -------
+        K : ndarray
+            S'S (1 + N m, 1 + N m): H = K[1:, 1:], g = K[1:, 0] of (3.7) (also the views
+            ``self.H``, ``self.g``); ``self.free`` = Phi x0, ``self.GN`` the x_N rows of Gamma.
+        """
+        self.blkB[:] = B
+        self.blkA[:] = A
         np.matmul(A[0], x0, out=self.e0)
-        T = A
-        for L, hi, src, dst, Tn in self.levels:
-            np.matmul(T[L:], src, out=dst)
-            if Tn is not None:
-                np.matmul(T[2 * L:], T[L:-L], out=Tn[2 * L:])
-                T = Tn
-        np.take(self.G, self.idx, out=self.Z)
-        np.take(self.G, self.free_idx, out=free)
-        Z0 = self.Z[:, 0]
-        np.take(xs, self.row_state, out=self.xsr)
-        Z0 -= self.xsr
-        self.weights(Q, P)
-        np.matmul(self.FQ, self.Zst, out=self.Sst)
-        np.matmul(self.FP, self.Zterm, out=self.Sterm)
+        for T, src, dst in self.levels:
+            np.matmul(T, src, out=dst)
+        for dst, src in self._copies:
+            np.copyto(dst, src)
+        np.matmul(self.FQ2, self.Zst, out=self.Sst)
+        np.matmul(self.FP2, self.ZN, out=self.SN)
+        if self._track:
+            self.S0 -= self.fxs
         np.matmul(self.S.T, self.S, out=self.K)
         return self.K
 
-    def predict(self, U, xs, X):
-        """X (N, n) <- Phi x0 + Gamma U (from the last build)."""
-        N, n = self.N, self.n
+    def predict(self, U):
+        """The prediction of the last build at the inputs U (N m,).
+
+        Returns
+        -------
+        float
+            |r|^2 / 2 = J - |x0 - xs|_Q^2 (3.6); the prediction X = Phi x0 + Gamma U is the
+            view ``self.X`` (N, n), the weighted residual ``self.r``.
+        """
         self.Uaug[1:] = U
-        v = np.matmul(self.Z, self.Uaug, out=self.v)
-        ns = n * (N - 1)
-        np.add(v[:ns].reshape(n, N - 1).T, xs, out=X[:N - 1])
-        np.add(v[ns:], xs, out=X[N - 1])
-        return X
+        np.matmul(self.ZS, self.Uaug, out=self.v)
+        r = self.r
+        return 0.5 * float(r @ r)
 
     def gamma(self, out):
-        """Gamma (N n, N m) in the usual row order (i, r) (for state constraints)."""
+        """Gamma (N n, N m) in the usual row order (i, r) into ``out`` (for state constraints)."""
         N, n = self.N, self.n
-        ns = n * (N - 1)
-        G3 = out.reshape(N, n, -1)
-        G3[:N - 1] = self.Z[:ns, 1:].reshape(n, N - 1, N * self.m).transpose(1, 0, 2)
-        G3[N - 1] = self.Z[ns:, 1:]
+        np.copyto(out.reshape(N, n, -1), self.Z.reshape(n, N, -1)[:, :, 1:].transpose(1, 0, 2))
         return out

@@ -3,7 +3,10 @@
     min_U 1/2 U' H U + g' U   s.t.  lb <= U <= ub,   C U <= d,   ||L' (c + G U)||_2 <= r
 
 * box (and linear) constraints: DAQP, the dense dual active-set solver (warm-started from the
-  previous active set).  Box-only QPs go through one persistent ``daqp.Model`` (set up once,
+  previous active set).  A box-only QP whose warm-start active set is empty is first solved
+  unconstrained (U = -H^-1 g, one LAPACK Cholesky solve): when that U lies in the box it
+  satisfies the KKT conditions with all multipliers zero, so it is the optimum and DAQP is
+  not called.  Box-only QPs go through one persistent ``daqp.Model`` (set up once,
   then ``update(H, f, sense)`` + ``solve``: no new workspace per solve), fed from the solver's
   own C-contiguous buffers (daqp reads non-contiguous views wrongly); with linear rows
   ``daqp.solve`` on fresh C-contiguous copies;
@@ -16,6 +19,8 @@ Every function returns (U, status) where status is "optimal" or why it failed; U
 failure.
 """
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -38,6 +43,38 @@ def daqp_available():
     return bool(_daqp())
 
 
+_LAPACK = None
+
+
+def _dposv():
+    """scipy's LAPACK dposv (Cholesky factor and solve of a symmetric positive definite
+    system), imported on first use."""
+    global _LAPACK
+    if _LAPACK is None:
+        from scipy.linalg import lapack
+        _LAPACK = lapack.dposv
+    return _LAPACK
+
+
+def spd_solve(H, b):
+    """x with H x = b for a symmetric positive definite H (LAPACK dposv).
+
+    Parameters
+    ----------
+    H : ndarray
+        (k, k), symmetric.
+    b : ndarray
+        (k,) or (k, r).
+
+    Returns
+    -------
+    ndarray or None
+        The solution, None when H is not (numerically) positive definite.
+    """
+    _, x, info = _dposv()(H, b)
+    return x if info == 0 else None
+
+
 class BoxQP:
     """DAQP on the condensed QP; keeps the active set between calls for warm starts."""
 
@@ -54,6 +91,24 @@ class BoxQP:
         self._f = np.zeros(nvar)
         self._sense = np.zeros(nvar, np.int32)
         self._smap = np.array([3, 0, 1], np.int32)     # act -1 / 0 / +1 -> daqp sense
+        self.free_first = True                         # try the unconstrained solve first
+        self._lbt = self.lb - primal_tol
+        self._ubt = self.ub + primal_tol
+        self._free_sense = np.zeros(nvar, np.int32)
+
+    def _free_solve(self, H, g):
+        """The box QP when no bound is active at its optimum: U = -H^-1 g (Cholesky),
+        accepted when H is positive definite and U lies in the box (to primal_tol): then the
+        KKT conditions hold with all multipliers zero and U is the optimum.  None otherwise."""
+        U = spd_solve(H, g)
+        if U is None:
+            return None
+        np.negative(U, out=U)
+        if (U >= self._lbt).all() and (U <= self._ubt).all():
+            self.sense = self._free_sense
+            self.last_iterations = 0
+            return U
+        return None
 
     def _solve_box(self, daqp, H, g, warm):
         """The box-only QP on the persistent daqp.Model (no per-solve setup)."""
@@ -105,6 +160,12 @@ class BoxQP:
     def solve(self, H, g, C=None, d=None, warm=None):
         """``warm``: the active set to start from (-1 lower, 0 free, +1 upper bound, per
         variable), e.g. the shifted one of the previous step; else DAQP's own last one."""
+        if C is None and self.free_first:
+            empty = (not np.any(warm)) if warm is not None else (self.sense is None or not self.sense.any())
+            if empty:
+                U = self._free_solve(H, g)
+                if U is not None:
+                    return U, "optimal"
         daqp = _daqp()
         if not daqp:
             return solve_clarabel(H, g, self.lb, self.ub, C, d)
@@ -287,7 +348,181 @@ class SOCSolver:
         return U, "optimal"
 
 
-def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100, t_tol=1e-8, mu_tol=1e-9):
+def _secular(s, w, r2):
+    """The multiplier mu >= 0 with t(mu) = sum_i w_i^2 / (1 + 2 mu s_i)^2 = r2 (s >= 0, t(0) > r2,
+    t(inf) < r2): Newton on the concave increasing 1/sqrt(t(mu)) - 1/sqrt(r2) from mu = 0
+    (monotone, no overshoot: the trust-region secular equation), in Python floats."""
+    rr = 1.0 / math.sqrt(r2)
+    mu = 0.0
+    for _ in range(60):
+        t = dt = 0.0
+        for si, wi in zip(s, w):
+            q = 1.0 / (1.0 + 2.0 * mu * si)
+            a = wi * wi * q * q
+            t += a
+            dt -= 4.0 * si * a * q
+        if t <= r2 * (1.0 + 1e-14) or dt >= 0.0:          # converged (from the left: t >= r2)
+            return mu
+        st = math.sqrt(t)
+        step = (1.0 / st - rr) / (-0.5 * dt / (t * st))     # phi / phi' (phi < 0 < phi')
+        if not (step < 0.0) or -step <= 1e-14 * mu:
+            return mu - step
+        mu -= step
+    return mu
+
+
+def terminal_active_set(H, g, lb, ub, W, L, c, G, r2, act, maxit=None, grid=24):
+    """The QP with the terminal ellipsoid by a homotopy in its multiplier mu, exact for every
+    active set: for fixed bounds (free variables F, the others at U_W) the stationarity of the
+    Lagrangian 1/2 U'HU + g'U + mu (t(U) - r2), t(U) = x_N' W x_N, x_N = c + G U, gives
+
+        x_N(mu) = (I + 2 mu S W)^-1 z0,   S = G_F H_FF^-1 G_F',   z0 = x_N(0),
+
+    so with W = L L' and L'SL = V diag(s) V', t(mu) = sum w_i^2 / (1 + 2 mu s_i)^2 (w = V'L'z0),
+    complementarity t(mu) = r2 is a scalar secular equation (:func:`_secular`), and
+    U_F(mu) = -H_FF^-1 (g_F + H_FW U_W + 2 mu G_F' W x_N(mu)) and the bound multipliers are
+    affine in q(mu) = 2 mu diag(1/(1 + 2 mu s)) w.  From the box QP's optimum at mu = 0 the
+    path is followed: on [mu_k, mu*] the first mu where a free variable leaves the box or a
+    bound multiplier changes sign is located on nested grids (``grid`` points, geometric on a
+    wide bracket, four levels),
+    the active set changes there, and so on until the secular root mu* of the current set
+    satisfies every KKT condition (the optimum of the convex problem; checked here).
+
+    Parameters
+    ----------
+    H, g : ndarray
+        The QP (nv, nv), (nv,); H symmetric positive definite.
+    lb, ub : ndarray
+        Finite box bounds (nv,).
+    W, L : ndarray
+        The terminal set {x : x' W x <= r2}, W = L L' (n, n).
+    c, G : ndarray
+        x_N = c + G U: (n,), (n, nv).
+    r2 : float
+        The squared radius (target: t(U) = r2 (1 - 1e-10) when the set is active).
+    act : ndarray
+        The active set of the box QP's optimum (nv,): -1 lower, 0 free, +1 upper.
+    maxit : int, optional
+        Active-set changes before giving up (default 4 nv + 10).
+    grid : int
+        Grid points per level of the breakpoint search.
+
+    Returns
+    -------
+    (U, mu, iterations) or (None, mu, iterations)
+        None when no KKT point was reached (the caller falls back).
+    """
+    nv, n = len(g), len(c)
+    maxit = 4 * nv + 10 if maxit is None else maxit
+    act = np.array(act, np.int64)
+    scale = 1.0 + float(np.abs(g).max()) + float(np.abs(H).max()) * float(np.max(np.maximum(np.abs(lb), np.abs(ub))))
+    tolg = 1e-10 * scale
+    tolx = 1e-10 * (1.0 + float(np.max(ub - lb)))
+    target = r2 * (1.0 - 1e-10)
+    LT = L.T
+    LTinv = np.linalg.inv(LT)
+    U = np.empty(nv)
+    mu_k = 0.0
+    frac = np.arange(1, grid + 1) / grid
+    for it in range(1, maxit + 1):
+        F = act == 0
+        Wset = ~F
+        np.copyto(U, np.where(act < 0, lb, np.where(act > 0, ub, 0.0)))
+        cW = c + G @ U
+        nf = int(F.sum())
+        if nf == nv:                                         # no bound active (common)
+            GF = G
+            rhs = np.empty((nv, n + 1))
+            rhs[:, :n] = G.T
+            rhs[:, n] = g
+            sol = spd_solve(H, rhs)
+        elif nf:
+            GF = G[:, F]
+            rhs = np.empty((nf, n + 1))
+            rhs[:, :n] = GF.T
+            rhs[:, n] = g[F] + H[F] @ U
+            sol = spd_solve(H[np.ix_(F, F)], rhs)
+        if nf:
+            if sol is None:
+                return None, mu_k, it
+            X, y = sol[:, :n], sol[:, n]
+            S = GF @ X
+            z0 = cW - GF @ y
+        else:
+            X, y = np.zeros((0, n)), np.zeros(0)
+            S = np.zeros((n, n))
+            z0 = cW
+        s, V = np.linalg.eigh(LT @ S @ L)
+        s = np.maximum(s, 0.0)
+        w = V.T @ (LT @ z0)
+        P = LTinv @ V                                        # x_N(mu) = P (d(mu) * w)
+        M1 = X @ (W @ P)                                     # U_F = -y - M1 q
+        a = g + H @ U                                        # grad = a - H[:, F] y + M2 q
+        if nf:
+            a -= H[:, F] @ y
+        M2 = G.T @ (W @ P) - (H[:, F] @ M1 if nf else 0.0)
+        tinf = float(np.sum(w[s <= 1e-13 * max(float(s.max()), 1e-300)] ** 2))
+        if float(w @ w) <= target:
+            mu_star = 0.0
+        elif tinf < target:
+            mu_star = _secular(s.tolist(), w.tolist(), target)
+        else:
+            mu_star = np.inf                                 # this set never reaches the ellipsoid
+
+        def bad(mus):                                        # (nv, K) violations along mu
+            q = (2.0 * mus) * w[:, None] / (1.0 + 2.0 * mus * s[:, None])
+            out = np.zeros((nv, len(mus)), bool)
+            if nf:
+                UF = -y[:, None] - M1 @ q
+                out[F] = (UF < lb[F, None] - tolx) | (UF > ub[F, None] + tolx)
+            gr = a[:, None] + M2 @ q
+            lo, hi = act < 0, act > 0
+            out[lo] = gr[lo] < -tolg
+            out[hi] = gr[hi] > tolg
+            return out
+
+        top = mu_star if np.isfinite(mu_star) else max(1e3 * (mu_k + 1.0), 1e12 * scale)
+        b = bad(np.array([top]))[:, 0]
+        if not b.any():
+            if not np.isfinite(mu_star):
+                return None, mu_k, it
+            mu = mu_star                                     # the KKT point of this set
+            q = 2.0 * mu * w / (1.0 + 2.0 * mu * s)
+            if nf:
+                U[F] = -y - M1 @ q
+            np.clip(U, lb, ub, out=U)
+            d = c + G @ U
+            if float(d @ W @ d) <= r2:
+                return U, mu, it
+            return None, mu, it
+        lo_mu, hi_mu = mu_k, top                             # the first breakpoint in (mu_k, top]
+        for _ in range(4):
+            if hi_mu > 100.0 * max(lo_mu, 1e-300):           # a wide bracket: geometric grid
+                mus = np.geomspace(max(lo_mu, 1e-14 * hi_mu), hi_mu, grid)
+            else:
+                mus = lo_mu + (hi_mu - lo_mu) * frac
+            B = bad(mus)
+            j = int(np.argmax(B.any(axis=0)))
+            if not B[:, j].any():
+                break
+            hi_mu = mus[j]
+            lo_mu = mus[j - 1] if j else lo_mu
+        flip = bad(np.array([hi_mu]))[:, 0]
+        if not flip.any():
+            return None, mu_k, it
+        mu_k = hi_mu
+        q = (2.0 * mu_k) * w / (1.0 + 2.0 * mu_k * s)
+        Uk = U.copy()
+        if nf:
+            Uk[F] = -y - M1 @ q
+        newly = flip & F
+        act[newly & (Uk < lb)] = -1
+        act[newly & (Uk >= lb)] = np.where(Uk[newly & (Uk >= lb)] > ub[newly & (Uk >= lb)], 1, -1)
+        act[flip & Wset] = 0
+    return None, mu_k, maxit
+
+
+def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100, t_tol=1e-8, mu_tol=1e-9, box=None):
     """The QP with the terminal ellipsoid, min 1/2 U'HU + g'U s.t. the box (and the linear rows
     of ``box_solve``) and t(U) = (c + G U)' W (c + G U) <= r2, without a conic solver: the
     numpy twin of lpvcert.runtime._numba._soc_qp.  The optimum minimizes the Lagrangian
@@ -298,7 +533,22 @@ def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100, t_tol=1e-8, mu_tol=1e-9
     (warm-started by the caller).  Returns (U, mu, status); U None on failure; a returned U
     satisfies t(U) <= r2.  Stops at the first feasible t >= r2 (1 - t_tol) or when the bracket
     of mu is narrower than mu_tol * mu: the box QPs of an ill-conditioned H + 2 mu K (cond ~1e8
-    on the ADIP) give t only to ~1e-8, so a tighter window only bisects on rounding noise."""
+    on the ADIP) give t only to ~1e-8, so a tighter window only bisects on rounding noise.
+
+    ``box`` = (lb, ub, U0), the finite box and the box QP's optimum without the ellipsoid (no
+    linear rows): then :func:`terminal_active_set` (the exact homotopy in mu, no box-QP
+    solves) runs first and this search only when it does not reach a KKT point."""
+    if box is not None:
+        lb, ub, U0 = box
+        if np.isfinite(lb).all() and np.isfinite(ub).all() and U0 is not None:
+            tol = 1e-9 * (1.0 + float(np.max(ub - lb)))
+            act = np.where(U0 >= ub - tol, 1, np.where(U0 <= lb + tol, -1, 0))
+            try:
+                U, mu, _ = terminal_active_set(H, g, lb, ub, W, np.linalg.cholesky(0.5 * (W + W.T)), c, G, r2, act)
+            except np.linalg.LinAlgError:
+                U = None
+            if U is not None:
+                return U, mu, "optimal"
     Wc = W @ c
     WG = W @ G
     K = G.T @ WG
