@@ -109,7 +109,13 @@ class Source:
         return methods.of(self.certificate)
 
     def region(self):
-        """{"P", "level"} of a certificate that records a region {x'Px <= c}, else None."""
+        """{"P", "level"} of a certificate that records a region {x'Px <= c}, else None.
+
+        Returns
+        -------
+        dict or None
+            ``{"P": list of lists, "level": c}``.
+        """
         if self.certificate is None:
             return None
         res = self.certificate.result
@@ -128,6 +134,11 @@ class Source:
 
         Symmetric bounds per state that keep the scheduling in P (affine scheduling, (3.8))
         and the model's [state_bounds]; None where a state is unbounded.
+
+        Returns
+        -------
+        list of float or None
+            xbar_j per state (None where unbounded).
         """
         b = self.model.scheduled_state_bounds()
         return [float(b[j]) if j in b and np.isfinite(b[j]) else None for j in range(self.model.n)]

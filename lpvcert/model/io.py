@@ -981,6 +981,11 @@ class IOModel(ModelNames):
 
         (Cmat (n_rho, n), d (n_rho,)) with rho = Cmat x + d when varrho is affine in the
         latent state (Theorem 5.1, footnote a), else None.
+
+        Returns
+        -------
+        tuple of numpy.ndarray or None
+            Cmat and d, or None when varrho is not affine in the latent state.
         """
         if "sched_map" not in self._cache:
             xs = self.x_symbols
@@ -1069,6 +1074,11 @@ class IOModel(ModelNames):
         T of Remark 5.4: reverses the block order within the past outputs and within the past
         inputs, so that T x = [y(k-ndy); ...; y(k-1); u(k-ndu); ...; u(k-1)] (oldest first, the
         order of Y_k, U_k); P_tilde = T' P T.
+
+        Returns
+        -------
+        numpy.ndarray
+            T, (n, n).
         """
         n, l, m, ndy, ndu = self.n, self.l, self.m, self.ndy, self.ndu
         T = np.zeros((n, n))
@@ -1081,7 +1091,13 @@ class IOModel(ModelNames):
 
     # ---- bounds and the plant
     def symmetric_input_bounds(self):
-        """u_max per input (the smaller of the two bounds), inf where unbounded."""
+        """u_max per input (the smaller of the two bounds), inf where unbounded.
+
+        Returns
+        -------
+        numpy.ndarray
+            u_max, (m,).
+        """
         lo, hi = self.input_bounds[:, 0], self.input_bounds[:, 1]
         return np.minimum(np.abs(lo), np.abs(hi))
 

@@ -819,6 +819,11 @@ class StateSpaceModel(ModelNames):
 
         xbar_j of (3.8) for each state that some parameter is an affine function of:
         returns {state index: symmetric bound}; also includes finite [state_bounds].
+
+        Returns
+        -------
+        dict of int to float
+            state index -> xbar_j.
         """
         out = {}
         for i, e in enumerate(self.scheduling):
@@ -844,12 +849,24 @@ class StateSpaceModel(ModelNames):
         return out
 
     def symmetric_input_bounds(self):
-        """u_max per input (Remark 3.6: the smaller of the two bounds), inf where unbounded."""
+        """u_max per input (Remark 3.6: the smaller of the two bounds), inf where unbounded.
+
+        Returns
+        -------
+        numpy.ndarray
+            u_max, (m,).
+        """
         lo, hi = self.input_bounds[:, 0], self.input_bounds[:, 1]
         return np.minimum(np.abs(lo), np.abs(hi))
 
     def state_sampling_box(self):
-        """A box of states for sampling: scheduled/state bounds where known, else [-1, 1]."""
+        """A box of states for sampling: scheduled/state bounds where known, else [-1, 1].
+
+        Returns
+        -------
+        numpy.ndarray
+            (n, 2), rows [lo, hi].
+        """
         box = np.tile([-1.0, 1.0], (self.n, 1))
         for j, b in self.scheduled_state_bounds().items():
             box[j] = (-b, b)
@@ -949,7 +966,13 @@ class StateSpaceModel(ModelNames):
                           self.Ts if self.Ts else True)
 
     def summary(self):
-        """One line for people: name, kind, time, sizes and parameters."""
+        """One line for people: name, kind, time, sizes and parameters.
+
+        Returns
+        -------
+        str
+            The line.
+        """
         return (f"{self.name}: state-space qLPV, {self.time}-time, n={self.n}, m={self.m}, "
                 f"n_rho={self.n_rho} ({', '.join(self.parameters)})")
 

@@ -92,7 +92,13 @@ class NonlinearConstraint:
     variables: tuple
 
     def functions(self):
-        """(h, jac) vectorized: (K, nv) -> (K, 1), (K, 1, nv)."""
+        """(h, jac) vectorized: (K, nv) -> (K, 1), (K, 1, nv).
+
+        Returns
+        -------
+        tuple of callable
+            h and its Jacobian.
+        """
         syms = [sp.Symbol(v) for v in self.variables]
         fh = MatrixFunction(sp.Matrix([self.expr]), syms)
         fj = MatrixFunction(sp.Matrix([self.expr]).jacobian(syms), syms)

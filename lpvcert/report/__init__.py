@@ -127,6 +127,11 @@ def write(doc, path, fmt=None, inputs=()):
     ------
     lpvcert.certificate.OutputError
         When the path is refused or the write fails.
+
+    Returns
+    -------
+    str
+        The path written (``os.fspath(path)``).
     """
     fmt = fmt or os.path.splitext(os.fspath(path))[1].lstrip(".").lower() or "html"
     from ..certificate import atomic_write_bytes, atomic_write_text, check_output

@@ -429,7 +429,13 @@ class Eval:
         return self.pd("Y", nxt)
 
     def X(self):
-        """X(rho) = F(rho) Y(rho) (Theorem 3.2: the certificate's F) or the stored X."""
+        """X(rho) = F(rho) Y(rho) (Theorem 3.2: the certificate's F) or the stored X.
+
+        Returns
+        -------
+        Jet
+            X.
+        """
         if "F" in self.p.pd:
             return self._get("FY", lambda: self.pd("F") @ self.Y())
         return self.pd("X")
