@@ -10,8 +10,9 @@ Public, in a covered module (a module file without a leading underscore, or a pa
 * every method and property of such a class whose name has no leading underscore.
 
 Each must have a one-line summary (followed by a blank line or nothing); a function or method with parameters (besides self/cls), and a
-class whose constructor or dataclass fields take some, must have a ``Parameters`` section
-(numpydoc: a title line, then a line of dashes).  Properties need a summary only.
+class whose constructor or dataclass fields take some, must have a ``Parameters`` section,
+and a function or method that returns a value a ``Returns`` (or ``Yields``) section (numpydoc: a
+title line, then a line of dashes).  Properties need a summary only.
 """
 from __future__ import annotations
 
@@ -106,6 +107,18 @@ def _is_property(fn):
                isinstance(d, ast.Attribute) and d.attr in ("setter", "cached_property") for d in fn.decorator_list)
 
 
+def _returns_value(fn):
+    """Whether a function returns a value itself (returns of nested functions do not count)."""
+    todo = list(fn.body)
+    while todo:
+        node = todo.pop()
+        if isinstance(node, ast.Return) and node.value is not None:
+            return True
+        if not isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda, ast.ClassDef)):
+            todo.extend(ast.iter_child_nodes(node))
+    return False
+
+
 def _class_takes_parameters(cls):
     init = next((s for s in cls.body if isinstance(s, ast.FunctionDef) and s.name == "__init__"), None)
     if init is not None:
@@ -150,6 +163,9 @@ def problems(api):
             out.append(f"{where} {qual}: the summary is not one line (a blank line must follow it)")
         if isinstance(node, ast.FunctionDef) and not _is_property(node) and _params(node) and not _has(doc, "Parameters"):
             out.append(f"{where} {qual}: parameters {_params(node)} but no Parameters section")
+        if isinstance(node, ast.FunctionDef) and not _is_property(node) and _returns_value(node) \
+                and not (_has(doc, "Returns") or _has(doc, "Yields")):
+            out.append(f"{where} {qual}: returns a value but has no Returns section")
         if isinstance(node, ast.ClassDef):
             takes, init_doc = _class_takes_parameters(node)
             if takes and not (_has(doc, "Parameters") or _has(init_doc, "Parameters")):
@@ -178,7 +194,9 @@ def test_the_check_catches_a_missing_section(tmp_path):
                     'class C:\n    """A class."""\n\n    def __init__(self, a):\n        pass\n\n'
                     '    def m(self):\n        """A method without parameters."""\n\n'
                     '    @property\n    def p(self):\n        """A property."""\n\n'
-                    'def g():\n    pass\n')
+                    'def g():\n    pass\n\n'
+                    'def r():\n    """Returns without a section."""\n    def inner():\n        return 2\n    return 1\n\n'
+                    'def s():\n    """Only a nested function returns."""\n    def inner():\n        return 2\n')
     api = [("x.py", n.name, n) for n in bad.body]
     api += [("x.py", f"C.{s.name}", s) for s in bad.body[2].body if isinstance(s, ast.FunctionDef)]
     found = problems(api)
@@ -186,6 +204,8 @@ def test_the_check_catches_a_missing_section(tmp_path):
     assert any(line.startswith("x.py C:") for line in found)
     assert any(line.startswith("x.py g:") for line in found)
     assert any(line.startswith("x.py h:") and "one line" in line for line in found)
+    assert any(line.startswith("x.py r:") and "Returns" in line for line in found)
+    assert not any(line.startswith("x.py s:") for line in found)
     assert not any("C.m" in line or "C.p" in line for line in found)
 
 
