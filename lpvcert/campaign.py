@@ -427,8 +427,9 @@ class Plan:
         The certificate or model file.
     x0 : sequence of str
         The initial-state group specs (:func:`initial_states`).
-    horizons : sequence of int or None
-        The horizons N (None: the certified horizon, else the model's).
+    horizons : sequence of int
+        The horizons N (``lpvcert campaign`` fills in the certified horizon, else the model's,
+        when ``--horizons`` is not given).
     iterations : sequence of int, optional
         qLMPC iterations per step.
     saturations : sequence of str, optional
