@@ -196,3 +196,19 @@ def test_step_option_is_checked(adip):
 
     with pytest.raises(ControllerError, match="step must be"):
         ExactController.uncertified(adip, 5, step="dense", backend="python")
+
+
+def test_compiled_step_never_raises_on_hostile_states():
+    """The one-call step with input bounds (the ADIP's |tau| <= 0.5): huge, infinite and nan
+    states give a finite input within the bounds (flagged when the step failed), and a normal
+    state afterwards a normal step."""
+    model = load_model(EXAMPLES / "adip.toml")
+    c = ExactController.uncertified(model, 8, iterations=5, backend="python")
+    assert c.engine.riccati
+    for x in ([1e300, 0, 0, 0], [1e8, 1, 1, 1], [np.inf, 0, 0, 0], [np.nan] * 4, [-1e3, 5, 5, 5]):
+        with np.errstate(all="ignore"):
+            r = c.step(np.array(x, float))
+        assert np.isfinite(r.u).all() and np.all(np.abs(r.u) <= 0.5)
+    c.reset()
+    r = c.step(np.array([0.3, 0.0, 0.0, 0.0]))
+    assert not r.flag and abs(r.u[0]) < 0.5 and r.kkt_residual < 1e-3

@@ -921,7 +921,8 @@ class ExactEngine(E.NumpyEngine):
         self.newton = _newton(hessian)
         self.kkt_tol = 0.0
         self.step = _step_kind(step)
-        self.riccati = self.step == "riccati" and not state_constraints
+        # the one-call step: the qLPV map (its scheduling gives the monitors' rho), no state constraints
+        self.riccati = self.step == "riccati" and not state_constraints and prediction.source == "qlpv"
         self.wk = np.zeros(_nx.work_size(ws.N, ws.n, ws.m))
         self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
 
