@@ -33,6 +33,10 @@ The point functions (A(rho), B(rho), their derivatives, varrho and its Jacobian)
 once from the model's sympy expressions as plain Python source; with numba they are compiled
 (``backend="numba"``) together with the trajectory and Gauss-Newton loops below, otherwise the
 same source runs as Python (``backend="python"``, for small problems and tests).
+
+The controller's default step (``step="riccati"``) does not build the condensed QP: the SQP
+subproblem is solved stage-wise by a Riccati recursion in one compiled call per step
+(lpvcert.runtime._numba_exact), which gives the same step (tests/test_exact_riccati.py).
 """
 from __future__ import annotations
 
@@ -903,12 +907,27 @@ def prediction_for(model, source="qlpv", backend=None):
 # ----------------------------------------------------------------------------- the controller
 
 class ExactEngine(E.NumpyEngine):
-    """The numpy engine with the derivative-consistent prediction: SCHED rolls the model out
-    (X^l = f-rollout of U^l, not the frozen LTV prediction), BUILD gives the Gauss-Newton QP
-    in the condensed form (the box QP / exact terminal set are then solved by the controller
-    as for every qLMPC step), POST takes an Armijo step on J and re-rolls out.  When there are
-    no finite bounds, no terminal set and no state constraints, a whole step is one compiled
-    Gauss-Newton loop (:meth:`ExactPrediction.solve`)."""
+    """The numpy engine with the derivative-consistent prediction.
+
+    ``step="riccati"`` (qLPV map, constant terminal ingredients, no state constraints): a
+    whole step is one compiled call (lpvcert.runtime._numba_exact.exact_step: SQP iterations
+    with the Riccati recursion, box QPs by an active set on it), handed back to the path below
+    when the terminal set would be active (``handbacks`` counts those steps).  Otherwise
+    (``step="condensed"``): SCHED rolls the model out (X^l = f-rollout of U^l, not the frozen
+    LTV prediction), BUILD gives the Gauss-Newton QP in the condensed form (the box QP / exact
+    terminal set are then solved by the controller as for every qLMPC step), POST takes an
+    Armijo step on J and re-rolls out; with no finite bounds, no terminal set and no state
+    constraints a whole step is one compiled Gauss-Newton loop (:meth:`ExactPrediction.solve`).
+
+    Parameters
+    ----------
+    kernel, ws, terminal_at : as for lpvcert.runtime.engine.NumpyEngine
+    prediction : ExactPrediction
+    unconstrained : bool, no bounds, terminal set or state constraints
+    hessian : "exact" | "gauss-newton"
+    step : "riccati" | "condensed"
+    state_constraints : bool, the controller has state constraints (condensed path)
+    """
 
     name = "exact"
 
@@ -924,6 +943,7 @@ class ExactEngine(E.NumpyEngine):
         # the one-call step: the qLPV map (its scheduling gives the monitors' rho), no state constraints
         self.riccati = self.step == "riccati" and not state_constraints and prediction.source == "qlpv"
         self.wk = np.zeros(_nx.work_size(ws.N, ws.n, ws.m))
+        self._exact_step = prediction._ns["exact_step"]
         self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
 
     def fast(self, x):
@@ -971,8 +991,7 @@ class ExactEngine(E.NumpyEngine):
         if cold:
             self.start()
             self.frozen_start()
-        code = self.prediction._ns["exact_step"](ws.fbuf, ws.ibuf, ws.offsets_array, self.wk, self.newton,
-                                                 self.kkt_tol, int(not cold))
+        code = self._exact_step(ws.fbuf, ws.ibuf, ws.offsets_array, self.wk, self.newton, self.kkt_tol, 0 if cold else 1)
         if code == _nx.NEED_PY:
             self.handbacks += 1
             ws.x[:] = x
@@ -1091,7 +1110,10 @@ class ExactController(Controller):
     (``backend`` selects the compiled point functions: None/"numba" or "numpy"/"python").
     ``hessian``: "exact" (Newton-SQP; the Gauss-Newton Hessian where the exact one is not
     positive definite) or "gauss-newton".  ``kkt_tol``: the unconstrained compiled loop also
-    stops when |grad J|_inf <= kkt_tol (None: only the runtime's tol on max |X^l - X^{l-1}|).
+    stops when |grad J|_inf <= kkt_tol (None: only the runtime's tol on max |X^l - X^{l-1}|);
+    with step="riccati" every step stops at the KKT residual |U - clip(U - grad J)|_inf <= kkt_tol.
+    ``step``: "riccati" (one compiled call per step, :class:`ExactEngine`) or "condensed" (the
+    N m x N m condensed QP per iteration).
     With a VerifiedCertificate the terminal weight, controller and set are the certificate's
     (only the prediction changes) and the status says which prediction is used."""
 
