@@ -1,6 +1,8 @@
 """The report as a reader sees it: the HTML in headless Chromium (no console messages, a
 non-blank page, no sideways scrolling on a phone-sized window) and the PDF rendered to PNG pages
-by pdftoppm.  Skipped, with the reason, where Chromium or poppler-utils is not installed."""
+by pdftoppm.  Skipped, with the reason, where Chromium or poppler-utils is not installed.
+The figures are vectors: inline SVG in the HTML, path operators in the PDF's content streams
+(parsed here), images only for artists rasterized on purpose."""
 from __future__ import annotations
 
 import json
