@@ -40,6 +40,14 @@ class _Parser(argparse.ArgumentParser):
 
 
 def build_parser():
+    """The argument parser of the ``lpvcert`` command with every sub-command.
+
+    Returns
+    -------
+    argparse.ArgumentParser
+        A parser whose errors raise :class:`CLIError` (one line) instead of exiting; each
+        sub-command sets ``_run`` to the function that runs it.
+    """
     from .. import __version__
     parser = _Parser(prog="lpvcert", description="Certify quasi-LPV MPC offline; run only what is certified.")
     parser.add_argument("--version", action="version", version=f"lpvcert {__version__}")
@@ -59,6 +67,26 @@ def _line(text):
 
 
 def main(argv=None):
+    """Run one ``lpvcert`` command line and return its exit code (never raises).
+
+    Parameters
+    ----------
+    argv : list of str, optional
+        The arguments after the program name (default: ``sys.argv[1:]``).
+
+    Returns
+    -------
+    int
+        0 done, 1 refused (not certified), 2 bad input, 3 internal error, 130 interrupted
+        (docs/cli.md); every failure is one line on stderr (``--debug`` adds the traceback).
+
+    Examples
+    --------
+    >>> from lpvcert.cli import main
+    >>> main(["--version"])  # doctest: +ELLIPSIS
+    lpvcert ...
+    0
+    """
     argv = sys.argv[1:] if argv is None else list(argv)
     debug = "--debug" in argv
     name = next((a for a in argv if a in COMMANDS), None)
@@ -101,8 +129,21 @@ def main(argv=None):
 
 
 def classify(exc):
-    """(exit code, message) of an exception: expected failures are input errors (2) or refusals
-    (1); anything else is an internal error (3)."""
+    """The exit code and one-line message of an exception.
+
+    Expected failures are input errors (2) or refusals (1); anything else is an internal
+    error (3).
+
+    Parameters
+    ----------
+    exc : BaseException
+        The exception a command raised.
+
+    Returns
+    -------
+    tuple of (int, str)
+        The exit code and the message shown to the user.
+    """
     from ..certificate import CertificateError
     from ..model import ModelError
     from ..runtime.controller import CertificateRefused, ControllerError

@@ -81,8 +81,21 @@ def add_parser(sub):
 
 
 class Bar:
-    """A progress bar with ETA on stderr: one line redrawn on a terminal, else a line every
-    ``every`` seconds (and at the end)."""
+    """A progress bar with ETA on stderr.
+
+    One line redrawn on a terminal, else a line every ``every`` seconds (and at the end).
+
+    Parameters
+    ----------
+    quiet : bool
+        Print nothing.
+    stream : file, optional
+        Where to draw (default: ``sys.stderr``).
+    every : float
+        Seconds between two lines when the stream is not a terminal.
+    width : int
+        Characters of the bar.
+    """
 
     def __init__(self, quiet=False, stream=None, every=10.0, width=30):
         self.stream = stream or sys.stderr

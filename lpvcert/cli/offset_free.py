@@ -16,7 +16,18 @@ from . import CLIError
 
 
 def wants_offset_free(args):
-    """True when the run is offset-free: --disturbance-model, or a model file with [disturbance]."""
+    """Whether a ``simulate`` run is offset-free.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed ``simulate`` arguments.
+
+    Returns
+    -------
+    bool
+        True with ``--disturbance-model``, or for a model file with a ``[disturbance]`` table.
+    """
     if getattr(args, "disturbance_model", None):
         return True
     if str(args.source).endswith(".toml"):
@@ -27,6 +38,18 @@ def wants_offset_free(args):
 
 
 def run_offset_free(args):
+    """Run ``lpvcert simulate`` for an offset-free controller (Section 3.3) and write its run.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        The parsed ``simulate`` arguments.
+
+    Returns
+    -------
+    int
+        The exit code (docs/cli.md).
+    """
     from ..model import load_model
     from ..runtime.closedloop import write_csv, write_run
     from ..runtime.controller import CertificateRefused, ControllerError, load_verified

@@ -19,6 +19,20 @@ NEGATIVE_NUMBER = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?$")
 
 
 def integer(lo, hi, what="a whole number"):
+    """An argparse type: a whole number in [lo, hi], refused in one line otherwise.
+
+    Parameters
+    ----------
+    lo, hi : int
+        The accepted range.
+    what : str
+        What the number is, for the message.
+
+    Returns
+    -------
+    callable
+        ``parse(text) -> int`` raising ``argparse.ArgumentTypeError``.
+    """
     def parse(text):
         try:
             v = int(text)
@@ -31,6 +45,20 @@ def integer(lo, hi, what="a whole number"):
 
 
 def number(lo=-math.inf, hi=math.inf, positive=False):
+    """An argparse type: a finite number in [lo, hi] (and > 0 with ``positive``).
+
+    Parameters
+    ----------
+    lo, hi : float
+        The accepted range.
+    positive : bool
+        Refuse 0 and negative numbers.
+
+    Returns
+    -------
+    callable
+        ``parse(text) -> float`` raising ``argparse.ArgumentTypeError``.
+    """
     def parse(text):
         try:
             v = float(text)
@@ -59,6 +87,13 @@ OPTION_TYPES = {"grid": grid_arg, "horizon": horizon_arg, "min_horizon": horizon
 
 
 def add_proof_options(p):
+    """Add the proof budget options ``--max-cells`` and ``--proof-time``.
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The sub-command parser.
+    """
     p.add_argument("--max-cells", type=integer(1, MAX_CELLS_ARG), default=None,
                    help="proof: cell budget (default 200000)")
     p.add_argument("--proof-time", type=number(1.0, MAX_PROOF_TIME_ARG), default=None,
@@ -66,6 +101,18 @@ def add_proof_options(p):
 
 
 def proof_budget(args):
+    """The prover options given on the command line.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed arguments of a command with :func:`add_proof_options`.
+
+    Returns
+    -------
+    dict or None
+        ``max_cells`` and ``time_budget_s`` when given, else None (the prover's defaults).
+    """
     b = {}
     if getattr(args, "max_cells", None) is not None:
         b["max_cells"] = args.max_cells
@@ -75,8 +122,15 @@ def proof_budget(args):
 
 
 def add_method_options(p):
-    """Every synthesis option of the registry once; which method takes which is checked later
-    (lpvcert.methods: Method.options)."""
+    """Add every synthesis option of the registry once.
+
+    Which method takes which option is checked later (lpvcert.methods: ``Method.options``).
+
+    Parameters
+    ----------
+    p : argparse.ArgumentParser
+        The sub-command parser.
+    """
     from ..methods import OPTIONS
     for o in OPTIONS.values():
         kw = dict(o.kwargs)
@@ -87,8 +141,30 @@ def add_method_options(p):
 
 
 def method_options(args, method, defaults):
-    """Options for ``method`` from the model file's [synthesis] defaults and the command line;
-    a command-line option the method does not take is an error naming both."""
+    """The synthesis options for ``method``.
+
+    From the model file's ``[synthesis]`` defaults and the command line; a command-line
+    option the method does not take is an error naming both.
+
+    Parameters
+    ----------
+    args : argparse.Namespace
+        Parsed arguments of a command with :func:`add_method_options`.
+    method : Method
+        The method of the run.
+    defaults : dict
+        The model file's ``[synthesis]`` table.
+
+    Returns
+    -------
+    dict
+        Keyword options of ``method.synthesis``.
+
+    Raises
+    ------
+    ValueError
+        An option the method does not take, or a malformed ``--objective``.
+    """
     from ..methods import OPTIONS
     opts = {k: v for k, v in defaults.items() if k in method.options}
     for o in OPTIONS.values():
