@@ -141,3 +141,45 @@ def test_backend_numpy_has_no_kernel_and_bad_backend_is_refused():
     from lpvcert.runtime.velocity import VelocityControllerError
     with pytest.raises(VelocityControllerError):
         VelocityController(model, horizon=5, backend="fortran")
+
+
+def _pendulum(output):
+    return {"name": "pendulum-d", "type": "velocity", "time": "discrete", "states": ["x1", "x2"],
+            "inputs": ["u"], "outputs": ["y"], "simulation": {"Ts": 0.01, "y_sp": [0.3]},
+            "definitions": {"h": "0.01"},
+            "equations": {"x1": "x1 + h*x2", "x2": "x2 + h*(-9.81*sin(x1) - 0.5*x2 + u)"},
+            "output_equations": {"y": output}, "scheduling_set": {"x1": [-3, 3]},
+            "input_bounds": {"u": [-5.0, 5.0]}, "state_bounds": {"x2": [-0.4, 0.4]},
+            "constraints": {"cap": {"expr": "y + 0.2*y**2", "upper": 0.25, "on": "outputs"}},
+            "cost": {"Q": [[1000, 0, 0], [0, 0, 0], [0, 0, 0]], "R": [[0.01]], "alpha": 1}}
+
+
+def _taylor_robot():
+    with open(ROBOT, "rb") as fh:
+        spec = tomllib.load(fh)
+    spec["discretization"].update(method="taylor", order=3)
+    spec["state_bounds"] = {"omega1": [-1.5, 1.5]}
+    return spec
+
+
+@pytest.mark.parametrize("which", ["taylor", "discrete-4.8", "discrete-4.9"])
+def test_compiled_step_other_discretizations(which):
+    """Taylor-3 (B = A [0; Fu], Bx = S Fu) with a state bound, and the discrete forms (4.8) and
+    (4.9) with an output constraint and a state bound: the compiled step is the numpy step."""
+    if which == "taylor":
+        model, steps, cons = model_from_dict(_taylor_robot()), 40, ("ceiling",)
+        x0 = np.array([0.0, -np.pi / 2, 0.0, 0.0])
+    else:
+        model = model_from_dict(_pendulum("x1" if which.endswith("4.8") else "sin(x1)"))
+        steps, cons, x0 = 80, ("cap",), np.array([0.0, 0.0])
+    runs = []
+    for backend in ("numba", "numpy"):
+        ctrl = VelocityController(model, horizon=15, iterations=4, tol=1e-7, constraints=cons, backend=backend)
+        runs.append((ctrl, simulate_velocity(ctrl, x0, steps)))
+    (cn, rn), (cp, rp) = runs
+    assert cn.backend == "numba" and cn.kernel_fallbacks == 0 and not any(rp["flags"])
+    np.testing.assert_allclose(rn["u"], rp["u"], atol=1e-7)
+    np.testing.assert_allclose(rn["monitors"]["cost"], rp["monitors"]["cost"], rtol=1e-7, atol=1e-10)
+    if which != "taylor":                                   # the bounds bind: x2 and the output cap
+        y = model.h(rp["x"])[:, 0]
+        assert np.max(rp["x"][:, 1]) > 0.4 - 1e-3 and np.max(y + 0.2 * y ** 2) > 0.25 - 1e-3

@@ -8,6 +8,7 @@ Per qLMPC iteration (Figure 3.1a), at the frozen scheduling rho_i = varrho(x_i, 
     Px_{i+1} = Px_i + Ax_i Phi_i,  Gx_{i+1} = Gx_i + Ax_i G_i + [.. Bx_i ..]  (x_i = x_k + Px_i + Gx_i DU)
     H = I (x) 2R + 2 sum_i (C_i G_i)' W_i (C_i G_i) + 2 sum_{i<N} G_i[l:]' Q2 G_i[l:]     (4.11), (4.16a)
     g = 2 sum_i (C_i G_i)' W_i (C_i Phi_i - y_sp) + 2 sum_{i<N} G_i[l:]' Q2 Phi_i[l:]
+      (both by backward recursions of the cost-to-go, see _cost_terms)
     G_N[l:] DU = -Phi_N[l:]                                                   (4.16e)
     lb - u_{k-1} <= sum_{j<=i} Du_j <= ub - u_{k-1}                            (4.16d)
     state bounds on x_1..x_N and h_c <= b linearized at the last prediction   (4.16c), (3.21)/(3.22)
@@ -196,76 +197,113 @@ def _condense(A, B, Ax, Bx, xi0, Phi, G, Px, Gx):
 
 
 @njit(cache=True)
-def _cost_terms(C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, YG, WYG, D2):
-    """H, g and the constant c0 of (4.16a) (module docstring); returns c0."""
+def _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, lam, lamn, v, W):
+    """H, g and the constant c0 of (4.16a) by the backward recursions (xi_i = Phi_i + G_i DU,
+    the stage weight M_i = C_i' W_i C_i + diag(0, Q2) on xi, W_i = Q1 (i < N), P (i = N)):
+
+        Mbar_N = M_N,  Mbar_i = M_i + A_i' Mbar_{i+1} A_i
+        lam_N = v_N,   lam_i = v_i + A_i' lam_{i+1},   v_i = M_i Phi_i - C_i' W_i y_sp
+        H[k, j] = 2 B_k' Mbar_{k+1} G_{k+1}[:, j]  (block j <= k),  H[k, k] += 2R
+        g[k] = 2 B_k' lam_{k+1}
+
+    (G_i[:, k] = A_{i-1} .. A_{k+1} B_k collapses the sum over i); returns c0."""
     N1, n, nv = G.shape
     N = N1 - 1
     l = C.shape[1]
-    nx = n - l
     m = R.shape[0]
-    for a in range(nv):
-        g[a] = 0.0
-        for b in range(nv):
-            H[a, b] = 0.0
-    for i in range(N):
-        for a in range(m):
-            for b in range(m):
-                H[i * m + a, i * m + b] = 2.0 * R[a, b]
     c0 = 0.0
-    yc = np.empty(l)
-    wy = np.empty(l)
-    for i in range(N1):
-        w = i * m
-        W = Q1 if i < N else P
-        for r in range(l):
-            s = -ysp[r]
-            for q in range(n):
-                s += C[i, r, q] * Phi[i, q]
-            yc[r] = s
-            for c in range(w):
-                t = 0.0
-                for q in range(n):
-                    t += C[i, r, q] * G[i, q, c]
-                YG[r, c] = t
-        for r in range(l):
-            s = 0.0
-            for q in range(l):
-                s += W[r, q] * yc[q]
-            wy[r] = s
-            c0 += yc[r] * s
-            for c in range(w):
-                t = 0.0
-                for q in range(l):
-                    t += W[r, q] * YG[q, c]
-                WYG[r, c] = t
-        for a in range(w):
+    for i in range(N, -1, -1):
+        Wt = Q1 if i < N else P
+        # M_i into Mn, v_i into v, and the stage's constant
+        for a in range(n):
+            for b in range(n):
+                s = 0.0
+                for r in range(l):
+                    for q in range(l):
+                        s += C[i, r, a] * Wt[r, q] * C[i, q, b]
+                Mn[a, b] = s
             s = 0.0
             for r in range(l):
-                s += YG[r, a] * wy[r]
-            g[a] += 2.0 * s
-            for b in range(a + 1):
-                t = 0.0
-                for r in range(l):
-                    t += YG[r, a] * WYG[r, b]
-                H[a, b] += 2.0 * t
-        if i < N:                                            # delta x_i, i < N
+                for q in range(l):
+                    s += C[i, r, a] * Wt[r, q] * ysp[q]
+            v[a] = -s
+        if i < N:
             for k in range(q2rows.shape[0]):
                 r = q2rows[k]
+                for q in range(n - l):
+                    Mn[l + r, l + q] += Q2[r, q]
+        for a in range(n):
+            s = 0.0
+            for b in range(n):
+                s += Mn[a, b] * Phi[i, b]
+            v[a] += s
+        yc0 = 0.0                                            # ||C Phi - y_sp||_W^2 + ||dPhi||_Q2^2
+        for r in range(l):
+            er = -ysp[r]
+            for b in range(n):
+                er += C[i, r, b] * Phi[i, b]
+            for q in range(l):
+                eq = -ysp[q]
+                for b in range(n):
+                    eq += C[i, q, b] * Phi[i, b]
+                yc0 += er * Wt[r, q] * eq
+        if i < N:
+            for k in range(q2rows.shape[0]):
+                r = q2rows[k]
+                for q in range(n - l):
+                    yc0 += Phi[i, l + r] * Q2[r, q] * Phi[i, l + q]
+        c0 += yc0
+        if i == N:
+            for a in range(n):
+                lam[a] = v[a]
+                for b in range(n):
+                    Mb[a, b] = Mn[a, b]
+        else:
+            for a in range(n):                               # MA = Mbar_{i+1} A_i
+                for b in range(n):
+                    s = 0.0
+                    for q in range(n):
+                        s += Mb[a, q] * A[i, q, b]
+                    MA[a, b] = s
+            for a in range(n):
+                s = v[a]
+                for q in range(n):
+                    s += A[i, q, a] * lam[q]
+                lamn[a] = s
+                for b in range(n):
+                    t = Mn[a, b]
+                    for q in range(n):
+                        t += A[i, q, a] * MA[q, b]
+                    Mn[a, b] = t
+            # H row block i and g block i use Mbar_{i+1} (in Mb) and lam_{i+1} (in lam)
+        if i < N:
+            k = i
+            w = (k + 1) * m
+            for a in range(m):                               # W = B_k' Mbar_{k+1}
+                for b in range(n):
+                    s = 0.0
+                    for q in range(n):
+                        s += B[k, q, a] * Mb[q, b]
+                    W[a, b] = s
                 s = 0.0
-                for q in range(nx):
-                    s += Q2[r, q] * Phi[i, l + q]
-                c0 += Phi[i, l + r] * s
+                for q in range(n):
+                    s += B[k, q, a] * lam[q]
+                g[k * m + a] = 2.0 * s
+                row = k * m + a
                 for c in range(w):
-                    t = 0.0
-                    for q in range(nx):
-                        t += Q2[r, q] * G[i, l + q, c]
-                    D2[k, c] = t
-                for a in range(w):
-                    g[a] += 2.0 * G[i, l + r, a] * s
-                    ga = 2.0 * G[i, l + r, a]
-                    if ga != 0.0:
-                        for b in range(a + 1):
-                            H[a, b] += ga * D2[k, b]
+                    s = 0.0
+                    for q in range(n):
+                        s += W[a, q] * G[k + 1, q, c]
+                    H[row, c] = 2.0 * s
+                for c in range(w, nv):
+                    H[row, c] = 0.0
+            for a in range(m):
+                for b in range(m):
+                    H[k * m + a, k * m + b] += 2.0 * R[a, b]
+            for a in range(n):                               # Mbar_i, lam_i for the next block
+                lam[a] = lamn[a]
+                for b in range(n):
+                    Mb[a, b] = Mn[a, b]
     for a in range(nv):
         for b in range(a):
             H[b, a] = H[a, b]
@@ -293,15 +331,18 @@ def _chol_J(H, Lw, J):
             Lw[i, j] = t / d
     # Jt = J' = L^-1 (lower): row b of Jt is column b of J = L^-T; column c of L^-1 by forward
     # substitution, kept in the scratch rows of Lw's upper part would alias: use Jt directly
-    for r in range(n):
+    for r in range(n):                                       # row r of L^-1 from rows k < r
         for c in range(n):
             J[r, c] = 0.0
-    for c in range(n):
-        for r in range(c, n):                                # (L^-1)[r, c]
-            s = 1.0 if r == c else 0.0
-            for k in range(c, r):
-                s -= Lw[r, k] * J[k, c]
-            J[r, c] = s / Lw[r, r]
+        J[r, r] = 1.0
+        for k in range(r):
+            a = Lw[r, k]
+            if a != 0.0:
+                for c in range(k + 1):
+                    J[r, c] -= a * J[k, c]
+        inv = 1.0 / Lw[r, r]
+        for c in range(r + 1):
+            J[r, c] *= inv
     return True
 
 
@@ -707,7 +748,7 @@ def _tpl_violation(X, Y, cupx, cupy, hx, Jx, hy, Jy):
 
 def _tpl_step(xi, x, up, ysp, DU, Xs, Ylin0, Q1, Q2, P, R, q2rows, ubnd, xbnd, sb, cupx, cupy, sidx,
               iv, fv, res, warm, A, B, C, Ax, Bx, Phi, G, Px, Gx, H, g, E, e, Ci, lo, hi, live, XI, X, Y,
-              Us, Ylin, new, YG, WYG, D2, Fxw, Fuw, Hxw, S, T, T2, rho, xu, flat, hx, Jx, hy, Jy,
+              Us, Ylin, new, Mb, Mn, MA, lam, lamn, vv, Wm, Fxw, Fuw, Hxw, S, T, T2, rho, xu, flat, hx, Jx, hy, Jy,
               Lw, J, Rm, d, z, r, u, act, nvec):
     """One step of lpvcert.runtime.velocity.VelocityController (the qLMPC iterations of
     Figure 3.1a on (4.16)); res: status, iterations, delta, cost, violation, |delta x_N|, QP
@@ -736,7 +777,7 @@ def _tpl_step(xi, x, up, ysp, DU, Xs, Ylin0, Q1, Q2, P, R, q2rows, ubnd, xbnd, s
     for it in range(1, L + 1):
         _tpl_matrices(Xs, Us, sidx, iv, fv, Fxw, Fuw, Hxw, A, B, C, Ax, Bx, S, T, T2, rho, xu, flat)
         _condense(A, B, Ax, Bx, xi, Phi, G, Px, Gx)
-        c0 = _cost_terms(C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, YG, WYG, D2)
+        c0 = _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, lam, lamn, vv, Wm)
         for k in range(nx):                                  # (4.16e)
             for c in range(nv):
                 E[k, c] = G[N, l + k, c]
@@ -961,7 +1002,7 @@ class VelocityKernel:
                      z((N + 1, n)), z((N + 1, n, nv)), z((N + 1, nx)), z((N + 1, nx, nv)),
                      z((nv, nv)), z(nv), z((nx, nv)), z(nx), z((nrow, nv)), z(nrow), z(nrow), z(nrow, np.int64),
                      z((N + 1, n)), z((N + 1, nx)), z((N + 1, l)), z((N + 1, m)), z((N, l)), z(nv),
-                     z((l, nv)), z((l, nv)), z((max(nx, 1), nv)), z((nx, nx)), z((nx, m)), z((l, nx)),
+                     z((n, n)), z((n, n)), z((n, n)), z(n), z(n), z(n), z((m, n)), z((nx, nx)), z((nx, m)), z((l, nx)),
                      z((nx, nx)), z((nx, nx)), z((nx, nx)), z(len(self.sidx)), z(nx + m),
                      z(nx * nx + nx * m + l * nx), z(len(cons_x)), z((len(cons_x), nx)), z(len(cons_y)),
                      z((len(cons_y), l)), z((nv, nv)), z((nv, nv)), z((nv, nv)), z(nv), z(nv), z(nv), z(nv),
