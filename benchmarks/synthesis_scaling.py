@@ -1,6 +1,13 @@
 """Time and peak memory of ADIP Corollary 3.1 synthesis (affine in rho, rate pairs) vs grid size.
 
     python benchmarks/synthesis_scaling.py [--grids 5,9,15,25] [--peer-max 9]
+    python benchmarks/synthesis_scaling.py --theorem-3-2 [--cases example_3_2:constant:5,adip:affine:9]
+
+With --theorem-3-2: Theorem 3.2 (the whole route: step 1, the terminal region problem, the
+refinement passes) assembled natively against its cvxpy path (theorem_3_2.NATIVE = False) in the
+same run, each in a fresh subprocess; CPU time of the synthesis call (time.process_time; the
+solvers run single-threaded in the calling thread), wall time, the resulting volume and the
+solver steps' backends and statuses.
 
 Each measurement runs in a fresh subprocess (peak RSS from getrusage includes the Rust solver's
 memory, which tracemalloc would miss).  The peer, in the same run, is the same LMI problem
@@ -65,6 +72,56 @@ print(json.dumps(res))
 """
 
 
+CHILD_32 = r"""
+import json, sys, time
+sys.path.insert(0, {root!r})
+from lpvcert.model import load_model
+from lpvcert.synthesis import theorem_3_2 as T
+T.NATIVE = {native!r}
+m = load_model({model!r})
+t0, c0 = time.perf_counter(), time.process_time()
+out = T.synthesize(m, grid={grid}, basis={basis!r})
+res = dict(cpu_s=time.process_time() - c0, time_s=time.perf_counter() - t0, volume_min=out.result["volume_min"],
+           volume_sequential=out.result["volume_sequential"], passes=out.summary["passes"],
+           steps=[(s.get("backend", "cvxpy"), s["status"], round(s["time_s"], 2)) for s in out.solver["steps"]])
+print(json.dumps(res))
+"""
+
+
+def measure_32(model, basis, grid, native, timeout):
+    code = CHILD_32.format(root=ROOT, model=os.path.join(ROOT, "examples", f"{model}.toml"), grid=grid, basis=basis,
+                           native=native)
+    try:
+        p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return {"error": f"not done in {timeout:.0f} s"}
+    if p.returncode != 0:
+        return {"error": p.stderr.strip().splitlines()[-1] if p.stderr else "failed"}
+    return json.loads(p.stdout.strip().splitlines()[-1])
+
+
+def main_32(cases, timeout):
+    """Theorem 3.2 natively vs its cvxpy path, per case "model:basis:grid"."""
+    rows = []
+    with open("/proc/loadavg") as fh:
+        print("load", fh.read().split()[:3])
+    print(f"{'case':<26} {'native cpu s':>12} {'wall s':>7} {'cvxpy cpu s':>12} {'wall s':>7} {'ratio':>6}  volume (native / cvxpy)")
+    for case in cases.split(","):
+        model, basis, grid = case.split(":")
+        a = measure_32(model, basis, int(grid), True, timeout)
+        b = measure_32(model, basis, int(grid), False, timeout)
+        rows.append({"case": case, "native": a, "cvxpy": b})
+        fa = f"{a['cpu_s']:12.1f} {a['time_s']:7.1f}" if "error" not in a else f"{a['error']:>20}"
+        fb = f"{b['cpu_s']:12.1f} {b['time_s']:7.1f}" if "error" not in b else f"{b['error']:>20}"
+        ratio = f"{b['cpu_s'] / a['cpu_s']:6.1f}" if "error" not in a and "error" not in b else f"{'-':>6}"
+        vol = " / ".join(f"{r['volume_min']:.6g}" if "error" not in r else "-" for r in (a, b))
+        print(f"{case:<26} {fa} {fb} {ratio}  {vol}", flush=True)
+        for name, r in (("native", a), ("cvxpy", b)):
+            if "steps" in r:
+                print(f"    {name} steps: " + ", ".join(f"{bk}/{st}/{t}s" for bk, st, t in r["steps"]))
+    return rows
+
+
 def measure(k, which):
     code = CHILD.format(root=ROOT, model=os.path.join(ROOT, "examples", "adip.toml"), k=k, which=which)
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
@@ -78,7 +135,16 @@ def main(argv=None):
     ap.add_argument("--grids", default="5,9,15,25")
     ap.add_argument("--peer-max", type=int, default=9, help="largest grid for the cvxpy peer (it is slow)")
     ap.add_argument("--json", help="write the results to this file")
+    ap.add_argument("--theorem-3-2", action="store_true", help="Theorem 3.2 natively vs its cvxpy path")
+    ap.add_argument("--cases", default="example_3_2:constant:5,adip:affine:9", help="model:basis:grid,...")
+    ap.add_argument("--timeout", type=float, default=1800.0, help="seconds per synthesis (--theorem-3-2)")
     args = ap.parse_args(argv)
+    if args.theorem_3_2:
+        rows = main_32(args.cases, args.timeout)
+        if args.json:
+            with open(args.json, "w") as fh:
+                json.dump(rows, fh, indent=1)
+        return rows
     rows = []
     print(f"{'grid':>6} {'pairs':>6} {'lpvcert s':>10} {'MB':>7} {'cvxpy s':>9} {'MB':>7} {'ratio':>6}  objective (lpvcert / cvxpy)")
     for k in [int(v) for v in args.grids.split(",")]:

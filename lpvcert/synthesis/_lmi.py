@@ -16,6 +16,8 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg as sla
 
+from ._conic import SOLVER_NAMES, explain, fallback_notice  # noqa: F401  (one vocabulary)
+
 
 class PDMatrix:
     """M(rho) = sum_i b_i(rho) M_i with cvxpy variables M_i (symmetric when asked)."""
@@ -69,37 +71,32 @@ def sym(M):
     return 0.5 * (M + M.T)
 
 
-SOLVER_NAMES = {"CLARABEL": "Clarabel", "SCS": "SCS"}
+def solve(problem, solver="CLARABEL", verbose=False, say=None, fallback=True, **opts):
+    """Solve a cvxpy problem with the named solver, then SCS.
 
+    Parameters
+    ----------
+    problem : cvxpy.Problem
+        The problem.
+    solver : str
+        The first solver.
+    verbose : bool
+        The solver's own output.
+    say : callable, optional
+        Receives the fallback notice (lpvcert.synthesis._conic.fallback_notice).
+    fallback : bool
+        Try the other solver when ``solver`` fails.
+    **opts
+        Passed to ``problem.solve``.
 
-def explain(name, status):
-    """A solver's failure in lpvcert's words (the solvers' own hints name flags lpvcert sets)."""
-    s = str(status)
-    if s.startswith("solver error"):
-        why = "stopped without an answer (numerical trouble: badly scaled or nearly infeasible LMIs)"
-    elif "inaccurate" in s:
-        why = "returned only an inaccurate point"
-    elif "infeasible" in s:
-        why = "reports the LMIs infeasible"
-    elif "unbounded" in s:
-        why = "reports the problem unbounded (the objective has no minimizer here)"
-    else:
-        why = f"ended with status {s[:60]}"
-    return f"{SOLVER_NAMES.get(name, name)} {why}"
-
-
-def fallback_notice(name, status, next_name):
-    """The line shown when one solver fails and the next is tried."""
-    slow = " (slower: minutes on large grids)" if next_name == "SCS" else ""
-    return f"{explain(name, status)}; trying {SOLVER_NAMES.get(next_name, next_name)}{slow}"
-
-
-def solve(problem, solver="CLARABEL", verbose=False, say=None, **opts):
-    """Solve with the named solver, falling back to SCS (with a notice through ``say``);
-    returns provenance (never judges success beyond the solver's own status: verification
-    does that)."""
+    Returns
+    -------
+    dict
+        Provenance: name, version, status, time_s, iterations, cvxpy_version, attempts (never a
+        judgement beyond the solver's own status: verification does that).
+    """
     tried = []
-    order = [solver] + [s for s in ("CLARABEL", "SCS") if s != solver]
+    order = [solver] + ([s for s in ("CLARABEL", "SCS") if s != solver] if fallback else [])
     for i, name in enumerate(order):
         if i and say is not None:
             say("  " + fallback_notice(order[i - 1], tried[-1]["status"], name))
