@@ -65,3 +65,36 @@ def test_a_flag_true_for_single_steps_is_marked():
         assert np.allclose(dots.get_xdata(), [0.005, 2.005, 4.005])
     finally:
         plt.close(fig)
+
+
+def _cloud(rng):
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(7, 3))
+    for k in range(300):                                  # smooth paths in four outcome colours
+        th = np.linspace(0, 4 * np.pi, 100) + rng.uniform(0, 6.3)
+        r = np.exp(-np.linspace(0, 3, 100)) * rng.uniform(0.5, 1.5)
+        ax.plot(r * np.cos(th), r * np.sin(th), lw=0.8, color=["g", "b", "r", "k"][k % 4])
+    (x0,) = ax.plot([0.0], [0.0], "k.")
+    return fig, x0
+
+
+def test_a_cloud_of_trajectories_becomes_one_image_ticks_stay_vector(monkeypatch):
+    """300 trajectories of 100 points: one embedded image in the SVG instead of 30 000 vector
+    vertices (smaller), while the x(0) marker (a short line) stays vector."""
+    import re
+
+    import matplotlib.pyplot as plt
+
+    from lpvcert.report import html as H
+    try:
+        fig, x0 = _cloud(np.random.default_rng(0))
+        svg = H.svg_inline(fig, "cloud", "c")
+        assert len(re.findall(r"<image\b", svg)) == 1
+        assert x0.get_zorder() == 2 and not x0.get_rasterized()
+        monkeypatch.setattr(FG, "DENSE_VERTICES", 10 ** 9)       # the same figure, all vector
+        fig2, _ = _cloud(np.random.default_rng(0))
+        vector = H.svg_inline(fig2, "cloud", "c")
+        assert "<image" not in vector
+        assert len(svg) < 0.6 * len(vector), (len(svg), len(vector))
+    finally:
+        plt.close("all")

@@ -59,12 +59,15 @@ def mark_binding(ax, x, y=None, pad=0.05):
 
 # ---------------------------------------------------------------- output
 DENSE = 2000            # a collection with more elements is rasterized in vector output
+DENSE_VERTICES = 20000  # axes whose lines hold more vertices (e.g. a campaign's phase portraits)
+LINE_Z, RASTER_Z = 1.2, 1.3     # ... draw them below the ticks (1.5) as one image
 
 
 def prepare(fig):
     """Make a report figure ready for vector output (SVG, PDF), in place and idempotent:
     dense collections (heat maps, scatter clouds with more than DENSE elements) rasterized,
-    and on every linear axis fewer ticks where the tick labels would overlap.
+    clouds of long lines (more than DENSE_VERTICES vertices in one axes) rasterized as one
+    image, and on every linear axis fewer ticks where the tick labels would overlap.
 
     Parameters
     ----------
@@ -80,8 +83,23 @@ def prepare(fig):
         for coll in ax.collections:
             if _size(coll) > DENSE:
                 coll.set_rasterized(True)
+        _rasterize_line_cloud(ax)
     uncrowd_ticks(fig)
     return fig
+
+
+def _rasterize_line_cloud(ax):
+    """Hundreds of trajectories in one axes (more than DENSE_VERTICES vertices): the long lines
+    go below the ticks and grid and are rasterized together, as one image (axes, ticks, labels
+    and short lines such as markers stay vector)."""
+    lines = [ln for ln in ax.lines if ln.get_visible()]
+    if sum(len(ln.get_xydata()) for ln in lines) <= DENSE_VERTICES:
+        return False
+    for ln in lines:
+        if len(ln.get_xydata()) > 50:
+            ln.set_zorder(min(ln.get_zorder(), LINE_Z))
+    ax.set_rasterization_zorder(RASTER_Z)
+    return True
 
 
 def _all_axes(fig):
