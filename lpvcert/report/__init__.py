@@ -10,8 +10,9 @@ only) and reports today's verdict: the ``verification`` block stored in the file
 restated.  A certificate that does not verify gets a report that says so in its headline.
 
 The report is plain data (lpvcert.report.doc) rendered by lpvcert.report.html (one
-self-contained file: inline CSS, figures as base64 PNG, MathML for the equations, no scripts)
-and lpvcert.report.pdf (matplotlib's PdfPages: text pages and vector figures).
+self-contained file: inline CSS, figures as inline SVG (heat maps rasterized inside them), MathML
+for the equations, no scripts) and lpvcert.report.pdf (matplotlib's PDF backend: typeset text
+pages with each figure drawn into its page as vectors).
 """
 from __future__ import annotations
 
