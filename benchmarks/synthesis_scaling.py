@@ -83,7 +83,8 @@ t0, c0 = time.perf_counter(), time.process_time()
 out = T.synthesize(m, grid={grid}, basis={basis!r})
 res = dict(cpu_s=time.process_time() - c0, time_s=time.perf_counter() - t0, volume_min=out.result["volume_min"],
            volume_sequential=out.result["volume_sequential"], passes=out.summary["passes"],
-           steps=[(s.get("backend", "cvxpy"), s["status"], round(s["time_s"], 2)) for s in out.solver["steps"]])
+           steps=[(("step 1 native" if i == 0 else s.get("backend", "cvxpy")), s["status"], round(s["time_s"], 2))
+                  for i, s in enumerate(out.solver["steps"])])
 print(json.dumps(res))
 """
 

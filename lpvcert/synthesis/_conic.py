@@ -129,7 +129,22 @@ class Layout:
         return name
 
     def lower(self, name, n, count=None):
-        """Reserve a lower-triangular n x n block (or a stack of ``count``); returns its name."""
+        """Reserve a lower-triangular block.
+
+        Parameters
+        ----------
+        name : str
+            Block name.
+        n : int
+            Matrix size.
+        count : int, optional
+            A stack of ``count`` matrices (shape (count, n, n)) instead of one.
+
+        Returns
+        -------
+        str
+            ``name``.
+        """
         shape = (n, n) if count is None else (int(count), n, n)
         self.blocks[name] = (self.size, "lower", shape)
         self.size += (1 if count is None else int(count)) * n * (n + 1) // 2
@@ -148,8 +163,23 @@ class Layout:
         return name
 
     def logdet(self, name, n, count):
-        """Reserve the auxiliary variables of ``count`` log-det bounds on n x n matrices (a
-        stack of lower-triangular D and the (count, n) logarithms u); see the module doc."""
+        """Reserve the auxiliary variables of log det bounds (module doc).
+
+        Parameters
+        ----------
+        name : str
+            The name later given to :meth:`ConicProblem.add_logdet`.
+        n : int
+            Size of the matrices bounded.
+        count : int
+            How many matrices.
+
+        Returns
+        -------
+        str
+            ``name`` (blocks ``name:D``, a stack of lower-triangular D, and ``name:u``, the
+            (count, n) logarithms).
+        """
         self.lower(f"{name}:D", n, count)
         self.full(f"{name}:u", (int(count), n))
         return name
@@ -159,7 +189,18 @@ class Layout:
         return self.blocks[name][0]
 
     def columns(self, names=None):
-        """Indices of z that belong to the blocks ``names`` (all when None)."""
+        """Indices of z in some blocks.
+
+        Parameters
+        ----------
+        names : list of str, optional
+            Block names (all blocks when None).
+
+        Returns
+        -------
+        ndarray
+            Sorted indices into z.
+        """
         if names is None:
             return np.arange(self.size)
         out = []
@@ -292,8 +333,28 @@ class ConicProblem:
         self.context = {}
 
     def add_psd(self, name, fn, where, margin=0.0, uses=None, relax=True):
-        """fn(values dict) -> (P, d, d) symmetric, affine in z; each must be >= margin I.
-        ``uses``: the blocks fn depends on (None: all)."""
+        """Add a family of LMIs fn(z)_p >= margin I.
+
+        Parameters
+        ----------
+        name : str
+            Family name (named by diagnoses).
+        fn : callable
+            values dict -> (P, d, d) symmetric matrices, affine in z.
+        where : list
+            One description per matrix (e.g. {"rho": [...]}).
+        margin : float
+            Required margin.
+        uses : list of str, optional
+            The blocks fn depends on (None: all; fewer blocks, faster extraction).
+        relax : bool
+            The slack-relaxed diagnosis may relax this family.
+
+        Returns
+        -------
+        Family
+            The family added.
+        """
         H, cols = _extract(fn, self.layout, uses)
         P, d, _ = H.shape
         T = d * (d + 1) // 2
@@ -302,7 +363,20 @@ class ConicProblem:
         return self.families[-1]
 
     def add_nonneg(self, name, fn, where, margin=0.0, uses=None, relax=True):
-        """fn(values dict) -> (P,) affine in z; each must be >= margin."""
+        """Add a family of scalar inequalities fn(z)_p >= margin.
+
+        Parameters
+        ----------
+        name, where, margin, uses, relax
+            As in :meth:`add_psd`.
+        fn : callable
+            values dict -> (P,), affine in z.
+
+        Returns
+        -------
+        Family
+            The family added.
+        """
         H, cols = _extract(fn, self.layout, uses)
         H = H.reshape(-1)
         G = _sparse_columns(cols, np.asarray, H.size, self.layout.size)
@@ -310,7 +384,20 @@ class ConicProblem:
         return self.families[-1]
 
     def add_exp(self, name, fn, where, uses=None):
-        """fn(values dict) -> (P, 3) affine in z; every row (x, y, w) in K_exp (y exp(x/y) <= w)."""
+        """Add exponential-cone constraints: every row (x, y, w) of fn(z) in K_exp.
+
+        Parameters
+        ----------
+        name, where, uses
+            As in :meth:`add_psd`.
+        fn : callable
+            values dict -> (P, 3), affine in z; K_exp = cl{y exp(x/y) <= w, y > 0}.
+
+        Returns
+        -------
+        Family
+            The family added (never relaxed by the diagnosis).
+        """
         H, cols = _extract(fn, self.layout, uses)
         H = H.reshape(-1, 3)
         G = _sparse_columns(cols, np.asarray, H.size, self.layout.size)
@@ -360,7 +447,19 @@ class ConicProblem:
                                 uses=use, relax=False)]
 
     def set_objective(self, fn, uses=None):
-        """fn(values dict) -> scalar, linear in z (minimized)."""
+        """Set the objective (minimized).
+
+        Parameters
+        ----------
+        fn : callable
+            values dict -> scalar, affine in z.
+        uses : list of str, optional
+            The blocks fn depends on.
+
+        Returns
+        -------
+        None
+        """
         H, cols = _extract(lambda v: np.atleast_1d(fn(v)), self.layout, uses)
         self.c = np.zeros(self.layout.size)
         for v, cv in cols:
@@ -368,9 +467,18 @@ class ConicProblem:
         self.c0 = float(np.asarray(H).reshape(-1)[0])
 
     def describe(self, **context):
-        """Numbers for the conditioning diagnosis (kept, not used by the solve): ``model``,
-        ``points`` (grid), ``weights`` (objective weights by name), ``state_scale`` (the
-        coordinates' scaling already applied)."""
+        """Give the conditioning diagnosis the problem's origin (not used by the solve).
+
+        Parameters
+        ----------
+        **context
+            ``model`` (state-space model), ``points`` (grid), ``weights`` (objective weights by
+            name), ``state_scale`` (the coordinates' scaling already applied).
+
+        Returns
+        -------
+        None
+        """
         self.context.update(context)
 
     # ---------------------------------------------------------------- assembly and solve
@@ -545,9 +653,19 @@ class ConicProblem:
         return M
 
     def margins(self, z):
-        """Minimum eigenvalue (minus the required margin) of each LMI at z, the scalar
-        inequalities' values minus their margin, and for exponential cones w - y exp(x/y)
-        (-inf when y <= 0): {family: (P,)}."""
+        """Margins of every constraint at z.
+
+        Parameters
+        ----------
+        z : ndarray
+            A point.
+
+        Returns
+        -------
+        dict
+            {family: (P,)}: lambda_min minus the margin for LMIs, value minus the margin for
+            scalars, w - y exp(x/y) for exponential cones (-inf when y <= 0).
+        """
         out = {}
         for f in self.families:
             if f.kind == "nonneg":
@@ -562,9 +680,20 @@ class ConicProblem:
         return out
 
     def residual(self, z):
-        """Largest relative violation at z over all constraints: for an LMI max(0, -(lambda_min
-        - margin)) / max(1, |lambda|max), for a scalar its violation / max(1, |value|), for an
-        exponential cone the violation of y exp(x/y) <= w relative to max(1, |w|)."""
+        """Largest relative violation of the constraints at z, in the original data.
+
+        Parameters
+        ----------
+        z : ndarray
+            A point (original variables).
+
+        Returns
+        -------
+        float
+            max over constraints of: for an LMI max(0, -(lambda_min - margin)) /
+            max(1, |lambda|max), for a scalar its violation / max(1, |value|), for an
+            exponential cone the violation of y exp(x/y) <= w over max(1, |w|).
+        """
         worst = 0.0
         for f in self.families:
             if f.kind == "psd":
@@ -584,8 +713,14 @@ class ConicProblem:
 
     # ---------------------------------------------------------------- diagnosis
     def coefficient_spans(self):
-        """Per family, the largest and smallest nonzero |coefficient| (of z and the constant
-        term): {name: (lo, hi)}."""
+        """The data's scaling per family.
+
+        Returns
+        -------
+        dict
+            {family name: (smallest, largest) nonzero |coefficient| of z and of the constant
+            term}.
+        """
         out = {}
         for f in self.families:
             vals = np.abs(np.concatenate([f.G.data, np.asarray(f.H, float).reshape(-1)]))
