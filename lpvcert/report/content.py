@@ -291,6 +291,36 @@ def model_section(model):
     return D.section("model", "Model", blocks)
 
 
+def _mrow(*items):
+    return "<mrow>" + "".join(items) + "</mrow>"
+
+
+def _velocity_dynamics(model, cont):
+    """The plant (4.2)/(4.6) as written and its augmented velocity form (4.10)."""
+    mi = lambda t: f"<mi>{t}</mi>"        # noqa: E731
+    mo = lambda t: f"<mo stretchy='false'>{t}</mo>"  # noqa: E731
+    lhs = (_mrow("<mover accent='true'><mi>x</mi><mo>˙</mo></mover>") if cont else
+           _mrow(mi("x"), mo("("), mi("k"), "<mo>+</mo><mn>1</mn>", mo(")")))
+    plant = _mrow(lhs, "<mo>=</mo>", mi("f"), mo("("), mi("x"), "<mo>,</mo>", mi("u"), mo(")"),
+                  "<mo>,</mo><mspace width='1em'/>", mi("y"), "<mo>=</mo>", mi("h"), mo("("), mi("x"), mo(")"))
+    xi = lambda k: _mrow("<msub><mi>ξ</mi>" + k + "</msub>")  # noqa: E731
+    aug = _mrow(xi("<mrow><mi>k</mi><mo>+</mo><mn>1</mn></mrow>"), "<mo>=</mo>", mi("A"), mo("("),
+                "<msub><mi>ρ</mi><mi>k</mi></msub>", mo(")"), xi("<mi>k</mi>"), "<mo>+</mo>", mi("B"), mo("("),
+                "<msub><mi>ρ</mi><mi>k</mi></msub>", mo(")"), "<mi>Δ</mi><msub><mi>u</mi><mi>k</mi></msub>",
+                "<mo>,</mo><mspace width='1em'/>", xi("<mi>k</mi>"), "<mo>=</mo>", mo("["),
+                "<msub><mi>y</mi><mi>k</mi></msub><mo>;</mo><mi>δ</mi><msub><mi>x</mi><mi>k</mi></msub>", mo("]"))
+    d = getattr(model, "discretization", None) or {}
+    Ts = d.get("Ts") or getattr(model, "Ts", None)
+    how = ("the Euler discretization (4.20)" if d.get("method") == "euler" else
+           f"the {d.get('method')} discretization of order {d.get('order')}") if cont else "the discrete equations"
+    how += f", Ts = {D.num(Ts)}" if cont and Ts else ""
+    return [MF.text_math("plant", plant, ("dx/dt" if cont else "x(k+1)") + " = f(x, u),   y = h(x)   "
+                         + ("(4.2)" if cont else "(4.6)")),
+            MF.text_math("velocity form", aug, "ξ(k+1) = A(ρ_k) ξ_k + B(ρ_k) Δu_k,   ξ_k = [y_k; δx_k]   (4.10)"),
+            D.text("A(ρ), B(ρ) are the Jacobians of f and h (velocity-based linearization, (4.3)/(4.7)) "
+                   f"through {how}, scheduled on the states and inputs they depend on.")]
+
+
 def _dynamics(model):
     spec = model.spec
     out = []
@@ -308,6 +338,8 @@ def _dynamics(model):
             out.append(D.text(f"Continuous-time matrices as written; the controller uses their "
                               f"{d.get('method')} discretization (order {d.get('order')}, Ts = {D.num(d.get('Ts'))}) "
                               "evaluated point by point (Section 3.5.1)."))
+    elif mtype(model) == "velocity":
+        out += _velocity_dynamics(model, cont)
     else:
         out.append(MF.text_math(
             "dynamics", "<mrow><msub><mi>A</mi><mn>0</mn></msub><mo stretchy='false'>(</mo><mi>ρ</mi><mo stretchy='false'>)</mo><mi>y</mi><mo stretchy='false'>(</mo>"
