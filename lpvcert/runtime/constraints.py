@@ -20,7 +20,19 @@ import numpy as np
 
 
 class StateConstraint:
-    """h(x) <= upper, with h: (K, n) -> (K, l) and its Jacobian jac: (K, n) -> (K, l, n)."""
+    """A state constraint ``h(x) <= upper`` on the predicted states, in qLPV form (3.22).
+
+    Parameters
+    ----------
+    h : callable
+        ``h(X)`` maps states ``X`` of shape (K, n) to values of shape (K, l).
+    jac : callable
+        ``jac(X)`` maps states (K, n) to the Jacobian of h, shape (K, l, n).
+    upper : array_like, shape (l,)
+        The bounds ``b`` of ``h(x) <= b``.
+    name : str, optional
+        A name for messages.
+    """
 
     def __init__(self, h, jac, upper, name="state constraint"):
         self.h, self.jac = h, jac
@@ -30,7 +42,22 @@ class StateConstraint:
 
     @classmethod
     def linear(cls, C, upper, name="linear state constraint"):
-        """C x <= upper (exact: (3.21) with constant C_c)."""
+        """The linear constraint ``C x <= upper`` (exact: (3.21) with a constant ``C_c``).
+
+        Parameters
+        ----------
+        C : array_like, shape (l, n)
+            The constraint matrix.
+        upper : array_like, shape (l,)
+            The bounds.
+        name : str, optional
+            A name for messages.
+
+        Returns
+        -------
+        StateConstraint
+            The constraint, with ``linear_C`` set to ``C``.
+        """
         C = np.atleast_2d(np.asarray(C, float))
         obj = cls(lambda X: X @ C.T, lambda X: np.broadcast_to(C, (X.shape[0],) + C.shape), upper, name)
         obj.linear_C = C
@@ -38,7 +65,27 @@ class StateConstraint:
 
     @classmethod
     def box(cls, lower, upper, name="state bounds"):
-        """lower <= x <= upper for the finite entries."""
+        """The box ``lower <= x <= upper`` on the entries whose bound is finite.
+
+        Parameters
+        ----------
+        lower, upper : array_like, shape (n,)
+            Lower and upper bounds; infinite entries are not constrained.
+        name : str, optional
+            A name for messages.
+
+        Returns
+        -------
+        StateConstraint or None
+            A linear constraint with one row per finite bound, or None if no bound is finite.
+
+        Examples
+        --------
+        >>> import numpy as np
+        >>> c = StateConstraint.box([-1.0, -np.inf], [2.0, np.inf])
+        >>> c.linear_C.tolist(), c.upper.tolist()
+        ([[1.0, 0.0], [-1.0, -0.0]], [2.0, 1.0])
+        """
         lower, upper = np.asarray(lower, float), np.asarray(upper, float)
         n = len(lower)
         rows, b = [], []
@@ -52,7 +99,20 @@ class StateConstraint:
         return cls.linear(np.array(rows), np.array(b), name)
 
     def rows(self, Xlin):
-        """(Cc (N, l, n), bc (N, l)) of (3.22) linearized at Xlin (N, n)."""
+        """The rows ``(C_c, b_c)`` of (3.22), linearized at the predicted states ``Xlin``.
+
+        Parameters
+        ----------
+        Xlin : ndarray, shape (N, n)
+            The predicted states ``x_{k+1}, ..., x_{k+N}`` of the previous qLMPC iteration.
+
+        Returns
+        -------
+        Cc : ndarray, shape (N, l, n)
+            ``grad h`` at each predicted state (the constant C of a linear constraint).
+        bc : ndarray, shape (N, l)
+            ``b - h(rho_c) + grad h(rho_c) rho_c`` at each predicted state.
+        """
         if self.linear_C is not None:
             N = Xlin.shape[0]
             return (np.broadcast_to(self.linear_C, (N,) + self.linear_C.shape),
@@ -64,8 +124,26 @@ class StateConstraint:
 
 
 def stack_rows(constraints, Xlin, free, Gamma):
-    """All constraints as (C, d) with C U <= d (3.21)/(3.22), free = Phi x0 (N, n);
-    (None, None) when there are none."""
+    """All state constraints as linear rows ``C U <= d`` on the input sequence (3.21)/(3.22).
+
+    Parameters
+    ----------
+    constraints : list of StateConstraint
+        The constraints (may be empty).
+    Xlin : ndarray, shape (N, n)
+        The predicted states at which nonlinear constraints are linearized.
+    free : ndarray, shape (N, n)
+        The free response ``Phi x0`` of (3.5), one row per predicted state.
+    Gamma : ndarray, shape (N n, N m)
+        The input-to-state prediction matrix of (3.5).
+
+    Returns
+    -------
+    C : ndarray, shape (N l_total, N m) or None
+        The stacked rows ``Chat_c Gamma``; None when there are no constraints.
+    d : ndarray, shape (N l_total,) or None
+        ``bhat_c - Chat_c Phi x0``; None when there are no constraints.
+    """
     if not constraints:
         return None, None
     N, n = free.shape
@@ -80,7 +158,20 @@ def stack_rows(constraints, Xlin, free, Gamma):
 
 
 def violation(constraints, X):
-    """Largest violation max(h(x) - upper, 0) over the predicted states X (N, n)."""
+    """Largest violation ``max(h(x) - upper, 0)`` of the constraints over the predicted states.
+
+    Parameters
+    ----------
+    constraints : list of StateConstraint
+        The constraints.
+    X : ndarray, shape (N, n)
+        The predicted states.
+
+    Returns
+    -------
+    float
+        The largest violation, 0.0 when all constraints hold (or there are none).
+    """
     worst = 0.0
     for c in constraints:
         worst = max(worst, float(np.max(np.asarray(c.h(X)) - c.upper, initial=0.0)))

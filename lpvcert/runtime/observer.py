@@ -17,8 +17,30 @@ import numpy as np
 
 
 class QLPVKalmanFilter:
-    """``A_of_rho(rho) -> (n, n)``, ``B_of_rho(rho) -> (n, m)``, ``C`` (p, n) (or a callable of
-    rho), process covariance ``W`` (n, n), measurement covariance ``V`` (p, p)."""
+    """Quasi-LPV Kalman filter of Section 4.4.1 (prediction with the model frozen at rho).
+
+    Parameters
+    ----------
+    A_of_rho : callable
+        ``A_of_rho(rho)`` returns ``A(rho)``, shape (n, n).
+    B_of_rho : callable
+        ``B_of_rho(rho)`` returns ``B(rho)``, shape (n, m).
+    C : array_like, shape (p, n), or callable
+        The output matrix, or a callable of rho returning it.
+    W : array_like, shape (n, n)
+        Process noise covariance.
+    V : array_like, shape (p, p)
+        Measurement noise covariance.
+    x0 : array_like, shape (n,)
+        Initial state estimate.
+    P0 : array_like, shape (n, n), optional
+        Initial error covariance (default identity).
+
+    Raises
+    ------
+    ValueError
+        If ``W`` or ``P0`` is not n x n with n the size of ``x0``.
+    """
 
     def __init__(self, A_of_rho, B_of_rho, C, W, V, x0, P0=None):
         self.A_of_rho, self.B_of_rho = A_of_rho, B_of_rho
@@ -35,6 +57,20 @@ class QLPVKalmanFilter:
         return np.asarray(self.C(rho) if callable(self.C) else self.C, float)
 
     def predict(self, rho, u):
+        """Time update ``x = A(rho) x + B(rho) u``, ``P = A P A' + W``.
+
+        Parameters
+        ----------
+        rho : array_like
+            The parameter at the previous step.
+        u : array_like, shape (m,)
+            The input applied at the previous step.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            The predicted state ``x(k|k-1)`` (also stored in ``self.x``).
+        """
         A = np.asarray(self.A_of_rho(rho), float)
         B = np.asarray(self.B_of_rho(rho), float)
         self.x = A @ self.x + B @ np.asarray(u, float)
@@ -43,6 +79,20 @@ class QLPVKalmanFilter:
         return self.x
 
     def update(self, y, rho=None):
+        """Measurement update with the Kalman gain, covariance in Joseph form.
+
+        Parameters
+        ----------
+        y : array_like, shape (p,)
+            The measurement.
+        rho : array_like, optional
+            The parameter, needed only if ``C`` is a callable of rho.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            The filtered state ``x(k|k)``; the innovation is kept in ``self.innovation``.
+        """
         C = self._C(rho)
         e = np.asarray(y, float) - C @ self.x
         S = C @ self.P @ C.T + self.V
@@ -56,12 +106,36 @@ class QLPVKalmanFilter:
 
 
 class VelocityObserver:
-    """The filter of Section 4.4.1 for a velocity model: x^a = xi = [y; delta x] of (4.10),
-    input Du, measured outputs y = [I 0] xi, prediction at rho = varrho(x_hat, u).  The absolute
-    state the scheduling needs is ``reconstruct(xi_hat) -> x_hat`` (for the joint-space robot:
-    theta = y, omega = the first half of delta x).  ``estimate(y_meas, u_prev, du_prev)`` is the
-    interface of lpvcert.runtime.velocity.simulate_velocity: predict with the last increment,
-    update with the new measurement, return (x_hat, xi_hat)."""
+    """Quasi-LPV Kalman filter (Section 4.4.1) on the velocity state ``xi = [y; delta x]`` of (4.10).
+
+    The filter's input is the increment ``Du`` and its measurement ``y = [I 0] xi``; the
+    prediction uses the model at ``rho = varrho(x_hat, u)``, with the absolute state given by
+    ``reconstruct(xi_hat)``.  ``estimate`` is the observer interface of
+    lpvcert.runtime.velocity.simulate_velocity.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        A continuous-time velocity model with a linear output (``n`` velocity states,
+        ``l`` outputs, ``nx`` plant states).
+    reconstruct : callable
+        ``reconstruct(xi)`` returns the absolute plant state used by the scheduling.
+    xi0 : array_like, shape (n,)
+        Initial velocity-state estimate.
+    u_prev : array_like, shape (m,)
+        The input before the first step.
+    W : array_like, shape (n, n), optional
+        Process covariance (default identity).
+    V : array_like, shape (l, l), optional
+        Measurement covariance (default ``1e-3 I``).
+    P0 : array_like, shape (n, n), optional
+        Initial error covariance (default identity).
+
+    Raises
+    ------
+    ValueError
+        If the model is not continuous-time with a linear output.
+    """
 
     def __init__(self, model, reconstruct, xi0, u_prev, W=None, V=None, P0=None):
         if model.time != "continuous" or not model.linear_output:
@@ -77,6 +151,24 @@ class VelocityObserver:
         self._first = True
 
     def estimate(self, y_meas, u_prev, du_prev):
+        """Predict with the last increment, update with the new measurement.
+
+        Parameters
+        ----------
+        y_meas : array_like, shape (l,)
+            The measured outputs.
+        u_prev : array_like, shape (m,)
+            The input applied at the previous step (for the scheduling).
+        du_prev : array_like, shape (m,)
+            The increment applied at the previous step (ignored at the first call).
+
+        Returns
+        -------
+        x_hat : ndarray
+            The reconstructed absolute state.
+        xi_hat : ndarray, shape (n,)
+            The velocity-state estimate (a copy).
+        """
         if not self._first:
             self.kf.predict(self._rho, du_prev)
         self._first = False

@@ -14,7 +14,41 @@ import numpy as np
 
 
 def steady_state(model, r, C=None, iterations=20, tol=1e-12, kernel=None):
-    """(x_s, u_s) of the target selector; C defaults to the model's C (or the first states)."""
+    """Steady state (x_s, u_s) of the target selector (the equality part of (3.19)).
+
+    Solves ``[I - A(rho_s), -B(rho_s); C, 0] [x_s; u_s] = [0; r]`` by fixed-point iterations
+    on ``rho_s = varrho(x_s, u_s)``, starting from ``x_s = 0, u_s = 0``; each iteration is a
+    least-squares solve, so a non-square system gives the minimum-norm least-squares point.
+    No feasibility check (input bounds, parameter set) is made: this is an uncertified helper.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The quasi-LPV model (3.1) with ``n`` states and ``m`` inputs.
+    r : array_like, shape (p,)
+        The reference on the outputs ``y = C x``.
+    C : array_like, shape (p, n), optional
+        The output matrix; by default the model's constant C (its first ``p`` rows), or the
+        first ``p`` states when the model's C depends on the parameter or is absent.
+    iterations : int, optional
+        Maximum number of fixed-point iterations on ``rho_s``.
+    tol : float, optional
+        Stop when the largest change of ``[x_s; u_s]`` is at most ``tol``.
+    kernel : ModelKernel, optional
+        Evaluates ``A(rho), B(rho)`` (default: the model itself).
+
+    Returns
+    -------
+    xs : ndarray, shape (n,)
+        The steady state.
+    us : ndarray, shape (m,)
+        The steady-state input.
+
+    Raises
+    ------
+    ValueError
+        If ``C`` is not ``len(r) x n``.
+    """
     n, m = model.n, model.m
     r = np.atleast_1d(np.asarray(r, float))
     if C is None:                                   # the model's (constant) C, first len(r) outputs
@@ -39,8 +73,26 @@ def steady_state(model, r, C=None, iterations=20, tol=1e-12, kernel=None):
 
 
 def lqr_terminal(model, rho=None, alpha=None):
-    """Hand-made, uncertified terminal ingredients: the DARE solution P and the LQR gain F at
-    one parameter point (default: the centre of P), terminal set x' P x <= alpha if given."""
+    """Hand-made, uncertified terminal ingredients from an LQR design at one parameter point.
+
+    ``P`` solves the discrete algebraic Riccati equation for the frozen ``(A(rho), B(rho))``
+    with the model's Q and R, ``F = -(R + B'PB)^-1 B'PA`` (so ``u = F x``), and the terminal
+    set is ``x' P x <= alpha`` when ``alpha`` is given.  Nothing of Theorem 3.1 is checked.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The quasi-LPV model, with ``Q``, ``R`` and ``parameter_set``.
+    rho : array_like, shape (s,), optional
+        The parameter point; by default the centre of the parameter box.
+    alpha : float, optional
+        Level of the terminal set ``x' P x <= alpha``; no terminal set if None.
+
+    Returns
+    -------
+    Terminal
+        Constant terminal ingredients (P, F) and the terminal set.
+    """
     from scipy.linalg import solve_discrete_are
 
     from .terminal import Terminal
