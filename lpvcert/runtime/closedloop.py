@@ -26,11 +26,49 @@ MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "t
 
 
 def simulate(ctrl, x0, steps, reference=None, substeps=10, keep_predictions=True, reset=True, plant=None):
-    """Run ``steps`` closed-loop samples from x0; returns the run dictionary.
+    """Run ``steps`` closed-loop samples of a controller with the model's plant.
 
-    ``reference``: None (regulation), a fixed output reference r, or a callable k -> r; the
-    steady state (x_s, u_s) is the target selector's (lpvcert.runtime.target.steady_state).
-    ``plant``: None (the [nonlinear] equations when present), "nonlinear" or "qlpv"."""
+    At each sample the controller's step (the qLMPC iterations of Figure 3.1a on the QP
+    (3.6)/(3.7)) is evaluated at the plant state, its first input applied, and the plant
+    advanced by one sample.  A controller step never raises: fallbacks and monitor failures
+    show as ``flags`` and ``monitors`` in the run; the simulation stops early (with a flag)
+    only when the plant state becomes non-finite.
+
+    Parameters
+    ----------
+    ctrl : Controller
+        The controller (certified or not); its ``status`` fills the run header.
+    x0 : array_like, shape (n,)
+        The initial plant state.
+    steps : int
+        Number of samples.
+    reference : array_like or callable, optional
+        None for regulation to the origin, a fixed output reference r, or a callable
+        ``k -> r``; the steady state (x_s, u_s) is the target selector's
+        (lpvcert.runtime.target.steady_state, cached per reference value).
+    substeps : int, optional
+        RK4 sub-steps per sample for a continuous-time plant.
+    keep_predictions : bool, optional
+        Keep the predicted sequences X (N, n) and U (N, m) of every step.
+    reset : bool, optional
+        Reset the controller's warm start before the first step.
+    plant : {None, "nonlinear", "qlpv"}, optional
+        The plant: the model's [nonlinear] equations when present (None), those explicitly,
+        or the qLPV model with its own scheduling.
+
+    Returns
+    -------
+    dict
+        The run (schema "lpvcert.run/1"): ``t`` (s), ``x`` (K+1 states), ``u`` (K inputs),
+        per-step ``monitors`` (:data:`MONITORS`), ``flags``, ``step_time_s`` (wall) and
+        ``step_cpu_s`` (thread CPU), the ``summary`` of :func:`summarize`, and ``reference``
+        and ``predictions`` when requested.
+
+    Raises
+    ------
+    ValueError
+        If ``plant`` is not None, "nonlinear" or "qlpv".
+    """
     from .target import steady_state
 
     model = ctrl.model
@@ -103,7 +141,29 @@ def simulate(ctrl, x0, steps, reference=None, substeps=10, keep_predictions=True
 
 
 def summarize(mon, flags, u, bounds):
-    """Counts for the printed summary: are the monitors green?"""
+    """Counts for the printed summary of a run: are the monitors green?
+
+    Step 0's cost-decrease monitor is not counted (there is no J(k-1) to compare with).
+
+    Parameters
+    ----------
+    mon : dict
+        Per-step monitor lists keyed by the names of :data:`MONITORS`.
+    flags : list of str
+        Per-step flags ("" when the step had none).
+    u : list
+        The applied inputs, one (m,) sequence per step.
+    bounds : ndarray, shape (m, 2)
+        Input bounds ``[lower, upper]`` per input.
+
+    Returns
+    -------
+    dict
+        ``steps``, ``fallbacks`` (flagged steps), ``cost_decrease_violations``,
+        ``terminal_violations``, ``rho_outside_P``, ``candidate_violations``,
+        ``max_mismatch``, ``inputs_within_bounds``, ``max_iterations`` and ``green`` (inputs
+        within bounds, no flag, and no cost-decrease, terminal or parameter-set violation).
+    """
     def count_false(key):
         vals = mon[key][1:] if key == "cost_decrease_ok" else mon[key]      # step 0: nothing to compare
         return int(sum(1 for v in vals if v is False))
@@ -185,9 +245,30 @@ def write_csv(path, run):
 
 
 def horizon_scan(ctrl, x0, nmax, nmin=1, iterations=20):
-    """The smallest horizon N in [nmin, nmax] whose problem is feasible at k = 0 (scheduling
-    iterated to convergence, terminal constraint as configured).  Returns
-    {"horizon": N or None, "tried": [{"N", "feasible", "terminal_value", "flag"}]}."""
+    """The smallest horizon N in [nmin, nmax] whose problem is feasible at k = 0.
+
+    Each horizon's controller (``ctrl.with_horizon(N)``) iterates the scheduling to
+    convergence at ``x0`` with the terminal constraint as configured.
+
+    Parameters
+    ----------
+    ctrl : Controller
+        The controller whose horizon is varied.
+    x0 : array_like, shape (n,)
+        The initial state.
+    nmax : int
+        The largest horizon tried.
+    nmin : int, optional
+        The smallest horizon tried.
+    iterations : int, optional
+        Scheduling iterations at k = 0.
+
+    Returns
+    -------
+    dict
+        ``{"horizon": N or None, "tried": [{"N", "feasible", "terminal_value", "flag"}, ...]}``;
+        ``horizon`` is None when no horizon in the range is feasible.
+    """
     tried = []
     for N in range(int(nmin), int(nmax) + 1):
         c = ctrl.with_horizon(N)

@@ -73,7 +73,25 @@ def _objective_spec(objective, model, pmax):
 
 
 def ellipsoid_volume(shape_matrix):
-    """Volume of {x : x' S^-1 x <= 1} = V_n sqrt(det S)."""
+    """Volume ``V_n sqrt(det S)`` of the ellipsoid ``{x : x' S^-1 x <= 1}``.
+
+    Parameters
+    ----------
+    shape_matrix : ndarray, shape (..., n, n)
+        Symmetric shape matrix S (a stack of them); for the terminal set (3.11) of
+        Corollary 3.1, ``S = alpha Y(rho)``.
+
+    Returns
+    -------
+    float or ndarray, shape (...)
+        The volume(s) (in the state's units to the power n), 0 where S is not positive definite.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> round(float(ellipsoid_volume(np.eye(2))), 6)     # the unit disc: pi
+    3.141593
+    """
     n = shape_matrix.shape[-1]
     vn = math.pi ** (n / 2) / math.gamma(n / 2 + 1)
     sign, logdet = np.linalg.slogdet(shape_matrix)
@@ -122,9 +140,29 @@ def _state_schedules(model):
 
 
 def vertex_pairs(pts, box, rate_set):
-    """(rho, rho+) with rho+ at the vertices of (rho + V) intersected with P (2^d per point,
-    duplicates removed) and the index of rho in pts: for an affine basis these cover every
-    admissible successor parameter."""
+    """Rate pairs (rho, rho+) with rho+ at the vertices of (rho + V) intersected with P.
+
+    For an affine basis the decrease LMI (3.16b) at a fixed rho is affine in rho+, so these
+    2^d successors per point (duplicates removed) cover every admissible successor parameter.
+
+    Parameters
+    ----------
+    pts : array_like, shape (K, d)
+        The grid points rho.
+    box : ParamBox
+        The parameter set P (``box.bounds`` of shape (d, 2)).
+    rate_set : array_like, shape (d, 2)
+        The rate set V: ``[lower, upper]`` of rho+ - rho per parameter.
+
+    Returns
+    -------
+    rho : ndarray, shape (M, d)
+        The current parameter of each pair.
+    rho_next : ndarray, shape (M, d)
+        The successor parameter of each pair.
+    idx : ndarray of int, shape (M,)
+        The index in ``pts`` of each pair's rho.
+    """
     import itertools
     pts = np.atleast_2d(pts)
     K, d = pts.shape
@@ -144,9 +182,62 @@ def vertex_pairs(pts, box, rate_set):
 def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, points=None,
                margin=None, bound_margin=None, solver="CLARABEL", progress=None, use_rate_pairs=True,
                scale=True, **unused):
-    """Solve (3.16) on a grid (or the given ``points``) -> SynthesisOutcome.  ``margin``: the
-    relative decrease margin eps of (3.16b) (default DEFAULT_MARGIN); ``bound_margin``: the
-    relative shrink of the input and state bounds (default DEFAULT_BOUND_MARGIN)."""
+    """Corollary 3.1: terminal ingredients Y(rho) = P(rho)^-1, X(rho) = F(rho) Y(rho), alpha by (3.16).
+
+    Solves the LMI problem (3.16a-e) at the grid points (and rate pairs for a
+    parameter-dependent basis) in scaled coordinates, with the strictness margins of the
+    module doc; the result is plain data, certified only by lpvcert.verify.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The quasi-LPV model (3.1) with Q, R, input bounds, parameter and rate sets.
+    grid : int, optional
+        Grid points per axis of the parameter box P (ignored when ``points`` is given).
+    basis : str or list of str, optional
+        Basis of Y(rho) and X(rho): "constant", "affine" or expressions in the parameters.
+    objective : None, "pmax", "max-t", str or sequence of two floats, optional
+        None/"pmax": min alpha_tilde with lambda_max(P) <= ``pmax``; "max-t": the feasibility
+        problem (3.12a) (max t, no terminal-set bounds); ``[a1, a2]`` (or "a1,a2"): Remark
+        3.7's min a1 alpha_tilde - a2 t.
+    pmax : float, optional
+        Bound on lambda_max(P(rho)) (default 100 lambda_max(P_LQR) at the box centre).
+    points : array_like, shape (K, d), optional
+        Explicit grid points instead of ``grid``.
+    margin : float, optional
+        Relative decrease margin eps of (3.16b), in [0, 1) (default ``DEFAULT_MARGIN``).
+    bound_margin : float, optional
+        Relative shrink of the input and state bounds (3.16c)/(3.16d), in [0, 1) (default
+        ``DEFAULT_BOUND_MARGIN``).
+    solver : str, optional
+        Conic solver ("CLARABEL" by default).
+    progress : callable, optional
+        Called with progress lines.
+    use_rate_pairs : bool, optional
+        Impose (3.16b) at rate pairs (rho, rho+) for a parameter-dependent basis (else at
+        rho+ = rho only).
+    scale : bool, optional
+        Solve in scaled coordinates (``_lmi.scaling`` at the box centre).
+    **unused
+        Refused: any other option raises TypeError.
+
+    Returns
+    -------
+    SynthesisOutcome
+        ``result`` holds Y, X (encoded on the basis), alpha = 1/alpha_tilde, t, u_max, xbar,
+        sigma_max_P, cond_P and the smallest terminal-set volume on the grid.
+
+    Raises
+    ------
+    TypeError
+        On an unknown option.
+    ValueError
+        If ``margin`` or ``bound_margin`` is outside [0, 1), or the objective weights are not
+        positive.
+    SynthesisError
+        If the admissible set does not contain the origin, or (3.16) is infeasible or the
+        solver fails (with a diagnosis from a slack-relaxed re-solve).
+    """
     if unused:
         raise TypeError(f"corollary-3.1: unknown option(s) {', '.join(unused)}")
     t_start = time.perf_counter()

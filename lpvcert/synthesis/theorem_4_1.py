@@ -103,7 +103,51 @@ def _split(lo, hi, k):
 
 def synthesize(model, horizon=None, rate=None, accept=None, min_depth=0, max_cells=20_000, samples=48, seed=0, time_budget_s=600.0,
                progress=None, **_ignored):
-    """Cells, gains and Lyapunov matrices for (1) on the model's scheduling set (module doc)."""
+    """Cells, gains and Lyapunov matrices for Theorem 4.1's Assumption A.1 on the scheduling set P.
+
+    Covers P by a bisection tree of cells, each with a gain K_c, a Lyapunov matrix L_c and a
+    contraction gamma_c < 1 satisfying (1) of the module doc on its samples, for the velocity
+    model (4.10); checks A.2 (l <= m).  Only proposes: lpvcert.verify.velocity re-checks every
+    cell on the whole cell.
+
+    Parameters
+    ----------
+    model : VelocityModel
+        A model of type "velocity" with sample time Ts, outputs l, inputs m and parameter box.
+    horizon : int, optional
+        The MPC horizon N stored in the result (default: the model's synthesis default, else 20).
+    rate : float, optional
+        Design decay rate r (1/s) of the pole placement (default min(20, 0.7/Ts)).
+    accept : float, optional
+        A cell is kept when its sampled contraction uses at most this share of the room to 1
+        (default ``ACCEPT``).
+    min_depth : int, optional
+        Split at least this many times before accepting a cell.
+    max_cells : int, optional
+        Give up beyond this many cells.
+    samples : int, optional
+        Random samples per cell (besides vertices and face centres).
+    seed : int, optional
+        Seed of the sampling.
+    time_budget_s : float, optional
+        Give up after this many seconds.
+    progress : callable, optional
+        Called with progress lines.
+    **_ignored
+        Other options are ignored.
+
+    Returns
+    -------
+    SynthesisOutcome
+        ``result`` holds the cells (path, K, L, gamma), gamma_max, decay_rate_min (1/s),
+        alpha, the terminal weight P = alpha Q1 and the horizon.
+
+    Raises
+    ------
+    SynthesisError
+        If the model is not a velocity model, A.2 fails (l > m), some cell centre is not
+        stabilizable (A.1), a cell does not contract, or the cell or time budget is exceeded.
+    """
     say = progress or (lambda s: None)
     t0 = time.perf_counter()
     if getattr(model, "type", None) != "velocity":

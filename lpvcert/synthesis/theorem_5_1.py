@@ -466,10 +466,60 @@ def synthesize(model, grid=5, basis="affine", objective=None, pmax=None, margin=
                reference_backoff=1e-3, horizon=None, **unused):
     """Theorem 5.1 (5.18); with ``tracking`` the set-point variant (5.19) over a grid of R.
 
-    ``grid`` points per axis of P (or explicit ``points``); ``basis`` of X(rho) ("constant",
-    "affine" or expressions); ``objective`` None/"pmax" (with ``pmax``) or [a1, a2] (Remark
-    5.3); ``margin`` eps of (5.18b); ``backoff`` relative tightening of (5.18c-e);
-    ``reference_grid`` points per axis of R and ``reference_backoff`` (tracking)."""
+    Solves the LMIs (5.18b-f) on the latent state (5.14) at the grid points for a constant
+    Y = P^-1, X(rho) = K(rho) Y on a basis and alpha_tilde = 1/alpha (module doc: scaling,
+    native assembly with a cvxpy fallback).
+
+    Parameters
+    ----------
+    model : IOModel
+        An input-output qLPV model (5.1) with its latent realization.
+    grid : int, optional
+        Points per axis of the parameter box P (ignored when ``points`` is given).
+    basis : str or list of str, optional
+        Basis of X(rho): "constant", "affine" or expressions.
+    objective : None, "pmax", float or sequence of two floats, optional
+        None/"pmax": min alpha_tilde with lambda_max(P) <= ``pmax``; ``[a1, a2]`` (or a2
+        alone, a1 = 1): Remark 5.3's min a1 alpha_tilde - a2 t.
+    pmax : float, optional
+        Bound on lambda_max(P) (default 100 lambda_max(P_LQR) of the latent system).
+    margin : float, optional
+        Relative decrease margin eps of (5.18b).
+    backoff : float, optional
+        Relative tightening of the bounds (5.18c-e).
+    solver : str, optional
+        "CLARABEL" (default; native assembly first) or another cvxpy solver.
+    progress : callable, optional
+        Called with progress lines.
+    points : array_like, shape (K, d), optional
+        Explicit grid points instead of ``grid``.
+    tracking : bool, optional
+        Tighten the bounds over the reference set R (5.19).
+    reference_grid : int, optional
+        Points per axis of R (tracking).
+    reference_backoff : float, optional
+        Relative back-off of the tightened bounds (tracking).
+    horizon : int, optional
+        The horizon N stored in the settings (default: the model's synthesis default).
+    **unused
+        Refused: any other option raises TypeError.
+
+    Returns
+    -------
+    SynthesisOutcome
+        ``result`` holds Y (constant), X (on the basis), alpha, t, the bounds used, the
+        permutation of Remark 5.4, lambda_min/max and cond of P, and ``tracking`` data.
+
+    Raises
+    ------
+    TypeError
+        On an unknown option.
+    ValueError
+        If the objective weights are not positive.
+    SynthesisError
+        If the model does not fit, the latent system is not stabilizable at a grid point,
+        the Remark 5.3 objective is below its threshold, or (5.18)/(5.19) is infeasible.
+    """
     method = METHOD_TRACKING if tracking else METHOD
     if unused:
         raise TypeError(f"{method}: unknown option(s) {', '.join(unused)}")
@@ -605,7 +655,25 @@ def _well_posed(data, S0, obj, solver, say, method, native=False):
 
 
 def synthesize_tracking(model, **options):
-    """(5.19): Theorem 5.1 for piecewise-constant set points in the reference set R."""
+    """(5.19): Theorem 5.1 for piecewise-constant set points in the reference set R.
+
+    Parameters
+    ----------
+    model : IOModel
+        The input-output model, with its reference set.
+    **options
+        The options of :func:`synthesize` (``tracking`` is forced to True).
+
+    Returns
+    -------
+    SynthesisOutcome
+        As :func:`synthesize` with ``tracking=True``.
+
+    Raises
+    ------
+    TypeError, ValueError, SynthesisError
+        As :func:`synthesize`.
+    """
     options.pop("tracking", None)
     return synthesize(model, tracking=True, **options)
 

@@ -128,8 +128,23 @@ def _svec(M):
 
 
 class LMIData:
-    """The decision vector z = (P, tau, D_b, G_b, t) and the coefficient of each entry of z in the
-    left side of (7.16):  LMI(z) = sum_i z_i L_i  (homogeneous, no constant term)."""
+    """The LMI (7.16) as a linear map of the decision vector z = (P, tau, D_b, G_b, t).
+
+    ``L[i]`` is the coefficient of entry i of z in the left side of (7.16), so
+    ``LMI(z) = sum_i z_i L_i`` (homogeneous, no constant term); ``kinds[i]`` says which
+    variable and basis element entry i is.
+
+    Parameters
+    ----------
+    F : LFT
+        The augmented plant G_Psi(P) as an LFT (nominal part and the blocks of Theta).
+    n : int
+        Plant state dimension.
+    nw : int
+        Dimension of the QP solution w = U* (N m).
+    Mz : ndarray
+        The multiplier M of the PDQC (7.13) on z.
+    """
 
     def __init__(self, F, n, nw, Mz):
         Ab, Cz, Cd = partition(F, n, nw)
@@ -162,9 +177,23 @@ class LMIData:
 
     @property
     def size(self):
+        """Number of decision variables, t included."""
         return len(self.kinds) + 1          # + t
 
     def unpack(self, z):
+        """The variables of (7.16) from a decision vector.
+
+        Parameters
+        ----------
+        z : ndarray, shape (size,)
+            The decision vector (last entry: t).
+
+        Returns
+        -------
+        dict
+            ``P`` (n, n), ``tau`` (float), ``D`` and ``G`` (one (r_b, r_b) matrix per block of
+            Theta) and ``t`` (float).
+        """
         n = self.n
         P = np.zeros((n, n))
         D = [np.zeros((r, r)) for _, r in self.blocks]
@@ -568,9 +597,48 @@ def result_dict(model, row, weights, scan_rows=None, alternative=None):
 def synthesize(model, horizon=None, min_horizon=None, progress=None, plant_parameter="shared",
                factorization="thesis", start_horizon=1, solver=None, report_alternative=True,
                **ignored) -> SynthesisOutcome:
-    """Theorem 7.1 certificate.  ``horizon=N``: solve at N.  ``min_horizon=NMAX``: scan
-    N = start_horizon..NMAX and certify the smallest feasible N.  ``report_alternative``: also
-    run the other plant_parameter option (same N, or its own scan) and report it."""
+    """Theorem 7.1 certificate: P, tau and D/G scalings satisfying (7.16) at a horizon N.
+
+    Quadratic stability of the closed loop (7.8) with the MPC law (7.5) without terminal
+    constraints: the QP is replaced by its PDQC (7.11)/(7.13) and the horizon parameters are
+    lifted.  With ``horizon`` the LMI is solved at that N; with ``min_horizon`` the horizons
+    ``start_horizon..min_horizon`` are scanned and the smallest feasible N is certified.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        A state-space qLPV model whose input bounds contain 0 (so b >= 0).
+    horizon : int, optional
+        Solve at this N (default: the model's synthesis default).
+    min_horizon : int, optional
+        Scan up to this N when ``horizon`` is not given (default 30 if neither is set).
+    progress : callable, optional
+        Called with progress lines (also kept in the outcome's log).
+    plant_parameter : {"shared", "independent"}, optional
+        Whether the plant's rho_k is the QP's first horizon parameter or lifted separately.
+    factorization : {"thesis", "trajectory"}, optional
+        The factorization of Pi(P) (module doc).
+    start_horizon : int, optional
+        First N of the scan.
+    solver : str, optional
+        None (log-barrier method, Clarabel fallback), "CLARABEL" or "SCS".
+    report_alternative : bool, optional
+        Also solve with the other ``plant_parameter`` option and report it.
+    **ignored
+        Other options are ignored.
+
+    Returns
+    -------
+    SynthesisOutcome
+        ``result`` holds P (rescaled to lambda_max(P) = 1), tau, the scalings, the margin,
+        the horizon, the scan and the alternative when requested.
+
+    Raises
+    ------
+    SynthesisError
+        If the model is not state-space, the input bounds do not contain 0, A(rho), B(rho)
+        have no LFT, or (7.16) is infeasible at every horizon tried.
+    """
     if getattr(model, "type", "state-space") != "state-space":
         raise SynthesisError("theorem-7.1 needs a state-space model")
     if horizon is None and min_horizon is None:
