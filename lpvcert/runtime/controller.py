@@ -42,10 +42,36 @@ from .terminal import Terminal
 
 
 def load_verified(source, grid=None, accept=None, prove=True, progress=None):
-    """A :class:`lpvcert.verify.VerifiedCertificate` from ``source``: one already (returned as
-    it is) or a certificate path, read and verified now (grid check and, unless ``prove`` is
-    False, the proof over the box).  Refuses with :class:`CertificateRefused` saying why;
-    ``accept(cert)`` may return a reason to refuse it first (e.g. the wrong kind)."""
+    """A verified certificate from ``source``, verified now when it is a path.
+
+    A :class:`lpvcert.verify.VerifiedCertificate` is returned as it is; a certificate path is
+    read and verified (grid check and, unless ``prove`` is False, the proof over the box).
+
+    Parameters
+    ----------
+    source : VerifiedCertificate or str or path-like
+        The certificate.
+    grid : int, optional
+        Grid of the verification (default: the method's).
+    accept : callable, optional
+        ``accept(cert)`` returns a reason to refuse the certificate (e.g. the wrong kind), or
+        a false value to accept it.
+    prove : bool, optional
+        Run the proof over the parameter box as well as the grid check.
+    progress : callable, optional
+        Called with progress lines of the verification.
+
+    Returns
+    -------
+    VerifiedCertificate
+        The verified certificate.
+
+    Raises
+    ------
+    CertificateRefused
+        If the certificate cannot be read, does not verify, is not a certificate at all (a
+        dict is never certified), or ``accept`` gives a reason.
+    """
     from .. import methods
     from ..certificate import CertificateError
     from ..verify import VerifiedCertificate
@@ -72,7 +98,19 @@ def load_verified(source, grid=None, accept=None, prove=True, progress=None):
 
 
 def certificate_info(verified):
-    """What a controller records about the certificate it runs (today's verdict)."""
+    """What a controller records about the certificate it runs (today's verdict).
+
+    Parameters
+    ----------
+    verified : VerifiedCertificate
+        The verified certificate.
+
+    Returns
+    -------
+    dict
+        ``path``, ``sha256``, ``method``, ``status``, ``checked`` and ``verification`` (the
+        verifier's report).
+    """
     c = verified.certificate
     return {"path": c.path, "sha256": c.sha256, "method": c.method, "status": verified.status,
             "checked": verified.checked, "verification": verified.report}
@@ -94,9 +132,27 @@ def _require_verified(certificate, model):
 
 
 def derive_options(verified, options, changes):
-    """Options of a controller derived by ``with_horizon``: the certificate stays only when every
-    change is one its method's guarantee allows (Method.derivable); otherwise it is dropped and
-    the reason returned."""
+    """Options of a controller derived by ``with_horizon``, and why its certificate was dropped.
+
+    The certificate stays only when every change is one its method's guarantee allows
+    (``Method.derivable``); otherwise it is dropped and the reason returned.
+
+    Parameters
+    ----------
+    verified : VerifiedCertificate or None
+        The certificate of the controller derived from (None: uncertified).
+    options : dict
+        The constructor options of that controller.
+    changes : dict
+        The options to change.
+
+    Returns
+    -------
+    options : dict
+        The merged options (``certificate`` set to None when it is dropped).
+    note : str or None
+        Why the certificate was dropped, or None when it stays (or there was none).
+    """
     if verified is None:
         return {**options, **changes}, None
     from .. import methods
@@ -134,7 +190,20 @@ def controller_for(source, grid=None, prove=True, **options):
 
 
 def controller_from_verified(verified, **options):
-    """Method.controller for state-space terminal-ingredient certificates."""
+    """``Method.controller`` for state-space terminal-ingredient certificates.
+
+    Parameters
+    ----------
+    verified : VerifiedCertificate
+        A verified state-space certificate (Theorem 3.2, Corollary 3.1).
+    **options
+        Options of :meth:`Controller.from_certificate` (horizon, iterations, ...).
+
+    Returns
+    -------
+    Controller
+        The certified controller.
+    """
     return Controller.from_certificate(verified, **options)
 
 
@@ -147,20 +216,32 @@ class CertificateRefused(ControllerError):
 
 
 class StepResult:
-    """The result of one step.  The numbers are computed during the step (in the engine) and
-    kept in one array copied at its end; the attributes are read from it on access.
+    """The result of one controller step, read on access from one array copied at its end.
 
-    u (m,) the applied input; U (N, m) predicted inputs; X (N, n) predicted states
-    x_{k+1..k+N}; rho (N, n_rho) the scheduling of the last QP; rho_N that of the terminal
-    state; cost J(k); stage_cost l(x_k, u_k); iterations; delta max |X^l - X^{l-1}| of the last
-    iteration; flag "" or why the step fell back; terminal_value x_N' W(rho_N) x_N (None
-    without a terminal set), terminal_ok; rho_in_P: the whole predicted scheduling in P (k = 0..N-1
-    the last QP's rho_k and varrho(x_k, u_k) of the final prediction, rho_N, rho_{N+1});
-    rho_outside_count how many of k = 0..N+1 left P (None without a prediction),
-    rho_first_outside the first such k (None when all are in P);
-    cost_decrease_ok, cost_decrease_margin J(k-1) - l(k-1) - J(k) (None at the first step);
-    terminal_active; mismatch max |x_k - x_k predicted at k-1| (plant/model); candidate_ok
-    J(k) <= cost of the warm-start candidate (Remark 3.3); build_s, solve_s; info."""
+    Attributes: ``u`` (m,) the applied input; ``U`` (N, m) predicted inputs; ``X`` (N, n)
+    predicted states x_{k+1..k+N}; ``rho`` (N, n_rho) the scheduling of the last QP; ``rho_N``
+    that of the terminal state; ``cost`` J(k); ``stage_cost`` l(x_k, u_k) (3.20);
+    ``iterations``; ``delta`` max |X^l - X^{l-1}| of the last iteration; ``flag`` "" or why
+    the step fell back; ``terminal_value`` x_N' W(rho_N) x_N (3.11) (None without a terminal
+    set), ``terminal_ok``; ``rho_in_P``: the whole predicted scheduling in P (k = 0..N-1 the
+    last QP's rho_k and varrho(x_k, u_k) of the final prediction, rho_N, rho_{N+1});
+    ``rho_outside_count`` how many of k = 0..N+1 left P, ``rho_first_outside`` the first such
+    k; ``cost_decrease_ok``, ``cost_decrease_margin`` J(k-1) - l(k-1) - J(k) (None at the
+    first step); ``terminal_active``; ``mismatch`` max |x_k - x_k predicted at k-1|
+    (plant/model); ``candidate_ok`` J(k) <= cost of the warm-start candidate (3.9), Remark 3.3;
+    ``build_s``, ``solve_s`` (thread CPU time, s); ``info``.
+
+    Parameters
+    ----------
+    snap : ndarray
+        The workspace snapshot of the step (floats, then the integer results).
+    flag : str
+        "" or why the step fell back.
+    lay : dict
+        Offsets and shapes of the fields in ``snap`` (and the kernel's name).
+    elapsed : float
+        Thread CPU time of the whole step, s.
+    """
 
     __slots__ = ("flag", "_s", "_io", "_lay", "_elapsed", "_info", "_kkt")
 
@@ -190,11 +271,13 @@ class StepResult:
 
     @property
     def rho_outside_count(self):
+        """How many of the predicted rho_k, k = 0..N+1, lie outside P (None without a prediction)."""
         c = self._iv(E.IV_RHO_OUT)
         return None if c < 0 else c
 
     @property
     def rho_first_outside(self):
+        """The first k in 0..N+1 whose predicted rho_k lies outside P (None when all are in P)."""
         k = self._iv(E.IV_RHO_FIRST)
         return None if k < 0 else k
     terminal_active = property(lambda self: bool(self._iv(E.IV_ACTIVE)))
@@ -219,35 +302,44 @@ class StepResult:
 
     @property
     def kkt_residual(self):
-        """|| U - clip(U - grad J(U), lb, ub) ||_inf of the NMPC problem on the controller's
-        prediction map (lpvcert.runtime.kkt); computed on access, not part of the step time."""
+        """The KKT residual || U - clip(U - grad J(U), lb, ub) ||_inf of the nonlinear MPC problem.
+
+        Evaluated on the controller's prediction map (lpvcert.runtime.kkt) when read, not part of
+        the step time.
+        """
         from .kkt import step_residual
         return step_residual(self)
 
     @property
     def terminal_value(self):
+        """x_N' W(rho_N) x_N (<= 1 inside the terminal set (3.11)); None without a terminal set."""
         return float(self._s[E.SC_TVAL]) if self._iv(E.IV_HAS_W) else None
 
     @property
     def terminal_ok(self):
+        """Whether x_N lies in the terminal set X(rho_N) (3.11); None without a terminal set."""
         return bool(self._s[E.SC_TVAL] <= 1.0 + 1e-9) if self._iv(E.IV_HAS_W) else None
 
     @property
     def cost_decrease_ok(self):
+        """Whether J(k) <= J(k-1) - l(x_{k-1}, u_{k-1}) (proof of Theorem 3.1); None at the first step."""
         ok = self._iv(E.IV_COST_OK)
         return None if ok < 0 else bool(ok)
 
     @property
     def cost_decrease_margin(self):
+        """The margin J(k-1) - l(x_{k-1}, u_{k-1}) - J(k) of the cost decrease; None at the first step."""
         return None if self._iv(E.IV_COST_OK) < 0 else float(self._s[E.SC_MARGIN])
 
     @property
     def mismatch(self):
+        """max |x_k - x_k predicted at k-1| (plant against model); None without a previous prediction."""
         v = float(self._s[E.SC_MISMATCH])
         return None if v != v else v
 
     @property
     def candidate_ok(self):
+        """Whether J(k) <= the cost of the warm-start candidate (3.9) (Remark 3.3); None if not compared or flagged."""
         if not self._iv(E.IV_HAS_JC) or self.flag:
             return None
         Jc = float(self._s[E.SC_JC])
@@ -260,12 +352,14 @@ class StepResult:
 
     @property
     def build_s(self):
+        """Thread CPU time of the prediction build (scheduling, A(rho), B(rho), H, g of (3.7)), s."""
         if self._iv(E.IV_TIMED) or self._lay["kernel"] != "numba":
             return self._phase(E.SC_BUILD)
         return self._elapsed - self.solve_s       # no clock inside compiled code
 
     @property
     def info(self):
+        """Solver details: elapsed_s, constraint_violation, qp_iterations, terminal_multiplier, terminal_qp_iterations."""
         if self._info is None:
             self._info = {"elapsed_s": self._elapsed, "constraint_violation": float(self._s[E.SC_CVIOL]),
                           "qp_iterations": self._iv(E.IV_QP_ITERS), "terminal_multiplier": float(self._s[E.SC_MU]),
@@ -278,18 +372,55 @@ class StepResult:
 
 
 class Controller:
-    """qLMPC of a state-space quasi-LPV model.
+    """qLMPC (Figure 3.1a) of a state-space quasi-LPV model, certified when built from a certificate.
 
-    ``terminal``: a :class:`Terminal` (terminal weight, controller, set) or None (terminal
-    weight ``P`` or the model's cost P / Q, no terminal set).  ``terminal_constraint`` False
-    keeps the terminal cost and drops the set (Section 3.5.2).  A controller built without a
-    verified certificate runs uncertified and says so in :attr:`status`.
+    A controller built without a verified certificate runs uncertified and says so in
+    :attr:`status`.  Its :meth:`step` never raises on a numerical failure: it applies a
+    fallback and flags the step.
 
-    ``backend``: None (LPVCERT_KERNEL, else the compiled engine when numba imports, else numpy),
-    "numpy" or "numba" (:func:`select_backend`; an unavailable "numba" raises
-    :class:`BackendUnavailable`).
-    ``qp``: "auto" (the compiled engine's own box-QP solver, DAQP for the numpy engine) or
-    "daqp" (DAQP always)."""
+    Parameters
+    ----------
+    model : StateSpaceModel
+        A state-space qLPV model (3.1) with Q, R and input bounds.
+    horizon : int
+        The prediction horizon N >= 1.
+    terminal : Terminal, optional
+        Terminal ingredients (weight P(rho), controller F(rho), set W(rho)); None: the weight
+        ``P`` or the model's cost P (else Q), no terminal set.  Not with ``certificate``.
+    iterations : int, optional
+        qLMPC iterations (QPs) per step, >= 1.
+    tol : float, optional
+        Stop the iterations when max |X^l - X^{l-1}| <= tol.
+    terminal_constraint : bool, optional
+        False keeps the terminal cost and drops the set (Section 3.5.2; uncertified).
+    P : array_like, shape (n, n), optional
+        Terminal weight when there are no terminal ingredients.
+    state_constraints : sequence of StateConstraint, optional
+        State constraints (3.21)/(3.22).
+    use_state_bounds : bool, optional
+        Add the model's finite state bounds as a box constraint.
+    certificate : VerifiedCertificate, optional
+        A verified certificate of this model; its terminal ingredients are used.
+    soc_margin : float, optional
+        The active terminal set is solved to the radius (1 - soc_margin).
+    cost_tol : float, optional
+        Relative tolerance of the candidate-cost monitor.
+    backend : {None, "numpy", "numba"}, optional
+        The engine (:func:`select_backend`).
+    qp : {"auto", "daqp"}, optional
+        "auto": the compiled engine's own box-QP solver (DAQP for the numpy engine); "daqp":
+        DAQP always.
+
+    Raises
+    ------
+    ControllerError
+        On a non-state-space model, bad horizon, iterations or qp, a certificate that is not
+        a VerifiedCertificate of this model, or both ``terminal`` and ``certificate``.
+    CertificateRefused
+        If the certificate's terminal ingredients are unusable.
+    BackendUnavailable
+        If an explicitly requested compiled engine cannot be used.
+    """
 
     def __init__(self, model, horizon, *, terminal=None, iterations=2, tol=1e-6,
                  terminal_constraint=True, P=None, state_constraints=(), use_state_bounds=True,
@@ -371,6 +502,7 @@ class Controller:
 
     @L.setter
     def L(self, value):
+        """Set the number of qLMPC iterations per step."""
         self._L = int(value)
         self.ws.iv[E.IV_L] = self._L
 
@@ -381,6 +513,7 @@ class Controller:
 
     @tol.setter
     def tol(self, value):
+        """Set the iteration tolerance."""
         self._tol = float(value)
         self.ws.sc[E.SC_TOL] = self._tol
 
@@ -440,9 +573,35 @@ class Controller:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_certificate(cls, source, horizon=None, iterations=2, grid=None, prove=True, **options):
-        """The certified controller of a :class:`lpvcert.verify.VerifiedCertificate`, or of a
-        certificate path (read and verified now: grid check and proof, ``prove=False`` for the
-        grid check only); refused with :class:`CertificateRefused` if anything fails."""
+        """The certified controller of a verified certificate, or of a certificate path verified now.
+
+        Parameters
+        ----------
+        source : VerifiedCertificate or str or path-like
+            A state-space terminal-ingredient certificate.
+        horizon : int, optional
+            The horizon N (default: the certificate's settings, else the model's default, else 20).
+        iterations : int, optional
+            qLMPC iterations per step.
+        grid : int, optional
+            Grid of the verification of a path.
+        prove : bool, optional
+            False: the grid check only (no proof over the box).
+        **options
+            Other options of :class:`Controller` (not ``terminal``).
+
+        Returns
+        -------
+        Controller
+            The certified controller.
+
+        Raises
+        ------
+        CertificateRefused
+            If anything fails (reading, verification, not a state-space certificate).
+        ControllerError
+            On bad options.
+        """
         verified = load_verified(source, grid=grid, prove=prove,
                                  accept=lambda c: None if c.model.type == "state-space" else
                                  f"not a state-space certificate ({c.method}): use lpvcert.runtime.controller_for")
@@ -453,16 +612,55 @@ class Controller:
 
     @classmethod
     def uncertified(cls, model, horizon, **options):
-        """Terminal-constraint-free qLMPC (Section 3.5.2); with user-given ``terminal``
-        ingredients or the model's terminal weight.  Always uncertified."""
+        """Terminal-constraint-free qLMPC (Section 3.5.2); always uncertified.
+
+        Parameters
+        ----------
+        model : StateSpaceModel
+            The model.
+        horizon : int
+            The horizon N.
+        **options
+            Options of :class:`Controller`, e.g. user-given ``terminal`` ingredients
+            (``terminal_constraint`` defaults to False).
+
+        Returns
+        -------
+        Controller
+            The uncertified controller.
+
+        Raises
+        ------
+        ControllerError
+            On bad options.
+        """
         options.setdefault("terminal_constraint", False)
         return cls(model, horizon, **options)
 
     def with_horizon(self, horizon, **changes):
-        """The same controller with another horizon or settings, no re-verification.  It stays
-        certified only for changes its method's guarantee covers (horizon, iterations,
+        """The same controller with another horizon or settings, without re-verification.
+
+        It stays certified only for changes its method's guarantee covers (horizon, iterations,
         tolerance, backend for terminal-ingredient methods); any other change (terminal
-        ingredients, weights, bounds) gives an uncertified controller that says why."""
+        ingredients, weights, bounds) gives an uncertified controller that says why.
+
+        Parameters
+        ----------
+        horizon : int
+            The new horizon N.
+        **changes
+            Constructor options to change.
+
+        Returns
+        -------
+        Controller
+            A new controller (this one is unchanged).
+
+        Raises
+        ------
+        ControllerError
+            On bad options.
+        """
         opts, note = derive_options(self.verified, self._options, changes)
         if opts.get("certificate") is None and opts.get("terminal") is None:
             opts["terminal"] = self.terminal
@@ -478,8 +676,11 @@ class Controller:
 
     @property
     def status(self):
-        """{certified, message, certificate, verdict, terminal_constraint, horizon, iterations,
-        kernel}: what the controller is, in every output (uncertified ones say why)."""
+        """What the controller is, in every output (uncertified ones say why).
+
+        A dict: certified, message, certificate (sha256 or None), verdict, terminal_constraint,
+        horizon, iterations, kernel.
+        """
         if self.certified:
             msg = (f"certified ({self.verified.status}): {self.certificate['method']} certificate "
                    f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; "
@@ -543,10 +744,33 @@ class Controller:
 
     # ------------------------------------------------------------------ one step
     def step(self, x, xs=None, us=None):
-        """One controller step at the measured state x; (xs, us) a steady state to track
-        (3.20).  Returns a :class:`StepResult`; its ``u`` is finite and within the bounds for
-        every state (nan, inf, huge, far outside the box): a numerical failure anywhere ends in
-        a flagged fallback, never in an exception.  Times are thread CPU time."""
+        """One controller step at the measured state x (Figure 3.1a, warm start (3.9)).
+
+        The returned ``u`` is finite and within the input bounds for every state (nan, inf,
+        huge, far outside the box): a numerical failure anywhere ends in a flagged fallback
+        (the candidate (3.9), or an emergency input), never in an exception.  Times are thread
+        CPU time.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            The measured state.
+        xs : array_like, shape (n,), optional
+            Steady state to track (3.20); None: the origin.
+        us : array_like, shape (m,), optional
+            Steady-state input (3.20); None: zero.
+
+        Returns
+        -------
+        StepResult
+            The applied input, the prediction and the monitors; ``flag`` says why the step fell
+            back ("" when it did not).
+
+        Raises
+        ------
+        ControllerError
+            Only if ``x`` cannot be read as n numbers.
+        """
         t_start = thread_time()
         try:
             x = np.ascontiguousarray(x, dtype=float)
@@ -765,8 +989,27 @@ class Controller:
 
     # ------------------------------------------------------------------ analysis helpers
     def feasible_at(self, x0, iterations=20, tol=1e-9):
-        """Is the problem feasible at x0 (k = 0), after iterating the scheduling to
-        convergence?  Returns (feasible, StepResult); the controller is reset before and after."""
+        """Whether the problem is feasible at x0 (k = 0) after iterating the scheduling to convergence.
+
+        The controller is reset before and after; feasible means an unflagged step, x_N in the
+        terminal set (if any) and a converged scheduling.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The initial state.
+        iterations : int, optional
+            qLMPC iterations for this step.
+        tol : float, optional
+            Iteration tolerance for this step.
+
+        Returns
+        -------
+        feasible : bool
+            Whether the step is feasible.
+        result : StepResult
+            The step.
+        """
         L, t = self.L, self.tol
         self.L, self.tol = iterations, tol
         self.reset()
@@ -796,17 +1039,36 @@ def _rollout(A, B, x, U):
 
 
 class BackendUnavailable(ControllerError):
-    """The compiled engine was asked for (``backend="numba"`` or LPVCERT_KERNEL=numba) but
-    cannot be used; the message says why in one line."""
+    """The compiled engine was asked for but cannot be used.
+
+    Raised for ``backend="numba"`` or LPVCERT_KERNEL=numba; the message says why in one line.
+    """
 
 
 BACKENDS = ("numpy", "numba")
 
 
 def select_backend(requested=None):
-    """The engine a controller runs: ``requested`` "numpy" or "numba"; None: LPVCERT_KERNEL if
-    set, else "numba" when numba imports, else "numpy".  An explicit "numba" that cannot load
-    raises :class:`BackendUnavailable` (never a silent fall-back)."""
+    """The engine a controller runs: "numpy" or "numba".
+
+    Parameters
+    ----------
+    requested : {None, "numpy", "numba"}, optional
+        None: LPVCERT_KERNEL if set, else "numba" when numba imports, else "numpy".
+
+    Returns
+    -------
+    str
+        The backend's name.
+
+    Raises
+    ------
+    ControllerError
+        On an unknown backend name.
+    BackendUnavailable
+        If "numba" is requested explicitly and numba cannot be imported (never a silent
+        fall-back).
+    """
     explicit = requested is not None
     if requested is None:
         requested = os.environ.get("LPVCERT_KERNEL") or None
@@ -850,7 +1112,36 @@ class NumpyKernel(ModelKernel):
     name = "numpy"
 
     def build(self, rho, x0, Q, R, P, xs, us, Rhat2=None):
-        """(H, g, c, Phi x0, Gamma) for the scheduling rho (N, n_rho)."""
+        """The QP data of (3.5)/(3.7) for the scheduling rho.
+
+        Parameters
+        ----------
+        rho : ndarray, shape (N, n_rho)
+            The scheduling sequence P^l.
+        x0 : ndarray, shape (n,)
+            The current state.
+        Q, R, P : ndarray
+            Stage weights (n, n), (m, m) and terminal weight (n, n).
+        xs : ndarray, shape (n,)
+            Steady state (3.20).
+        us : ndarray, shape (m,)
+            Steady-state input (3.20).
+        Rhat2 : ndarray, shape (N m, N m), optional
+            The block-diagonal 2 (I_N kron R), if precomputed.
+
+        Returns
+        -------
+        H : ndarray, shape (N m, N m)
+            The Hessian of (3.7).
+        g : ndarray, shape (N m,)
+            The gradient of (3.7).
+        c : float
+            The constant term of the cost.
+        free : ndarray, shape (N, n)
+            The free response Phi x0.
+        Gamma : ndarray, shape (N n, N m)
+            The input-to-state matrix of (3.5).
+        """
         A, B = self.AB(rho)
         Phi, Gamma = pred.condense(A, B)
         H, g, c, free = pred.qp_matrices(Phi, Gamma, x0, Q, R, P, xs, us, Rhat2)
@@ -858,4 +1149,5 @@ class NumpyKernel(ModelKernel):
 
 
 class NumpyEngine(E.NumpyEngine):
+    """The pure-numpy engine of a step (lpvcert.runtime.engine.NumpyEngine)."""
     pass
