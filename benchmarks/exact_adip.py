@@ -24,9 +24,9 @@ Riccati solution at rho = 0), N = 40, no constraints (the model's [input_bounds]
 
 (b) issue 12's case (b): the certified ADIP (certificates/adip.corollary-3.1.constant.json,
 grid check), input bounds |tau| <= 0.5, the exact terminal ellipsoid, x0 = (0.7, 0, 0, 0):
-exact qLMPC with 2 iterations and converged (the compiled step hands a step back to the
-condensed-QP path with the runtime's box QP and terminal-set solve whenever an unconstrained
-SQP step would leave the box or the set), standard qLMPC with 2 iterations, and
+exact qLMPC with 2 iterations (Gauss-Newton, Newton) and converged (the compiled step solves
+the box QPs itself and hands a step back to the condensed-QP path with the runtime's exact
+terminal-set solve when the set would be active), standard qLMPC with 2 iterations, and
 runtime_adip.IpoptMPC with the same ellipsoid and bounds.
 
 Reported: the closed-loop cost sum_k x_k'Qx_k + u_k'Ru_k over the run and its gap to IPOPT's,
@@ -275,7 +275,8 @@ def case_b(a, out, K, N):
         c.reset()
         return c
 
-    ctrls = [("exact compiled Newton, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol)),
+    ctrls = [("exact compiled GN, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol, hessian="gauss-newton")),
+             ("exact compiled Newton, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol)),
              ("exact compiled Newton, converged", exact(iterations=100, kkt_tol=a.kkt_tol)),
              ("standard qLMPC, 2 it.", base)]
     ip = IpoptMPC(casadi_dynamics(m), m, N, P, W)
@@ -300,7 +301,7 @@ def case_b(a, out, K, N):
     for name, c in ctrls:
         if isinstance(c, ExactController):
             print(f"  {name}: {c.engine.handbacks} of {K} steps handed back to the condensed-QP path "
-                  "(a bound or the terminal set active)")
+                  "(the terminal set active)")
     print("  (b) KKT residuals leave out the terminal set's multiplier (lpvcert.runtime.kkt); IPOPT's U is "
           "its shifted solution")
 

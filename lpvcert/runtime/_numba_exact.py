@@ -775,7 +775,17 @@ def _dot(vec, ent, arg, shift=""):
 def sparse_source(model, offsets):
     """Straight-line Python source of the products of _point_jac and _ab_discrete with the
     model's Ac(rho), Bc(rho) and dAc/drho_r, dBc/drho_r, leaving out their structural zeros
-    (and multiplications by structural ones); ``offsets``: the W_* fields of the scratch."""
+    (and multiplications by structural ones).
+
+    Parameters
+    ----------
+    model : StateSpaceModel (its A_expr, B_expr in the parameter symbols)
+    offsets : dict, the W_* fields of _point_jac's flat scratch (name without "W_" -> offset)
+
+    Returns
+    -------
+    str : the source of _sp_z, _sp_horner, _sp_as, _sp_jab
+    """
     import sympy as sp
 
     n, m, nr = model.n, model.m, model.n_rho
@@ -836,7 +846,16 @@ INLINE = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_ab_discrete")   # inline
 
 
 def work_size(N, n, m):
-    """Length of the work buffer of ``exact_step`` (its layout is written out there)."""
+    """Length of the work buffer of ``exact_step`` (its layout is written out there).
+
+    Parameters
+    ----------
+    N, n, m : horizon, states, inputs
+
+    Returns
+    -------
+    int
+    """
     return (4 + 2 * N * n * n + 2 * N * n * m + N * n + 3 * N * m + N * n + N * (n + m) ** 2 + N * m * n + N * m + n
             + 2 * N * m)
 
@@ -845,7 +864,19 @@ def install(ns, model, source, backend):
     """Exec the step's source into ``ns`` (the namespace of an ExactPrediction of ``model``,
     point functions already there) with the workspace constants of lpvcert.runtime.engine and
     the model's sparse products (:func:`sparse_source`), and compile it with numba when
-    ``backend`` is "numba"."""
+    ``backend`` is "numba".
+
+    Parameters
+    ----------
+    ns : dict, the namespace (changed in place)
+    model : StateSpaceModel
+    source : "qlpv" | "nonlinear"
+    backend : "numba" | "python"
+
+    Returns
+    -------
+    None
+    """
     from . import engine as E
 
     for k in dir(E):

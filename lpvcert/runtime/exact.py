@@ -826,8 +826,17 @@ class ExactPrediction:
                       "grad_inf": float(info[3]), "gn_fallbacks": int(info[4])}
 
     def rollout_jac(self, x0, U, Q, R, P, xs=None, us=None):
-        """(X, J_x, J_u, J) by the compiled step's point function (vector Horner recursion of
-        lpvcert.runtime._numba_exact) and J(U) summed along the rollout."""
+        """The rollout with Jacobians by the compiled step's point function (the vector Horner
+        recursion of lpvcert.runtime._numba_exact) and J(U) of (A.1) summed along it.
+
+        Parameters
+        ----------
+        x0 : (n,) measured state;  U : (N, m) inputs;  Q, R, P, xs, us : the cost of (A.1)
+
+        Returns
+        -------
+        (X, Jx, Ju, J) : X (N, n) = x_1..x_N, J_x (N, n, n), J_u (N, n, m) at (x_i, u_i), J float
+        """
         U = _f(U).reshape(-1, self.m)
         N, n, m = U.shape[0], self.n, self.m
         xs = np.zeros(n) if xs is None else _f(xs)
