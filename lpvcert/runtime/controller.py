@@ -339,7 +339,7 @@ class StepResult:
 
     @property
     def candidate_ok(self):
-        """Whether J(k) <= the cost of the warm-start candidate (3.9) (Remark 3.3); None if not compared or flagged."""
+        """Whether J(k) <= the cost of the warm-start candidate (3.9), Remark 3.3 (None: not compared)."""
         if not self._iv(E.IV_HAS_JC) or self.flag:
             return None
         Jc = float(self._s[E.SC_JC])
@@ -359,7 +359,7 @@ class StepResult:
 
     @property
     def info(self):
-        """Solver details: elapsed_s, constraint_violation, qp_iterations, terminal_multiplier, terminal_qp_iterations."""
+        """Solver details: elapsed_s, constraint_violation, qp_iterations, terminal_multiplier, ...."""
         if self._info is None:
             self._info = {"elapsed_s": self._elapsed, "constraint_violation": float(self._s[E.SC_CVIOL]),
                           "qp_iterations": self._iv(E.IV_QP_ITERS), "terminal_multiplier": float(self._s[E.SC_MU]),

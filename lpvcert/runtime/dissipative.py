@@ -76,8 +76,18 @@ CONVERGED = 1e-6            # steps_to_converge: V(x_j) <= CONVERGED * V(x_0) fo
 
 
 class Theorem71Refused(CertificateRefused):
-    """A theorem-7.1 certificate, or a use of it, that the runtime does not run.  ``reason``
-    names the problem (see the module docstring)."""
+    """A theorem-7.1 certificate, or a use of it, that the runtime does not run.
+
+    Parameters
+    ----------
+    message : str
+        What is refused and why.
+    reason : str
+        The kind of refusal, kept as ``self.reason``: "certificate", "model-hash", "method",
+        "verification", "region", "horizon", "terminal-constraint", "terminal-weight",
+        "weights", "input-bounds", "b-negative", "state-constraints", "tracking" or "backend"
+        (module docstring).
+    """
 
     def __init__(self, message, reason):
         super().__init__(message)
@@ -90,10 +100,25 @@ def _refuse(reason, message):
 
 # ------------------------------------------------------------------------------ the certificate
 class Theorem71Certificate:
-    """A loaded, re-verified theorem-7.1 certificate: ``cert``, ``model``, ``path``, ``sha256``,
-    ``N``, ``P``, ``tau``, ``Q``, ``R``, ``P_terminal``, ``box``, ``plant_parameter``, ``margin``
-    (t of the re-run (7.16)), ``region`` ({"level", "state_bounds", "extents"} or None),
-    ``report`` (the re-run verification)."""
+    """A loaded, re-verified theorem-7.1 certificate, with the region re-checked.
+
+    Attributes: ``cert`` (the certificate as a dict), ``model``, ``path``, ``sha256``, ``N``
+    (the certified horizon), ``P`` (n, n) of V = x'Px, ``tau``, ``Q``, ``R``, ``P_terminal``
+    (the online cost's weights), ``box`` (n_rho, 2) the parameter set P, ``plant_parameter``
+    ("shared" or "independent"), ``margin`` (t of the re-run (7.16)), ``region``
+    ({"level", "state_bounds", "extents"} or None, :func:`check_region`), ``report`` (the
+    re-run verification).
+
+    Parameters
+    ----------
+    verified : VerifiedCertificate
+        A verified theorem-7.1 certificate.
+
+    Raises
+    ------
+    Theorem71Refused
+        If the result is malformed ("certificate") or the region does not hold ("region").
+    """
 
     def __init__(self, verified):
         c = verified.certificate
@@ -127,6 +152,7 @@ class Theorem71Certificate:
 
     @property
     def info(self):
+        """What a controller records about this certificate (lpvcert.runtime.controller.certificate_info)."""
         from .controller import certificate_info
         return certificate_info(self.verified)
 
@@ -167,7 +193,25 @@ def load_certificate(source, grid=None, model=None, prove=True):
 
 
 def controller_from_verified(verified, **options):
-    """Method.controller for Theorem 7.1 certificates."""
+    """``Method.controller`` for Theorem 7.1 certificates.
+
+    Parameters
+    ----------
+    verified : VerifiedCertificate
+        A verified theorem-7.1 certificate.
+    **options
+        Options of :meth:`DissipativeController.from_certificate`.
+
+    Returns
+    -------
+    DissipativeController
+        The certified terminal-constraint-free controller.
+
+    Raises
+    ------
+    Theorem71Refused
+        For a use the certificate does not cover.
+    """
     return DissipativeController.from_certificate(verified, **options)
 
 
@@ -248,13 +292,24 @@ def _in_box(v, box, tol=1e-12):
 
 # ------------------------------------------------------------------------------ one step
 class DissipativeStep:
-    """A step of :class:`DissipativeController`: the Controller's StepResult (its attributes are
-    read through) with the applied ``u``, the ``flag``, and the Theorem 7.1 monitors:
-    ``V`` = x_k'Px_k, ``in_region`` (V <= c; None without a region), ``rho_k``, ``rho_in_P``
-    (rho_k = varrho(x_k) in P), ``qp_scheduling_in_P``, ``clipped``, ``covered``, ``applied``
-    ("qp", "zero", or "fallback": the Controller's own, outside P), ``last_decrease_ok`` / ``last_bound_ok`` (V(x_k) < V(x_{k-1}), and
-    <= V(x_{k-1}) - t |x_{k-1}|^2; None at the first step), ``mpc_cost_decrease_ok``.
-    ``cost_decrease_ok`` is None: Theorem 7.1 does not claim that J decreases."""
+    """A step of :class:`DissipativeController` with the Theorem 7.1 monitors.
+
+    The Controller's StepResult is read through for the other attributes.  ``u`` is the
+    applied input, ``flag`` "" or why the step applied u = 0 or fell back; ``V`` = x_k'Px_k,
+    ``in_region`` (V <= c; None without a region), ``rho_k``, ``rho_in_P`` (rho_k =
+    varrho(x_k) in P), ``qp_scheduling_in_P``, ``clipped`` (scheduling entries clipped into
+    P), ``covered``, ``applied`` ("qp", "zero", or "fallback": the Controller's own, outside
+    P), ``last_decrease_ok`` / ``last_bound_ok`` (V(x_k) < V(x_{k-1}), and <= V(x_{k-1}) -
+    t |x_{k-1}|^2; None at the first step), ``mpc_cost_decrease_ok``.  ``cost_decrease_ok``
+    is None: Theorem 7.1 does not claim that J decreases.
+
+    Parameters
+    ----------
+    r : StepResult
+        The inner Controller's step.
+    **kw
+        The monitors above, by name (missing ones are None).
+    """
 
     __slots__ = ("_r", "u", "flag", "V", "in_region", "rho_k", "rho_in_P", "qp_scheduling_in_P", "clipped",
                  "covered", "applied", "last_decrease_ok", "last_bound_ok", "_mismatch_ok")
@@ -276,6 +331,7 @@ class DissipativeStep:
 
     @property
     def mismatch(self):
+        """max |x_k - x_k predicted at k-1|; None after a step that applied u = 0 instead of the prediction."""
         return self._r.mismatch if self._mismatch_ok else None
 
     def __repr__(self):
@@ -287,15 +343,45 @@ class DissipativeStep:
 class DissipativeController:
     """qLMPC without terminal constraints under a theorem-7.1 certificate (module docstring).
 
-    ``certificate``: a :class:`Theorem71Certificate` (see :meth:`from_certificate`).  The other
-    arguments are checked against it and refused (:class:`Theorem71Refused`) unless they are
-    what it certifies: ``horizon`` (None: the certified N), ``terminal_constraint`` (must be
-    False), ``terminal_weight`` (None: the certificate's P_terminal), ``input_bounds`` ((m, 2),
-    None: the certified ones), ``state_constraints`` (must be empty), ``use_state_bounds``
-    (None: refused if the model declares [state_bounds]; False runs without them).
-    ``iterations``, ``tol``: qLMPC iterations (any number is covered: the scheduling is clipped).
-    ``backend``: "numpy" (default: clipped scheduling) or "numba" (no clipping: a step whose QP
-    scheduling left P applies u = 0)."""
+    Every argument is checked against the certificate and refused unless it is what the
+    certificate covers (:func:`check_use`).
+
+    Parameters
+    ----------
+    certificate : Theorem71Certificate or VerifiedCertificate or str or path-like
+        The certificate (anything else than a Theorem71Certificate is loaded by
+        :func:`load_certificate`).
+    horizon : int, optional
+        None: the certified N; any other N is refused.
+    iterations : int, optional
+        qLMPC iterations per step (any number is covered: the scheduling is clipped).
+    tol : float, optional
+        Iteration tolerance on max |X^l - X^{l-1}|.
+    terminal_constraint : bool, optional
+        Must be False.
+    terminal_weight : array_like, shape (n, n), optional
+        None: the certificate's P_terminal; anything else is refused unless equal.
+    input_bounds : array_like, shape (m, 2), optional
+        None: the certified ones; anything else is refused unless equal.
+    state_constraints : sequence, optional
+        Must be empty.
+    use_state_bounds : bool, optional
+        None: refused if the model declares [state_bounds]; False runs without them.
+    backend : {None, "numpy", "numba"}, optional
+        "numpy" (default: clipped scheduling) or "numba" (no clipping: a step whose QP
+        scheduling left P applies u = 0).
+    qp : {"auto", "daqp"}, optional
+        Box-QP solver of the inner Controller.
+    cost_tol : float, optional
+        Relative tolerance of the inner candidate-cost monitor.
+
+    Raises
+    ------
+    Theorem71Refused
+        For anything the certificate does not cover.
+    ControllerError
+        If the inner Controller cannot be built.
+    """
 
     def __init__(self, certificate, horizon=None, iterations=1, tol=1e-6, *, terminal_constraint=False,
                  terminal_weight=None, input_bounds=None, state_constraints=(), use_state_bounds=None,
@@ -333,12 +419,57 @@ class DissipativeController:
 
     @classmethod
     def from_certificate(cls, source, horizon=None, iterations=1, grid=None, model=None, prove=True, **options):
-        """The controller of a VerifiedCertificate or a certificate path (read and verified now,
-        :func:`load_certificate`); refuses (:class:`Theorem71Refused`) what it does not cover."""
+        """The controller of a VerifiedCertificate or a certificate path (read and verified now).
+
+        Parameters
+        ----------
+        source : VerifiedCertificate or str or path-like
+            A theorem-7.1 certificate.
+        horizon : int, optional
+            None: the certified N.
+        iterations : int, optional
+            qLMPC iterations per step.
+        grid : int, optional
+            Grid of the verification of a path.
+        model : StateSpaceModel, optional
+            The model the caller means to control; refused unless it is the certified one.
+        prove : bool, optional
+            False: the grid check only.
+        **options
+            Other options of :class:`DissipativeController`.
+
+        Returns
+        -------
+        DissipativeController
+            The certified controller.
+
+        Raises
+        ------
+        Theorem71Refused
+            If loading or verification fails, or for a use the certificate does not cover.
+        """
         return cls(load_certificate(source, grid=grid, model=model, prove=prove), horizon, iterations, **options)
 
     def with_horizon(self, horizon, **changes):
-        """The same certificate (no re-verification) with other settings, checked again."""
+        """The same certificate (no re-verification) with other settings, checked again.
+
+        Parameters
+        ----------
+        horizon : int or None
+            The horizon; only the certified N (or None) is accepted.
+        **changes
+            Other constructor options to change.
+
+        Returns
+        -------
+        DissipativeController
+            A new controller.
+
+        Raises
+        ------
+        Theorem71Refused
+            For a horizon or setting the certificate does not cover.
+        """
         return DissipativeController(self.cert, horizon, **{**self._opts, **changes})
 
     def _install_clipping(self):
@@ -364,7 +495,7 @@ class DissipativeController:
 
     @property
     def status(self):
-        """{certified, message, certificate, method, verdict, horizon, region, lmi_margin, ...}."""
+        """What the controller is: certified, message, certificate, method, verdict, region, ...."""
         ct = self.cert
         reg = ("region {x'Px <= %.4g}" % ct.region["level"]) if ct.region else "no region recorded (rho_k in P monitored)"
         sched = ("predicted scheduling clipped into P" if self.clipping
@@ -388,13 +519,45 @@ class DissipativeController:
 
     # ---- one step
     def V(self, x):
-        """V(x) = x' P x of the certificate (monitored along a run)."""
+        """V(x) = x' P x of the certificate (monitored along a run).
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            The state.
+
+        Returns
+        -------
+        float
+            The value of the Lyapunov function.
+        """
         x = np.asarray(x, float)
         return float(x @ self.cert.P @ x)
 
     def step(self, x, xs=None, us=None):
-        """One step at the measured state x (regulation to the origin only).  Returns a
-        :class:`DissipativeStep`; its ``u`` is within the bounds."""
+        """One step at the measured state x (regulation to the origin only).
+
+        Runs the inner qLMPC step (which never raises) and the Theorem 7.1 monitors; a step the
+        certificate covers but the QP does not (QP failure, QP scheduling outside P) applies the
+        certified u = 0 and says so in its flag; a failure of the monitors applies u = 0 too.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            The measured state.
+        xs, us : None
+            Must be None: a steady-state target is not certified.
+
+        Returns
+        -------
+        DissipativeStep
+            The step; its ``u`` is within the input bounds.
+
+        Raises
+        ------
+        Theorem71Refused
+            If ``xs`` or ``us`` is given (reason "tracking").
+        """
         if xs is not None or us is not None:
             _refuse("tracking", "a theorem-7.1 certificate covers regulation to the origin; a steady-state "
                                 "target (xs, us) is not certified")
@@ -522,18 +685,61 @@ def check_use(ct, horizon, terminal_constraint, terminal_weight, input_bounds, s
 def simulate_theorem_7_1(cert_path, x0, steps, horizon=None, iterations=1, *, tol=1e-6, grid=None,
                          plant=None, backend=None, keep_predictions=True, substeps=10, model=None,
                          controller=None, require_region=False):
-    """Load, re-verify and run a theorem-7.1 certificate in closed loop from x0 for ``steps``
-    samples (lpvcert.runtime.closedloop.simulate with a :class:`DissipativeController`).
+    """Load, re-verify and run a theorem-7.1 certificate in closed loop from x0.
 
-    Returns the run dictionary (schema lpvcert.run/1) with ``method`` "theorem-7.1", a
-    ``theorem_7_1`` section (certified N, P, tau, the (7.16) margin t, the region, x0 inside it,
-    V along the run) and the monitors along the run, per step k (transition x_k -> x_{k+1}):
-    ``V``, ``V_next``, ``V_decrease_ok``, ``V_bound_ok`` (V_next <= V - t|x_k|^2), ``in_region``,
+    lpvcert.runtime.closedloop.simulate with a :class:`DissipativeController` for ``steps``
+    samples, then the Theorem 7.1 monitors per step k (transition x_k -> x_{k+1}): ``V``,
+    ``V_next``, ``V_decrease_ok``, ``V_bound_ok`` (V_next <= V - t|x_k|^2), ``in_region``,
     ``rho_in_P`` (rho_k in P), ``qp_scheduling_in_P``, ``scheduling_clipped``, ``covered``,
-    ``applied``, ``mpc_cost_decrease_ok``; ``summary.green``: inputs within bounds, every step
-    covered, V decreasing at the certified rate, the state in the region.  ``controller``: an
-    already built :class:`DissipativeController` (``cert_path`` then unused); ``require_region``:
-    refuse an x0 outside the certified region instead of running (and marking) it."""
+    ``applied``, ``mpc_cost_decrease_ok``.
+
+    Parameters
+    ----------
+    cert_path : str or path-like or VerifiedCertificate
+        The certificate (unused when ``controller`` is given).
+    x0 : array_like, shape (n,)
+        The initial state (finite).
+    steps : int
+        Number of samples.
+    horizon : int, optional
+        None: the certified N (anything else is refused).
+    iterations : int, optional
+        qLMPC iterations per step.
+    tol : float, optional
+        Iteration tolerance.
+    grid : int, optional
+        Grid of the verification.
+    plant : {None, "nonlinear", "qlpv"}, optional
+        The plant (as in simulate).
+    backend : {None, "numpy", "numba"}, optional
+        The engine.
+    keep_predictions : bool, optional
+        Keep the predicted sequences of every step.
+    substeps : int, optional
+        RK4 sub-steps per sample for a continuous-time plant.
+    model : StateSpaceModel, optional
+        The model the caller means to control (refused unless the certified one).
+    controller : DissipativeController, optional
+        An already built controller.
+    require_region : bool, optional
+        Refuse an x0 outside the certified region instead of running (and marking) it.
+
+    Returns
+    -------
+    dict
+        The run (schema lpvcert.run/1) with ``method``, the monitors above, a ``theorem_7_1``
+        section (certified N, P, tau, the (7.16) margin t, the region, x0 inside it, V along
+        the run) and ``summary.green``: inputs within bounds, every step covered, V
+        decreasing at the certified rate, the state in the region.
+
+    Raises
+    ------
+    Theorem71Refused
+        If the certificate or its use is refused, or (``require_region``) x0 is outside the
+        region.
+    ValueError
+        If x0 is not finite.
+    """
     from .closedloop import simulate
 
     ctrl = controller
