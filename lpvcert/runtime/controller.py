@@ -359,7 +359,7 @@ class StepResult:
 
     @property
     def info(self):
-        """Solver details: elapsed_s, constraint_violation, qp_iterations, terminal_multiplier, ...."""
+        """Solver details: elapsed_s, constraint_violation, qp_iterations, terminal_multiplier and more."""
         if self._info is None:
             self._info = {"elapsed_s": self._elapsed, "constraint_violation": float(self._s[E.SC_CVIOL]),
                           "qp_iterations": self._iv(E.IV_QP_ITERS), "terminal_multiplier": float(self._s[E.SC_MU]),

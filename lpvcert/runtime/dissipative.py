@@ -495,7 +495,7 @@ class DissipativeController:
 
     @property
     def status(self):
-        """What the controller is: certified, message, certificate, method, verdict, region, ...."""
+        """What the controller is: certified, message, certificate, method, verdict, region and more."""
         ct = self.cert
         reg = ("region {x'Px <= %.4g}" % ct.region["level"]) if ct.region else "no region recorded (rho_k in P monitored)"
         sched = ("predicted scheduling clipped into P" if self.clipping

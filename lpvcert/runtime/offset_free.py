@@ -75,7 +75,17 @@ def admissible_state_box(model):
 class TargetSelector:
     """The target selector (3.19) at a frozen scheduling rho_s (module docstring, step 2).
 
-    ``blocks(rho)`` -> (A, B, B_d) discrete-time at rho (K = 1), ``C_of(rho)`` -> (C, C_d)."""
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The model (without the disturbance states): n states, m inputs, input bounds.
+    dist : Disturbance
+        The model's ``[disturbance]`` table (weights ``Qs``, ``Rs`` of (3.19)).
+    blocks : callable
+        ``blocks(rho)`` returns the discrete-time ``(A, B, B_d)`` of (3.23) at rho.
+    C_of : callable
+        ``C_of(rho)`` returns ``(C, C_d)`` at rho.
+    """
 
     def __init__(self, model, dist, blocks, C_of):
         from .qp import BoxQP
@@ -93,8 +103,32 @@ class TargetSelector:
         self._BoxQP = BoxQP
 
     def solve(self, r, d_hat, rho_s):
-        """(x_s, u_s, info) at the frozen rho_s; info: residual of the steady-state equation,
-        output error C x_s + C_d d - r, status ("exact" | "least squares" | "infeasible")."""
+        """The target (x_s, u_s) of (3.19) at the frozen rho_s.
+
+        Exact on the affine set of steady states (null space of [I - A, -B]); when the bounds
+        X, U bind, a QP on that set (DAQP); when even that fails, the unconstrained point clipped
+        into the bounds (status "infeasible ...").  Never raises on an infeasible target.
+
+        Parameters
+        ----------
+        r : ndarray, shape (p,)
+            The set point.
+        d_hat : ndarray, shape (nd,)
+            The disturbance estimate.
+        rho_s : ndarray, shape (n_rho,)
+            The frozen scheduling of the steady state.
+
+        Returns
+        -------
+        x_s : ndarray, shape (n,)
+            The steady state.
+        u_s : ndarray, shape (m,)
+            The steady-state input.
+        info : dict
+            ``residual`` of the steady-state equation, ``output_error`` C x_s + C_d d_hat - r,
+            ``status`` ("exact", "least squares", "constrained", "constrained least squares" or
+            "infeasible (...): clipped into the bounds").
+        """
         n, m = self.n, self.m
         A, B, Bd = self.blocks(rho_s)
         C, Cd = self.C_of(rho_s)
@@ -138,11 +172,20 @@ class TargetSelector:
 
 # ------------------------------------------------------------------------------ the step
 class OffsetFreeStep:
-    """One step of :class:`OffsetFreeController`: ``u`` the applied input, ``x_hat``, ``d_hat``
-    the estimates, the target ``x_s``, ``u_s``, ``rho_s`` and ``target`` (selector info), the
-    translation scale ``gamma``; ``target_ok`` (gamma > 0, rho_s in P, x_s a steady state),
-    ``offset`` max |o(rho_N)|, ``offset_ok`` (the terminal step with the offset term), both None
-    when uncertified; ``inner`` the StepResult of the qLMPC on the augmented model; ``flag``."""
+    """One step of :class:`OffsetFreeController`, with the target and its checks.
+
+    ``u`` the applied input, ``x_hat``, ``d_hat`` the estimates, the target ``x_s``, ``u_s``,
+    ``rho_s`` and ``target`` (selector info), the translation scale ``gamma``; ``target_ok``
+    (gamma > 0, rho_s in P, x_s a steady state), ``offset`` max |o(rho_N)|, ``offset_ok`` (the
+    terminal step with the offset term), ``successor_value``, ``decrease_margin``, all None
+    when uncertified; ``inner`` the StepResult of the qLMPC on the augmented model (its
+    monitors are read through); ``flag``.
+
+    Parameters
+    ----------
+    **kw
+        The attributes above, by name (missing ones are None).
+    """
 
     __slots__ = ("u", "x_hat", "d_hat", "x_s", "u_s", "rho_s", "target", "gamma", "target_ok", "offset",
                  "offset_ok", "successor_value", "decrease_margin", "inner", "flag")
@@ -160,10 +203,44 @@ class OffsetFreeStep:
 class OffsetFreeController:
     """Offset-free qLMPC of a state-space model with a ``[disturbance]`` table (module docstring).
 
-    ``certificate``: a VerifiedCertificate of the model (or of the model without its
-    ``[disturbance]`` table): the terminal ingredients are used around the target and checked
-    every step; None: uncertified, no terminal set (Section 3.5.2), terminal weight of the model.
-    ``Qe``, ``Re``: override the table's estimator covariances."""
+    Parameters
+    ----------
+    model : StateSpaceModel
+        A state-space model with a ``[disturbance]`` table.
+    horizon : int
+        The prediction horizon N.
+    certificate : VerifiedCertificate, optional
+        A verified terminal-ingredient certificate of the model (or of the model without its
+        ``[disturbance]`` table): its ingredients are used around the target and checked every
+        step; None: uncertified, no terminal set (Section 3.5.2), the model's terminal weight
+        (else an LQR one).
+    iterations : int, optional
+        qLMPC iterations per step (also target-selector iterations on rho_s).
+    tol : float, optional
+        Iteration tolerance.
+    terminal_constraint : bool, optional
+        Enforce the translated terminal set (certified case).
+    backend : {None, "numpy", "numba"}, optional
+        The engine of the inner Controller.
+    Qe : array_like, shape (n + nd, n + nd), optional
+        Estimator process covariance (default: the table's).
+    Re : array_like, shape (p, p), optional
+        Estimator measurement covariance (default: the table's).
+    P0 : array_like, shape (n + nd, n + nd), optional
+        Initial estimator covariance (default identity).
+    gamma_floor : float, optional
+        Smallest scale of the translated terminal set used by the controller.
+    check_tol : float, optional
+        Relative tolerance of the offset-term decrease check.
+
+    Raises
+    ------
+    OffsetFreeError
+        If the model is not state-space or has no ``[disturbance]`` table, or the certificate
+        is not a VerifiedCertificate of this model with terminal ingredients.
+    ControllerError
+        If the inner Controller cannot be built.
+    """
 
     def __init__(self, model, horizon, *, certificate=None, iterations=2, tol=1e-6, terminal_constraint=True,
                  backend=None, Qe=None, Re=None, P0=None, gamma_floor=1e-3, check_tol=1e-9):
@@ -280,7 +357,15 @@ class OffsetFreeController:
 
     # ---- state
     def reset(self, x_hat0=None, d_hat0=None):
-        """Restart the estimator at [x_hat0; d_hat0] (default 0) and the controller cold."""
+        """Restart the estimator at [x_hat0; d_hat0] and the controller cold.
+
+        Parameters
+        ----------
+        x_hat0 : array_like, shape (n,), optional
+            Initial state estimate (default 0).
+        d_hat0 : array_like, shape (nd,), optional
+            Initial disturbance estimate (default 0).
+        """
         n, nd = self.n, self.nd
         xa = np.zeros(n + nd)
         if x_hat0 is not None:
@@ -296,18 +381,22 @@ class OffsetFreeController:
 
     @property
     def N(self):
+        """The prediction horizon N."""
         return self.ctrl.N
 
     @property
     def L(self):
+        """The number of qLMPC iterations per step."""
         return self.ctrl.L
 
     @property
     def certified(self):
+        """Whether a verified certificate is used with the terminal constraint on."""
         return self.verified is not None and self.ctrl.use_terminal_set
 
     @property
     def status(self):
+        """What the controller is: the inner Controller's status with certified, message, disturbances."""
         if self.certified:
             msg = (f"certified around the target ({self.verified.status}): {self.certificate['method']} certificate "
                    f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; terminal set translated "
@@ -327,7 +416,24 @@ class OffsetFreeController:
 
     # ---- one step
     def step(self, y, r):
-        """One step at the measured output y (p,) for the set point r (p,)."""
+        """One step at the measured output y for the set point r (estimator, target (3.19), qLMPC).
+
+        Never raises on a numerical failure: a non-finite estimate restarts the estimator, a
+        target or offset term the certificate does not cover flags the step, and the inner
+        Controller step falls back with a flag.
+
+        Parameters
+        ----------
+        y : array_like, shape (p,)
+            The measured output.
+        r : array_like, shape (p,)
+            The set point.
+
+        Returns
+        -------
+        OffsetFreeStep
+            The applied input, estimates, target and checks; ``flag`` joins every flag of the step.
+        """
         model, n = self.model, self.n
         y = np.asarray(y, float).reshape(-1)
         r = np.asarray(r, float).reshape(-1)
@@ -426,12 +532,50 @@ class _BaseAB:
 # ------------------------------------------------------------------------------ closed loop
 def simulate_offset_free(ctrl, x0, steps, reference, *, plant=None, input_bias=None, output_bias=None,
                          substeps=10, x_hat0=None, noise_std=0.0, seed=0):
-    """Closed loop of an :class:`OffsetFreeController` (or, for comparison, a plain state-space
-    :class:`Controller`: full state, target by lpvcert.runtime.target.steady_state without a
-    disturbance) with the model's plant plus the constant biases of
-    ``[disturbance.simulation]`` (or the arguments): u_plant = u + input_bias,
-    y = C x + output_bias (+ noise).  ``reference``: r (p,) or a callable k -> r.  Returns a run
-    dict (schema lpvcert.run/1 with an ``offset_free`` section)."""
+    """Closed loop of an offset-free controller with the model's plant plus constant biases.
+
+    The plant gets ``u + input_bias`` and is measured as ``y = C x + output_bias`` (+ noise);
+    the biases default to ``[disturbance.simulation]``.  A plain state-space
+    :class:`Controller` may be run for comparison (full state, target by
+    lpvcert.runtime.target.steady_state without a disturbance).  Steps never raise: flags are
+    recorded; the run stops early (flagged) if the plant state becomes non-finite.
+
+    Parameters
+    ----------
+    ctrl : OffsetFreeController or Controller
+        The controller.
+    x0 : array_like, shape (n,)
+        The initial plant state.
+    steps : int
+        Number of samples.
+    reference : array_like, shape (p,), or callable
+        The set point r, or a callable ``k -> r``.
+    plant : {None, "nonlinear", "qlpv"}, optional
+        The plant (as in lpvcert.runtime.closedloop.simulate).
+    input_bias : array_like, shape (m,), optional
+        Constant input disturbance of the plant.
+    output_bias : array_like, shape (p,), optional
+        Constant output disturbance of the measurement.
+    substeps : int, optional
+        RK4 sub-steps per sample for a continuous-time plant.
+    x_hat0 : array_like, shape (n,), optional
+        Initial state estimate (default: x0).
+    noise_std : float, optional
+        Standard deviation of white measurement noise.
+    seed : int, optional
+        Seed of the noise.
+
+    Returns
+    -------
+    dict
+        A run (schema lpvcert.run/1) with ``y`` and an ``offset_free`` section (biases,
+        estimates, targets, gamma and the per-step checks).
+
+    Raises
+    ------
+    ValueError
+        If ``plant`` is not None, "nonlinear" or "qlpv".
+    """
     import time
 
     from .closedloop import MONITORS, RUN_SCHEMA, summarize
