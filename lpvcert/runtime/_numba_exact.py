@@ -387,10 +387,50 @@ def box_riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, lb, ub, fix, cv, K
 
 
 def _riccati_scratch(N):
-    return (np.empty((NX, NX)), np.empty((NX, NX)), np.empty(NX), np.empty(NX), np.empty((NX, NX)),
-            np.empty((NU, NX)), np.empty((NX, NX)), np.empty((NU, NX)), np.empty((NU, NU)), np.empty((NU, NU)),
-            np.empty(NU), np.empty((NU, NX + 1)), np.empty(NX), np.empty((NU, NU)), np.empty((N, NU, NU)),
-            np.empty((N, NU, NX)), np.empty((N, NU)))
+    return _riccati_views(np.empty(_riccati_size(N)), N)
+
+
+def _riccati_size(N):
+    return 3 * NX * NX + 3 * NX + 2 * NX * NX + 2 * NU * NX + 3 * NU * NU + NU + NU * (NX + 1) + N * NU * (NU + NX + 1)
+
+
+def _riccati_views(w, N):
+    """The scratch of :func:`riccati` as views of one vector w (no allocation per step)."""
+    o = 0
+    V = w[o:o + NX * NX].reshape((NX, NX))
+    o += NX * NX
+    Vn = w[o:o + NX * NX].reshape((NX, NX))
+    o += NX * NX
+    vv = w[o:o + NX]
+    o += NX
+    vn = w[o:o + NX]
+    o += NX
+    AV = w[o:o + NX * NX].reshape((NX, NX))
+    o += NX * NX
+    BV = w[o:o + NU * NX].reshape((NU, NX))
+    o += NU * NX
+    Qxx = w[o:o + NX * NX].reshape((NX, NX))
+    o += NX * NX
+    Qux = w[o:o + NU * NX].reshape((NU, NX))
+    o += NU * NX
+    Quu = w[o:o + NU * NU].reshape((NU, NU))
+    o += NU * NU
+    Lq = w[o:o + NU * NU].reshape((NU, NU))
+    o += NU * NU
+    qu = w[o:o + NU]
+    o += NU
+    rhs = w[o:o + NU * (NX + 1)].reshape((NU, NX + 1))
+    o += NU * (NX + 1)
+    qx = w[o:o + NX]
+    o += NX
+    Af = w[o:o + NU * NU].reshape((NU, NU))
+    o += NU * NU
+    Qus = w[o:o + N * NU * NU].reshape((N, NU, NU))
+    o += N * NU * NU
+    Qxs = w[o:o + N * NU * NX].reshape((N, NU, NX))
+    o += N * NU * NX
+    qus = w[o:o + N * NU].reshape((N, NU))
+    return (V, Vn, vv, vn, AV, BV, Qxx, Qux, Quu, Lq, qu, rhs, qx, Af, Qus, Qxs, qus)
 
 
 def stage_hessians(x0, X, U, lamS, Mz):
@@ -533,9 +573,11 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
     cv = wk[o:o + Nm].reshape((N, NU))
     o += Nm
     gq = wk[o:o + Nm].reshape((N, NU))
+    o += Nm
+    rw = _riccati_views(wk[o:o + _riccati_size(N)], N)
+    o += _riccati_size(N)
+    s = wk[o:o + W_SIZE]
     fix = np.zeros((N, NU), np.int64)
-    s = _scr_j()
-    rw = _riccati_scratch(N)
     bounded = False
     for j in range(Nm):
         if lb[j] > -np.inf or ub[j] < np.inf:
@@ -669,7 +711,7 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
         for j in range(NR):
             rhof[i, j] = rho[i, j]
     # x_{N+1} = A(rho_N) x_N + B(rho_N) u_N and A(rho_N), B(rho_N) themselves
-    _pointj(X[N - 1], uN, True, xN1, AN, BN, s)
+    _pointj(X[N - 1], uN, False, xN1, AN, BN, s)
     _ab_into(rhoN, AN, BN, s)
     _sch(xN1, uN, rhoN1)
     if iv[IV_HAS_W]:
@@ -747,7 +789,7 @@ def _ab_into(r, A, B, s):
     return
 '''
 
-COMPILED = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_point_jac", "_ab_discrete", "_scratch_jac", "rollout_cost", "_chol_solve", "adjoint", "riccati",
+COMPILED = ("_riccati_size", "_riccati_views", "_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_point_jac", "_ab_discrete", "_scratch_jac", "rollout_cost", "_chol_solve", "adjoint", "riccati",
             "box_riccati", "_riccati_scratch",
             "stage_hessians", "sqp_step", "_clip_terminal", "_inbox", "_ab_into", "exact_step")
 
@@ -845,19 +887,22 @@ def sparse_source(model, offsets):
 INLINE = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_ab_discrete")   # inlined by numba (small, hot)
 
 
-def work_size(N, n, m):
+def work_size(N, n, m, nr):
     """Length of the work buffer of ``exact_step`` (its layout is written out there).
 
     Parameters
     ----------
-    N, n, m : horizon, states, inputs
+    N, n, m, nr : horizon, states, inputs, scheduling parameters
 
     Returns
     -------
     int
     """
+    r1, nab = max(nr, 1), n * n + n * m
+    riccati = 5 * n * n + 3 * n + 2 * m * n + 3 * m * m + m + m * (n + 1) + N * m * (m + n + 1)
+    point = r1 + nab + r1 * nab + r1 * (n + m) + 2 * n * n + 3 * n + 2 * r1 * n            # W_SIZE
     return (4 + 2 * N * n * n + 2 * N * n * m + N * n + 3 * N * m + N * n + N * (n + m) ** 2 + N * m * n + N * m + n
-            + 2 * N * m)
+            + 2 * N * m + riccati + point)
 
 
 def install(ns, model, source, backend):

@@ -951,7 +951,7 @@ class ExactEngine(E.NumpyEngine):
         self.step = _step_kind(step)
         # the one-call step: the qLPV map (its scheduling gives the monitors' rho), no state constraints
         self.riccati = self.step == "riccati" and not state_constraints and prediction.source == "qlpv"
-        self.wk = np.zeros(_nx.work_size(ws.N, ws.n, ws.m))
+        self.wk = np.zeros(_nx.work_size(ws.N, ws.n, ws.m, ws.nr))
         self._exact_step = prediction._ns["exact_step"]
         self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
 
