@@ -145,3 +145,40 @@ def test_box_qp_unconstrained_first_equals_daqp():
     box = BoxQP(nv, -np.ones(nv), np.ones(nv))
     U, status = box.solve(Hbad, 1e-3 * np.ones(nv), warm=np.zeros(nv, np.int64))
     assert U is None or not np.allclose(U, 1e-3 * np.ones(nv))
+
+
+def test_terminal_homotopy_changes_the_active_set_and_refuses_unreachable_sets():
+    """On instances whose optimum has other active bounds than the box QP's, the homotopy
+    changes the active set along mu and still ends at a KKT point (checked here against the
+    first-order conditions); an ellipsoid that no U in the box reaches is refused (None)."""
+    from lpvcert.runtime.qp import terminal_active_set
+    rng = np.random.default_rng(21)
+    r2 = (1.0 - 1e-7) ** 2
+    changed = 0
+    for trial in range(30):
+        nv, n = 12, 2
+        M = rng.normal(size=(nv, nv))
+        H = M @ M.T / nv + 0.1 * np.eye(nv)
+        g = 5.0 * rng.normal(size=nv)
+        lb, ub = -np.ones(nv), np.ones(nv)
+        G = rng.normal(size=(n, nv))
+        W = np.eye(n)
+        c = -G @ rng.uniform(-0.5, 0.5, nv)
+        box = BoxQP(nv, lb, ub)
+        U0, _ = box.solve(H, g)
+        act = np.where(U0 >= ub - 1e-9, 1, np.where(U0 <= lb + 1e-9, -1, 0))
+        U, mu, it = terminal_active_set(H, g, lb, ub, W, np.eye(n), c, G, r2, act)
+        assert U is not None
+        d = c + G @ U
+        assert d @ d <= r2 and mu >= 0.0
+        grad = H @ U + g + 2.0 * mu * G.T @ d                     # KKT of the box + ellipsoid
+        free = (U > lb + 1e-9) & (U < ub - 1e-9)
+        assert np.abs(grad[free]).max(initial=0.0) <= 1e-7 * (1.0 + np.abs(g).max())
+        assert (grad[U <= lb + 1e-9] >= -1e-7).all() and (grad[U >= ub - 1e-9] <= 1e-7).all()
+        if mu > 0.0:
+            assert abs(d @ d - r2) <= 1e-9
+        changed += int(not np.array_equal(act, np.where(U >= ub - 1e-9, 1, np.where(U <= lb + 1e-9, -1, 0))))
+    assert changed >= 5
+    c = 1e3 * np.ones(2)                                          # out of reach of the box
+    U, mu, it = terminal_active_set(H, g, lb, ub, W, np.eye(2), c, G, r2, act)
+    assert U is None

@@ -138,7 +138,9 @@ def in_box(v, box, tol=1e-9):
 
 
 class NumpyEngine:
-    """The pure-numpy path, lean: every array of a step preallocated (in the workspace, here and
+    """The pure-numpy engine, lean: a fixed number of numpy calls per step.
+
+    Every array of a step is preallocated (in the workspace, here and
     in a :class:`lpvcert.runtime.prediction.Condenser`), a fixed number of numpy calls per
     step, none per prediction step: A(rho_i), B(rho_i) for all i in one vectorized evaluation
     (``kernel.AB_views``), the condensed QP by the lag doubling of the Condenser (one batched
@@ -202,8 +204,18 @@ class NumpyEngine:
         return self._code
 
     def run(self, entry):
-        """Run the step's state machine from ``entry`` until it is done or needs the
-        controller; returns DONE, NEED_QP or FAIL."""
+        """Run the step's state machine until it is done or needs the controller.
+
+        Parameters
+        ----------
+        entry : int
+            START, SCHED, BUILD, POST, FINISH or FINISH2.
+
+        Returns
+        -------
+        int
+            DONE, NEED_QP (the controller solves the QP into ws.Unew, then runs POST) or FAIL.
+        """
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         if entry == START:
@@ -311,8 +323,15 @@ class NumpyEngine:
                 self._tkey = (ws.xs.copy(), ws.us.copy())
 
     def build(self):
-        """BUILD: A(rho_i), B(rho_i) and the condensed QP (3.5)-(3.7) into ws.H, ws.g, SC_C,
-        ws.free, ws.GN (ws.Gam for state constraints); the candidate's cost at iteration 0."""
+        """BUILD: A(rho_i), B(rho_i) and the condensed QP (3.5)-(3.7).
+
+        Writes ws.H, ws.g, SC_C, ws.free, ws.GN (ws.Gam for state constraints) and, at
+        iteration 0, the warm-start candidate's cost SC_JC.
+
+        Returns
+        -------
+        None
+        """
         if not self.lean:
             return self._build_reference()
         ws = self.ws
@@ -364,8 +383,13 @@ class NumpyEngine:
         return R2
 
     def post(self):
-        """POST: accept ws.Unew as the iterate (clipped), X^l, delta, u_N, J; False if it is
-        not finite."""
+        """POST: accept ws.Unew as the iterate (clipped); X^l, delta, u_N, J.
+
+        Returns
+        -------
+        bool
+            False when ws.Unew is not finite (the step falls back).
+        """
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
@@ -403,7 +427,8 @@ class NumpyEngine:
         const = ws.iv[IV_CONST_TERM]
         t0 = thread_time()
         if self.lean:
-            finish_lean(ws, self.kernel, None if const else self.terminal_at, self._Xall, self._Uall)
+            finish_lean(ws, self.kernel, None if const else self.terminal_at, self._Xall, self._Uall,
+                        self._x0cost if type(self).start is NumpyEngine.start else None)
         else:
             finish(ws, self.kernel, None if const else self.terminal_at)
         if not const:
@@ -425,9 +450,9 @@ def rho_box(ws):
     pb = ws.pbox
     lo, hi = pb[:, 0] - 1e-9, pb[:, 1] + 1e-9
     ws.rhof[N] = ws.rhoN
-    if (bool((ws.rho >= lo).all() and (ws.rho <= hi).all() and (ws.rhof >= lo).all() and (ws.rhof <= hi).all())
-            and bool((ws.rhoN1 >= lo).all() and (ws.rhoN1 <= hi).all())):
-        iv[IV_RHO_OUT] = 0                               # the common case: everything in P
+    R = np.concatenate((ws.rho, ws.rhof, ws.rhoN1[None, :]))
+    if (R >= lo).all() and (R <= hi).all():              # the common case: everything in P
+        iv[IV_RHO_OUT] = 0
         iv[IV_RHO_FIRST] = -1
         iv[IV_IN_P] = 1
         return
@@ -448,7 +473,7 @@ def _final_points(ws):
     return Xall, np.ascontiguousarray(ws.U)
 
 
-def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None):
+def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None):
     """:func:`finish` with fewer numpy calls (the same numbers): the final prediction's
     scheduling varrho(x_k, u_k), k = 0..N (rho_N its last row), in one evaluation, the
     one-point evaluations A(rho_N), B(rho_N), rho_{N+1} in Python floats.
@@ -463,6 +488,8 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None):
         rho -> writes P, F, W into ws (None: constant terminal ingredients).
     Xall, Uall : ndarray, optional
         (N + 1, n), (N + 1, m) buffers for the final prediction's points.
+    x0cost : float, optional
+        (x_k - xs)' Q (x_k - xs) when already known.
     """
     iv, sc = ws.iv, ws.sc
     N = ws.N
@@ -494,7 +521,7 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None):
     np.add(A @ xN, B @ ws.uN, out=ws.xN1)
     kernel.schedule1(ws.xN1, ws.uN, ws.rhoN1)
     rho_box(ws)
-    _close_step(ws, u)
+    _close_step(ws, u, x0cost)
 
 
 def finish(ws, kernel, terminal_at=None):
@@ -526,13 +553,16 @@ def finish(ws, kernel, terminal_at=None):
     _close_step(ws, u)
 
 
-def _close_step(ws, u):
+def _close_step(ws, u, x0cost=None):
     """Stage cost l(x_k, u_k), the cost-decrease monitor J(k) <= J(k-1) - l(k-1) (proof of
-    Theorem 3.1; none at the first step), and the solution kept for the next warm start."""
+    Theorem 3.1; none at the first step), and the solution kept for the next warm start;
+    ``x0cost`` (x_k - xs)' Q (x_k - xs) when already known."""
     iv, sc = ws.iv, ws.sc
-    dx = ws.x - ws.xs
+    if x0cost is None:
+        dx = ws.x - ws.xs
+        x0cost = float(dx @ ws.Q @ dx)
     du = u - ws.us
-    stage = float(dx @ ws.Q @ dx) + float(du @ ws.R @ du)
+    stage = x0cost + float(du @ ws.R @ du)
     sc[SC_STAGE] = stage
     J = sc[SC_J]
     if iv[IV_HAVE_J]:

@@ -128,9 +128,11 @@ def cost(x0, X, U, Q, R, P, xs=None, us=None):
 
 
 class Condenser:
-    """The condensed QP (3.5)-(3.7) of one scheduling sequence in preallocated arrays: the lean
-    path of the numpy engine, the same numbers as :func:`condense` + :func:`qp_matrices` to
-    rounding, in a fixed number of numpy calls (none per prediction step).
+    """The condensed QP (3.5)-(3.7) of one scheduling sequence in preallocated arrays.
+
+    The lean path of the numpy engine: the same numbers as :func:`condense` +
+    :func:`qp_matrices` to rounding, in a fixed number of numpy calls (none per prediction
+    step).
 
     Lag storage, each lag block w = m + 1 columns wide, lag p of step i at block position
     N - 1 - p (reversed: a row of Gamma is one window), n more columns on the left and N - 1
@@ -158,7 +160,13 @@ class Condenser:
     c = |x0 - xs|_Q^2 + K[0, 0] / 2 of (3.7) (2 (Rhat + Gamma' Qhat Gamma) and the rest at
     once).  ``ZS = [Z; S]`` is one array, so one product ``ZS [1; U]`` gives the prediction
     X = Phi x0 + Gamma U and the weighted residual r with J = |x0 - xs|_Q^2 + |r|^2 / 2 (3.6)
-    (a sum of squares: no cancellation against the free response)."""
+    (a sum of squares: no cancellation against the free response).
+
+    Parameters
+    ----------
+    N, n, m : int
+        Horizon, number of states, number of inputs.
+    """
 
     def __init__(self, N, n, m):
         self.N, self.n, self.m = N, n, m
@@ -242,7 +250,13 @@ class Condenser:
             SR[j, :, 1 + j * m:1 + (j + 1) * m] = np.sqrt(2.0) * self.Rh
 
     def terminal_weight(self, P):
-        """Set the weight P = P(rho_N) (n, n) of x_N."""
+        """Set the weight of x_N.
+
+        Parameters
+        ----------
+        P : ndarray
+            P(rho_N) (n, n), symmetric positive semidefinite.
+        """
         self.FP = self._sqrt_factor(P)
         self.FP2 = np.sqrt(2.0) * self.FP
         self._fxs()
@@ -296,7 +310,12 @@ class Condenser:
         return self.K
 
     def predict(self, U):
-        """The prediction of the last build at the inputs U (N m,).
+        """The prediction of the last build at given inputs.
+
+        Parameters
+        ----------
+        U : ndarray
+            The inputs (N m,).
 
         Returns
         -------
@@ -310,7 +329,18 @@ class Condenser:
         return 0.5 * float(r @ r)
 
     def gamma(self, out):
-        """Gamma (N n, N m) in the usual row order (i, r) into ``out`` (for state constraints)."""
+        """Gamma of the last build in the usual row order (i, r) (for state constraints).
+
+        Parameters
+        ----------
+        out : ndarray
+            (N n, N m), written.
+
+        Returns
+        -------
+        ndarray
+            ``out``.
+        """
         N, n = self.N, self.n
         np.copyto(out.reshape(N, n, -1), self.Z.reshape(n, N, -1)[:, :, 1:].transpose(1, 0, 2))
         return out

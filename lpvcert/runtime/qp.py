@@ -158,8 +158,24 @@ class BoxQP:
         return np.array(U, float), "optimal"
 
     def solve(self, H, g, C=None, d=None, warm=None):
-        """``warm``: the active set to start from (-1 lower, 0 free, +1 upper bound, per
-        variable), e.g. the shifted one of the previous step; else DAQP's own last one."""
+        """The QP with box (and linear) constraints.
+
+        Parameters
+        ----------
+        H, g : ndarray
+            min 1/2 U'HU + g'U.
+        C, d : ndarray or None
+            Linear rows C U <= d.
+        warm : ndarray, optional
+            The active set to start from (-1 lower, 0 free, +1 upper bound, per variable),
+            e.g. the shifted one of the previous step; else DAQP's own last one.  When it is
+            empty (box-only QPs) the unconstrained solve is tried first.
+
+        Returns
+        -------
+        (U, status)
+            U None on failure, status "optimal" or why it failed.
+        """
         if C is None and self.free_first:
             empty = (not np.any(warm)) if warm is not None else (self.sense is None or not self.sense.any())
             if empty:
@@ -523,8 +539,10 @@ def terminal_active_set(H, g, lb, ub, W, L, c, G, r2, act, maxit=None, grid=24):
 
 
 def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100, t_tol=1e-8, mu_tol=1e-9, box=None):
-    """The QP with the terminal ellipsoid, min 1/2 U'HU + g'U s.t. the box (and the linear rows
-    of ``box_solve``) and t(U) = (c + G U)' W (c + G U) <= r2, without a conic solver: the
+    """The QP with the terminal ellipsoid without a conic solver.
+
+    min 1/2 U'HU + g'U s.t. the box (and the linear rows
+    of ``box_solve``) and t(U) = (c + G U)' W (c + G U) <= r2: the
     numpy twin of lpvcert.runtime._numba._soc_qp.  The optimum minimizes the Lagrangian
     1/2 U'(H + 2 mu K)U + (g + 2 mu kc)'U (K = G'WG, kc = G'Wc) over the box at the multiplier
     mu >= 0 where t = r2 (complementarity); mu by safeguarded Newton on 1/sqrt(t(mu)) - 1/sqrt(r2)
@@ -537,7 +555,24 @@ def terminal_qp(H, g, W, c, G, r2, box_solve, maxit=100, t_tol=1e-8, mu_tol=1e-9
 
     ``box`` = (lb, ub, U0), the finite box and the box QP's optimum without the ellipsoid (no
     linear rows): then :func:`terminal_active_set` (the exact homotopy in mu, no box-QP
-    solves) runs first and this search only when it does not reach a KKT point."""
+    solves) runs first and this search only when it does not reach a KKT point.
+
+    Parameters
+    ----------
+    H, g, W, c, G, r2 : ndarray, float
+        The problem above.
+    box_solve : callable
+        (Hm, gm) -> (U, free mask or None, status), the box QP (warm-started by the caller).
+    maxit, t_tol, mu_tol : int, float
+        Limits of the search.
+    box : tuple or None
+        (lb, ub, U0) for :func:`terminal_active_set` first.
+
+    Returns
+    -------
+    (U, mu, status)
+        U None on failure; a returned U satisfies t(U) <= r2.
+    """
     if box is not None:
         lb, ub, U0 = box
         if np.isfinite(lb).all() and np.isfinite(ub).all() and U0 is not None:
