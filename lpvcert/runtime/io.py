@@ -88,9 +88,19 @@ LAMBDAS = (0.5, 0.25, 0.125, 0.0625)
 
 # ---------------------------------------------------------------------------- model kernel
 class IOKernel:
-    """A0(rho), A_i(rho), B_j(rho) of an IO model and varrho(x), one lambdified function each
-    (common subexpressions eliminated); checked against the model layer at construction, which
-    is used instead when they disagree."""
+    """The coefficients A0(rho), A_i(rho), B_j(rho) of an IO model (5.1) and varrho(x), compiled.
+
+    One lambdified function each (common subexpressions eliminated); checked against the
+    model layer at construction, which is used instead when they disagree (``exact`` False,
+    ``check_error`` the largest difference).
+
+    Parameters
+    ----------
+    model : IOModel
+        The input-output model (l outputs, m inputs, ndy, ndu lags, latent state of size n).
+    check : bool, optional
+        Compare with the model layer on random parameters and states.
+    """
 
     def __init__(self, model, check=True):
         import sympy as sp
@@ -111,7 +121,22 @@ class IOKernel:
             self._check()
 
     def coefficients(self, rho):
-        """rho (K, n_rho) -> A0 (K, l, l), A (K, ndy, l, l), B (K, ndu, l, m)."""
+        """The coefficients of the IO recursion at K parameter values.
+
+        Parameters
+        ----------
+        rho : array_like, shape (K, n_rho)
+            The parameters.
+
+        Returns
+        -------
+        A0 : ndarray, shape (K, l, l)
+            The output coefficient A0(rho).
+        A : ndarray, shape (K, ndy, l, l)
+            The past-output coefficients A_i(rho), i = 1..ndy.
+        B : ndarray, shape (K, ndu, l, m)
+            The past-input coefficients B_j(rho), j = 1..ndu.
+        """
         rho = np.asarray(rho, float)
         if not self.exact:
             return self.model.coefficients(rho)
@@ -126,7 +151,18 @@ class IOKernel:
                 out[:, b:].reshape(K, self.ndu, l, m))
 
     def schedule(self, X):
-        """varrho on latent states X (K, n) -> (K, n_rho)."""
+        """The scheduling map varrho on latent states (5.14).
+
+        Parameters
+        ----------
+        X : array_like, shape (K, n)
+            Latent states.
+
+        Returns
+        -------
+        ndarray, shape (K, n_rho)
+            The parameters (uninitialized when the model has none).
+        """
         X = np.asarray(X, float)
         out = np.empty((X.shape[0], self.n_rho))
         if self._fs is None:
@@ -137,7 +173,18 @@ class IOKernel:
         return out
 
     def output(self, X):
-        """y(t) of the recursion from latent states x(t) (K, n) -> (K, l)."""
+        """The output y(t) of the recursion from the latent state x(t).
+
+        Parameters
+        ----------
+        X : array_like, shape (K, n) or (n,)
+            Latent states.
+
+        Returns
+        -------
+        ndarray, shape (K, l)
+            ``A0^-1 (sum_i A_i y(t-i) + sum_j B_j u(t-j))`` at ``rho = varrho(x(t))``.
+        """
         X = np.atleast_2d(np.asarray(X, float))
         K, l, m, ndy = X.shape[0], self.l, self.m, self.ndy
         A0, A, B = self.coefficients(self.schedule(X))
@@ -147,7 +194,22 @@ class IOKernel:
         return np.linalg.solve(A0, rhs[..., None])[..., 0]
 
     def advance(self, x, u):
-        """(y(t), x(t+1)) from x(t) (n,) and u(t) (m,)."""
+        """One step of the IO model: the output y(t) and the next latent state x(t+1).
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+            The latent state x(t).
+        u : ndarray, shape (m,)
+            The input u(t).
+
+        Returns
+        -------
+        y : ndarray, shape (l,)
+            The output y(t).
+        x_next : ndarray, shape (n,)
+            The latent state x(t+1) (the lags shifted).
+        """
         l, m, ny = self.l, self.m, self.l * self.ndy
         y = self.output(x[None, :])[0]
         xn = np.empty(self.n)
@@ -158,8 +220,24 @@ class IOKernel:
         return y, xn
 
     def steady_input(self, r, iterations=50):
-        """u_s = v(r) for r (K, l) as lpvcert.model.io.IOModel.steady_input (square: exact;
-        otherwise the minimum u'Ru solution); the model layer's is used when not square."""
+        """The steady input u_s = v(r) for output set points r.
+
+        As lpvcert.model.io.IOModel.steady_input: exact for a square model (l = m), by
+        fixed-point iterations when the scheduling reads past inputs; the model layer's minimum
+        u'Ru solution when the model is not square.
+
+        Parameters
+        ----------
+        r : array_like, shape (K, l) or (l,)
+            The set points.
+        iterations : int, optional
+            Maximum fixed-point iterations.
+
+        Returns
+        -------
+        ndarray, shape (K, m)
+            The steady inputs.
+        """
         r = np.atleast_2d(np.asarray(r, float))
         model = self.model
         if self.l != self.m:
@@ -204,13 +282,53 @@ def _io_terminal_of(verified, model):
 
 
 def controller_from_verified(verified, **options):
-    """Method.controller for input-output certificates."""
+    """``Method.controller`` for input-output certificates (Theorem 5.1, (5.19)).
+
+    Parameters
+    ----------
+    verified : VerifiedCertificate
+        A verified input-output certificate.
+    **options
+        Options of :meth:`IOController.from_certificate`.
+
+    Returns
+    -------
+    IOController
+        The certified controller.
+    """
     return IOController.from_certificate(verified, **options)
 
 
 class IOTerminal:
-    """The certified ingredients on the latent state: P = Y^-1, K(rho) = X(rho) Y^-1, alpha; the
-    terminal set {x : (x - x_r)' P (x - x_r) <= alpha}, W = P / alpha = L L'."""
+    """The certified terminal ingredients of Theorem 5.1 on the latent state (5.14).
+
+    P = Y^-1, K(rho) = X(rho) Y^-1, alpha; the terminal set is
+    {x : (x - x_r)' P (x - x_r) <= alpha}, with W = P / alpha = L L'.
+
+    Parameters
+    ----------
+    Y : array_like, shape (n, n)
+        The constant Y = P^-1.
+    X_basis : Basis
+        The basis of X(rho).
+    X_coeffs : array_like, shape (nb, m, n)
+        The coefficients of X(rho) on the basis.
+    alpha : float
+        The terminal-set level (positive).
+    parameters : list of str
+        The parameter names (the basis's variables).
+    tracking : bool
+        Whether the certificate covers set points in the reference set R (5.19).
+    method : str, optional
+        The certificate's method.
+
+    Raises
+    ------
+    ValueError
+        If ``alpha`` is not a positive number.
+    numpy.linalg.LinAlgError
+        If Y is singular or W not positive definite.
+    """
 
     def __init__(self, Y, X_basis, X_coeffs, alpha, parameters, tracking, method=None):
         import sympy as sp
@@ -237,14 +355,40 @@ class IOTerminal:
 
     @classmethod
     def from_certificate(cls, cert, model, tracking):
-        """``tracking`` comes from the certificate's method (what was verified), not the file."""
+        """The ingredients of a certificate (lpvcert.verify.io_terminal.ingredients).
+
+        Parameters
+        ----------
+        cert : dict
+            The certificate.
+        model : IOModel
+            Its model.
+        tracking : bool
+            From the certificate's method (what was verified), not the file.
+
+        Returns
+        -------
+        IOTerminal
+            The terminal ingredients.
+        """
         from ..verify.io_terminal import ingredients
         ing = ingredients(cert, model, tracking=bool(tracking))
         return cls(ing["Y"], ing["X_basis"], ing["X_coeffs"], ing["alpha"], model.parameters, ing["tracking"],
                    method=ing["method"])
 
     def gain(self, rho):
-        """K(rho) (m, n) at one rho (n_rho,)."""
+        """The terminal controller gain K(rho) = X(rho) Y^-1 at one parameter value.
+
+        Parameters
+        ----------
+        rho : array_like, shape (n_rho,)
+            The parameter.
+
+        Returns
+        -------
+        ndarray, shape (m, n)
+            The gain.
+        """
         if self.constant:
             return self.KC[0]
         b = self._fb(*np.asarray(rho, float))
@@ -253,20 +397,27 @@ class IOTerminal:
 
 # ---------------------------------------------------------------------------- the step result
 class IOStepResult:
-    """One step.  u (m,) applied; U (N, m), Y (N, l) = y(k+1..k+N), X (N, n) the latent states
+    """The result of one IO controller step, with the monitors of the module doc.
+
+    u (m,) applied; U (N, m), Y (N, l) = y(k+1..k+N), X (N, n) the latent states
     xi_1..xi_N; rho (N, n_rho) the scheduling of the last QP; rho_N = varrho(xi_N); cost J(k);
-    stage_cost l(y(k) - r, u(k) - u_s); iterations; delta; terminal_value (xi_N - x_r)' W
-    (xi_N - x_r) (None without a terminal set), terminal_ok, terminal_active; rho_in_P: the whole
-    predicted scheduling in P (k = 0..N-1 the last QP's varrho(xi_k) and the final prediction's,
-    varrho(xi_N), varrho(xi_N+1)), rho_outside_count how many of k = 0..N+1 left P (None without
-    a prediction), rho_first_outside the first such k (None when all are in P); cost_decrease_ok/margin J(k-1) - l(k-1) - J(k) (None at
-    a new target); candidate_ok J(k) <= cost of the warm-start candidate; mismatch max |y(k) -
-    y_nom(k)|, y_nom(k) the model's one-step prediction from the measured past and u(k-1) (the
-    plant/model mismatch; 0 when the plant is the model); nominal_decrease_ok/margin
-    J(k-1) - l(k-1) - J_c(y_nom) with J_c(y_nom) the candidate's cost had y(k) been y_nom (the
-    decrease the certificate proves, Remark 3.3); mismatch_cost J_c(y(k)) - J_c(y_nom);
-    reference (the set point applied), reference_requested, u_s, x_r; switch, switch_feasible,
-    deferred (Remark 5.5); build_s, solve_s; flag "" or why it fell back; info."""
+    stage_cost l(y(k) - r, u(k) - u_s) (5.7); iterations; delta; terminal_value (xi_N - x_r)'
+    W (xi_N - x_r) (None without a terminal set), terminal_ok, terminal_active; rho_in_P: the
+    whole predicted scheduling in P (k = 0..N+1), rho_outside_count how many left P (None
+    without a prediction), rho_first_outside the first such k; cost_decrease_ok/margin J(k-1)
+    - l(k-1) - J(k) (None at a new target); candidate_ok J(k) <= cost of the warm-start
+    candidate; mismatch max |y(k) - y_nom(k)|, y_nom(k) the model's one-step prediction from
+    the measured past (0 when the plant is the model); nominal_decrease_ok/margin J(k-1) -
+    l(k-1) - J_c(y_nom) (the decrease the certificate proves, Remark 3.3); mismatch_cost
+    J_c(y(k)) - J_c(y_nom); reference (the set point applied), reference_requested, u_s, x_r;
+    switch, switch_feasible, deferred (Remark 5.5); build_s, solve_s (thread CPU time, s);
+    flag "" or why it fell back; info.
+
+    Parameters
+    ----------
+    **kw
+        The attributes above, by name (missing ones are None).
+    """
 
     __slots__ = ("u", "U", "Y", "X", "rho", "rho_N", "cost", "stage_cost", "iterations", "delta",
                  "terminal_value", "terminal_ok", "terminal_active", "rho_in_P", "rho_outside_count",
@@ -296,13 +447,46 @@ class _Target:
 
 # ---------------------------------------------------------------------------- the controller
 class IOController:
-    """qLMPC of an input-output quasi-LPV model (Chapter 5).
+    """qLMPC of an input-output quasi-LPV model (Chapter 5), certified when built from a certificate.
 
-    ``terminal``: an :class:`IOTerminal` (certified ingredients) or None; ``terminal_constraint``
-    False (or no terminal) is the terminal-constraint-free mode of Section 5.4.2 with the output
-    terminal weight ``terminal_weight`` (P_y; default the model's cost P, else Q), uncertified.
-    ``intermediate``: how many intermediate set points to try at an infeasible set-point change
-    (Remark 5.5)."""
+    Its :meth:`step` never raises on a numerical failure: it applies a fallback and flags
+    the step.
+
+    Parameters
+    ----------
+    model : IOModel
+        An input-output model (5.1).
+    horizon : int
+        The prediction horizon N >= 1.
+    terminal : IOTerminal, optional
+        Terminal ingredients on the latent state (not with ``certificate``).
+    iterations : int, optional
+        qLMPC iterations (QPs) per step, >= 1.
+    tol : float, optional
+        Stop the iterations when max |Y^l - Y^{l-1}| <= tol.
+    terminal_constraint : bool, optional
+        False (or no terminal): the terminal-constraint-free mode of Section 5.4.2,
+        uncertified.
+    terminal_weight : array_like, shape (l, l), optional
+        The output terminal weight P_y of that mode (default the model's cost P, else Q).
+    certificate : VerifiedCertificate, optional
+        A verified input-output certificate of this model.
+    soc_margin : float, optional
+        The active terminal set is solved to the radius (1 - soc_margin).
+    cost_tol : float, optional
+        Relative tolerance of the candidate-cost monitor.
+    intermediate : int, optional
+        How many intermediate set points to try at an infeasible set-point change
+        (Remark 5.5), 0..4.
+
+    Raises
+    ------
+    ControllerError
+        On a model that is not input-output, bad horizon, iterations or intermediate, a
+        certificate of another model, or both ``terminal`` and ``certificate``.
+    CertificateRefused
+        If the certificate's terminal ingredients are unusable.
+    """
 
     def __init__(self, model, horizon, *, terminal=None, iterations=2, tol=1e-6, terminal_constraint=True,
                  terminal_weight=None, certificate=None, soc_margin=1e-7, cost_tol=1e-6, intermediate=3):
@@ -361,8 +545,33 @@ class IOController:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_certificate(cls, source, horizon=None, iterations=2, grid=None, prove=True, **options):
-        """The certified IO controller of a :class:`lpvcert.verify.VerifiedCertificate` (or of a
-        certificate path, read and verified now); refused with CertificateRefused otherwise."""
+        """The certified IO controller of a verified certificate, or of a certificate path verified now.
+
+        Parameters
+        ----------
+        source : VerifiedCertificate or str or path-like
+            An input-output certificate.
+        horizon : int, optional
+            The horizon N (default: the certificate's settings, else the model's default, else 20).
+        iterations : int, optional
+            qLMPC iterations per step.
+        grid : int, optional
+            Grid of the verification of a path.
+        prove : bool, optional
+            False: the grid check only.
+        **options
+            Other options of :class:`IOController`.
+
+        Returns
+        -------
+        IOController
+            The certified controller.
+
+        Raises
+        ------
+        CertificateRefused
+            If anything fails (reading, verification, not an input-output certificate).
+        """
         verified = load_verified(source, grid=grid, prove=prove,
                                  accept=lambda c: None if c.model.type == "input-output" else
                                  f"not an input-output certificate ({c.method}, a {c.model.type} model)")
@@ -373,13 +582,43 @@ class IOController:
 
     @classmethod
     def uncertified(cls, model, horizon, **options):
-        """The terminal-constraint-free IO qLMPC of Section 5.4.2 (always uncertified)."""
+        """The terminal-constraint-free IO qLMPC of Section 5.4.2 (always uncertified).
+
+        Parameters
+        ----------
+        model : IOModel
+            The model.
+        horizon : int
+            The horizon N.
+        **options
+            Options of :class:`IOController` (``terminal_constraint`` defaults to False).
+
+        Returns
+        -------
+        IOController
+            The uncertified controller.
+        """
         options.setdefault("terminal_constraint", False)
         return cls(model, horizon, **options)
 
     def with_horizon(self, horizon, **changes):
-        """The same controller, another horizon or settings, no re-verification; it stays
-        certified only for changes the method's guarantee covers (see Controller.with_horizon)."""
+        """The same controller with another horizon or settings, without re-verification.
+
+        It stays certified only for changes the method's guarantee covers (see
+        Controller.with_horizon); otherwise it is uncertified and says why.
+
+        Parameters
+        ----------
+        horizon : int
+            The new horizon N.
+        **changes
+            Constructor options to change.
+
+        Returns
+        -------
+        IOController
+            A new controller.
+        """
         opts, note = derive_options(self.verified, self._options, changes)
         if opts.get("certificate") is None and opts.get("terminal") is None:
             opts["terminal"] = self.terminal
@@ -395,7 +634,7 @@ class IOController:
 
     @property
     def status(self):
-        """{certified, message, ...}: what the controller is, in every output (uncertified ones say why)."""
+        """What the controller is (certified, message, certificate, ...), in every output; uncertified ones say why."""
         if self.certified:
             msg = (f"certified ({self.verified.status}): {self.certificate['method']} certificate "
                    f"{self.certificate['sha256'][:12]}..., verified {self.verified.checked}; "
@@ -440,8 +679,15 @@ class IOController:
 
     # ------------------------------------------------------------------ history
     def reset(self, y_past=None, u_past=None):
-        """Forget the previous solution and the cost monitor; set the past outputs y_past (ndy, l)
-        = [y(k-1); ...; y(k-ndy)] and inputs u_past (ndu, m) (default zeros)."""
+        """Forget the previous solution and the cost monitor, and set the past outputs and inputs.
+
+        Parameters
+        ----------
+        y_past : array_like, shape (ndy, l), optional
+            [y(k-1); ...; y(k-ndy)] (default zeros).
+        u_past : array_like, shape (ndu, m), optional
+            [u(k-1); ...; u(k-ndu)] (default zeros).
+        """
         self._yp = np.zeros((self.ndy, self.l)) if y_past is None else np.array(y_past, float).reshape(self.ndy, self.l)
         self._up = np.zeros((self.ndu, self.m)) if u_past is None else np.array(u_past, float).reshape(self.ndu, self.m)
         self._prev = None            # {"U", "uN", "Yg", "y1"} of the last step
@@ -449,9 +695,16 @@ class IOController:
         self._J = None               # (J, stage, target key) of the last step
 
     def initialize_at_rest(self, y0):
-        """The plant at rest at output y0: past outputs y0, past inputs u_s = v(y0); the rest
-        trajectory is the previous solution, so that (when y0 is an admissible set point) the
-        first set point is a Remark 5.5 switch from y0 with a certified candidate."""
+        """Put the plant at rest at output y0: past outputs y0, past inputs u_s = v(y0).
+
+        The rest trajectory is the previous solution, so that (when y0 is an admissible set
+        point) the first set point is a Remark 5.5 switch from y0 with a certified candidate.
+
+        Parameters
+        ----------
+        y0 : array_like, shape (l,)
+            The rest output.
+        """
         y0 = np.asarray(y0, float).reshape(self.l)
         us = self._steady(y0)
         self.reset(np.tile(y0, (self.ndy, 1)), np.tile(us, (self.ndu, 1)))
@@ -700,10 +953,34 @@ class IOController:
 
     # ------------------------------------------------------------------ one step
     def step(self, y, r=None, u_s=None):
-        """One step at the measured output y = y(k) (:meth:`_step`).  Never raises for any
-        measurement or numerical failure: a step that cannot be computed applies the previous
-        input (or the clipped zero input), finite and within the bounds, flagged, and the next
-        step starts cold."""
+        """One step at the measured output y = y(k).
+
+        Never raises for any measurement or numerical failure: a non-finite measurement is
+        replaced by its prediction, a failed QP applies the candidate, and a step that cannot be
+        computed applies the previous input (or the clipped zero input), finite and within the
+        bounds, flagged, and the next step starts cold.
+
+        Parameters
+        ----------
+        y : array_like, shape (l,)
+            The measured output.
+        r : array_like, shape (l,) or (N+1, l), optional
+            The set point (None: the origin, or the last one); with the terminal set it must lie
+            in R (clipped and flagged otherwise).  Without the terminal set a preview r(k..k+N)
+            (held at its last value when shorter).
+        u_s : array_like, optional
+            Steady inputs of the preview (default v(r)).
+
+        Returns
+        -------
+        IOStepResult
+            The applied input, the prediction and the monitors.
+
+        Raises
+        ------
+        ControllerError
+            Only if ``y`` cannot be read as l numbers.
+        """
         try:
             y = np.asarray(y, float).reshape(self.l)
         except (TypeError, ValueError) as exc:
@@ -881,8 +1158,30 @@ class IOController:
 
     # ------------------------------------------------------------------ analysis helpers
     def feasible_at(self, y0, r, iterations=20, tol=1e-9):
-        """Is the problem at the plant at rest at y0 with set point r feasible at k = 0 (scheduling
-        iterated to convergence), without intermediate set points?  (feasible, IOStepResult)."""
+        """Whether the problem at rest at y0 with set point r is feasible at k = 0.
+
+        The scheduling is iterated to convergence, no intermediate set points are tried, and the
+        controller is reset afterwards.
+
+        Parameters
+        ----------
+        y0 : array_like, shape (l,)
+            The rest output.
+        r : array_like, shape (l,)
+            The set point.
+        iterations : int, optional
+            qLMPC iterations for this step.
+        tol : float, optional
+            Iteration tolerance for this step.
+
+        Returns
+        -------
+        feasible : bool
+            Whether the step is feasible (unflagged, terminal set reached, not deferred,
+            converged).
+        result : IOStepResult
+            The step.
+        """
         L, t, inter = self.L, self.tol, self.intermediate
         self.L, self.tol, self.intermediate = iterations, tol, 0
         try:
@@ -901,9 +1200,31 @@ def _in_box(v, box, tol=1e-9):
 
 # ---------------------------------------------------------------------------- references
 class Reference:
-    """A reference r(k) for the closed loop: piecewise constant set points from sample k_i on
-    (``steps``), or a function of the sample k (``function``); ``preview(k, count)`` gives
-    r(k..k+count-1) (count, l)."""
+    """A reference r(k) for the closed loop, called as ``ref(k)``.
+
+    Piecewise constant set points from sample k_i on (``steps``), or a function of the
+    sample k (``function``).
+
+    Parameters
+    ----------
+    l : int
+        Number of outputs.
+    steps : list of (int, array_like), optional
+        ``(k_i, r_i)`` pairs; the first must start at k = 0.
+    function : callable, optional
+        ``function(k) -> r`` (used when given).
+
+    Raises
+    ------
+    ValueError
+        If ``steps`` is empty or does not start at 0.
+
+    Examples
+    --------
+    >>> ref = Reference(1, steps=[(0, [0.0]), (10, [1.0])])
+    >>> ref(9).tolist(), ref(10).tolist(), ref.switch_steps
+    ([0.0], [1.0], [0, 10])
+    """
 
     def __init__(self, l, steps=None, function=None):
         self.l = int(l)
@@ -918,6 +1239,18 @@ class Reference:
 
     @classmethod
     def constant(cls, r):
+        """The constant reference r.
+
+        Parameters
+        ----------
+        r : array_like, shape (l,)
+            The set point.
+
+        Returns
+        -------
+        Reference
+            r from k = 0 on.
+        """
         r = np.atleast_1d(np.asarray(r, float))
         return cls(len(r), steps=[(0, r)])
 
@@ -933,21 +1266,66 @@ class Reference:
         return cur
 
     def preview(self, k, count):
+        """The preview r(k..k+count-1).
+
+        Parameters
+        ----------
+        k : int
+            The first sample.
+        count : int
+            Number of samples.
+
+        Returns
+        -------
+        ndarray, shape (count, l)
+            The reference values.
+        """
         return np.array([self(k + i) for i in range(count)])
 
     @property
     def switch_steps(self):
+        """The samples k_i at which a set point starts (empty for a function)."""
         return [] if self.steps is None else [k for k, _ in self.steps]
 
     @property
     def points(self):
+        """The set points r_i (empty for a function)."""
         return [] if self.steps is None else [r for _, r in self.steps]
 
 
 def parse_reference(text, l, Ts):
-    """A set-point sequence "r1,r2@t;r1,r2@t;..." (t in seconds, the first may omit @0), a
-    single set point "r1,r2", or the path of a text file with one line "t r1 r2" per set point
-    (separated by blanks or commas, # comments).  Returns a :class:`Reference`."""
+    """A :class:`Reference` from a set-point string or file.
+
+    Accepted: a set-point sequence "r1,r2@t;r1,r2@t;..." (t in seconds, the first may omit
+    @0), a single set point "r1,r2", or the path of a text file with one line "t r1 r2" per
+    set point (separated by blanks or commas, # comments).
+
+    Parameters
+    ----------
+    text : str
+        The reference or a file path.
+    l : int
+        Number of outputs.
+    Ts : float
+        Sample time, s (times are rounded to samples).
+
+    Returns
+    -------
+    Reference
+        The piecewise-constant reference.
+
+    Raises
+    ------
+    ValueError
+        On an empty or malformed reference, a wrong number of values, negative or
+        non-increasing times, or a first set point not at t = 0.
+
+    Examples
+    --------
+    >>> ref = parse_reference("0.1@0; 0.2@1.5", 1, 0.5)
+    >>> ref.switch_steps, [r.tolist() for r in ref.points]
+    ([0, 3], [[0.1], [0.2]])
+    """
     text = str(text).strip()
     if not text:
         raise ValueError("empty reference")
@@ -997,18 +1375,42 @@ def parse_reference(text, l, Ts):
 
 # ---------------------------------------------------------------------------- closed loop
 def simulate_io(ctrl, y0, steps, reference=None, plant=None, keep_predictions="switches"):
-    """Run ``steps`` samples of IO qLMPC from the plant at rest at output y0; the run dictionary
-    (lpvcert.run/1, DESIGN.md, extended).
+    """Run ``steps`` samples of IO qLMPC from the plant at rest at output y0.
 
-    ``reference``: None (the origin), a set point (l,), a :class:`Reference`, or a callable
-    k -> r.  With the terminal set each step tracks r(k) as a set point; without it the
-    controller gets the preview r(k..k+N).  ``plant``: None or "nonlinear" (the model's
-    [nonlinear] plant, integrated over Ts) or "model" (the IO recursion itself, the certified
-    model).  ``keep_predictions``: True (every step), "switches" (k = 0 and every set-point
-    change) or False.
+    Steps never raise: fallbacks are flagged in the run.  In the run ``x`` is the latent state
+    x(k) of (5.14) (``states`` = its names), ``y`` the outputs, ``plant_state`` the plant's
+    own state.
 
-    In the run file ``x`` is the latent state x(k) of (5.14) (``states`` = its names), ``y``
-    the outputs, ``plant_state`` the plant's own state."""
+    Parameters
+    ----------
+    ctrl : IOController
+        The controller.
+    y0 : array_like, shape (l,)
+        The rest output at k = 0.
+    steps : int
+        Number of samples.
+    reference : None, array_like, Reference or callable, optional
+        None (the origin), a set point (l,), a :class:`Reference`, or a callable k -> r.
+        With the terminal set each step tracks r(k) as a set point; without it the
+        controller gets the preview r(k..k+N).
+    plant : {None, "nonlinear", "model"}, optional
+        None or "nonlinear": the model's [nonlinear] plant integrated over Ts (None: only if
+        there is one); "model": the IO recursion itself (the certified model).
+    keep_predictions : bool or "switches", optional
+        True (every step), "switches" (k = 0 and every set-point change) or False.
+
+    Returns
+    -------
+    dict
+        The run (schema lpvcert.run/1, extended) with the IO monitors and the summary of
+        :func:`io_summary`.
+
+    Raises
+    ------
+    ValueError
+        If ``plant`` is not None, "nonlinear" or "model", or "nonlinear" is asked of a model
+        without a [nonlinear] plant.
+    """
     from .closedloop import RUN_SCHEMA
 
     model = ctrl.model
@@ -1158,8 +1560,30 @@ def io_summary(mon, flags, u, y, r, bounds, cost_tol=1e-6):
 
 
 def horizon_scan_io(ctrl, y0, r, nmax, nmin=1, iterations=20):
-    """The smallest horizon N in [nmin, nmax] whose problem is feasible at k = 0 for the plant at
-    rest at y0 and set point r."""
+    """The smallest horizon N in [nmin, nmax] whose problem is feasible at k = 0.
+
+    For the plant at rest at y0 and set point r (:meth:`IOController.feasible_at`).
+
+    Parameters
+    ----------
+    ctrl : IOController
+        The controller whose horizon is varied.
+    y0 : array_like, shape (l,)
+        The rest output.
+    r : array_like, shape (l,)
+        The set point.
+    nmax : int
+        The largest horizon tried.
+    nmin : int, optional
+        The smallest horizon tried.
+    iterations : int, optional
+        Scheduling iterations at k = 0.
+
+    Returns
+    -------
+    dict
+        ``{"horizon": N or None, "tried": [{"N", "feasible", "terminal_value", "flag"}, ...]}``.
+    """
     tried = []
     for N in range(int(nmin), int(nmax) + 1):
         ok, res = ctrl.with_horizon(N).feasible_at(y0, r, iterations=iterations)
