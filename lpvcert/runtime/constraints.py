@@ -82,6 +82,7 @@ class StateConstraint:
         Examples
         --------
         >>> import numpy as np
+        >>> from lpvcert.runtime.constraints import StateConstraint
         >>> c = StateConstraint.box([-1.0, -np.inf], [2.0, np.inf])
         >>> c.linear_C.tolist(), c.upper.tolist()
         ([[1.0, 0.0], [-1.0, -0.0]], [2.0, 1.0])

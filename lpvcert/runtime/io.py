@@ -1221,6 +1221,7 @@ class Reference:
 
     Examples
     --------
+    >>> from lpvcert.runtime.io import Reference
     >>> ref = Reference(1, steps=[(0, [0.0]), (10, [1.0])])
     >>> ref(9).tolist(), ref(10).tolist(), ref.switch_steps
     ([0.0], [1.0], [0, 10])
@@ -1322,6 +1323,7 @@ def parse_reference(text, l, Ts):
 
     Examples
     --------
+    >>> from lpvcert.runtime.io import parse_reference
     >>> ref = parse_reference("0.1@0; 0.2@1.5", 1, 0.5)
     >>> ref.switch_steps, [r.tolist() for r in ref.points]
     ([0, 3], [[0.1], [0.2]])

@@ -89,6 +89,7 @@ def ellipsoid_volume(shape_matrix):
     Examples
     --------
     >>> import numpy as np
+    >>> from lpvcert.synthesis.corollary_3_1 import ellipsoid_volume
     >>> round(float(ellipsoid_volume(np.eye(2))), 6)     # the unit disc: pi
     3.141593
     """
