@@ -40,6 +40,9 @@ else:  # pragma: no cover - without numba nothing here is used
     def njit(*a, **k):
         return (lambda f: f) if not (a and callable(a[0])) else a[0]
 
+# reassociation and fused multiply-add (vectorized reductions); no nnan/ninf: the bounds use +-inf
+_FM = {"reassoc", "contract", "nsz", "arcp"}
+
 # result slots of the step kernel
 R_STATUS, R_IT, R_DELTA, R_COST, R_VIOL, R_TV, R_QPIT, R_NACT = range(8)
 # QP status codes
@@ -148,7 +151,7 @@ def _point_matrices(Fx, Fu, Hx, cont, order, euler, linout, Ts, A, B, C, Ax, Bx,
 
 
 # ---------------------------------------------------------------------- condensing
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _condense(A, B, Ax, Bx, xi0, Phi, G, Px, Gx):
     """Phi_i, G_i, Px_i, Gx_i, i = 0..N (module docstring); G_i lives in columns < i m."""
     N1, n, _ = A.shape
@@ -196,7 +199,7 @@ def _condense(A, B, Ax, Bx, xi0, Phi, G, Px, Gx):
                 Gx[i + 1, r, w + j] += Bx[i, r, j]
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, lam, lamn, v, W):
     """H, g and the constant c0 of (4.16a) by the backward recursions (xi_i = Phi_i + G_i DU,
     the stage weight M_i = C_i' W_i C_i + diag(0, Q2) on xi, W_i = Q1 (i < N), P (i = N)):
@@ -212,20 +215,26 @@ def _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, la
     l = C.shape[1]
     m = R.shape[0]
     c0 = 0.0
+    CW = np.empty((n, l))
+    er = np.empty(l)
     for i in range(N, -1, -1):
         Wt = Q1 if i < N else P
         # M_i into Mn, v_i into v, and the stage's constant
         for a in range(n):
-            for b in range(n):
+            for q in range(l):
                 s = 0.0
                 for r in range(l):
-                    for q in range(l):
-                        s += C[i, r, a] * Wt[r, q] * C[i, q, b]
+                    s += C[i, r, a] * Wt[r, q]
+                CW[a, q] = s
+        for a in range(n):
+            for b in range(n):
+                s = 0.0
+                for q in range(l):
+                    s += CW[a, q] * C[i, q, b]
                 Mn[a, b] = s
             s = 0.0
-            for r in range(l):
-                for q in range(l):
-                    s += C[i, r, a] * Wt[r, q] * ysp[q]
+            for q in range(l):
+                s += CW[a, q] * ysp[q]
             v[a] = -s
         if i < N:
             for k in range(q2rows.shape[0]):
@@ -239,14 +248,13 @@ def _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, la
             v[a] += s
         yc0 = 0.0                                            # ||C Phi - y_sp||_W^2 + ||dPhi||_Q2^2
         for r in range(l):
-            er = -ysp[r]
+            t = -ysp[r]
             for b in range(n):
-                er += C[i, r, b] * Phi[i, b]
+                t += C[i, r, b] * Phi[i, b]
+            er[r] = t
+        for r in range(l):
             for q in range(l):
-                eq = -ysp[q]
-                for b in range(n):
-                    eq += C[i, q, b] * Phi[i, b]
-                yc0 += er * Wt[r, q] * eq
+                yc0 += er[r] * Wt[r, q] * er[q]
         if i < N:
             for k in range(q2rows.shape[0]):
                 r = q2rows[k]
@@ -290,13 +298,13 @@ def _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, la
                     s += B[k, q, a] * lam[q]
                 g[k * m + a] = 2.0 * s
                 row = k * m + a
-                for c in range(w):
-                    s = 0.0
-                    for q in range(n):
-                        s += W[a, q] * G[k + 1, q, c]
-                    H[row, c] = 2.0 * s
-                for c in range(w, nv):
+                for c in range(nv):
                     H[row, c] = 0.0
+                for q in range(n):
+                    wq = 2.0 * W[a, q]
+                    if wq != 0.0:
+                        for c in range(w):
+                            H[row, c] += wq * G[k + 1, q, c]
             for a in range(m):
                 for b in range(m):
                     H[k * m + a, k * m + b] += 2.0 * R[a, b]
@@ -311,7 +319,7 @@ def _cost_terms(A, B, C, Phi, G, Q1, Q2, P, R, ysp, q2rows, H, g, Mb, Mn, MA, la
 
 
 # ---------------------------------------------------------------------- the QP (Goldfarb-Idnani)
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _chol_J(H, Lw, J):
     """H = L L' (Lw lower) and J' = L^-1 into J (the transpose of J = L^-T is stored: its
     columns are contiguous rows); False when a pivot is not positive."""
@@ -346,7 +354,7 @@ def _chol_J(H, Lw, J):
     return True
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _gi_direction(J, Rm, q, nvec, d, z, r, nend):
     """d = J' n, z = J[:, q:] d[q:], r = R^-1 d[:q] (``J`` holds J'); returns z.n = |d[q:]|^2
     and |d|^2."""
@@ -376,7 +384,7 @@ def _gi_direction(J, Rm, q, nvec, d, z, r, nend):
     return zn, dd
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _gi_add(J, Rm, q, d):
     """Append the constraint whose d = J' n is given: Givens rotations zero d[q+1:]."""
     n = J.shape[0]
@@ -398,7 +406,7 @@ def _gi_add(J, Rm, q, d):
     return q + 1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _gi_drop(J, Rm, q, k, act, u):
     """Remove active constraint k: shift the columns of R, restore the triangle by rotations."""
     n = J.shape[0]
@@ -424,7 +432,7 @@ def _gi_drop(J, Rm, q, k, act, u):
     return q - 1
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _row_value(Ci, i, x, end):
     s = 0.0
     for c in range(end):
@@ -593,7 +601,7 @@ def _finish_rows(Ci, lo, hi, live, a0, a1):
             live[a] = 0
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _trajectory(C, Phi, G, Px, Gx, x0, DU, XI, X, Y):
     """XI = Phi + G DU, X = x0 + Px + Gx DU, Y = C XI."""
     N1, n, nv = G.shape
@@ -617,7 +625,7 @@ def _trajectory(C, Phi, G, Px, Gx, x0, DU, XI, X, Y):
             Y[i, r] = s
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath=_FM)
 def _quad_cost(H, g, c0, DU):
     nv = DU.shape[0]
     J = c0

@@ -8,14 +8,15 @@
               delta x_N = 0                                                             (4.16e)
 
 condensed at a frozen scheduling sequence rho_0..rho_N (xi_i = Phi_i xi_0 + Gamma_i DU) into a QP
-in DU with the equality (4.16e) and the inequalities, solved by DAQP (equality rows: sense 5).
+in DU with the equality (4.16e) and the inequalities, solved by DAQP (equality rows: sense 5), or
+the whole step in one compiled call (backend "numba", lpvcert.runtime._numba_velocity).
 qLMPC iterations as in Figure 3.1a: the scheduling of the next QP comes from the states
 x_i = x_k + ... predicted by the last QP's solution (the absolute state is carried as in
 lpvcert.model.velocity), until max |DU^l - DU^(l-1)| <= tol or ``iterations`` QPs.  The warm
 start is Step I of Theorem 4.1: the previous DU* shifted, with Du_{k+N} = 0 appended (and its
 predicted states shifted for the first scheduling).  The set point may change at any step.
 
-No cvxpy: numpy and DAQP only.
+No cvxpy: numpy, DAQP and (optionally) numba.
 """
 from __future__ import annotations
 
@@ -63,11 +64,29 @@ class VelocityStep:
 class VelocityController:
     """Velocity-form qLMPC (module docstring) of a :class:`lpvcert.model.velocity.VelocityModel`.
 
-    ``constraints``: names of the model's [constraints] to impose (default: the active ones);
-    ``P``: the terminal offset weight (default alpha Q1 of the model; a certificate's P when
-    built from one); ``Q``/``R`` override the model's weights (uncertified tuning studies).
-    Built from a certificate only through :meth:`from_certificate` (a VerifiedCertificate), or
-    explicitly ``certified=None`` (uncertified)."""
+    Built from a certificate only through :meth:`from_certificate` (a VerifiedCertificate);
+    otherwise uncertified.
+
+    Parameters
+    ----------
+    model : VelocityModel
+        The velocity model (4.10).
+    horizon, iterations : int
+        N and the qLMPC iteration limit L.
+    tol : float
+        The iteration stop max |DU^l - DU^(l-1)| <= tol.
+    constraints : list of str, optional
+        Names of the model's [constraints] to impose (default: the active ones).
+    P : ndarray, optional
+        The terminal offset weight (default alpha Q1; a certificate's P when built from one).
+    Q, R : ndarray, optional
+        Override the model's weights (uncertified tuning studies).
+    certificate : VerifiedCertificate, optional
+        Set by :meth:`from_certificate`.
+    backend : {None, "numpy", "numba"}
+        "numba": the compiled step (lpvcert.runtime._numba_velocity; a QP it cannot finish goes
+        to DAQP), "numpy": numpy + DAQP; None: LPVCERT_KERNEL, else numba when it imports.
+    """
 
     def __init__(self, model, horizon=20, iterations=5, tol=1e-6, constraints=None, P=None, Q=None, R=None,
                  certificate=None, backend=None):
