@@ -52,8 +52,38 @@ def lifted_step(step, j, n_rho, n_delta):
 
 
 def augmented_plant_lft(step, N, n, m, Q, R, Pf, plant="shared", factorization="thesis", tol=L.RANK_TOL):
-    """LFT of G_Psi(P): (x, w) -> (x+, z) over the normalized lifted parameters (step j
-    parameter l has index j n_rho + l, rho_plant last; :func:`lifted_bounds`)."""
+    """LFT of the augmented plant G_Psi(P): (x, w) -> (x+, z) over the lifted parameters.
+
+    The normalized parameter l of prediction step j has index ``j n_rho + l``, rho_plant
+    last (``"independent"``); :func:`lifted_bounds`.
+
+    Parameters
+    ----------
+    step : LFT
+        The one-step LFT of [A(rho) B(rho)] (lpvcert.params.lft).
+    N : int
+        The horizon.
+    n, m : int
+        State and input dimensions.
+    Q, R, Pf : ndarray
+        Stage weights (n, n), (m, m) and terminal weight (n, n) of the online cost (3.7).
+    plant : {"shared", "independent"}, optional
+        Whether the plant's rho_k is the first horizon parameter or lifted separately.
+    factorization : {"thesis", "trajectory"}, optional
+        z = [v; Gamma w; w] (7.12) or z = [Phi x; Gamma w; w] (module doc).
+    tol : float, optional
+        Rank tolerance of the interconnection.
+
+    Returns
+    -------
+    LFT
+        The interconnected LFT (rows x+, z; columns x, w).
+
+    Raises
+    ------
+    ValueError
+        On an unknown ``plant`` or ``factorization``.
+    """
     if plant not in ("shared", "independent"):
         raise ValueError(f"plant_parameter must be 'shared' or 'independent', not {plant!r}")
     if factorization not in ("thesis", "trajectory"):
@@ -137,7 +167,34 @@ def prediction_matrices(A, B):
 
 
 def weights(Q, R, Pf, N):
-    """Qhat = diag(I_{N-1} (x) Q, Pf), Rhat = I_N (x) R  (3.7)."""
+    """The stacked weights Qhat = diag(I_{N-1} (x) Q, Pf), Rhat = I_N (x) R of (3.7).
+
+    Parameters
+    ----------
+    Q : array_like, shape (n, n)
+        Stage state weight.
+    R : array_like, shape (m, m)
+        Stage input weight.
+    Pf : array_like, shape (n, n)
+        Terminal weight.
+    N : int
+        The horizon.
+
+    Returns
+    -------
+    Qhat : ndarray, shape (N n, N n)
+        The stacked state weight.
+    Rhat : ndarray, shape (N m, N m)
+        The stacked input weight.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lpvcert.synthesis._pdqc import weights
+    >>> Qh, Rh = weights(np.eye(1), 2 * np.eye(1), 5 * np.eye(1), 3)
+    >>> np.diag(Qh).tolist(), np.diag(Rh).tolist()
+    ([1.0, 1.0, 5.0], [2.0, 2.0, 2.0])
+    """
     Q, R, Pf = (np.atleast_2d(np.asarray(X, float)) for X in (Q, R, Pf))
     n = Q.shape[0]
     Qh = np.kron(np.eye(N), Q)
@@ -146,11 +203,31 @@ def weights(Q, R, Pf, N):
 
 
 def pdqc_multiplier(Qh, Rh, factorization="thesis"):
-    """M of the factorized PDQC.
+    """The multiplier M of the factorized PDQC (7.13).
 
-    "thesis"      z = [v; Gamma w; w],  M = [[0, 0, I], [0, -4Qhat, 0], [I, 0, -4Rhat]]  (7.13)
-    "trajectory"  z = [Phi x; Gamma w; w],  M = [[0, -2Qhat, 0], [-2Qhat, -4Qhat, 0], [0, 0, -4Rhat]]
-                  (the same quadratic form once v = K_x x = -2 Gamma' Qhat Phi x is substituted)
+    "thesis": z = [v; Gamma w; w], M = [[0, 0, I], [0, -4Qhat, 0], [I, 0, -4Rhat]] (7.13);
+    "trajectory": z = [Phi x; Gamma w; w], M = [[0, -2Qhat, 0], [-2Qhat, -4Qhat, 0],
+    [0, 0, -4Rhat]] (the same quadratic form once v = K_x x = -2 Gamma' Qhat Phi x is
+    substituted).
+
+    Parameters
+    ----------
+    Qh : ndarray, shape (N n, N n)
+        Qhat of (3.7).
+    Rh : ndarray, shape (N m, N m)
+        Rhat of (3.7).
+    factorization : {"thesis", "trajectory"}, optional
+        Which factorization.
+
+    Returns
+    -------
+    ndarray
+        M, of size 2 N m + N n ("thesis") or 2 N n + N m ("trajectory").
+
+    Raises
+    ------
+    ValueError
+        On an unknown factorization.
     """
     Nn, Nm = Qh.shape[0], Rh.shape[0]
     if factorization == "thesis":

@@ -57,8 +57,17 @@ def single_threaded_blas():
 
 
 class Block:
-    """K matrix inequalities of size d sharing one coefficient basis:
-    F_k(z) = sum_j z[idx[k, j]] C_j > 0  (idx: (K, q), C: (q, d, d)).  K = 1 for a single LMI."""
+    """K matrix inequalities of size d sharing one coefficient basis.
+
+    ``F_k(z) = sum_j z[idx[k, j]] C_j > 0``; K = 1 for a single LMI.
+
+    Parameters
+    ----------
+    idx : array_like of int, shape (K, q) or (q,)
+        Indices into the decision vector z of each inequality's coefficients.
+    C : array_like, shape (q, d, d)
+        The symmetric coefficient matrices.
+    """
 
     def __init__(self, idx, C):
         self.idx = np.atleast_2d(np.asarray(idx, dtype=int))
@@ -68,9 +77,22 @@ class Block:
 
     @property
     def size(self):
+        """Total size K d of the block's inequalities (its share of the barrier parameter)."""
         return self.idx.shape[0] * self.d
 
     def value(self, z):
+        """The matrices F_k(z).
+
+        Parameters
+        ----------
+        z : ndarray, shape (m,)
+            The decision vector.
+
+        Returns
+        -------
+        ndarray, shape (K, d, d)
+            ``F_k(z)`` for every k.
+        """
         return (z[self.idx] @ self.Cf).reshape(-1, self.d, self.d)
 
 
@@ -126,9 +148,39 @@ def _max_step(blocks, factors, dz):
 
 def maximize_t(blocks, a, z0, tol_abs=1e-10, tol_rel=1e-4, s0=1.0, mu=8.0, max_newton=400,
                stop_infeasible=True):
-    """Maximize z[-1] over {F_k(z) > 0, a'z = 1} from a strictly feasible z0 with a'z0 = 1.
-    Returns (z, info) with info: status ('optimal' | 'infeasible' | 'max_iter' | 'stalled'),
-    t, upper bound on t*, Newton steps, time."""
+    """Maximize z[-1] over {F_k(z) > 0, a'z = 1} by a log-barrier method.
+
+    Newton centering on ``s c'z - sum log det F_k(z)`` with the equality kept, s multiplied
+    by ``mu`` after each centering; the upper bound on t* is t + nu/s with nu the barrier
+    parameter.  Never raises on an infeasible problem: the status says so.
+
+    Parameters
+    ----------
+    blocks : list of Block
+        The inequalities F_k(z) > 0.
+    a : ndarray, shape (m,)
+        The normalization a'z = 1.
+    z0 : ndarray, shape (m,)
+        A strictly feasible start with a'z0 = 1.
+    tol_abs, tol_rel : float, optional
+        Stop when nu/s <= max(tol_abs, tol_rel |t|).
+    s0 : float, optional
+        Initial barrier weight.
+    mu : float, optional
+        Growth factor of s.
+    max_newton : int, optional
+        Maximum total Newton steps.
+    stop_infeasible : bool, optional
+        Stop ("infeasible") as soon as the upper bound t + nu/s is negative.
+
+    Returns
+    -------
+    z : ndarray, shape (m,)
+        The last iterate.
+    info : dict
+        ``status`` ("optimal", "infeasible", "max_iter" or "stalled"), ``t``,
+        ``upper_bound`` on t*, ``newton_steps``, ``time_s``, ``nu``.
+    """
     with single_threaded_blas():
         return _maximize_t(blocks, a, z0, tol_abs, tol_rel, s0, mu, max_newton, stop_infeasible)
 
