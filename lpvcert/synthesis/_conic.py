@@ -615,9 +615,11 @@ class ConicProblem:
                 att["residual"] = self.residual(z)
             attempts.append(att)
             poor = att.get("residual", 0.0) > residual_tol
+            accepted = status in ("optimal", "optimal_inaccurate")
             if status != "optimal" or poor:
+                # kept with the attempt; shown before the next solver, or for a poor accepted point
                 att["conditioning"] = self.conditioning(status, att.get("residual"), eqd.get("span"))
-                if say is not None:
+                if say is not None and (poor or not accepted):
                     say("  " + att["conditioning"])
             if status in ("optimal", "optimal_inaccurate"):
                 break

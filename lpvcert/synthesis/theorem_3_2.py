@@ -148,30 +148,52 @@ def _region_objective(ctx, Zc):
     return float(min(np.linalg.slogdet(Zk)[1] for Zk in _at(ctx["bv"], np.array(Zc))))
 
 
+def _sqrt_pair(M):
+    """Symmetric M^1/2 and M^-1/2 of a stack of positive definite matrices (..., n, n)."""
+    w, V = np.linalg.eigh(0.5 * (M + _T(M)))
+    w = np.maximum(w, 1e-300)
+    return (V * np.sqrt(w)[..., None, :]) @ _T(V), (V / np.sqrt(w)[..., None, :]) @ _T(V)
+
+
 def _gain_native(ctx, Yc, Zc, margin):
     """Refinement step (a) natively (see :func:`_gain_cvxpy`): min eta over F_i with Y, Z
-    fixed.  Returns (problem, values -> (F coefficients, eta))."""
+    fixed.  Y and Z are data here, so every LMI is multiplied by the congruence that turns
+    them into I at its own point (exact, the margin term transformed with it):
+    (3.12b) by blockdiag(Y^-1/2, Y(rho+)^-1/2, I, I), (3.13b) by blockdiag(Z^-1/2, Z(rho+)^-1/2),
+    (3.13c) by diag(1, Z^-1/2); on the ADIP Clarabel stops on the untransformed data.
+    Returns (problem, values -> (F coefficients, eta))."""
     n, m, nb, K, idx = ctx["n"], ctx["m"], ctx["bas"].size, len(ctx["pts"]), ctx["idx"]
+    r, P = ctx["L"].shape[0], len(idx)
     lay = Layout()
     fs = [lay.full(f"F{i}", (m, n)) for i in range(nb)]
     lay.scalar("eta")
-    Yk, Zk = _at(ctx["bv"], np.array(Yc)), _at(ctx["bv"], np.array(Zc))
-    Yn, Zn = _at(ctx["bn"], np.array(Yc)), _at(ctx["bn"], np.array(Zc))
+    (Yh, Yi), (Ynh, Yni) = _sqrt_pair(_at(ctx["bv"], np.array(Yc))), _sqrt_pair(_at(ctx["bn"], np.array(Yc)))
+    (Zh, Zi), (Znh, Zni) = _sqrt_pair(_at(ctx["bv"], np.array(Zc))), _sqrt_pair(_at(ctx["bn"], np.array(Zc)))
     Fk = lambda v: _at(ctx["bv"], _stack(v, "F", nb))  # noqa: E731
+    A, B = ctx["As"][idx], ctx["Bs"][idx]
+    O = lambda a, b: np.zeros((P, a, b))  # noqa: E731
+    I = lambda a: np.broadcast_to(np.eye(a), (P, a, a))  # noqa: E731
+    mY = margin * np.block([[Yi[idx] @ Yi[idx], O(n, n), O(n, r), O(n, m)], [O(n, n), Yni @ Yni, O(n, r), O(n, m)],
+                            [O(r, n), O(r, n), I(r), O(r, m)], [O(m, n), O(m, n), O(m, r), I(m)]])
+    mZ = margin * np.block([[Zi[idx] @ Zi[idx], O(n, n)], [O(n, n), Zni @ Zni]])
     prob = ConicProblem(lay)
 
-    def decrease(v):                                           # (3.12b), Y fixed
-        F, Y = Fk(v)[idx], Yk[idx]
-        return _decrease(ctx, Y, Yn, F @ Y)
+    def decrease(v):                                           # (3.12b), Y fixed, congruence
+        G = Yh[idx]
+        F = Fk(v)[idx]
+        PhiG, LG, RG = Yni @ (A @ G + B @ F @ G), ctx["L"] @ G, ctx["Rh"] @ F @ G
+        return np.block([[I(n), _T(PhiG), _T(LG), _T(RG)], [PhiG, I(n), O(n, r), O(n, m)],
+                         [LG, O(r, n), I(r), O(r, m)], [RG, O(m, n), O(m, r), I(m)]]) - mY
 
-    def invariance(v):                                         # (3.13b), Z fixed
-        Phi = ctx["As"][idx] + ctx["Bs"][idx] @ Fk(v)[idx]
-        return _invariance(Zk[idx], Zn, Phi @ Zk[idx])
-    prob.add_psd("decrease (3.12b)", decrease, ctx["wp"], margin=margin, uses=fs)
-    prob.add_psd("invariance (3.13b)", invariance, ctx["wp"], margin=margin, uses=fs)
+    def invariance(v):                                         # (3.13b), Z fixed, congruence
+        PhiG = Zni @ (A + B @ Fk(v)[idx]) @ Zh[idx]
+        return np.block([[I(n), _T(PhiG)], [PhiG, I(n)]]) - mZ
+    prob.add_psd("decrease (3.12b)", decrease, ctx["wp"], uses=fs)
+    prob.add_psd("invariance (3.13b)", invariance, ctx["wp"], uses=fs)
     for i in ctx["inputs"]:
-        def inp(v, i=i):                                       # (3.13c) scaled by eta
-            return _bound(np.full((K, 1, 1), v["eta"] * ctx["umax"][i] ** 2), Fk(v)[:, i:i + 1, :] @ Zk, Zk)
+        def inp(v, i=i):                                       # (3.13c) scaled by eta, congruence
+            return _bound(np.full((K, 1, 1), v["eta"] * ctx["umax"][i] ** 2), Fk(v)[:, i:i + 1, :] @ Zh,
+                          np.broadcast_to(np.eye(n), (K, n, n)))
         prob.add_psd(f"input bound (3.13c) {ctx['input_names'][i]}", inp, ctx["wk"], uses=fs + ["eta"])
     prob.set_objective(lambda v: v["eta"], uses=["eta"])
     return prob, lambda v: ([v[f"F{i}"] for i in range(nb)], float(v["eta"]))
@@ -436,8 +458,9 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_
     # 1. feasibility problem (3.12), X = F Y
     say("theorem-3.2: step 1, feasibility problem (3.12)")
     feas = corollary_synthesize(model, points=pts, basis=basis, objective="max-t", margin=margin, solver=solver)
-    for att in feas.solver.get("attempts", []):
-        if att.get("conditioning"):
+    for att in feas.solver.get("attempts", []):      # Corollary 3.1's solve keeps its lines: show them
+        shown = att.get("status") not in ("optimal", "optimal_inaccurate") or att.get("residual", 0.0) > 1e-6
+        if att.get("conditioning") and shown:
             say("  " + att["conditioning"])
     Y_basis, Yc = feas.result["Y"]["basis"], np.array(feas.result["Y"]["coefficients"])
     Xc = np.array(feas.result["X"]["coefficients"])
