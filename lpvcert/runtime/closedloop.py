@@ -183,7 +183,24 @@ def summarize(mon, flags, u, bounds):
 
 
 def closed_loop_cost(run, Q, R, xs=None):
-    """sum_k x_k' Q x_k + u_k' R u_k over the run (regulation), for comparisons."""
+    """The closed-loop cost sum_k x_k' Q x_k + u_k' R u_k of a run (regulation), for comparisons.
+
+    Parameters
+    ----------
+    run : dict
+        A run (what :func:`simulate` returns): ``x`` (K+1, n) and ``u`` (K, m).
+    Q : ndarray, shape (n, n)
+        State weight.
+    R : ndarray, shape (m, m)
+        Input weight.
+    xs : ndarray, shape (n,), optional
+        Subtract this steady state from the states.
+
+    Returns
+    -------
+    float
+        The cost over the K applied inputs (the last state is not counted).
+    """
     X = np.asarray(run["x"][:-1], float)
     U = np.asarray(run["u"], float)
     if xs is not None:
@@ -211,7 +228,18 @@ def write_run(path, run):
 
 
 def run_csv_text(run):
-    """One row per step: k, t, states, inputs, monitors, times, flag."""
+    """A run as CSV text, one row per step: k, t, states, inputs, monitors, times, flag.
+
+    Parameters
+    ----------
+    run : dict
+        The run (what :func:`simulate` returns).
+
+    Returns
+    -------
+    str
+        The CSV text with a header row; a monitor that is None is an empty cell.
+    """
     states, inputs = run["states"], run["inputs"]
     mon = run["monitors"]
     keys = [k for k in MONITORS if k in mon]

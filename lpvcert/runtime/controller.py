@@ -182,8 +182,29 @@ def _terminal_of(verified, model):
 
 
 def controller_for(source, grid=None, prove=True, **options):
-    """The controller a certificate's method makes (state-space, input-output or Theorem 7.1),
-    from a VerifiedCertificate or a certificate path (verified now)."""
+    """The controller a certificate's method makes (state-space, input-output or Theorem 7.1).
+
+    Parameters
+    ----------
+    source : VerifiedCertificate or str or path-like
+        The certificate; a path is read and verified now.
+    grid : int, optional
+        Grid of the verification of a path.
+    prove : bool, optional
+        False: the grid check only (no proof over the box).
+    **options
+        Options of the method's controller (horizon, iterations, ...).
+
+    Returns
+    -------
+    Controller or IOController or DissipativeController
+        The certified controller of the certificate's method.
+
+    Raises
+    ------
+    CertificateRefused
+        If the certificate does not load or verify, or its use is refused.
+    """
     from .. import methods
     verified = load_verified(source, grid=grid, prove=prove)
     return methods.of(verified).controller(verified, **options)

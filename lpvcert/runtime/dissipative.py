@@ -165,10 +165,30 @@ def _matrix(obj, shape, where):
 
 
 def load_certificate(source, grid=None, model=None, prove=True):
-    """A :class:`Theorem71Certificate` from a :class:`lpvcert.verify.VerifiedCertificate` or a
-    certificate path (read and verified now); refused (:class:`Theorem71Refused`) when anything
-    fails.  ``model``: the model the caller means to control; refused unless it is the
-    certified one (same hash)."""
+    """A :class:`Theorem71Certificate` from a verified certificate or a certificate path.
+
+    Parameters
+    ----------
+    source : VerifiedCertificate or str or path-like
+        The certificate; a path is read and verified now.
+    grid : int, optional
+        Grid of the verification.
+    model : StateSpaceModel, optional
+        The model the caller means to control; refused unless it is the certified one
+        (same hash).
+    prove : bool, optional
+        False: the grid check only.
+
+    Returns
+    -------
+    Theorem71Certificate
+        The loaded, re-verified certificate.
+
+    Raises
+    ------
+    Theorem71Refused
+        When anything fails: "model-hash", "verification", "certificate", "method", "region".
+    """
     from .. import methods
     from .controller import CertificateRefused, load_verified
 
@@ -216,11 +236,36 @@ def controller_from_verified(verified, **options):
 
 
 def check_region(model, P, region, box, path="<certificate>"):
-    """Re-check the certificate's region {x'Px <= c} independently of the synthesis code: every
-    parameter is an affine function of one state, rho_i = a_i + d_i x_j, and |x_j| <= xbar_j
-    (the recorded state bounds) keeps rho_i in P; the level set's extent sqrt(c (P^-1)_jj) is
-    within xbar_j.  Returns {"level", "state_bounds", "extents"} or None when the certificate
-    records no region (then only rho_k in P is monitored)."""
+    """Re-check the certificate's region {x'Px <= c} independently of the synthesis code.
+
+    Every parameter must be an affine function of one state, rho_i = a_i + d_i x_j, such
+    that |x_j| <= xbar_j (the recorded state bounds) keeps rho_i in P, and the level set's
+    extent sqrt(c (P^-1)_jj) must lie within xbar_j.
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The certified model.
+    P : ndarray, shape (n, n)
+        The certificate's P of V = x'Px.
+    region : dict or None
+        ``result.region``: {"level": c, "state_bounds": {state: xbar}}.
+    box : ndarray, shape (n_rho, 2)
+        The parameter set P.
+    path : str, optional
+        The certificate's path, for messages.
+
+    Returns
+    -------
+    dict or None
+        {"level", "state_bounds", "extents"}, or None when the certificate records no region
+        (then only rho_k in P is monitored).
+
+    Raises
+    ------
+    Theorem71Refused
+        If the region is malformed or does not hold (reason "region").
+    """
     if region is None:
         return None
     import sympy as sp

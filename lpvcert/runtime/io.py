@@ -1513,7 +1513,7 @@ def simulate_io(ctrl, y0, steps, reference=None, plant=None, keep_predictions="s
 
 
 def io_summary(mon, flags, u, y, r, bounds, cost_tol=1e-6):
-    """The counts of lpvcert.runtime.closedloop.summarize, and for IO runs:
+    """The counts of lpvcert.runtime.closedloop.summarize, and those of IO runs.
 
     * ``green``: inputs within the bounds, no fallback, terminal set reached, rho in P, J(k) no
       worse than the warm-start candidate, every set-point change feasible at its first step
@@ -1524,7 +1524,32 @@ def io_summary(mon, flags, u, y, r, bounds, cost_tol=1e-6):
     * ``green_strict``: the state-space runtime's definition (the decrease at the measured
       output at every step); ``cost_decrease_violations`` counts those steps,
       ``cost_decrease_worst_relative_violation`` the worst of them relative to J(k-1).
-    Against the controller's own model (plant "model") y_nom = y and the two coincide."""
+
+    Against the controller's own model (plant "model") y_nom = y and the two coincide.
+
+    Parameters
+    ----------
+    mon : dict
+        Per-step monitor lists (the IO monitors included).
+    flags : list of str
+        Per-step flags.
+    u : list
+        Applied inputs, (m,) per step.
+    y : array_like, shape (K, l)
+        Measured outputs.
+    r : array_like, shape (K, l)
+        Applied set points.
+    bounds : ndarray, shape (m, 2)
+        Input bounds.
+    cost_tol : float, optional
+        Not used by the counts (accepted for the callers' signature).
+
+    Returns
+    -------
+    dict
+        The summary (also switches, switches_feasible, switches_deferred, max_abs_u,
+        rms_error, final_abs_error, green_definition).
+    """
     from .closedloop import summarize
 
     s = summarize(mon, flags, u, bounds)

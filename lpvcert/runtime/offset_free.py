@@ -49,8 +49,21 @@ class OffsetFreeError(ControllerError):
 
 
 def admissible_state_box(model):
-    """The box X of states the target may use: the parameter box through affine schedules
-    rho_i = c0 + d x_j (not symmetrized: x_j in [(lo - c0)/d, (hi - c0)/d]), and [state_bounds]."""
+    """The box X of states a target may use.
+
+    The parameter box through affine schedules rho_i = c0 + d x_j (not symmetrized:
+    x_j in [(lo - c0)/d, (hi - c0)/d]), intersected with [state_bounds].
+
+    Parameters
+    ----------
+    model : StateSpaceModel
+        The model.
+
+    Returns
+    -------
+    ndarray, shape (n, 2)
+        ``[lower, upper]`` per state (infinite where unbounded).
+    """
     import sympy as sp
 
     box = np.array(model.state_bounds, float).reshape(model.n, 2).copy()
