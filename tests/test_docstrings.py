@@ -27,11 +27,11 @@ ROOT = Path(__file__).resolve().parent.parent
 PKG = ROOT / "lpvcert"
 
 COVERED = ["model", "params", "certificate", "verify", "methods", "pipeline.py", "campaign.py",
-           "report/__init__.py", "report/content.py", "report/campaign.py", "report/examples.py", "cli"]
+           "report/__init__.py", "report/content.py", "report/campaign.py", "report/examples.py", "cli", "synthesis"]
 
 # Pending: other sessions are writing numpydoc for these folders while they edit them; the lead
 # moves each entry to COVERED when its docstrings are complete (the test below then checks it).
-PENDING = ["runtime", "synthesis", "report/doc.py", "report/figures.py", "report/html.py",
+PENDING = ["runtime", "report/doc.py", "report/figures.py", "report/html.py",
            "report/ingredients.py", "report/margins.py", "report/mathfmt.py", "report/pdf.py",
            "report/runs.py", "report/velocity.py"]
 
