@@ -584,3 +584,21 @@ def test_ell_qp_fresh_scratch_does_not_raise():
     u, act = _box_opt(H, g, lb, ub)
     st, mu, _ = _ell_qp(H, g, G, W, c, np.zeros(n), R2, lb, ub, u, act, 10 * nv + 50, *_scratch(nv), True)
     assert st in (-1, 1)
+
+
+@needs_numba
+def test_velocity_set_point_behind_the_ceiling_both_paths_agree(robot):
+    """Set point y_sp = [0, 0] (arm straight up: p_z = 0.71, behind the ceiling 0.545): 60
+    steps, N = 8; the compiled and numpy paths give the same inputs (1e-9), never fall back,
+    and the plant's end effector stays below the ceiling; inputs within |tau| <= 2.5."""
+    from lpvcert.runtime.velocity import VelocityController, simulate_velocity
+    runs = []
+    for b in ("numba", "numpy"):
+        c = VelocityController(robot, horizon=8, iterations=3, tol=1e-5, constraints=("ceiling",), backend=b)
+        runs.append((c, simulate_velocity(c, np.array([0.0, -np.pi / 2, 0.0, 0.0]), 60, setpoints=[(0, [0.0, 0.0])])))
+    (cn, a), (_, b) = runs
+    assert cn.kernel_fallbacks == 0
+    np.testing.assert_allclose(a["u"], b["u"], atol=1e-9)
+    X = np.array(a["x"])
+    assert np.max(0.3048 * np.cos(X[:, 0]) + 0.4064 * np.cos(X[:, 0] + X[:, 1])) <= 0.55
+    assert np.all(np.abs(np.array(a["u"])) <= 2.5 + 1e-9)
