@@ -156,6 +156,40 @@ def render_table(b):
 
 
 def render(doc):
+    """The report as one self-contained HTML page.
+
+    Inline CSS, a table of contents, one ``<section>`` per doc section, figures as inline SVG
+    (:func:`svg_inline`), equations as MathML; a Content-Security-Policy that allows no
+    scripts and no network access.
+
+    Parameters
+    ----------
+    doc : dict
+        The report (:mod:`lpvcert.report.doc`): ``{"title", "subtitle", "sections"}`` and
+        optionally ``"status"`` (``"proven"``, ``"sampled"`` or ``"failed"`` colour the badge
+        green, amber or red; anything else, or none, shows amber).
+
+    Returns
+    -------
+    str
+        The HTML text, ``<!DOCTYPE html>`` to ``</html>`` (write it as UTF-8).
+
+    Raises
+    ------
+    ValueError
+        A block of unknown ``kind``.
+    KeyError
+        A doc, section or block without one of its required keys.
+
+    Examples
+    --------
+    >>> from lpvcert.report.doc import section, text
+    >>> from lpvcert.report.html import render
+    >>> page = render({"title": "T", "subtitle": "S", "status": "proven",
+    ...                "sections": [section("a", "A", [text("x < y")])]})
+    >>> page.startswith("<!DOCTYPE html>"), "<p>x &lt; y</p>" in page, "<script" in page
+    (True, True, False)
+    """
     status = doc.get("status", "unknown")
     cls = STATUS_CLASS.get(status, "warn")
     toc = "".join(f'<li><a href="#{esc(s["id"])}">{esc(s["title"])}</a></li>' for s in doc["sections"])

@@ -100,9 +100,12 @@ def longest_word(s, size, weight="normal"):
 
 # ---------------------------------------------------------------- pages
 class Pager:
-    """The page being set: a matplotlib figure for its text and rules, the report figures placed
-    on it (drawn as vectors when the page is written), and the vertical position ``y`` (inches
-    from the top edge).
+    """The page being set, with its text, rules, placed figures and vertical position.
+
+    A matplotlib figure holds the page's text and rules, the report figures are placed on it
+    (drawn as vectors when the page is written), and ``y`` is the vertical position (inches
+    from the top edge of the A4 page).  All x coordinates of the drawing methods are inches
+    from the left margin, all y coordinates inches from the top edge.
 
     Parameters
     ----------
@@ -140,11 +143,31 @@ class Pager:
             self.fig, self.placed = None, []
 
     def room(self):
+        """The height left on the page below ``y``, inches (negative past the bottom margin).
+
+        Returns
+        -------
+        float
+            Inches from ``y`` to the bottom margin.
+        """
         return PAGE_H - BOTTOM - self.y
 
     def need(self, h):
-        """Start a new page unless `h` inches (and a pending heading) fit; then draw the
-        pending heading.  Returns the height available (a block taller than a page gets a page)."""
+        """Make room for `h` inches: a new page unless they (and a pending heading) fit.
+
+        The pending section heading, if any, is then drawn, so it stays with its first block.
+        On an empty page nothing is turned (a block taller than a page gets a page of its own).
+
+        Parameters
+        ----------
+        h : float
+            The height needed, inches.
+
+        Returns
+        -------
+        float
+            The height available for it: ``h``, or less when ``h`` is more than a whole page.
+        """
         head = HEADING_H if self.pending else 0.0
         if h + head > self.room() and self.y > TOP + 1e-9:
             self.new_page()
@@ -154,38 +177,144 @@ class Pager:
         return min(h, self.room())
 
     def heading(self, title):
+        """Draw a section heading (12.5 pt bold) with a rule under it, at ``y``.
+
+        Parameters
+        ----------
+        title : str
+            The heading's text.
+        """
         self.y += 0.1
         self.line(title, 12.5, weight="bold")
         self.rule("#b0b8c6", 0.9)
         self.y += 0.1
 
     def text(self, s, x, y, size=9, weight="normal", color=INK, math=False, **kw):
+        """Draw one piece of text at (x, y) on the page; ``y`` is left unchanged.
+
+        Parameters
+        ----------
+        s : str
+            The text (not wrapped: see :func:`wrap`).
+        x, y : float
+            Its anchor, inches from the left margin and from the top edge.
+        size : float, optional
+            Font size, points (9 by default).
+        weight : str, optional
+            Font weight, e.g. ``"bold"``.
+        color : str, optional
+            Its colour.
+        math : bool, optional
+            Set `s` as matplotlib mathtext (wrapped in ``$...$``).
+        **kw
+            Passed to ``Figure.text``; ``va`` defaults to ``"top"`` and ``ha`` to ``"left"``.
+        """
         self.fig.text((LEFT + x) / PAGE_W, 1 - y / PAGE_H, f"${s}$" if math else s, fontsize=size,
                       family=SANS, weight=weight, color=color, va=kw.pop("va", "top"), ha=kw.pop("ha", "left"),
                       **kw)
 
     def line(self, s, size=9, weight="normal", color=INK, x=0.0):
+        """Draw a line of text at ``y`` and move ``y`` down one line height (1.36 × size).
+
+        Parameters
+        ----------
+        s : str
+            The line (not wrapped, no page break: see :meth:`lines`).
+        size : float, optional
+            Font size, points.
+        weight : str, optional
+            Font weight.
+        color : str, optional
+            Its colour.
+        x : float, optional
+            Indent from the left margin, inches.
+        """
         self.text(s, x, self.y, size, weight, color)
         self.y += _lh(size)
 
     def lines(self, items, size=9, weight="normal", color=INK, x=0.0):
+        """Draw lines of text one under the other, turning the page when one does not fit.
+
+        Parameters
+        ----------
+        items : iterable of str
+            The lines (e.g. from :func:`wrap`).
+        size : float, optional
+            Font size, points.
+        weight : str, optional
+            Font weight.
+        color : str, optional
+            Their colour.
+        x : float, optional
+            Indent from the left margin, inches.
+        """
         for s in items:
             self.need(_lh(size))
             self.line(s, size, weight, color, x)
 
     def rule(self, color=RULE, lw=0.6, x0=0.0, x1=WIDTH):
+        """Draw a horizontal rule at ``y`` (``y`` is left unchanged).
+
+        Parameters
+        ----------
+        color : str, optional
+            Its colour (light grey by default).
+        lw : float, optional
+            Line width, points.
+        x0, x1 : float, optional
+            Its ends, inches from the left margin (the text width by default).
+        """
         y = 1 - self.y / PAGE_H
         self.fig.add_artist(plt.Line2D([(LEFT + x0) / PAGE_W, (LEFT + x1) / PAGE_W], [y, y], color=color, lw=lw))
 
     def vline(self, x, y0, y1, color=INK, lw=0.8):
+        """Draw a vertical segment (the stem of a matrix bracket).
+
+        Parameters
+        ----------
+        x : float
+            Inches from the left margin.
+        y0, y1 : float
+            Its ends, inches from the top edge.
+        color : str, optional
+            Its colour.
+        lw : float, optional
+            Line width, points.
+        """
         self.fig.add_artist(plt.Line2D([(LEFT + x) / PAGE_W] * 2, [1 - y0 / PAGE_H, 1 - y1 / PAGE_H],
                                        color=color, lw=lw, solid_capstyle="butt"))
 
     def hseg(self, x0, x1, y, color=INK, lw=0.8):
+        """Draw a horizontal segment (the serif of a matrix bracket).
+
+        Parameters
+        ----------
+        x0, x1 : float
+            Its ends, inches from the left margin.
+        y : float
+            Inches from the top edge.
+        color : str, optional
+            Its colour.
+        lw : float, optional
+            Line width, points.
+        """
         self.fig.add_artist(plt.Line2D([(LEFT + x0) / PAGE_W, (LEFT + x1) / PAGE_W], [1 - y / PAGE_H] * 2,
                                        color=color, lw=lw, solid_capstyle="butt"))
 
     def box(self, height, face, edge):
+        """Draw a shaded box the text width wide from ``y`` down, with a coloured left edge.
+
+        The background of a verdict, a note or a formula; drawn under the text (``y`` is left unchanged).
+
+        Parameters
+        ----------
+        height : float
+            Its height, inches.
+        face : str
+            The fill colour.
+        edge : str
+            The colour of the 0.05 in bar on its left.
+        """
         y0 = 1 - (self.y + height) / PAGE_H
         self.fig.add_artist(Rectangle((LEFT / PAGE_W, y0), WIDTH / PAGE_W, height / PAGE_H,
                                       transform=self.fig.transFigure, facecolor=face, edgecolor="none", zorder=-2))
@@ -193,8 +322,10 @@ class Pager:
                                       transform=self.fig.transFigure, facecolor=edge, edgecolor="none", zorder=-1))
 
     def place(self, fig, w_in):
-        """Place the report figure `fig`, `w_in` inches wide (its aspect kept) and centred, at
-        the current position; it is drawn as vector graphics when the page is written.
+        """Place the report figure `fig` at ``y``, `w_in` inches wide (aspect kept), centred.
+
+        It is drawn as vector graphics when the page is written; ``y`` moves below it.  No page
+        break: call :meth:`need` first.
 
         Parameters
         ----------
@@ -668,8 +799,43 @@ PUT = {"text": put_text, "note": put_note, "list": put_list, "verdict": put_verd
 
 
 def render_pdf(doc, path):
-    """Write the doc as a PDF to a binary file object, or to path (atomically: a temporary
-    file, then rename)."""
+    """Write the report as a PDF (A4, vector figures) to a path or a binary file object.
+
+    A path is written atomically: to a temporary file in the same folder (created if missing),
+    then renamed; on any error the temporary file is removed and nothing is left at `path`.
+
+    Parameters
+    ----------
+    doc : dict
+        The report (:mod:`lpvcert.report.doc`): ``{"title", "subtitle", "sections"}`` and
+        optionally ``"status"``; the title and subtitle also go to the PDF metadata.
+    path : str, os.PathLike or binary file object
+        Where to write: an object with a ``write`` method (e.g. ``io.BytesIO``) is written
+        to directly.
+
+    Returns
+    -------
+    str or file object
+        `path` as a string, or the file object itself.
+
+    Raises
+    ------
+    KeyError
+        A doc, section or block without one of its required keys, or a block of unknown
+        ``kind``.
+    OSError
+        The folder cannot be created or the file written.
+
+    Examples
+    --------
+    >>> import io
+    >>> from lpvcert.report.doc import section, text
+    >>> from lpvcert.report.pdf import render_pdf
+    >>> buf = render_pdf({"title": "T", "subtitle": "S", "sections": [section("a", "A", [text("x")])]},
+    ...                  io.BytesIO())
+    >>> buf.getvalue()[:5]
+    b'%PDF-'
+    """
     if hasattr(path, "write"):
         _pages(doc, path)
         return path
