@@ -10,3 +10,4 @@ sim certificates/adip.corollary-3.1.constant.json --x0 0.3 0 0 0 --steps 300 --h
 sim certificates/adip.corollary-3.1.affine.json --x0 0.3 0 0 0 --steps 300 --horizon 40 --out runs/adip.corollary-3.1.affine.run.json
 sim certificates/example_7_4.theorem-7.1.json --x0 0.02 -0.02 --steps 40 --out runs/example_7_4.theorem-7.1.run.json
 sim certificates/robot_io.theorem-5.1-tracking.json --x0 0 0 --steps 600 --horizon 25 --reference '0.5,0.5@0;-0.5,1.0@2;0.8,-0.6@4' --out runs/robot_io.theorem-5.1-tracking.run.json
+sim certificates/robot_velocity.theorem-4.1.json --steps 600 --out runs/robot_velocity.theorem-4.1.run.json
