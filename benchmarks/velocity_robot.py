@@ -1,36 +1,52 @@
 """Velocity-form qLMPC (4.16) on the 2-DOF robot of Section 4.4 against CasADi IPOPT, same run.
 
     python benchmarks/velocity_robot.py [--steps K] [--horizon N] [--iterations L]
-                                        [--constraint ceiling|circle] [--json OUT.json]
+                                        [--constraint ceiling|circle] [--penalty RHO]
+                                        [--ipopt-hard] [--no-numpy] [--json OUT.json]
 
-Both controllers run in the same process, in closed loop with the same nonlinear plant
+All controllers run in the same process, in closed loop with the same nonlinear plant
 (model.plant_trajectory: RK4 sub-steps of the full robot equations, torque held), from the
 scenario of examples/robot_velocity.toml (y0 = [0, -pi/2] -> y_sp = [0, pi/2], |tau| <= 2.5):
 
-  lpvcert    VelocityController (condensed QP + DAQP, qLMPC iterations of Figure 3.1a, the
-             obstacle linearized (3.21)/(3.22) at the previous prediction, warm start = Step I);
+  lpvcert compiled  VelocityController(backend="numba"): the whole step in one compiled call
+             (lpvcert.runtime._numba_velocity: condensing, the Goldfarb-Idnani QP warm-started
+             from the shifted active set), qLMPC iterations of Figure 3.1a, the obstacle
+             linearized (3.21)/(3.22) at the previous prediction, warm start = Step I;
+  lpvcert numpy     the same controller with backend="numpy" (numpy condensing + DAQP);
   IPOPT      the SAME problem as an NLP (CasADi, multiple shooting): the same discrete velocity
              model (4.10) xi+ = A(rho) xi + B(rho) Du with the absolute state carried as
              x+ = x + Ax(rho) xi + Bx(rho) Du and rho = varrho(x_i, u_i) exactly as
              VelocityModel.matrices (Euler (4.20) or Taylor), the same cost (4.16a) with
              P = alpha Q1, the input bounds (4.16d), the terminal equality delta x_N = 0 (4.16e)
-             and the obstacle h_c(x_i) <= b in its NONLINEAR form on x_1..x_N (x_2..x_N under
-             Euler, where no Du moves x_1: lpvcert drops those rows too); the scheduling
-             is consistent (a fixed point of lpvcert's iterations); warm start: the shifted
-             primal solution and the previous multipliers.
+             and the obstacle h_c(x_i) <= b in its NONLINEAR form on x_2..x_N (under Euler no
+             Du moves x_1: lpvcert drops those rows too); warm start: the shifted primal
+             solution and the previous multipliers.
 
-Columns: thread CPU time of the controller call per step (median, p95; the first step, with
-its setup, left out), IPOPT's median over the row's, the closed-loop cost
+Why IPOPT "failed" on 140 of 600 steps with hard obstacle rows (--ipopt-hard or --penalty 0):
+not the warm start (cold starts fail too: 4 of the first 5 such steps infeasible, the fifth at
+the iteration limit) nor the tolerances (the violation is far above IPOPT's 1e-8), but
+infeasibility.
+Under Euler x_1 is fixed by the current state and x_2 = x_1 + Ts (Phi dx_0 + Fu Du_0); while
+the arm slides along the ceiling with saturated torque the plant (RK4, not the Euler model) sits
+a little past what the model predicted, and no admissible Du_0 brings x_2 below b: the worst
+row is always x_2's, by 2e-6 to 6.5e-5 m (Infeasible_Problem_Detected x136,
+Maximum_Iterations_Exceeded x4).  lpvcert's QP stays feasible only because its row is the
+linearization at the previous prediction; its prediction misses the exact h_c at x_2 by the
+same amount (its `violation` monitor).  So by default IPOPT gets the obstacle rows with an exact
+L1 penalty, h_c(x_i) - s_i <= b, s_i >= 0, + RHO sum s_i (RHO = 1e6): the hard solution
+whenever the hard NLP is feasible, the least violation otherwise; it then never fails.
+
+Columns: thread CPU time of the controller call per step (median, p95; the first step left
+out), IPOPT's (first IPOPT row) median over the row's, the closed-loop cost
 (lpvcert.runtime.velocity.closed_loop_cost: sum ||y - y_sp||_Q1^2 + ||delta x||_Q2^2 +
-||Du||_R^2 along the run) and its gap to IPOPT's, the obstacle clearance on the plant's RK4
-sub-steps (min of b - h_c over every sub-step, b the imposed bound with its 5 mm back-off; for
-the ceiling also l_c - max p_z with the true l_c = 0.55 m; for the circle min |p - c| - r with
-r = 0.4 m), the final tracking error and the fallback/failure count.  `uptime` (load average)
-is printed at the start and the end.  An unsuccessful IPOPT solve (its return statuses are
-printed) still applies IPOPT's returned iterate, as a deployed NMPC would; while the arm slides
-along the ceiling the nonlinear NLP is reported infeasible on many steps (the plant sits up to
-0.01 mm past b at the samples), which inflates IPOPT's p95.  Load average: on a shared machine absolute times are inflated; the
-ratio within one run is the comparable figure.  Never used as a timed test.
+||Du||_R^2 along the run) and its gap to IPOPT's, the constraint on the plant's own trajectory
+(every RK4 sub-step): min of b - h_c (b the imposed bound with its 5 mm back-off) and how many
+sub-steps have h_c > b, and the true obstacle's clearance (ceiling: l_c - max p_z, l_c = 0.55 m;
+circle: min |p - c| - r, r = 0.4 m), the final tracking error and the failure counts (lpvcert:
+fallback steps / steps the compiled QP handed to DAQP; IPOPT: unsuccessful solves, whose
+returned iterate is still applied, as a deployed NMPC would).  `uptime` (load average) is
+printed at the start and the end: on a shared machine absolute times are inflated; the ratio
+within one run is the comparable figure.  Never used as a timed test.
 """
 from __future__ import annotations
 
