@@ -55,7 +55,7 @@ def add_parser(sub):
     p.add_argument("--sampled", action="store_true",
                    help="verify the certificate on the grid only (default: also prove it over the box)")
     p.add_argument("--kernel", choices=["numpy", "numba"], default=None,
-                   help="prediction kernel (state-space; the input-output runtime is numpy)")
+                   help="prediction kernel (state-space and velocity-form; the input-output runtime is numpy)")
     p.add_argument("--out", default=None, help="write the run file (JSON, lpvcert.run/1)")
     p.add_argument("--csv", default=None, help="also write one CSV row per step")
     p.add_argument("--strict", action="store_true",
