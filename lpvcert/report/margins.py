@@ -78,8 +78,34 @@ def state_margin(Z, states, values):
 
 
 def state_space_margins(cert, model, ing, points):
-    """Margins at parameter points (K, d) of a state-space certificate with Y, X (and alpha or Z):
-    {"points": points, name: (K,) worst margin at each point}; None for other certificates."""
+    """The terminal-condition margins of a certificate with Y and X at parameter points.
+
+    For each point the worst margin over its rate pairs (and over inputs and bounded states)
+    of each condition in :data:`MAPS` (see the module docstring); all margins are
+    dimensionless and a condition holds at a point iff its margin is >= 0.  An input-output
+    certificate is read on its latent state (the stage cost of (5.15)).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate as JSON data (``result.xbar`` gives the bounded states, else the
+        model's scheduled state bounds or :func:`io_bounds`).
+    model : StateSpaceModel or IOModel
+        The certified model.
+    ing : Ingredients
+        The certificate's ingredients (:class:`lpvcert.report.ingredients.Ingredients`).
+    points : numpy.ndarray, shape (K, d)
+        The parameter points (e.g. from :func:`lpvcert.report.ingredients.report_grid`).
+
+    Returns
+    -------
+    dict or None
+        ``{"points": points, "decrease": (K,) array}`` plus, when the certificate has a
+        terminal set, ``"invariance"`` and, when some input or state is bounded, ``"input"``
+        and ``"state"`` ((K,) arrays each); ``-inf`` where Y or Z is not positive definite.
+        ``None`` when the certificate has no feedback (Y, X), its state size differs from the
+        model's, or the model is of another kind (e.g. a velocity model).
+    """
     kind = getattr(model, "type", "state-space")
     if not ing.has_feedback or ing.n != model.n or kind not in ("state-space", "input-output"):
         return None
@@ -115,7 +141,18 @@ def state_space_margins(cert, model, ing, points):
 
 
 def io_stage_weight(model):
-    """Q on y(k-1) and R on u(k-1) of the latent state (5.14): the stage cost of (5.15)."""
+    """Q on y(k-1) and R on u(k-1) of the latent state (5.14): the stage cost of (5.15).
+
+    Parameters
+    ----------
+    model : IOModel
+        The input-output model.
+
+    Returns
+    -------
+    numpy.ndarray, shape (n, n)
+        The weight on the latent state (zero outside the two blocks).
+    """
     l, m, ny = model.l, model.m, model.l * model.ndy
     W = np.zeros((model.n, model.n))
     W[:l, :l] = model.Q
@@ -124,8 +161,25 @@ def io_stage_weight(model):
 
 
 def io_bounds(model):
-    """{latent coordinate: bound} of (5.18d)/(5.18e): a parameter that is an affine function of
-    one past output bounds every lag of that output; the input bounds bound every past input."""
+    """Symmetric bounds on the latent-state coordinates of an input-output model, (5.18d)/(5.18e).
+
+    A scheduling parameter that is an affine function of one past output bounds every lag of
+    that output (the largest symmetric interval around 0 that maps into the parameter's range,
+    0 when the range does not contain the parameter's value at 0); the finite input bounds
+    bound every past input.  Parameters of any other form bound nothing.
+
+    Parameters
+    ----------
+    model : IOModel
+        The input-output model (its ``scheduling``, ``parameter_set``, ``states`` and input
+        bounds).
+
+    Returns
+    -------
+    dict of int to float
+        ``{latent index (0-based): bound}``, in the unit of that output or input; empty
+        when nothing is bounded.
+    """
     import sympy as sp
     out = {}
     states = model.states
@@ -159,7 +213,28 @@ def _worst(values, idx, K):
 
 
 def worst_point(values, kind=None):
-    """Index of the binding (smallest-margin) point of a map."""
+    """Index of the binding (smallest-margin) point of a map.
+
+    Parameters
+    ----------
+    values : array_like, shape (K,)
+        The margins at the map's points; NaN and +inf (no value) are ignored, ``-inf`` (a
+        matrix that is not positive definite) counts as the smallest.
+    kind : str, optional
+        The map's name (unused; kept for callers that pass it).
+
+    Returns
+    -------
+    int or None
+        The index of the smallest margin (the first one on ties), or ``None`` when no point
+        has a value.
+
+    Examples
+    --------
+    >>> from lpvcert.report.margins import worst_point
+    >>> worst_point([0.3, -0.1, float("nan"), 0.2]), worst_point([float("nan")])
+    (1, None)
+    """
     v = np.where(np.isfinite(values) | (np.asarray(values) == -np.inf), values, np.nan)
     if np.all(np.isnan(v)):
         return None
@@ -167,4 +242,26 @@ def worst_point(values, kind=None):
 
 
 def holds(values, kind=None, tol=1e-9):
+    """Whether a margin map holds everywhere: every value >= -tol.
+
+    Parameters
+    ----------
+    values : array_like
+        The margins (NaN fails, +inf passes).
+    kind : str, optional
+        The map's name (unused).
+    tol : float, optional
+        The tolerance on rounding (1e-9).
+
+    Returns
+    -------
+    bool
+        True iff every margin is at least ``-tol`` (True for no values).
+
+    Examples
+    --------
+    >>> from lpvcert.report.margins import holds
+    >>> holds([0.2, -1e-12]), holds([0.2, -0.01])
+    (True, False)
+    """
     return bool(np.all(np.asarray(values, float) >= -tol))

@@ -34,7 +34,26 @@ def display_name(name):
 
 
 def plain_name(name):
-    """theta1dot -> θ̇₁ (unicode, for running text)."""
+    """A model name as unicode for running text: Greek letters, dots, subscript digits.
+
+    Parameters
+    ----------
+    name : str
+        A state, input, output or parameter name such as ``theta1dot`` or ``rho2``; a name
+        that is not letters, digits and an optional ``dot``/``ddot`` suffix (e.g. ``x_a``)
+        is returned as it is.
+
+    Returns
+    -------
+    str
+        The display text.
+
+    Examples
+    --------
+    >>> from lpvcert.report.mathfmt import plain_name
+    >>> plain_name("theta1dot"), plain_name("rho2"), plain_name("Mi11"), plain_name("x_a")
+    ('θ̇₁', 'ρ₂', 'Mi₁₁', 'x_a')
+    """
     shown = display_name(name)
     if "_" in shown:
         base, sub = shown.split("_", 1)
@@ -54,6 +73,27 @@ def _plain_symbols(expr):
 
 
 def round_floats(expr, digits=4):
+    """Round every floating-point number of a sympy expression to `digits` significant digits.
+
+    Parameters
+    ----------
+    expr : sympy.Basic
+        The expression or matrix (integers and rationals are left exact).
+    digits : int, optional
+        Significant digits (4 by default).
+
+    Returns
+    -------
+    sympy.Basic
+        A new expression of the same structure.
+
+    Examples
+    --------
+    >>> import sympy as sp
+    >>> from lpvcert.report.mathfmt import round_floats
+    >>> round_floats(sp.Float(0.123456789) * sp.Symbol("x"))
+    0.1235*x
+    """
     return expr.xreplace({f: sp.Float(f, digits) for f in expr.atoms(sp.Float)})
 
 
@@ -154,7 +194,25 @@ def _num_mathtext(v, digits=4):
 
 
 def basis_text(s):
-    """A basis function string ('0.95492965855137192*rho1') for people ('0.9549·ρ₁')."""
+    """A basis function string of a certificate as one line of text for people.
+
+    Parameters
+    ----------
+    s : str
+        The basis function as stored, e.g. ``"0.95492965855137192*rho1"``; a string sympy
+        cannot parse is returned with its decimal numbers shortened only.
+
+    Returns
+    -------
+    str
+        The text: numbers to 4 digits, names by :func:`plain_name`, products as ``·``.
+
+    Examples
+    --------
+    >>> from lpvcert.report.mathfmt import basis_text
+    >>> basis_text("0.95492965855137192*rho1"), basis_text("1")
+    ('0.9549·ρ₁', '1')
+    """
     try:
         e = sp.sympify(s)
     except (sp.SympifyError, TypeError, SyntaxError):
@@ -188,7 +246,33 @@ def _plain(expr):
 
 
 def numeric_matrix_block(label, lhs, M, digits=4):
-    """A numeric matrix, each entry to `digits` significant digits."""
+    """A math block showing a numeric matrix ``lhs = [...]``, each entry to `digits` digits.
+
+    Parameters
+    ----------
+    label : str
+        The caption shown above the equation.
+    lhs : str
+        The left-hand side as display text, e.g. ``"P"`` or ``"F(ρ₀)"``.
+    M : array_like, shape (r, c) or (c,) or ()
+        The matrix (a vector or a scalar is shown as one row); finite entries expected.
+    digits : int, optional
+        Significant digits (integers below 10⁶ are written in full).
+
+    Returns
+    -------
+    dict
+        ``{"kind": "math", "label", "mathml", "text", "latex", "pdf"}``: presentation MathML
+        for HTML, a right-aligned plain-text matrix, LaTeX, and the PDF's cell layout.
+
+    Examples
+    --------
+    >>> from lpvcert.report.mathfmt import numeric_matrix_block
+    >>> b = numeric_matrix_block("Terminal weight", "P", [[1, 0.5], [1e-5, 2]])
+    >>> print(b["text"])
+    P = [     1     0.5]
+        [1·10⁻⁵       2]
+    """
     M = np.atleast_2d(np.asarray(M, float))
     rows = "".join("<mtr>" + "".join(f"<mtd>{number_mathml(v, digits)}</mtd>" for v in row) + "</mtr>" for row in M)
     mathml = (f'<math display="block"><mrow><mi>{html.escape(lhs)}</mi><mo>=</mo><mrow><mo>[</mo>'
@@ -204,8 +288,39 @@ def numeric_matrix_block(label, lhs, M, digits=4):
 
 
 def math_block(label, lhs, expr, digits=4):
-    """An equation `lhs = expr`; lhs is a display string (e.g. "A(ρ)"); numbers to `digits`
-    significant digits."""
+    """A math block showing the equation ``lhs = expr`` with names in their display form.
+
+    Parameters
+    ----------
+    label : str
+        The caption shown above the equation.
+    lhs : str
+        The left-hand side as display text (e.g. ``"A(ρ)"``); empty for the expression alone.
+    expr : sympy.Basic or str
+        The right-hand side: an expression or a matrix (anything :func:`sympy.sympify`
+        takes).
+    digits : int, optional
+        Significant digits of its floating-point numbers (4 by default).
+
+    Returns
+    -------
+    dict
+        ``{"kind": "math", "label", "mathml", "text", "latex", "pdf"}``: presentation MathML
+        for HTML, a unicode pretty print, LaTeX, and the PDF's layout.
+
+    Raises
+    ------
+    sympy.SympifyError
+        `expr` is a string sympy cannot parse.
+
+    Examples
+    --------
+    >>> import sympy as sp
+    >>> from lpvcert.report.mathfmt import math_block
+    >>> b = math_block("System matrix", "A(ρ)", sp.Matrix([[1, sp.Symbol("rho1")]]))
+    >>> print(b["text"])
+    A(ρ) = [1  ρ₁]
+    """
     pdf = [pdf_rows(lhs, expr, digits)]
     e = _pretty_symbols(sp.sympify(expr))
     if digits:
@@ -229,7 +344,31 @@ def _prefix(text, prefix):
 
 
 def equations_block(label, lines, digits=4):
-    """Several short equations given as (lhs, sympy expr) pairs, one per row."""
+    """A math block of several short equations, one ``lhs = expr`` per row, aligned on ``=``.
+
+    Parameters
+    ----------
+    label : str
+        The caption shown above the equations.
+    lines : iterable of (str, sympy.Basic)
+        The (left-hand side as display text, expression) pairs.
+    digits : int, optional
+        Significant digits of the floating-point numbers.
+
+    Returns
+    -------
+    dict
+        ``{"kind": "math", "label", "mathml", "text", "latex", "pdf"}`` (one MathML table,
+        the texts one under the other, the LaTeX rows joined by line breaks).
+
+    Examples
+    --------
+    >>> import sympy as sp
+    >>> from lpvcert.report.mathfmt import equations_block
+    >>> print(equations_block("Definitions", [("a", sp.Symbol("x") + 1), ("b", 0.5)])["text"])
+    a = x + 1
+    b = 0.5
+    """
     rows, texts, latex, pdf = [], [], [], []
     for lhs, expr in lines:
         pdf.append(pdf_rows(lhs, expr, digits))
@@ -244,7 +383,24 @@ def equations_block(label, lines, digits=4):
 
 
 def text_math(label, mathml_inner, text):
-    """A hand-written equation (MathML inner markup and its plain-text form)."""
+    """A math block of a hand-written equation: its MathML inner markup and its plain text.
+
+    Parameters
+    ----------
+    label : str
+        The caption shown above the equation.
+    mathml_inner : str
+        The presentation MathML inside ``<math display="block">`` (trusted markup: not
+        escaped).
+    text : str
+        Its plain-text form (the PDF and the HTML's text disclosure).
+
+    Returns
+    -------
+    dict
+        ``{"kind": "math", "label", "mathml", "text", "latex": ""}`` (no LaTeX; no PDF
+        layout, so the PDF sets `text`).
+    """
     return {"kind": "math", "label": label, "mathml": f'<math display="block">{mathml_inner}</math>',
             "text": text, "latex": ""}
 
@@ -275,8 +431,41 @@ def _identifiers(texts):
 
 
 def written_matrix(spec, key):
-    """The matrix `key` of spec["matrices"] as written, definitions kept as symbols (other
-    names a model type allows there, e.g. Ts, become symbols too)."""
+    """The matrix `key` of a model file as written, with its definitions kept as symbols.
+
+    Other names a model type allows there (e.g. ``Ts``) become symbols too; functions and
+    constants of the model language (``cos``, ``pi``, ...) keep their meaning.
+
+    Parameters
+    ----------
+    spec : dict
+        The model file's data (``parameters``, ``states``, ``inputs``, ``outputs``,
+        ``definitions``, ``matrices``).
+    key : str
+        The matrix's name in ``spec["matrices"]``, e.g. ``"A"``.
+
+    Returns
+    -------
+    sympy.Matrix
+        The matrix of parsed expressions.
+
+    Raises
+    ------
+    KeyError
+        The spec has no matrices or no matrix `key`.
+    lpvcert.model.ExpressionError
+        An entry that is not a valid expression.
+
+    Examples
+    --------
+    >>> from lpvcert.report.mathfmt import written_matrix
+    >>> spec = {"parameters": ["rho1"], "definitions": {"c": "cos(rho1)"},
+    ...         "matrices": {"A": [["1", "c*Ts"], ["0", "rho1"]]}}
+    >>> written_matrix(spec, "A")
+    Matrix([
+    [1, Ts*c],
+    [0, rho1]])
+    """
     from ..model.expr import CONSTANTS, FUNCTIONS
     rows = spec["matrices"][key]
     names = written_names(spec)
@@ -286,6 +475,32 @@ def written_matrix(spec, key):
 
 
 def written_definitions(spec):
+    """The definitions of a model file as written: (display name, expression) pairs.
+
+    Parameters
+    ----------
+    spec : dict
+        The model file's data; its ``definitions`` maps names to expression strings, which
+        may use the parameters, the states, inputs, outputs and the other definitions (kept
+        as symbols, not expanded).
+
+    Returns
+    -------
+    list of (str, sympy.Expr)
+        One pair per definition in file order, the name through :func:`plain_name`; empty
+        without definitions.
+
+    Raises
+    ------
+    lpvcert.model.ExpressionError
+        A definition that is not a valid expression.
+
+    Examples
+    --------
+    >>> from lpvcert.report.mathfmt import written_definitions
+    >>> written_definitions({"parameters": ["rho1"], "definitions": {"c1": "cos(rho1)"}})
+    [('c₁', cos(rho1))]
+    """
     from ..model.expr import CONSTANTS, FUNCTIONS
     names = written_names(spec)
     for n in _identifiers((spec.get("definitions") or {}).values()) - set(names) - set(FUNCTIONS) - set(CONSTANTS):

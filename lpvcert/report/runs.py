@@ -20,8 +20,30 @@ class RunError(ValueError):
 
 
 def load_run(path):
-    """Read and check a run file: bounded size and nesting (the certificate reader's limits),
-    every failure one RunError naming the file and the field."""
+    """Read and check a closed-loop run file (schema lpvcert.run/1).
+
+    The file is read with the certificate reader's limits (bounded size and nesting) and
+    checked by :func:`check_run`: ``x`` a (K+1, n) or (K, n) array and ``u`` a (K, m) or (K,)
+    array of finite numbers with K >= 1, the optional ``t``, ``step_time_s`` and
+    ``step_cpu_s`` numeric arrays, ``monitors``, ``summary``, ``model`` and ``reference``
+    objects, ``certificate`` a sha256 string.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The run file (written by :func:`lpvcert.runtime.write_run`).
+
+    Returns
+    -------
+    dict
+        The run's JSON data as read (arrays stay lists), with ``"_path"`` set to `path`.
+
+    Raises
+    ------
+    RunError
+        The file is missing, too large, not JSON or not a valid run file; one error naming
+        the file and the field.
+    """
     from ..certificate import CertificateError, read_json_file
     path = os.fspath(path)
     try:
@@ -32,6 +54,26 @@ def load_run(path):
 
 
 def check_run(run, path="<run>"):
+    """Check run-file data already parsed from JSON (see :func:`load_run` for the rules).
+
+    Parameters
+    ----------
+    run : object
+        The parsed data.
+    path : str, optional
+        The file's name, for error messages.
+
+    Returns
+    -------
+    dict
+        A shallow copy of `run` with ``"_path"`` set to `path`.
+
+    Raises
+    ------
+    RunError
+        Not a JSON object, another schema, ``x`` or ``u`` missing, ragged, non-finite, of the
+        wrong dimension or of inconsistent lengths, or a field of the wrong type.
+    """
     if not isinstance(run, dict):
         raise RunError(f"{path}: a run file is a JSON object")
     if run.get("schema") != RUN_SCHEMA:
@@ -79,8 +121,35 @@ def _array(obj, where, ndim):
 
 
 def check_against(run, cert_sha, model_sha, model):
-    """Refuse a run of another certificate or another model, or of the wrong dimensions: its
-    numbers would be shown as if they belonged to this certificate."""
+    """Refuse a run of another certificate or model, or of the wrong dimensions.
+
+    Such a run's numbers would be shown as if they belonged to this certificate.  A run that
+    records no certificate or no model hash passes those checks (it is marked by
+    :func:`annotate`); without a model hash its model name, if any, must match.
+
+    Parameters
+    ----------
+    run : dict
+        The run, from :func:`load_run`.
+    cert_sha : str
+        The SHA-256 of the certificate the report is of.
+    model_sha : str
+        The SHA-256 of the certified model.
+    model : StateSpaceModel, IOModel or VelocityModel
+        The certified model: the columns of ``x`` must be its state count (or a velocity
+        model's plant states, or its output count) and those of ``u`` its input count.
+
+    Returns
+    -------
+    dict
+        `run` itself, unchanged.
+
+    Raises
+    ------
+    RunError
+        The run records another certificate or model (hash or name), or its ``x`` or ``u``
+        has a column count the model does not have.
+    """
     path = run.get("_path", "<run>")
     c = run.get("certificate")
     if c is not None and c != cert_sha:
@@ -105,7 +174,31 @@ def check_against(run, cert_sha, model_sha, model):
 
 
 def annotate(run, cert_sha, model_sha):
-    """Record whether the run used this certificate and this model."""
+    """Record in the run whether it used this certificate and this model.
+
+    Parameters
+    ----------
+    run : dict
+        The run, from :func:`load_run` (changed in place).
+    cert_sha : str
+        The SHA-256 of the certificate the report is of.
+    model_sha : str
+        The SHA-256 of the certified model.
+
+    Returns
+    -------
+    dict
+        `run`, with ``"_cert_match"`` ("this certificate", "none: the run is uncertified" or
+        "a different certificate (…)") and ``"_model_match"`` ("the certified model",
+        "unknown" or "a different model (…)") set.
+
+    Examples
+    --------
+    >>> from lpvcert.report.runs import annotate
+    >>> r = annotate({"certificate": "ab" * 32, "model": {}}, "ab" * 32, "cd" * 32)
+    >>> r["_cert_match"], r["_model_match"]
+    ('this certificate', 'unknown')
+    """
     c = run.get("certificate")
     run["_cert_match"] = ("this certificate" if c == cert_sha else
                           "none: the run is uncertified" if c is None else
@@ -117,6 +210,40 @@ def annotate(run, cert_sha, model_sha):
 
 
 def run_section(runs, cert, model, ing, context):
+    """The report's "Closed loop" section for a list of run files.
+
+    One key/value table per run (with a note when the run used another certificate or model),
+    the closed-loop states, outputs against the reference and inputs with monitors
+    (:func:`lpvcert.report.figures.closed_loop_states`, ``outputs_vs_reference``,
+    ``closed_loop_inputs``), and, for runs of a state of two or more coordinates matching the
+    certificate, the prediction at k = 0 with the terminal set or the terminal set translated
+    to each set point.
+
+    Parameters
+    ----------
+    runs : list of dict
+        The runs, loaded (:func:`load_run`), checked (:func:`check_against`) and annotated
+        (:func:`annotate`).
+    cert : dict
+        The certificate as JSON data.
+    model : StateSpaceModel, IOModel or VelocityModel
+        The certified model.
+    ing : Ingredients
+        The certificate's ingredients.
+    context : dict
+        The report's context: ``"names"`` (the state names) and ``"bounds"`` (``{state
+        index: symmetric bound}`` of the admissible set) at least.
+
+    Returns
+    -------
+    dict or None
+        A section block (:func:`lpvcert.report.doc.section`), or ``None`` for no runs.
+
+    Raises
+    ------
+    KeyError
+        A run that was not annotated, or a context without names or bounds.
+    """
     if not runs:
         return None
     names, bounds = context["names"], context["bounds"]
