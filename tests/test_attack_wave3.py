@@ -292,11 +292,10 @@ def test_controller_step_non_finite_state_flagged(adip_verified, backend):
 
 
 @pytest.mark.parametrize("backend", ["numpy", pytest.param("numba", marks=needs_numba)])
-@pytest.mark.xfail(strict=True, reason="bug: one step at a huge FINITE state (theta1 = 1e8; also 1e20, 1e300) "
-                   "poisons the controller: every later step at a good state fails (numpy 'step failed "
-                   "(LinAlgError: Eigenvalues did not converge)', numba 'qp data not finite') and applies the "
-                   "'certified feasible candidate' forever (12/12 steps)")
 def test_controller_recovers_after_huge_finite_state(adip_verified, backend):
+    """One step at a huge finite state (theta1 = 1e8) used to poison the controller: the fallback
+    scheduled the candidate on the stale shifted prediction, so every later step failed too.
+    The fallback now simulates the candidate from the measured state (Controller._simulate)."""
     from lpvcert.runtime import Controller
     u_fresh = Controller(adip_verified.model, 6, certificate=adip_verified, backend=backend).step(GOOD_X).u
     c = Controller(adip_verified.model, 6, certificate=adip_verified, backend=backend)

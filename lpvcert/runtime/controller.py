@@ -939,9 +939,7 @@ class Controller:
         x = ws.x
         U = np.clip(np.nan_to_num(ws.Uc, nan=0.0), self.u_lo, self.u_hi)
         uN = np.clip(np.nan_to_num(ws.uNc, nan=0.0), self.u_lo, self.u_hi)
-        rho, rho_N = self._schedule(x, ws.Xc, U, uN)
-        A, B = self.kernel.AB(rho)
-        X = E.rollout(A, B, x, U)
+        X, rho, rho_N, A, B = self._simulate(x, U, uN)
         try:
             P = self._terminal_at(rho_N)["P"]
         except Exception:                     # outside the box W(rho) may not be definite
@@ -963,6 +961,27 @@ class Controller:
         if self.constraints:
             sc[E.SC_CVIOL] = violation(self.constraints, ws.X)
         return f"{why}; {what}"
+
+    def _simulate(self, x, U, uN):
+        """The qLPV model x_{i+1} = A(varrho(x_i, u_i)) x_i + B(.) u_i simulated from the measured
+        state along U (one point at a time: the candidate's own prediction, not the stale shifted
+        one, which after a wild state would keep scheduling A(rho) far outside P).
+
+        Returns X (N, n), the scheduling of the steps (N, n_rho), rho_N = varrho(x_N, u_N), and
+        A, B of the steps."""
+        N = self.N
+        X = np.empty((N, self.n))
+        rho = np.empty((N, self.pbox.shape[0]))
+        A = np.empty((N, self.n, self.n))
+        B = np.empty((N, self.n, self.m))
+        xi = x
+        for i in range(N):
+            rho[i] = self.kernel.schedule(xi[None, :], U[i][None, :])[0]
+            Ai, Bi = self.kernel.AB(rho[i][None, :])
+            A[i], B[i] = Ai[0], Bi[0]
+            xi = X[i] = A[i] @ xi + B[i] @ U[i]
+        rho_N = self.kernel.schedule(X[-1][None, :], uN[None, :])[0]
+        return X, rho, rho_N, A, B
 
     def _safe_fallback(self, why):
         """:meth:`_fallback`, and if even that fails numerically, :meth:`_emergency`."""
