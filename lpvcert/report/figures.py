@@ -21,6 +21,33 @@ plt.rcParams.update({"font.size": 9, "axes.titlesize": 9, "axes.labelsize": 9, "
 
 
 def new_figure(rows, cols, width=7.2, cell=3.0, **kw):
+    """A report figure with a grid of axes and an empty ``fig.lpvcert`` record.
+
+    Parameters
+    ----------
+    rows, cols : int
+        The grid of axes.
+    width : float, optional
+        The figure's width, inches (7.2: the report's column).
+    cell : float, optional
+        The height of one row of axes, inches (the figure is ``cell * rows + 0.6`` high).
+    **kw
+        Passed to :func:`matplotlib.pyplot.subplots` (e.g. ``sharex=True``).
+
+    Returns
+    -------
+    tuple of (matplotlib.figure.Figure, numpy.ndarray)
+        The figure and its axes as a (rows, cols) array (also for 1 × 1).
+
+    Examples
+    --------
+    >>> import matplotlib.pyplot as plt
+    >>> from lpvcert.report.figures import new_figure
+    >>> fig, axes = new_figure(2, 3)
+    >>> axes.shape, fig.get_size_inches().tolist(), fig.lpvcert
+    ((2, 3), [7.2, 6.6], {})
+    >>> plt.close(fig)
+    """
     fig, axes = plt.subplots(rows, cols, figsize=(width, cell * rows + 0.6), squeeze=False, **kw)
     fig.lpvcert = {}
     return fig, axes
@@ -64,10 +91,12 @@ LINE_Z, RASTER_Z = 1.2, 1.3     # ... draw them below the ticks (1.5) as one ima
 
 
 def prepare(fig):
-    """Make a report figure ready for vector output (SVG, PDF), in place and idempotent:
-    dense collections (heat maps, scatter clouds with more than DENSE elements) rasterized,
-    clouds of long lines (more than DENSE_VERTICES vertices in one axes) rasterized as one
-    image, and on every linear axis fewer ticks where the tick labels would overlap.
+    """Make a report figure ready for vector output (SVG, PDF), in place and idempotent.
+
+    Dense collections (heat maps, scatter clouds with more than DENSE elements) are
+    rasterized, clouds of long lines (more than DENSE_VERTICES vertices in one axes) are
+    rasterized as one image, and every linear axis gets fewer ticks where the tick labels
+    would overlap.
 
     Parameters
     ----------
@@ -175,8 +204,31 @@ def _overlap(axis, renderer, pad):
 
 # ---------------------------------------------------------------- terminal sets
 def plot_planes(n, priority, limit=4):
-    """Planes (i, j) to project on: pairs of the first `limit` coordinates in priority order
-    (scheduled states first)."""
+    """The coordinate planes (i, j) to project sets on: pairs of the first `limit` coordinates.
+
+    Parameters
+    ----------
+    n : int
+        The state dimension.
+    priority : iterable of int
+        The coordinates to take first (e.g. the bounded, scheduled states); the others
+        follow in index order.
+    limit : int, optional
+        How many coordinates to pair (4: up to 6 planes).
+
+    Returns
+    -------
+    list of tuple of int
+        The planes, each ``(i, j)`` with ``i < j``; empty when ``n < 2`` or ``limit < 2``.
+
+    Examples
+    --------
+    >>> from lpvcert.report.figures import plot_planes
+    >>> plot_planes(4, [2], limit=3)
+    [(0, 2), (1, 2), (0, 1)]
+    >>> plot_planes(1, [])
+    []
+    """
     order = list(dict.fromkeys(list(priority) + list(range(n))))[:limit]
     return [tuple(sorted(p)) for p in itertools.combinations(order, 2)]
 
@@ -202,7 +254,42 @@ def _box_lines(ax, i, j, bounds, label):
 def terminal_sets(ing, names, bounds, family, family_labels, planes, center=None, title=None):
     """Projections of the terminal set(s) on each plane, with the admissible set's bounds.
 
-    family: parameter points (K, d) at which E(rho) is drawn; bounds: {state index: xbar}."""
+    One panel per plane (up to 3 per row): the ellipse {x : (x - c)' E(rho)^-1 (x - c) <= 1}
+    projected on (x_i, x_j) for each parameter point of `family` (the last one drawn bold),
+    the bounds |x_j| <= xbar_j dashed, and an inset magnifying the sets when they are tiny
+    against the bounds.  ``fig.lpvcert`` records ``planes``, ``shape_matrices`` (K, n, n),
+    ``center``, ``family`` and ``extents`` (``{(k, i, j): (half-width on i, half-width on
+    j)}``).
+
+    Parameters
+    ----------
+    ing : lpvcert.report.ingredients.Ingredients
+        The certificate's ingredients, with a terminal set (``ing.has_set``).
+    names : list of str
+        The state names (axis labels), indexed by state.
+    bounds : dict of int to float
+        ``{state index: xbar}``, the admissible set's symmetric bounds (state units).
+    family : numpy.ndarray, shape (K, d)
+        The parameter points at which E(rho) is drawn.
+    family_labels : list of str
+        One legend label per point (unused for K = 1: "terminal set").
+    planes : list of (int, int)
+        The planes, e.g. from :func:`plot_planes`.
+    center : array_like, shape (n,), optional
+        The sets' centre (the origin by default).
+    title : str, optional
+        A title over the panels.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure, or ``None`` for no planes.
+
+    Raises
+    ------
+    TypeError
+        The certificate has no terminal set.
+    """
     if not planes:
         return None
     rows, cols = _grid_shape(len(planes))
@@ -264,8 +351,38 @@ def _zoom_if_tiny(ax, E, c, i, j, lim, ratio=0.08):
 
 
 def translated_family(ing, names, plane, centers, ref_box, bounds):
-    """Figure 5.2 / 5.3b: the terminal set translated to set points r of R, projected on the
-    plane of two latent output coordinates, with the box R and the admissible bounds."""
+    """The terminal set translated to set points r of R (Figures 5.2 and 5.3b), on one plane.
+
+    The set's shape matrix at rho = 0 (a constant set) is projected on the plane of two
+    latent output coordinates and drawn around each centre, with the box R of admissible set
+    points (shaded) and the admissible set's bounds (dashed).  ``fig.lpvcert`` records
+    ``plane``, ``centers`` and ``shape_matrix`` (the projected 2 × 2 matrix).
+
+    Parameters
+    ----------
+    ing : lpvcert.report.ingredients.Ingredients
+        The certificate's ingredients, with a terminal set.
+    names : list of str
+        The latent-state names (axis labels).
+    plane : tuple of (int, int)
+        The two coordinates (i, j).
+    centers : iterable of array_like, shape (2,)
+        The set points, in the plane's coordinates (e.g. the corners of R).
+    ref_box : sequence of two (lo, hi) pairs
+        The box R on the two coordinates, output units.
+    bounds : dict of int to float
+        ``{latent index: bound}`` (dashed lines where finite).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure (5.4 in wide).
+
+    Raises
+    ------
+    TypeError
+        The certificate has no terminal set.
+    """
     i, j = plane
     E = ing.shape_matrix(np.zeros((1, len(ing.parameters))))[0]
     S = ingr.projection(E, i, j)
@@ -301,8 +418,36 @@ def _shared_legend(fig, ax):
 
 # ---------------------------------------------------------------- margin maps
 def margin_maps(margins, params, synth_points=None):
-    """Heat maps over the first two parameters (worst over the others) of each margin
-    (>= 0 holds): red where a condition fails, the zero level as a black line."""
+    """Maps of each terminal-condition margin over the parameter box (a margin >= 0 holds).
+
+    With two or more parameters, heat maps over the first two (the worst value over the
+    others), red where a condition fails and the zero level as a black line; with one
+    parameter, the margin against it.  The binding (smallest) point is marked ×, and each
+    panel's title gives the smallest value.  Maps with one value everywhere are left out
+    (:func:`uniform_maps` gives their values).  ``fig.lpvcert`` records ``kinds``, ``worst``
+    (``{kind: (smallest value, its parameter point)}``) and ``uniform``.
+
+    Parameters
+    ----------
+    margins : dict
+        From :func:`lpvcert.report.margins.state_space_margins`: ``"points"`` (K, d) and a
+        (K,) array of dimensionless margins per kind of :data:`lpvcert.report.margins.MAPS`.
+    params : list of str
+        The parameter names (axis labels).
+    synth_points : array_like, shape (S, d), optional
+        Parameter points to mark (white dots on the heat maps), e.g. where the synthesis
+        imposed its LMIs.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure, or ``None`` when every map is uniform or the model has no parameters.
+
+    Raises
+    ------
+    KeyError
+        `margins` without ``"points"``.
+    """
     kinds = [k for k in MAPS if k in margins and not is_uniform(margins[k])]
     pts = np.asarray(margins["points"], float)
     d = pts.shape[1]
@@ -366,8 +511,27 @@ def bar_format(lo, hi):
 
 
 def uniform_maps(margins):
-    """{kind: value} of the margins that are the same at every parameter point (e.g. the input-
-    and state-bound margins of constant ingredients): not drawn, their value is stated."""
+    """The margins that have the same value at every parameter point, with that value.
+
+    E.g. the input- and state-bound margins of constant ingredients: :func:`margin_maps`
+    does not draw them; the report states their value.
+
+    Parameters
+    ----------
+    margins : dict
+        From :func:`lpvcert.report.margins.state_space_margins`.
+
+    Returns
+    -------
+    dict of str to float
+        ``{kind: value}`` (the smallest, NaN ignored; NaN when a map has no finite value).
+
+    Examples
+    --------
+    >>> from lpvcert.report.figures import uniform_maps
+    >>> uniform_maps({"points": [[0.0], [1.0]], "decrease": [0.1, 0.2], "input": [0.5, 0.5]})
+    {'input': 0.5}
+    """
     return {k: float(np.nanmin(np.asarray(margins[k], float))) for k in MAPS
             if k in margins and is_uniform(margins[k])}
 
@@ -417,7 +581,27 @@ def _steps(run):
 
 
 def closed_loop_states(runs, labels, names, bounds):
-    """States over time, one panel per state (at most 8), bounds dashed."""
+    """Closed-loop states over time, one panel per state (the first 8), bounds dashed.
+
+    Parameters
+    ----------
+    runs : list of dict
+        The run files (:func:`lpvcert.report.runs.load_run`): ``x`` (K+1, n) or (K, n),
+        ``u`` (K, m) or (K,), and optionally ``t`` (K,) and ``Ts`` (the time axis; the step
+        index k when neither is given).
+    labels : list of str
+        One legend label per run.
+    names : list of str
+        The state names (panel labels; ``x1``, ``x2``, ... beyond the list).
+    bounds : dict of int to float
+        ``{state index: symmetric bound}`` drawn as ±bound where finite.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure (two panels per row), or ``None`` for no runs; the state count is the
+        first run's.
+    """
     if not runs:
         return None
     n = np.asarray(runs[0]["x"]).shape[-1] if np.ndim(runs[0]["x"]) == 2 else 1
@@ -444,7 +628,32 @@ def closed_loop_states(runs, labels, names, bounds):
 
 
 def closed_loop_inputs(runs, labels, input_names, input_bounds):
-    """Inputs (with their bounds), the cost monitor and the boolean monitors."""
+    """Applied inputs with their bounds, the cost monitor and the boolean monitors over time.
+
+    One panel per input (steps, bounds dashed), one of the cost monitor J(k) (log scale when
+    it stays positive), and a strip with one row per boolean monitor and for the fallback
+    flags: checks (:func:`is_check`) green where they hold and red where violated, other
+    flags grey where true.  ``fig.lpvcert`` records ``monitor_rows``.
+
+    Parameters
+    ----------
+    runs : list of dict
+        The run files (:func:`lpvcert.report.runs.load_run`): ``x`` (K+1, n) or (K, n),
+        ``u`` (K, m) or (K,), and optionally ``t`` (K,) and ``Ts`` (the time axis; the step
+        index k when neither is given).  Their ``monitors`` (``{"cost": [...], name: [bool
+        or None, ...]}``) and ``flags`` (the fallback steps) are drawn when present.
+    labels : list of str
+        One legend label per run.
+    input_names : list of str
+        The input names (``u1``, ``u2``, ... beyond the list).
+    input_bounds : array_like, shape (m, 2)
+        Lower and upper bound of each input (±inf: none).
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure, or ``None`` for no runs; the input count is the first run's.
+    """
     if not runs:
         return None
     m = np.asarray(runs[0]["u"]).shape[-1] if np.ndim(runs[0]["u"]) == 2 else 1
@@ -481,8 +690,30 @@ def closed_loop_inputs(runs, labels, input_names, input_bounds):
 
 
 def outputs_vs_reference(runs, labels, output_names, output_bounds=None):
-    """Input-output runs: each measured output y_i against its reference r_i (the set point
-    applied), one panel per output; None when no run has outputs and a reference."""
+    """Measured outputs of input-output runs against the reference applied, one panel per output.
+
+    The outputs y_i solid, the references r_i as dashed steps, the admissible set points R
+    dotted.  ``fig.lpvcert`` records ``outputs`` (l) and ``runs`` (``{"y", "r"}`` arrays
+    per drawn run).
+
+    Parameters
+    ----------
+    runs : list of dict
+        The run files; those with ``y`` (K+1, l) and a ``reference`` ``{"applied": [K][l]}``
+        (or ``"r"``) of the same width are drawn, the others skipped.
+    labels : list of str
+        One label per run.
+    output_names : list of str
+        The output names (``y1``, ``y2``, ... beyond the list).
+    output_bounds : array_like, shape (l, 2), optional
+        The box R: lower and upper set point of each output (the model's
+        ``reference_set``).
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure, or ``None`` when no run has outputs and a reference.
+    """
     runs_l = [(r, lab) for r, lab in zip(runs, labels) if _output_reference(r) is not None]
     if not runs_l:
         return None
@@ -532,7 +763,25 @@ def _output_reference(run):
 
 
 def is_check(name):
-    """A boolean monitor that must hold (…_ok, rho_in_P); others (e.g. terminal_active) only inform."""
+    """Whether a boolean monitor is a check that must hold, or a flag that only informs.
+
+    Parameters
+    ----------
+    name : str
+        The monitor's name in a run file.
+
+    Returns
+    -------
+    bool
+        True for checks (names ending in ``_ok``, containing ``_in_``, or ``"fallback
+        flag"``), False for informative flags (e.g. ``terminal_active``).
+
+    Examples
+    --------
+    >>> from lpvcert.report.figures import is_check
+    >>> is_check("cost_ok"), is_check("rho_in_P"), is_check("terminal_active")
+    (True, True, False)
+    """
     return name.endswith("_ok") or "_in_" in name or name == "fallback flag"
 
 
@@ -605,8 +854,36 @@ def _bool_monitors(ax, t, mon, flags, r, count):
 
 
 def predicted_trajectory(ing, run, names, bounds, plane, rho_of):
-    """Figure 3.8b: the prediction at k = 0 and the terminal set it must reach, with the
-    closed-loop path, on one plane."""
+    """The prediction at k = 0 and the terminal set it must reach, with the closed-loop path.
+
+    Figure 3.8b on one plane: the path x(k), x(0), the predicted sequence (if the run
+    carries one, :func:`prediction_k0`) and the terminal set at rho(x_N) around the set's
+    centre; for a certificate without a terminal set but a constant P (Theorem 7.1), the
+    largest level set of V = x'Px inside the bounds and the level set through x(0) instead.
+    ``fig.lpvcert`` records ``plane`` and, when drawn, ``prediction``, ``shape_matrix``
+    (n, n) or ``levels``.
+
+    Parameters
+    ----------
+    ing : lpvcert.report.ingredients.Ingredients
+        The certificate's ingredients.
+    run : dict
+        One run file (see :func:`closed_loop_states`).
+    names : list of str
+        The state names (axis labels).
+    bounds : dict of int to float
+        ``{state index: symmetric bound}``.
+    plane : tuple of (int, int)
+        The two state coordinates (i, j).
+    rho_of : callable
+        ``rho_of(x)``: the parameter point (d,) of a state (n,), where the terminal set is
+        evaluated.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure (5.2 in wide).
+    """
     pred = prediction_k0(run)
     i, j = plane
     t, tx, x, u = _steps(run)
@@ -667,8 +944,33 @@ def _level_sets(ax, P, bounds, x0, i, j):
 
 
 def prediction_k0(run):
-    """The predicted state sequence at k = 0 from a run file, if it carries one:
-    run["predictions"] as {"x": [K][N+1][n]} or a list [K][N+1][n], or run["prediction_k0"]."""
+    """The predicted state sequence at k = 0 from a run file, if it carries one.
+
+    Read from ``run["prediction_k0"]`` ([N+1][n]), else the first entry of
+    ``run["predictions"]`` (a list [K][N+1][n], or a dict with it under ``"X"``, ``"x"`` or
+    ``"states"``).  The runtime stores x(1..N) only: x(0) is put in front when the sequence
+    has ``run["horizon"]`` rows or does not start at x(0).
+
+    Parameters
+    ----------
+    run : dict
+        The run file (with ``x``).
+
+    Returns
+    -------
+    numpy.ndarray, shape (N+1, n), or None
+        The predicted states, or ``None`` when the run has no (numeric, 2-D) prediction or
+        it has a single state.
+
+    Examples
+    --------
+    >>> from lpvcert.report.figures import prediction_k0
+    >>> run = {"x": [[1.0, 0.0], [0.5, 0.0]], "horizon": 2, "predictions": [[[0.5, 0.0], [0.2, 0.0]]]}
+    >>> prediction_k0(run).tolist()
+    [[1.0, 0.0], [0.5, 0.0], [0.2, 0.0]]
+    >>> prediction_k0({"x": [[1.0, 0.0]]}) is None
+    True
+    """
     p = run.get("prediction_k0")
     if p is None:
         p = run.get("predictions")
@@ -689,7 +991,34 @@ def prediction_k0(run):
 
 
 def translated_sets(ing, run, names, plane, centers):
-    """Figure 5.3b: the terminal set translated to each set point, with the path on one plane."""
+    """The terminal set translated to each set point, with the closed-loop path (Figure 5.3b).
+
+    The set's shape matrix at rho = 0 (a constant set) is drawn around each centre on one
+    plane.  ``fig.lpvcert`` records ``plane``, ``centers`` and ``shape_matrix`` (n, n).
+
+    Parameters
+    ----------
+    ing : lpvcert.report.ingredients.Ingredients
+        The certificate's ingredients, with a terminal set.
+    run : dict
+        One run file (see :func:`closed_loop_states`).
+    names : list of str
+        The state names (axis labels).
+    plane : tuple of (int, int)
+        The two coordinates (i, j).
+    centers : iterable of array_like, shape (n,)
+        The sets' centres, full (latent) state vectors.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        The figure (5.2 in wide).
+
+    Raises
+    ------
+    TypeError
+        The certificate has no terminal set.
+    """
     i, j = plane
     t, tx, x, u = _steps(run)
     fig, axes = new_figure(1, 1, width=5.2, cell=4.0)
@@ -716,8 +1045,33 @@ def translated_sets(ing, run, names, plane, centers):
 
 # ---------------------------------------------------------------- Theorem 7.1
 def dissipation_region(P, names, bounds, planes):
-    """The region the certificate covers (the state box where rho lies in P) and the largest
-    level set {x'Px <= c} inside it, on each plane."""
+    """The region a Theorem 7.1 certificate covers and the largest level set of V inside it.
+
+    On each plane, the state box where rho lies in the parameter set (shaded, bounds dashed)
+    and the ellipse {x : x'Px <= c} with the largest c inside it.  ``fig.lpvcert`` records
+    ``level`` (c, ``None`` without bounds) and ``planes``.
+
+    Parameters
+    ----------
+    P : numpy.ndarray, shape (n, n)
+        The constant storage matrix (symmetric positive definite).
+    names : list of str
+        The state names (axis labels).
+    bounds : dict of int to float
+        ``{state index: symmetric bound}`` of the region.
+    planes : list of (int, int)
+        The planes, e.g. from :func:`plot_planes`.
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure, or ``None`` for no planes.
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        `P` is singular.
+    """
     if not planes:
         return None
     Pi = np.linalg.inv(P)
@@ -749,8 +1103,36 @@ def dissipation_region(P, names, bounds, planes):
 
 
 def horizon_scan(scan, alternative=None):
-    """The LMI's best level t* (feasible iff > 0) against the horizon N, or feasibility alone;
-    `alternative` another scan (e.g. the other plant-parameter option) drawn beside it."""
+    """A horizon scan: the LMI's best level t* (feasible iff > 0) against the horizon N.
+
+    Feasible horizons are marked by green dots, infeasible ones by red crosses, the smallest
+    certified N by a dotted line; rows without a numeric ``t`` show feasibility alone
+    (0 / 1).  ``fig.lpvcert`` records ``{series: {"N", "feasible"}}`` per drawn series.
+
+    Parameters
+    ----------
+    scan : list of dict
+        The scan's rows, each with ``N`` (or ``horizon``), ``feasible`` (or ``ok``) and
+        optionally ``t`` and ``plant_parameter``; other rows are ignored.
+    alternative : list of dict, optional
+        Another scan drawn beside it (e.g. the other plant-parameter option).
+
+    Returns
+    -------
+    matplotlib.figure.Figure or None
+        The figure, or ``None`` when no row has a horizon (the empty figure is closed).
+
+    Examples
+    --------
+    >>> import matplotlib.pyplot as plt
+    >>> from lpvcert.report.figures import horizon_scan
+    >>> fig = horizon_scan([{"N": 1, "feasible": False, "t": -0.1}, {"N": 2, "feasible": True, "t": 0.3}])
+    >>> fig.lpvcert["certificate"]["feasible"].tolist()
+    [False, True]
+    >>> plt.close(fig)
+    >>> horizon_scan([]) is None
+    True
+    """
     series = [("certificate", scan)] + ([("alternative", alternative)] if alternative else [])
     fig, axes = new_figure(1, 1, width=6.0, cell=2.8)
     ax = axes[0, 0]
