@@ -376,16 +376,12 @@ def test_velocity_huge_finite_state_flagged(robot, backend):
 
 @pytest.mark.parametrize("backend", ["numpy", pytest.param("numba", marks=needs_numba)])
 @pytest.mark.parametrize("x", [[np.nan, 0, 0, 0], [0, 0, np.inf, 0]], ids=["nan", "inf"])
-@pytest.mark.xfail(strict=True, reason="bug: VelocityController.step with a NaN/inf state returns u = "
-                   "[nan, nan] with flag '' and qp_status 'optimal' (no finite check of x)")
 def test_velocity_non_finite_state_flagged(robot, backend, x):
     r = _vel_step(robot, backend, x)
     assert r.flag and np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= 2.5)
 
 
 @needs_numba
-@pytest.mark.xfail(strict=True, reason="bug: compiled velocity step at x = [1e308, 0, 0, 0] returns "
-                   "u = [nan, nan], flag '', qp_status 'optimal' (numpy path: flagged, u = u_prev)")
 def test_velocity_numba_1e308_state_flagged(robot):
     r = _vel_step(robot, "numba", [1e308, 0, 0, 0])
     assert r.flag and np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= 2.5)
@@ -456,8 +452,6 @@ def test_goldfarb_idnani_degenerate_sets(case):
 
 
 @needs_numba
-@pytest.mark.xfail(strict=True, raises=ZeroDivisionError, reason="bug (low: the step drops exact zero rows "
-                   "in _finish_rows first): gi_qp raises ZeroDivisionError on a violated all-zero row")
 def test_goldfarb_idnani_zero_row_does_not_raise():
     from lpvcert.runtime import _numba_velocity as NV
     H, g, _ = _gi_cases()

@@ -497,6 +497,12 @@ def gi_qp(H, g, E, e, Ci, lo, hi, live, warm, x, Lw, J, Rm, d, z, r, u, act, nve
                 nrm += v * v
                 re[a] = c + 1
         rn[a] = math.sqrt(nrm)
+        if nrm == 0.0 and live[a] != 0:                      # 0 x in [lo, hi]: holds or never can
+            if hi[a] < -tol or lo[a] > tol:
+                return QP_INFEASIBLE, 0, 0
+            live[a] = 0
+            warm[a, 0] = 0
+            warm[a, 1] = 0
     it = 0
     while True:
         # the most violated (row, side), the warm-start pairs first

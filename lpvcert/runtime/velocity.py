@@ -333,13 +333,74 @@ class VelocityController:
 
     # ------------------------------------------------------------------ the step
     def step(self, x, u_prev, xi=None, y_sp=None, x_prev=None):
-        """One step from the plant's state ``x`` (or its estimate) and the last input ``u_prev``
-        (u_{k-1}); ``xi`` the velocity state [y; delta x] (default: from the model,
-        lpvcert.model.velocity.VelocityModel.velocity_state); ``y_sp`` a new set point."""
+        """One step from the plant's state ``x`` (or its estimate) and the last input ``u_prev``.
+
+        Never raises on numbers: a state or input that is not finite, a step that fails
+        numerically or ends in a non-finite input gives a flagged step that holds the previous
+        input (clipped into the input bounds; zero when it is not finite) and restarts the warm
+        start cold.
+
+        Parameters
+        ----------
+        x : array_like, shape (nx,)
+            The plant's state x_k (or its estimate).
+        u_prev : array_like, shape (m,)
+            The last applied input u_{k-1}.
+        xi : array_like, shape (l + nx,), optional
+            The velocity state [y; delta x] (default: from the model,
+            lpvcert.model.velocity.VelocityModel.velocity_state).
+        y_sp : array_like, shape (l,), optional
+            A new set point.
+        x_prev : array_like, shape (nx,), optional
+            x_{k-1} (discrete-time models: delta x_k = x_k - x_{k-1}).
+
+        Returns
+        -------
+        VelocityStep
+            The applied input, the prediction and the monitors (``flag`` "" or why it fell back).
+        """
         t0 = time.perf_counter()
-        mdl, N, mu = self.model, self.N, self.model.m
+        try:
+            x = np.asarray(x, float).reshape(self.model.nx)
+            u_prev = np.asarray(u_prev, float).reshape(self.model.m)
+        except (TypeError, ValueError) as exc:
+            raise VelocityControllerError(f"step: x must be {self.model.nx} numbers and u_prev "
+                                          f"{self.model.m} ({exc})") from None
         if y_sp is not None:
             self.set_point(y_sp)
+        with np.errstate(all="ignore"):
+            given = [x, u_prev] + [np.asarray(v, float) for v in (xi, x_prev) if v is not None]
+            if not all(np.isfinite(v).all() for v in given):
+                return self._hold(u_prev, "state not finite", t0)
+            try:
+                r = self._step(x, u_prev, xi, y_sp, x_prev, t0)
+            except Exception as exc:                    # noqa: BLE001 - flagged, never raised
+                msg = " ".join(str(exc).split())[:120]
+                return self._hold(u_prev, f"step failed ({type(exc).__name__}: {msg})", t0)
+            if not (np.isfinite(r.u).all() and np.isfinite(r.DU).all()):
+                return self._hold(u_prev, "the solution is not finite", t0)
+        return r
+
+    def _hold(self, u_prev, why, t0):
+        """The flagged emergency step: hold u_{k-1} (clipped; 0 if not finite), no prediction, and
+        start the next step cold."""
+        mdl, N = self.model, self.N
+        lo, hi = mdl.input_bounds[:, 0], mdl.input_bounds[:, 1]
+        u = np.asarray(u_prev, float)
+        u = np.clip(u if np.isfinite(u).all() else np.zeros(mdl.m), lo, hi)
+        u = np.where(np.isfinite(u), u, 0.0)
+        self._DU = self._X = self._J = None
+        nan = float("nan")
+        return VelocityStep(u=u.copy(), du=np.zeros(mdl.m), DU=np.zeros((N, mdl.m)), U=np.tile(u, (N, 1)),
+                            Y=np.full((N + 1, mdl.l), nan), X=np.full((N + 1, mdl.nx), nan),
+                            XI=np.full((N + 1, mdl.l + mdl.nx), nan), cost=nan, iterations=0, delta=nan,
+                            terminal_velocity=nan, violation=nan,
+                            flag=f"{why}: held the previous input (clipped)", qp_status="not solved",
+                            info={"step_s": time.perf_counter() - t0, "backend": self.backend})
+
+    def _step(self, x, u_prev, xi, y_sp, x_prev, t0):
+        """:meth:`step` on checked numbers."""
+        mdl, N, mu = self.model, self.N, self.model.m
         x = np.asarray(x, float)
         u_prev = np.asarray(u_prev, float)
         if xi is None:
