@@ -46,7 +46,13 @@ import os
 import sys
 import time
 
-import numpy as np
+# One BLAS thread (before numpy loads): the per-step matrices are small, and a multi-threaded
+# OpenBLAS on a shared 2-core machine spins: a 160x160x40 product measured 97 us with one
+# thread and 1-8 ms of CPU with two.  A control loop should run this way too (docs/internals.md).
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), ".."))
 

@@ -58,7 +58,13 @@ import sys
 import time
 import tomllib
 
-import numpy as np
+# One BLAS thread (before numpy loads): the per-step matrices are small, and a multi-threaded
+# OpenBLAS on a shared 2-core machine spins: a 160x160x40 product measured 97 us with one
+# thread and 1-8 ms of CPU with two.  A control loop should run this way too (docs/internals.md).
+for _v in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_v, "1")
+
+import numpy as np  # noqa: E402
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, os.path.join(HERE, ".."))
