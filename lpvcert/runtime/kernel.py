@@ -80,7 +80,24 @@ def taylor_discretize(Ac, Bc, Ts, order):
 
 
 class ModelKernel:
-    """A(rho), B(rho) and varrho(x, u) of a state-space model, vectorized over K points."""
+    """A(rho), B(rho) and varrho(x, u) of a state-space model, vectorized over K points.
+
+    Compiles the model's expressions once (sympy lambdify with common subexpressions) and,
+    for a continuous-time model, discretizes by the Taylor series of Section 3.5.1.  With
+    ``check`` the kernel is compared with the model layer on 16 sample points of the parameter
+    box: ``exact`` says whether :meth:`AB` uses the kernel (else the model layer's own
+    evaluation), ``lean_ok`` whether the one-point and preallocated evaluations may be used.
+    A kernel that disagrees is never used, so construction does not fail on a mismatch.
+
+    Parameters
+    ----------
+    model : lpvcert.model.StateSpaceModel
+        The controller's model (its expressions, parameter box, scheduling map varrho,
+        sampling time and discretization method).
+    check : bool, optional
+        Compare with the model layer now (default True); without it ``exact`` is True and
+        ``lean_ok`` False.
+    """
 
     def __init__(self, model, check=True):
         import sympy as sp
@@ -132,7 +149,20 @@ class ModelKernel:
 
     # ---- evaluation
     def ABc(self, rho):
-        """The matrices as written (continuous: before discretization), (K, n_rho) -> stacks."""
+        """The matrices as written (continuous: before discretization), (K, n_rho) -> stacks.
+
+        Parameters
+        ----------
+        rho : array_like, shape (K, n_rho)
+            Scheduling points.
+
+        Returns
+        -------
+        Ac : ndarray, shape (K, n, n)
+            A(rho_k) as written in the model (Ac for a continuous model).
+        Bc : ndarray, shape (K, n, m)
+            B(rho_k) as written.
+        """
         rho = np.asarray(rho, float)
         K = rho.shape[0]
         vals = self._fAB(*rho.T)
@@ -143,7 +173,24 @@ class ModelKernel:
         return out[:, :nn].reshape(K, self.n, self.n), out[:, nn:].reshape(K, self.n, self.m)
 
     def AB(self, rho):
-        """Discrete-time A(rho), B(rho) for rho (K, n_rho)."""
+        """Discrete-time A(rho), B(rho) for rho (K, n_rho).
+
+        A continuous model is discretized by the order-k Taylor series of Section 3.5.1
+        (Horner form, :func:`taylor_discretize`; order 1 for "euler"); when the kernel failed
+        its check the model layer's ``model.AB`` is used instead.
+
+        Parameters
+        ----------
+        rho : array_like, shape (K, n_rho)
+            Scheduling points.
+
+        Returns
+        -------
+        A : ndarray, shape (K, n, n)
+            A(rho_k) of the discrete-time prediction model.
+        B : ndarray, shape (K, n, m)
+            B(rho_k).
+        """
         if not self.exact:
             return self.model.AB(np.asarray(rho, float))
         Ac, Bc = self.ABc(rho)
@@ -246,7 +293,25 @@ class ModelKernel:
         return A[0], B[0]
 
     def schedule1(self, x, u, out):
-        """varrho(x, u) at one point into out (n_rho,)."""
+        """varrho(x, u) at one point into out (n_rho,).
+
+        The scheduling map rho = varrho(x, u) with the math module (Python floats) when
+        ``lean_ok``, else through :meth:`schedule`.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+            State.
+        u : ndarray, shape (m,)
+            Input.
+        out : ndarray, shape (n_rho,)
+            Written in place (left as is when the model has no scheduling map).
+
+        Returns
+        -------
+        ndarray, shape (n_rho,)
+            ``out``.
+        """
         if self._fsched is None:
             return out
         if not self.lean_ok:
@@ -256,7 +321,22 @@ class ModelKernel:
         return out
 
     def schedule_into(self, x, u, out):
-        """varrho(x, u) for x (K, n), u (K, m) into out (K, n_rho)."""
+        """varrho(x, u) for x (K, n), u (K, m) into out (K, n_rho).
+
+        Parameters
+        ----------
+        x : ndarray, shape (K, n)
+            States.
+        u : ndarray, shape (K, m)
+            Inputs.
+        out : ndarray, shape (K, n_rho)
+            Written in place (left as is when the model has no scheduling map).
+
+        Returns
+        -------
+        ndarray, shape (K, n_rho)
+            ``out``.
+        """
         if self._fsched is None:
             return out
         vals = self._fsched(*x.T, *u.T)
@@ -264,7 +344,21 @@ class ModelKernel:
         return out
 
     def schedule(self, x, u):
-        """rho = varrho(x, u) for x (K, n), u (K, m) -> (K, n_rho)."""
+        """rho = varrho(x, u) for x (K, n), u (K, m) -> (K, n_rho).
+
+        Parameters
+        ----------
+        x : ndarray, shape (K, n)
+            States.
+        u : ndarray, shape (K, m)
+            Inputs.
+
+        Returns
+        -------
+        ndarray, shape (K, n_rho)
+            The scheduling parameters rho_k = varrho(x_k, u_k) (a new array, uninitialized
+            when the model has no scheduling map).
+        """
         K = x.shape[0]
         out = np.empty((K, self.n_rho))
         if self._fsched is None:

@@ -48,11 +48,21 @@ def _np_dsinc(z):
 
 
 class VectorizedPrediction:
-    """The qLPV prediction map of a model and its exact Jacobians in vectorized numpy (an
-    implementation independent of the generated scalar code of lpvcert.runtime.exact): the
-    rollout point by point with the runtime's kernel, dA/drho, dB/drho and drho/d(x, u) by
-    sympy, lambdified over all N points at once, and the forward derivative of the Taylor
-    discretization's Horner recursion batched over points and parameters."""
+    """The qLPV prediction map of a model and its exact Jacobians in vectorized numpy.
+
+    An implementation independent of the generated scalar code of lpvcert.runtime.exact: the
+    rollout of f(x, u) = A(varrho(x, u)) x + B(varrho(x, u)) u point by point with the
+    runtime's kernel, dA/drho, dB/drho and drho/d(x, u) by sympy, lambdified over all N points
+    at once, and the forward derivative of the Taylor discretization's Horner recursion
+    (Section 3.5.1) batched over points and parameters.  Used by the KKT monitor of (A.1).
+
+    Parameters
+    ----------
+    model : lpvcert.model.StateSpaceModel
+        The model whose qLPV map is differentiated.
+    kernel : lpvcert.runtime.kernel.ModelKernel, optional
+        Its kernel (built from ``model`` when omitted).
+    """
 
     def __init__(self, model, kernel=None):
         import sympy as sp
@@ -84,6 +94,20 @@ class VectorizedPrediction:
         return out.reshape((K,) + shape)
 
     def rollout(self, x0, U):
+        """The states x_1, ..., x_N of x_{i+1} = f(x_i, u_i) from x0 under U.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The initial (measured) state.
+        U : array_like, shape (N m,) or (N, m)
+            The inputs u_0, ..., u_{N-1}.
+
+        Returns
+        -------
+        ndarray, shape (N, n)
+            The rollout (non-finite entries propagate; nothing is raised for them).
+        """
         U = np.asarray(U, float).reshape(-1, self.m)
         X = np.empty((U.shape[0], self.n))
         x = np.asarray(x0, float)
@@ -96,7 +120,25 @@ class VectorizedPrediction:
         return X
 
     def jacobians(self, x0, U):
-        """(X, J_x (N, n, n), J_u (N, n, m)) of f at the rollout from x0 under U."""
+        """(X, J_x (N, n, n), J_u (N, n, m)) of f at the rollout from x0 under U.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The initial state.
+        U : array_like, shape (N m,) or (N, m)
+            The inputs.
+
+        Returns
+        -------
+        X : ndarray, shape (N, n)
+            The rollout of :meth:`rollout`.
+        Jx : ndarray, shape (N, n, n)
+            df/dx at (x_i, u_i), i = 0, ..., N-1 (including the dependence through
+            rho = varrho(x, u)).
+        Ju : ndarray, shape (N, n, m)
+            df/du at (x_i, u_i).
+        """
         U = np.asarray(U, float).reshape(-1, self.m)
         X = self.rollout(x0, U)
         N, n, m, nr = U.shape[0], self.n, self.m, self.n_rho
@@ -177,9 +219,23 @@ def monitor_prediction(ctrl):
 
 
 def step_residual(res):
-    """``StepResult.kkt_residual``: computed on first access from what the step recorded
-    (controller, x_k, P, xs, us) and its U; None when nothing was recorded or the step has no
-    finite prediction (emergency)."""
+    """``StepResult.kkt_residual``: the KKT residual r(U) of (A.1), computed on first access.
+
+    Computed from what the step recorded (controller, x_k, P, xs, us) and its U, then cached
+    on ``res``.  It never raises: a failure of the evaluation gives None.
+
+    Parameters
+    ----------
+    res : lpvcert.runtime.StepResult
+        A step result; its private ``_kkt`` field holds the recorded tuple (or the cached
+        value).
+
+    Returns
+    -------
+    float or None
+        ||U - clip(U - grad J(U), lb, ub)||_inf; None when nothing was recorded, the step has
+        no finite prediction or state (emergency), or the evaluation failed or gave NaN.
+    """
     k = getattr(res, "_kkt", None)
     if not isinstance(k, tuple):
         return k

@@ -28,7 +28,33 @@ import numpy as np
 
 
 def condense(A, B):
-    """(A (N, n, n), B (N, n, m)) -> Phi (N, n, n) and Gamma (N n, N m) of (3.5)."""
+    """(A (N, n, n), B (N, n, m)) -> Phi (N, n, n) and Gamma (N n, N m) of (3.5).
+
+    The condensed prediction X = Phi(P) x0 + Gamma(P) U of a frozen scheduling sequence,
+    built by window doubling (module docstring).
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, n, n)
+        A(rho_i) for i = 0, ..., N-1.
+    B : ndarray, shape (N, n, m)
+        B(rho_i) for i = 0, ..., N-1.
+
+    Returns
+    -------
+    Phi : ndarray, shape (N, n, n)
+        Phi[i] = A_i ... A_0 (the free response x_{i+1} = Phi[i] x0).
+    Gamma : ndarray, shape (N n, N m)
+        Block lower triangular, block (i, j) = A_i ... A_{j+1} B_j for j <= i.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lpvcert.runtime.prediction import condense
+    >>> Phi, Gamma = condense(np.full((3, 1, 1), 2.0), np.ones((3, 1, 1)))
+    >>> Phi.ravel().tolist(), Gamma.tolist()
+    ([2.0, 4.0, 8.0], [[1.0, 0.0, 0.0], [2.0, 1.0, 0.0], [4.0, 2.0, 1.0]])
+    """
     N, n, _ = A.shape
     m = B.shape[2]
     G = np.zeros((N, n, (N + 1) * m))          # lag storage, one zero block at lag N
@@ -87,8 +113,41 @@ def condense_naive(A, B):
 def qp_matrices(Phi, Gamma, x0, Q, R, P, xs=None, us=None, Rhat2=None):
     """H, g and the constant c of (3.7) with terminal weight P = P(rho_N); also Phi x0.
 
-    Returns (H, g, c, free) with free = Phi x0 (N, n), the predicted states for U = 0.
-    ``Rhat2`` = 2 I_N (x) R may be passed precomputed."""
+    With Qhat = diag(Q, ..., Q, P) and Rhat = I_N (x) R, H = 2 (Rhat + Gamma' Qhat Gamma) and
+    g = 2 (Gamma' Qhat (Phi x0 - Xs) - Rhat Us), so 1/2 U' H U + g' U + c is the cost J.
+
+    Parameters
+    ----------
+    Phi : ndarray, shape (N, n, n)
+        From :func:`condense`.
+    Gamma : ndarray, shape (N n, N m)
+        From :func:`condense`.
+    x0 : ndarray, shape (n,)
+        The current state.
+    Q : ndarray, shape (n, n)
+        Stage state weight.
+    R : array_like, shape (m, m)
+        Stage input weight.
+    P : ndarray, shape (n, n)
+        Terminal weight P(rho_N).
+    xs : ndarray, shape (n,), optional
+        Steady-state target (3.20); None for regulation to 0.
+    us : ndarray, shape (m,), optional
+        Steady-state input; None for 0.
+    Rhat2 : ndarray, shape (N m, N m), optional
+        2 I_N (x) R precomputed (:func:`block_diag_R`).
+
+    Returns
+    -------
+    H : ndarray, shape (N m, N m)
+        The Hessian.
+    g : ndarray, shape (N m,)
+        The linear term.
+    c : float
+        The constant, the cost of U = 0 (with u = us when ``us`` is given).
+    free : ndarray, shape (N, n)
+        Phi x0, the predicted states for U = 0.
+    """
     N, n, _ = Phi.shape
     Nm = Gamma.shape[1]
     free = Phi @ x0                                   # (N, n)
@@ -114,12 +173,62 @@ def qp_matrices(Phi, Gamma, x0, Q, R, P, xs=None, us=None, Rhat2=None):
 
 
 def block_diag_R(R, N):
-    """2 I_N (x) R."""
+    """2 I_N (x) R, the input part 2 Rhat of the Hessian of (3.7).
+
+    Parameters
+    ----------
+    R : array_like, shape (m, m)
+        Stage input weight.
+    N : int
+        Horizon.
+
+    Returns
+    -------
+    ndarray, shape (N m, N m)
+        Block diagonal with N blocks 2 R.
+
+    Examples
+    --------
+    >>> from lpvcert.runtime.prediction import block_diag_R
+    >>> block_diag_R([[1.0]], 2).tolist()
+    [[2.0, 0.0], [0.0, 2.0]]
+    """
     return 2.0 * np.kron(np.eye(N), np.asarray(R, float))
 
 
 def cost(x0, X, U, Q, R, P, xs=None, us=None):
-    """J = sum_{i<N} l(x_i, u_i) + (x_N - xs)' P (x_N - xs) for x0 (n), X (N, n), U (N, m)."""
+    """J = sum_{i<N} l(x_i, u_i) + (x_N - xs)' P (x_N - xs) for x0 (n), X (N, n), U (N, m).
+
+    The MPC cost of a prediction, l(x, u) = (x - xs)' Q (x - xs) + (u - us)' R (u - us).
+
+    Parameters
+    ----------
+    x0 : ndarray, shape (n,)
+        The current state x_0.
+    X : ndarray, shape (N, n)
+        Predicted states x_1, ..., x_N.
+    U : ndarray, shape (N, m)
+        Inputs u_0, ..., u_{N-1}.
+    Q, R, P : ndarray
+        Stage weights (n, n) and (m, m), terminal weight (n, n).
+    xs : ndarray, shape (n,), optional
+        State target; None for 0.
+    us : ndarray, shape (m,), optional
+        Input target; None for 0.
+
+    Returns
+    -------
+    float
+        The cost J.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lpvcert.runtime.prediction import cost
+    >>> I = np.eye(1)
+    >>> cost(np.array([1.0]), np.array([[2.0]]), np.array([[3.0]]), I, I, 10 * I)
+    50.0
+    """
     Xall = np.vstack([x0[None, :], X])
     D = Xall if xs is None else Xall - xs
     E = U if us is None else U - us

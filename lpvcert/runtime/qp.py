@@ -76,7 +76,22 @@ def spd_solve(H, b):
 
 
 class BoxQP:
-    """DAQP on the condensed QP; keeps the active set between calls for warm starts."""
+    """DAQP on the condensed QP; keeps the active set between calls for warm starts.
+
+    Solves min 1/2 U' H U + g' U subject to lb <= U <= ub (and optional rows C U <= d), the
+    condensed QP (3.7) of one qLMPC iteration.  The active set of the last solve is kept in
+    ``sense`` (the warm start (3.9) shifts it); box-only QPs reuse one persistent
+    ``daqp.Model``.  Failures are returned as a status string, never raised.
+
+    Parameters
+    ----------
+    nvar : int
+        Number of variables (N m).
+    lb, ub : array_like, shape (nvar,)
+        Bounds on U (infinite entries for no bound).
+    primal_tol : float, optional
+        DAQP's primal feasibility tolerance; also the slack of the unconstrained first try.
+    """
 
     def __init__(self, nvar, lb, ub, primal_tol=1e-9):
         self.nvar = nvar
@@ -206,6 +221,20 @@ class BoxQP:
         return self._result(U, flag, info, nb)
 
     def lb_ub_rows(self, d, upper):
+        """The upper (or lower) bounds of DAQP's constraint rows: the box, then C U <= d.
+
+        Parameters
+        ----------
+        d : array_like, shape (nc,) or None
+            Right-hand sides of the linear rows.
+        upper : bool
+            Upper bounds (ub, then d) or lower ones (lb, then -inf for each linear row).
+
+        Returns
+        -------
+        ndarray, shape (nvar + nc,)
+            A new array (a copy of the box bounds when ``d`` is None).
+        """
         b = self.ub if upper else self.lb
         if d is None:
             return b.copy()
@@ -256,13 +285,29 @@ def solve_clarabel(H, g, lb, ub, C=None, d=None, soc=None, margin=1e-7, tol=1e-9
 
 
 class SOCSolver:
-    """The QP with the terminal ellipsoid, ||L'(c + G U)||_2 <= 1 - margin, by Clarabel's native
-    API; the same conic problem as :func:`solve_clarabel`, set up faster for repeated solves:
-    the sparse patterns are fixed once per number of linear rows (box rows, then C U <= d, then
+    """The QP with the terminal ellipsoid, ||L'(c + G U)||_2 <= 1 - margin, by Clarabel's native API.
+
+    The terminal constraint x_N' W x_N <= 1 of (3.11) with W = L L' and x_N = c + G U, as a
+    second-order cone.  The same conic problem as :func:`solve_clarabel`, set up faster for
+    repeated solves: the sparse patterns are fixed once per number of linear rows (box rows, then C U <= d, then
     the cone), only the data vectors are filled per call, and the Clarabel solver object is
     kept and its data updated in place (no new setup of the KKT system).  Interior-point
     methods have no useful primal warm start; this reuse is the warm part.  Every returned
-    point is re-checked against the ellipsoid."""
+    point is re-checked against the ellipsoid.
+
+    Parameters
+    ----------
+    nvar : int
+        Number of variables (N m).
+    lb, ub : array_like, shape (nvar,)
+        Bounds on U (infinite entries for no bound).
+    margin : float, optional
+        The cone is ||L'(c + G U)|| <= 1 - margin (a solution strictly inside the set).
+    tol : float, optional
+        Clarabel's gap and feasibility tolerances.
+    reuse : bool, optional
+        Keep the solver object and update its data (default True); else set up every call.
+    """
 
     def __init__(self, nvar, lb, ub, margin=1e-7, tol=1e-9, reuse=True):
         self.nvar = nvar
@@ -309,7 +354,33 @@ class SOCSolver:
         return pat
 
     def solve(self, H, g, L, c, G, C=None, d=None):
-        """(U, status); ``L`` the Cholesky factor of W, x_N = c + G U."""
+        """(U, status); ``L`` the Cholesky factor of W, x_N = c + G U.
+
+        Parameters
+        ----------
+        H : ndarray, shape (nvar, nvar)
+            Hessian of min 1/2 U' H U + g' U (symmetrized here).
+        g : ndarray, shape (nvar,)
+            Linear term.
+        L : ndarray, shape (n, n)
+            Lower Cholesky factor of the terminal set's W = L L'.
+        c : ndarray, shape (n,)
+            x_N for U = 0.
+        G : ndarray, shape (n, nvar)
+            dx_N/dU (the last block row of Gamma).
+        C : ndarray, shape (nc, nvar), optional
+            Linear rows C U <= d.
+        d : ndarray, shape (nc,), optional
+            Their right-hand sides.
+
+        Returns
+        -------
+        U : ndarray, shape (nvar,) or None
+            The solution clipped to [lb, ub]; None on failure.
+        status : str
+            "optimal", or why it failed (a Clarabel error or status, a non-finite solution,
+            or x_N outside the terminal set after clipping); never raised.
+        """
         import clarabel
         from scipy import sparse
 
