@@ -90,9 +90,21 @@ del _k, _name
 
 
 class Workspace:
-    """All arrays of a step, allocated once: the float arrays in one buffer ``fbuf``, the
-    integer ones in ``ibuf``, ``offsets_array`` the offsets of the float fields in fbuf (for the
-    compiled runner); the named attributes are views (same memory)."""
+    """All arrays of a step, allocated once, in one float and one integer buffer.
+
+    The float arrays live in one buffer ``fbuf``, the integer ones in ``ibuf``;
+    ``offsets_array`` holds the offsets of the float fields in fbuf (for the compiled runner)
+    and the named attributes (``U`` (N, m), ``X`` (N, n), ``rho`` (N+1, n_rho), ``H``
+    (N m, N m), ``act`` (N m,), the integer state ``iv`` and float state ``sc`` indexed by the
+    ``IV_*`` / ``SC_*`` constants, ...) are views of them (same memory).  ``sc`` starts as NaN.
+
+    Parameters
+    ----------
+    N : int
+        Horizon.
+    n, m, nr : int
+        State, input and scheduling-parameter dimensions.
+    """
 
     def __init__(self, N, n, m, nr):
         Nm = N * m
@@ -117,7 +129,19 @@ class Workspace:
         self.tk = np.zeros(2, np.int64)                      # struct timespec for the compiled clock
 
     def snapshot(self, code=DONE):
-        """The step's result as one new array (the layout the compiled runner returns)."""
+        """The step's result as one new array (the layout the compiled runner returns).
+
+        Parameters
+        ----------
+        code : int, optional
+            The engine's return code (DONE, NEED_QP, ..., FAIL) stored last.
+
+        Returns
+        -------
+        ndarray, shape (n_result + IV_SIZE + 1,)
+            The result float fields (sc, u, U, X, rho, rhoN), then ``iv`` and ``code`` as
+            floats.
+        """
         snap = np.empty(self.n_result + IV_SIZE + 1)
         snap[:self.n_result] = self.fbuf[:self.n_result]
         snap[self.n_result:-1] = self.iv
@@ -125,7 +149,21 @@ class Workspace:
         return snap
 
     def active_set(self, U, tol):
-        """act from U: the bounds U lies on (within tol)."""
+        """act from U: the bounds U lies on (within tol).
+
+        Parameters
+        ----------
+        U : ndarray, shape (N m,)
+            A solution of the condensed QP.
+        tol : float
+            Distance to a bound within which it counts as active.
+
+        Returns
+        -------
+        ndarray of int64, shape (N m,)
+            ``self.act`` overwritten: -1 at the lower bound, +1 at the upper one, 0 free (the
+            active set the next QP is warm-started from).
+        """
         act = self.act
         act[:] = 0
         act[U <= self.lb + tol] = -1
@@ -525,8 +563,25 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None)
 
 
 def finish(ws, kernel, terminal_at=None):
-    """The monitors of a finished step (any engine, and the safety fallback): rho_N, x_{N+1},
-    rho_{N+1}, terminal value, stage cost, cost decrease; the solution kept for the next step."""
+    """The monitors of a finished step (any engine, and the safety fallback).
+
+    Sets u_k = clip(U[0]) (the clipped steady input and ``iv[IV_BAD_U]`` if it were not
+    finite, so no NaN input leaves a step), rho_N = varrho(x_N, u_N), x_{N+1} =
+    A(rho_N) x_N + B(rho_N) u_N and rho_{N+1}, the terminal value (x_N - xs)' W(rho_N)
+    (x_N - xs) of the set (3.11) (NaN without one), the predicted scheduling (rho_in_P
+    monitor), the stage cost and cost decrease J(k) <= J(k-1) - l(k-1) of Theorem 3.1, and
+    keeps the solution for the next warm start (3.9).  All results are written into ``ws``.
+
+    Parameters
+    ----------
+    ws : Workspace
+        The step's workspace with U, X, u_N, x, xs filled in.
+    kernel : lpvcert.runtime.kernel.ModelKernel
+        The model kernel (scheduling map and A(rho), B(rho)).
+    terminal_at : callable, optional
+        ``terminal_at(rho_N)`` writes the terminal ingredients at rho_N into ``ws`` (P, F,
+        W) for parameter-dependent ingredients; None for constant ones.
+    """
     iv, sc = ws.iv, ws.sc
     u = ws.u
     u[:] = np.minimum(np.maximum(ws.U[0], ws.ulo), ws.uhi)
@@ -584,6 +639,31 @@ def _close_step(ws, u, x0cost=None):
 
 
 def rollout(A, B, x, U):
+    """The states x_1..x_N of x_{i+1} = A_i x_i + B_i u_i for a frozen scheduling sequence.
+
+    Parameters
+    ----------
+    A : ndarray, shape (N, n, n)
+        A(rho_i).
+    B : ndarray, shape (N, n, m)
+        B(rho_i).
+    x : ndarray, shape (n,)
+        The initial state x_0.
+    U : ndarray, shape (N, m)
+        Inputs u_0..u_{N-1}.
+
+    Returns
+    -------
+    ndarray, shape (N, n)
+        X = Phi x_0 + Gamma U of (3.5), row i the state x_{i+1}.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from lpvcert.runtime.engine import rollout
+    >>> rollout(np.full((2, 1, 1), 2.0), np.ones((2, 1, 1)), np.array([1.0]), np.ones((2, 1))).ravel().tolist()
+    [3.0, 7.0]
+    """
     X = np.empty((len(U), len(x)))
     for i in range(len(U)):
         x = A[i] @ x + B[i] @ U[i]

@@ -35,12 +35,48 @@ class VelocityControllerError(ControllerError):
 
 @dataclass
 class VelocityStep:
-    """One step: u (m,) applied, du = u - u_{k-1}; DU (N, m); U (N, m) predicted inputs;
-    Y (N+1, l) predicted outputs y_k..y_{k+N}; X (N+1, nx) predicted states; XI (N+1, n);
-    cost J_k (4.16a) of the last QP's solution at its scheduling; iterations; delta
-    max |DU^l - DU^(l-1)| of the last iteration; terminal_velocity max |delta x_N|; violation:
-    largest predicted nonlinear-constraint value above its bound (evaluated on the predicted
-    states with the exact h_c); flag "" or why the step fell back; qp_status; times."""
+    """One step of the velocity-form qLMPC (4.16): the applied input, the prediction, the monitors.
+
+    Returned by :meth:`VelocityController.step`; a failed step is flagged (``flag``), never
+    raised.
+
+    Parameters
+    ----------
+    u : ndarray, shape (m,)
+        The input applied at step k.
+    du : ndarray, shape (m,)
+        u - u_{k-1}.
+    DU : ndarray, shape (N, m)
+        The input increments Du_k..Du_{k+N-1} of the last QP.
+    U : ndarray, shape (N, m)
+        The predicted inputs u_{k-1} + cumulative sums of DU (4.16d).
+    Y : ndarray, shape (N+1, l)
+        Predicted outputs y_k..y_{k+N}.
+    X : ndarray, shape (N+1, nx)
+        Predicted states.
+    XI : ndarray, shape (N+1, n)
+        Predicted velocity states xi = [y; delta x] of (4.10).
+    cost : float
+        J_k (4.16a) of the last QP's solution at its scheduling.
+    iterations : int
+        qLMPC iterations (QPs) run.
+    delta : float
+        max |DU^l - DU^(l-1)| of the last iteration.
+    terminal_velocity : float
+        max |delta x_N| (zero by (4.16e) up to the solver's tolerance).
+    violation : float
+        Largest predicted nonlinear-constraint value above its bound (evaluated on the
+        predicted states with the exact h_c).
+    flag : str, optional
+        "" or why the step fell back (held u_{k-1}).
+    qp_status : str, optional
+        "optimal" or the QP solver's failure.
+    build_s, solve_s : float, optional
+        Seconds spent building and solving the QPs.
+    info : dict, optional
+        Further monitors ("cost_decrease" J_{k-1} - J_k at an unchanged set point, "step_s",
+        "backend", ...).
+    """
 
     u: np.ndarray
     du: np.ndarray
@@ -206,6 +242,7 @@ class VelocityController:
                            f"(4.16), N = {self.N}, P = alpha Q1"}
 
     def reset(self):
+        """Forget the kept solution: the next step starts cold (no shifted warm start)."""
         self._DU = None           # last optimal DU (N, m)
         self._X = None            # its predicted states x_{k+1..k+N}
         self._J = None
@@ -215,6 +252,18 @@ class VelocityController:
             self.kernel._DU_warm = False
 
     def set_point(self, y_sp):
+        """Change the set point y_sp of (4.16a) (it may change at any step).
+
+        Parameters
+        ----------
+        y_sp : array_like, shape (l,)
+            The new output set point.
+
+        Raises
+        ------
+        VelocityControllerError
+            When it is not l finite numbers.
+        """
         y = np.ascontiguousarray(np.asarray(y_sp, float).reshape(-1))
         if y.shape != (self.model.l,) or not np.all(np.isfinite(y)):
             raise VelocityControllerError(f"the set point needs {self.model.l} finite numbers")
@@ -517,7 +566,26 @@ class VelocityController:
 
 
 def controller_from_verified(verified, **options):
-    """Method.controller for Theorem 4.1 certificates."""
+    """Method.controller for Theorem 4.1 certificates.
+
+    Parameters
+    ----------
+    verified : lpvcert.verify.VerifiedCertificate
+        Today's verdict of a theorem-4.1 certificate.
+    **options
+        Passed to :meth:`VelocityController.from_certificate` (horizon, iterations, tol,
+        constraints, backend).
+
+    Returns
+    -------
+    VelocityController
+        The certified velocity-form controller.
+
+    Raises
+    ------
+    VelocityControllerError
+        When the certificate is refused or an option cannot be set on it.
+    """
     return VelocityController.from_certificate(verified, **options)
 
 
@@ -531,7 +599,38 @@ def simulate_velocity(ctrl, x0, steps, u0=None, setpoints=None, observer=None, n
     ``observer``: a QLPVKalmanFilter-like object with ``estimate(y_meas, u_prev, du_prev)``
     returning (x_hat, xi_hat), fed the measured outputs h(x) + noise; without it the
     controller gets the exact state.  Returns a run dict (t, x, u, y, y_sp, x_sub: the plant's
-    sub-step states, monitors, flags, step_time_s, step_cpu_s)."""
+    sub-step states, monitors, flags, step_time_s, step_cpu_s).
+
+    Parameters
+    ----------
+    ctrl : VelocityController
+        The controller (its set point may be changed by ``setpoints``).
+    x0 : array_like, shape (nx,)
+        The plant's initial state.
+    steps : int
+        Number of steps K.
+    u0 : array_like, shape (m,), optional
+        The input before k = 0 (default: the equilibrium input of x0).
+    setpoints : list of (int, array_like), optional
+        Set-point changes (k, y_sp).
+    observer : object, optional
+        State estimator with ``estimate(y_meas, u_prev, du_prev)`` -> (x_hat, xi_hat).
+    noise_std : float, optional
+        Standard deviation of the Gaussian measurement noise on y.
+    seed : int, optional
+        Seed of the noise generator.
+    substeps : int, optional
+        RK4 sub-steps of the plant per sample (default: the model's).
+
+    Returns
+    -------
+    dict
+        "t" (K,) list, "Ts", "x" (K+1, nx), "u" (K, m), "y" (K+1, l), "y_meas" (K, l),
+        "y_sp" (K, l), "x_sub" the plant's sub-step states per step, "reference", "monitors"
+        (per-step lists: cost, iterations, delta, terminal_velocity, violation,
+        cost_decrease), "flags" (K,) (a failed step is flagged, never raised),
+        "step_time_s", "step_cpu_s", "horizon", "iterations", "certified", "kernel".
+    """
     mdl = ctrl.model
     rng = np.random.default_rng(seed)
     x = np.asarray(x0, float).copy()
