@@ -376,7 +376,8 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
         prob.set_objective(lambda v: obj["a1"] * v["alpha_tilde"] - obj["a2"] * v["t"])
     t_build = time.perf_counter() - t_start
     say(f"  solving ({prob.families[0].count} decrease LMIs, build {t_build:.1f} s)")
-    z, info = prob.solve(solver=solver)
+    prob.describe(model=model, points=pts)        # the conditioning line of a failed/poor solve
+    z, info = prob.solve(solver=solver, say=say)
     info["build_time_s"] = t_build
     if z is None:
         say("  infeasible or failed: diagnosing with a slack-relaxed re-solve")
