@@ -694,10 +694,27 @@ def gauss_newton(x0, U, X, Q, R, P, xs, us, maxit, tol, info, newton, ktol):
 
 
 class ExactPrediction:
-    """The controller's discrete prediction map f(x, u) with exact Jacobians (module
-    docstring), compiled once per model.  ``source``: "qlpv" (A(rho(x, u)) x + B(rho(x, u)) u,
-    the map qLMPC predicts with) or "nonlinear" (the [nonlinear] equations).  ``backend``:
-    None (numba when it imports), "numba" or "python"."""
+    """The controller's prediction map f(x, u) with exact Jacobians, compiled once per model.
+
+    The derivative-consistent prediction of Appendix A (module docstring): the point
+    functions are generated from the model's sympy expressions and compiled with numba, or run
+    as Python.  Prefer :func:`prediction_for` (cached per model).
+
+    Parameters
+    ----------
+    model : lpvcert.model.StateSpaceModel
+        A state-space model.
+    source : {"qlpv", "nonlinear"}, optional
+        "qlpv": f(x, u) = A(rho(x, u)) x + B(rho(x, u)) u, the map qLMPC predicts with;
+        "nonlinear": the model's [nonlinear] equations (Euler for continuous time).
+    backend : {None, "numba", "python"}, optional
+        None: numba when it imports, else "python".
+
+    Raises
+    ------
+    ControllerError
+        When the model is not a state-space model or the backend is unknown.
+    """
 
     def __init__(self, model, source="qlpv", backend=None):
         if getattr(model, "type", "state-space") != "state-space":
@@ -740,14 +757,40 @@ class ExactPrediction:
 
     # ---- numpy-facing API
     def f(self, x, u):
-        """x+ = f(x, u) for one point."""
+        """x+ = f(x, u) for one point.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            State.
+        u : array_like, shape (m,)
+            Input.
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            The predicted next state.
+        """
         X = np.empty((1, self.n))
         self._ns["trajectory"](np.asarray(x, float).copy(), np.asarray(u, float).reshape(1, self.m), False, X,
                                np.empty((1, self.n, self.n)), np.empty((1, self.n, self.m)))
         return X[0]
 
     def rollout(self, x0, U):
-        """X = [x_1; ...; x_N] (N, n) of the prediction map from x0 under U (N, m)."""
+        """X = [x_1; ...; x_N] (N, n) of the prediction map from x0 under U (N, m).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The measured state x_0.
+        U : array_like, shape (N, m) or (N m,)
+            Inputs u_0..u_{N-1}.
+
+        Returns
+        -------
+        ndarray, shape (N, n)
+            The rollout x_{i+1} = f(x_i, u_i) (non-finite values propagate, nothing raises).
+        """
         U = np.ascontiguousarray(U, float).reshape(-1, self.m)
         N = U.shape[0]
         X = np.empty((N, self.n))
@@ -756,7 +799,24 @@ class ExactPrediction:
         return X
 
     def jacobians(self, x0, U):
-        """(X, J_x (N, n, n), J_u (N, n, m)): the rollout and df/dx, df/du at (x_i, u_i)."""
+        """(X, J_x (N, n, n), J_u (N, n, m)): the rollout and df/dx, df/du at (x_i, u_i).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The measured state x_0.
+        U : array_like, shape (N, m) or (N m,)
+            Inputs u_0..u_{N-1}.
+
+        Returns
+        -------
+        X : ndarray, shape (N, n)
+            The rollout x_1..x_N.
+        Jx : ndarray, shape (N, n, n)
+            J_x,i = df/dx at (x_i, u_i) by the chain rule through rho(x, u).
+        Ju : ndarray, shape (N, n, m)
+            J_u,i = df/du at (x_i, u_i).
+        """
         U = np.ascontiguousarray(U, float).reshape(-1, self.m)
         N = U.shape[0]
         X = np.empty((N, self.n))
@@ -765,9 +825,39 @@ class ExactPrediction:
         return X, Jx, Ju
 
     def qp(self, x0, U, Q, R, P, xs=None, us=None, hessian="gauss-newton"):
-        """The Gauss-Newton QP at U in the runtime's condensed form: dict with X (rollout),
-        Phi, Gamma (from lpvcert.runtime.prediction.condense of the Jacobians), free
-        (X - Gamma U, (N, n)), H, g, c (1/2 U'HU + g'U + c = J(U) at U)."""
+        """The Gauss-Newton QP at U in the runtime's condensed form (the SQP subproblem (A.4)).
+
+        The dict holds X (rollout), Phi, Gamma (from lpvcert.runtime.prediction.condense of
+        the Jacobians), free (X - Gamma U, (N, n)), H, g, c (1/2 U'HU + g'U + c = J(U) at U),
+        in the sign convention of (3.7); at U the QP's gradient H U + g is grad J(U).
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The measured state.
+        U : array_like, shape (N, m) or (N m,)
+            The current iterate U^l.
+        Q, R, P : ndarray
+            The cost of (A.1): stage weights (n, n), (m, m) and terminal weight (n, n).
+        xs, us : ndarray, optional
+            The steady-state target (n,), (m,); zero when None.
+        hessian : {"gauss-newton", "exact"}, optional
+            "exact" adds the second-order term of the prediction (Newton-SQP, (A.4) with
+            the Hessian of the Lagrangian) when H stays positive definite; otherwise the
+            Gauss-Newton Hessian (A.9) is kept.
+
+        Returns
+        -------
+        dict
+            "hessian" (the one used: "exact" or "gauss-newton"), "X" (N, n), "Jx" (N, n, n),
+            "Ju" (N, n, m), "Phi" (N, n, n), "Gamma" (N n, N m), "free" (N, n), "H" (N m, N m),
+            "g" (N m,), "c" float.
+
+        Raises
+        ------
+        ControllerError
+            When ``hessian`` is neither "exact" nor "gauss-newton".
+        """
         x0 = np.asarray(x0, float)
         U = np.ascontiguousarray(U, float).reshape(-1, self.m)
         N, n = U.shape[0], self.n
@@ -806,14 +896,68 @@ class ExactPrediction:
         return {"hessian": hess, "X": X, "Jx": Jx, "Ju": Ju, "Phi": Phi, "Gamma": Gamma, "free": free, "H": H, "g": g, "c": c}
 
     def cost(self, x0, U, Q, R, P, xs=None, us=None):
+        """J(U) of (A.1) along the rollout of the prediction map from x0 under U.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The measured state.
+        U : array_like, shape (N, m) or (N m,)
+            Inputs.
+        Q, R, P : ndarray
+            Stage weights (n, n), (m, m) and terminal weight (n, n).
+        xs, us : ndarray, optional
+            The steady-state target; zero when None.
+
+        Returns
+        -------
+        float
+            The cost (:func:`lpvcert.runtime.prediction.cost` of the rollout).
+        """
         X = self.rollout(x0, U)
         return pred.cost(np.asarray(x0, float), X, np.asarray(U, float).reshape(-1, self.m), Q, R, P, xs, us)
 
     def solve(self, x0, U0, Q, R, P, xs=None, us=None, maxit=50, tol=1e-10, hessian="exact", kkt_tol=0.0):
-        """Unconstrained exact qLMPC iterated from U0 (the compiled loop; ``hessian`` "exact":
-        Newton-SQP, the Gauss-Newton Hessian where the exact one is not positive definite;
-        "gauss-newton").  Returns (U, X, info) with info {iterations, cost, delta, grad_inf,
-        gn_fallbacks}."""
+        """Unconstrained exact qLMPC iterated from U0 (the compiled Newton/Gauss-Newton loop).
+
+        ``hessian`` "exact": Newton-SQP, the Gauss-Newton Hessian where the exact one is not
+        positive definite; "gauss-newton".  Returns (U, X, info) with info {iterations, cost,
+        delta, grad_inf, gn_fallbacks}.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The measured state.
+        U0 : array_like, shape (N, m) or (N m,)
+            The initial guess (copied).
+        Q, R, P : ndarray
+            Stage weights (n, n), (m, m) and terminal weight (n, n) of (A.1).
+        xs, us : ndarray, optional
+            The steady-state target; zero when None.
+        maxit : int, optional
+            Iteration limit.
+        tol : float, optional
+            Stop when max |X^l - X^{l-1}| <= tol.
+        hessian : {"exact", "gauss-newton"}, optional
+            The Hessian of the SQP subproblem.
+        kkt_tol : float, optional
+            Also stop when |grad J|_inf <= kkt_tol (0: never).
+
+        Returns
+        -------
+        U : ndarray, shape (N, m)
+            The last iterate.
+        X : ndarray, shape (N, n)
+            Its rollout.
+        info : dict
+            "iterations", "cost" J(U), "delta" (last max |X^l - X^{l-1}|), "grad_inf"
+            |grad J|_inf, "gn_fallbacks" (iterations that fell back to Gauss-Newton).
+
+        Raises
+        ------
+        ControllerError
+            When ``hessian`` is unknown.
+        """
         U = np.array(U0, float).reshape(-1, self.m)
         X = np.empty((U.shape[0], self.n))
         info = np.empty(5)
@@ -826,16 +970,32 @@ class ExactPrediction:
                       "grad_inf": float(info[3]), "gn_fallbacks": int(info[4])}
 
     def rollout_jac(self, x0, U, Q, R, P, xs=None, us=None):
-        """The rollout with Jacobians by the compiled step's point function (the vector Horner
-        recursion of lpvcert.runtime._numba_exact) and J(U) of (A.1) summed along it.
+        """The rollout with Jacobians by the compiled step's point function, and J(U) of (A.1).
+
+        The point function is the vector Horner recursion of lpvcert.runtime._numba_exact;
+        J(U) is summed along the rollout.
 
         Parameters
         ----------
-        x0 : (n,) measured state;  U : (N, m) inputs;  Q, R, P, xs, us : the cost of (A.1)
+        x0 : array_like, shape (n,)
+            The measured state.
+        U : array_like, shape (N, m) or (N m,)
+            Inputs.
+        Q, R, P : ndarray
+            Stage weights (n, n), (m, m) and terminal weight (n, n) of (A.1).
+        xs, us : ndarray, optional
+            The steady-state target; zero when None.
 
         Returns
         -------
-        (X, Jx, Ju, J) : X (N, n) = x_1..x_N, J_x (N, n, n), J_u (N, n, m) at (x_i, u_i), J float
+        X : ndarray, shape (N, n)
+            x_1..x_N.
+        Jx : ndarray, shape (N, n, n)
+            df/dx at (x_i, u_i).
+        Ju : ndarray, shape (N, n, m)
+            df/du at (x_i, u_i).
+        J : float
+            The cost J(U).
         """
         U = _f(U).reshape(-1, self.m)
         N, n, m = U.shape[0], self.n, self.m
@@ -847,21 +1007,41 @@ class ExactPrediction:
         return X, Jx, Ju, float(J)
 
     def sqp_direction(self, x0, U, Q, R, P, xs=None, us=None, hessian="exact", lb=None, ub=None):
-        """The step of one SQP iteration at U by the Riccati recursion (the compiled step's
-        ``sqp_step``).
+        """The step of one SQP iteration at U by the Riccati recursion (the compiled ``sqp_step``).
+
+        Without bounds dU = -H^-1 grad J with H of :meth:`qp` (Appendix A), computed
+        stage-wise instead of on the condensed N m x N m QP.
 
         Parameters
         ----------
-        x0, U, Q, R, P, xs, us : the measured state, the iterate (N, m) and the cost of (A.1)
-        hessian : "exact" (Newton) or "gauss-newton"
-        lb, ub : (N m,) input bounds or None; with finite ones the box QP is solved (active
-            set on the recursion, from the bounds U lies on)
+        x0 : array_like, shape (n,)
+            The measured state.
+        U : array_like, shape (N, m) or (N m,)
+            The iterate.
+        Q, R, P : ndarray
+            Stage weights (n, n), (m, m) and terminal weight (n, n) of (A.1).
+        xs, us : ndarray, optional
+            The steady-state target; zero when None.
+        hessian : {"exact", "gauss-newton"}, optional
+            Newton or Gauss-Newton Hessian.
+        lb, ub : array_like, shape (N m,), optional
+            Input bounds; with finite ones the box QP is solved (an active set on the
+            recursion, starting from the bounds U lies on).
 
         Returns
         -------
-        (dU, grad, used) : the step (N, m) (None if the recursion failed), grad J(U) (N, m),
-            the Hessian used ("exact", or "gauss-newton" when asked for or when a Newton Q_uu
-            is not positive definite).  Without bounds dU = -H^-1 grad J with H of :meth:`qp`.
+        dU : ndarray, shape (N, m) or None
+            The step; None when the recursion failed (reported, not raised).
+        grad : ndarray, shape (N, m)
+            grad J(U).
+        used : str or None
+            The Hessian used: "exact", or "gauss-newton" when asked for or when a Newton
+            Q_uu is not positive definite; None when the recursion failed.
+
+        Raises
+        ------
+        ControllerError
+            When ``hessian`` is unknown.
         """
         U = _f(U).reshape(-1, self.m)
         N, n, m = U.shape[0], self.n, self.m
@@ -956,7 +1136,24 @@ class ExactEngine(E.NumpyEngine):
         self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
 
     def fast(self, x):
-        """One step at x: the snapshot array (its last entry the code for the controller)."""
+        """One step at x: the snapshot array (its last entry the code for the controller).
+
+        The Riccati one-call step when it applies, the compiled unconstrained Gauss-Newton
+        loop when there are no bounds, terminal set or state constraints, else the state
+        machine from START.  Numerical failures come back as the FAIL code (the controller
+        flags the step), never as an exception.
+
+        Parameters
+        ----------
+        x : ndarray, shape (n,)
+            The measured state x_k.
+
+        Returns
+        -------
+        ndarray
+            :meth:`lpvcert.runtime.engine.Workspace.snapshot`, the last entry DONE, NEED_QP,
+            NEED_SOC, FAIL, ... for the controller.
+        """
         ws = self.ws
         ws.x[:] = x
         if self.riccati and ws.iv[E.IV_CONST_TERM]:
@@ -1009,11 +1206,21 @@ class ExactEngine(E.NumpyEngine):
         return ws.snapshot(E.FAIL if code else E.DONE)
 
     def frozen_start(self, iterations=50, tol=1e-8):
-        """A cold start (k = 0, no previous solution): standard qLMPC iterations on the frozen
-        scheduling (Figure 3.1a, unconstrained QP, clipped into the box) from the constant
+        """A cold start (k = 0, no previous solution) by qLMPC iterations on frozen scheduling.
+
+        Figure 3.1a with the unconstrained QP (3.7), clipped into the box, from the constant
         guess, as the initial guess of the exact iterations; Newton from U = 0 may find a
         poor stationary point of the nonconvex problem, the frozen fixed point is close to a
-        good one."""
+        good one.  Writes ws.U; stops early, keeping the last finite iterate, when an
+        iterate is not finite.
+
+        Parameters
+        ----------
+        iterations : int, optional
+            Iteration limit.
+        tol : float, optional
+            Stop when max |X^l - X^{l-1}| <= tol.
+        """
         ws = self.ws
         N, n = ws.N, ws.n
         Rhat2 = self._Rhat2()
@@ -1046,6 +1253,10 @@ class ExactEngine(E.NumpyEngine):
         ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
 
     def schedule(self):
+        """SCHED: at iteration 0 the candidate's rollout by the prediction map; then rho_0..rho_N.
+
+        The cold start first takes :meth:`frozen_start`.  Writes ws.X (ws.Xc) and ws.rho.
+        """
         ws = self.ws
         t0 = E.thread_time()
         if ws.iv[E.IV_IT] == 0:                         # the candidate's own prediction
@@ -1057,6 +1268,11 @@ class ExactEngine(E.NumpyEngine):
         ws.sc[E.SC_BUILD] += E.thread_time() - t0
 
     def build(self):
+        """BUILD: the Gauss-Newton (or Newton) QP of :meth:`ExactPrediction.qp` at the iterate.
+
+        Writes the Jacobians into ws.A, ws.B, and ws.H, ws.g, ws.free, ws.Gam, ws.GN, SC_C; at
+        iteration 0 also the warm-start candidate's cost SC_JC.
+        """
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         n = ws.n
@@ -1076,6 +1292,17 @@ class ExactEngine(E.NumpyEngine):
         sc[E.SC_BUILD] += E.thread_time() - t0
 
     def post(self):
+        """POST: a backtracking (Armijo) step on J from U^l towards the QP solution ws.Unew.
+
+        Without an active terminal set the step length is halved until J decreases enough;
+        then X^l is the rollout, and delta, u_N = F x_N (clipped), J and the active set are
+        updated.
+
+        Returns
+        -------
+        bool
+            False when ws.Unew is not finite (the step falls back), else True.
+        """
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N = ws.N
@@ -1113,8 +1340,9 @@ PREDICTIONS = ("frozen", "exact")
 
 
 class ExactController(Controller):
-    """qLMPC with exact iterations (module docstring): the Controller with the
-    derivative-consistent prediction of ``source`` ("qlpv": the model's own discrete qLPV map,
+    """qLMPC with exact iterations (Appendix A): a Controller with derivative-consistent prediction.
+
+    The prediction of ``source`` ("qlpv": the model's own discrete qLPV map,
     or "nonlinear": its [nonlinear] equations).  Same options as :class:`Controller`
     (``backend`` selects the compiled point functions: None/"numba" or "numpy"/"python").
     ``hessian``: "exact" (Newton-SQP; the Gauss-Newton Hessian where the exact one is not
@@ -1124,7 +1352,35 @@ class ExactController(Controller):
     ``step``: "riccati" (one compiled call per step, :class:`ExactEngine`) or "condensed" (the
     N m x N m condensed QP per iteration).
     With a VerifiedCertificate the terminal weight, controller and set are the certificate's
-    (only the prediction changes) and the status says which prediction is used."""
+    (only the prediction changes) and the status says which prediction is used.  Steps never
+    raise on numbers: a failed step is flagged in its StepResult.
+
+    Parameters
+    ----------
+    model : lpvcert.model.StateSpaceModel
+        The model.
+    horizon : int
+        The horizon N.
+    source : {"qlpv", "nonlinear"}, optional
+        The prediction map.
+    hessian : {"exact", "gauss-newton"}, optional
+        Newton-SQP or Gauss-Newton (A.9).
+    kkt_tol : float, optional
+        KKT stopping tolerance (None: only the runtime's tol).
+    step : {"riccati", "condensed"}, optional
+        One compiled Riccati call per step or the condensed QP per iteration.
+    backend : {None, "numba", "numpy", "python"}, optional
+        The implementation of the point functions.
+    **options
+        Options of :class:`lpvcert.runtime.Controller` (certificate, iterations, tol,
+        weights, bounds, terminal, ...).
+
+    Raises
+    ------
+    ControllerError
+        On bad options (an unknown ``hessian``, ``step`` or backend, a refused
+        certificate, ...).
+    """
 
     def __init__(self, model, horizon, *, source="qlpv", hessian="exact", kkt_tol=None, step="riccati", backend=None,
                  **options):
@@ -1145,10 +1401,53 @@ class ExactController(Controller):
 
     @classmethod
     def uncertified(cls, model, horizon, **options):
+        """Terminal-constraint-free exact qLMPC (Section 3.5.2); always uncertified.
+
+        Parameters
+        ----------
+        model : lpvcert.model.StateSpaceModel
+            The model.
+        horizon : int
+            The horizon N.
+        **options
+            Options of :class:`ExactController` (``terminal_constraint`` defaults to False).
+
+        Returns
+        -------
+        ExactController
+            The uncertified controller.
+
+        Raises
+        ------
+        ControllerError
+            On bad options.
+        """
         options.setdefault("terminal_constraint", False)
         return cls(model, horizon, **options)
 
     def with_horizon(self, horizon, **changes):
+        """The same exact controller with another horizon or settings, without re-verification.
+
+        It stays certified only for changes its method's guarantee covers (as
+        :meth:`lpvcert.runtime.Controller.with_horizon`); the prediction ``source`` is kept.
+
+        Parameters
+        ----------
+        horizon : int
+            The new horizon N.
+        **changes
+            Constructor options to change.
+
+        Returns
+        -------
+        ExactController
+            A new controller (this one is unchanged).
+
+        Raises
+        ------
+        ControllerError
+            On bad options.
+        """
         from .controller import derive_options
         opts, note = derive_options(self.verified, self._options, changes)
         if opts.get("certificate") is None and opts.get("terminal") is None:
@@ -1159,6 +1458,12 @@ class ExactController(Controller):
 
     @property
     def status(self):
+        """What the controller is (as :attr:`Controller.status`), and which prediction it uses.
+
+        The message names the exact iterations (Newton or Gauss-Newton SQP on the qLPV map or
+        the [nonlinear] equations, Appendix A); "prediction" is "exact-qlpv" or
+        "exact-nonlinear" and "kernel" "exact-numba" or "exact-python".
+        """
         st = dict(super().status)
         what = ("exact qLMPC iterations (" + ("Newton" if self.hessian == "exact" else "Gauss-Newton") + " SQP on the "
                 + ("qLPV map A(rho(x,u)) x + B(rho(x,u)) u" if self.source == "qlpv" else "[nonlinear] equations")
