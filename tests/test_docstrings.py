@@ -5,8 +5,9 @@ Public, in a covered module (a module file without a leading underscore, or a pa
 
 * a top-level function or class whose name has no leading underscore and that is defined in a
   package ``__init__`` or a top-level module (lpvcert/pipeline.py, lpvcert/campaign.py), or is
-  used by another lpvcert module (imported by name, read as ``module.name``, or named as
-  ``"lpvcert.module:name"`` in the method registry), or is a class (its instances are handed out);
+  used by another lpvcert module (imported by name, read as ``module.name``, named as
+  ``"lpvcert.module:name"`` in the method registry, or exported lazily by a package ``__init__``
+  through its ``_EXPORTS`` string table), or is a class (its instances are handed out);
 * every method and property of such a class whose name has no leading underscore.
 
 Each must have a one-line summary (followed by a blank line or nothing); a function or method with parameters (besides self/cls), and a
@@ -29,11 +30,11 @@ PKG = ROOT / "lpvcert"
 COVERED = ["model", "params", "certificate", "verify", "methods", "pipeline.py", "campaign.py",
            "report/__init__.py", "report/content.py", "report/campaign.py", "report/examples.py", "cli", "synthesis",
            "report/doc.py", "report/html.py", "report/ingredients.py", "report/pdf.py", "report/margins.py",
-           "report/mathfmt.py", "report/runs.py", "report/figures.py"]
+           "report/mathfmt.py", "report/runs.py", "report/figures.py", "runtime"]
 
 # Pending: other sessions are writing numpydoc for these folders while they edit them; the lead
 # moves each entry to COVERED when its docstrings are complete (the test below then checks it).
-PENDING = ["runtime", "report/velocity.py"]
+PENDING = ["report/velocity.py"]
 
 SECTION = re.compile(r"^\s*{}\s*\n\s*-{{3,}}\s*$")
 
@@ -57,10 +58,26 @@ def _files(entries):
 REGISTRY_NAME = re.compile(r"^(lpvcert(?:\.\w+)+):(\w+)$")
 
 
+def _lazy_exports(tree):
+    """{name: submodule} of a package ``__init__`` that exports names lazily through a
+    top-level ``_EXPORTS = {"name": "submodule", ...}`` table (its module ``__getattr__``
+    imports ``.submodule`` on first access)."""
+    out = {}
+    for node in tree.body:
+        if isinstance(node, ast.Assign) and any(isinstance(t, ast.Name) and t.id == "_EXPORTS" for t in node.targets) \
+                and isinstance(node.value, ast.Dict):
+            for k, v in zip(node.value.keys, node.value.values):
+                if isinstance(k, ast.Constant) and isinstance(k.value, str) and \
+                        isinstance(v, ast.Constant) and isinstance(v.value, str):
+                    out[k.value] = v.value
+    return out
+
+
 @functools.lru_cache(maxsize=1)
 def _uses():
     """{(module, name)} of the names other lpvcert modules import from a module, read from it as
-    an attribute or name in a "module:function" string, with the modules that do."""
+    an attribute, name in a "module:function" string or export lazily (a package's
+    ``_EXPORTS`` table), with the modules that do."""
     uses = {}
     for path in PKG.rglob("*.py"):
         me = _module_name(path)
@@ -77,6 +94,9 @@ def _uses():
             elif isinstance(node, ast.Import):
                 for a in node.names:
                     aliases[a.asname or a.name.split(".")[0]] = a.asname and a.name or a.name.split(".")[0]
+        if path.name == "__init__.py":
+            for name, sub in _lazy_exports(tree).items():
+                uses.setdefault((f"{me}.{sub}", name), set()).add(me)
         for node in ast.walk(tree):
             if isinstance(node, ast.Constant) and isinstance(node.value, str) and REGISTRY_NAME.match(node.value):
                 uses.setdefault(REGISTRY_NAME.match(node.value).groups(), set()).add(me)
@@ -183,9 +203,19 @@ def test_the_walk_finds_the_public_api():
     names = {q for _, q, _ in public_api(COVERED)}
     for must in ("lpvcert.model.load_model", "lpvcert.model.statespace.StateSpaceModel.AB",
                  "lpvcert.certificate.schema.Certificate.read", "lpvcert.verify.check", "lpvcert.pipeline.certify",
-                 "lpvcert.methods.Method", "lpvcert.verify.proof.prove", "lpvcert.campaign.run"):
+                 "lpvcert.methods.Method", "lpvcert.verify.proof.prove", "lpvcert.campaign.run",
+                 # exported lazily through lpvcert/runtime/__init__.py's _EXPORTS table only
+                 "lpvcert.runtime.controller.controller_for", "lpvcert.runtime.closedloop.closed_loop_cost",
+                 "lpvcert.runtime.closedloop.run_csv_text"):
         assert must in names, must
     assert len(names) > 250
+
+
+def test_lazy_exports_are_read_from_the_table():
+    """Names a package exports through its ``_EXPORTS`` table count as public, even when no
+    other module imports them (only that table is read)."""
+    tree = ast.parse('_EXPORTS = {"f": "sub", "C": "other"}\nOTHER = {"g": "sub"}\n')
+    assert _lazy_exports(tree) == {"f": "sub", "C": "other"}
 
 
 def test_the_check_catches_a_missing_section(tmp_path):
