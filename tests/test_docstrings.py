@@ -30,11 +30,11 @@ PKG = ROOT / "lpvcert"
 COVERED = ["model", "params", "certificate", "verify", "methods", "pipeline.py", "campaign.py",
            "report/__init__.py", "report/content.py", "report/campaign.py", "report/examples.py", "cli", "synthesis",
            "report/doc.py", "report/html.py", "report/ingredients.py", "report/pdf.py", "report/margins.py",
-           "report/mathfmt.py", "report/runs.py", "report/figures.py", "runtime"]
+           "report/mathfmt.py", "report/runs.py", "report/figures.py", "runtime", "report/velocity.py"]
 
 # Pending: other sessions are writing numpydoc for these folders while they edit them; the lead
 # moves each entry to COVERED when its docstrings are complete (the test below then checks it).
-PENDING = ["report/velocity.py"]
+PENDING = []
 
 SECTION = re.compile(r"^\s*{}\s*\n\s*-{{3,}}\s*$")
 

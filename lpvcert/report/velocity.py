@@ -31,6 +31,28 @@ CARTESIAN = (("px", "pz"), ("px", "py"))     # definition names of the end-effec
 
 # ---------------------------------------------------------------- what is certified
 def section(cert, model, runs=()):
+    """The report section of a velocity-form (theorem-4.1) certificate.
+
+    What Theorem 4.1 rests on (A.1 stabilizability of (4.10) on every cell, with its margin;
+    A.2 l <= m), what the certificate does not prove, and, for each run, the end-effector path
+    against the obstacles and the constraint values on the plant's sub-steps (Figures 4.4-4.7
+    style).
+
+    Parameters
+    ----------
+    cert : dict
+        The certificate's data with today's ``verification`` report (lpvcert.report.make puts
+        it there; the stored block is never read as a verdict).
+    model : lpvcert.model.velocity.VelocityModel
+        The certificate's model.
+    runs : sequence of dict
+        Velocity run files checked against this certificate.
+
+    Returns
+    -------
+    dict
+        The section (lpvcert.report.doc.section).
+    """
     res = cert.get("result") or {}
     ver = cert.get("verification") or {}
     conds = ver.get("conditions") or {}
