@@ -276,7 +276,7 @@ def model_section(model):
     spec = model.spec
     blocks = [D.kv([
         ("name", model.name), ("type", mtype(model)), ("time", spec.get("time", "discrete")),
-        ("states" if mtype(model) == "state-space" else "latent state (5.14)",
+        ("states" if mtype(model) in ("state-space", "velocity") else "latent state (5.14)",
          ", ".join(lag_label(s, model) for s in getattr(model, "states", []) or []) or None),
         ("outputs", ", ".join(MF.plain_name(s) for s in getattr(model, "outputs", []) or []) or None),
         ("inputs", ", ".join(MF.plain_name(s) for s in getattr(model, "inputs", []) or [])),
