@@ -8,6 +8,7 @@ import re
 
 MAX_GRID_ARG = 401          # points per axis on the command line (the total is capped by lpvcert.params)
 MAX_HORIZON_ARG = 2000
+MAX_QP_VARIABLES = 1000        # N m of the online QP of simulate (its Cholesky is O((N m)^3) per active-set change)
 MAX_STEPS_ARG = 1_000_000
 MAX_ITERATIONS_ARG = 1000
 MAX_CELLS_ARG = 5_000_000

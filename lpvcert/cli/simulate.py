@@ -164,6 +164,18 @@ def _reference(values, l, Ts):
         raise CLIError(str(exc)) from None
 
 
+def _check_qp_size(ctrl, args):
+    """Bounded time per step: the online QP has N m decision variables and a step costs
+    O((N m)^3) per active-set change, so N m (and NMAX m of --horizon-scan) is at most
+    MAX_QP_VARIABLES (at 1000 a step takes well under a second)."""
+    from .options import MAX_QP_VARIABLES
+    m = int(getattr(ctrl.model, "m", 1) or 1)
+    for N, what in ((getattr(ctrl, "N", None), "the horizon"), (args.horizon_scan, "--horizon-scan NMAX")):
+        if N is not None and int(N) * m > MAX_QP_VARIABLES:
+            raise CLIError(f"{what} {int(N)} with {m} input(s) gives an online QP of {int(N) * m} variables; "
+                           f"the limit is {MAX_QP_VARIABLES} (MAX_QP_VARIABLES): use a shorter horizon")
+
+
 def run(args):
     from ..runtime import horizon_scan, simulate, write_csv, write_run
 
@@ -188,6 +200,7 @@ def run(args):
             print(json.dumps({"refused": refused}))
         print(f"lpvcert simulate: refused: {refused}", file=sys.stderr)
         return 1
+    _check_qp_size(ctrl, args)
     from ..runtime.dissipative import DissipativeController
     from ..runtime.velocity import VelocityController
     if isinstance(ctrl, DissipativeController):
