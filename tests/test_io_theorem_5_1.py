@@ -242,6 +242,9 @@ def test_native_failure_falls_back_to_cvxpy(robot, monkeypatch):
     out = synthesize(robot, "theorem-5.1-tracking", grid=3, progress=said.append)
     notice = [s for s in said if "native assembly" in s]
     assert len(notice) == 1 and "trying the cvxpy path" in notice[0], said
+    # the likely cause is said before the fallback: the conditioning line of the failed solve
+    cond = [i for i, s in enumerate(said) if "numerical trouble" in s and "LMI coefficients span" in s]
+    assert cond and cond[0] < said.index(notice[0]), said
     assert out.solver["attempts"][0]["backend"] == "native" and "backend" not in out.solver
     assert ok_status(out.solver["status"])
 

@@ -329,9 +329,11 @@ def _build_native(data, S, obj, margin, cost=True):
         t0 = time.perf_counter()
         z, info = prob.solve(solver=solver, fallback=False, **SOLVER_OPTIONS_NATIVE.get(solver, {}))
         held["z"] = z
+        cond = [a["conditioning"] for a in info.get("attempts") or [] if a.get("conditioning")]
         return {"name": solver, "status": info["status"], "time_s": time.perf_counter() - t0,
                 "iterations": info["iterations"], "backend": "native",
-                "assembly_time_s": info["assembly_time_s"], "size": info["size"]}
+                "assembly_time_s": info["assembly_time_s"], "size": info["size"],
+                **({"conditioning": cond[-1]} if cond else {})}
 
     def unpack():
         v = lay.unpack(held["z"])
@@ -391,6 +393,8 @@ def _attempt(data, scalings, obj, margin, solver, cost, say, tag, fallback=True,
             info = _solve(prob, name)
             last = (fams, extra)
         attempts.append(info)
+        if info.get("conditioning") and not (ok_status(info["status"]) and info["status"] == "optimal"):
+            say(f"  {tag}: {info['conditioning']}")        # the likely cause, before any fallback
         if ok_status(info["status"]):
             vals = unpack()
             if not _valid(vals):
