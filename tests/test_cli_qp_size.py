@@ -10,6 +10,8 @@ from lpvcert.cli.options import MAX_QP_VARIABLES
 @pytest.mark.parametrize("argv, variables", [
     (["examples/example_3_2.toml", "--no-terminal-constraint", "--x0", "0.01", "0.01", "--horizon", "1500", "--steps", "1"], 1500),
     (["examples/robot_velocity.toml", "--horizon", "501", "--steps", "1"], 1002),
+    (["examples/adip_offset_free.toml", "--no-terminal-constraint", "--x0", "0.1", "0", "0", "0", "--horizon",
+      "1001", "--steps", "1"], 1001),                                   # the offset-free path
 ])
 def test_an_online_qp_beyond_the_limit_is_refused_in_one_line(argv, variables, capsys):
     assert variables > MAX_QP_VARIABLES
