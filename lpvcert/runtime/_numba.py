@@ -333,6 +333,38 @@ if numba is not None:
             z[a] = s / Uf[a, a]
 
     @njit(cache=True)
+    def _ratio_step(nf, idx, z, u, lb, ub, act):
+        """The primal step u -> z of the free variables idx[:nf] of an active-set iteration: the
+        first bound it crosses (ratio test) is added to the working set ``act`` and u stops there
+        (True), else u = z (clipped to rounding; False)."""
+        alpha = 1.0
+        block = -1
+        side = 0
+        for a in range(nf):
+            i = idx[a]
+            p = z[a] - u[i]
+            if p > 0.0 and z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])):
+                t = (ub[i] - u[i]) / p
+                if t < alpha:
+                    alpha, block, side = t, i, 1
+            elif p < 0.0 and z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
+                t = (lb[i] - u[i]) / p
+                if t < alpha:
+                    alpha, block, side = t, i, -1
+        if block >= 0:
+            alpha = max(alpha, 0.0)
+            for a in range(nf):
+                i = idx[a]
+                u[i] = min(max(u[i] + alpha * (z[a] - u[i]), lb[i]), ub[i])
+            act[block] = side
+            u[block] = ub[block] if side > 0 else lb[block]
+            return True
+        for a in range(nf):
+            i = idx[a]
+            u[i] = min(max(z[a], lb[i]), ub[i])
+        return False
+
+    @njit(cache=True)
     def _box_qp(H, g, lb, ub, u, act, maxit, Uf, z, idx, jdx):
         """min 1/2 u'Hu + g'u s.t. lb <= u <= ub by a primal active-set method from the start u
         with the working set act (-1 lower, 0 free, +1 upper bound): the warm start.  Each
@@ -375,31 +407,8 @@ if numba is not None:
                     return 1, it + 1
                 _chol_solve(Uf, nf, z)
             # ratio test: the first bound the step u -> z crosses
-            alpha = 1.0
-            block = -1
-            side = 0
-            for a in range(nf):
-                i = idx[a]
-                p = z[a] - u[i]
-                if p > 0.0 and z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])):
-                    t = (ub[i] - u[i]) / p
-                    if t < alpha:
-                        alpha, block, side = t, i, 1
-                elif p < 0.0 and z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
-                    t = (lb[i] - u[i]) / p
-                    if t < alpha:
-                        alpha, block, side = t, i, -1
-            if block >= 0:
-                alpha = max(alpha, 0.0)
-                for a in range(nf):
-                    i = idx[a]
-                    u[i] = min(max(u[i] + alpha * (z[a] - u[i]), lb[i]), ub[i])
-                act[block] = side
-                u[block] = ub[block] if side > 0 else lb[block]
+            if _ratio_step(nf, idx, z, u, lb, ub, act):     # blocked: one more bound active
                 continue
-            for a in range(nf):
-                i = idx[a]
-                u[i] = min(max(z[a], lb[i]), ub[i])
             # multipliers of the working set: grad_i >= 0 at a lower, <= 0 at an upper bound
             worst = dtol
             rel = -1
@@ -918,31 +927,8 @@ if numba is not None:
                 _spectral(T, e0, Am, V, lam, f)
             _e_at(mu, V, lam, f, e)
             _piece_point(mu, nf, idx, y0, Yt, e, z)
-            alpha = 1.0
-            block = -1
-            side = 0
-            for a in range(nf):
-                i = idx[a]
-                p = z[a] - u[i]
-                if p > 0.0 and z[a] > ub[i] + 1e-12 * (1.0 + abs(ub[i])):
-                    s = (ub[i] - u[i]) / p
-                    if s < alpha:
-                        alpha, block, side = s, i, 1
-                elif p < 0.0 and z[a] < lb[i] - 1e-12 * (1.0 + abs(lb[i])):
-                    s = (lb[i] - u[i]) / p
-                    if s < alpha:
-                        alpha, block, side = s, i, -1
-            if block >= 0:
-                alpha = max(alpha, 0.0)
-                for a in range(nf):
-                    i = idx[a]
-                    u[i] = min(max(u[i] + alpha * (z[a] - u[i]), lb[i]), ub[i])
-                act[block] = side
-                u[block] = ub[block] if side > 0 else lb[block]
+            if _ratio_step(nf, idx, z, u, lb, ub, act):     # blocked: one more bound active
                 continue
-            for a in range(nf):
-                i = idx[a]
-                u[i] = min(max(z[a], lb[i]), ub[i])
             rel = _worst_bound(H, g, Gt, ct, mu, u, act, nf, jdx, ev, 1e-10)
             if rel < 0:
                 return 0, nf, it + 1
