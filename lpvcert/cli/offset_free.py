@@ -72,10 +72,10 @@ def run_offset_free(args):
     if getattr(model, "disturbance", None) is None:
         raise CLIError(f"{model.source}: disturbance: the model has no [disturbance] table (docs/model-file.md)")
     horizon = args.horizon or int(model.synthesis_defaults.get("horizon", 20))
-    from .options import MAX_QP_VARIABLES
-    if horizon * model.m > MAX_QP_VARIABLES:
-        raise CLIError(f"the horizon {horizon} with {model.m} input(s) gives an online QP of {horizon * model.m} "
-                       f"variables; the limit is {MAX_QP_VARIABLES} (MAX_QP_VARIABLES): use a shorter horizon")
+    from .options import qp_size_message
+    msg = qp_size_message(horizon, model.m)
+    if msg:
+        raise CLIError(msg)
     try:
         ctrl = OffsetFreeController(model, horizon, certificate=verified, iterations=args.iterations, tol=args.tol,
                                     terminal_constraint=not args.no_terminal_constraint, backend=args.kernel)

@@ -87,6 +87,32 @@ OPTION_TYPES = {"grid": grid_arg, "horizon": horizon_arg, "min_horizon": horizon
                 "margin": number(0.0, 1.0)}
 
 
+def qp_size_message(N, m, what="the horizon"):
+    """Why an online QP of N m decision variables is refused (None when it is within the limit).
+
+    A step costs O((N m)^3) per active-set change, so ``simulate`` bounds N m by
+    MAX_QP_VARIABLES (at 1000 a step takes well under a second).
+
+    Parameters
+    ----------
+    N : int or None
+        The horizon (None: nothing to check).
+    m : int
+        Inputs per step.
+    what : str
+        What N is, for the message.
+
+    Returns
+    -------
+    str or None
+        The one-line message, or None.
+    """
+    if N is None or int(N) * int(m) <= MAX_QP_VARIABLES:
+        return None
+    return (f"{what} {int(N)} with {int(m)} input(s) gives an online QP of {int(N) * int(m)} variables; "
+            f"the limit is {MAX_QP_VARIABLES} (MAX_QP_VARIABLES): use a shorter horizon")
+
+
 def add_proof_options(p):
     """Add the proof budget options ``--max-cells`` and ``--proof-time``.
 

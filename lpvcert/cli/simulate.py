@@ -165,15 +165,14 @@ def _reference(values, l, Ts):
 
 
 def _check_qp_size(ctrl, args):
-    """Bounded time per step: the online QP has N m decision variables and a step costs
-    O((N m)^3) per active-set change, so N m (and NMAX m of --horizon-scan) is at most
-    MAX_QP_VARIABLES (at 1000 a step takes well under a second)."""
-    from .options import MAX_QP_VARIABLES
+    """Bounded time per step: N m of the controller (and NMAX m of --horizon-scan) at most
+    MAX_QP_VARIABLES (lpvcert.cli.options.qp_size_message)."""
+    from .options import qp_size_message
     m = int(getattr(ctrl.model, "m", 1) or 1)
     for N, what in ((getattr(ctrl, "N", None), "the horizon"), (args.horizon_scan, "--horizon-scan NMAX")):
-        if N is not None and int(N) * m > MAX_QP_VARIABLES:
-            raise CLIError(f"{what} {int(N)} with {m} input(s) gives an online QP of {int(N) * m} variables; "
-                           f"the limit is {MAX_QP_VARIABLES} (MAX_QP_VARIABLES): use a shorter horizon")
+        msg = qp_size_message(N, m, what)
+        if msg:
+            raise CLIError(msg)
 
 
 def run(args):
@@ -412,6 +411,10 @@ def _build_ss_model(args):
         raise CLIError("--terminal-weight-scale is for input-output models")
     model = load_model(args.source)
     try:
+        from .options import qp_size_message
+        msg = qp_size_message(args.horizon or 20, model.m)      # before building (and compiling) anything
+        if msg:
+            raise CLIError(msg)
         return Controller.uncertified(model, args.horizon or 20, iterations=args.iterations, tol=args.tol,
                                       backend=args.kernel), None
     except ControllerError as exc:

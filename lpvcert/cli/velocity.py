@@ -36,6 +36,10 @@ def model_controller(args):
     if getattr(model, "type", None) != "velocity":
         return None
     N = args.horizon or int(model.synthesis_defaults.get("horizon") or 20)
+    from .options import qp_size_message
+    msg = qp_size_message(N, model.m)                          # before building (and compiling) anything
+    if msg:
+        raise CLIError(msg)
     try:
         return VelocityController(model, horizon=N, iterations=args.iterations, tol=args.tol,
                                   backend=getattr(args, "kernel", None))

@@ -52,6 +52,14 @@ def preload():
             load_model(path)
         except Exception:                       # noqa: BLE001
             pass
+    # the compiled kernel of the certificates the cases simulate (a cold numba cache compiles for
+    # longer than a case's time limit; compiled here once, the forked cases inherit it)
+    from lpvcert.runtime import Controller
+    for path in ("example_3_2.corollary-3.1.json", "example_7_4.theorem-7.1.json"):
+        try:
+            Controller.uncertified(Certificate.read(os.path.join(root, "certificates", path)).model, 3)
+        except Exception:                       # noqa: BLE001 - warming up only
+            pass
 
 
 TIME_LIMIT = 10                 # seconds per case (a resource bound, not a speed assertion)
