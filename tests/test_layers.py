@@ -116,3 +116,40 @@ def test_every_method_resolves_its_parts(method):
     for target in (M.synthesis, M.grid_check, M.controller_factory):
         assert _resolve(target) is not None, target
     assert M.claim and M.title and M.model_type in ("state-space", "input-output")
+
+
+def _code_strings(path):
+    """(line, text) of every string constant of a file that is not a docstring (f-string parts
+    included)."""
+    tree = ast.parse(path.read_text())
+    docs = set()
+    for node in ast.walk(tree):
+        if isinstance(node, (ast.Module, ast.FunctionDef, ast.AsyncFunctionDef, ast.ClassDef)) and node.body:
+            first = node.body[0]
+            if isinstance(first, ast.Expr) and isinstance(first.value, ast.Constant):
+                docs.add(id(first.value))
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and id(node) not in docs:
+            yield node.lineno, node.value
+
+
+def test_method_names_not_even_inside_messages():
+    """Messages outside the registry name the thesis's result ("Corollary 3.1"), or take the
+    method's name from the certificate or the registry; no string spells a method name."""
+    from lpvcert import methods
+    names = sorted(methods.names(), key=len, reverse=True)
+    bad = []
+    for f in _files():
+        if f.is_relative_to(PKG / "methods"):
+            continue
+        for line, text in _code_strings(f):
+            hit = next((n for n in names if n in text), None)
+            if hit:
+                bad.append(f"{f.relative_to(PKG.parent)}:{line}: {hit!r} in {text[:60]!r}")
+    assert not bad, "method names inside strings outside lpvcert/methods:\n" + "\n".join(bad)
+
+
+def test_the_message_check_catches_an_f_string(tmp_path):
+    p = tmp_path / "m.py"
+    p.write_text('"""Doc naming corollary-3.1 is fine."""\nx = 3\nmsg = f"corollary-3.1: {x} points"\n')
+    assert [t for _, t in _code_strings(p) if "corollary-3.1" in t] == ["corollary-3.1: "]

@@ -1,4 +1,4 @@
-"""lpvcert simulate for velocity-form qLMPC (Chapter 4): theorem-4.1 certificates and velocity
+"""lpvcert simulate for velocity-form qLMPC (Chapter 4): Theorem 4.1 certificates and velocity
 model files (uncertified), dispatched from lpvcert.cli.simulate.
 
 ``--kernel numba|numpy`` chooses the step's implementation (default: the compiled one when
@@ -116,5 +116,5 @@ def run_velocity(args, ctrl):
         if args.out:
             print(f"run file: {args.out}")
     if not ctrl.certified:
-        print("lpvcert simulate: warning: uncertified velocity-form run (no theorem-4.1 certificate)", file=sys.stderr)
+        print("lpvcert simulate: warning: uncertified velocity-form run (no Theorem 4.1 certificate)", file=sys.stderr)
     return _strict(args, s)

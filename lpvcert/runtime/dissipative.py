@@ -448,7 +448,7 @@ class DissipativeController:
                                     iterations=iterations, tol=tol, state_constraints=(), use_state_bounds=False,
                                     certificate=None, backend=backend, qp=qp, cost_tol=cost_tol)
         except ControllerError as exc:
-            raise ControllerError(f"theorem-7.1 controller: {exc}") from None
+            raise ControllerError(f"Theorem 7.1 controller: {exc}") from None
         self.kernel = self.inner.kernel
         self.box = np.asarray(ct.box, float)
         self._lo, self._hi = self.box[:, 0] - 1e-12, self.box[:, 1] + 1e-12
@@ -520,7 +520,7 @@ class DissipativeController:
     def _install_clipping(self):
         inner = self.inner
         if not all(hasattr(inner, a) for a in ("engine", "_fast", "ws", "_terminal_into")):
-            raise ControllerError("theorem-7.1 controller: the Controller has no numpy engine hooks to clip "
+            raise ControllerError("Theorem 7.1 controller: the Controller has no numpy engine hooks to clip "
                                   "the predicted scheduling (lpvcert.runtime.controller changed)")
         eng = _ClippedEngine(inner.kernel, inner.ws, inner._terminal_into, self.box, self._r0)
         inner.engine = eng
@@ -604,7 +604,7 @@ class DissipativeController:
             If ``xs`` or ``us`` is given (reason "tracking").
         """
         if xs is not None or us is not None:
-            _refuse("tracking", "a theorem-7.1 certificate covers regulation to the origin; a steady-state "
+            _refuse("tracking", "a Theorem 7.1 certificate covers regulation to the origin; a steady-state "
                                 "target (xs, us) is not certified")
         x = np.asarray(x, float).reshape(self.model.n)
         r = self.inner.step(x)                  # never raises (Controller.step)
@@ -691,10 +691,10 @@ def check_use(ct, horizon, terminal_constraint, terminal_weight, input_bounds, s
         if horizon > N:
             _refuse("horizon", f"N = {horizon} is not certified: the certificate holds for N = {N} only "
                                f"(feasibility of (7.16) at N = {N} does not imply it at N = {horizon}); certify "
-                               f"it with `lpvcert synthesize MODEL --method theorem-7.1 --horizon {horizon}`")
+                               f"it with `lpvcert synthesize MODEL --method {ct.cert['method']} --horizon {horizon}`")
     if terminal_constraint:
-        _refuse("terminal-constraint", "a theorem-7.1 certificate is for MPC without terminal constraints; a "
-                                       "terminal set needs terminal ingredients (a corollary-3.1 or theorem-3.2 "
+        _refuse("terminal-constraint", "a Theorem 7.1 certificate is for MPC without terminal constraints; a "
+                                       "terminal set needs terminal ingredients (a Corollary 3.1 or Theorem 3.2 "
                                        "certificate and lpvcert.runtime.Controller)")
     for name, A, B in (("Q", model.Q, ct.Q), ("R", model.R, ct.R)):
         if np.shape(A) != np.shape(B) or not np.allclose(A, B, rtol=1e-12, atol=1e-14):

@@ -234,7 +234,7 @@ class VelocityController:
         if self.certificate is None:
             return {"certified": False, "status": "uncertified",
                     "message": f"UNCERTIFIED: velocity-form qLMPC (4.16) of model '{self.model.name}' without a "
-                               "theorem-4.1 certificate (Assumptions A.1, A.2 not checked)"}
+                               "Theorem 4.1 certificate (Assumptions A.1, A.2 not checked)"}
         v = self.certificate
         return {"certified": True, "status": v.status, "method": v.method, "sha256": v.sha256,
                 "message": f"{'PROVEN' if v.proven else 'SAMPLED'} {v.method} certificate of model "

@@ -240,12 +240,12 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
         solver fails (with a diagnosis from a slack-relaxed re-solve).
     """
     if unused:
-        raise TypeError(f"corollary-3.1: unknown option(s) {', '.join(unused)}")
+        raise TypeError(f"Corollary 3.1: unknown option(s) {', '.join(unused)}")
     t_start = time.perf_counter()
     margin = DEFAULT_MARGIN if margin is None else float(margin)
     bound_margin = DEFAULT_BOUND_MARGIN if bound_margin is None else float(bound_margin)
     if not (0.0 <= margin < 1.0 and 0.0 <= bound_margin < 1.0):
-        raise ValueError("corollary-3.1: margin and bound_margin must lie in [0, 1)")
+        raise ValueError("Corollary 3.1: margin and bound_margin must lie in [0, 1)")
     say = progress or (lambda s: None)
     n, m = model.n, model.m
     box = param_box(model)
@@ -334,7 +334,7 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
         Y = np.einsum("pi,irc->prc", bv, stackY(v))
         return Tx @ Y @ Tx - v["t"] * np.eye(n)
 
-    say(f"corollary-3.1: {len(pts)} grid points, {len(rho)} rate pairs, basis {bas.strings}, "
+    say(f"Corollary 3.1: {len(pts)} grid points, {len(rho)} rate pairs, basis {bas.strings}, "
         f"{(2 * n + r + m)}x{(2 * n + r + m)} LMIs")
     prob = ConicProblem(lay)
     wp = [{"rho": rho[p].tolist(), "rho_next": rho_next[p].tolist()} for p in range(len(rho))]
@@ -381,7 +381,7 @@ def synthesize(model, grid=5, basis="constant", objective=None, pmax=None, point
     info["build_time_s"] = t_build
     if z is None:
         say("  infeasible or failed: diagnosing with a slack-relaxed re-solve")
-        raise SynthesisError(f"corollary-3.1: the LMI problem (3.16) is {info['status']}",
+        raise SynthesisError(f"Corollary 3.1: the LMI problem (3.16) is {info['status']}",
                              diagnosis=diagnose_conic(prob, solver))
     vals = prob.values(z)
     objective_value = float(prob.c @ z)

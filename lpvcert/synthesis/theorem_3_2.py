@@ -437,7 +437,7 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_
         entry per LMI problem in ``steps``, with its backend).
     """
     if unused:
-        raise TypeError(f"theorem-3.2: unknown option(s) {', '.join(unused)}")
+        raise TypeError(f"Theorem 3.2: unknown option(s) {', '.join(unused)}")
     t0 = time.perf_counter()
     say = progress or (lambda s: None)
     n, m = model.n, model.m
@@ -451,12 +451,12 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_
     if mc["stab_margin"] is not None and mc["stab_margin"] < 1e-9:
         where = {"rho": list(mc["stab_at"])}
         raise SynthesisError(
-            f"theorem-3.2: (A, B) is not stabilizable at rho = {mc['stab_at']} (PBH margin {mc['stab_margin']:.1e}): "
+            f"Theorem 3.2: (A, B) is not stabilizable at rho = {mc['stab_at']} (PBH margin {mc['stab_margin']:.1e}): "
             "the feasibility problem (3.12) cannot hold there",
             diagnosis=f"decrease (3.12b) infeasible at {where}: an unstable mode is not reachable from the input "
                       "(PBH test); shrink the parameter box or change the model")
     # 1. feasibility problem (3.12), X = F Y
-    say("theorem-3.2: step 1, feasibility problem (3.12)")
+    say("Theorem 3.2: step 1, feasibility problem (3.12)")
     feas = corollary_synthesize(model, points=pts, basis=basis, objective="max-t", margin=margin, solver=solver)
     for att in feas.solver.get("attempts", []):      # Corollary 3.1's solve keeps its lines: show them
         shown = att.get("status") not in ("optimal", "optimal_inaccurate") or att.get("residual", 0.0) > 1e-6
@@ -481,15 +481,15 @@ def synthesize(model, grid=5, basis="constant", points=None, margin=1e-7, bound_
 
     F_pts = F_from_XY(Ys, Xs)
     # 3. terminal region problem (3.13)
-    say("theorem-3.2: step 2, terminal region problem (3.13)")
+    say("Theorem 3.2: step 2, terminal region problem (3.13)")
     S0 = _coarse_scaling(model, ctx, Ys, Xs, margin, bound_margin) if ctx["native"] else None
     Zs, info, region = _step(ctx, _region_native, _region_cvxpy, F_pts, margin, S0)
     if Zs is None:
         say("  infeasible or failed: diagnosing with a slack-relaxed re-solve")
         diagnosis = (diagnose_conic(region, solver) if region is not None else
                      "with F from (3.12) no invariant ellipsoid satisfies the input and state bounds on this grid; "
-                     "try corollary-3.1 or a smaller parameter box")
-        raise SynthesisError(f"theorem-3.2: the terminal region problem (3.13) is {info['status']}",
+                     "try Corollary 3.1 or a smaller parameter box")
+        raise SynthesisError(f"Theorem 3.2: the terminal region problem (3.13) is {info['status']}",
                              diagnosis=diagnosis)
     vol = _volume(ctx, Zs)
     log = [f"sequential: volume {vol:.6g}"]

@@ -151,7 +151,7 @@ def synthesize(model, horizon=None, rate=None, accept=None, min_depth=0, max_cel
     say = progress or (lambda s: None)
     t0 = time.perf_counter()
     if getattr(model, "type", None) != "velocity":
-        raise SynthesisError("theorem-4.1 is for velocity models (model type 'velocity')")
+        raise SynthesisError("Theorem 4.1 is for velocity models (model type 'velocity')")
     l, m, n, d = model.l, model.m, model.n, model.n_rho
     if l > m:
         raise SynthesisError(f"Assumption A.2 of Theorem 4.1 fails: l = {l} outputs > m = {m} inputs")
@@ -165,7 +165,7 @@ def synthesize(model, horizon=None, rate=None, accept=None, min_depth=0, max_cel
     worst = 0.0
     while todo:
         if len(cells) + len(todo) > max_cells or time.perf_counter() - t0 > time_budget_s:
-            raise SynthesisError(f"theorem-4.1: more than {max_cells} cells or {time_budget_s:.0f} s needed; "
+            raise SynthesisError(f"Theorem 4.1: more than {max_cells} cells or {time_budget_s:.0f} s needed; "
                                  f"{len(cells)} cells closed, {len(todo)} to go (is A.1 true on the box?)")
         path, lo, hi = todo.pop()
         c = 0.5 * lo + 0.5 * hi
@@ -186,7 +186,7 @@ def synthesize(model, horizon=None, rate=None, accept=None, min_depth=0, max_cel
             g = float(cs.max())
             gamma = float(f"{g + ROOM * (1.0 - g):.6g}")
             if not gamma < 1:
-                raise SynthesisError(f"theorem-4.1: no contraction on the cell {path or 'P'} (sampled {g:.4g})")
+                raise SynthesisError(f"Theorem 4.1: no contraction on the cell {path or 'P'} (sampled {g:.4g})")
             cells.append({"path": path, "K": K.tolist(), "L": L.tolist(), "gamma": gamma,
                           "sampled_contraction": float(f"{g:.6g}")})
             worst = max(worst, gamma)
@@ -201,7 +201,7 @@ def synthesize(model, horizon=None, rate=None, accept=None, min_depth=0, max_cel
         pre = f"{path}." if path else ""
         todo += [(f"{pre}{k}h", l2, h2), (f"{pre}{k}l", l1, h1)]
         if len(cells) % 200 == 0 and len(cells):
-            say(f"theorem-4.1: {len(cells)} cells closed, {len(todo)} to go")
+            say(f"Theorem 4.1: {len(cells)} cells closed, {len(todo)} to go")
     cells.sort(key=lambda c: c["path"])
     t = time.perf_counter() - t0
     decay = -math.log(worst) / Ts
@@ -225,5 +225,5 @@ def synthesize(model, horizon=None, rate=None, accept=None, min_depth=0, max_cel
     summary = {"cells": len(cells), "gamma_max": worst, "decay_rate_min_per_s": decay,
                "A.2 (l <= m)": f"{l} <= {m}", "alpha": alpha, "horizon": N, "time_s": t, "points": evaluated}
     return SynthesisOutcome(method=None, settings=settings, result=result, solver=solver, summary=summary,
-                            log=[f"theorem-4.1: {len(cells)} cells, worst contraction {worst:.4g} "
+                            log=[f"Theorem 4.1: {len(cells)} cells, worst contraction {worst:.4g} "
                                  f"(decay >= {decay:.3g}/s)"])

@@ -640,14 +640,14 @@ def synthesize(model, horizon=None, min_horizon=None, progress=None, plant_param
         have no LFT, or (7.16) is infeasible at every horizon tried.
     """
     if getattr(model, "type", "state-space") != "state-space":
-        raise SynthesisError("theorem-7.1 needs a state-space model")
+        raise SynthesisError("Theorem 7.1 needs a state-space model")
     if horizon is None and min_horizon is None:
         horizon = model.synthesis_defaults.get("horizon")
         min_horizon = model.synthesis_defaults.get("min_horizon", None if horizon else 30)
     lo = model.input_bounds[:, 0]
     hi = model.input_bounds[:, 1]
     if np.any(lo > 0) or np.any(hi < 0):
-        raise SynthesisError("theorem-7.1 needs U = 0 to be feasible (b >= 0): the input bounds must contain 0")
+        raise SynthesisError("Theorem 7.1 needs U = 0 to be feasible (b >= 0): the input bounds must contain 0")
     weights = cost_weights(model)
     log = []
 
@@ -659,7 +659,7 @@ def synthesize(model, horizon=None, min_horizon=None, progress=None, plant_param
     try:
         step = L.model_step_lft(model)
     except L.LFTError as exc:
-        raise SynthesisError(f"theorem-7.1: no LFT of A(rho), B(rho): {exc}", {"lft": str(exc)}) from None
+        raise SynthesisError(f"Theorem 7.1: no LFT of A(rho), B(rho): {exc}", {"lft": str(exc)}) from None
     say(f"one-step LFT of [A B]: repetitions {dict((model.parameters[i], r) for i, r in step.repetitions.items())}")
     other = "independent" if plant_parameter == "shared" else "shared"
     lo_N, hi_N = (int(horizon), int(horizon)) if horizon is not None else (int(start_horizon), int(min_horizon))
@@ -669,7 +669,7 @@ def synthesize(model, horizon=None, min_horizon=None, progress=None, plant_param
     row = rows[-1]
     if not row["feasible"]:
         what = f"N = {horizon}" if horizon is not None else f"any N in {start_horizon}..{min_horizon}"
-        raise SynthesisError(f"theorem-7.1: LMI (7.16) is infeasible for {what} "
+        raise SynthesisError(f"Theorem 7.1: LMI (7.16) is infeasible for {what} "
                              f"(plant_parameter={plant_parameter}, factorization={factorization})",
                              {"scan": [public_row(r) for r in rows]})
     alternative = None

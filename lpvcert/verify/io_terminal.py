@@ -396,7 +396,7 @@ def verify(cert, model, grid=None, tol=TOL, strict=False, reference_grid=None, c
     if options:
         raise TypeError(f"verify: unknown option(s) {', '.join(sorted(options))}")
     if getattr(model, "type", None) != "input-output":
-        raise CertificateError("theorem-5.1 certificates need an input-output model")
+        raise CertificateError("Theorem 5.1 certificates need an input-output model")
     t0 = time.perf_counter()
     ing = ingredients(cert, model, tracking)
     settings = cert.get("settings") or {}

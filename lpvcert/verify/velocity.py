@@ -56,7 +56,7 @@ def _cells(cert, model):
     if not isinstance(res, dict):
         raise CertificateError("result: missing or not an object")
     if getattr(model, "type", None) != "velocity":
-        raise CertificateError("a theorem-4.1 certificate is for a velocity model (model type 'velocity')")
+        raise CertificateError("a Theorem 4.1 certificate is for a velocity model (model type 'velocity')")
     cells = res.get("cells")
     if not isinstance(cells, list) or not cells or len(cells) > MAX_CELLS:
         raise CertificateError(f"result.cells: must be a list of 1 to {MAX_CELLS} cells")
