@@ -25,29 +25,17 @@ def add_parser(sub):
     return p
 
 
-def stabilizability_margin(A, B):
-    """PBH margin of (A, B) for discrete time: min over the eigenvalues lambda of A with
-    |lambda| >= 1 of sigma_min([A - lambda I, B]) (0 means an unstable mode is uncontrollable);
-    +inf when A is Schur (nothing to stabilize)."""
-    n = A.shape[0]
-    worst = np.inf
-    for lam in np.linalg.eigvals(A):
-        if abs(lam) >= 1.0 - 1e-12:
-            M = np.hstack([A - lam * np.eye(n), B.astype(complex)])
-            worst = min(worst, float(np.linalg.svd(M, compute_uv=False)[-1]))
-    return worst
-
-
 def checks(model, grid_k):
+    from ..model.stabilizability import pbh_margins, pbh_scale
     from ..params import grid, param_box
     out = {"parses": {"ok": True, "detail": model.summary()},
            "equilibrium": {"ok": True, "detail": "the admissible sets contain the equilibrium (checked at load)"}}
     if model.type == "state-space" and model.n_rho:
         pts = grid(param_box(model), grid_k)
         A, B = model.AB(pts)
-        margins = np.array([stabilizability_margin(a, b) for a, b in zip(A, B)])
+        margins = pbh_margins(A, B)
         k = int(np.argmin(margins))
-        scale = max(1.0, float(np.max(np.abs(A[k]))), float(np.max(np.abs(B[k]))))
+        scale = pbh_scale(A[k], B[k])
         ok = bool(margins[k] > 1e-8 * scale)
         out["stabilizable"] = {"ok": ok, "min_margin": float(margins[k]) if np.isfinite(margins[k]) else None,
                                "where": {"rho": pts[k].tolist()}, "points": len(pts),

@@ -638,5 +638,5 @@ register(Method(
     report_kind="velocity",
     options=("horizon",),
     terminal_set=False,
-    derivable=("horizon", "iterations", "tol"),
+    derivable=("horizon", "iterations", "tol", "backend"),
 ))

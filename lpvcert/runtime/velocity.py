@@ -72,7 +72,7 @@ class VelocityStep:
     qp_status : str, optional
         "optimal" or the QP solver's failure.
     build_s, solve_s : float, optional
-        Seconds spent building and solving the QPs.
+        Thread CPU seconds spent building and solving the QPs (the runtime's one clock).
     info : dict, optional
         Further monitors ("cost_decrease" J_{k-1} - J_k at an unchanged set point, "step_s",
         "backend", ...).
@@ -408,7 +408,7 @@ class VelocityController:
         VelocityStep
             The applied input, the prediction and the monitors (``flag`` "" or why it fell back).
         """
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         try:
             x = np.asarray(x, float).reshape(self.model.nx)
             u_prev = np.asarray(u_prev, float).reshape(self.model.m)
@@ -445,7 +445,7 @@ class VelocityController:
                             XI=np.full((N + 1, mdl.l + mdl.nx), nan), cost=nan, iterations=0, delta=nan,
                             terminal_velocity=nan, violation=nan,
                             flag=f"{why}: held the previous input (clipped)", qp_status="not solved",
-                            info={"step_s": time.perf_counter() - t0, "backend": self.backend})
+                            info={"step_s": time.thread_time() - t0, "backend": self.backend})
 
     def _step(self, x, u_prev, xi, y_sp, x_prev, t0):
         """:meth:`step` on checked numbers."""
@@ -480,14 +480,14 @@ class VelocityController:
         q = None
         Ylin = None
         for it in range(1, self.L + 1):
-            tb = time.perf_counter()
+            tb = time.thread_time()
             mats = self._matrices(Xs, Us)
             if Ylin is None:
                 Ylin = Ylin0
             q = self._qp(mats, xi, x, u_prev, Xs[1:], Ylin)
-            ts = time.perf_counter()
+            ts = time.thread_time()
             new, status = self._solve(q)
-            solve += time.perf_counter() - ts
+            solve += time.thread_time() - ts
             build += ts - tb
             if new is None:
                 flag = f"qp {status} at iteration {it}"
@@ -527,7 +527,7 @@ class VelocityController:
         DU, Xs, Ylin0 : ndarray
             The warm start (Step I), its states, the first linearization of output constraints.
         t0 : float
-            perf_counter at the start of the step.
+            thread CPU time (time.thread_time) at the start of the step.
 
         Returns
         -------
@@ -562,7 +562,7 @@ class VelocityController:
         return VelocityStep(u=U[0].copy(), du=DUm[0].copy(), DU=DUm, U=U, Y=Y, X=X, XI=XI, cost=cost,
                             iterations=it, delta=delta, terminal_velocity=tv,
                             violation=viol, flag=flag, qp_status=status, build_s=build, solve_s=solve,
-                            info={**info, "step_s": time.perf_counter() - t0, "backend": self.backend})
+                            info={**info, "step_s": time.thread_time() - t0, "backend": self.backend})
 
 
 def controller_from_verified(verified, **options):

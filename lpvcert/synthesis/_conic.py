@@ -844,15 +844,14 @@ def model_conditioning(model, points=None):
         except (ValueError, np.linalg.LinAlgError):
             pass
     out["state_imbalance"] = (ratio, big, small)
+    from ..model.stabilizability import pbh_margin
     worst, at = None, None
     for k in range(len(pts)):
-        scale = max(1.0, float(np.linalg.norm(np.hstack([A[k], B[k]]), 2)))
-        for lam in np.linalg.eigvals(A[k]):
-            if abs(lam) >= 1.0 - 1e-12:
-                sv = np.linalg.svd(np.hstack([A[k] - lam * np.eye(model.n), B[k].astype(complex)]), compute_uv=False)
-                marg = float(sv[-1]) / scale
-                if worst is None or marg < worst:
-                    worst, at = marg, pts[k]
+        marg = pbh_margin(A[k], B[k])
+        if np.isfinite(marg):
+            marg /= max(1.0, float(np.linalg.norm(np.hstack([A[k], B[k]]), 2)))
+            if worst is None or marg < worst:
+                worst, at = marg, pts[k]
     out["stab_margin"], out["stab_at"] = worst, (None if at is None else at.tolist())
     return out
 

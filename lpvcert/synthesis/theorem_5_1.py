@@ -607,16 +607,8 @@ def _bounds(model, tracking, reference_grid, reference_backoff, method):
 def unstabilizable_points(A, B, tol=1e-9):
     """Indices of the grid points where (A_hat, B_hat) is not stabilizable (PBH test on the
     eigenvalues |lambda| >= 1): no Y, X can satisfy (5.18b) there."""
-    bad = []
-    n = A.shape[-1]
-    for k, (Ak, Bk) in enumerate(zip(A, B)):
-        scale = max(1.0, np.abs(Ak).max(), np.abs(Bk).max())
-        for lam in np.linalg.eigvals(Ak):
-            if abs(lam) >= 1 - 1e-12:
-                sv = np.linalg.svd(np.hstack([Ak - lam * np.eye(n), Bk]), compute_uv=False)
-                if sv[-1] < tol * scale:
-                    bad.append(k)
-                    break
+    from ..model.stabilizability import pbh_margin, pbh_scale
+    bad = [k for k, (Ak, Bk) in enumerate(zip(A, B)) if pbh_margin(Ak, Bk) < tol * pbh_scale(Ak, Bk)]
     return bad
 
 
