@@ -1,8 +1,10 @@
 """The whole exact-qLMPC step in one compiled call: Jacobian rollouts, Riccati recursion, Armijo.
 
-Source text exec'd into the namespace of :class:`lpvcert.runtime.exact.ExactPrediction` (with
-its generated point functions ``_sch``, ``_ab``, ``_dab``, ``_dsch``, ``_hess`` and the sizes
-NX, NU, NR, CONT, TS, ORDER as globals), and compiled there by numba (or run as Python).
+Source text (:func:`step_source`) that goes into the generated module of an
+:class:`lpvcert.runtime.exact.ExactPrediction` (with its generated point functions ``_sch``,
+``_ab``, ``_dab``, ``_dsch``, ``_hess`` and the sizes NX, NU, NR, CONT, TS, ORDER as globals):
+written to the kernel cache directory and compiled there by numba with its disk cache (or run
+as Python).
 
 One iteration at the iterate (U, X = rollout of f) of the NMPC problem (A.1):
 
@@ -789,10 +791,6 @@ def _ab_into(r, A, B, s):
     return
 '''
 
-COMPILED = ("_riccati_size", "_riccati_views", "_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_point_jac", "_ab_discrete", "_scratch_jac", "rollout_cost", "_chol_solve", "adjoint", "riccati",
-            "box_riccati", "_riccati_scratch",
-            "stage_hessians", "sqp_step", "_clip_terminal", "_inbox", "_ab_into", "exact_step")
-
 
 def _nonzeros(exprs, rows, cols, off):
     """[(row, [(col, index into the flat vector, is_one)])] of the entries of a row-major
@@ -905,46 +903,72 @@ def work_size(N, n, m, nr):
             + 2 * N * m + riccati + point)
 
 
-def install(ns, model, source, backend):
-    """Exec the step's source into ``ns`` (the namespace of an ExactPrediction of ``model``,
-    point functions already there) with the workspace constants of lpvcert.runtime.engine and
-    the model's sparse products (:func:`sparse_source`), and compile it with numba when
-    ``backend`` is "numba".
+def step_source(model, source, n, m, nr):
+    """The source text of the step's part of the generated exact-qLMPC module: the workspace
+    constants of lpvcert.runtime.engine and the offsets of _point_jac's scratch as literals,
+    the model's sparse products (:func:`sparse_source`, qLPV map only), the step's functions
+    and the aliases ``_pointj``, ``_scr_j`` (the point function and scratch of ``source``).
+    The module it goes into (lpvcert.runtime.exact) defines NX, NU, NR, CONT, TS, ORDER and the
+    point functions; :func:`decorate` adds the numba decorators.
 
     Parameters
     ----------
-    ns : dict, the namespace (changed in place)
     model : StateSpaceModel
-    source : "qlpv" | "nonlinear"
-    backend : "numba" | "python"
+        The model.
+    source : {"qlpv", "nonlinear"}
+        The prediction map.
+    n, m, nr : int
+        States, inputs, scheduling parameters.
 
     Returns
     -------
-    None
+    str
+        Python source (no decorators).
     """
     from . import engine as E
 
-    for k in dir(E):
-        if k.startswith(("F_", "IV_", "SC_")):
-            ns[k] = getattr(E, k)
-    ns["NEED_PY_"] = NEED_PY
-    n, m, R1 = ns["NX"], ns["NU"], max(ns["NR"], 1)
+    lines = [f"{k} = {getattr(E, k)!r}" for k in sorted(dir(E)) if k.startswith(("F_", "IV_", "SC_"))
+             and isinstance(getattr(E, k), int)]
+    lines.append(f"NEED_PY_ = {NEED_PY}")
+    R1 = max(nr, 1)
     o = 0
+    W = {}
     for name, size in (("RHO", R1), ("AB", n * n + n * m), ("DAB", R1 * (n * n + n * m)), ("DSC", R1 * (n + m)),
                        ("S", n * n), ("T1", n * n), ("Z", n), ("H", n), ("T", n), ("DZ", R1 * n), ("DH", R1 * n)):
-        ns["W_" + name] = o                   # the flat scratch of _point_jac
+        W[name] = o                           # the flat scratch of _point_jac
+        lines.append(f"W_{name} = {o}")
         o += size
-    ns["W_SIZE"] = o
+    lines.append(f"W_SIZE = {o}")
+    parts = ["\n".join(lines) + "\n"]
     if source == "qlpv":
-        W = {k[2:]: v for k, v in ns.items() if k.startswith("W_")}
-        ns["SPARSE_SOURCE"] = src = sparse_source(model, W)
-        exec(compile(src, "<lpvcert.exact sparse products>", "exec"), ns)
-    exec(compile(STEP_SOURCE, "<lpvcert.exact step>", "exec"), ns)
-    exec(compile(AB_SOURCE_QLPV if source == "qlpv" else AB_SOURCE_NONLINEAR, "<lpvcert.exact ab>", "exec"), ns)
-    if backend == "numba":
-        import numba
-        for k in COMPILED:
-            if k in ns:                       # the _sp_* products exist for the qLPV map only
-                ns[k] = numba.njit(ns[k], inline="always" if k in INLINE else "never")
-    ns["_pointj"] = ns["_point_jac"] if source == "qlpv" else ns["_point"]
-    ns["_scr_j"] = ns["_scratch_jac"] if source == "qlpv" else ns["_scratch"]
+        parts.append(sparse_source(model, W))
+    parts.append(STEP_SOURCE)
+    parts.append(AB_SOURCE_QLPV if source == "qlpv" else AB_SOURCE_NONLINEAR)
+    parts.append("_pointj = _point_jac\n_scr_j = _scratch_jac\n" if source == "qlpv"
+                 else "_pointj = _point\n_scr_j = _scratch\n")
+    return "\n\n".join(parts)
+
+
+def decorate(src, cache=True):
+    """``src`` with a numba decorator before every top-level ``def`` (those of INLINE inlined).
+
+    Parameters
+    ----------
+    src : str
+        Python source.
+    cache : bool, optional
+        ``cache=True`` in the decorators (numba's disk cache; the source must live in a file).
+
+    Returns
+    -------
+    str
+        The decorated source.
+    """
+    c = "cache=True, " if cache else ""
+    out = []
+    for line in src.splitlines():
+        if line.startswith("def "):
+            name = line[4:line.index("(")].strip()
+            out.append(f'@njit({c}inline="always")' if name in INLINE else f"@njit({c.rstrip(', ')})")
+        out.append(line)
+    return "\n".join(out) + "\n"

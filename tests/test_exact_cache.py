@@ -1,0 +1,82 @@
+"""The exact-qLMPC kernels' disk cache (lpvcert.runtime.exact._compiled_namespace).
+
+The generated module is written once into the kernel cache directory ($LPVCERT_CACHE_DIR) and
+numba caches its compiled functions beside it: a second process imports the same file and
+loads exact_step from numba's cache (cache hits, no misses) instead of compiling it, with the
+same numbers; the first process says on stderr that it compiles.  Without a writable directory
+the module is built in memory.
+"""
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from lpvcert.model import load_model
+from lpvcert.runtime._numba import numba_available
+
+from conftest import EXAMPLES
+
+pytestmark = pytest.mark.skipif(not numba_available(), reason="numba not installed")
+
+SCRIPT = r"""
+import json, sys
+import numpy as np
+from lpvcert.model import load_model
+from lpvcert.runtime.exact import ExactController
+m = load_model(sys.argv[1])
+c = ExactController.uncertified(m, 6, iterations=3, hessian="gauss-newton")
+rs = [c.step(np.array([0.2, -0.1])), c.step(np.array([0.15, -0.05]))]
+ns = c.prediction._ns
+st = ns["exact_step"].stats
+print(json.dumps({"cold": bool(c.prediction.cold), "file": ns["__file__"], "u": [r.u.tolist() for r in rs],
+                  "U": [r.U.tolist() for r in rs], "flags": [r.flag for r in rs],
+                  "hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values())}))
+"""
+
+
+def _run(env):
+    p = subprocess.run([sys.executable, "-c", SCRIPT, str(EXAMPLES / "example_3_2.toml")], env=env,
+                       capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr
+    return json.loads(p.stdout.strip().splitlines()[-1]), p.stderr
+
+
+def test_second_process_loads_the_cached_exact_kernels(tmp_path):
+    from lpvcert.runtime.exact import ExactController
+
+    env = dict(os.environ, LPVCERT_CACHE_DIR=str(tmp_path / "kernels"))
+    first, err1 = _run(env)
+    second, err2 = _run(env)
+    assert first["cold"] and "compiling the exact-qLMPC kernels" in err1
+    assert first["misses"] >= 1 and first["hits"] == 0
+    assert not second["cold"] and "exact-qLMPC" not in err2
+    assert second["file"] == first["file"] and os.path.dirname(first["file"]) == str(tmp_path / "kernels")
+    assert second["hits"] >= 1 and second["misses"] == 0          # exact_step came from numba's cache
+    assert second["u"] == first["u"] and second["U"] == first["U"] and first["flags"] == ["", ""]
+    # the same steps by the generated code run as Python
+    c = ExactController.uncertified(load_model(EXAMPLES / "example_3_2.toml"), 6, iterations=3,
+                                    hessian="gauss-newton", backend="python")
+    for x, u, U in zip(([0.2, -0.1], [0.15, -0.05]), first["u"], first["U"]):
+        r = c.step(np.array(x))
+        assert np.abs(r.u - u).max() <= 1e-12 and np.abs(r.U - np.array(U)).max() <= 1e-12
+
+
+def test_unwritable_cache_builds_the_module_in_memory(monkeypatch, tmp_path):
+    """cache_dir() None: the module is exec'd in memory (numba without its disk cache, nothing
+    compiled until a step runs); a second prediction of the model reuses it."""
+    import lpvcert.runtime._numba as nb
+    from lpvcert.runtime.exact import ExactPrediction
+
+    monkeypatch.setattr(nb, "cache_dir", lambda: None)
+    for k in [k for k in sys.modules if k.startswith("lpvcert_exact_")]:
+        monkeypatch.delitem(sys.modules, k)            # (restored afterwards)
+    model = load_model(EXAMPLES / "example_3_2.toml")
+    p = ExactPrediction(model, "qlpv", "numba")
+    assert "__file__" not in p._ns and p._ns["__name__"].startswith("lpvcert_exact_")
+    assert type(p._ns["exact_step"]).__name__ == "CPUDispatcher" and not p._ns["exact_step"].signatures
+    assert not p._ns["exact_step"].targetoptions.get("cache")
+    q = ExactPrediction(model, "qlpv", "numba")
+    assert q._ns is p._ns and not q.cold
