@@ -109,7 +109,15 @@ def _scratch_jac():
 
 def rollout_cost(x0, U, jac, X, Jx, Ju, Q, R, P, xs, us, s):
     """X[i] = x_{i+1} = f(x_i, u_i) from x0 (with ``jac`` the Jacobians at (x_i, u_i)); returns
-    J = sum_{i<N} l(x_i, u_i) + (x_N - xs)' P (x_N - xs)   (A.1)."""
+    J = sum_{i<N} l(x_i, u_i) + (x_N - xs)' P (x_N - xs)   (A.1).  The two cases are separate
+    functions (the point function inlined with ``jac`` a constant: no Jacobian code in the
+    rollout without them)."""
+    if jac:
+        return _rollout_jac(x0, U, X, Jx, Ju, Q, R, P, xs, us, s)
+    return _rollout_val(x0, U, X, Jx, Ju, Q, R, P, xs, us, s)
+
+
+def _rollout_jac(x0, U, X, Jx, Ju, Q, R, P, xs, us, s):
     N = U.shape[0]
     J = 0.0
     for i in range(N):
@@ -120,7 +128,25 @@ def rollout_cost(x0, U, jac, X, Jx, Ju, Q, R, P, xs, us, s):
         for a in range(NU):
             for b in range(NU):
                 J += (U[i, a] - us[a]) * R[a, b] * (U[i, b] - us[b])
-        _pointj(xi, U[i], jac, X[i], Jx[i], Ju[i], s)
+        _pointj(xi, U[i], True, X[i], Jx[i], Ju[i], s)
+    for a in range(NX):
+        for b in range(NX):
+            J += (X[N - 1, a] - xs[a]) * P[a, b] * (X[N - 1, b] - xs[b])
+    return J
+
+
+def _rollout_val(x0, U, X, Jx, Ju, Q, R, P, xs, us, s):
+    N = U.shape[0]
+    J = 0.0
+    for i in range(N):
+        xi = x0 if i == 0 else X[i - 1]
+        for a in range(NX):
+            for b in range(NX):
+                J += (xi[a] - xs[a]) * Q[a, b] * (xi[b] - xs[b])
+        for a in range(NU):
+            for b in range(NU):
+                J += (U[i, a] - us[a]) * R[a, b] * (U[i, b] - us[b])
+        _pointj(xi, U[i], False, X[i], Jx[i], Ju[i], s)
     for a in range(NX):
         for b in range(NX):
             J += (X[N - 1, a] - xs[a]) * P[a, b] * (X[N - 1, b] - xs[b])
@@ -199,6 +225,11 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, d
     V, Vn, vv, vn, AV, BV, Qxx, Qux, Quu, Lq, qu, rhs, qx, Af, Qus, Qxs, qus = rw
     N = U.shape[0]
     idx = np.empty(NU, np.int64)
+    nfix = 0
+    for i in range(N):
+        for a in range(NU):
+            if fix[i, a] != 0:
+                nfix += 1
     for a in range(NX):
         s = 0.0
         for b in range(NX):
@@ -208,18 +239,17 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, d
     for i in range(N - 1, -1, -1):
         A = Jx[i]
         B = Ju[i]
-        for a in range(NX):                                  # AV = A' V, BV = B' V
+        for c in range(NX):                                  # AV = V A, BV = B' V (V symmetric)
             for b in range(NX):
                 s = 0.0
-                for c in range(NX):
-                    s += A[c, a] * V[c, b]
-                AV[a, b] = s
-        for a in range(NU):
-            for b in range(NX):
+                for d in range(NX):
+                    s += V[c, d] * A[d, b]
+                AV[c, b] = s
+            for a in range(NU):
                 s = 0.0
-                for c in range(NX):
-                    s += B[c, a] * V[c, b]
-                BV[a, b] = s
+                for d in range(NX):
+                    s += V[c, d] * B[d, a]
+                BV[a, c] = s
         for a in range(NU):
             for b in range(NU):                              # Q_uu = 2R (+ M_uu) + B' V B
                 s = 2.0 * R[a, b] + (Mz[i, NX + a, NX + b] if use_m else 0.0)
@@ -240,73 +270,67 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, d
                 s += B[c, a] * vv[c]
             qu[a] = s
             qus[i, a] = s
-        nf = 0                                               # the free inputs of the stage
-        for a in range(NU):
-            if fix[i, a] == 0:
-                idx[nf] = a
-                nf += 1
-        for p in range(nf):                                  # Q_uu,FF du_F = -(q_u,F + Q_uu,FC c + Q_ux,F dx)
-            a = idx[p]
-            for q in range(nf):
-                Af[p, q] = Quu[a, idx[q]]
-            s = -qu[a]
-            for b in range(NU):
-                if fix[i, b] != 0:
-                    s -= Quu[a, b] * cv[i, b]
-            rhs[p, 0] = s
+        if nfix == 0 and NU == 1:                            # one free input: K = -Q_ux / Q_uu
+            if not (Quu[0, 0] > 0.0):
+                return False
+            w = 1.0 / Quu[0, 0]
+            kf[i, 0] = -qu[0] * w
             for b in range(NX):
-                rhs[p, 1 + b] = -Qux[a, b]
-        if nf > 0 and not _chol_solve(Af, Lq, rhs, nf, NX + 1):
-            return False
-        for a in range(NU):
-            kf[i, a] = cv[i, a]
-            for b in range(NX):
-                Kg[i, a, b] = 0.0
-        for p in range(nf):
-            a = idx[p]
-            kf[i, a] = rhs[p, 0]
-            for b in range(NX):
-                Kg[i, a, b] = rhs[p, 1 + b]
+                Kg[i, 0, b] = -Qux[0, b] * w
+        else:
+            nf = 0                                           # the free inputs of the stage
+            for a in range(NU):
+                if fix[i, a] == 0:
+                    idx[nf] = a
+                    nf += 1
+            for p in range(nf):                              # Q_uu,FF du_F = -(q_u,F + Q_uu,FC c + Q_ux,F dx)
+                a = idx[p]
+                for q in range(nf):
+                    Af[p, q] = Quu[a, idx[q]]
+                s = -qu[a]
+                for b in range(NU):
+                    if fix[i, b] != 0:
+                        s -= Quu[a, b] * cv[i, b]
+                rhs[p, 0] = s
+                for b in range(NX):
+                    rhs[p, 1 + b] = -Qux[a, b]
+            if nf > 0 and not _chol_solve(Af, Lq, rhs, nf, NX + 1):
+                return False
+            for a in range(NU):
+                kf[i, a] = cv[i, a]
+                for b in range(NX):
+                    Kg[i, a, b] = 0.0
+            for p in range(nf):
+                a = idx[p]
+                kf[i, a] = rhs[p, 0]
+                for b in range(NX):
+                    Kg[i, a, b] = rhs[p, 1 + b]
         if i == 0:
             break
         xi = X[i - 1]
+        # V = Q_xx + Q_ux' K, v = q_x + Q_ux' k: the free rows of K solve Q_uu,FF K_F = -Q_ux,F
+        # (the held rows of K are 0), so K' Q_ux + K' Q_uu K = 0 and K' (q_u + Q_uu k) = 0
         for a in range(NX):
-            s = 0.0                                          # q_x = 2Q (x_i - xs) + A' v
-            for b in range(NX):
+            s = 2.0 * (Q[a, 0] * (xi[0] - xs[0]))            # q_x = 2Q (x_i - xs) + A' v + Q_ux' k
+            for b in range(1, NX):
                 s += 2.0 * Q[a, b] * (xi[b] - xs[b])
             for c in range(NX):
                 s += A[c, a] * vv[c]
-            qx[a] = s
-            for b in range(NX):                              # Q_xx = 2Q (+ M_xx) + A' V A
+            for c in range(NU):
+                s += Qux[c, a] * kf[i, c]
+            vn[a] = s
+            for b in range(a, NX):                           # Q_xx = 2Q (+ M_xx) + A' V A
                 s = 2.0 * Q[a, b] + (Mz[i, a, b] if use_m else 0.0)
                 for c in range(NX):
-                    s += AV[a, c] * A[c, b]
-                Qxx[a, b] = s
-        # V = Q_xx + Q_ux' K + K' Q_ux + K' Q_uu K,  v = q_x + Q_ux' k + K' q_u + K' Q_uu k
-        for a in range(NU):                                  # BV <- Q_uu K (scratch), qu <- q_u + Q_uu k
-            for b in range(NX):
-                s = 0.0
+                    s += A[c, a] * AV[c, b]
                 for c in range(NU):
-                    s += Quu[a, c] * Kg[i, c, b]
-                BV[a, b] = s
-            s = qu[a]
-            for c in range(NU):
-                s += Quu[a, c] * kf[i, c]
-            qu[a] = s
-        for a in range(NX):
-            s = qx[a]
-            for c in range(NU):
-                s += Qux[c, a] * kf[i, c] + Kg[i, c, a] * qu[c]
-            vn[a] = s
-            for b in range(NX):
-                s = Qxx[a, b]
-                for c in range(NU):
-                    s += Qux[c, a] * Kg[i, c, b] + Kg[i, c, a] * (Qux[c, b] + BV[c, b])
+                    s += Qux[c, a] * Kg[i, c, b]
                 Vn[a, b] = s
         for a in range(NX):
             vv[a] = vn[a]
-            for b in range(NX):
-                V[a, b] = 0.5 * (Vn[a, b] + Vn[b, a])
+            for b in range(a, NX):
+                V[a, b] = Vn[a, b]
+                V[b, a] = Vn[a, b]
     # forward: dx_0 = 0, du_i = k_i + K_i dx_i, dx_{i+1} = A_i dx_i + B_i du_i; gq_i
     for a in range(NX):
         dxN[a] = 0.0
@@ -882,7 +906,7 @@ def sparse_source(model, offsets):
     return "\n".join(L) + "\n"
 
 
-INLINE = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_ab_discrete")   # inlined by numba (small, hot)
+INLINE = ("_sp_z", "_sp_horner", "_sp_as", "_sp_jab", "_ab_discrete", "_point_jac")   # inlined by numba (small, hot)
 
 
 def work_size(N, n, m, nr):
