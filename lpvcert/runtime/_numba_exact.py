@@ -56,10 +56,11 @@ def _point_jac(x, u, jac, xn, Jx, Ju, s):
     dab = s[W_DAB:W_DAB + max(NR, 1) * nab]
     dsc = s[W_DSC:W_DSC + max(NR, 1) * (NX + NU)]
     _sch(x, u, rho)
-    _ab(rho, ab)
     if jac:
-        _dab(rho, dab)
+        _abdab(rho, s[W_AB:W_DAB + max(NR, 1) * nab])     # ab, dab in one (W_DAB = W_AB + nab)
         _dsch(x, u, dsc)
+    else:
+        _ab(rho, ab)
     _sp_z(ab, dab, x, u, s, jac)                      # z, h = z (and dz_r, dh_r = dz_r)
     if CONT:
         for o in range(ORDER, 1, -1):
@@ -522,14 +523,38 @@ def _inbox(v, pbox):
     return True
 
 
-def exact_step(F, I, O, wk, newton, ktol, shift):
-    """One exact-qLMPC step on the runtime's workspace (lpvcert.runtime.engine: float buffer F
-    with field offsets O, integer buffer I), constant terminal ingredients: the warm start
-    (``shift``: U_c = [u_1..u_{N-1}, u_N], Remark 3.3; else U as given), SQP iterations to
-    ws.tol / kkt tolerance ``ktol`` / iv[IV_L], the monitors of engine.finish.  wk: work
-    buffer (wk[0] Gauss-Newton fallbacks, wk[1] |grad J|_inf, wk[2] line-search trials).
-    Returns 0 (done), NEED_PY_ (hand back: the terminal set would be active, or the box QP's
-    active set did not settle), 3 (a non-finite iterate: FAIL)."""
+def exact_step(F, I, O, wk, xin, snap):
+    """One exact-qLMPC step at the measured state ``xin`` on the runtime's workspace
+    (lpvcert.runtime.engine: float buffer F with field offsets O, integer buffer I), constant
+    terminal ingredients (:func:`_exact_core`); wk: work buffer, its header wk[4] Newton (1.0)
+    or Gauss-Newton, wk[5] the KKT tolerance.  A state that is not finite returns 3 before
+    anything changes.  ``snap`` gets the step's snapshot (the layout of
+    engine.Workspace.snapshot: the result fields of F, iv, the code last).  Returns the code."""
+    n_res = snap.shape[0] - IV_SIZE - 1
+    x = F[O[F_x]:O[F_x] + NX]
+    ok = True
+    for a in range(NX):
+        x[a] = xin[a]
+        ok = ok and (xin[a] - xin[a] == 0.0)
+    if ok:
+        code = _exact_core(F, I, O, wk, wk[4] != 0.0, wk[5], I[IV_HAVE_PREV] != 0)
+    else:
+        code = 3
+    for k in range(n_res):
+        snap[k] = F[k]
+    for k in range(IV_SIZE):
+        snap[n_res + k] = I[k]
+    snap[n_res + IV_SIZE] = code
+    return code
+
+
+def _exact_core(F, I, O, wk, newton, ktol, shift):
+    """One exact-qLMPC step on the workspace (``exact_step``): the warm start (``shift``:
+    U_c = [u_1..u_{N-1}, u_N], Remark 3.3; else U as given), SQP iterations to ws.tol / kkt
+    tolerance ``ktol`` / iv[IV_L], the monitors of engine.finish.  wk: work buffer (wk[0]
+    Gauss-Newton fallbacks, wk[1] |grad J|_inf, wk[2] line-search trials).  Returns 0 (done),
+    NEED_PY_ (hand back: the terminal set would be active, or the box QP's active set did not
+    settle), 3 (a non-finite iterate: FAIL)."""
     N = (O[F_U + 1] - O[F_U]) // NU
     Nm = N * NU
     iv = I[:IV_SIZE]
@@ -569,7 +594,7 @@ def exact_step(F, I, O, wk, newton, ktol, shift):
     Xc = F[O[F_Xc]:O[F_Xc] + N * NX].reshape((N, NX))
     rhof = F[O[F_rhof]:O[F_rhof] + (N + 1) * NR].reshape((N + 1, NR))
     # work arrays (layout of work_size)
-    o = 4
+    o = 8
     Jx = wk[o:o + N * NX * NX].reshape((N, NX, NX))
     o += N * NX * NX
     Ju = wk[o:o + N * NX * NU].reshape((N, NX, NU))
@@ -923,7 +948,7 @@ def work_size(N, n, m, nr):
     r1, nab = max(nr, 1), n * n + n * m
     riccati = 5 * n * n + 3 * n + 2 * m * n + 3 * m * m + m + m * (n + 1) + N * m * (m + n + 1)
     point = r1 + nab + r1 * nab + r1 * (n + m) + 2 * n * n + 3 * n + 2 * r1 * n            # W_SIZE
-    return (4 + 2 * N * n * n + 2 * N * n * m + N * n + 3 * N * m + N * n + N * (n + m) ** 2 + N * m * n + N * m + n
+    return (8 + 2 * N * n * n + 2 * N * n * m + N * n + 3 * N * m + N * n + N * (n + m) ** 2 + N * m * n + N * m + n
             + 2 * N * m + riccati + point)
 
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 import sys
+from time import perf_counter as _perf_counter
 
 import numpy as np
 
@@ -138,6 +139,7 @@ def point_source(model, source="qlpv"):
     qlpv:      _ab(r, out)        Ac(rho), Bc(rho) entries (row-major, A then B; discrete models:
                                   A, B themselves)
                _dab(r, out)       d[Ac|Bc]/drho_j, j-major
+               _abdab(r, out)     both: out = [_ab | _dab] (common subexpressions shared)
                _sch(x, u, out)    rho = varrho(x, u)
                _dsch(x, u, out)   [drho_j/dx | drho_j/du], j-major
                _d2ab(r, out)      d2[Ac|Bc]/drho_j drho_l, (j, l)-major
@@ -169,6 +171,7 @@ def point_source(model, source="qlpv"):
         return "".join([
             _function_source("_ab", [("r", rs)], ab, printer),
             _function_source("_dab", [("r", rs)], dab, printer),
+            _function_source("_abdab", [("r", rs)], ab + dab, printer),
             _function_source("_d2ab", [("r", rs)], d2ab, printer),
             _function_source("_sch", [("x", xs), ("u", us)], sch, printer),
             _function_source("_dsch", [("x", xs), ("u", us)], dsch, printer),
@@ -1155,6 +1158,12 @@ def _f(a):
     return np.ascontiguousarray(a, float)
 
 
+def _clock():
+    """The clock of the compiled step's time split (SC_BUILD): monotonic (time.perf_counter,
+    no system call; the standard compiled kernel's phases are monotonic too)."""
+    return _perf_counter()
+
+
 def _step_kind(step):
     if step not in ("riccati", "condensed"):
         raise ControllerError(f"step must be 'riccati' or 'condensed', got {step!r}")
@@ -1213,13 +1222,33 @@ class ExactEngine(E.NumpyEngine):
         self.unconstrained = unconstrained
         self.hessian = hessian
         self.newton = _newton(hessian)
-        self.kkt_tol = 0.0
         self.step = _step_kind(step)
         # the one-call step: the qLPV map (its scheduling gives the monitors' rho), no state constraints
         self.riccati = self.step == "riccati" and not state_constraints and prediction.source == "qlpv"
         self.wk = np.zeros(_nx.work_size(ws.N, ws.n, ws.m, ws.nr))
+        self.wk[4] = 1.0 if self.newton else 0.0
+        self.kkt_tol = 0.0
         self._exact_step = prediction._ns["exact_step"]
+        self._snap = np.empty(ws.n_result + E.IV_SIZE + 1)    # the compiled step's snapshot
+        self._args = (ws.fbuf, ws.ibuf, ws.offsets_array, self.wk)
+        self._ibuild = int(ws.offsets_array[E.F_sc]) + E.SC_BUILD
         self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
+
+    @property
+    def kkt_tol(self):
+        """The KKT stopping tolerance of the compiled steps (0: only the runtime's tol)."""
+        return float(self.wk[5])
+
+    @kkt_tol.setter
+    def kkt_tol(self, value):
+        """Set the KKT stopping tolerance (kept in the compiled step's work buffer).
+
+        Parameters
+        ----------
+        value : float
+            The tolerance (0: only the runtime's tol).
+        """
+        self.wk[5] = float(value)
 
     def fast(self, x):
         """One step at x: the snapshot array (its last entry the code for the controller).
@@ -1241,9 +1270,11 @@ class ExactEngine(E.NumpyEngine):
             NEED_SOC, FAIL, ... for the controller.
         """
         ws = self.ws
-        ws.x[:] = x
         if self.riccati and ws.iv[E.IV_CONST_TERM]:
             return self._riccati_step(x)
+        ws.x[:] = x
+        if not np.isfinite(x).all():                    # (the controller's emergency input)
+            return ws.snapshot(E.FAIL)
         if not (self.unconstrained and ws.iv[E.IV_CONST_TERM]):
             return ws.snapshot(self.run(E.START))
         iv, sc = ws.iv, ws.sc
@@ -1277,19 +1308,23 @@ class ExactEngine(E.NumpyEngine):
         unconstrained step would leave the box or the terminal set, the step is run again by
         the condensed-QP iterations (the runtime's box QP and exact terminal-set solve)."""
         ws = self.ws
-        iv, sc = ws.iv, ws.sc
-        t0 = E.thread_time()
-        cold = not iv[E.IV_HAVE_PREV]
-        if cold:
+        t0 = _clock()
+        if not ws.iv[E.IV_HAVE_PREV]:                  # cold: the frozen-scheduling guess first
+            ws.x[:] = x
+            if not np.isfinite(x).all():
+                return ws.snapshot(E.FAIL)
             self.start()
             self.frozen_start()
-        code = self._exact_step(ws.fbuf, ws.ibuf, ws.offsets_array, self.wk, self.newton, self.kkt_tol, 0 if cold else 1)
+        snap = self._snap
+        code = self._exact_step(*self._args, x, snap)
+        if code == 0:
+            snap[self._ibuild] = ws.sc[E.SC_BUILD] = _clock() - t0
+            return snap.copy()
         if code == _nx.NEED_PY:
             self.handbacks += 1
             ws.x[:] = x
             return ws.snapshot(self.run(E.START))
-        sc[E.SC_BUILD] = E.thread_time() - t0
-        return ws.snapshot(E.FAIL if code else E.DONE)
+        return ws.snapshot(E.FAIL)
 
     def frozen_start(self, iterations=50, tol=1e-8):
         """A cold start (k = 0, no previous solution) by qLMPC iterations on frozen scheduling.
@@ -1483,6 +1518,7 @@ class ExactController(Controller):
                                   step, bool(self.constraints))
         self.engine.kkt_tol = float(kkt_tol or 0.0)
         self._fast = self.engine.fast
+        self._kernel_checks_x = True            # ExactEngine.fast returns FAIL for a state not finite
         self.reset()
 
     @classmethod
