@@ -26,11 +26,12 @@ fallback) are shared.  ``run(entry)`` returns one of the codes below.
 """
 from __future__ import annotations
 
-from time import thread_time
+from time import perf_counter, thread_time  # noqa: F401  (thread_time: subclasses' clock)
 
 import numpy as np
 
 from . import prediction as pred
+from . import qp
 
 # entries
 START, SCHED, BUILD, POST, FINISH, FINISH2 = 0, 1, 2, 3, 4, 5
@@ -181,13 +182,21 @@ class NumpyEngine:
     Every array of a step is preallocated (in the workspace, here and
     in a :class:`lpvcert.runtime.prediction.Condenser`), a fixed number of numpy calls per
     step, none per prediction step: A(rho_i), B(rho_i) for all i in one vectorized evaluation
-    (``kernel.AB_views``), the condensed QP by the lag doubling of the Condenser (one batched
+    (``kernel.AB_views``: the entries as one GEMM of a few monomials, the Taylor series by
+    Horner's rule in E^2), the condensed QP by the lag doubling of the Condenser (one batched
     matmul per level), H, g and c from one product K = S'S, the prediction and its cost from
-    one product [Z; S] [1; U], the box QP by the controller (a warm-started KKT step, else
-    DAQP), the one-point evaluations of the monitors in Python floats (``kernel.AB1``,
-    ``kernel.schedule1``).  A kernel whose lean evaluations did not reproduce the model layer
-    (``kernel.lean_ok`` False) runs the reference path of :mod:`lpvcert.runtime.prediction`
-    (``condense`` + ``qp_matrices``) instead.
+    one product [Z; S] [1; U], the scheduling as one ``np.take`` when varrho selects states
+    and inputs (``kernel.schedule_xu``).  The box QP is solved here when the controller has
+    no state constraints and the warm-start active set is empty: U = -H^-1 g by one LAPACK
+    Cholesky solve (:func:`lpvcert.runtime.qp.unconstrained_in_box`), accepted when it lies in
+    the box (then it is the optimum) and, with the terminal set, x_N in it; otherwise ``run``
+    returns NEED_QP and the controller solves it (DAQP, the exact terminal QP).  A step that
+    needs nothing from the controller returns DONE.  The phases are timed by
+    ``time.perf_counter`` (a thread-CPU read is a system call; the controller scales the
+    phases down when they sum to more than the step's thread CPU time).  A kernel whose lean
+    evaluations did not reproduce the model layer (``kernel.lean_ok`` False) runs the
+    reference path of :mod:`lpvcert.runtime.prediction` (``condense`` + ``qp_matrices``)
+    instead.
 
     Parameters
     ----------
@@ -205,12 +214,16 @@ class NumpyEngine:
         self.kernel = kernel
         self.ws = ws
         self.terminal_at = terminal_at
-        N, n, m = ws.N, ws.n, ws.m
-        self._Xall = np.zeros((N + 1, n))
-        self._Uall = np.zeros((N + 1, m))
+        N, n, m, nr = ws.N, ws.n, ws.m, ws.nr
+        self._XU = np.zeros((N + 1, n + m))               # [x_k | u_k], k = 0..N
+        self._Xall = self._XU[:, :n]
+        self._Uall = self._XU[:, n:]
         self.lean = bool(getattr(kernel, "lean_ok", False))
         self.need_gamma = True                  # ws.Gam for state-constraint rows (the controller says)
         self.cond = pred.Condenser(N, n, m) if self.lean else None
+        # the box QP here: the lean path of this class's own build and post (not a subclass's)
+        self._own_qp = (self.lean and type(self).build is NumpyEngine.build
+                        and type(self).post is NumpyEngine.post)
         self._dX = np.zeros((N, n))
         self._Hu = np.zeros(N * m)
         self._code = np.zeros(1)
@@ -218,6 +231,15 @@ class NumpyEngine:
         self._tkey = None                       # (xs, us) its target was set from
         self._x0cost = 0.0
         self._lbt = self._ubt = None            # lb + tol, ub - tol of the active-set test
+        self._lbq = self._ubq = None            # lb - tol, ub + tol of the box QP's acceptance
+        self._iv0 = np.array([IV_IT, IV_USED, IV_ACTIVE, IV_HAS_JC, IV_BAD_U, IV_QP_ITERS, IV_TERM_ITERS])
+        self._sc0 = np.array([SC_BUILD, SC_SOLVE, SC_TERM, SC_MU, SC_MON])
+        self._b1 = np.zeros(N * m, bool)
+        self._b2 = np.zeros(N * m, bool)
+        self._Rall = np.zeros((2 * N + 3, nr))             # [rho; rhof; rho_{N+1}] of rho_box
+        self._Rb1 = np.zeros((2 * N + 3, nr), bool)
+        self._Rb2 = np.zeros((2 * N + 3, nr), bool)
+        self._pb = None                                    # (lo, hi) of P with the 1e-9 slack
 
     def fast(self, x):
         """A step from START at x.
@@ -267,7 +289,9 @@ class NumpyEngine:
                 entry = BUILD
             if entry == BUILD:
                 self.build()
-                return NEED_QP
+                if not (self._own_qp and not self.need_gamma and self._box_qp()):
+                    return NEED_QP
+                entry = POST
             if entry == POST:
                 if not self.post():
                     return FAIL
@@ -286,11 +310,9 @@ class NumpyEngine:
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N = ws.N
-        for k in (IV_IT, IV_USED, IV_ACTIVE, IV_HAS_JC, IV_BAD_U, IV_QP_ITERS, IV_TERM_ITERS):
-            iv[k] = 0
+        iv[self._iv0] = 0
         sc[SC_DELTA] = np.inf
-        for k in (SC_BUILD, SC_SOLVE, SC_TERM, SC_MU, SC_MON):
-            sc[k] = 0.0
+        sc[self._sc0] = 0.0
         if iv[IV_HAVE_PREV]:
             d = np.subtract(ws.x, ws.Xp[0], out=ws.t1)
             sc[SC_MISMATCH] = float(np.abs(d, out=d).max())
@@ -299,7 +321,9 @@ class NumpyEngine:
             ws.X[:N - 1] = ws.Xp[1:]
             ws.X[N - 1] = ws.xN1p
             if iv[IV_HAS_F]:
-                u = ws.us + ws.Fc @ (ws.xN1p - ws.xs)
+                u = np.subtract(ws.xN1p, ws.xs, out=ws.t2)
+                u = ws.Fc @ u
+                u += ws.us
                 np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
             else:
                 np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi, out=ws.uN)
@@ -323,26 +347,27 @@ class NumpyEngine:
         tol = ws.sc[SC_ACT_TOL]
         if self._lbt is None or self._tol_used != tol:
             self._tol_used = tol
-            self._lbt, self._ubt = ws.lb + tol, ws.ub - tol
-        act = ws.act
-        act[:] = 0
-        act[U <= self._lbt] = -1
-        act[U >= self._ubt] = 1
-        return act
+            self._ubt = ws.ub - tol
+            # lb + tol, but below ub - tol: U <= it is "at the lower bound and not at the upper
+            # one" (the upper bound wins when both hold, as in Workspace.active_set)
+            self._lbt = np.minimum(ws.lb + tol, np.nextafter(self._ubt, -np.inf))
+        b1 = np.greater_equal(U, self._ubt, out=self._b1)
+        b2 = np.less_equal(U, self._lbt, out=self._b2)
+        return np.subtract(b1, b2, out=ws.act, dtype=np.int64)
 
     def schedule(self):
         """SCHED: P^l = varrho([x; X[:-1]], U) and rho_N = varrho(x_N, u_N) into ws.rho."""
         ws = self.ws
-        t0 = thread_time()
+        t0 = perf_counter()
         self._Xall[0] = ws.x
         self._Xall[1:] = ws.X
         self._Uall[:-1] = ws.U
         self._Uall[-1] = ws.uN
         if self.lean:
-            self.kernel.schedule_into(self._Xall, self._Uall, ws.rho)
+            self.kernel.schedule_xu(self._XU, ws.rho)
         else:
             ws.rho[:] = self.kernel.schedule(self._Xall, self._Uall)
-        ws.sc[SC_BUILD] += thread_time() - t0
+        ws.sc[SC_BUILD] += perf_counter() - t0
 
     def _condenser_data(self):
         """Keep the Condenser's weights and target current: Q and R are read at the first
@@ -374,7 +399,7 @@ class NumpyEngine:
             return self._build_reference()
         ws = self.ws
         iv, sc = ws.iv, ws.sc
-        t0 = thread_time()
+        t0 = perf_counter()
         cd = self.cond
         A, B = self.kernel.AB_views(ws.rho[:ws.N])
         self._condenser_data()
@@ -389,13 +414,40 @@ class NumpyEngine:
         if iv[IV_IT] == 0 and iv[IV_HAVE_PREV]:                # the candidate's cost, along its prediction
             sc[SC_JC] = self._x0cost + cd.predict(ws.Uc.ravel())
             iv[IV_HAS_JC] = 1
-        sc[SC_BUILD] += thread_time() - t0
+        sc[SC_BUILD] += perf_counter() - t0
+
+    def _box_qp(self):
+        """The box QP of the last build, here: U = -H^-1 g (one Cholesky solve) when the
+        warm-start active set is empty, accepted when it lies in the box (to the box QP's
+        primal tolerance; then the KKT conditions hold with all multipliers zero) and, with
+        the terminal set, x_N lies in it.  Writes ws.Unew; False when the controller must
+        solve the QP (a bound or the terminal set active, H not positive definite, data not
+        finite)."""
+        ws = self.ws
+        if ws.act.any():
+            return False
+        t0 = perf_counter()
+        if self._lbq is None:
+            self._lbq, self._ubq = ws.lb - qp.PRIMAL_TOL, ws.ub + qp.PRIMAL_TOL
+        k = float(self.cond.K.sum())                      # nan/inf anywhere in H, g, c
+        U = qp.unconstrained_in_box(ws.H, ws.g, self._lbq, self._ubq) if k - k == 0.0 else None
+        ok = U is not None
+        if ok and ws.iv[IV_USE_SET]:                      # (3.11): x_N in the terminal set
+            d = ws.GN @ U
+            d += ws.free[-1]
+            d -= ws.xs
+            ok = bool(d @ ws.W @ d <= 1.0)
+        if ok:
+            ws.iv[IV_ACTIVE] = 0
+            ws.Unew[:] = U
+        ws.sc[SC_SOLVE] += perf_counter() - t0
+        return ok
 
     def _build_reference(self):
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
-        t0 = thread_time()
+        t0 = perf_counter()
         A, B = self.kernel.AB(ws.rho[:N])
         ws.A[:] = A
         ws.B[:] = B
@@ -411,7 +463,7 @@ class NumpyEngine:
             Uc = ws.Uc.ravel()
             sc[SC_JC] = 0.5 * Uc @ (H @ Uc) + g @ Uc + c
             iv[IV_HAS_JC] = 1
-        sc[SC_BUILD] += thread_time() - t0
+        sc[SC_BUILD] += perf_counter() - t0
 
     def _Rhat2(self):
         R2 = getattr(self, "_R2", None)
@@ -446,7 +498,8 @@ class NumpyEngine:
         ws.X[:] = Xn
         ws.U.ravel()[:] = Un
         if iv[IV_HAS_F]:
-            u = ws.F @ (ws.X[-1] - ws.xs)
+            u = np.subtract(ws.X[-1], ws.xs, out=ws.t1)
+            u = ws.F @ u
             u += ws.us
             np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
         else:
@@ -463,15 +516,18 @@ class NumpyEngine:
         """FINISH: the monitors and the solution kept for the next step."""
         ws = self.ws
         const = ws.iv[IV_CONST_TERM]
-        t0 = thread_time()
+        t0 = perf_counter()
         if self.lean:
+            if self._pb is None:
+                self._pb = (ws.pbox[:, 0] - 1e-9, ws.pbox[:, 1] + 1e-9)
             finish_lean(ws, self.kernel, None if const else self.terminal_at, self._Xall, self._Uall,
-                        self._x0cost if type(self).start is NumpyEngine.start else None)
+                        self._x0cost if type(self).start is NumpyEngine.start else None,
+                        bufs=(self._XU, self._Rall, self._Rb1, self._Rb2) + self._pb)
         else:
             finish(ws, self.kernel, None if const else self.terminal_at)
         if not const:
             self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
-        ws.sc[SC_MON] += thread_time() - t0             # time_monitors_s
+        ws.sc[SC_MON] += perf_counter() - t0             # time_monitors_s
 
 
 def rho_box(ws):
@@ -511,7 +567,7 @@ def _final_points(ws):
     return Xall, np.ascontiguousarray(ws.U)
 
 
-def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None):
+def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None, bufs=None):
     """:func:`finish` with fewer numpy calls (the same numbers): the final prediction's
     scheduling varrho(x_k, u_k), k = 0..N (rho_N its last row), in one evaluation, the
     one-point evaluations A(rho_N), B(rho_N), rho_{N+1} in Python floats.
@@ -528,11 +584,16 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None)
         (N + 1, n), (N + 1, m) buffers for the final prediction's points.
     x0cost : float, optional
         (x_k - xs)' Q (x_k - xs) when already known.
+    bufs : tuple, optional
+        The engine's buffers (XU (N + 1, n + m) with Xall, Uall its column blocks, R (2 N + 3,
+        n_rho), two boolean arrays like R, lo, hi of P with the 1e-9 slack): the scheduling
+        from [x | u] (``kernel.schedule_xu``) and :func:`rho_box` as one comparison of the
+        stacked [rho; rhof; rho_{N+1}].
     """
     iv, sc = ws.iv, ws.sc
     N = ws.N
     u = ws.u
-    np.minimum(np.maximum(ws.U[0], ws.ulo), ws.uhi, out=u)
+    np.minimum(np.maximum(ws.U[0], ws.ulo, out=u), ws.uhi, out=u)
     s = float(u.sum())
     if s - s != 0.0:                                    # cannot happen; never return NaN anyway
         u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
@@ -544,12 +605,18 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None)
     Xall[1:] = ws.X
     Uall[:N] = ws.U
     Uall[N] = ws.uN
-    kernel.schedule_into(Xall, Uall, ws.rhof)           # k = 0..N: rho_N is the last row
+    if bufs is None:
+        kernel.schedule_into(Xall, Uall, ws.rhof)       # k = 0..N: rho_N is the last row
+    else:
+        XU, R = bufs[0], bufs[1]
+        Rf = R[N + 1:2 * N + 2]
+        kernel.schedule_xu(XU, Rf)
+        ws.rhof[:] = Rf
     ws.rhoN[:] = ws.rhof[N]
     if terminal_at is not None:
         terminal_at(ws.rhoN)
     if iv[IV_HAS_W]:
-        d = xN - ws.xs
+        d = np.subtract(xN, ws.xs, out=ws.t1)
         sc[SC_TVAL] = float(d @ ws.W @ d)
     else:
         sc[SC_TVAL] = np.nan
@@ -558,8 +625,28 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None)
     ws.BN[:] = B
     np.add(A @ xN, B @ ws.uN, out=ws.xN1)
     kernel.schedule1(ws.xN1, ws.uN, ws.rhoN1)
-    rho_box(ws)
+    if bufs is None:
+        rho_box(ws)
+    else:
+        _rho_box_stacked(ws, *bufs[1:])
     _close_step(ws, u, x0cost)
+
+
+def _rho_box_stacked(ws, R, b1, b2, lo, hi):
+    """:func:`rho_box` with R (2 N + 3, n_rho) holding the final prediction's scheduling in
+    rows N + 1 .. 2 N + 1: the QP's rho and rho_{N+1} copied in, one comparison each way."""
+    N = ws.N
+    R[:N + 1] = ws.rho
+    R[-1] = ws.rhoN1
+    np.greater_equal(R, lo, out=b1)
+    np.less_equal(R, hi, out=b2)
+    if b1.all() and b2.all():                           # the common case: everything in P
+        iv = ws.iv
+        iv[IV_RHO_OUT] = 0
+        iv[IV_RHO_FIRST] = -1
+        iv[IV_IN_P] = 1
+        return
+    rho_box(ws)
 
 
 def finish(ws, kernel, terminal_at=None):

@@ -32,38 +32,132 @@ def _sinc1(a):
 _MATH_MODULE = [{"sinc": _sinc1}, "math"]
 
 
+def _sinc_np(x):
+    """sin(x)/x (1 at 0) for arrays in four numpy calls (numpy.sinc(x/pi) takes about seven)."""
+    z = x == 0.0
+    s = np.sin(x)
+    s += z                                              # sin(0) + 1 = 1 ...
+    s /= x + z                                          # ... over 0 + 1
+    return s
+
+
+_MONO_MODULE = [{"lpvsinc": _sinc_np}, "numpy"]
+
+
+def _monomial_form(exprs):
+    """The expressions as a linear map of monomials: e_j = C[0, j] + sum_i C[i, j] mono_i.
+
+    Each expression's top-level terms are split into a numeric coefficient and the rest (its
+    monomial, shared between expressions), so that all entries of [A | B] are one product of
+    the stacked monomial values with the coefficient matrix (no numpy call per entry).
+
+    Parameters
+    ----------
+    exprs : list of sympy expressions
+        The entries (scaled as they are to be evaluated).
+
+    Returns
+    -------
+    (monomials, C) or None
+        ``monomials`` the list of distinct non-constant monomials, ``C`` (1 + len(monomials),
+        len(exprs)) the coefficients (row 0 the constants); None when a coefficient is not a
+        real number.
+    """
+    import sympy as sp
+
+    monos, index, cols = [], {}, []
+    for e in exprs:
+        col = {}
+        for term in sp.Add.make_args(sp.sympify(e)):
+            if not term.free_symbols:
+                key, c = 0, term
+            else:
+                c, rest = term.as_coeff_Mul()
+                key = index.get(rest)
+                if key is None:
+                    monos.append(rest)
+                    key = index[rest] = len(monos)
+            try:
+                col[key] = col.get(key, 0.0) + float(c)
+            except (TypeError, ValueError):
+                return None
+        cols.append(col)
+    C = np.zeros((1 + len(monos), len(exprs)))
+    for j, col in enumerate(cols):
+        for key, c in col.items():
+            C[key, j] = c
+    return monos, C
+
+
 class _AugTaylor:
     """The order-k Taylor discretization of K stacked points in preallocated arrays, on the
-    augmented matrix E = Ts [[Ac, Bc], [0, 0]] ((n+m) x (n+m)), whose truncated exponential is
-    [[A, B], [0, I]] (Section 3.5.1), by Horner's rule with the coefficients 1/i!:
+    augmented matrix E = Ts [[Ac, Bc], [0, 0]] ((n+m) x (n+m)), whose truncated exponential
+    p(E) = sum_{i<=k} E^i / i! is [[A, B], [0, I]] (Section 3.5.1), by Horner's rule in E^2
+    (Paterson-Stockmeyer with two terms per step):
 
-        Y_k = I / k!,   Y_{i} = E Y_{i+1} + I / i!   (i = k-1 .. 0),   Y_0 = [[A, B], [0, I]]
+        p(E) = sum_j E^{2j} (a_j I + b_j E),   a_j = 1/(2j)!,  b_j = 1/(2j+1)!  (0 beyond k)
+        Y_J = a_J I + b_J E,   Y_j = E^2 Y_{j+1} + b_j E + a_j I  (j = J-1 .. 0),   Y_0 = p(E)
 
-    each step ONE batched matmul [E | I] [Y_{i+1}; I / i!] (the identity blocks preset), so
-    k matmuls in all and no scaling or diagonal update.  ``flat`` is the (K, 2 (n+m)^2) view
-    of [E | I] that the caller writes the entries of E into; ``A``, ``B`` are views of Y_0."""
+    on the buffer EE = [E^2 | E | I] (K, q, 3q): E^2 is one batched matmul, the top
+    coefficient block (constant in E^2 when b_J = 0) ONE 2-D GEMM of EE as (K q, 3q) with
+    the constant [c I; b I; a I], every later step ONE batched matmul EE [Y_{j+1}; b_j I; a_j I]
+    (the identity blocks preset; only the first n rows: the last m rows of E are zero, so
+    those of Y_j are the constant a_j [0 I]).  Order 4: two batched matmuls and one GEMM
+    instead of four.  ``EI`` is the view [E | I] (the caller writes E into it), ``flat`` the
+    (K, 3 q^2) view of EE with E[i, j] at ``i * 3 q + q + j``; ``A``, ``B`` are views of Y_0."""
 
     def __init__(self, K, n, m, order):
         q = n + m
         k = int(order)
-        self.EI = np.zeros((K, q, 2 * q))
-        self.EI[:, :, q:] = np.eye(q)
-        self.flat = self.EI.reshape(K, 2 * q * q)
-        self.Ys = []
-        for i in range(k, -1, -1):                      # [Y_i; I / (i-1)!] (the last: Y_0 alone)
-            Y = np.zeros((K, 2 * q, q))
-            Y[:, :q] = np.eye(q) / math.factorial(i) if i == k else 0.0
-            if i >= 1:
-                Y[:, q:] = np.eye(q) / math.factorial(i - 1)
-            self.Ys.append(Y)
-        self.steps = [(self.Ys[j], self.Ys[j + 1][:, :q]) for j in range(k)]
-        Y0 = self.Ys[-1][:, :q]
-        self.A, self.B = Y0[:, :n, :n], Y0[:, :n, n:]
+        self.n, self.q = n, q
+        self.EE = EE = np.zeros((K, q, 3 * q))
+        EE[:, :, 2 * q:] = np.eye(q)
+        self.EI = EE[:, :, q:]
+        self.flat = EE.reshape(K, 3 * q * q)
+        self.stride, self.offset = 3 * q, q               # flat index of E[i, j]: i * stride + offset + j
+        c = [1.0 / math.factorial(i) for i in range(k + 1)] + [0.0] * 4
+        a = [c[2 * j] for j in range(k // 2 + 2)]
+        b = [c[2 * j + 1] for j in range(k // 2 + 2)]
+        J = k // 2
+        I = np.eye(q)
+        if b[J] != 0.0:                                   # Y_J = b_J E + a_J I
+            top, Cst = J, np.vstack([0.0 * I, b[J] * I, a[J] * I])
+        else:                                             # Y_J = a_J I: Y_{J-1} = a_J E^2 + b E + a I
+            top, Cst = J - 1, np.vstack([a[J] * I, b[J - 1] * I, a[J - 1] * I])
+        self.need_E2 = b[J] == 0.0 or top >= 1
+        self.Cst = Cst
+        self.EE2d = EE.reshape(K * q, 3 * q)
+        self.Ytop = np.empty((K, q, q))                   # the GEMM's output
+        self.Ytop2d = self.Ytop.reshape(K * q, q)
+        self.Y0 = np.zeros((K, q, q))
+        self.Y0[:, n:, n:] = np.eye(m)                    # a_0 [0 I]
+        # S_j = [Y_j; b_{j-1} I; a_{j-1} I] for j = top .. 1 (Y_j written, the rest preset)
+        self.S = []
+        for j in range(top, 0, -1):
+            S = np.zeros((K, 3 * q, q))
+            S[:, q:2 * q] = b[j - 1] * I
+            S[:, 2 * q:] = a[j - 1] * I
+            S[:, n:q, n:] = a[j] * np.eye(m)
+            self.S.append(S)
+        self.top = top
+        self.E2top, self.Etop, self.Erows = EE[:, :n, :q], EE[:, :n, q:2 * q], EE[:, :n, :]
+        self.Eq = EE[:, :, q:2 * q]
+        self.A, self.B = self.Y0[:, :n, :n], self.Y0[:, :n, n:]
 
     def __call__(self):
-        EI = self.EI
-        for src, dst in self.steps:                     # over the order, not the horizon
-            np.matmul(EI, src, out=dst)
+        if self.need_E2:
+            np.matmul(self.Etop, self.Eq, out=self.E2top)           # E^2 (its last m rows stay 0)
+        if self.top == 0:
+            np.matmul(self.EE2d, self.Cst, out=self.Ytop2d)
+            np.copyto(self.Y0, self.Ytop)
+            return self.A, self.B
+        np.matmul(self.EE2d, self.Cst, out=self.Ytop2d)              # the top block, one GEMM
+        S = self.S
+        np.copyto(S[0][:, :self.q], self.Ytop)
+        n = self.n
+        for j in range(len(S) - 1):                                 # over the order, not the horizon
+            np.matmul(self.Erows, S[j], out=S[j + 1][:, :n])
+        np.matmul(self.Erows, S[-1], out=self.Y0[:, :n])
         return self.A, self.B
 
 
@@ -135,6 +229,19 @@ class ModelKernel:
         self._fABv = (sp.lambdify(model.rho_symbols, [scale * sp.sympify(entries[j]) for j in var],
                                   modules=_NUMPY_MODULE, cse=True) if var else None)
         self._scale = scale
+        # the entries as a linear map of a few monomials (AB_views: one GEMM writes [A | B])
+        form = _monomial_form([scale * sp.sympify(e) for e in entries])
+        if form is not None and form[0]:
+            monos, self._mono_coef = form
+            lpvsinc = sp.Function("lpvsinc")
+            self._fmono = sp.lambdify(model.rho_symbols, [e.replace(sp.sinc, lpvsinc) for e in monos],
+                                      modules=_MONO_MODULE, cse=True)
+        else:
+            self._fmono = self._mono_coef = None
+        # varrho a selection of states/inputs: rho = [x | u][:, idx] (schedule_xu: one np.take)
+        sym_pos = {s: i for i, s in enumerate(xu)}
+        sel = [sym_pos.get(sp.sympify(e)) for e in model.scheduling] if model.scheduling else []
+        self._sched_idx = (np.array(sel, np.int64) if sel and all(i is not None for i in sel) else None)
         self._lean = {}
         try:
             self._fAB1 = sp.lambdify(model.rho_symbols, [scale * sp.sympify(e) for e in entries],
@@ -238,8 +345,11 @@ class ModelKernel:
         buf = self._lean.get(K)
         if buf is None:
             buf = self._lean[K] = self._lean_buffers(K)
-        flat, pos, tay, A, B = buf
-        if self._fABv is not None:
+        flat, pos, tay, A, B, Mt, Cm = buf
+        if Mt is not None:                                  # monomials, then one GEMM: all of [E | I]
+            np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
+            np.matmul(Mt.T, Cm, out=flat)
+        elif self._fABv is not None:
             vals = self._fABv(*rho.T)
             flat[:, pos] = np.array(vals).T if K > 1 else np.array(vals, float).reshape(1, -1)
         if tay is not None:
@@ -247,22 +357,31 @@ class ModelKernel:
         return A, B
 
     def _lean_buffers(self, K):
-        """(flat entries, positions of the non-constant entries in it, Taylor or None, A, B)."""
+        """(flat entries, positions of the non-constant entries in it, Taylor or None, A, B,
+        monomial values (1 + n_mono, K) or None, coefficients (1 + n_mono, flat width))."""
         n, m = self.n, self.m
         nn = n * n
         if not self.continuous:
             flat = np.empty((K, self._nAB))
             flat[:] = self._const
-            self._place_all = np.arange(self._nAB)
-            return flat, self._var, None, flat[:, :nn].reshape(K, n, n), flat[:, nn:].reshape(K, n, m)
-        tay = _AugTaylor(K, n, m, self.order)
-        q2 = 2 * (n + m)
-        # entry j of [A | B] (row-major A, then row-major B) -> its place in the flat [E | I]
-        place = np.array([(j // n) * q2 + j % n if j < nn else ((j - nn) // m) * q2 + n + (j - nn) % m
-                          for j in range(self._nAB)], np.int64)
-        tay.flat[:, place] = self._scale * self._const
-        self._place_all = place
-        return tay.flat, place[self._var], tay, tay.A, tay.B
+            place = self._place_all = np.arange(self._nAB)
+            tay, A, B = None, flat[:, :nn].reshape(K, n, n), flat[:, nn:].reshape(K, n, m)
+        else:
+            tay = _AugTaylor(K, n, m, self.order)
+            st, off = tay.stride, tay.offset
+            # entry j of [A | B] (row-major A, then row-major B) -> its place in the flat [E^2 | E | I]
+            place = np.array([(j // n) * st + off + j % n if j < nn else ((j - nn) // m) * st + off + n + (j - nn) % m
+                              for j in range(self._nAB)], np.int64)
+            tay.flat[:, place] = self._scale * self._const
+            self._place_all = place
+            flat, A, B = tay.flat, tay.A, tay.B
+        Mt = Cm = None
+        if self._fmono is not None and K > 1:
+            Mt = np.ones((self._mono_coef.shape[0], K))
+            Cm = np.zeros((Mt.shape[0], flat.shape[1]))
+            Cm[0] = flat[0]                                 # the identity blocks of [E | I]
+            Cm[:, place] = self._mono_coef
+        return flat, place[self._var], tay, A, B, Mt, Cm
 
     def AB1(self, rho):
         """(A, B) at one point.
@@ -286,7 +405,7 @@ class ModelKernel:
         one = self._lean.get("one")
         if one is None:
             one = self._lean["one"] = self._lean_buffers(1)
-        flat, _, tay, A, B = one
+        flat, _, tay, A, B = one[:5]
         flat[0, self._place_all] = vals
         if tay is not None:
             tay()
@@ -343,6 +462,32 @@ class ModelKernel:
         out[:] = np.array(vals).T if out.shape[0] > 1 else np.array(vals, float).reshape(1, -1)
         return out
 
+    def schedule_xu(self, XU, out):
+        """varrho of K points stacked as [x | u] into out.
+
+        One ``np.take`` when varrho selects states and inputs (the common case), else one
+        call of the lambdified map with a store per parameter.
+
+        Parameters
+        ----------
+        XU : ndarray, shape (K, n + m)
+            States and inputs side by side.
+        out : ndarray, shape (K, n_rho)
+            Written in place (left as is when the model has no scheduling map).
+
+        Returns
+        -------
+        ndarray, shape (K, n_rho)
+            ``out``.
+        """
+        if self._fsched is None:
+            return out
+        if self._sched_idx is not None:
+            return np.take(XU, self._sched_idx, axis=1, out=out)
+        for j, v in enumerate(self._fsched(*XU.T)):
+            out[:, j] = v
+        return out
+
     def schedule(self, x, u):
         """rho = varrho(x, u) for x (K, n), u (K, m) -> (K, n_rho).
 
@@ -397,7 +542,9 @@ class ModelKernel:
                 r0 = self.model.schedule(xs, us)
                 r1 = np.array([self.schedule1(a, b, np.empty(self.n_rho)) for a, b in zip(xs, us)])
                 r2 = self.schedule_into(xs, us, np.empty((samples, self.n_rho)))
-                err2 = max(err2, float(np.abs(r0 - r1).max()), float(np.abs(r0 - r2).max()))
+                r3 = self.schedule_xu(np.hstack([xs, us]), np.empty((samples, self.n_rho)))
+                err2 = max(err2, float(np.abs(r0 - r1).max()), float(np.abs(r0 - r2).max()),
+                           float(np.abs(r0 - r3).max()))
             self.lean_ok = bool(err2 <= 1e-10 * scale)
         except Exception:
             self.lean_ok = False

@@ -75,6 +75,40 @@ def spd_solve(H, b):
     return x if info == 0 else None
 
 
+PRIMAL_TOL = 1e-9                  # the box QP's primal tolerance (BoxQP's default, DAQP's setting)
+
+
+def unconstrained_in_box(H, g, lbt, ubt):
+    """The box QP's optimum when no bound is active at it: U = -H^-1 g (one LAPACK Cholesky
+    solve), returned when H is positive definite, U is finite and lbt <= U <= ubt (the bounds
+    with the primal tolerance): then the KKT conditions hold with all multipliers zero.
+
+    Parameters
+    ----------
+    H : ndarray
+        (k, k), symmetric.
+    g : ndarray
+        (k,).
+    lbt, ubt : ndarray
+        (k,) the bounds widened by the tolerance.
+
+    Returns
+    -------
+    ndarray or None
+        U (a new array), None when H is not positive definite or U leaves the box.
+    """
+    _, U, info = _dposv()(H, g)
+    if info != 0:
+        return None
+    np.negative(U, out=U)
+    s = float(U.sum())
+    if s - s != 0.0:
+        return None
+    if (U >= lbt).all() and (U <= ubt).all():
+        return U
+    return None
+
+
 class BoxQP:
     """DAQP on the condensed QP; keeps the active set between calls for warm starts.
 
@@ -93,7 +127,7 @@ class BoxQP:
         DAQP's primal feasibility tolerance; also the slack of the unconstrained first try.
     """
 
-    def __init__(self, nvar, lb, ub, primal_tol=1e-9):
+    def __init__(self, nvar, lb, ub, primal_tol=PRIMAL_TOL):
         self.nvar = nvar
         self.lb = np.ascontiguousarray(lb, float)
         self.ub = np.ascontiguousarray(ub, float)
