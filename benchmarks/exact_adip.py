@@ -25,9 +25,10 @@ Riccati solution at rho = 0), N = 40, no constraints (the model's [input_bounds]
 (b) issue 12's case (b): the certified ADIP (certificates/adip.corollary-3.1.constant.json,
 grid check), input bounds |tau| <= 0.5, the exact terminal ellipsoid, x0 = (0.7, 0, 0, 0):
 exact qLMPC with 2 iterations (Gauss-Newton, Newton) and converged (the compiled step solves
-the box QPs itself and hands a step back to the condensed-QP path with the runtime's exact
-terminal-set solve when the set would be active), standard qLMPC with 2 iterations, and
-runtime_adip.IpoptMPC with the same ellipsoid and bounds.
+the box QPs and, when the terminal ellipsoid is active, the QP with it itself; it hands a step
+back to the condensed-QP path with the runtime's terminal-set solve only when its QP cannot be
+solved there), standard qLMPC with 2 iterations, and runtime_adip.IpoptMPC with the same
+ellipsoid and bounds.
 
 Reported: the closed-loop cost sum_k x_k'Qx_k + u_k'Ru_k over the run and its gap to IPOPT's,
 the KKT residual || U - clip(U - grad J(U)) ||_inf of the NMPC problem at every step's U
@@ -147,7 +148,8 @@ def lpv_step(ctrl, kkt):
     def step(x):
         r = ctrl.step(x)
         xk = x.copy()
-        return r.u, (lambda: {"kkt": kkt(xk, r.U), "it": r.iterations, "flag": r.flag})
+        return r.u, (lambda: {"kkt": kkt(xk, r.U), "it": r.iterations, "flag": r.flag,
+                              "active": r.terminal_active})
     return step
 
 
@@ -170,7 +172,8 @@ def run_rows(entries, plant, x0, K, Q, R):
         X, U, cpu, ex = closed_loop(step, plant, x0, K)
         rows[name] = {"cost": cl_cost(X, U, Q, R), "cpu": cpu[1:], "kkt": np.array([e["kkt"] for e in ex]),
                       "it": np.array([e["it"] for e in ex], float), "flags": sum(1 for e in ex if e["flag"]),
-                      "theta1_end": float(X[-1, 0]), "theta2_max": float(np.max(np.abs(X[:, 1])))}
+                      "theta1_end": float(X[-1, 0]), "theta2_max": float(np.max(np.abs(X[:, 1]))),
+                      "active": np.array([bool(e.get("active")) for e in ex]), "cpu_all": cpu}
     return rows
 
 
@@ -202,6 +205,7 @@ def main(argv=None):
     ap.add_argument("--kkt-tol", type=float, default=1e-6, help="exact qLMPC also stops at |grad J|_inf <= this")
     ap.add_argument("--plant", choices=["compiled", "python"], default="compiled")
     ap.add_argument("--no-case-b", action="store_true", help="only the unconstrained swing (a)")
+    ap.add_argument("--no-first-step", action="store_true", help="skip the new-process first-step timing")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
     from runtime_adip import casadi_dynamics, make_plant
@@ -249,10 +253,45 @@ def main(argv=None):
                rows, out, "a")
     if not a.no_case_b:
         case_b(a, out, K, N)
+    if not a.no_first_step:
+        out["first_step"] = first_step()
     if a.json:
         with open(a.json, "w") as fh:
             json.dump(out, fh, indent=1)
     return out
+
+
+FIRST_STEP = r"""
+import sys, time
+t0 = time.perf_counter()
+sys.path.insert(0, sys.argv[1])
+import numpy as np
+from exact_adip import unconstrained_adip, lqr_P
+from lpvcert.runtime.exact import ExactController
+m = unconstrained_adip()
+P = lqr_P(m)
+t1 = time.perf_counter()
+c = ExactController.uncertified(m, 40, tol=1e-8, P=P, iterations=2, kkt_tol=1e-6, hessian="gauss-newton")
+t2 = time.perf_counter()
+c.step(np.array([1.0472, 0.0, 0.0, 0.0]))
+t3 = time.perf_counter()
+print(t1 - t0, t2 - t1, t3 - t2, int(c.prediction.cold))
+"""
+
+
+def first_step():
+    """A new process (the kernels already compiled once on this machine): imports, the exact
+    controller's construction and its first step (numba's disk cache loaded), wall-clock."""
+    import subprocess
+
+    p = subprocess.run([sys.executable, "-c", FIRST_STEP, HERE], capture_output=True, text=True)
+    if p.returncode:
+        print(f"new-process first step: failed ({p.stderr.strip().splitlines()[-1:]})")
+        return None
+    imp, build, step, cold = p.stdout.split()
+    print(f"\nnew process, exact compiled GN (N = 40): imports {float(imp):.2f} s, construction {float(build):.2f} s, "
+          f"first step {float(step):.3f} s ({'compiled now' if int(cold) else 'kernels from the disk cache'})")
+    return {"imports_s": float(imp), "construction_s": float(build), "first_step_s": float(step), "cold": bool(int(cold))}
 
 
 def case_b(a, out, K, N):
@@ -306,8 +345,14 @@ def case_b(a, out, K, N):
                f"x0 = (0.7, 0, 0, 0), N = {N}, {K} steps; load {load0:.2f} -> {load1:.2f}", rows, out, "b")
     for name, c in ctrls:
         if isinstance(c, ExactController):
-            print(f"  {name}: {c.engine.handbacks} of {K} steps handed back to the condensed-QP path "
-                  "(the terminal set active)")
+            r = rows[name]
+            act = r["active"]
+            t_act = (f", median CPU of those {1e6 * float(np.median(r['cpu_all'][act])):.1f} us"
+                     if act.any() else "")
+            print(f"  {name}: the terminal ellipsoid active in {int(act.sum())} of {K} steps{t_act}; "
+                  f"{c.engine.handbacks} steps handed back to the condensed-QP path")
+            out["b"][name]["terminal_active_steps"] = int(act.sum())
+            out["b"][name]["handbacks"] = c.engine.handbacks
     print("  (b) KKT residuals leave out the terminal set's multiplier (lpvcert.runtime.kkt); IPOPT's U is "
           "its shifted solution")
 

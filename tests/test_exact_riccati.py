@@ -6,7 +6,8 @@ the Gauss-Newton and the exact (Newton) Hessian, and fall back to Gauss-Newton e
 the condensed Newton Hessian is not positive definite; the vector-Horner point function must
 reproduce the generated matrix-Horner Jacobians; the whole compiled step must run the same
 closed loop as the condensed iterations (with input bounds: its active-set box QP on the
-recursion against DAQP), and hand a step back to them when the terminal set would be active.  Python backend of the generated code (no numba compilation).
+recursion against DAQP; with the terminal ellipsoid active: its multiplier search on the
+recursion against the condensed path's exact terminal-set solve and a bisection reference).  Python backend of the generated code (no numba compilation).
 """
 import tomllib
 
@@ -105,6 +106,85 @@ def test_box_riccati_equals_daqp_on_the_condensed_box_qp(name, source, request):
     assert compared >= 40 and active >= 40
 
 
+def _reference_ellipsoid_qp(H, grad, G, cN, W, r2, lo_b, hi_b):
+    """min 1/2 d'Hd + grad'd s.t. lo_b <= d <= hi_b, (cN + G d)' W (cN + G d) <= r2, by bisection
+    on the multiplier mu (the Lagrangian's box QP by DAQP); None when not feasible."""
+    from lpvcert.runtime.qp import BoxQP
+
+    box = BoxQP(H.shape[0], lo_b, hi_b) if np.isfinite(lo_b).any() else None
+    K, kc = G.T @ W @ G, G.T @ W @ cN
+
+    def solve(mu):
+        Hm, gm = H + 2.0 * mu * K, grad + 2.0 * mu * kc
+        d = np.linalg.solve(Hm, -gm) if box is None else box.solve(Hm, gm, None, None)[0]
+        e = cN + G @ d
+        return d, float(e @ W @ e)
+
+    d, t = solve(0.0)
+    if t <= r2:
+        return d, 0.0
+    lo, hi = 0.0, 1.0
+    while solve(hi)[1] > r2:
+        lo, hi = hi, 10.0 * hi
+        if hi > 1e12:
+            return None, None
+    while hi - lo > 1e-15 * hi:
+        mid = 0.5 * (lo + hi)
+        if solve(mid)[1] > r2:
+            lo = mid
+        else:
+            hi = mid
+    return solve(hi)[0], hi
+
+
+@pytest.mark.parametrize("hess", ["gauss-newton", "exact"])
+def test_terminal_riccati_equals_the_reference_ellipsoid_qp(adip, hess):
+    """30 random instances, half with input bounds: the compiled step's QP with the active
+    terminal ellipsoid (multiplier search on the Riccati recursion) equals a bisection on the
+    multiplier over the condensed QP (DAQP for the box) to 1e-8, multiplier included."""
+    p = prediction_for(adip, "qlpv", "python")
+    rng = np.random.default_rng(23)
+    n = adip.n
+    compared = bounded = 0
+    for k in range(30):
+        N = int(rng.integers(3, 9))
+        x0, U, Q, R, P, xs, us = _instance(adip, rng, N)
+        U = 0.2 * U
+        A = rng.normal(size=(n, n))
+        W = A @ A.T + 0.5 * np.eye(n)
+        q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+        grad = q["H"] @ U.ravel() + q["g"]
+        G, cN = q["Gamma"][-n:], q["X"][-1] - xs
+        if k % 2:
+            b = float(rng.uniform(0.3, 2.0))
+            lb, ub = np.full(N, -b), np.full(N, b)
+            U = np.clip(U, -b, b)
+            q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+            grad = q["H"] @ U.ravel() + q["g"]
+            G, cN = q["Gamma"][-n:], q["X"][-1] - xs
+        else:
+            lb = ub = None
+        lo_b = np.full(N, -np.inf) if lb is None else lb - U.ravel()
+        hi_b = np.full(N, np.inf) if ub is None else ub - U.ravel()
+        d0, _ = _reference_ellipsoid_qp(q["H"], grad, G, cN, W, np.inf, lo_b, hi_b)
+        e0 = cN + G @ d0
+        r2 = 0.3 * float(e0 @ W @ e0)                       # the ellipsoid is active
+        d, mu_ref = _reference_ellipsoid_qp(q["H"], grad, G, cN, W, r2, lo_b, hi_b)
+        if d is None:
+            continue                                       # the box and the ellipsoid do not meet
+        dU, mu, used = p.terminal_direction(x0, U, Q, R, P, W, r2, xs, us, hessian=hess, lb=lb, ub=ub)
+        if used != q["hessian"]:
+            continue
+        assert dU is not None
+        assert mu == pytest.approx(mu_ref, rel=1e-8) and mu > 0.0
+        assert np.abs(dU.ravel() - d).max() <= 1e-8 * max(np.abs(d).max(), 1.0)
+        e = cN + G @ dU.ravel()
+        assert e @ W @ e <= r2 * (1.0 + 1e-9)
+        compared += 1
+        bounded += lb is not None and bool(np.any(np.isclose(U.ravel() + d, lb) | np.isclose(U.ravel() + d, ub)))
+    assert compared >= 20 and bounded >= 3
+
+
 @pytest.mark.parametrize("name", ["adip", "ex32"])
 def test_vector_horner_jacobians_equal_the_matrix_recursion(name, request):
     model = request.getfixturevalue(name)
@@ -189,6 +269,31 @@ def test_certified_exact_controller_keeps_the_terminal_set(ex32):
         assert c.engine.handbacks - h == back
         assert not r.flag and r.terminal_ok
         assert np.all(r.U >= c.lb.reshape(r.U.shape) - 1e-12) and np.all(r.U <= c.ub.reshape(r.U.shape) + 1e-12)
+
+
+@pytest.mark.parametrize("hessian", ["gauss-newton", "exact"])
+def test_active_terminal_ellipsoid_stays_compiled(hessian):
+    """The certified ADIP (|tau| <= 0.5), N = 40, 2 iterations, from x0 = (0.7, 0, 0, 0): the
+    first three steps end on the terminal ellipsoid; the one-call step solves them itself (no
+    hand-back) and gives the condensed path's inputs (runtime exact terminal-set solve) to 1e-8,
+    the same multiplier and terminal value."""
+    from lpvcert.runtime import engine as E
+    from lpvcert.runtime import load_verified
+
+    v = load_verified(EXAMPLES.parent / "certificates" / "adip.corollary-3.1.constant.json", prove=False)
+    cs = {st: ExactController(v.model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6, hessian=hessian,
+                              step=st, backend="python") for st in ("riccati", "condensed")}
+    x = np.array([0.7, 0.0, 0.0, 0.0])
+    for k in range(3):
+        a, b = cs["riccati"].step(x), cs["condensed"].step(x)
+        assert not a.flag and not b.flag
+        assert a.terminal_active and b.terminal_active
+        assert np.abs(a.U - b.U).max() <= 1e-8
+        assert cs["riccati"].ws.sc[E.SC_MU] == pytest.approx(cs["condensed"].ws.sc[E.SC_MU], rel=1e-6)
+        assert cs["riccati"].ws.sc[E.SC_MU] > 0.0
+        assert a.terminal_value == pytest.approx(b.terminal_value, rel=1e-8)
+        x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
+    assert cs["riccati"].engine.handbacks == 0
 
 
 def test_step_option_is_checked(adip):

@@ -26,9 +26,14 @@ Input bounds: the box QP of each iteration is solved by a primal-dual active-set
 on the same recursion (:func:`box_riccati`: the active inputs held at their bounds, their
 multipliers from the stage-wise gradient Q_uu du + Q_ux dx + q_u).  The terminal set: the box
 QP's solution is that of the QP with the ellipsoid when its linearized x_N lies in the ellipsoid
-(the QP is convex); when it does not (or the active set does not settle in 50 rounds) the step
-returns NEED_PY and the caller runs the condensed-QP iterations with the runtime's exact
-terminal-set solve instead (nothing of the previous step's warm start has been changed then).
+(the QP is convex, the condensed path's test (x_N - xs)' W (x_N - xs) <= 1); when it does not,
+the QP with the ellipsoid is solved on the same recursion (:func:`terminal_riccati`: the box QP
+of the Lagrangian with terminal weight P + mu W, the multiplier mu > 0 by a bracketed regula
+falsi to t = r2 = (1 - soc_margin)^2, complementarity) and the step is taken in full, as the
+condensed path does.  Only when that fails (the box and the ellipsoid do not meet) or the box
+QP's active set does not settle in 50 rounds the step returns NEED_PY and the caller runs the
+condensed-QP iterations with the runtime's terminal-set solve (and its fallbacks) instead (the
+previous step's solution, which the warm start shifts, has not been changed then).
 
 The point function ``_point_jac`` evaluates x+ = A(rho) x + B(rho) u of the Taylor
 discretization (3.25) as x + T S(Ac) (Ac x + Bc u) by a Horner recursion on vectors, and
@@ -507,6 +512,125 @@ def sqp_step(x0, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lb, ub, bounded, f
     return 0, gmax
 
 
+def _tval(xN, xs, W):
+    """(x_N - xs)' W (x_N - xs)."""
+    tv = 0.0
+    for a in range(NX):
+        for b in range(NX):
+            tv += (xN[a] - xs[a]) * W[a, b] * (xN[b] - xs[b])
+    return tv
+
+
+def _mu_solve(mu, x0, X, U, Jx, Ju, Q, R, P, Pm, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
+              gq, rw, xNl):
+    """The (box) QP of the iteration with the terminal cost of the Lagrangian,
+    (x_N - xs)' (P + mu W) (x_N - xs) (the multiplier mu of the ellipsoid), on the Riccati
+    recursion; returns t = (x_N - xs)' W (x_N - xs) at its linearized x_N, or -1 on failure."""
+    N = U.shape[0]
+    for a in range(NX):
+        for b in range(NX):
+            Pm[a, b] = P[a, b] + mu * W[a, b]
+    if bounded:
+        ok = box_riccati(x0, X, U, Jx, Ju, Q, R, Pm, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq, rw,
+                         50) == 1
+    else:
+        ok = riccati(x0, X, U, Jx, Ju, Q, R, Pm, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
+    if not ok:
+        return -1.0
+    for a in range(NX):
+        xNl[a] = X[N - 1, a] + dxN[a]
+    t = _tval(xNl, xs, W)
+    return t if t == t else -1.0
+
+
+def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
+                     gq, rw, r2):
+    """The iteration's QP with the terminal ellipsoid, min model(dU) s.t. the box and
+    t(dU) = (x_N - xs)' W (x_N - xs) <= r2 (x_N linearized), when the box QP's x_N lies outside:
+    the QP is convex, so its solution minimizes the Lagrangian at the multiplier mu > 0 with
+    t(mu) = r2 (complementarity), t(mu) nonincreasing (the derivative of the concave dual
+    function).  mu by the Illinois (regula falsi) iteration on h(mu) = 1/sqrt(t) - 1/sqrt(r2)
+    (almost linear in mu) in a bracket found by growing mu; every evaluation is the box QP of
+    :func:`_mu_solve`, warm-started by the previous active set.  Ends on the feasible side:
+    t in [r2 (1 - 1e-12), r2], or the bracket narrower than 1e-14 mu.  Returns (status, mu,
+    evaluations): status 1 solved (dU, dxN, fix hold the solution), 0 failed."""
+    Pm = np.empty((NX, NX))
+    xNl = np.empty(NX)
+    sr = 1.0 / np.sqrt(r2)
+    trP = 0.0
+    trW = 0.0
+    for a in range(NX):
+        trP += P[a, a]
+        trW += W[a, a]
+    if not (trW > 0.0 and trP > 0.0 and r2 > 0.0):
+        return 0, 0.0, 0
+    lo, hlo = 0.0, -1.0                      # h(0) < 0: the box QP's x_N is outside
+    t = _mu_solve(0.0, x0, X, U, Jx, Ju, Q, R, P, Pm, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU,
+                  dxN, gq, rw, xNl)
+    nev = 1
+    if not (t > 0.0):
+        return 0, 0.0, nev
+    hlo = 1.0 / np.sqrt(t) - sr
+    if hlo >= 0.0:
+        return 1, 0.0, nev
+    hi = trP / trW
+    hhi = 0.0
+    while True:                              # the bracket: h(hi) >= 0
+        t = _mu_solve(hi, x0, X, U, Jx, Ju, Q, R, P, Pm, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU,
+                      dxN, gq, rw, xNl)
+        nev += 1
+        if not (t >= 0.0):
+            return 0, 0.0, nev
+        h = (1.0 / np.sqrt(t) - sr) if t > 0.0 else np.inf
+        if h >= 0.0:
+            hhi = h
+            break
+        lo, hlo = hi, h
+        hi *= 10.0
+        if nev > 40:
+            return 0, 0.0, nev
+    if t >= r2 * (1.0 - 1e-12):
+        return 1, hi, nev
+    side = 0
+    last_hi = True
+    for _ in range(200):
+        if hi - lo <= 1e-14 * hi:
+            break
+        if hhi < np.inf:
+            mu = hi - hhi * (hi - lo) / (hhi - hlo)  # regula falsi
+            if not (mu > lo and mu < hi):
+                mu = 0.5 * (lo + hi)
+        else:
+            mu = 0.5 * (lo + hi)
+        t = _mu_solve(mu, x0, X, U, Jx, Ju, Q, R, P, Pm, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU,
+                      dxN, gq, rw, xNl)
+        nev += 1
+        if not (t >= 0.0):
+            return 0, 0.0, nev
+        h = (1.0 / np.sqrt(t) - sr) if t > 0.0 else np.inf
+        if h >= 0.0:
+            hi, hhi = mu, h
+            last_hi = True
+            if t >= r2 * (1.0 - 1e-12):
+                return 1, mu, nev
+            if side == 1:
+                hlo *= 0.5                       # Illinois: the retained end's value halved
+            side = 1
+        else:
+            lo, hlo = mu, h
+            last_hi = False
+            if side == -1:
+                hhi *= 0.5
+            side = -1
+    if not last_hi:                          # end on the feasible side
+        t = _mu_solve(hi, x0, X, U, Jx, Ju, Q, R, P, Pm, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU,
+                      dxN, gq, rw, xNl)
+        nev += 1
+        if not (t >= 0.0 and t <= r2 * (1.0 + 1e-9)):
+            return 0, 0.0, nev
+    return 1, hi, nev
+
+
 def _clip_terminal(uN, us, Fk, xN, xs, ulo, uhi, hasF):
     for a in range(NU):
         s = us[a]
@@ -553,8 +677,8 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
     U_c = [u_1..u_{N-1}, u_N], Remark 3.3; else U as given), SQP iterations to ws.tol / kkt
     tolerance ``ktol`` / iv[IV_L], the monitors of engine.finish.  wk: work buffer (wk[0]
     Gauss-Newton fallbacks, wk[1] |grad J|_inf, wk[2] line-search trials).  Returns 0 (done),
-    NEED_PY_ (hand back: the terminal set would be active, or the box QP's active set did not
-    settle), 3 (a non-finite iterate: FAIL)."""
+    NEED_PY_ (hand back: the QP with the active terminal ellipsoid not solved, or the box QP's
+    active set did not settle), 3 (a non-finite iterate: FAIL)."""
     N = (O[F_U + 1] - O[F_U]) // NU
     Nm = N * NU
     iv = I[:IV_SIZE]
@@ -629,6 +753,7 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
     o += _riccati_size(N)
     s = wk[o:o + W_SIZE]
     fix = np.zeros((N, NU), np.int64)
+    xNl = np.empty(NX)
     bounded = False
     for j in range(Nm):
         if lb[j] > -np.inf or ub[j] < np.inf:
@@ -688,17 +813,30 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
             return 3
         if st == -1:
             return NEED_PY_                      # the box QP's active set did not settle
+        if st == 3 and use_set and not (_tval(X[N - 1], xs, W) <= 1.0):
+            st, gmax = sqp_step(x, U, X, Jx, Ju, Q, R, P, xs, us, newton, 0.0, lb, ub, bounded, fix, cv, lamS, grad,
+                                Mz, Kg, kf, dU, dxN, gq, rw)          # x_N outside the set: no KKT stop
+            if st == 0:
+                return 3
+            if st == -1:
+                return NEED_PY_
         if st == 3:
             break                                # a KKT point to ktol (SQP's own criterion)
         if newton and st == 1:
             nfall += 1
+        active = False
         if use_set:                              # the linearized x_N in the terminal set?
-            tv = 0.0
             for a in range(NX):
-                for b in range(NX):
-                    tv += (X[N - 1, a] + dxN[a] - xs[a]) * W[a, b] * (X[N - 1, b] + dxN[b] - xs[b])
-            if not (tv <= r2):
-                return NEED_PY_
+                xNl[a] = X[N - 1, a] + dxN[a]
+            if not (_tval(xNl, xs, W) <= 1.0):   # no: the QP with the ellipsoid (as the condensed path)
+                ts, mu, nev = terminal_riccati(x, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded,
+                                               fix, cv, Kg, kf, dU, dxN, gq, rw, r2)
+                iv[IV_TERM_ITERS] += nev
+                if ts != 1:
+                    return NEED_PY_
+                active = True
+                sc[SC_MU] = mu
+        iv[IV_ACTIVE] = 1 if active else 0
         slope = 0.0
         for i in range(N):
             for a in range(NU):
@@ -711,7 +849,7 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
                     Ut[i, a] = min(max(U[i, a] + t * dU[i, a], lb[i * NU + a]), ub[i * NU + a])
             Jt = rollout_cost(x, Ut, not last, Xt, Jxt, Jut, Q, R, P, xs, us, s)
             trials += 1
-            if Jt <= J + 1e-4 * t * slope or t < 1e-6 or -slope <= 1e-10 * (1.0 + abs(J)):
+            if active or Jt <= J + 1e-4 * t * slope or t < 1e-6 or -slope <= 1e-10 * (1.0 + abs(J)):
                 break
             t *= 0.5
         if not (Jt < np.inf):

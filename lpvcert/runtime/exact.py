@@ -1153,6 +1153,76 @@ class ExactPrediction:
         what = {2: "exact", 1: "gauss-newton"}.get(int(st))
         return (dU if what else None), grad, what
 
+    def terminal_direction(self, x0, U, Q, R, P, W, r2, xs=None, us=None, hessian="exact", lb=None, ub=None):
+        """The SQP step at U of the QP with the terminal ellipsoid on the Riccati recursion.
+
+        The step of :meth:`sqp_direction` subject also to (x_N - xs)' W (x_N - xs) <= r2 at the
+        linearized x_N (the compiled ``terminal_riccati``: the multiplier mu of the ellipsoid
+        by a bracketed regula falsi, every evaluation the box QP with terminal weight
+        P + mu W); mu = 0 when the QP's x_N without the ellipsoid already satisfies it.
+
+        Parameters
+        ----------
+        x0 : array_like, shape (n,)
+            The measured state.
+        U : array_like, shape (N, m) or (N m,)
+            The iterate.
+        Q, R, P : ndarray
+            Stage weights (n, n), (m, m) and terminal weight (n, n) of (A.1).
+        W : ndarray, shape (n, n)
+            The terminal ellipsoid's matrix (positive definite).
+        r2 : float
+            Its squared radius.
+        xs, us : ndarray, optional
+            The steady-state target; zero when None.
+        hessian : {"exact", "gauss-newton"}, optional
+            Newton or Gauss-Newton Hessian (Gauss-Newton where a Newton Q_uu is not positive
+            definite).
+        lb, ub : array_like, shape (N m,), optional
+            Input bounds.
+
+        Returns
+        -------
+        dU : ndarray, shape (N, m) or None
+            The step; None when the recursion or the multiplier search failed.
+        mu : float
+            The multiplier of the ellipsoid.
+        used : str or None
+            The Hessian used ("exact" or "gauss-newton"); None on failure.
+
+        Raises
+        ------
+        ControllerError
+            When ``hessian`` is unknown.
+        """
+        U = _f(U).reshape(-1, self.m)
+        N, n, m = U.shape[0], self.n, self.m
+        xs = np.zeros(n) if xs is None else _f(xs)
+        us = np.zeros(m) if us is None else _f(us)
+        Q, R, P, W, x0 = _f(Q), _f(R), _f(P), _f(W), _f(x0)
+        X, Jx, Ju, _ = self.rollout_jac(x0, U, Q, R, P, xs, us)
+        ns = self._ns
+        lamS, grad, dU, kf = np.empty((N, n)), np.empty((N, m)), np.empty((N, m)), np.empty((N, m))
+        Mz, Kg, dxN, gq = np.empty((N, n + m, n + m)), np.empty((N, m, n)), np.empty(n), np.empty((N, m))
+        lb = np.full(N * m, -np.inf) if lb is None else _f(lb).ravel()
+        ub = np.full(N * m, np.inf) if ub is None else _f(ub).ravel()
+        bounded = bool(np.isfinite(lb).any() or np.isfinite(ub).any())
+        fix = np.zeros((N, m), np.int64)
+        if bounded:
+            Uf = U.ravel()
+            fix.ravel()[:] = np.where(Uf <= lb, -1, np.where(Uf >= ub, 1, 0))
+        rw, cv = ns["_riccati_scratch"](N), np.zeros((N, m))
+        st, _ = ns["sqp_step"](x0, U, X, Jx, Ju, Q, R, P, xs, us, _newton(hessian), 0.0, lb, ub, bounded, fix, cv,
+                               lamS, grad, Mz, Kg, kf, dU, dxN, gq, rw)
+        what = {2: "exact", 1: "gauss-newton"}.get(int(st))
+        if what is None:
+            return None, 0.0, None
+        if ns["_tval"](X[-1] + dxN, xs, W) <= float(r2):
+            return dU, 0.0, what
+        ok, mu, _ = ns["terminal_riccati"](x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded, fix, cv,
+                                           Kg, kf, dU, dxN, gq, rw, float(r2))
+        return (dU, float(mu), what) if ok == 1 else (None, 0.0, None)
+
 
 def _f(a):
     return np.ascontiguousarray(a, float)
@@ -1195,8 +1265,9 @@ class ExactEngine(E.NumpyEngine):
 
     ``step="riccati"`` (qLPV map, constant terminal ingredients, no state constraints): a
     whole step is one compiled call (lpvcert.runtime._numba_exact.exact_step: SQP iterations
-    with the Riccati recursion, box QPs by an active set on it), handed back to the path below
-    when the terminal set would be active (``handbacks`` counts those steps).  Otherwise
+    with the Riccati recursion, box QPs by an active set on it, the active terminal ellipsoid
+    by its multiplier on it), handed back to the path below when that QP cannot be solved there
+    (``handbacks`` counts those steps).  Otherwise
     (``step="condensed"``): SCHED rolls the model out (X^l = f-rollout of U^l, not the frozen
     LTV prediction), BUILD gives the Gauss-Newton QP in the condensed form (the box QP / exact
     terminal set are then solved by the controller as for every qLMPC step), POST takes an
@@ -1232,7 +1303,7 @@ class ExactEngine(E.NumpyEngine):
         self._snap = np.empty(ws.n_result + E.IV_SIZE + 1)    # the compiled step's snapshot
         self._args = (ws.fbuf, ws.ibuf, ws.offsets_array, self.wk)
         self._ibuild = int(ws.offsets_array[E.F_sc]) + E.SC_BUILD
-        self.handbacks = 0            # steps the compiled step handed back (a bound or the set active)
+        self.handbacks = 0            # steps the compiled step handed back (its QP not solved there)
 
     @property
     def kkt_tol(self):
