@@ -231,11 +231,6 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, d
     V, Vn, vv, vn, AV, BV, Qxx, Qux, Quu, Lq, qu, rhs, qx, Af, Qus, Qxs, qus = rw
     N = U.shape[0]
     idx = np.empty(NU, np.int64)
-    nfix = 0
-    for i in range(N):
-        for a in range(NU):
-            if fix[i, a] != 0:
-                nfix += 1
     for a in range(NX):
         s = 0.0
         for b in range(NX):
@@ -276,13 +271,18 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, d
                 s += B[c, a] * vv[c]
             qu[a] = s
             qus[i, a] = s
-        if nfix == 0 and NU == 1:                            # one free input: K = -Q_ux / Q_uu
-            if not (Quu[0, 0] > 0.0):
-                return False
-            w = 1.0 / Quu[0, 0]
-            kf[i, 0] = -qu[0] * w
-            for b in range(NX):
-                Kg[i, 0, b] = -Qux[0, b] * w
+        if NU == 1:                                          # one input: held, or K = -Q_ux / Q_uu
+            if fix[i, 0] != 0:
+                kf[i, 0] = cv[i, 0]
+                for b in range(NX):
+                    Kg[i, 0, b] = 0.0
+            else:
+                if not (Quu[0, 0] > 0.0):
+                    return False
+                w = 1.0 / Quu[0, 0]
+                kf[i, 0] = -qu[0] * w
+                for b in range(NX):
+                    Kg[i, 0, b] = -Qux[0, b] * w
         else:
             nf = 0                                           # the free inputs of the stage
             for a in range(NU):
@@ -347,12 +347,15 @@ def riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, d
                 s += Kg[i, a, b] * dxN[b]
             dU[i, a] = s
         for a in range(NU):
+            if fix[i, a] == 0:
+                gq[i, a] = 0.0
+                continue
             s = qus[i, a]
             for b in range(NU):
                 s += Qus[i, a, b] * dU[i, b]
             for b in range(NX):
                 s += Qxs[i, a, b] * dxN[b]
-            gq[i, a] = 0.0 if fix[i, a] == 0 else s
+            gq[i, a] = s
         for a in range(NX):
             s = 0.0
             for b in range(NX):
@@ -859,13 +862,11 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
             for a in range(NX):
                 delta = max(delta, abs(Xt[i, a] - X[i, a]))
                 X[i, a] = Xt[i, a]
-                if not last:
-                    for b in range(NX):
-                        Jx[i, a, b] = Jxt[i, a, b]
-                    for b in range(NU):
-                        Ju[i, a, b] = Jut[i, a, b]
             for a in range(NU):
                 U[i, a] = Ut[i, a]
+        if not last:                             # the trial's Jacobians become the iterate's
+            Jx, Jxt = Jxt, Jx
+            Ju, Jut = Jut, Ju
         J = Jt
         it += 1
         if delta <= sc[SC_TOL]:
