@@ -225,6 +225,8 @@ class NumpyEngine:
         self._own_qp = (self.lean and type(self).build is NumpyEngine.build
                         and type(self).post is NumpyEngine.post)
         self._dX = np.zeros((N, n))
+        self._bN = np.zeros(N * m, bool)
+        self._bm = np.zeros(m, bool)
         self._Hu = np.zeros(N * m)
         self._code = np.zeros(1)
         self._wkey = None                       # the P the Condenser's weights were set with
@@ -240,6 +242,25 @@ class NumpyEngine:
         self._Rb1 = np.zeros((2 * N + 3, nr), bool)
         self._Rb2 = np.zeros((2 * N + 3, nr), bool)
         self._pb = None                                    # (lo, hi) of P with the 1e-9 slack
+        self._sidx = getattr(kernel, "state_idx", None) if self.lean else None
+        # the warm start's copies as one fancy assignment of fbuf: U = [Up[1:]; uNp],
+        # X = [Xp[1:]; xN1p] and the candidate Uc, Xc the same; the kept solution Up = U,
+        # Xp = X, uNp = uN, xN1p = xN1, rN1p = rhoN1 another
+        o = ws.offsets
+        Nm, Nn = N * m, N * n
+
+        def rng(name, a, b):
+            return np.arange(o[name] + a, o[name] + b)
+
+        shift = np.concatenate([rng("Up", m, Nm), rng("uNp", 0, m), rng("Xp", n, Nn), rng("xN1p", 0, n)])
+        self._shift_src = np.concatenate([shift, shift])
+        self._shift_dst = np.concatenate([rng("U", 0, Nm), rng("X", 0, Nn), rng("Uc", 0, Nm), rng("Xc", 0, Nn)])
+        self._keep_src = np.concatenate([rng("U", 0, Nm), rng("X", 0, Nn), rng("uN", 0, m), rng("xN1", 0, n),
+                                         rng("rhoN1", 0, nr)])
+        self._keep_dst = np.concatenate([rng("Up", 0, Nm), rng("Xp", 0, Nn), rng("uNp", 0, m), rng("xN1p", 0, n),
+                                         rng("rN1p", 0, nr)])
+        self._symbox = None                                # lb == -ub (the box QP's test on |U|)
+        self._track_now = True                             # (xs, us) nonzero this step (set by start)
 
     def fast(self, x):
         """A step from START at x.
@@ -298,6 +319,7 @@ class NumpyEngine:
                 if sc[SC_DELTA] <= sc[SC_TOL] or iv[IV_IT] >= iv[IV_L]:
                     entry = FINISH
                 else:
+                    self._active_set(ws.Unew)             # the next QP's warm start
                     entry = SCHED
                     continue
             if entry in (FINISH, FINISH2):
@@ -309,22 +331,26 @@ class NumpyEngine:
         """START: the warm start (Remark 3.3) and the plant/model mismatch."""
         ws = self.ws
         iv, sc = ws.iv, ws.sc
-        N = ws.N
         iv[self._iv0] = 0
         sc[SC_DELTA] = np.inf
         sc[self._sc0] = 0.0
+        cnz = np.count_nonzero
+        track = self._track_now = bool(cnz(ws.xs) or cnz(ws.us))   # else the regulation shortcuts
         if iv[IV_HAVE_PREV]:
             d = np.subtract(ws.x, ws.Xp[0], out=ws.t1)
-            sc[SC_MISMATCH] = float(np.abs(d, out=d).max())
-            ws.U[:N - 1] = ws.Up[1:]
-            ws.U[N - 1] = ws.uNp
-            ws.X[:N - 1] = ws.Xp[1:]
-            ws.X[N - 1] = ws.xN1p
+            np.abs(d, out=d)
+            sc[SC_MISMATCH] = d.item(d.argmax())          # max |x - x_1 predicted at k-1| (nan: nan)
+            fb = ws.fbuf
+            fb[self._shift_dst] = fb[self._shift_src]      # U, X and the candidate Uc, Xc (3.9)
             if iv[IV_HAS_F]:
-                u = np.subtract(ws.xN1p, ws.xs, out=ws.t2)
-                u = ws.Fc @ u
-                u += ws.us
-                np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
+                if track:
+                    u = np.subtract(ws.xN1p, ws.xs, out=ws.t2)
+                    u = ws.Fc.dot(u)
+                    u += ws.us
+                else:
+                    u = ws.Fc.dot(ws.xN1p)
+                np.maximum(u, ws.ulo, out=u)
+                np.minimum(u, ws.uhi, out=ws.uN)
             else:
                 np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi, out=ws.uN)
         else:
@@ -333,13 +359,16 @@ class NumpyEngine:
             ws.U[:] = u0
             ws.X[:] = ws.x
             ws.uN[:] = u0
-        ws.Uc[:] = ws.U
-        ws.Xc[:] = ws.X
+            ws.Uc[:] = ws.U
+            ws.Xc[:] = ws.X
         ws.uNc[:] = ws.uN
         self._active_set(ws.U.ravel())
         self._Xall[0] = ws.x
-        d = np.subtract(ws.x, ws.xs, out=ws.t2)
-        self._x0cost = float(d @ ws.Q @ d)              # l(x_0, .) without the input: J and c
+        if track:
+            d = np.subtract(ws.x, ws.xs, out=ws.t2)
+            self._x0cost = float(d.dot(ws.Q.dot(d)))     # l(x_0, .) without the input: J and c
+        else:
+            self._x0cost = float(ws.x.dot(ws.Q.dot(ws.x)))
 
     def _active_set(self, U):
         """ws.act from U (ws.active_set with the thresholds lb + tol, ub - tol kept)."""
@@ -359,6 +388,11 @@ class NumpyEngine:
         """SCHED: P^l = varrho([x; X[:-1]], U) and rho_N = varrho(x_N, u_N) into ws.rho."""
         ws = self.ws
         t0 = perf_counter()
+        if self._sidx is not None:                        # varrho selects states: two takes
+            ws.x.take(self._sidx, out=ws.rho[0])
+            ws.X.take(self._sidx, axis=1, out=ws.rho[1:])
+            ws.sc[SC_BUILD] += perf_counter() - t0
+            return
         self._Xall[0] = ws.x
         self._Xall[1:] = ws.X
         self._Uall[:-1] = ws.U
@@ -380,7 +414,7 @@ class NumpyEngine:
         elif not ws.iv[IV_CONST_TERM] and not np.array_equal(self._wkey, ws.P):
             cd.terminal_weight(ws.P)
             self._wkey = ws.P.copy()
-        if self._tkey is None or cd._track or ws.xs.any() or ws.us.any():
+        if self._tkey is None or cd._track or self._track_now:
             if self._tkey is None or not (np.array_equal(self._tkey[0], ws.xs) and np.array_equal(self._tkey[1], ws.us)):
                 cd.target(ws.xs, ws.us)
                 self._tkey = (ws.xs.copy(), ws.us.copy())
@@ -401,9 +435,9 @@ class NumpyEngine:
         iv, sc = ws.iv, ws.sc
         t0 = perf_counter()
         cd = self.cond
-        A, B = self.kernel.AB_views(ws.rho[:ws.N])
+        self.kernel.AB_block(ws.rho[:ws.N], cd.blkAB)      # [A_i | B_i] into the lag storage
         self._condenser_data()
-        K = cd.build(A, B, ws.x)
+        K = cd.build(None, None, ws.x)
         np.copyto(ws.H, cd.H)
         np.copyto(ws.g, cd.g)
         sc[SC_C] = self._x0cost + 0.5 * float(K[0, 0])
@@ -412,7 +446,7 @@ class NumpyEngine:
         if self.need_gamma:
             cd.gamma(ws.Gam)
         if iv[IV_IT] == 0 and iv[IV_HAVE_PREV]:                # the candidate's cost, along its prediction
-            sc[SC_JC] = self._x0cost + cd.predict(ws.Uc.ravel())
+            sc[SC_JC] = self._x0cost + cd.cost(ws.Uc.ravel())
             iv[IV_HAS_JC] = 1
         sc[SC_BUILD] += perf_counter() - t0
 
@@ -424,22 +458,36 @@ class NumpyEngine:
         solve the QP (a bound or the terminal set active, H not positive definite, data not
         finite)."""
         ws = self.ws
-        if ws.act.any():
+        cnz = np.count_nonzero
+        if cnz(ws.act):
             return False
         t0 = perf_counter()
         if self._lbq is None:
             self._lbq, self._ubq = ws.lb - qp.PRIMAL_TOL, ws.ub + qp.PRIMAL_TOL
-        k = float(self.cond.K.sum())                      # nan/inf anywhere in H, g, c
-        U = qp.unconstrained_in_box(ws.H, ws.g, self._lbq, self._ubq) if k - k == 0.0 else None
-        ok = U is not None
-        if ok and ws.iv[IV_USE_SET]:                      # (3.11): x_N in the terminal set
-            d = ws.GN @ U
-            d += ws.free[-1]
-            d -= ws.xs
-            ok = bool(d @ ws.W @ d <= 1.0)
+            self._symbox = bool(np.array_equal(self._lbq, -self._ubq))
+            self._ones = np.ones(self.cond.K.size)
+            self._bq = np.zeros(ws.Nm, bool)
+        Kf = self.cond.K.reshape(-1)
+        k = float(Kf.dot(self._ones))                     # nan/inf anywhere in H, g, c
+        ok = False
+        if k - k == 0.0:
+            y = qp.spd_solve(ws.H, ws.g)                  # y = H^-1 g, U = -y
+            if y is not None:
+                bq, nv = self._bq, ws.Nm
+                if self._symbox:                          # |U| <= ub + tol (nan fails)
+                    ok = cnz(np.less_equal(np.abs(y), self._ubq, out=bq)) == nv
+                else:
+                    ok = (cnz(np.greater_equal(y, -self._ubq, out=bq)) == nv
+                          and cnz(np.less_equal(y, -self._lbq, out=bq)) == nv)
+        if ok:
+            U = np.negative(y, out=ws.Unew)
+            if ws.iv[IV_USE_SET]:                         # (3.11): x_N in the terminal set
+                d = ws.GN.dot(U)
+                d += ws.free[-1]
+                d -= ws.xs
+                ok = bool(d.dot(ws.W.dot(d)) <= 1.0)
         if ok:
             ws.iv[IV_ACTIVE] = 0
-            ws.Unew[:] = U
         ws.sc[SC_SOLVE] += perf_counter() - t0
         return ok
 
@@ -484,30 +532,36 @@ class NumpyEngine:
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
         Un = ws.Unew
-        s = float(Un.sum())
-        if s - s != 0.0:                                   # nan or inf somewhere
+        if np.count_nonzero(np.isfinite(Un, out=self._bN)) != ws.Nm:   # nan or inf somewhere
             return False
-        np.minimum(np.maximum(Un, ws.lb, out=Un), ws.ub, out=Un)   # solver-tolerance excursions only
+        np.maximum(Un, ws.lb, out=Un)                      # solver-tolerance excursions only
+        np.minimum(Un, ws.ub, out=Un)
         if self.lean:
             sc[SC_J] = self._x0cost + self.cond.predict(Un)   # (3.6) from the weighted residual
             Xn = self.cond.X
         else:
             Xn = (ws.free.ravel() + ws.Gam @ Un).reshape(N, n)
         dX = np.subtract(Xn, ws.X, out=self._dX)
-        sc[SC_DELTA] = float(np.abs(dX, out=dX).max())
+        np.abs(dX, out=dX)
+        sc[SC_DELTA] = dX.item(dX.argmax())
         ws.X[:] = Xn
         ws.U.ravel()[:] = Un
         if iv[IV_HAS_F]:
-            u = np.subtract(ws.X[-1], ws.xs, out=ws.t1)
-            u = ws.F @ u
-            u += ws.us
-            np.minimum(np.maximum(u, ws.ulo, out=u), ws.uhi, out=ws.uN)
+            if self._track_now:
+                u = np.subtract(ws.X[-1], ws.xs, out=ws.t1)
+                u = ws.F.dot(u)
+                u += ws.us
+            else:
+                u = ws.F.dot(ws.X[-1])
+            np.maximum(u, ws.ulo, out=u)
+            np.minimum(u, ws.uhi, out=ws.uN)
         else:
             np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi, out=ws.uN)
         if not self.lean:
             np.matmul(ws.H, Un, out=self._Hu)
             sc[SC_J] = 0.5 * float(Un @ self._Hu) + float(ws.g @ Un) + sc[SC_C]
-        self._active_set(Un)
+        if type(self).run is not NumpyEngine.run:         # a subclass's loop: act as before
+            self._active_set(Un)
         iv[IV_IT] += 1
         iv[IV_USED] = iv[IV_IT]
         return True
@@ -518,16 +572,86 @@ class NumpyEngine:
         const = ws.iv[IV_CONST_TERM]
         t0 = perf_counter()
         if self.lean:
-            if self._pb is None:
-                self._pb = (ws.pbox[:, 0] - 1e-9, ws.pbox[:, 1] + 1e-9)
-            finish_lean(ws, self.kernel, None if const else self.terminal_at, self._Xall, self._Uall,
-                        self._x0cost if type(self).start is NumpyEngine.start else None,
-                        bufs=(self._XU, self._Rall, self._Rb1, self._Rb2) + self._pb)
+            self._finish_lean(None if const else self.terminal_at)
         else:
             finish(ws, self.kernel, None if const else self.terminal_at)
         if not const:
             self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
         ws.sc[SC_MON] += perf_counter() - t0             # time_monitors_s
+
+
+    def _finish_lean(self, terminal_at):
+        """FINISH of the lean path: :func:`finish_lean` with the engine's buffers (the final
+        prediction's scheduling by two takes when varrho selects states, rho_box as one
+        comparison each way of the stacked [rho; rhof; rho_{N+1}], the kept solution as one
+        fancy assignment, reductions by count_nonzero/argmax)."""
+        ws = self.ws
+        iv, sc = ws.iv, ws.sc
+        N = ws.N
+        cnz = np.count_nonzero
+        u = ws.u
+        np.maximum(ws.U[0], ws.ulo, out=u)
+        np.minimum(u, ws.uhi, out=u)
+        if cnz(np.isfinite(u, out=self._bm)) != ws.m:     # cannot happen; never return NaN anyway
+            u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
+            iv[IV_BAD_U] = 1
+        xN = ws.X[-1]
+        R = self._Rall
+        Rf = R[N + 1:2 * N + 2]
+        if self._sidx is not None:                        # varrho selects states: two takes
+            ws.x.take(self._sidx, out=R[N + 1])
+            ws.X.take(self._sidx, axis=1, out=R[N + 2:2 * N + 2])
+        else:
+            self._Xall[0] = ws.x
+            self._Xall[1:] = ws.X
+            self._Uall[:N] = ws.U
+            self._Uall[N] = ws.uN
+            self.kernel.schedule_xu(self._XU, Rf)
+        ws.rhof[:] = Rf                                   # k = 0..N: rho_N is the last row
+        ws.rhoN[:] = Rf[N]
+        if terminal_at is not None:
+            terminal_at(ws.rhoN)
+        track = self._track_now
+        if iv[IV_HAS_W]:                                  # (3.11)
+            d = np.subtract(xN, ws.xs, out=ws.t1) if track else xN
+            sc[SC_TVAL] = float(d.dot(ws.W.dot(d)))
+        else:
+            sc[SC_TVAL] = np.nan
+        self.kernel.step1(ws.rhoN, xN, ws.uN, ws.xN1, ws.rhoN1)   # x_{N+1}, rho_{N+1} in Python floats
+        # rho_in_P over k = 0..N+1 (as rho_box)
+        if self._pb is None:
+            self._pb = (ws.pbox[:, 0] - 1e-9, ws.pbox[:, 1] + 1e-9)
+        R[:N + 1] = ws.rho
+        R[-1] = ws.rhoN1
+        if (cnz(np.greater_equal(R, self._pb[0], out=self._Rb1)) == R.size
+                and cnz(np.less_equal(R, self._pb[1], out=self._Rb2)) == R.size):
+            iv[IV_RHO_OUT] = 0
+            iv[IV_RHO_FIRST] = -1
+            iv[IV_IN_P] = 1
+        else:
+            rho_box(ws)
+        x0cost = self._x0cost if type(self).start is NumpyEngine.start else None
+        if x0cost is None or track:
+            _close_step(ws, u, x0cost, (self._keep_dst, self._keep_src))
+            return
+        # _close_step for regulation: l(x_k, u_k) = x'Qx + u'Ru, J(k) <= J(k-1) - l(k-1)
+        stage = x0cost + float(u.dot(ws.R.dot(u)))
+        sc[SC_STAGE] = stage
+        J = sc[SC_J]
+        if iv[IV_HAVE_J]:
+            Jp = sc[SC_JP]
+            margin = Jp - sc[SC_STAGEP] - J
+            sc[SC_MARGIN] = margin
+            iv[IV_COST_OK] = int(margin >= -sc[SC_COST_TOL] * max(1.0, Jp))
+        else:
+            sc[SC_MARGIN] = np.nan
+            iv[IV_COST_OK] = -1
+        fb = ws.fbuf
+        fb[self._keep_dst] = fb[self._keep_src]
+        sc[SC_JP] = J
+        sc[SC_STAGEP] = stage
+        iv[IV_HAVE_PREV] = 1
+        iv[IV_HAVE_J] = 1
 
 
 def rho_box(ws):
@@ -567,10 +691,13 @@ def _final_points(ws):
     return Xall, np.ascontiguousarray(ws.U)
 
 
-def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None, bufs=None):
+def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None, bufs=None, sidx=None,
+                keep=None):
     """:func:`finish` with fewer numpy calls (the same numbers): the final prediction's
     scheduling varrho(x_k, u_k), k = 0..N (rho_N its last row), in one evaluation, the
-    one-point evaluations A(rho_N), B(rho_N), rho_{N+1} in Python floats.
+    one-point x_{N+1} = A(rho_N) x_N + B(rho_N) u_N and rho_{N+1} in Python floats
+    (``kernel.step1``: the Taylor series applied to [x_N; u_N], no matrices; ws.AN, ws.BN
+    are not written).
 
     Parameters
     ----------
@@ -589,6 +716,10 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None,
         n_rho), two boolean arrays like R, lo, hi of P with the 1e-9 slack): the scheduling
         from [x | u] (``kernel.schedule_xu``) and :func:`rho_box` as one comparison of the
         stacked [rho; rhof; rho_{N+1}].
+    sidx : ndarray, optional
+        The selected states when varrho selects states only (two takes, no [x | u] copies).
+    keep : tuple, optional
+        (destination, source) indices of fbuf: the kept solution as one fancy assignment.
     """
     iv, sc = ws.iv, ws.sc
     N = ws.N
@@ -599,19 +730,25 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None,
         u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
         iv[IV_BAD_U] = 1
     xN = ws.X[-1]
-    if Xall is None:
-        Xall, Uall = np.empty((N + 1, ws.n)), np.empty((N + 1, ws.m))
-    Xall[0] = ws.x
-    Xall[1:] = ws.X
-    Uall[:N] = ws.U
-    Uall[N] = ws.uN
-    if bufs is None:
-        kernel.schedule_into(Xall, Uall, ws.rhof)       # k = 0..N: rho_N is the last row
+    if sidx is not None and bufs is not None:          # varrho selects states: two takes
+        R = bufs[1]
+        np.take(ws.x, sidx, out=R[N + 1])
+        np.take(ws.X, sidx, axis=1, out=R[N + 2:2 * N + 2])
+        ws.rhof[:] = R[N + 1:2 * N + 2]
     else:
-        XU, R = bufs[0], bufs[1]
-        Rf = R[N + 1:2 * N + 2]
-        kernel.schedule_xu(XU, Rf)
-        ws.rhof[:] = Rf
+        if Xall is None:
+            Xall, Uall = np.empty((N + 1, ws.n)), np.empty((N + 1, ws.m))
+        Xall[0] = ws.x
+        Xall[1:] = ws.X
+        Uall[:N] = ws.U
+        Uall[N] = ws.uN
+        if bufs is None:
+            kernel.schedule_into(Xall, Uall, ws.rhof)   # k = 0..N: rho_N is the last row
+        else:
+            XU, R = bufs[0], bufs[1]
+            Rf = R[N + 1:2 * N + 2]
+            kernel.schedule_xu(XU, Rf)
+            ws.rhof[:] = Rf
     ws.rhoN[:] = ws.rhof[N]
     if terminal_at is not None:
         terminal_at(ws.rhoN)
@@ -620,16 +757,12 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None,
         sc[SC_TVAL] = float(d @ ws.W @ d)
     else:
         sc[SC_TVAL] = np.nan
-    A, B = kernel.AB1(ws.rhoN)
-    ws.AN[:] = A
-    ws.BN[:] = B
-    np.add(A @ xN, B @ ws.uN, out=ws.xN1)
-    kernel.schedule1(ws.xN1, ws.uN, ws.rhoN1)
+    kernel.step1(ws.rhoN, xN, ws.uN, ws.xN1, ws.rhoN1)   # x_{N+1}, rho_{N+1} in Python floats
     if bufs is None:
         rho_box(ws)
     else:
         _rho_box_stacked(ws, *bufs[1:])
-    _close_step(ws, u, x0cost)
+    _close_step(ws, u, x0cost, keep)
 
 
 def _rho_box_stacked(ws, R, b1, b2, lo, hi):
@@ -695,7 +828,7 @@ def finish(ws, kernel, terminal_at=None):
     _close_step(ws, u)
 
 
-def _close_step(ws, u, x0cost=None):
+def _close_step(ws, u, x0cost=None, keep=None):
     """Stage cost l(x_k, u_k), the cost-decrease monitor J(k) <= J(k-1) - l(k-1) (proof of
     Theorem 3.1; none at the first step), and the solution kept for the next warm start;
     ``x0cost`` (x_k - xs)' Q (x_k - xs) when already known."""
@@ -714,11 +847,14 @@ def _close_step(ws, u, x0cost=None):
     else:
         sc[SC_MARGIN] = np.nan
         iv[IV_COST_OK] = -1
-    ws.Up[:] = ws.U
-    ws.Xp[:] = ws.X
-    ws.uNp[:] = ws.uN
-    ws.xN1p[:] = ws.xN1
-    ws.rN1p[:] = ws.rhoN1
+    if keep is None:
+        ws.Up[:] = ws.U
+        ws.Xp[:] = ws.X
+        ws.uNp[:] = ws.uN
+        ws.xN1p[:] = ws.xN1
+        ws.rN1p[:] = ws.rhoN1
+    else:
+        ws.fbuf[keep[0]] = ws.fbuf[keep[1]]
     sc[SC_JP] = J
     sc[SC_STAGEP] = stage
     iv[IV_HAVE_PREV] = 1

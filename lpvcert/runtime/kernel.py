@@ -98,28 +98,31 @@ class _AugTaylor:
         p(E) = sum_j E^{2j} (a_j I + b_j E),   a_j = 1/(2j)!,  b_j = 1/(2j+1)!  (0 beyond k)
         Y_J = a_J I + b_J E,   Y_j = E^2 Y_{j+1} + b_j E + a_j I  (j = J-1 .. 0),   Y_0 = p(E)
 
-    on the buffer EE = [E^2 | E | I] (K, q, 3q): E^2 is one batched matmul, the top
-    coefficient block (constant in E^2 when b_J = 0) ONE 2-D GEMM of EE as (K q, 3q) with
-    the constant [c I; b I; a I], every later step ONE batched matmul EE [Y_{j+1}; b_j I; a_j I]
-    (the identity blocks preset; only the first n rows: the last m rows of E are zero, so
-    those of Y_j are the constant a_j [0 I]).  Order 4: two batched matmuls and one GEMM
-    instead of four.  ``EI`` is the view [E | I] (the caller writes E into it), ``flat`` the
-    (K, 3 q^2) view of EE with E[i, j] at ``i * 3 q + q + j``; ``A``, ``B`` are views of Y_0."""
+    on the buffer EE = [E^2 | E | I] (K, q, 3q): E^2 is one batched matmul (its first n
+    rows: the last m rows of E are zero), the first Horner block (constant in E^2 when
+    b_J = 0) ONE 2-D GEMM of EE as (K q, 3q) with the constant [c I; b I; a I], every later
+    step ONE batched matmul EE [Y_{j+1}; b_j I; a_j I] (the identity blocks preset; only the
+    first n rows, those of Y_j below being the constant a_j [0 I]).  Order 4: two batched
+    matmuls and one GEMM instead of four batched matmuls (elementwise calls on these
+    strided (K, q, q) blocks would cost more than the GEMM).  ``EI`` is the view [E | I] (the
+    caller writes E into it), ``flat`` the (K, 3 q^2) view of EE with E[i, j] at
+    ``i * stride + offset + j``; ``A``, ``B`` are views of Y_0 (or of the ``out`` given to
+    the call)."""
 
     def __init__(self, K, n, m, order):
         q = n + m
         k = int(order)
         self.n, self.q = n, q
         self.EE = EE = np.zeros((K, q, 3 * q))
-        EE[:, :, 2 * q:] = np.eye(q)
+        I = np.eye(q)
+        EE[:, :, 2 * q:] = I
         self.EI = EE[:, :, q:]
         self.flat = EE.reshape(K, 3 * q * q)
-        self.stride, self.offset = 3 * q, q               # flat index of E[i, j]: i * stride + offset + j
+        self.stride, self.offset = 3 * q, q
         c = [1.0 / math.factorial(i) for i in range(k + 1)] + [0.0] * 4
         a = [c[2 * j] for j in range(k // 2 + 2)]
         b = [c[2 * j + 1] for j in range(k // 2 + 2)]
         J = k // 2
-        I = np.eye(q)
         if b[J] != 0.0:                                   # Y_J = b_J E + a_J I
             top, Cst = J, np.vstack([0.0 * I, b[J] * I, a[J] * I])
         else:                                             # Y_J = a_J I: Y_{J-1} = a_J E^2 + b E + a I
@@ -129,8 +132,6 @@ class _AugTaylor:
         self.EE2d = EE.reshape(K * q, 3 * q)
         self.Ytop = np.empty((K, q, q))                   # the GEMM's output
         self.Ytop2d = self.Ytop.reshape(K * q, q)
-        self.Y0 = np.zeros((K, q, q))
-        self.Y0[:, n:, n:] = np.eye(m)                    # a_0 [0 I]
         # S_j = [Y_j; b_{j-1} I; a_{j-1} I] for j = top .. 1 (Y_j written, the rest preset)
         self.S = []
         for j in range(top, 0, -1):
@@ -139,26 +140,45 @@ class _AugTaylor:
             S[:, 2 * q:] = a[j - 1] * I
             S[:, n:q, n:] = a[j] * np.eye(m)
             self.S.append(S)
-        self.top = top
-        self.E2top, self.Etop, self.Erows = EE[:, :n, :q], EE[:, :n, q:2 * q], EE[:, :n, :]
-        self.Eq = EE[:, :, q:2 * q]
-        self.A, self.B = self.Y0[:, :n, :n], self.Y0[:, :n, n:]
+        self.E2top, self.E, self.Erows = EE[:, :n, :q], EE[:, :, q:2 * q], EE[:, :n, :]
+        self.Etop = EE[:, :n, q:2 * q]
+        self.A, self.B = self.Ytop[:, :n, :n], self.Ytop[:, :n, n:]
+        if self.S:
+            self.Y0 = np.zeros((K, n, q))
+            self.A, self.B = self.Y0[:, :, :n], self.Y0[:, :, n:]
 
-    def __call__(self):
+    def __call__(self, out=None):
+        """[A | B] of the K points.
+
+        Parameters
+        ----------
+        out : ndarray, optional
+            (K, n, n + m), where the last product writes [A | B] (else the object's own
+            buffer).
+
+        Returns
+        -------
+        (A, B)
+            Views (K, n, n) and (K, n, m) of ``out`` (or of the own buffer).
+        """
         if self.need_E2:
-            np.matmul(self.Etop, self.Eq, out=self.E2top)           # E^2 (its last m rows stay 0)
-        if self.top == 0:
-            np.matmul(self.EE2d, self.Cst, out=self.Ytop2d)
-            np.copyto(self.Y0, self.Ytop)
-            return self.A, self.B
-        np.matmul(self.EE2d, self.Cst, out=self.Ytop2d)              # the top block, one GEMM
-        S = self.S
-        np.copyto(S[0][:, :self.q], self.Ytop)
+            np.matmul(self.Etop, self.E, out=self.E2top)             # E^2 (its last m rows stay 0)
+        np.dot(self.EE2d, self.Cst, out=self.Ytop2d)                 # the first Horner block, one GEMM
         n = self.n
-        for j in range(len(S) - 1):                                 # over the order, not the horizon
-            np.matmul(self.Erows, S[j], out=S[j + 1][:, :n])
-        np.matmul(self.Erows, S[-1], out=self.Y0[:, :n])
-        return self.A, self.B
+        S = self.S
+        if not S:                                                   # order 1 or 2: Y_0 itself
+            if out is None:
+                return self.A, self.B
+            np.copyto(out, self.Ytop[:, :n])
+        else:
+            np.copyto(S[0][:, :self.q], self.Ytop)
+            for j in range(len(S) - 1):                             # over the order, not the horizon
+                np.matmul(self.Erows, S[j], out=S[j + 1][:, :n])
+            if out is None:
+                np.matmul(self.Erows, S[-1], out=self.Y0)
+                return self.A, self.B
+            np.matmul(self.Erows, S[-1], out=out)
+        return out[:, :, :n], out[:, :, n:]
 
 
 def taylor_discretize(Ac, Bc, Ts, order):
@@ -171,6 +191,41 @@ def taylor_discretize(Ac, Bc, Ts, order):
     A = eye + Ts * (Ac @ S)
     B = Ts * (S @ Bc)
     return A, B
+
+
+def _next_state_source(n, m, order, nonzero, continuous):
+    """Python source of ``f(v, z)``: x+ = A x + B u of one point in Python floats.
+
+    ``v`` the entries of [A | B] as :meth:`ModelKernel.AB1` evaluates them (row-major A,
+    then row-major B; Ts-scaled for a continuous model), ``z`` the list [x; u].  Only the
+    entries in ``nonzero`` (not constant zero) enter.  A continuous model applies the
+    order-k Taylor series of E = Ts [[Ac, Bc], [0, 0]] (Section 3.5.1) to z by Horner's rule,
+    y = z / k!, y = E y + z / i! (i = k-1 .. 0), x+ the first n entries of y (the last m
+    entries of E y are zero); a discrete one is one product."""
+    nn = n * n
+    q = n + m
+
+    def col(j):                                        # (row, column) of entry j in [A | B]
+        return (j // n, j % n) if j < nn else ((j - nn) // m, n + (j - nn) % m)
+
+    rows = [[(j, col(j)[1]) for j in nonzero if col(j)[0] == r] for r in range(n)]
+    src = ["def _next(v, z):"]
+    src += [f"    z{i} = z[{i}]" for i in range(q)]
+    src += [f"    e{j} = v[{j}]" for j in nonzero]
+    if not continuous:
+        for r in range(n):
+            src.append(f"    y{r} = " + (" + ".join(f"e{j} * z{c}" for j, c in rows[r]) or "0.0"))
+    else:
+        k = int(order)
+        src += [f"    y{i} = {1.0 / math.factorial(k)!r} * z{i}" for i in range(q)]
+        for i in range(k - 1, -1, -1):
+            ci = 1.0 / math.factorial(i)
+            for r in range(n):
+                src.append(f"    t{r} = " + " + ".join([f"e{j} * y{c}" for j, c in rows[r]] + [f"{ci!r} * z{r}"]))
+            src += [f"    y{r} = t{r}" for r in range(n)]
+            src += [f"    y{i2} = {ci!r} * z{i2}" for i2 in range(n, q)]
+    src.append("    return [" + ", ".join(f"y{r}" for r in range(n)) + "]")
+    return "\n".join(src) + "\n"
 
 
 class ModelKernel:
@@ -242,6 +297,9 @@ class ModelKernel:
         sym_pos = {s: i for i, s in enumerate(xu)}
         sel = [sym_pos.get(sp.sympify(e)) for e in model.scheduling] if model.scheduling else []
         self._sched_idx = (np.array(sel, np.int64) if sel and all(i is not None for i in sel) else None)
+        # varrho selects states only: rho_k = x_k[state_idx] (the engine takes it from X directly)
+        self.state_idx = (self._sched_idx if self._sched_idx is not None and (self._sched_idx < self.n).all()
+                          else None)
         self._lean = {}
         try:
             self._fAB1 = sp.lambdify(model.rho_symbols, [scale * sp.sympify(e) for e in entries],
@@ -250,6 +308,10 @@ class ModelKernel:
                              if model.scheduling else None)
         except Exception:                            # pragma: no cover - a function math lacks
             self._fAB1 = self._fsched1 = None
+        nonzero = [j for j in range(self._nAB) if j in set(var) or const[j] != 0.0]
+        ns = {}
+        exec(_next_state_source(self.n, self.m, self.order, nonzero, self.continuous), ns)
+        self._fnext1 = ns["_next"]
         self.lean_ok = False
         if check:
             self._check()
@@ -337,23 +399,53 @@ class ModelKernel:
         Returns
         -------
         (A, B)
-            (K, n, n) and (K, n, m), valid until the next call with K points: one call of the
-            lambdified non-constant entries (scaled by Ts for a continuous model), the
+            (K, n, n) and (K, n, m), valid until the next call with K points: the entries as
+            one GEMM of the stacked monomial values (:func:`_monomial_form`; else one call of
+            the lambdified non-constant entries), scaled by Ts for a continuous model, the
             constants set once, the Taylor series of :class:`_AugTaylor` on the stacked points.
         """
+        return self._AB(rho, None)
+
+    def AB_block(self, rho, out):
+        """Discrete-time [A(rho) | B(rho)] of K points into ``out`` (K, n, n + m).
+
+        As :meth:`AB_views`; for a continuous model the Taylor series' last product writes
+        ``out`` itself (e.g. the [A_i | B_i] blocks of a ``prediction.Condenser``), a discrete
+        one is copied.
+
+        Parameters
+        ----------
+        rho : ndarray
+            (K, n_rho) scheduling points.
+        out : ndarray
+            (K, n, n + m), written (any strides).
+
+        Returns
+        -------
+        ndarray
+            ``out``.
+        """
+        A, B = self._AB(rho, out)
+        if not self.continuous:
+            n = self.n
+            np.copyto(out[:, :, :n], A)
+            np.copyto(out[:, :, n:], B)
+        return out
+
+    def _AB(self, rho, out):
         K = rho.shape[0]
         buf = self._lean.get(K)
         if buf is None:
             buf = self._lean[K] = self._lean_buffers(K)
         flat, pos, tay, A, B, Mt, Cm = buf
-        if Mt is not None:                                  # monomials, then one GEMM: all of [E | I]
+        if Mt is not None:                                  # monomials, then one GEMM: all of [E^2 | E | I]
             np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
-            np.matmul(Mt.T, Cm, out=flat)
+            np.dot(Mt.T, Cm, out=flat)
         elif self._fABv is not None:
             vals = self._fABv(*rho.T)
             flat[:, pos] = np.array(vals).T if K > 1 else np.array(vals, float).reshape(1, -1)
         if tay is not None:
-            tay()
+            return tay(out)
         return A, B
 
     def _lean_buffers(self, K):
@@ -368,10 +460,10 @@ class ModelKernel:
             tay, A, B = None, flat[:, :nn].reshape(K, n, n), flat[:, nn:].reshape(K, n, m)
         else:
             tay = _AugTaylor(K, n, m, self.order)
-            st, off = tay.stride, tay.offset
+            st = tay.stride
             # entry j of [A | B] (row-major A, then row-major B) -> its place in the flat [E^2 | E | I]
-            place = np.array([(j // n) * st + off + j % n if j < nn else ((j - nn) // m) * st + off + n + (j - nn) % m
-                              for j in range(self._nAB)], np.int64)
+            rc = [(j // n, j % n) if j < nn else ((j - nn) // m, n + (j - nn) % m) for j in range(self._nAB)]
+            place = np.array([r * st + tay.offset + c for r, c in rc], np.int64)
             tay.flat[:, place] = self._scale * self._const
             self._place_all = place
             flat, A, B = tay.flat, tay.A, tay.B
@@ -438,6 +530,38 @@ class ModelKernel:
             return out
         out[:] = self._fsched1(*x.tolist(), *u.tolist())
         return out
+
+    def step1(self, rho, x, u, xout, rout):
+        """x+ = A(rho) x + B(rho) u and varrho(x+, u) at one point, in Python floats.
+
+        The entries with the math module, the Taylor series applied to [x; u] by Horner's
+        rule (:func:`_next_state_source`; no matrices formed), then the scheduling map; the
+        model's x_{N+1} and rho_{N+1} of a finished step.  Only when ``lean_ok``.
+
+        Parameters
+        ----------
+        rho : ndarray, shape (n_rho,)
+            The scheduling point (rho_N).
+        x : ndarray, shape (n,)
+            State (x_N).
+        u : ndarray, shape (m,)
+            Input (u_N).
+        xout : ndarray, shape (n,)
+            x+ is written here.
+        rout : ndarray, shape (n_rho,)
+            varrho(x+, u) is written here (left as is without a scheduling map).
+
+        Returns
+        -------
+        ndarray, shape (n,)
+            ``xout``.
+        """
+        ul = u.tolist()
+        y = self._fnext1(self._fAB1(*rho.tolist()), x.tolist() + ul)
+        xout[:] = y
+        if self._fsched1 is not None:
+            rout[:] = self._fsched1(*y, *ul)
+        return xout
 
     def schedule_into(self, x, u, out):
         """varrho(x, u) for x (K, n), u (K, m) into out (K, n_rho).
@@ -536,6 +660,12 @@ class ModelKernel:
             B3 = np.array([self.AB1(r)[1].copy() for r in rho])
             err2 = max(float(np.abs(A0 - A2).max()), float(np.abs(B0 - B2).max()),
                        float(np.abs(A0 - A3).max()), float(np.abs(B0 - B3).max()))
+            xr = rng.uniform(-1.0, 1.0, size=(samples, self.n))
+            ur = rng.uniform(-1.0, 1.0, size=(samples, self.m))
+            xp0 = np.einsum("kij,kj->ki", A0, xr) + np.einsum("kij,kj->ki", B0, ur)
+            xp1 = np.array([self.step1(r, a, b, np.empty(self.n), np.empty(self.n_rho))
+                            for r, a, b in zip(rho, xr, ur)])
+            err2 = max(err2, float(np.abs(xp0 - xp1).max()) / max(1.0, float(np.abs(xp0).max())))
             if self._fsched is not None:
                 xs = rng.uniform(-1.0, 1.0, size=(samples, self.n))
                 us = rng.uniform(-1.0, 1.0, size=(samples, self.m))

@@ -243,31 +243,37 @@ class Condenser:
     :func:`qp_matrices` to rounding, in a fixed number of numpy calls (none per prediction
     step).
 
-    Lag storage, each lag block w = m + 1 columns wide, lag p of step i at block position
-    N - 1 - p (reversed: a row of Gamma is one window), n more columns on the left and N - 1
-    zero blocks on the right:
+    The free response enters as one more input: with z_0 = x0 = Bb_0 v_0 (Bb_0 = [x0 | 0],
+    v_0 = [1; 0]) and z_k = A_{k-1} z_{k-1} + B_{k-1} u_{k-1} (k = 1..N), z_k = x_k and the
+    extended Gamma of the N + 1 steps k = 0..N has the blocks
 
-        lag p of row i = A_i ... A_{i-p+1} [B_{i-p} | e_{i-p}] = [Gamma[i, i-p] | Phi_i x0 (p = i)]
+        Gb[k, j] = Ab_k ... Ab_{j+1} Bb_j  (Ab_k = A_{k-1}, Bb_k = B_{k-1} for k >= 1):
+        Gb[k, 0] = [Phi_{k-1} x0 | 0],  Gb[k, j] = Gamma[k-1, j-1]  (j >= 1),
 
-    (e_0 = A_0 x0, e_j = 0 for j > 0).  The window product T_L[i] = A_i ... A_{i-L+1} sits
-    in the n columns just left of lag L - 1.  One doubling level is then ONE batched matmul,
-    T_L[i] times [T_L[i-L] | lags L-1 .. 0 of row i-L], written just left of them as
-    [T_2L[i] | lags 2L-1 .. L of row i] (overwriting T_L, which numpy's overlap rule reads
-    first): ceil(log2 N) matmuls in all, no loop over the horizon.  Row i of Gamma is the
-    window of N blocks from position N - 1 - i (the zero blocks are its upper triangle), so
-    two strided copies give
+    so Z = [Phi x0 | 0 | Gamma] (rows k = 1..N) is ONE lower block-triangular array.  Lag
+    storage, each lag block m columns wide, lag p of row k at block position N - p
+    (reversed: a row of Gb is one window), n more columns on the left and N zero blocks on
+    the right: lag p of row k = Ab_k ... Ab_{k-p+1} Bb_{k-p}.  The window product
+    T_L[k] = Ab_k ... Ab_{k-L+1} sits in the n columns just left of lag L - 1 ([A_i | B_i]
+    of step i are one block, written there by ``kernel.AB_block`` directly).  One doubling
+    level is then ONE batched matmul, T_L[k] times [T_L[k-L] | lags L-1 .. 0 of row k-L],
+    written just left of them as [T_2L[k] | lags 2L-1 .. L of row k] (overwriting T_L, which
+    numpy's overlap rule reads first): ceil(log2 (N + 1)) matmuls in all, no loop over the
+    horizon (lags beyond a row's index hold leftovers that no window reads).  Row k of Gb is
+    the window of N + 1 blocks from position N - k (the zero blocks are its upper triangle),
+    so one strided copy gives
 
-        Z = [Phi x0 | Gamma]        (N n, 1 + N m), rows state-major: (r, i),
+        Z = [Phi x0 | 0 | Gamma]    (N n, (N + 1) m), rows state-major: (r, i),
 
-    and with F'F = Q (F'F = P for x_N; symmetric square roots from eigh, so a semidefinite Q
-    is fine) and Rh'Rh = R the stacked residual matrix
+    (m - 1 zero columns after Phi x0) and with F'F = Q (F'F = P for x_N; symmetric square
+    roots from eigh, so a semidefinite Q is fine) and Rh'Rh = R the stacked residual matrix
 
-        S = sqrt(2) [blkdiag(F) (Z - [Xs | 0]);  -Rh Us (x) 1 | I_N (x) Rh]
+        S = sqrt(2) [blkdiag(F) (Z - [Xs | 0]);  -Rh Us (x) 1 | 0 | I_N (x) Rh]
 
-    (the Q rows one matmul, FQ times Z as (n, N (1 + N m)), then the x_N rows with FP) gives,
-    from the single product K = S'S,  H = K[1:, 1:],  g = K[1:, 0]  and
+    (the Q rows one matmul, FQ times Z as (n, N (N + 1) m), then the x_N rows with FP) gives,
+    from the single product K = S'S,  H = K[m:, m:],  g = K[m:, 0]  and
     c = |x0 - xs|_Q^2 + K[0, 0] / 2 of (3.7) (2 (Rhat + Gamma' Qhat Gamma) and the rest at
-    once).  ``ZS = [Z; S]`` is one array, so one product ``ZS [1; U]`` gives the prediction
+    once).  ``ZS = [Z; S]`` is one array, so one product ``ZS [1; 0; U]`` gives the prediction
     X = Phi x0 + Gamma U and the weighted residual r with J = |x0 - xs|_Q^2 + |r|^2 / 2 (3.6)
     (a sum of squares: no cancellation against the free response).
 
@@ -280,38 +286,39 @@ class Condenser:
     def __init__(self, N, n, m):
         self.N, self.n, self.m = N, n, m
         Nm, Nn = N * m, N * n
-        w = self.w = m + 1
-        self.C = C = Nm + 1
-        width = n + (2 * N - 1) * w
-        self.buf = np.zeros((N, n, width))
+        N1 = N + 1                                      # the extended steps k = 0..N
+        self.C = C = N1 * m
+        width = n + (2 * N1 - 1) * m
+        self.buf = np.zeros((N1, n, width))
         buf = self.buf
 
         def lag(p):                                     # first column of lag block p
-            return n + (N - 1 - p) * w
+            return n + (N1 - 1 - p) * m
 
-        self.blkB = buf[:, :, lag(0):lag(0) + m]
-        self.e0 = buf[0, :, lag(0) + m]
-        self.blkA = buf[:, :, lag(0) - n:lag(0)]        # T_1 = A
+        self.blkAB = buf[1:, :, lag(0) - n:lag(0) + m]  # [A_i | B_i] of step i (row k = i + 1)
+        self.blkA = self.blkAB[:, :, :n]
+        self.blkB = self.blkAB[:, :, n:]
+        self.e0 = buf[0, :, lag(0)]                     # Bb_0 = [x0 | 0]
         self.levels = []
         L = 1
-        while L < N:
-            hi = min(2 * L, N)
-            T = buf[L:, :, lag(L - 1) - n:lag(L - 1)]                     # T_L[i], i >= L
-            t0 = n if hi == 2 * L else 0                                  # carry T_2L along
-            src = buf[:N - L, :, lag(hi - L - 1) - t0:lag(0) + w]         # [T_L |] lags hi-L-1 .. 0
+        while L < N1:
+            hi = min(2 * L, N1)
+            T = buf[L:, :, lag(L - 1) - n:lag(L - 1)]                     # T_L[k], k >= L
+            t0 = n if hi < N1 else 0                                      # carry T_2L along
+            src = buf[:N1 - L, :, lag(hi - L - 1) - t0:lag(0) + m]        # [T_L |] lags hi-L-1 .. 0
             dst = buf[L:, :, lag(hi - 1) - t0:lag(L - 1)]                 # [T_2L |] lags hi-1 .. L
             self.levels.append((T, src, dst))
             L = hi
-        # the windows: win[r, i, j, :] = block N - 1 - i + j of row i = [Gamma[i, j] | e]
+        # the windows: win[r, i, j] = block N - k + j of row k = i + 1 = Gb[k, j] (k = 1..N)
         it = buf.itemsize
-        s_i, s_r = buf.strides[0], buf.strides[1]
-        win = np.lib.stride_tricks.as_strided(buf[0, :, lag(0):], shape=(n, N, N, w),
-                                              strides=(s_r, s_i - w * it, w * it, it), writeable=False)
+        s_k, s_r = buf.strides[0], buf.strides[1]
+        win = np.lib.stride_tricks.as_strided(buf[1, :, lag(1):], shape=(n, N, C),
+                                              strides=(s_r, s_k - m * it, it), writeable=False)
         self.ZS = np.zeros((2 * Nn + Nm, C))
         self.Z = self.ZS[:Nn]
         Zs = self.Z.reshape(n, N, C)
-        self._copies = ((Zs[:, :, 1:].reshape(n, N, N, m), win[:, :, :, :m]),
-                        (Zs[:, :, 0], win[:, :, 0, m]))
+        self._win = win
+        self._Zs = Zs
         self.S = self.ZS[Nn:]
         self.Sst = self.S[:Nn].reshape(n, N * C)
         self.SN = self.S[:Nn].reshape(n, N, C)[:, N - 1]
@@ -320,15 +327,18 @@ class Condenser:
         self.S0 = self.S[:Nn, 0].reshape(n, N)
         self.SR = self.S[Nn:]
         self.free = Zs[:, :, 0].T                       # Phi x0 (N, n) (views into Z)
-        self.GN = Zs[:, N - 1, 1:]                      # the rows of x_N in Gamma (n, N m)
+        self.GN = Zs[:, N - 1, m:]                      # the rows of x_N in Gamma (n, N m)
         self.K = np.empty((C, C))
-        self.H = self.K[1:, 1:]
-        self.g = self.K[1:, 0]
+        self.H = self.K[m:, m:]
+        self.g = self.K[m:, 0]
         self.FQ = self.FP = self.Rh = None
         self.FQ2 = self.FP2 = None                      # sqrt(2) F
+        self._fq2 = None                                # sqrt(2 diag Q) as a column when Q is diagonal
         self.fxs = np.zeros((n, N))
         self._track = False
-        self.Uaug = np.ones(C)
+        self.Uaug = np.zeros(C)
+        self.Uaug[0] = 1.0
+        self.Uv = self.Uaug[m:]
         self.v = np.empty(2 * Nn + Nm)
         self.X = self.v[:Nn].reshape(n, N).T            # the prediction of the last predict()
         self.r = self.v[Nn:]                            # its weighted residual
@@ -349,14 +359,21 @@ class Condenser:
             input weight (m, m); symmetric positive semidefinite.
         """
         N, m = self.N, self.m
-        self.FQ = self._sqrt_factor(Q)
+        Q = np.asarray(Q, float)
+        qd = np.diag(Q)
+        if np.array_equal(Q, np.diag(qd)) and (qd >= 0.0).all():     # diagonal: F = diag(sqrt q)
+            self.FQ = np.diag(np.sqrt(qd))
+            self._fq2 = (np.sqrt(2.0) * np.sqrt(qd))[:, None]       # S = sqrt(2 q) Z rowwise
+        else:
+            self.FQ = self._sqrt_factor(Q)
+            self._fq2 = None
         self.FQ2 = np.sqrt(2.0) * self.FQ
         self.terminal_weight(P)
         self.Rh = self._sqrt_factor(np.atleast_2d(R))
         SR = self.SR.reshape(N, m, self.C)
         SR[:] = 0.0
         for j in range(N):                              # once per controller, not per step
-            SR[j, :, 1 + j * m:1 + (j + 1) * m] = np.sqrt(2.0) * self.Rh
+            SR[j, :, (j + 1) * m:(j + 2) * m] = np.sqrt(2.0) * self.Rh
 
     def terminal_weight(self, P):
         """Set the weight of x_N.
@@ -393,29 +410,33 @@ class Condenser:
 
         Parameters
         ----------
-        A, B : ndarray
-            A(rho_i) (N, n, n) and B(rho_i) (N, n, m), i = 0 .. N-1.
+        A, B : ndarray or None
+            A(rho_i) (N, n, n) and B(rho_i) (N, n, m), i = 0 .. N-1; None when [A_i | B_i]
+            are already in ``self.blkAB`` (written there by ``kernel.AB_block``).
         x0 : ndarray
             The measured state (n,).
 
         Returns
         -------
         K : ndarray
-            S'S (1 + N m, 1 + N m): H = K[1:, 1:], g = K[1:, 0] of (3.7) (also the views
+            S'S ((N + 1) m, (N + 1) m): H = K[m:, m:], g = K[m:, 0] of (3.7) (also the views
             ``self.H``, ``self.g``); ``self.free`` = Phi x0, ``self.GN`` the x_N rows of Gamma.
         """
-        self.blkB[:] = B
-        self.blkA[:] = A
-        np.matmul(A[0], x0, out=self.e0)
+        if A is not None:
+            self.blkA[:] = A
+            self.blkB[:] = B
+        self.e0[:] = x0
         for T, src, dst in self.levels:
             np.matmul(T, src, out=dst)
-        for dst, src in self._copies:
-            np.copyto(dst, src)
-        np.matmul(self.FQ2, self.Zst, out=self.Sst)
+        np.copyto(self._Zs, self._win)
+        if self._fq2 is not None:
+            np.multiply(self.Zst, self._fq2, out=self.Sst)
+        else:
+            np.matmul(self.FQ2, self.Zst, out=self.Sst)
         np.matmul(self.FP2, self.ZN, out=self.SN)
         if self._track:
             self.S0 -= self.fxs
-        np.matmul(self.S.T, self.S, out=self.K)
+        np.dot(self.S.T, self.S, out=self.K)            # one syrk
         return self.K
 
     def predict(self, U):
@@ -432,10 +453,28 @@ class Condenser:
             |r|^2 / 2 = J - |x0 - xs|_Q^2 (3.6); the prediction X = Phi x0 + Gamma U is the
             view ``self.X`` (N, n), the weighted residual ``self.r``.
         """
-        self.Uaug[1:] = U
-        np.matmul(self.ZS, self.Uaug, out=self.v)
+        self.Uv[:] = U
+        np.dot(self.ZS, self.Uaug, out=self.v)
         r = self.r
-        return 0.5 * float(r @ r)
+        return 0.5 * float(r.dot(r))
+
+    def cost(self, U):
+        """|r|^2 / 2 of :meth:`predict` without the prediction (the S rows only).
+
+        Parameters
+        ----------
+        U : ndarray
+            The inputs (N m,).
+
+        Returns
+        -------
+        float
+            J - |x0 - xs|_Q^2 (3.6) at U.
+        """
+        self.Uv[:] = U
+        r = self.r
+        np.dot(self.S, self.Uaug, out=r)
+        return 0.5 * float(r.dot(r))
 
     def gamma(self, out):
         """Gamma of the last build in the usual row order (i, r) (for state constraints).
@@ -451,5 +490,5 @@ class Condenser:
             ``out``.
         """
         N, n = self.N, self.n
-        np.copyto(out.reshape(N, n, -1), self.Z.reshape(n, N, -1)[:, :, 1:].transpose(1, 0, 2))
+        np.copyto(out.reshape(N, n, -1), self.Z.reshape(n, N, -1)[:, :, self.m:].transpose(1, 0, 2))
         return out
