@@ -2,8 +2,9 @@
 
 The generated module is written once into the kernel cache directory ($LPVCERT_CACHE_DIR) and
 numba caches its compiled functions beside it: a second process imports the same file and
-loads exact_step from numba's cache (cache hits, no misses) instead of compiling it, with the
-same numbers; the first process says on stderr that it compiles.  Without a writable directory
+loads exact_step from numba's cache (cache hits, no misses) instead of compiling it (and
+generates no code: the module's name comes from the model and the code's hash), with the same
+numbers; the first process says on stderr that it compiles.  Without a writable directory
 the module is built in memory.
 """
 import json
@@ -33,7 +34,8 @@ ns = c.prediction._ns
 st = ns["exact_step"].stats
 print(json.dumps({"cold": bool(c.prediction.cold), "file": ns["__file__"], "u": [r.u.tolist() for r in rs],
                   "U": [r.U.tolist() for r in rs], "flags": [r.flag for r in rs],
-                  "hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values())}))
+                  "hits": sum(st.cache_hits.values()), "misses": sum(st.cache_misses.values()),
+                  "generated": c.prediction._psrc is not None}))
 """
 
 
@@ -50,7 +52,8 @@ def test_second_process_loads_the_cached_exact_kernels(tmp_path):
     env = dict(os.environ, LPVCERT_CACHE_DIR=str(tmp_path / "kernels"))
     first, err1 = _run(env)
     second, err2 = _run(env)
-    assert first["cold"] and "compiling the exact-qLMPC kernels" in err1
+    assert first["cold"] and "compiling the exact-qLMPC kernels" in err1 and first["generated"]
+    assert not second["generated"]                                 # the module file, no code generation
     assert first["misses"] >= 1 and first["hits"] == 0
     assert not second["cold"] and "exact-qLMPC" not in err2
     assert second["file"] == first["file"] and os.path.dirname(first["file"]) == str(tmp_path / "kernels")
