@@ -553,7 +553,8 @@ def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
     the QP is convex, so its solution minimizes the Lagrangian at the multiplier mu > 0 with
     t(mu) = r2 (complementarity), t(mu) nonincreasing (the derivative of the concave dual
     function).  mu by the Illinois (regula falsi) iteration on h(mu) = 1/sqrt(t) - 1/sqrt(r2)
-    (almost linear in mu) in a bracket found by growing mu; every evaluation is the box QP of
+    (almost linear in mu) in a bracket found by growing mu (at most 15 times tenfold; failed
+    when t stops falling: the box and the ellipsoid do not meet); every evaluation is the box QP of
     :func:`_mu_solve`, warm-started by the previous active set.  Ends on the feasible side:
     t in [r2 (1 - 1e-12), r2], or the bracket narrower than 1e-14 mu.  Returns (status, mu,
     evaluations): status 1 solved (dU, dxN, fix hold the solution), 0 failed."""
@@ -588,10 +589,10 @@ def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
         if h >= 0.0:
             hhi = h
             break
+        if h <= hlo + 1e-12 * abs(hlo) or nev > 16:
+            return 0, 0.0, nev               # t no longer falls: the box and the ellipsoid do not meet
         lo, hlo = hi, h
         hi *= 10.0
-        if nev > 40:
-            return 0, 0.0, nev
     if t >= r2 * (1.0 - 1e-12):
         return 1, hi, nev
     side = 0
