@@ -182,3 +182,175 @@ def test_terminal_homotopy_changes_the_active_set_and_refuses_unreachable_sets()
     c = 1e3 * np.ones(2)                                          # out of reach of the box
     U, mu, it = terminal_active_set(H, g, lb, ub, W, np.eye(2), c, G, r2, act)
     assert U is None
+
+
+# ---------------------------------------------------------------- issue 12: the lean step
+MODELS = ["examples/adip.toml", "examples/example_3_2.toml", "examples/example_7_4.toml",
+          "examples/adip_full.toml"]
+
+
+@pytest.mark.parametrize("path", MODELS)
+def test_vectorized_AB_block_and_one_point_step_equal_the_model_layer(path):
+    """[A | B] of 41 points by the monomial GEMM and the Paterson-Stockmeyer Taylor series
+    (kernel.AB_block, written into a strided block as the Condenser's lag storage is) and
+    x+ = A x + B u, rho+ = varrho(x+, u) in Python floats (kernel.step1) against the model
+    layer's per-point A(rho), B(rho) and varrho, to 1e-12 (relative)."""
+    from lpvcert.model import load_model
+    from lpvcert.runtime.kernel import ModelKernel
+    model = load_model(path)
+    k = ModelKernel(model)
+    assert k.exact and k.lean_ok
+    rng = np.random.default_rng(12)
+    box = np.asarray(model.parameter_set, float).reshape(-1, 2)
+    rho = rng.uniform(box[:, 0], box[:, 1], size=(41, model.n_rho))
+    n, m = model.n, model.m
+    A0 = np.array([model.AB(r[None, :])[0][0] for r in rho])          # one point at a time
+    B0 = np.array([model.AB(r[None, :])[1][0] for r in rho])
+    big = np.full((41, n, 3 * (n + m)), np.nan)
+    out = big[:, :, n + 1:2 * n + 1 + m]                                # a strided (41, n, n + m) view
+    k.AB_block(rho, out)
+    sA, sB = max(1.0, float(np.abs(A0).max())), max(1.0, float(np.abs(B0).max()))
+    assert np.abs(out[:, :, :n] - A0).max() <= 1e-12 * sA
+    assert np.abs(out[:, :, n:] - B0).max() <= 1e-12 * sB
+    assert np.isnan(big[:, :, :n + 1]).all() and np.isnan(big[:, :, 2 * n + 1 + m:]).all()   # nothing else written
+    A1, B1 = k.AB_views(rho)
+    assert np.abs(A1 - A0).max() <= 1e-12 * sA and np.abs(B1 - B0).max() <= 1e-12 * sB
+    x, u = rng.uniform(-1, 1, size=(41, n)), rng.uniform(-1, 1, size=(41, m))
+    for i in range(41):
+        xo, ro = np.empty(n), np.empty(model.n_rho)
+        k.step1(rho[i], x[i], u[i], xo, ro)
+        xp = A0[i] @ x[i] + B0[i] @ u[i]
+        assert np.abs(xo - xp).max() <= 1e-12 * max(1.0, float(np.abs(xp).max()))
+        r0 = model.schedule(xp[None, :], u[i][None, :])[0]
+        assert np.abs(ro - r0).max() <= 1e-12 * max(1.0, float(np.abs(r0).max()))
+    XU = np.hstack([x, u])
+    r0 = model.schedule(x, u)
+    assert np.abs(k.schedule_xu(XU, np.empty((41, model.n_rho))) - r0).max() <= 1e-13 * max(1.0, float(np.abs(r0).max()))
+    if k.state_idx is not None:                                          # varrho selects states
+        assert np.array_equal(x[:, k.state_idx], r0)
+
+
+def test_monomial_form_reproduces_the_expressions():
+    """_monomial_form splits entries into a constant and numeric multiples of shared
+    monomials: C' [1; monomials] equals the expressions at random points (1e-14)."""
+    import sympy as sp
+    from lpvcert.runtime.kernel import _monomial_form
+    a, b = sp.symbols("a b")
+    exprs = [sp.Integer(0), 2 + 3 * sp.cos(a) / (1 + b ** 2), -4 * sp.cos(a) / (1 + b ** 2) + a * b,
+             0.5 * sp.sinc(a), sp.pi * a]
+    monos, C = _monomial_form(exprs)
+    assert C.shape == (1 + len(monos), len(exprs)) and len(monos) == 4    # cos/(1+b^2), a b, sinc a, a
+    f = sp.lambdify((a, b), monos)
+    rng = np.random.default_rng(3)
+    for av, bv in rng.normal(size=(20, 2)):
+        vals = np.array([1.0] + [float(v) for v in f(av, bv)])
+        ref = np.array([float(e.subs({a: av, b: bv})) for e in exprs])
+        assert np.abs(vals @ C - ref).max() <= 1e-14 * max(1.0, float(np.abs(ref).max()))
+
+
+DIAG_CASES = [(40, 4, 1, False), (40, 4, 1, True), (7, 3, 2, True), (1, 2, 3, False), (12, 1, 1, True)]
+
+
+@pytest.mark.parametrize("N,n,m,track", DIAG_CASES)
+def test_condenser_with_diagonal_Q_and_placed_AB_equals_the_dense_definition(N, n, m, track):
+    """A diagonal Q takes the rowwise scale sqrt(2 q) (no matmul), and [A_i | B_i] written
+    straight into the lag storage (blkAB, build(None, None, x0)) gives the same condensed QP as
+    the dense definition, as does the candidate's cost from the S rows (cost)."""
+    rng = np.random.default_rng(7 * N + n + 100 * m + track)
+    A = np.eye(n) + 0.25 * rng.normal(size=(N, n, n))
+    B = rng.normal(size=(N, n, m))
+    x0 = rng.normal(size=n)
+    Q = np.diag(rng.uniform(0.0, 5.0, n))
+    Q[0, 0] = 0.0
+    R = np.diag(rng.uniform(0.5, 3.0, m))
+    Mp = rng.normal(size=(n, n))
+    P = Mp @ Mp.T + np.eye(n)
+    xs, us = (rng.normal(size=n), rng.normal(size=m)) if track else (np.zeros(n), np.zeros(m))
+    free, Gam, H, g, c = dense_reference(A, B, x0, Q, R, P, xs, us)
+    cd = pred.Condenser(N, n, m)
+    cd.weights(Q, P, R)
+    assert cd._fq2 is not None
+    cd.target(xs, us)
+    cd.blkAB[:, :, :n] = A
+    cd.blkAB[:, :, n:] = B
+    K = cd.build(None, None, x0)
+    sH = max(1.0, float(np.abs(H).max()))
+    assert np.abs(cd.H - H).max() <= 1e-10 * sH
+    assert np.abs(cd.g - g).max() <= 1e-10 * max(sH, float(np.abs(g).max()))
+    assert abs((x0 - xs) @ Q @ (x0 - xs) + 0.5 * K[0, 0] - c) <= 1e-10 * max(1.0, abs(c))
+    assert np.abs(cd.free - free).max() <= 1e-10 * max(1.0, float(np.abs(free).max()))
+    U = rng.normal(size=N * m)
+    J = 0.5 * U @ H @ U + g @ U + c
+    assert abs((x0 - xs) @ Q @ (x0 - xs) + cd.cost(U) - J) <= 1e-9 * max(1.0, abs(c))
+    assert abs(cd.cost(U) - cd.predict(U)) <= 1e-12 * max(1.0, cd.predict(U))
+
+
+def _adip(**opts):
+    from lpvcert.runtime import Controller, load_verified
+    v = load_verified("certificates/adip.corollary-3.1.constant.json", prove=False)
+    return Controller.from_certificate(v, horizon=40, backend="numpy", **opts)
+
+
+@pytest.mark.parametrize("terminal_constraint", [False, True])
+def test_box_qp_in_the_engine_equals_the_controller_path(terminal_constraint):
+    """The box QP solved in the engine (one Cholesky solve, accepted in the box and the
+    terminal set; run() returns DONE) gives the steps of the controller's path (BoxQP:
+    unconstrained first, DAQP, the exact terminal QP) on the ADIP closed loop with the
+    ellipsoid active at first: inputs to 1e-9, costs to 1e-9 (relative), the same monitors;
+    in-engine steps are DONE from engine.fast, and their U is DAQP's optimum of the same QP."""
+    daqp = pytest.importorskip("daqp")
+    from lpvcert.runtime import engine as E
+    a = _adip(iterations=1, terminal_constraint=terminal_constraint)
+    b = _adip(iterations=1, terminal_constraint=terminal_constraint)
+    b.engine._own_qp = False                               # every QP through the controller
+    model = a.model
+    x = np.array([0.7, 0.0, 0.0, 0.0])
+    done = external = 0
+    for k in range(60):
+        ra, rb = a.step(x), b.step(x)
+        assert not ra.flag and not rb.flag
+        assert np.abs(ra.u - rb.u).max() <= 1e-9 and np.abs(ra.U - rb.U).max() <= 1e-8
+        assert abs(ra.cost - rb.cost) <= 1e-9 * max(1.0, rb.cost)
+        for key in ("terminal_active", "rho_in_P", "cost_decrease_ok", "candidate_ok", "iterations"):
+            assert getattr(ra, key) == getattr(rb, key), (k, key)
+        x = model.plant_step(x, ra.u)
+    # the engine's own solve, step by step: DONE exactly when the QP's optimum is interior
+    c = _adip(iterations=1, terminal_constraint=terminal_constraint)
+    x = np.array([0.7, 0.0, 0.0, 0.0])
+    nv = c.N * c.m
+    for k in range(60):
+        snap = c.engine.fast(x)
+        code = int(snap[-1])
+        ws = c.ws
+        if code == 0:
+            done += 1
+            U0, _, flag, _ = daqp.solve(ws.H.copy(), ws.g.copy(), np.zeros((0, nv)), ws.ub.copy(),
+                                        ws.lb.copy(), np.zeros(nv, np.int32))
+            assert flag == 1 and np.abs(ws.U.ravel() - U0).max() <= 1e-8
+            assert ws.iv[E.IV_ACTIVE] == 0                 # the terminal set inactive
+        else:
+            external += 1
+            c._complete(code)
+        x = model.plant_step(x, np.array(ws.u))
+    assert done >= 10 and (external >= 1 or not terminal_constraint)   # the active set: the controller
+
+
+def test_lean_engine_tracking_equals_the_reference_path():
+    """With a target (xs, us) (3.20) the lean engine (the target in S, no regulation
+    shortcuts) and the reference path (condense + qp_matrices) give the same steps: inputs to
+    1e-7, costs to 1e-7 (relative), and switching back to regulation restores the shortcuts."""
+    a = _adip(iterations=2, terminal_constraint=False)
+    b = _adip(iterations=2, terminal_constraint=False)
+    b.engine.lean = False
+    model = a.model
+    x = np.array([0.3, 0.0, 0.0, 0.0])
+    xs, us = np.array([0.0, 0.05, 0.0, 0.0]), np.array([0.01])
+    for k in range(30):
+        t = (xs, us) if k < 20 else (None, None)
+        ra, rb = a.step(x, *t), b.step(x, *t)
+        assert not ra.flag and not rb.flag
+        assert np.abs(ra.u - rb.u).max() <= 1e-7, k
+        assert abs(ra.cost - rb.cost) <= 1e-7 * max(1.0, abs(rb.cost)), k
+        assert abs(ra.stage_cost - rb.stage_cost) <= 1e-7 * max(1.0, rb.stage_cost), k
+        assert ra.cost_decrease_ok == rb.cost_decrease_ok and ra.candidate_ok == rb.candidate_ok
+        x = model.plant_step(x, ra.u)

@@ -18,8 +18,9 @@ the controller (lpvcert.runtime.controller) then does that and resumes it:
              u_N) (IV_RHO_OUT: how many of k = 0..N+1 left P, IV_RHO_FIRST: the first, -1);
              x_N' W(rho_N) x_N <= 1, stage cost, cost decrease; the solution kept for k+1
 
-Engines: :class:`NumpyEngine` here (lean vectorized numpy, the QP always external: DAQP), and the
-compiled one of lpvcert.runtime._numba (everything above in one call per step, with its own
+Engines: :class:`NumpyEngine` here (lean vectorized numpy; the box QP itself when its optimum
+is interior, one Cholesky solve, else external: DAQP), and the compiled one of
+lpvcert.runtime._numba (everything above in one call per step, with its own
 warm-started box-QP solver; the external QP only when that fails or state constraints exist).
 Both read and write the same workspace, so the Python parts (external QP, SOC, safety
 fallback) are shared.  ``run(entry)`` returns one of the codes below.
