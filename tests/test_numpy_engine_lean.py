@@ -354,3 +354,31 @@ def test_lean_engine_tracking_equals_the_reference_path():
         assert abs(ra.stage_cost - rb.stage_cost) <= 1e-7 * max(1.0, rb.stage_cost), k
         assert ra.cost_decrease_ok == rb.cost_decrease_ok and ra.candidate_ok == rb.candidate_ok
         x = model.plant_step(x, ra.u)
+
+
+def test_engine_finish_and_scheduling_paths_agree():
+    """The engine's FINISH (two takes for a varrho that selects states, one comparison each way
+    of the stacked scheduling, the kept solution as one fancy assignment), the general
+    [x | u] path (kernel.schedule_xu) and the module's finish_lean give the same steps and
+    monitors on the ADIP closed loop (1e-12)."""
+    from lpvcert.runtime import engine as E
+    ctrls = [_adip(iterations=2, terminal_constraint=True) for _ in range(3)]
+    ctrls[1].engine._sidx = None                                  # the general scheduling path
+    c2 = ctrls[2]
+    c2.engine._finish_lean = lambda ta: E.finish_lean(c2.ws, c2.kernel, ta, None, None, c2.engine._x0cost)
+    model = ctrls[0].model
+    x = np.array([0.7, 0.0, 0.0, 0.0])
+    for k in range(40):
+        rs = [c.step(x) for c in ctrls]
+        for r in rs[1:]:
+            assert r.flag == rs[0].flag == ""
+            assert np.abs(r.u - rs[0].u).max() <= 1e-12 and np.abs(r.rho_N - rs[0].rho_N).max() <= 1e-12
+            assert abs(r.cost - rs[0].cost) <= 1e-12 * max(1.0, rs[0].cost)
+            assert abs(r.stage_cost - rs[0].stage_cost) <= 1e-12 * max(1.0, rs[0].stage_cost)
+            for key in ("rho_in_P", "rho_outside_count", "rho_first_outside", "terminal_ok",
+                        "cost_decrease_ok", "candidate_ok", "terminal_active", "iterations"):
+                assert getattr(r, key) == getattr(rs[0], key), (k, key)
+        for c in ctrls[1:]:
+            for name in ("xN1", "rhoN1", "rhof", "Up", "Xp", "uNp", "xN1p", "rN1p"):
+                assert np.abs(getattr(c.ws, name) - getattr(ctrls[0].ws, name)).max() <= 1e-12, (k, name)
+        x = model.plant_step(x, rs[0].u)

@@ -692,13 +692,13 @@ def _final_points(ws):
     return Xall, np.ascontiguousarray(ws.U)
 
 
-def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None, bufs=None, sidx=None,
-                keep=None):
+def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None):
     """:func:`finish` with fewer numpy calls (the same numbers): the final prediction's
     scheduling varrho(x_k, u_k), k = 0..N (rho_N its last row), in one evaluation, the
     one-point x_{N+1} = A(rho_N) x_N + B(rho_N) u_N and rho_{N+1} in Python floats
     (``kernel.step1``: the Taylor series applied to [x_N; u_N], no matrices; ws.AN, ws.BN
-    are not written).
+    are not written).  The numpy engine runs its own copy with its buffers
+    (``NumpyEngine._finish_lean``).
 
     Parameters
     ----------
@@ -712,75 +712,33 @@ def finish_lean(ws, kernel, terminal_at=None, Xall=None, Uall=None, x0cost=None,
         (N + 1, n), (N + 1, m) buffers for the final prediction's points.
     x0cost : float, optional
         (x_k - xs)' Q (x_k - xs) when already known.
-    bufs : tuple, optional
-        The engine's buffers (XU (N + 1, n + m) with Xall, Uall its column blocks, R (2 N + 3,
-        n_rho), two boolean arrays like R, lo, hi of P with the 1e-9 slack): the scheduling
-        from [x | u] (``kernel.schedule_xu``) and :func:`rho_box` as one comparison of the
-        stacked [rho; rhof; rho_{N+1}].
-    sidx : ndarray, optional
-        The selected states when varrho selects states only (two takes, no [x | u] copies).
-    keep : tuple, optional
-        (destination, source) indices of fbuf: the kept solution as one fancy assignment.
     """
     iv, sc = ws.iv, ws.sc
     N = ws.N
     u = ws.u
     np.minimum(np.maximum(ws.U[0], ws.ulo, out=u), ws.uhi, out=u)
-    s = float(u.sum())
-    if s - s != 0.0:                                    # cannot happen; never return NaN anyway
+    if not np.isfinite(u).all():                        # cannot happen; never return NaN anyway
         u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
         iv[IV_BAD_U] = 1
     xN = ws.X[-1]
-    if sidx is not None and bufs is not None:          # varrho selects states: two takes
-        R = bufs[1]
-        np.take(ws.x, sidx, out=R[N + 1])
-        np.take(ws.X, sidx, axis=1, out=R[N + 2:2 * N + 2])
-        ws.rhof[:] = R[N + 1:2 * N + 2]
-    else:
-        if Xall is None:
-            Xall, Uall = np.empty((N + 1, ws.n)), np.empty((N + 1, ws.m))
-        Xall[0] = ws.x
-        Xall[1:] = ws.X
-        Uall[:N] = ws.U
-        Uall[N] = ws.uN
-        if bufs is None:
-            kernel.schedule_into(Xall, Uall, ws.rhof)   # k = 0..N: rho_N is the last row
-        else:
-            XU, R = bufs[0], bufs[1]
-            Rf = R[N + 1:2 * N + 2]
-            kernel.schedule_xu(XU, Rf)
-            ws.rhof[:] = Rf
+    if Xall is None:
+        Xall, Uall = np.empty((N + 1, ws.n)), np.empty((N + 1, ws.m))
+    Xall[0] = ws.x
+    Xall[1:] = ws.X
+    Uall[:N] = ws.U
+    Uall[N] = ws.uN
+    kernel.schedule_into(Xall, Uall, ws.rhof)           # k = 0..N: rho_N is the last row
     ws.rhoN[:] = ws.rhof[N]
     if terminal_at is not None:
         terminal_at(ws.rhoN)
     if iv[IV_HAS_W]:
-        d = np.subtract(xN, ws.xs, out=ws.t1)
+        d = xN - ws.xs
         sc[SC_TVAL] = float(d @ ws.W @ d)
     else:
         sc[SC_TVAL] = np.nan
-    kernel.step1(ws.rhoN, xN, ws.uN, ws.xN1, ws.rhoN1)   # x_{N+1}, rho_{N+1} in Python floats
-    if bufs is None:
-        rho_box(ws)
-    else:
-        _rho_box_stacked(ws, *bufs[1:])
-    _close_step(ws, u, x0cost, keep)
-
-
-def _rho_box_stacked(ws, R, b1, b2, lo, hi):
-    """:func:`rho_box` with R (2 N + 3, n_rho) holding the final prediction's scheduling in
-    rows N + 1 .. 2 N + 1: the QP's rho and rho_{N+1} copied in, one comparison each way."""
-    N = ws.N
-    R[:N + 1] = ws.rho
-    R[-1] = ws.rhoN1
-    np.greater_equal(R, lo, out=b1)
-    np.less_equal(R, hi, out=b2)
-    if b1.all() and b2.all():                           # the common case: everything in P
-        iv = ws.iv
-        iv[IV_RHO_OUT] = 0
-        iv[IV_RHO_FIRST] = -1
-        iv[IV_IN_P] = 1
-        return
+    kernel.step1(ws.rhoN, xN, ws.uN, ws.xN1, ws.rhoN1)
     rho_box(ws)
+    _close_step(ws, u, x0cost)
 
 
 def finish(ws, kernel, terminal_at=None):
