@@ -263,17 +263,19 @@ class Condenser:
     the window of N + 1 blocks from position N - k (the zero blocks are its upper triangle),
     so one strided copy gives
 
-        Z = [Phi x0 | 0 | Gamma]    (N n, (N + 1) m), rows state-major: (r, i),
+        Z = [Phi x0 | 0 | Gamma]    (N n, (N + 1) m), rows in the usual order (i, r),
 
     (m - 1 zero columns after Phi x0) and with F'F = Q (F'F = P for x_N; symmetric square
     roots from eigh, so a semidefinite Q is fine) and Rh'Rh = R the stacked residual matrix
 
         S = sqrt(2) [blkdiag(F) (Z - [Xs | 0]);  -Rh Us (x) 1 | 0 | I_N (x) Rh]
 
-    (the Q rows one matmul, FQ times Z as (n, N (N + 1) m), then the x_N rows with FP) gives,
-    from the single product K = S'S,  H = K[m:, m:],  g = K[m:, 0]  and
+    (the Q rows one row scale for a diagonal Q, else one batched matmul, then the x_N rows with
+    FP) gives, from K = S'S,  H = K[m:, m:],  g = K[m:, 0]  and
     c = |x0 - xs|_Q^2 + K[0, 0] / 2 of (3.7) (2 (Rhat + Gamma' Qhat Gamma) and the rest at
-    once).  ``ZS = [Z; S]`` is one array, so one product ``ZS [1; 0; U]`` gives the prediction
+    once; K as two syrk products: the rows of x_1 .. x_h, h = N/2, have no columns beyond u_{h-1},
+    so their product fills only the leading block).  ``ZS = [Z; S]`` is one array, so one
+    product ``ZS [1; 0; U]`` gives the prediction
     X = Phi x0 + Gamma U and the weighted residual r with J = |x0 - xs|_Q^2 + |r|^2 / 2 (3.6)
     (a sum of squares: no cancellation against the free response).
 
@@ -309,38 +311,44 @@ class Condenser:
             dst = buf[L:, :, lag(hi - 1) - t0:lag(L - 1)]                 # [T_2L |] lags hi-1 .. L
             self.levels.append((T, src, dst))
             L = hi
-        # the windows: win[r, i, j] = block N - k + j of row k = i + 1 = Gb[k, j] (k = 1..N)
+        # the windows: win[i, r, j] = block N - k + j of row k = i + 1 = Gb[k, j] (k = 1..N)
         it = buf.itemsize
         s_k, s_r = buf.strides[0], buf.strides[1]
-        win = np.lib.stride_tricks.as_strided(buf[1, :, lag(1):], shape=(n, N, C),
-                                              strides=(s_r, s_k - m * it, it), writeable=False)
+        win = np.lib.stride_tricks.as_strided(buf[1, :, lag(1):], shape=(N, n, C),
+                                              strides=(s_k - m * it, s_r, it), writeable=False)
         self.ZS = np.zeros((2 * Nn + Nm, C))
-        self.Z = self.ZS[:Nn]
-        Zs = self.Z.reshape(n, N, C)
+        self.Z = self.ZS[:Nn]                           # rows time-major: (i, r)
+        Zs = self.Z.reshape(N, n, C)
         self._win = win
         self._Zs = Zs
         self.S = self.ZS[Nn:]
-        self.Sst = self.S[:Nn].reshape(n, N * C)
-        self.SN = self.S[:Nn].reshape(n, N, C)[:, N - 1]
-        self.ZN = Zs[:, N - 1]
-        self.Zst = self.Z.reshape(n, N * C)
-        self.S0 = self.S[:Nn, 0].reshape(n, N)
+        self.SQ3 = self.S[:Nn].reshape(N, n, C)
+        self.SN = self.S[Nn - n:Nn]                     # the x_N rows (weight P(rho_N))
+        self.ZN = self.Z[Nn - n:]
+        self.S0 = self.S[:Nn, 0].reshape(N, n)
         self.SR = self.S[Nn:]
-        self.free = Zs[:, :, 0].T                       # Phi x0 (N, n) (views into Z)
-        self.GN = Zs[:, N - 1, m:]                      # the rows of x_N in Gamma (n, N m)
+        self.free = Zs[:, :, 0]                         # Phi x0 (N, n) (views into Z)
+        self.GN = self.ZN[:, m:]                        # the rows of x_N in Gamma (n, N m)
         self.K = np.empty((C, C))
         self.H = self.K[m:, m:]
         self.g = self.K[m:, 0]
+        # K = S'S in two products: the rows of x_1..x_h have no columns beyond u_{h-1}
+        h = N // 2 if N >= 4 else 0
+        self._c1 = (h + 1) * m
+        self._S1 = self.S[:h * n, :self._c1]
+        self._S2 = self.S[h * n:]
+        self._K1 = np.empty((self._c1, self._c1))
+        self._K11 = self.K[:self._c1, :self._c1]
         self.FQ = self.FP = self.Rh = None
         self.FQ2 = self.FP2 = None                      # sqrt(2) F
-        self._fq2 = None                                # sqrt(2 diag Q) as a column when Q is diagonal
-        self.fxs = np.zeros((n, N))
+        self._fq2 = None                                # sqrt(2 diag Q) per row of Z when Q is diagonal
+        self.fxs = np.zeros((N, n))
         self._track = False
         self.Uaug = np.zeros(C)
         self.Uaug[0] = 1.0
         self.Uv = self.Uaug[m:]
         self.v = np.empty(2 * Nn + Nm)
-        self.X = self.v[:Nn].reshape(n, N).T            # the prediction of the last predict()
+        self.X = self.v[:Nn].reshape(N, n)              # the prediction of the last predict()
         self.r = self.v[Nn:]                            # its weighted residual
 
     @staticmethod
@@ -363,7 +371,7 @@ class Condenser:
         qd = np.diag(Q)
         if np.array_equal(Q, np.diag(qd)) and (qd >= 0.0).all():     # diagonal: F = diag(sqrt q)
             self.FQ = np.diag(np.sqrt(qd))
-            self._fq2 = (np.sqrt(2.0) * np.sqrt(qd))[:, None]       # S = sqrt(2 q) Z rowwise
+            self._fq2 = np.tile(np.sqrt(2.0) * np.sqrt(qd), N)[:, None]   # S = sqrt(2 q) Z rowwise
         else:
             self.FQ = self._sqrt_factor(Q)
             self._fq2 = None
@@ -402,8 +410,8 @@ class Condenser:
 
     def _fxs(self):
         if self._track and self.FQ2 is not None:
-            self.fxs[:] = (self.FQ2 @ self._xs)[:, None]
-            self.fxs[:, -1] = self.FP2 @ self._xs
+            self.fxs[:] = self.FQ2 @ self._xs
+            self.fxs[-1] = self.FP2 @ self._xs
 
     def build(self, A, B, x0):
         """The condensed QP of one scheduling sequence.
@@ -430,13 +438,16 @@ class Condenser:
             np.matmul(T, src, out=dst)
         np.copyto(self._Zs, self._win)
         if self._fq2 is not None:
-            np.multiply(self.Zst, self._fq2, out=self.Sst)
+            np.multiply(self.Z, self._fq2, out=self.S[:len(self.Z)])
         else:
-            np.matmul(self.FQ2, self.Zst, out=self.Sst)
-        np.matmul(self.FP2, self.ZN, out=self.SN)
+            np.matmul(self.FQ2, self._Zs, out=self.SQ3)
+        np.dot(self.FP2, self.ZN, out=self.SN)
         if self._track:
             self.S0 -= self.fxs
-        np.dot(self.S.T, self.S, out=self.K)            # one syrk
+        np.dot(self._S2.T, self._S2, out=self.K)        # syrk of the rows of x_{h+1}.. and of u
+        if self._c1:
+            np.dot(self._S1.T, self._S1, out=self._K1)  # syrk of x_1..x_h: columns up to u_{h-1}
+            self._K11 += self._K1
         return self.K
 
     def predict(self, U):
@@ -489,6 +500,5 @@ class Condenser:
         ndarray
             ``out``.
         """
-        N, n = self.N, self.n
-        np.copyto(out.reshape(N, n, -1), self.Z.reshape(n, N, -1)[:, :, self.m:].transpose(1, 0, 2))
+        np.copyto(out, self.Z[:, self.m:])
         return out
