@@ -83,3 +83,24 @@ def test_unwritable_cache_builds_the_module_in_memory(monkeypatch, tmp_path):
     assert not p._ns["exact_step"].targetoptions.get("cache")
     q = ExactPrediction(model, "qlpv", "numba")
     assert q._ns is p._ns and not q.cold
+
+
+def test_damaged_module_file_is_compiled_in_memory(monkeypatch, tmp_path):
+    """A module file in the cache that does not import (truncated, edited): the module is built
+    in memory from the generated source instead, with the same functions."""
+    from lpvcert.runtime import exact
+
+    monkeypatch.setenv("LPVCERT_CACHE_DIR", str(tmp_path))
+    for k in [k for k in sys.modules if k.startswith("lpvcert_exact_")]:
+        monkeypatch.delitem(sys.modules, k)
+    model = load_model(EXAMPLES / "example_3_2.toml")
+    p = exact.ExactPrediction(model, "qlpv", "numba")
+    path = p._ns["__file__"]
+    assert os.path.dirname(path) == str(tmp_path)
+    name = p._ns["__name__"]
+    monkeypatch.delitem(sys.modules, name)
+    with open(path, "w") as fh:
+        fh.write("def broken(:\n")
+    q = exact.ExactPrediction(model, "qlpv", "numba")
+    assert q.cold and "__file__" not in q._ns and q._ns["__name__"] == name
+    assert type(q._ns["exact_step"]).__name__ == "CPUDispatcher"
