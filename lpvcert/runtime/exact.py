@@ -886,8 +886,10 @@ class ExactPrediction:
 
     @property
     def point_source(self):
-        """The Python source of the model's point functions (:func:`point_source`, generated
-        when first asked for: a module from the disk cache does not need it)."""
+        """The Python source of the model's point functions (:func:`point_source`).
+
+        Generated when first asked for: a module from the disk cache does not need it.
+        """
         if self._psrc is None:
             self._psrc = point_source(self.model, self.source)
         return self._psrc
