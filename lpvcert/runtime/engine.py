@@ -223,8 +223,8 @@ class NumpyEngine:
         self.need_gamma = True                  # ws.Gam for state-constraint rows (the controller says)
         self.cond = pred.Condenser(N, n, m) if self.lean else None
         # the box QP here: the lean path of this class's own build and post (not a subclass's)
-        self._own_qp = (self.lean and type(self).build is NumpyEngine.build
-                        and type(self).post is NumpyEngine.post)
+        self._own_post = type(self).post is NumpyEngine.post
+        self._own_qp = self.lean and type(self).build is NumpyEngine.build and self._own_post
         self._dX = np.zeros((N, n))
         self._bN = np.zeros(N * m, bool)
         self._bm = np.zeros(m, bool)
@@ -320,7 +320,8 @@ class NumpyEngine:
                 if sc[SC_DELTA] <= sc[SC_TOL] or iv[IV_IT] >= iv[IV_L]:
                     entry = FINISH
                 else:
-                    self._active_set(ws.Unew)             # the next QP's warm start
+                    if self._own_post:
+                        self._active_set(ws.Unew)         # the next QP's warm start (post left it)
                     entry = SCHED
                     continue
             if entry in (FINISH, FINISH2):
@@ -561,7 +562,7 @@ class NumpyEngine:
         if not self.lean:
             np.matmul(ws.H, Un, out=self._Hu)
             sc[SC_J] = 0.5 * float(Un @ self._Hu) + float(ws.g @ Un) + sc[SC_C]
-        if type(self).run is not NumpyEngine.run:         # a subclass's loop: act as before
+        if not self._own_post or type(self).run is not NumpyEngine.run:   # another loop: act here
             self._active_set(Un)
         iv[IV_IT] += 1
         iv[IV_USED] = iv[IV_IT]
