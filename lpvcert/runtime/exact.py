@@ -759,9 +759,12 @@ def _code_stamp():
         here = os.path.dirname(os.path.abspath(__file__))
         consts = [(k, getattr(E, k)) for k in sorted(dir(E)) if k.startswith(("F_", "IV_", "SC_"))]
         d = hashlib.sha256(f"{numba.__version__} {sympy.__version__} {consts!r}".encode())
-        for f in ("exact.py", "_numba_exact.py"):
-            with open(os.path.join(here, f), "rb") as fh:
-                d.update(fh.read())
+        try:
+            for f in ("exact.py", "_numba_exact.py"):
+                with open(os.path.join(here, f), "rb") as fh:
+                    d.update(fh.read())
+        except OSError:                            # no source files (a frozen install): the templates
+            d.update((_KERNELS + _nx.STEP_SOURCE + _nx.AB_SOURCE_QLPV + _nx.AB_SOURCE_NONLINEAR).encode())
         h = _STAMP["code"] = d.hexdigest()
     return h
 
