@@ -1298,6 +1298,292 @@ def _tpl_build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG
         sc[2] = _rollout_cost(A, B, x, Uc, xs, us, Q, R, P, lam, lamn)   # SC_JC: the candidate's cost
         iv[14] = 1                               # IV_HAS_JC
 
+def _tpl_rollcost(A, B, x, U, xs, us, Q, R, P, xc, xn):
+    """J = sum_i l(x_i, u_i) + (x_N - x_s)' P (x_N - x_s) along the rollout of U (N, m) from x
+    (3.5): the value of the QP objective (3.7) plus its constant (as _rollout_cost, with the
+    dimensions compile-time constants)."""
+    N = A.shape[0]
+    for r in range(n):
+        xc[r] = x[r]
+    J = 0.0
+    for i in range(N):
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += Q[r, q] * (xc[q] - xs[q])
+            J += (xc[r] - xs[r]) * s
+        for a in range(m):
+            s = 0.0
+            for b in range(m):
+                s += R[a, b] * (U[i, b] - us[b])
+            J += (U[i, a] - us[a]) * s
+        for r in range(n):
+            s = 0.0
+            for q in range(n):
+                s += A[i, r, q] * xc[q]
+            for a in range(m):
+                s += B[i, r, a] * U[i, a]
+            xn[r] = s
+        for r in range(n):
+            xc[r] = xn[r]
+    for r in range(n):
+        s = 0.0
+        for q in range(n):
+            s += P[r, q] * (xc[q] - xs[q])
+        J += (xc[r] - xs[r]) * s
+    return J
+
+def _tpl_lqgrad(x, xs, us, A, B, Q, R, P, u, su, G, Xr, p, pn):
+    """G = grad J at U = su u (su: 1 or 0), J the QP objective (3.7) (= H U + g), by the
+    rollout x_{i+1} = A_i x_i + B_i u_i and the adjoint p_N = P (x_N - x_s), p_i = Q (x_i -
+    x_s) + A_i' p_{i+1}: G_i = 2 (R (u_i - u_s) + B_i' p_{i+1}).  Returns the scale of its
+    terms, max_i (|2 R (u_i - u_s)| + |2 B_i' p_{i+1}|) (G is exact to rounding relative to
+    it: unlike g + H U, nothing cancels)."""
+    N = A.shape[0]
+    for i in range(N):
+        for r in range(n):
+            s = 0.0
+            if i == 0:
+                for q in range(n):
+                    s += A[0, r, q] * x[q]
+            else:
+                for q in range(n):
+                    s += A[i, r, q] * Xr[i - 1, q]
+            for a in range(m):
+                s += B[i, r, a] * (su * u[i * m + a])
+            Xr[i, r] = s
+    for r in range(n):
+        s = 0.0
+        for q in range(n):
+            s += P[r, q] * (Xr[N - 1, q] - xs[q])
+        p[r] = s
+    scale = 0.0
+    for i in range(N - 1, -1, -1):
+        for a in range(m):
+            s = 0.0
+            for b in range(m):
+                s += R[a, b] * (su * u[i * m + b] - us[b])
+            t = 0.0
+            for q in range(n):
+                t += B[i, q, a] * p[q]
+            G[i * m + a] = 2.0 * (s + t)
+            scale = max(scale, 2.0 * (abs(s) + abs(t)))
+        if i > 0:
+            for r in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += Q[r, q] * (Xr[i - 1, q] - xs[q]) + A[i, q, r] * p[q]
+                pn[r] = s
+            for r in range(n):
+                p[r] = pn[r]
+    return scale
+
+def _tpl_lqbox(x, xs, us, A, B, Q, R, P, lb, ub, u, act, maxit, K, kk, z, idx, jdx):
+    """The box QP of (3.7) without H: min J(U) s.t. lb <= U <= ub, J the LQ cost of the
+    prediction x_{i+1} = A_i x_i + B_i u_i from x (no terminal set, no state constraints), by
+    the primal active-set iteration of _box_qp (ratio test, release of the worst bound) with each
+    equality-constrained problem (the inputs of the working set held at their bounds) solved by
+    the Riccati recursion in O(N (n^3 + n^2 m)) instead of the Cholesky factor of H_FF:
+
+        S_N = P, s_N = -P x_s;  Quu = R + B_i' S B_i, Qux = B_i' S A_i, qu = B_i' s - R u_s
+        u_i = K_i x_i + k_i:    K_i,F = -Quu_FF^-1 Qux_F,  k_i,F = -Quu_FF^-1 (qu + Quu_.C u_C)_F,
+                                K_i,C = 0, k_i,C = u_C (the held inputs)
+        S <- Q + A_i' S A_i + Qux' K_i,   s <- -Q x_s + A_i' s + Qux' k_i
+
+    (the value function x' S x + 2 s' x + const of x_i), then the forward pass gives the
+    minimizer.  The bound multipliers are the gradient H U + g of J at U by the adjoint of the
+    rollout (_tpl_lqgrad), to 1e-10 of its terms (_box_qp's g + H U cancels: there the
+    tolerance is relative to max |g|, which grows with the free response of an unstable
+    plant).  K (N, m, n), kk (N m), z (N m), idx, jdx (N m): scratch.  Returns (status,
+    iterations): 0 optimal, 1 Quu_FF not positive definite, 2 iteration limit, 3 not finite."""
+    N = A.shape[0]
+    Nm = N * m
+    wk = np.empty(2 * nn + n * m + m * m + m * (n + 1) + m * n + 5 * n + m + N * n + Nm)
+    o = 0
+    S = wk[o:o + nn].reshape((n, n))
+    o += nn
+    SA = wk[o:o + nn].reshape((n, n))
+    o += nn
+    SB = wk[o:o + n * m].reshape((n, m))
+    o += n * m
+    L = wk[o:o + m * m].reshape((m, m))
+    o += m * m
+    rh = wk[o:o + m * (n + 1)].reshape((m, n + 1))
+    o += m * (n + 1)
+    Qx = wk[o:o + m * n].reshape((m, n))
+    o += m * n
+    s = wk[o:o + n]
+    o += n
+    sn = wk[o:o + n]
+    o += n
+    xc = wk[o:o + n]
+    o += n
+    xn = wk[o:o + n]
+    o += n
+    pn = wk[o:o + n]
+    o += n
+    ut = wk[o:o + m]
+    o += m
+    Xr = wk[o:o + N * n].reshape((N, n))
+    o += N * n
+    G = wk[o:o + Nm]
+    for j in range(Nm):
+        if act[j] < 0:
+            u[j] = lb[j]
+        elif act[j] > 0:
+            u[j] = ub[j]
+        else:
+            u[j] = min(max(u[j], lb[j]), ub[j])
+    for it in range(maxit):
+        for r in range(n):                       # S_N = P, s_N = -P x_s
+            v = 0.0
+            for q in range(n):
+                S[r, q] = P[r, q]
+                v -= P[r, q] * xs[q]
+            s[r] = v
+        for i in range(N - 1, -1, -1):           # the Riccati recursion, backward
+            for r in range(n):
+                for a in range(m):
+                    v = 0.0
+                    for q in range(n):
+                        v += S[r, q] * B[i, q, a]
+                    SB[r, a] = v
+                for c in range(n):
+                    v = 0.0
+                    for q in range(n):
+                        v += S[r, q] * A[i, q, c]
+                    SA[r, c] = v
+            for a in range(m):
+                ja = i * m + a
+                for c in range(n):
+                    v = 0.0
+                    for q in range(n):
+                        v += B[i, q, a] * SA[q, c]
+                    Qx[a, c] = v
+                if act[ja] == 0:
+                    v = 0.0
+                    for q in range(n):
+                        v += B[i, q, a] * s[q]
+                    for b in range(m):
+                        v -= R[a, b] * us[b]
+                    for b in range(m):
+                        w = R[a, b]
+                        for q in range(n):
+                            w += B[i, q, a] * SB[q, b]
+                        if act[i * m + b] == 0:
+                            L[a, b] = w
+                        else:
+                            L[a, b] = 0.0
+                            v += w * u[i * m + b]    # Quu_FC u_C
+                    rh[a, n] = v
+                    for c in range(n):
+                        rh[a, c] = Qx[a, c]
+                else:                            # a held input: an identity row, zero right side
+                    for b in range(m):
+                        L[a, b] = 1.0 if a == b else 0.0
+                    for c in range(n + 1):
+                        rh[a, c] = 0.0
+            if m == 1:                           # Quu_FF scalar: K = -Qux / Quu
+                d = L[0, 0]
+                if not (d > 0.0):
+                    return 1, it + 1
+                di = -1.0 / d
+                for c in range(n):
+                    K[i, 0, c] = rh[0, c] * di
+                kk[i] = rh[0, n] * di if act[i] == 0 else u[i]
+            else:
+                for a in range(m):               # Cholesky of the m x m block (lower), in place
+                    d = L[a, a]
+                    for k in range(a):
+                        d -= L[a, k] * L[a, k]
+                    if not (d > 0.0):
+                        return 1, it + 1
+                    d = np.sqrt(d)
+                    L[a, a] = 1.0 / d            # (the inverse of the diagonal)
+                    for b in range(a + 1, m):
+                        v = L[b, a]
+                        for k in range(a):
+                            v -= L[b, k] * L[a, k]
+                        L[b, a] = v / d
+                for c in range(n + 1):           # rh <- Quu_FF^-1 rh
+                    for a in range(m):
+                        v = rh[a, c]
+                        for k in range(a):
+                            v -= L[a, k] * rh[k, c]
+                        rh[a, c] = v * L[a, a]
+                    for a in range(m - 1, -1, -1):
+                        v = rh[a, c]
+                        for k in range(a + 1, m):
+                            v -= L[k, a] * rh[k, c]
+                        rh[a, c] = v * L[a, a]
+                for a in range(m):
+                    ja = i * m + a
+                    for c in range(n):
+                        K[i, a, c] = -rh[a, c]
+                    kk[ja] = -rh[a, n] if act[ja] == 0 else u[ja]
+            if i > 0:
+                for r in range(n):               # s <- -Q x_s + A's + Qux'k
+                    v = 0.0
+                    for q in range(n):
+                        v += A[i, q, r] * s[q] - Q[r, q] * xs[q]
+                    for a in range(m):
+                        v += Qx[a, r] * kk[i * m + a]
+                    sn[r] = v
+                for r in range(n):
+                    s[r] = sn[r]
+                    for c in range(r, n):        # S <- Q + A'SA + Qux'K (symmetric)
+                        v = Q[r, c]
+                        for q in range(n):
+                            v += A[i, q, r] * SA[q, c]
+                        for a in range(m):
+                            v += Qx[a, r] * K[i, a, c]
+                        S[r, c] = v
+                        S[c, r] = v
+        for r in range(n):                       # forward: the minimizer on the working set
+            xc[r] = x[r]
+        nf = 0
+        for i in range(N):
+            for a in range(m):
+                j = i * m + a
+                v = kk[j]
+                if act[j] == 0:
+                    for c in range(n):
+                        v += K[i, a, c] * xc[c]
+                    idx[nf] = j
+                    z[nf] = v
+                    nf += 1
+                ut[a] = v
+            for r in range(n):
+                v = 0.0
+                for q in range(n):
+                    v += A[i, r, q] * xc[q]
+                for a in range(m):
+                    v += B[i, r, a] * ut[a]
+                xn[r] = v
+            for r in range(n):
+                xc[r] = xn[r]
+        for a in range(nf):
+            if not np.isfinite(z[a]):
+                return 3, it + 1
+        if _ratio_step(nf, idx, z, u, lb, ub, act):     # blocked: one more bound active
+            continue
+        if nf == Nm:                             # nothing held: the unconstrained minimizer
+            return 0, it + 1
+        gsc = lqgrad(x, xs, us, A, B, Q, R, P, u, 1.0, G, Xr, sn, pn)
+        if not np.isfinite(gsc):
+            return 3, it + 1
+        worst = 1e-10 * (1.0 + gsc)             # relative to the gradient's terms at U
+        rel = -1
+        for j in range(Nm):                      # multipliers of the working set (as _box_qp)
+            if act[j] != 0:
+                viol = -G[j] if act[j] < 0 else G[j]
+                if viol > worst:
+                    worst, rel = viol, j
+        if rel < 0:
+            return 0, it + 1
+        act[rel] = 0
+    return 2, maxit
+
 def _tpl_post(iv, sc, x, xs, us, A, B, Q, R, P, Un, U, X, uN, F, ulo, uhi, lb, ub, act, xc, xn):
     """Accept Un as the iterate: clip, X by rollout, delta = max |X^l - X^{l-1}|, the cost
     J along X, u_N, the active set.  False if Un (or the rollout) is not finite."""
@@ -1439,6 +1725,28 @@ def _tpl_steps(F, I, O, tk, entry):
         if entry == 2:                                       # BUILD (+ QP)
             for i in range(N):
                 abd1(rho[i], A[i], B[i])
+            if iv[4] == 0 and iv[8] == 0:                    # no terminal set, no constraint rows: the
+                                                             # box QP by the Riccati recursion (no H, g)
+                if iv[0] == 0 and iv[2]:                     # iteration 0 with a previous solution
+                    sc[2] = rollcost(A, B, x, Uc, xs, us, Q, R, P, t1, t2)   # SC_JC: the candidate's cost
+                    iv[14] = 1                               # IV_HAS_JC
+                t3 = now(tk)
+                sc[12] += t3 - t
+                for j in range(Nm):
+                    Unew[j] = U[j // m, j % m]
+                status, its = lqbox(x, xs, us, A, B, Q, R, P, lb, ub, Unew, act, iv[9], Wb, gm, z, idx0, idx1)
+                iv[10] += its
+                t = now(tk)
+                sc[13] += t - t3
+                if status == 0:
+                    iv[16] = 0                               # IV_QP_STATUS
+                    iv[12] = 0                               # IV_ACTIVE
+                    entry = 3
+                else:                                        # (rare) the condensed path from the warm start
+                    for j in range(Nm):
+                        Unew[j] = U[j // m, j % m]
+                    _act_from(act, Unew, lb, ub, sc[15])
+        if entry == 2:                                       # the condensed QP (3.7)
             build(iv, sc, x, xs, us, A, B, Q, R, P, free, H, g, GN, Gam, Uc, Wb, GG,
                   lam, lamn, M, MA, Ai, Wi)
             t3 = now(tk)
@@ -1527,10 +1835,12 @@ def _tpl_steps(F, I, O, tk, entry):
             return 0                                         # DONE
         return 3
 
-def _tpl_run(F, I, O, tk, entry, x):
-    """One step from ``entry`` (x: the measured state, used at START); returns a new array:
-    the step's result (F[:O[N_RESULT]]), the integer state iv (as floats), the code.  A state
-    that is not finite returns FAIL at once, the workspace untouched (the controller's
+def _tpl_run(F, I, O, tk, entry, x, snap):
+    """One step from ``entry`` (x: the measured state, used at START); writes the step's result
+    into ``snap`` (F[:O[N_RESULT]], the integer state iv as floats, the code: the layout of
+    Workspace.snapshot) and returns the code.  The caller allocates snap (returning a new array
+    from compiled code costs its boxing: numba unpickles the array's Python type per call).  A
+    state that is not finite returns FAIL at once, the workspace untouched (the controller's
     emergency input)."""
     code = 3                                     # FAIL
     ok = True
@@ -1544,13 +1854,12 @@ def _tpl_run(F, I, O, tk, entry, x):
     if ok:
         code = steps(F, I, O, tk, entry)
     nres = O[_E.N_RESULT]
-    snap = np.empty(nres + _E.IV_SIZE + 1)
     for j in range(nres):
         snap[j] = F[j]
     for j in range(_E.IV_SIZE):
         snap[nres + j] = I[j]
     snap[nres + _E.IV_SIZE] = code
-    return snap
+    return code
 
 
 # ---------------------------------------------------------------------- model functions
@@ -1717,7 +2026,7 @@ def _c(a):
 
 
 # ---------------------------------------------------------------------- the generated module
-_CORES = ("_core_start", "_box_qp", "_soc_qp", "_ell_qp", "_terminal_value", "_core_tail", "_core_finish",
+_CORES = ("_core_start", "_box_qp", "_ratio_step", "_soc_qp", "_ell_qp", "_terminal_value", "_core_tail", "_core_finish",
           "_terminal_input", "_act_from", "_rollout_cost", "_lpv_sincq")
 
 
@@ -1747,9 +2056,27 @@ def cache_dir():
     return None
 
 
+def _layout_text(E):
+    """What the compiled kernel takes from the engine module ``E`` (lpvcert.runtime.engine), as
+    text: every upper-case module constant (the IV_* / SC_* indices, the F_* offset-table
+    indices, N_RESULT, the entries and codes, the field tables) with its value, and the source
+    of the workspace layout (``_float_fields``, ``Workspace.__init__``, ``Workspace.snapshot``).
+    The rest of the engine module (the numpy engine's code) is not part of it, so editing that
+    does not recompile the kernel; a change of the layout does."""
+    import inspect
+
+    consts = sorted((k, v) for k, v in vars(E).items()
+                    if k.isupper() and isinstance(v, (int, float, str, tuple)))
+    parts = [repr(consts)]
+    for f in (E._float_fields, E.Workspace.__init__, E.Workspace.snapshot):
+        parts.append(inspect.getsource(f))
+    return "\n".join(parts)
+
+
 def _source_stamp():
     """Hash of the code the generated module is built from (this file and the workspace
-    layout): a change to either gives new module names, never a stale cache."""
+    layout of lpvcert.runtime.engine, :func:`_layout_text`): a change to either gives new
+    module names, never a stale cache."""
     import hashlib
     import os
 
@@ -1757,9 +2084,9 @@ def _source_stamp():
     if h is None:
         here = os.path.dirname(os.path.abspath(__file__))
         d = hashlib.sha256(numba.__version__.encode())
-        for f in ("_numba.py", "engine.py"):
-            with open(os.path.join(here, f), "rb") as fh:
-                d.update(fh.read())
+        with open(os.path.join(here, "_numba.py"), "rb") as fh:
+            d.update(fh.read())
+        d.update(_layout_text(_E).encode())
         h = _CACHE["stamp"] = d.hexdigest()
     return h
 
@@ -1791,10 +2118,24 @@ def _module_source(model, cont, Ts, order, timed, key):
                  "        abd1(V[k], A[k], B[k])\n")
     parts.append("@njit(cache=True)\ndef sched_rows(X, U, out):\n    for k in range(X.shape[0]):\n"
                  "        sched1(X[k], U[k], out[k])\n")
-    for name in ("build", "post", "steps", "run"):
+    for name in ("build", "post", "rollcost", "lqgrad", "lqbox", "steps", "run"):
         src = textwrap.dedent(inspect.getsource(globals()[f"_tpl_{name}"]))
         parts.append("@njit(cache=True)\n" + src.replace(f"def _tpl_{name}(", f"def {name}(", 1))
     return "\n\n".join(parts) + "\n"
+
+
+def _lq_functions(n, m):
+    """(lqbox, lqgrad, rollcost): the LQ templates compiled for the dimensions (n, m) alone, in
+    memory (not cached), with the same source as in a generated module (for tests)."""
+    import inspect
+    import textwrap
+
+    ns = {"np": np, "numpy": np, "n": n, "m": m, "nn": n * n, "_ratio_step": _ratio_step}
+    for name in ("rollcost", "lqgrad", "lqbox"):
+        src = textwrap.dedent(inspect.getsource(globals()[f"_tpl_{name}"]))
+        exec(compile(src.replace(f"def _tpl_{name}(", f"def {name}(", 1), f"<lpvcert-numba {name}>", "exec"), ns)
+        ns[name] = njit(ns[name])
+    return ns["lqbox"], ns["lqgrad"], ns["rollcost"]
 
 
 def kernel_module(model, cont, Ts, order):
@@ -1927,9 +2268,21 @@ class NumbaKernel:
 class CompiledEngine:
     """The step of lpvcert.runtime.engine in one compiled call (see the module docstring).
     ``fast(x)`` is the bare compiled call from START at the state x; it returns the snapshot
-    array of the step (result, integer state, code as the last entry).  ``run(entry)``
-    resumes a step (after an external solve) and serves parameter-dependent terminal
-    ingredients; it returns the code."""
+    array of the step (result, integer state, code as the last entry).  ``direct`` is
+    (kernel, leading arguments, snapshot size) for the controller's own call
+    ``kernel(*args, x, snap)`` (it fills snap, returns the code) when the terminal ingredients
+    are constant, else None.  ``run(entry)`` resumes a step (after an external solve) and
+    serves parameter-dependent terminal ingredients; it returns the code.
+
+    Parameters
+    ----------
+    kernel : NumbaKernel
+        The model's compiled kernel (:meth:`NumbaKernel.runner`).
+    ws : lpvcert.runtime.engine.Workspace
+        The controller's workspace.
+    terminal_at : callable
+        terminal_at(rho, F_only=False) writes the terminal ingredients at rho into ws.
+    """
 
     name = "numba"
 
@@ -1940,38 +2293,45 @@ class CompiledEngine:
         self._run, timed = kernel.runner()
         ws.iv[_E.IV_TIMED] = int(timed)
         self._a = (ws.fbuf, ws.ibuf, ws.offsets_array, ws.tk)
+        self._nsnap = ws.n_result + _E.IV_SIZE + 1
+        self._scratch = np.empty(self._nsnap)     # the snapshot of a resumed call (only its code is read)
         if ws.iv[_E.IV_CONST_TERM]:
-            import functools
-            self.fast = functools.partial(self._run, *self._a, _E.START)
+            self.fast = self._fast_const
+            self.direct = (self._run, self._a + (_E.START,), self._nsnap)
         else:
             self.fast = self._fast_pd
+            self.direct = None
         # compile now (not at the first step) and never online: a call with other argument
         # types raises instead of compiling (the controller passes C-contiguous float64 x)
         if not self._run.signatures:
-            self._run(*self._a, _E.START, np.zeros(ws.n))
+            self._run(*self._a, _E.START, np.zeros(ws.n), self._scratch)
             self._run.disable_compile()
 
+    def _fast_const(self, x):
+        snap = np.empty(self._nsnap)
+        self._run(*self._a, _E.START, x, snap)
+        return snap
+
     def _fast_pd(self, x, entry=_E.START):
-        snap = self._run(*self._a, entry, x)
-        code = int(snap[-1])
+        snap = np.empty(self._nsnap)
+        code = self._run(*self._a, entry, x, snap)
         if code in (_E.NEED_TERM, _E.NEED_TERM_FINISH) or (code == _E.DONE):
             code = self._resolve(code)
             return self.ws.snapshot(code)
         return snap
 
     def run(self, entry):
-        snap = self._run(*self._a, entry, self.ws.x)
-        return self._resolve(int(snap[-1]))
+        return self._resolve(self._run(*self._a, entry, self.ws.x, self._scratch))
 
     def _resolve(self, code):
         ws = self.ws
         while True:
             if code == _E.NEED_TERM:                 # parameter-dependent terminal ingredients
                 self.terminal_at(ws.rho[-1])
-                code = int(self._run(*self._a, _E.BUILD, ws.x)[-1])
+                code = self._run(*self._a, _E.BUILD, ws.x, self._scratch)
             elif code == _E.NEED_TERM_FINISH:
                 self.terminal_at(ws.rhoN)
-                code = int(self._run(*self._a, _E.FINISH2, ws.x)[-1])
+                code = self._run(*self._a, _E.FINISH2, ws.x, self._scratch)
             else:
                 if code == _E.DONE and not ws.iv[_E.IV_CONST_TERM]:
                     self.terminal_at(ws.rhoN1, F_only=True)     # F(rho_{N+1}): next candidate

@@ -40,6 +40,8 @@ from .kernel import ModelKernel
 from .qp import BoxQP, SOCSolver
 from .terminal import Terminal
 
+_empty = np.empty
+
 
 def load_verified(source, grid=None, accept=None, prove=True, progress=None):
     """A verified certificate from ``source``, verified now when it is a path.
@@ -259,24 +261,28 @@ class StepResult:
     flag : str
         "" or why the step fell back.
     lay : dict
-        Offsets and shapes of the fields in ``snap`` (and the kernel's name).
+        Where the fields lie in ``snap``: name -> (start, end, shape or None), "n_result" (where
+        the integer state begins) and "kernel" (the engine's name).
     elapsed : float
         Thread CPU time of the whole step, s.
+    kkt : tuple, optional
+        What :attr:`kkt_residual` evaluates (the controller, x, P, xs, us of the step).
     """
 
-    __slots__ = ("flag", "_s", "_io", "_lay", "_elapsed", "_info", "_kkt")
+    __slots__ = ("flag", "_s", "_lay", "_elapsed", "_info", "_kkt")
 
-    def __init__(self, snap, flag, lay, elapsed):
-        self._s, self._io, self._lay, self._elapsed, self._info = snap, lay["n_result"], lay, elapsed, None
-        self.flag = flag
-        self._kkt = None              # what lpvcert.runtime.kkt needs, then the residual
+    def __init__(self, snap, flag, lay, elapsed, kkt=None):
+        # nothing is computed here (the step's time includes this); the fields are read on access
+        self._s, self.flag, self._lay, self._elapsed, self._info = snap, flag, lay, elapsed, None
+        self._kkt = kkt               # what lpvcert.runtime.kkt needs, then the residual
 
     def _v(self, name):
-        o, shape, size = self._lay[name]
-        return self._s[o:o + size].reshape(shape)
+        o, end, shape = self._lay[name]
+        v = self._s[o:end]
+        return v if shape is None else v.reshape(shape)
 
     def _iv(self, k):
-        return int(self._s[self._io + k])
+        return int(self._s[self._lay["n_result"] + k])
 
     u = property(lambda self: self._v("u"), doc="the applied input (m,)")
     U = property(lambda self: self._v("U"), doc="predicted inputs (N, m)")
@@ -498,20 +504,22 @@ class Controller:
         self._workspace(qp)
         self._kref = None
         self._kernel_checks_x = False
+        self._direct = None
         if self.kernel.name == "numba":
             from ._numba import CompiledEngine
             self.engine = CompiledEngine(self.kernel, self.ws, self._terminal_into)
             self._fast = self.engine.fast
+            if self.engine.direct is not None:                   # (engine, kernel, args, snapshot size)
+                self._direct = (self.engine,) + self.engine.direct
             self._kernel_checks_x = True
         else:
             self.engine = NumpyEngine(self.kernel, self.ws, self._terminal_into)
             self.engine.need_gamma = bool(self.constraints)      # Gamma only for state-constraint rows
             self._fast = self.engine.fast
         ws = self.ws
-        self._lay = {name: (ws.offsets[name], getattr(ws, name).shape, getattr(ws, name).size)
-                     for name in E.FLOAT_FIELDS[:E.N_RESULT]}
+        self._lay = _result_layout(ws)
         self._lay["kernel"] = self.kernel.name
-        self._lay["n_result"] = ws.n_result
+        self._ibad = ws.n_result + E.IV_BAD_U
         self._xshape = (self.n,)
         self.reset()
 
@@ -807,8 +815,13 @@ class Controller:
             snap = None
         else:
             try:
-                snap = self._fast(x)                  # the whole step when nothing needs Python
-                code = snap[-1]
+                d = self._direct
+                if d is not None and d[0] is self.engine:   # the whole step in one compiled call
+                    snap = _empty(d[3])
+                    code = d[1](*d[2], x, snap)
+                else:
+                    snap = self._fast(x)              # the whole step when nothing needs Python
+                    code = snap[-1]
                 if code:
                     if code == E.FAIL and not np.isfinite(x).all():
                         snap = None
@@ -824,17 +837,16 @@ class Controller:
             self.ws.x[:] = x
             flag = self._emergency("state not finite")
             snap = self.ws.snapshot()
-        if snap[self.ws.n_result + E.IV_BAD_U]:
+        if snap[self._ibad]:
             flag = (flag + "; " if flag else "") + "non-finite input replaced"
         if self._term_note:
             flag = (flag + "; " if flag else "") + self._term_note
-        res = StepResult(snap, flag, self._lay, thread_time() - t_start)
         kr = self._kref
         if kr is None:                                # P, xs, us as of this step (copied when they change)
             ws = self.ws
             kr = self._kref = (ws.P.copy(), ws.xs.copy(), ws.us.copy())
-        res._kkt = (self, x.copy()) + kr              # what kkt_residual needs
-        return res
+        kkt = (self, x.copy()) + kr                   # what kkt_residual needs
+        return StepResult(snap, flag, self._lay, thread_time() - t_start, kkt)
 
     def _reference(self, xs, us):
         ws = self.ws
@@ -1060,6 +1072,18 @@ class Controller:
             self.reset()
         feasible = (not r.flag) and (r.terminal_ok is not False) and r.delta <= max(1e-6, 1e3 * tol)
         return feasible, r
+
+
+def _result_layout(ws):
+    """Where each result field of a step lies in its snapshot: name -> (start, end, shape, or
+    None for a vector read as it is), and "n_result" (where the integer state begins)."""
+    lay = {}
+    for name in E.FLOAT_FIELDS[:E.N_RESULT]:
+        a = getattr(ws, name)
+        o = ws.offsets[name]
+        lay[name] = (o, o + a.size, None if a.ndim == 1 else a.shape)
+    lay["n_result"] = ws.n_result
+    return lay
 
 
 def _one_line(exc):
