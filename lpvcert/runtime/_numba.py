@@ -22,6 +22,13 @@ Taylor discretization is written out entry by entry over the structurally nonzer
 Ac, Bc.  The kernel is compared with the model layer at construction and not used if they
 disagree.
 
+Without a terminal set and state constraints the QP is an LTV LQ problem with an input box:
+the step kernel solves it without H (``_tpl_lqbox``): the same primal active-set iteration,
+each equality-constrained problem (the working set's inputs held at their bounds) by the
+Riccati recursion in O(N (n^3 + n^2 m)), the bound multipliers by the adjoint of the rollout
+(exact to rounding: nothing cancels, unlike g + H U of an unstable plant's condensed QP); the
+condensed QP below is its fallback and the path of every other case.
+
 The step kernel (:class:`CompiledEngine`) runs the state machine of lpvcert.runtime.engine in
 one call: warm start, per iteration schedule, A(rho), B(rho), H, g, the box QP by a primal
 active-set method warm-started from the shifted active set (Cholesky of the free block; exact
