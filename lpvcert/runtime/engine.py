@@ -581,7 +581,6 @@ class NumpyEngine:
             self.terminal_at(ws.rhoN1, F_only=True)      # F(rho_{N+1}) for the next candidate
         ws.sc[SC_MON] += perf_counter() - t0             # time_monitors_s
 
-
     def _finish_lean(self, terminal_at):
         """FINISH of the lean path: :func:`finish_lean` with the engine's buffers (the final
         prediction's scheduling by two takes when varrho selects states, rho_box as one
