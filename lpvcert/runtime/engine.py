@@ -591,11 +591,14 @@ class NumpyEngine:
         N = ws.N
         cnz = np.count_nonzero
         u = ws.u
-        np.maximum(ws.U[0], ws.ulo, out=u)
-        np.minimum(u, ws.uhi, out=u)
-        if cnz(np.isfinite(u, out=self._bm)) != ws.m:     # cannot happen; never return NaN anyway
-            u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
-            iv[IV_BAD_U] = 1
+        if self._own_post:                                # POST checked U finite and clipped it into the box
+            u[:] = ws.U[0]
+        else:
+            np.maximum(ws.U[0], ws.ulo, out=u)
+            np.minimum(u, ws.uhi, out=u)
+            if cnz(np.isfinite(u, out=self._bm)) != ws.m:  # cannot happen; never return NaN anyway
+                u[:] = np.minimum(np.maximum(ws.us, ws.ulo), ws.uhi)
+                iv[IV_BAD_U] = 1
         xN = ws.X[-1]
         R = self._Rall
         Rf = R[N + 1:2 * N + 2]
