@@ -2076,7 +2076,10 @@ def _layout_text(E):
                     if k.isupper() and isinstance(v, (int, float, str, tuple)))
     parts = [repr(consts)]
     for f in (E._float_fields, E.Workspace.__init__, E.Workspace.snapshot):
-        parts.append(inspect.getsource(f))
+        try:
+            parts.append(inspect.getsource(f))
+        except (OSError, TypeError):             # no source (a bytecode-only install): the code itself
+            parts.append(f.__code__.co_code.hex() + repr(f.__code__.co_consts) + repr(f.__code__.co_names))
     return "\n".join(parts)
 
 
