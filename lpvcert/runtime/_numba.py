@@ -55,6 +55,12 @@ except Exception as _exc:  # pragma: no cover - ImportError, or a broken numba/l
     _IMPORT_ERROR = f"{type(_exc).__name__}: {_exc}".splitlines()[0]
 
 
+# Bound multipliers of the box QPs are accepted with the wrong sign up to MULT_TOL (1 + the
+# largest term of g_i + sum_j H_ij u_j): the sum cancels, its rounding is ~eps nv max term, so
+# 1e-12 is ~100x above it and a bound is released once its multiplier is wrong by more.
+MULT_TOL = 1e-12
+
+
 def numba_available():
     return numba is not None
 
@@ -382,16 +388,13 @@ if numba is not None:
         without degeneracy; the iteration limit guards the rest).  Returns (status,
         iterations): 0 optimal, 1 H_FF not positive definite, 2 iteration limit."""
         nv = g.shape[0]
-        gmax = 0.0
         for i in range(nv):
-            gmax = max(gmax, abs(g[i]))
             if act[i] < 0:
                 u[i] = lb[i]
             elif act[i] > 0:
                 u[i] = ub[i]
             else:
                 u[i] = min(max(u[i], lb[i]), ub[i])
-        dtol = 1e-10 * (1.0 + gmax)
         for it in range(maxit):
             nf = 0
             na = 0
@@ -416,16 +419,23 @@ if numba is not None:
             # ratio test: the first bound the step u -> z crosses
             if _ratio_step(nf, idx, z, u, lb, ub, act):     # blocked: one more bound active
                 continue
-            # multipliers of the working set: grad_i >= 0 at a lower, <= 0 at an upper bound
-            worst = dtol
+            # multipliers of the working set: grad_i >= 0 at a lower, <= 0 at an upper bound.
+            # The tolerance is relative to the terms of grad_i itself (g_i + sum_j H_ij u_j
+            # cancels: rounding ~ eps nv max term), never to max |g| over the horizon (an
+            # unstable free response makes far rows huge: a tolerance from them kept a bound
+            # with multiplier -14 held when max |g| was 2e11)
+            worst = 0.0
             rel = -1
             for b in range(na):
                 i = jdx[b]
                 s = g[i]
+                sc = abs(g[i])
                 for j in range(nv):
-                    s += H[i, j] * u[j]
+                    t = H[i, j] * u[j]
+                    s += t
+                    sc = max(sc, abs(t))
                 viol = -s if act[i] < 0 else s
-                if viol > worst:
+                if viol > MULT_TOL * (1.0 + sc) and viol > worst:
                     worst, rel = viol, i
             if rel < 0:
                 return 0, it + 1
@@ -936,7 +946,7 @@ if numba is not None:
             _piece_point(mu, nf, idx, y0, Yt, e, z)
             if _ratio_step(nf, idx, z, u, lb, ub, act):     # blocked: one more bound active
                 continue
-            rel = _worst_bound(H, g, Gt, ct, mu, u, act, nf, jdx, ev, 1e-10)
+            rel = _worst_bound(H, g, Gt, ct, mu, u, act, nf, jdx, ev, MULT_TOL)
             if rel < 0:
                 return 0, nf, it + 1
             act[rel] = 0
@@ -1399,9 +1409,8 @@ def _tpl_lqbox(x, xs, us, A, B, Q, R, P, lb, ub, u, act, maxit, K, kk, z, idx, j
 
     (the value function x' S x + 2 s' x + const of x_i), then the forward pass gives the
     minimizer.  The bound multipliers are the gradient H U + g of J at U by the adjoint of the
-    rollout (_tpl_lqgrad), to 1e-10 of its terms (_box_qp's g + H U cancels: there the
-    tolerance is relative to max |g|, which grows with the free response of an unstable
-    plant).  K (N, m, n), kk (N m), z (N m), idx, jdx (N m): scratch.  Returns (status,
+    rollout (_tpl_lqgrad), to 1e-10 of its terms (no cancellation there; _box_qp's g + H U
+    cancels, so its tolerance is MULT_TOL of the largest term of the row).  K (N, m, n), kk (N m), z (N m), idx, jdx (N m): scratch.  Returns (status,
     iterations): 0 optimal, 1 Quu_FF not positive definite, 2 iteration limit, 3 not finite."""
     N = A.shape[0]
     Nm = N * m

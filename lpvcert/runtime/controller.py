@@ -811,7 +811,7 @@ class Controller:
             self._reference(xs, us)
         self._term_note = ""
         # the compiled kernel checks x itself (returns FAIL before any work when x is not finite)
-        if not self._kernel_checks_x and not np.isfinite(x).all():
+        if not self._kernel_checks_x and np.count_nonzero(np.isfinite(x)) != self.n:
             snap = None
         else:
             try:
