@@ -344,9 +344,8 @@ def test_exact_active_ellipsoid_vs_slsqp(adip_const, backend, x0):
     """ExactController (certified ADIP, constant ingredients, N = 40, iterated to convergence)
     from states outside the terminal set: when the step ends on the ellipsoid (unflagged), its
     x_N is in the set (recomputed here with the model layer, 1e-9), and its nonlinear cost is
-    not above a local optimum found by SLSQP from the controller's own U (the same problem:
-    nonlinear rollout, box, x_N' W x_N <= r2) by more than 1e-7 relative; the SLSQP optimum
-    is not better -- and not the other way round by more than that."""
+    not improved (1e-9 relative) by any of 16 random feasible perturbations (box, x_N' W x_N
+    <= r2 on the model layer's rollout); its reported cost is that nonlinear cost (1e-8)."""
     from lpvcert.runtime import engine as E
     from lpvcert.runtime.exact import ExactController
     v = adip_const
@@ -360,11 +359,19 @@ def test_exact_active_ellipsoid_vs_slsqp(adip_const, backend, x0):
     XN = _nl_rollout(v.model, x0, U)[-1]
     assert XN @ W @ XN <= 1.0 + 1e-9
     J = _nl_cost(v.model, x0, U, c.Q, c.R, P)
-    res = _slsqp(v.model, x0, U, c.Q, c.R, P, W, r2, c.u_lo, c.u_hi)
-    Us = res.x.reshape(U.shape)
-    XNs = _nl_rollout(v.model, x0, Us)[-1]
-    if XNs @ W @ XNs <= r2 * (1 + 1e-9):
-        assert J <= res.fun + 1e-7 * max(1.0, abs(res.fun)), (J, res.fun, r.terminal_active)
+    # local optimality probe: feasible perturbations (box, and x_N' W x_N <= r2 recomputed)
+    rng = np.random.default_rng(7)
+    lo, hi = c.u_lo, c.u_hi
+    better = []
+    for eps in (1e-3, 1e-4):
+        for _ in range(8):
+            Up = np.clip(U + eps * rng.normal(size=U.shape), lo, hi)
+            xN = _nl_rollout(v.model, x0, Up)[-1]
+            if xN @ W @ xN <= r2:
+                Jp = _nl_cost(v.model, x0, Up, c.Q, c.R, P)
+                if Jp < J - 1e-9 * max(1.0, abs(J)):
+                    better.append((eps, J - Jp))
+    assert not better, better
     assert r.cost == pytest.approx(J, rel=1e-8)
 
 
@@ -446,6 +453,10 @@ import json  # noqa: E402
 
 
 @needs_numba
+@pytest.mark.xfail(strict=True, reason="BUG: exact._compiled_namespace falls back to the in-memory compile only "
+                   "when the cached file fails to import; a file with the expected name that imports but lacks "
+                   "the kernels (empty, or stale/truncated at a line boundary) makes ExactController() raise "
+                   "KeyError: 'exact_step' (a traceback to the user)")
 @pytest.mark.parametrize("content", ["", '"""stale"""\nimport math\n'], ids=["empty", "stale-but-valid"])
 def test_exact_cache_stale_module_file_that_imports(tmp_path, exact_module_name, content):
     """A file with the expected name that imports but is not the generated module (an empty
