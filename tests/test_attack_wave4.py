@@ -510,3 +510,31 @@ def test_exact_cache_two_processes_create_it_concurrently(tmp_path):
         outs.append(_cache_ok(subprocess.CompletedProcess(args, p.returncode, so, se)))
     assert outs[0]["file"] == outs[1]["file"]
     _cache_ok(_cache_run(env))
+
+
+# ----------------------------------------------------------------------------------------------
+# 6. the numpy engine's in-engine QP acceptance with a terminal set (constant and affine W(rho))
+# ----------------------------------------------------------------------------------------------
+
+@needs_numba
+@pytest.mark.parametrize("cert", ["constant", "affine"])
+def test_numpy_in_engine_acceptance_vs_numba_with_terminal_set(cert):
+    """Certified ADIP (N = 30) from states inside, near and outside the terminal set: the numpy
+    engine (in-engine box QP accepted only inside the box and the ellipsoid) and the compiled
+    engine give the same inputs to 1e-6 and the same terminal activity, and every unflagged
+    step's x_N lies in the set (recomputed from the model layer at the step's scheduling)."""
+    from lpvcert.runtime import load_verified
+    v = load_verified(os.path.join(ROOT, "certificates", f"adip.corollary-3.1.{cert}.json"), prove=False)
+    cs = [Controller.from_certificate(v, horizon=30, backend=b) for b in ("numpy", "numba")]
+    for x0 in ([0.05, 0, 0, 0], [0.3, 0, 0, 0], [0.5, 0.1, -0.5, 0.2], [0.0, 0.0, 1.5, 0.0]):
+        x0 = np.array(x0, float)
+        for c in cs:
+            c.reset()
+        a, b = cs[0].step(x0), cs[1].step(x0)
+        assert a.flag == b.flag == ""
+        assert a.terminal_active == b.terminal_active
+        assert np.abs(np.asarray(a.U) - np.asarray(b.U)).max() <= 1e-6, x0
+        c = cs[0]
+        H, g, free, G = _condensed(v.model, np.asarray(a.rho), x0, c.Q, c.R, np.asarray(c.ws.P))
+        xN = (G @ np.asarray(a.U).ravel()).reshape(30, 4)[-1] + free[-1]
+        assert xN @ np.asarray(c.ws.W) @ xN <= 1.0 + 1e-7, x0
