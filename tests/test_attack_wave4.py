@@ -453,11 +453,8 @@ import json  # noqa: E402
 
 
 @needs_numba
-@pytest.mark.xfail(strict=True, reason="BUG: exact._compiled_namespace falls back to the in-memory compile only "
-                   "when the cached file fails to import; a file with the expected name that imports but lacks "
-                   "the kernels (empty, or stale/truncated at a line boundary) makes ExactController() raise "
-                   "KeyError: 'exact_step' (a traceback to the user)")
-@pytest.mark.parametrize("content", ["", '"""stale"""\nimport math\n'], ids=["empty", "stale-but-valid"])
+@pytest.mark.parametrize("content", ["", pytest.param('"""stale"""\nimport math\n', marks=pytest.mark.slow)],
+                         ids=["empty", "stale-but-valid"])
 def test_exact_cache_stale_module_file_that_imports(tmp_path, exact_module_name, content):
     """A file with the expected name that imports but is not the generated module (an empty
     file, or one from another version that lacks the kernels): the controller must still give

@@ -85,9 +85,9 @@ def test_unwritable_cache_builds_the_module_in_memory(monkeypatch, tmp_path):
     assert q._ns is p._ns and not q.cold
 
 
-def test_damaged_module_file_is_compiled_in_memory(monkeypatch, tmp_path):
-    """A module file in the cache that does not import (truncated, edited): the module is built
-    in memory from the generated source instead, with the same functions."""
+def test_damaged_module_file_is_generated_again(monkeypatch, tmp_path):
+    """A module file in the cache that does not import (truncated, edited): it is written again
+    from the generated source and imported from the file, with the same functions."""
     from lpvcert.runtime import exact
 
     monkeypatch.setenv("LPVCERT_CACHE_DIR", str(tmp_path))
@@ -102,5 +102,35 @@ def test_damaged_module_file_is_compiled_in_memory(monkeypatch, tmp_path):
     with open(path, "w") as fh:
         fh.write("def broken(:\n")
     q = exact.ExactPrediction(model, "qlpv", "numba")
-    assert q.cold and "__file__" not in q._ns and q._ns["__name__"] == name
+    assert q._ns["__file__"] == path and q._ns["__name__"] == name
     assert type(q._ns["exact_step"]).__name__ == "CPUDispatcher"
+    assert open(path).read().rstrip().endswith(f"_LPVCERT_END = {name!r}")
+
+
+@pytest.mark.parametrize("content", [None, "", "def broken(:\n", "X = 1\n", "X = 1\n_LPVCERT_END = 'other'\n",
+                                     "X = 1\n_LPVCERT_END = 'lpvcert_t_mod'"[:-3]])
+def test_load_generated_replaces_what_is_not_the_module(tmp_path, content):
+    """lpvcert.runtime._numba.load_generated (both kernel caches): a missing, empty, damaged,
+    stale (imports, lacks the end mark, or has another module's) or truncated file is written
+    again from the source and imported; the damaged text never survives."""
+    from lpvcert.runtime._numba import load_generated
+    path = tmp_path / "lpvcert_t_mod.py"
+    if content is not None:
+        path.write_text(content)
+    sys.modules.pop("lpvcert_t_mod", None)
+    try:
+        mod = load_generated("lpvcert_t_mod", str(path), lambda: "X = 41 + 1\n")
+        assert mod is not None and mod.X == 42 and mod.__file__ == str(path)
+        assert path.read_text() == "X = 41 + 1\n\n_LPVCERT_END = 'lpvcert_t_mod'\n"
+        sys.modules.pop("lpvcert_t_mod", None)
+        again = load_generated("lpvcert_t_mod", str(path), lambda: "X = 0\n")    # a good file is used as is
+        assert again.X == 42
+    finally:
+        sys.modules.pop("lpvcert_t_mod", None)
+
+
+def test_load_generated_gives_none_when_the_source_does_not_import(tmp_path):
+    from lpvcert.runtime._numba import load_generated
+    sys.modules.pop("lpvcert_t_bad", None)
+    assert load_generated("lpvcert_t_bad", str(tmp_path / "lpvcert_t_bad.py"), lambda: "raise ValueError('x')\n") is None
+    assert "lpvcert_t_bad" not in sys.modules

@@ -36,6 +36,7 @@ def pbh_margin(A, B):
     Examples
     --------
     >>> import numpy as np
+    >>> from lpvcert.model.stabilizability import pbh_margin
     >>> pbh_margin(np.diag([2.0, 0.5]), np.array([[0.0], [1.0]]))   # the unstable mode unreachable
     0.0
     >>> float(pbh_margin(np.array([[0.5]]), np.array([[0.0]])))

@@ -2184,22 +2184,79 @@ def kernel_module(model, cont, Ts, order):
         sys.modules[name] = mod
         return mod, True
     path = os.path.join(d, name + ".py")
-    if not os.path.exists(path):
-        src = _module_source(model, cont, Ts, order, timed, key)
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as fh:
-            fh.write(src)
-        os.replace(tmp, path)                      # atomic; concurrent writers write the same text
     cold = not glob.glob(os.path.join(d, "__pycache__", f"{name}.run-*.nbi"))
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    try:
-        spec.loader.exec_module(mod)
-    except BaseException:
-        sys.modules.pop(name, None)
-        raise
+    mod = load_generated(name, path, lambda: _module_source(model, cont, Ts, order, timed, key))
+    if mod is None:                                # not even a fresh file imports: in memory
+        src = _module_source(model, cont, Ts, order, timed, key).replace("@njit(cache=True)", "@njit")
+        mod = type(sys)(name)
+        exec(compile(src, f"<{name}>", "exec"), mod.__dict__)
+        sys.modules[name] = mod
+        return mod, True
     return mod, cold
+
+
+END_MARK = "_LPVCERT_END"      # the last line of a generated module: END_MARK = "<module name>"
+
+
+def _write_atomic(path, text):
+    import os
+    tmp = f"{path}.{os.getpid()}.tmp"
+    with open(tmp, "w") as fh:
+        fh.write(text)
+    os.replace(tmp, path)                          # atomic; concurrent writers write the same text
+
+
+def load_generated(name, path, source):
+    """Import the generated module ``name`` from ``path``, writing it first from ``source()``
+    when the file is missing; a file that does not import, or imports without ending in its
+    END_MARK line (empty, truncated, or not this module), is written again from ``source()``
+    and imported once more.
+
+    Parameters
+    ----------
+    name : str
+        The module name (also the END_MARK value its last line must assign).
+    path : str
+        The module file in the kernel cache directory.
+    source : callable
+        () -> the module's source text (without the END_MARK line; it is appended here).
+
+    Returns
+    -------
+    module or None
+        The module (registered in sys.modules), or None when even a freshly written file does
+        not import (the caller compiles in memory).
+    """
+    import os
+    import sys
+
+    def text():
+        return source().rstrip("\n") + f"\n\n{END_MARK} = {name!r}\n"
+
+    if not os.path.exists(path):
+        _write_atomic(path, text())
+    for attempt in range(2):
+        import importlib.util
+        spec = importlib.util.spec_from_file_location(name, path)
+        mod = importlib.util.module_from_spec(spec)
+        sys.modules[name] = mod
+        try:
+            spec.loader.exec_module(mod)
+            ok = getattr(mod, END_MARK, None) == name
+        except Exception:                          # a damaged file
+            ok = False
+        except BaseException:
+            sys.modules.pop(name, None)
+            raise
+        if ok:
+            return mod
+        sys.modules.pop(name, None)
+        if attempt == 0:
+            try:
+                _write_atomic(path, text())        # replace the damaged file by the generated one
+            except OSError:
+                return None
+    return None
 
 
 def _notice(model):

@@ -785,7 +785,7 @@ def _compiled_namespace(pred):
     import importlib.util
     import os
 
-    from ._numba import cache_dir
+    from ._numba import cache_dir, load_generated
 
     model = pred.model
     key = hashlib.sha256(repr((model.sha256, pred.source, bool(pred.continuous), float(pred.Ts), int(pred.order),
@@ -813,23 +813,12 @@ def _compiled_namespace(pred):
     if d is None:
         return in_memory()
     path = os.path.join(d, name + ".py")
-    if not os.path.exists(path):
-        tmp = f"{path}.{os.getpid()}.tmp"
-        with open(tmp, "w") as fh:
-            fh.write(head + body())
-        os.replace(tmp, path)                      # atomic; concurrent writers write the same text
     cold = not glob.glob(os.path.join(d, "__pycache__", f"{name}.exact_step-*.nbi"))
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[name] = mod
-    try:
-        spec.loader.exec_module(mod)
-    except Exception:                              # a damaged file: compile in memory (uncached)
-        sys.modules.pop(name, None)
+    # a file that does not import, or is not this module (empty, truncated, stale), is written
+    # again from the generated source; if even that fails, compiled in memory
+    mod = load_generated(name, path, lambda: head + body())
+    if mod is None:
         return in_memory()
-    except BaseException:
-        sys.modules.pop(name, None)
-        raise
     if cold:
         _notice(model)
     return mod.__dict__, cold

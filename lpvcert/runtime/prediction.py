@@ -338,6 +338,7 @@ class Condenser:
         self._S1 = self.S[:h * n, :self._c1]
         self._S2 = self.S[h * n:]
         self._K1 = np.empty((self._c1, self._c1))
+        self._Ksym = np.empty((C, C))
         self._K11 = self.K[:self._c1, :self._c1]
         self.FQ = self.FP = self.Rh = None
         self.FQ2 = self.FP2 = None                      # sqrt(2) F
@@ -448,6 +449,10 @@ class Condenser:
         if self._c1:
             np.dot(self._S1.T, self._S1, out=self._K1)  # syrk of x_1..x_h: columns up to u_{h-1}
             self._K11 += self._K1
+        # exactly symmetric (a product of strided views may take the general GEMM, whose two
+        # triangles differ by rounding): (K + K')/2, commutative in each entry
+        np.add(self.K, self.K.T, out=self._Ksym)
+        np.multiply(self._Ksym, 0.5, out=self.K)
         return self.K
 
     def predict(self, U):
