@@ -546,9 +546,10 @@ def _mu_solve(mu, x0, X, U, Jx, Ju, Q, R, P, Pm, W, xs, us, Mz, use_m, lb, ub, b
     return t if t == t else -1.0
 
 
-def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
-                     gq, rw, r2):
-    """The iteration's QP with the terminal ellipsoid, min model(dU) s.t. the box and
+def terminal_rf(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
+                gq, rw, r2):
+    """The iteration's QP with the terminal ellipsoid (the fallback of :func:`terminal_riccati`),
+    min model(dU) s.t. the box and
     t(dU) = (x_N - xs)' W (x_N - xs) <= r2 (x_N linearized), when the box QP's x_N lies outside:
     the QP is convex, so its solution minimizes the Lagrangian at the multiplier mu > 0 with
     t(mu) = r2 (complementarity), t(mu) nonincreasing (the derivative of the concave dual
@@ -635,6 +636,477 @@ def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
     return 1, hi, nev
 
 
+def _chol_lower(A, L):
+    """L lower triangular with L L' = A (n x n, NX); False if A is not positive definite."""
+    for i in range(NX):
+        for j in range(NX):
+            L[i, j] = 0.0
+    for j in range(NX):
+        s = A[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > 0.0):
+            return False
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, NX):
+            s = A[i, j]
+            for k in range(j):
+                s -= L[i, k] * L[j, k]
+            L[i, j] = s / d
+    return True
+
+
+def _eig_sym(T, V, lam):
+    """T = V diag(lam) V' by cyclic Jacobi rotations (T: symmetric NX x NX, overwritten); the
+    eigenvalues clamped at 0 (T is positive semidefinite, rounding may not be)."""
+    for i in range(NX):
+        for j in range(NX):
+            V[i, j] = 1.0 if i == j else 0.0
+    for sweep in range(50):
+        off = 0.0
+        dia = 0.0
+        for i in range(NX):
+            dia += T[i, i] * T[i, i]
+            for j in range(i + 1, NX):
+                off += T[i, j] * T[i, j]
+        if off <= 1e-32 * dia or off == 0.0:
+            break
+        for p in range(NX):
+            for q in range(p + 1, NX):
+                apq = T[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (T[q, q] - T[p, p]) / (2.0 * apq)
+                tt = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + np.sqrt(theta * theta + 1.0))
+                cc = 1.0 / np.sqrt(tt * tt + 1.0)
+                ss = tt * cc
+                for k in range(NX):                      # T <- J' T J, V <- V J
+                    akp = T[k, p]
+                    akq = T[k, q]
+                    T[k, p] = cc * akp - ss * akq
+                    T[k, q] = ss * akp + cc * akq
+                for k in range(NX):
+                    apk = T[p, k]
+                    aqk = T[q, k]
+                    T[p, k] = cc * apk - ss * aqk
+                    T[q, k] = ss * apk + cc * aqk
+                for k in range(NX):
+                    vkp = V[k, p]
+                    vkq = V[k, q]
+                    V[k, p] = cc * vkp - ss * vkq
+                    V[k, q] = ss * vkp + cc * vkq
+    for i in range(NX):
+        lam[i] = max(T[i, i], 0.0)
+
+
+def sensitivities(Jx, Ju, Kg, fix, rw, SU, Sg, Sx, wm):
+    """The sensitivities of the working set's LQ solution (the factorization :func:`riccati` left
+    in rw, Kg for the held set ``fix``) to a terminal linear term: the solution with the
+    terminal gradient v_N + ell (ell in R^n, everything else unchanged) is dU + SU ell,
+    dx_N + Sx ell, and the held inputs' multipliers gq + Sg ell.  The n columns e_j of ell by one
+    linear backward pass (V_i = (A_i + B_i K_i)' V_{i+1}, V_N = I; k_i = -Q_uu,FF^-1 B_F' V_{i+1},
+    held rows 0) and one forward pass (D_0 = 0, du_i = k_i + K_i D_i, D_{i+1} = A_i D_i + B_i du_i):
+    the factorization is not changed, only linear terms.  Sx = -G_F H_FF^-1 G_F' (symmetric,
+    negative semidefinite; G_F the free inputs' columns of Gamma_N).  wm: scratch (3, NX, NX).
+    False when a free block of Q_uu is not positive definite."""
+    V, Vn, vv, vn, AV, BV, Qxx, Qux, Quu, Lq, qu, rhs, qx, Af, Qus, Qxs, qus = rw
+    N = Jx.shape[0]
+    Vm = wm[0]
+    Vt = wm[1]
+    du = wm[2]
+    idx = np.empty(NU, np.int64)
+    for a in range(NX):
+        for c in range(NX):
+            Vm[a, c] = 1.0 if a == c else 0.0
+    for i in range(N - 1, -1, -1):
+        A = Jx[i]
+        B = Ju[i]
+        for a in range(NU):                              # B' V_{i+1}: the stage's linear u-term
+            for c in range(NX):
+                s = 0.0
+                for d in range(NX):
+                    s += B[d, a] * Vm[d, c]
+                Sg[i, a, c] = s
+        if NU == 1:
+            if fix[i, 0] != 0:
+                for c in range(NX):
+                    SU[i, 0, c] = 0.0
+            else:
+                w = 1.0 / Qus[i, 0, 0]
+                for c in range(NX):
+                    SU[i, 0, c] = -Sg[i, 0, c] * w
+        else:
+            nf = 0
+            for a in range(NU):
+                if fix[i, a] == 0:
+                    idx[nf] = a
+                    nf += 1
+            for p in range(nf):
+                a = idx[p]
+                for q in range(nf):
+                    Af[p, q] = Qus[i, a, idx[q]]
+                for c in range(NX):
+                    rhs[p, c] = -Sg[i, a, c]
+            if nf > 0 and not _chol_solve(Af, Lq, rhs, nf, NX):
+                return False
+            for a in range(NU):
+                for c in range(NX):
+                    SU[i, a, c] = 0.0
+            for p in range(nf):
+                for c in range(NX):
+                    SU[i, idx[p], c] = rhs[p, c]
+        if i == 0:
+            break
+        for a in range(NX):                              # V_i = A' V_{i+1} + Q_ux' k_i
+            for c in range(NX):
+                s = 0.0
+                for d in range(NX):
+                    s += A[d, a] * Vm[d, c]
+                for b in range(NU):
+                    s += Qxs[i, b, a] * SU[i, b, c]
+                Vt[a, c] = s
+        for a in range(NX):
+            for c in range(NX):
+                Vm[a, c] = Vt[a, c]
+    for a in range(NX):
+        for c in range(NX):
+            Sx[a, c] = 0.0
+    for i in range(N):
+        A = Jx[i]
+        B = Ju[i]
+        for a in range(NU):
+            for c in range(NX):
+                s = SU[i, a, c]
+                for b in range(NX):
+                    s += Kg[i, a, b] * Sx[b, c]
+                du[a, c] = s
+        for a in range(NU):                              # held: Q_uu du + Q_ux dx + B' v
+            if fix[i, a] == 0:
+                for c in range(NX):
+                    Sg[i, a, c] = 0.0
+            else:
+                for c in range(NX):
+                    s = Sg[i, a, c]
+                    for b in range(NU):
+                        s += Qus[i, a, b] * du[b, c]
+                    for b in range(NX):
+                        s += Qxs[i, a, b] * Sx[b, c]
+                    Sg[i, a, c] = s
+        for a in range(NU):
+            for c in range(NX):
+                SU[i, a, c] = du[a, c]
+        for a in range(NX):
+            for c in range(NX):
+                s = 0.0
+                for b in range(NX):
+                    s += A[a, b] * Sx[b, c]
+                for b in range(NU):
+                    s += B[a, b] * du[b, c]
+                Vt[a, c] = s
+        for a in range(NX):
+            for c in range(NX):
+                Sx[a, c] = Vt[a, c]
+    return True
+
+
+def secular_root(lam, g, r2, mub):
+    """The working set's multiplier: mu >= 0 with t(mu) = sum_k g_k^2 / (1 + 2 (mu - mub) lam_k)^2
+    = r2 (the secular equation about the factorization at mub, lam >= 0), by Newton on
+    phi = 1/sqrt(t) - 1/sqrt(r2), concave and increasing right of the pole, so Newton from the
+    left of the root climbs to it monotonically (phi is nearly linear).  Returns 0.0 when
+    t(0) <= r2 and -1.0 when t stays above r2 (the working set cannot reach the set)."""
+    lmax = 0.0
+    for k in range(NX):
+        lmax = max(lmax, lam[k])
+    tinf = 0.0
+    for k in range(NX):
+        if not (lam[k] > 1e-13 * lmax):
+            tinf += g[k] * g[k]
+    if not (lmax > 0.0) or tinf >= r2:
+        return -1.0
+    rr = 1.0 / np.sqrt(r2)
+    d = -mub                                             # from mu = 0 when it is right of the pole
+    if not (1.0 + 2.0 * d * lmax > 0.0):
+        d = -0.5 * (1.0 - 1e-9) / lmax
+    for it in range(100):
+        t = 0.0
+        dt = 0.0
+        for k in range(NX):
+            w = 1.0 / (1.0 + 2.0 * d * lam[k])
+            q = g[k] * g[k] * w * w
+            t += q
+            dt -= 4.0 * lam[k] * q * w
+        if t <= r2:
+            break
+        if not (dt < 0.0):
+            return -1.0
+        st = np.sqrt(t)
+        step = (1.0 / st - rr) / (0.5 * dt / (t * st))
+        if not (step > 1e-16 * (abs(d) + mub)) or not (step < np.inf):
+            break                                        # at the rounding floor of the root
+        d += step
+    return max(mub + d, 0.0)
+
+
+def _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
+    """Does the working set (a box-QP solution at mub, its secular equation without a root)
+    prove that the box and the ellipsoid do not meet?  As mu -> inf its point tends to
+    dU + SU L sum_{lam_k > 0} V_k g_k / lam_k (finite: the null directions of T = L'ML leave the
+    free inputs), where t stays >= |f_inf|^2 >= r2, f_inf = sum_{lam_k = 0} V_k g_k; the held
+    inputs' multipliers grow like 2 mu Sg L f_inf.  If that limit point is in the box and every
+    growing (else the limit) multiplier has the right sign, the working set is optimal for every
+    large mu, so t(mu) >= r2 for all mu (t is nonincreasing): the QP is infeasible.  Otherwise
+    the working set changes at a larger mu (False)."""
+    N = U.shape[0]
+    lmax = 0.0
+    for k in range(NX):
+        lmax = max(lmax, lam[k])
+    for r in range(NX):                                  # fv = L f_inf, ell = L (finite limit)
+        s0 = 0.0
+        s1 = 0.0
+        for k in range(NX):
+            if lam[k] > 1e-13 * lmax:
+                w = g[k] / lam[k]
+                for p in range(r + 1):
+                    s1 += L[r, p] * Vq[p, k] * w
+            else:
+                for p in range(r + 1):
+                    s0 += L[r, p] * Vq[p, k] * g[k]
+        fv[r] = s0
+        ell[r] = s1
+    for i in range(N):
+        for a in range(NU):
+            j = i * NU + a
+            if fix[i, a] == 0:
+                v = U[i, a] + dU[i, a]
+                sc = abs(U[i, a]) + abs(dU[i, a])
+                for c in range(NX):
+                    v += SU[i, a, c] * ell[c]
+                    sc += abs(SU[i, a, c] * ell[c])
+                if v < lb[j] - 1e-9 * (1.0 + sc) or v > ub[j] + 1e-9 * (1.0 + sc):
+                    return False
+            else:
+                grow = 0.0
+                gs = 0.0
+                fin = gq[i, a]
+                fs = abs(fin)
+                for c in range(NX):
+                    grow += Sg[i, a, c] * fv[c]
+                    gs += abs(Sg[i, a, c] * fv[c])
+                    fin += Sg[i, a, c] * ell[c]
+                    fs += abs(Sg[i, a, c] * ell[c])
+                sg = -1.0 if fix[i, a] < 0 else 1.0       # right sign: sg * multiplier <= 0
+                if abs(grow) > 1e-9 * gs:
+                    if sg * grow > 0.0:
+                        return False
+                elif sg * fin > 1e-9 * (1.0 + fs):
+                    return False
+    return True
+
+
+def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
+                     gq, rw, r2, maxr):
+    """The iteration's QP with the terminal ellipsoid, min model(dU) s.t. the box and
+    t(dU) = (x_N - xs)' W (x_N - xs) <= r2 (x_N linearized), by a secular equation per working
+    set on the Riccati factorization.  On entry dU, dxN, gq, fix and the factorization in rw, Kg
+    are the box QP's solution at mu = 0 (t > r2).  For a fixed working set (held inputs at their
+    bounds) the QP with terminal weight P + mu W has x_N(mu) - xs = (I + 2 (mu - mub) M W)^-1
+    (x_N(mub) - xs) about a factorization at mub, M = G_F H_FF^-1 G_F' (:func:`sensitivities`: n
+    linear passes, the factorization unchanged); with W = L L' and T = L' M L = V diag(lam) V',
+    L'(x_N(mu) - xs) = V diag(1 / (1 + 2 (mu - mub) lam)) V' L'(x_N(mub) - xs), so t(mu) = r2 is
+    a secular equation in n terms (:func:`secular_root`, to rounding, no QP); then
+    dU(mu) = dU(mub) + SU ell, ell = 2 (mu - mub) W (x_N(mu) - xs), and the held inputs'
+    multipliers likewise.  If that point is in the box and every held input's multiplier has
+    the right sign it is the QP's KKT point (convex: the optimum, unique); otherwise the free
+    inputs outside the box are held and the held ones with a wrong multiplier freed, and the box
+    QP of the Lagrangian at that mu (:func:`box_riccati`, weight P + mu W) gives the next working
+    set and factorization; a bracket [lo, hi] of mu from those true box-QP solves (t > r2 at lo,
+    t <= r2 at hi) keeps every trial inside (bisection when the root leaves it, tenfold growth
+    before hi is known).  Returns (status, mu, factorizations): 1 solved (dU, dxN, fix hold the
+    solution), -1 the box and the ellipsoid do not meet (t stops falling as mu grows), 0 failed
+    otherwise (not positive definite, a box QP that did not settle, maxr rounds)."""
+    N = U.shape[0]
+    L = np.empty((NX, NX))
+    if not _chol_lower(W, L):
+        return 0, 0.0, 0
+    trP = 0.0
+    trW = 0.0
+    for a in range(NX):
+        trP += P[a, a]
+        trW += W[a, a]
+    if not (trW > 0.0 and trP > 0.0 and r2 > 0.0):
+        return 0, 0.0, 0
+    SU = np.empty((N, NU, NX))
+    Sg = np.empty((N, NU, NX))
+    Sx = np.empty((NX, NX))
+    wm = np.empty((3, max(NX, NU), NX))
+    T = np.empty((NX, NX))
+    Vq = np.empty((NX, NX))
+    lam = np.empty(NX)
+    g = np.empty(NX)
+    fv = np.empty(NX)
+    ell = np.empty(NX)
+    eb = np.empty(NX)
+    Pm = np.empty((NX, NX))
+    mub = 0.0
+    lo = 0.0
+    hi = np.inf
+    nev = 0
+    ngrow = 0
+    for rnd in range(maxr):
+        if not sensitivities(Jx, Ju, Kg, fix, rw, SU, Sg, Sx, wm):
+            return 0, 0.0, nev
+        nev += 1
+        for a in range(NX):
+            eb[a] = X[N - 1, a] + dxN[a] - xs[a]
+        for p in range(NX):                              # g = L' e_b; T = L' M L, M = -(Sx + Sx')/2
+            s = 0.0
+            for r in range(p, NX):
+                s += L[r, p] * eb[r]
+            fv[p] = s
+        for p in range(NX):
+            for c in range(NX):
+                s = 0.0
+                for r in range(p, NX):
+                    s -= L[r, p] * 0.5 * (Sx[r, c] + Sx[c, r])
+                Pm[p, c] = s                             # (L' M)[p, c]
+        for p in range(NX):
+            for q in range(p + 1):
+                s = 0.0
+                for c in range(q, NX):
+                    s += Pm[p, c] * L[c, q]
+                T[p, q] = s
+                T[q, p] = s
+        _eig_sym(T, Vq, lam)
+        for k in range(NX):
+            s = 0.0
+            for p in range(NX):
+                s += Vq[p, k] * fv[p]
+            g[k] = s
+        mu = secular_root(lam, g, r2, mub)
+        viol = False
+        if mu < 0.0 and _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
+            return -1, 0.0, nev                          # the box and the ellipsoid do not meet
+        if mu > 0.0:
+            dl = mu - mub
+            for p in range(NX):                          # f(mu) = V diag(1/(1 + 2 dl lam)) g
+                s = 0.0
+                for k in range(NX):
+                    s += Vq[p, k] * g[k] / (1.0 + 2.0 * dl * lam[k])
+                fv[p] = s
+            for r in range(NX):                          # ell = 2 dl W e(mu) = 2 dl L f(mu)
+                s = 0.0
+                for p in range(r + 1):
+                    s += L[r, p] * fv[p]
+                ell[r] = 2.0 * dl * s
+            gsc = 0.0
+            for i in range(N):
+                for a in range(NU):
+                    if fix[i, a] != 0:
+                        s = gq[i, a]
+                        for c in range(NX):
+                            s += Sg[i, a, c] * ell[c]
+                        gq[i, a] = s
+                        gsc = max(gsc, abs(s))
+                    else:
+                        s = dU[i, a]
+                        for c in range(NX):
+                            s += SU[i, a, c] * ell[c]
+                        dU[i, a] = s
+            gtol = 1e-10 * (1.0 + gsc)
+            for i in range(N):                           # the KKT conditions of the convex QP
+                for a in range(NU):
+                    j = i * NU + a
+                    if fix[i, a] == 0:
+                        v = U[i, a] + dU[i, a]
+                        tolp = 1e-11 * (1.0 + abs(U[i, a]) + abs(dU[i, a]))
+                        if v < lb[j] - tolp:
+                            fix[i, a] = -1
+                            viol = True
+                        elif v > ub[j] + tolp:
+                            fix[i, a] = 1
+                            viol = True
+                    elif (fix[i, a] < 0 and gq[i, a] < -gtol) or (fix[i, a] > 0 and gq[i, a] > gtol):
+                        fix[i, a] = 0
+                        viol = True
+            if not viol:
+                for a in range(NX):
+                    s = dxN[a]
+                    for c in range(NX):
+                        s += Sx[a, c] * ell[c]
+                    dxN[a] = s
+                return 1, mu, nev
+        if mu > lo and mu < hi:                          # the next working set: the box QP at mu
+            mt = mu
+        elif hi < np.inf:
+            mt = np.sqrt(lo * hi) if lo > 0.0 and hi > 16.0 * lo else 0.5 * (lo + hi)
+        else:
+            mt = 10.0 * lo if lo > 0.0 else trP / trW
+            ngrow += 1
+        if viol and mt != mu:                            # the guess was made at another mu
+            for i in range(N):
+                for a in range(NU):
+                    j = i * NU + a
+                    v = U[i, a] + dU[i, a]
+                    fix[i, a] = -1 if v <= lb[j] else (1 if v >= ub[j] else 0)
+        for a in range(NX):
+            for b in range(NX):
+                Pm[a, b] = P[a, b] + mt * W[a, b]
+        if bounded:
+            ok = box_riccati(x0, X, U, Jx, Ju, Q, R, Pm, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq,
+                             rw, 50) == 1
+        else:
+            ok = riccati(x0, X, U, Jx, Ju, Q, R, Pm, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
+        nev += 1
+        if not ok:
+            return 0, 0.0, nev
+        for a in range(NX):
+            eb[a] = X[N - 1, a] + dxN[a] - xs[a]
+        t = _tval(eb, np.zeros(NX), W)
+        if not (t == t):
+            return 0, 0.0, nev
+        mub = mt
+        if t > r2:
+            if hi == np.inf and ngrow > 20:
+                return 0, 0.0, nev
+            lo = mt
+        else:
+            hi = mt
+            if t >= r2 * (1.0 - 1e-12):
+                return 1, mt, nev
+        if hi < np.inf and hi - lo <= 1e-14 * hi:
+            return 0, 0.0, nev
+    return 0, 0.0, nev
+
+
+def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
+                     gq, rw, r2):
+    """The iteration's QP with the terminal ellipsoid (the box QP's solution at mu = 0 in dU,
+    dxN, gq, fix, rw on entry, outside the set): :func:`terminal_secular`, and when that fails
+    for another reason than the box and the set not meeting, the multiplier search of
+    :func:`terminal_rf` from the mu = 0 working set.  Returns (status, mu, factorizations):
+    status 1 solved (dU, dxN, fix hold the solution), 0 failed; the count is negative when the
+    fallback ran (its magnitude the factorizations of both)."""
+    N = U.shape[0]
+    fix0 = np.empty((N, NU), np.int64)
+    for i in range(N):
+        for a in range(NU):
+            fix0[i, a] = fix[i, a]
+    st, mu, nev = terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg,
+                                   kf, dU, dxN, gq, rw, r2, 30)
+    if st == 1:
+        return 1, mu, nev
+    if st == -1:
+        return 0, 0.0, nev
+    for i in range(N):
+        for a in range(NU):
+            fix[i, a] = fix0[i, a]
+    st, mu, nev2 = terminal_rf(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU,
+                               dxN, gq, rw, r2)
+    return st, mu, -(nev + nev2)
+
+
 def _clip_terminal(uN, us, Fk, xN, xs, ulo, uhi, hasF):
     for a in range(NU):
         s = us[a]
@@ -680,7 +1152,8 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
     """One exact-qLMPC step on the workspace (``exact_step``): the warm start (``shift``:
     U_c = [u_1..u_{N-1}, u_N], Remark 3.3; else U as given), SQP iterations to ws.tol / kkt
     tolerance ``ktol`` / iv[IV_L], the monitors of engine.finish.  wk: work buffer (wk[0]
-    Gauss-Newton fallbacks, wk[1] |grad J|_inf, wk[2] line-search trials).  Returns 0 (done),
+    Gauss-Newton fallbacks, wk[1] |grad J|_inf, wk[2] line-search trials; wk[6] counts, over the
+    steps, the terminal-set QPs the secular path of :func:`terminal_riccati` left to its fallback).  Returns 0 (done),
     NEED_PY_ (hand back: the QP with the active terminal ellipsoid not solved, or the box QP's
     active set did not settle), 3 (a non-finite iterate: FAIL)."""
     N = (O[F_U + 1] - O[F_U]) // NU
@@ -835,6 +1308,9 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
             if not (_tval(xNl, xs, W) <= 1.0):   # no: the QP with the ellipsoid (as the condensed path)
                 ts, mu, nev = terminal_riccati(x, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded,
                                                fix, cv, Kg, kf, dU, dxN, gq, rw, r2)
+                if nev < 0:                      # the secular path failed, the multiplier search ran
+                    wk[6] += 1.0
+                    nev = -nev
                 iv[IV_TERM_ITERS] += nev
                 if ts != 1:
                     return NEED_PY_

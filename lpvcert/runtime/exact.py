@@ -1195,13 +1195,16 @@ class ExactPrediction:
         what = {2: "exact", 1: "gauss-newton"}.get(int(st))
         return (dU if what else None), grad, what
 
-    def terminal_direction(self, x0, U, Q, R, P, W, r2, xs=None, us=None, hessian="exact", lb=None, ub=None):
+    def terminal_direction(self, x0, U, Q, R, P, W, r2, xs=None, us=None, hessian="exact", lb=None, ub=None,
+                           method="auto", info=None):
         """The SQP step at U of the QP with the terminal ellipsoid on the Riccati recursion.
 
         The step of :meth:`sqp_direction` subject also to (x_N - xs)' W (x_N - xs) <= r2 at the
         linearized x_N (the compiled ``terminal_riccati``: the multiplier mu of the ellipsoid
-        by a bracketed regula falsi, every evaluation the box QP with terminal weight
-        P + mu W); mu = 0 when the QP's x_N without the ellipsoid already satisfies it.
+        by a secular equation per working set on the Riccati factorization, the box QP with
+        terminal weight P + mu W only to change the working set; its fallback a bracketed
+        regula falsi over such box QPs); mu = 0 when the QP's x_N without the ellipsoid already
+        satisfies it.
 
         Parameters
         ----------
@@ -1222,6 +1225,14 @@ class ExactPrediction:
             definite).
         lb, ub : array_like, shape (N m,), optional
             Input bounds.
+        method : {"auto", "secular", "regula-falsi"}, optional
+            "auto" the compiled step's (the secular path, the regula falsi when it fails),
+            "secular" that path alone (``terminal_secular``), "regula-falsi" the fallback alone
+            (``terminal_rf``).
+        info : dict, optional
+            Filled with "status" (the solver's: 1 solved, 0 failed, -1 the box and the ellipsoid
+            do not meet, secular path only) and "factorizations" (Riccati factorizations and
+            sensitivity passes; negative when "auto" ran the fallback).
 
         Returns
         -------
@@ -1261,8 +1272,18 @@ class ExactPrediction:
             return None, 0.0, None
         if ns["_tval"](X[-1] + dxN, xs, W) <= float(r2):
             return dU, 0.0, what
-        ok, mu, _ = ns["terminal_riccati"](x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded, fix, cv,
-                                           Kg, kf, dU, dxN, gq, rw, float(r2))
+        args = (x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN, gq, rw,
+                float(r2))
+        if method == "auto":
+            ok, mu, nev = ns["terminal_riccati"](*args)
+        elif method == "secular":
+            ok, mu, nev = ns["terminal_secular"](*args, 30)
+        elif method == "regula-falsi":
+            ok, mu, nev = ns["terminal_rf"](*args)
+        else:
+            raise ControllerError(f"method must be 'auto', 'secular' or 'regula-falsi', got {method!r}")
+        if info is not None:
+            info.update(status=int(ok), factorizations=int(nev))
         return (dU, float(mu), what) if ok == 1 else (None, 0.0, None)
 
 
