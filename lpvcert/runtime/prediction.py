@@ -257,9 +257,11 @@ class Condenser:
     T_L[k] = Ab_k ... Ab_{k-L+1} sits in the n columns just left of lag L - 1 ([A_i | B_i]
     of step i are one block, written there by ``kernel.AB_block`` directly).  One doubling
     level is then ONE batched matmul, T_L[k] times [T_L[k-L] | lags L-1 .. 0 of row k-L],
-    written just left of them as [T_2L[k] | lags 2L-1 .. L of row k] (overwriting T_L, which
-    numpy's overlap rule reads first): ceil(log2 (N + 1)) matmuls in all, no loop over the
-    horizon (lags beyond a row's index hold leftovers that no window reads).  Row k of Gb is
+    written just left of them as [T_2L[k] | lags 2L-1 .. L of row k]: ceil(log2 (N + 1))
+    matmuls in all, no loop over the horizon (lags beyond a row's index hold leftovers that no
+    window reads).  The levels alternate between two lag storages (a product that overlaps
+    its operands makes numpy copy them first, about a third of a level's time), each level
+    also copying the lags the previous one wrote into the storage it writes.  Row k of Gb is
     the window of N + 1 blocks from position N - k (the zero blocks are its upper triangle),
     so one strided copy gives
 
@@ -273,8 +275,9 @@ class Condenser:
     (the Q rows one row scale for a diagonal Q, else one batched matmul, then the x_N rows with
     FP) gives, from K = S'S,  H = K[m:, m:],  g = K[m:, 0]  and
     c = |x0 - xs|_Q^2 + K[0, 0] / 2 of (3.7) (2 (Rhat + Gamma' Qhat Gamma) and the rest at
-    once; K as two syrk products: the rows of x_1 .. x_h, h = N/2, have no columns beyond u_{h-1},
-    so their product fills only the leading block).  ``ZS = [Z; S]`` is one array, so one
+    once; K = SQ'SQ + KR as one syrk of the contiguous state rows SQ, exactly symmetric, and
+    the constant KR = SR'SR of the input rows, set with the weights and the target).
+    ``ZS = [Z; S]`` is one array, so one
     product ``ZS [1; 0; U]`` gives the prediction
     X = Phi x0 + Gamma U and the weighted residual r with J = |x0 - xs|_Q^2 + |r|^2 / 2 (3.6)
     (a sum of squares: no cancellation against the free response).
@@ -291,26 +294,39 @@ class Condenser:
         N1 = N + 1                                      # the extended steps k = 0..N
         self.C = C = N1 * m
         width = n + (2 * N1 - 1) * m
-        self.buf = np.zeros((N1, n, width))
-        buf = self.buf
 
         def lag(p):                                     # first column of lag block p
             return n + (N1 - 1 - p) * m
 
-        self.blkAB = buf[1:, :, lag(0) - n:lag(0) + m]  # [A_i | B_i] of step i (row k = i + 1)
-        self.blkA = self.blkAB[:, :, :n]
-        self.blkB = self.blkAB[:, :, n:]
-        self.e0 = buf[0, :, lag(0)]                     # Bb_0 = [x0 | 0]
-        self.levels = []
+        # two lag storages, the levels alternate between them (a level's product never
+        # overlaps its operands: numpy would copy them first); the last level writes buf
+        Ls = []
         L = 1
         while L < N1:
+            Ls.append(L)
+            L = min(2 * L, N1)
+        self.buf = np.zeros((N1, n, width))
+        other = np.zeros((N1, n, n + N1 * m))           # no zero blocks: no window reads it
+        bufs = (self.buf, other) if len(Ls) % 2 == 0 else (other, self.buf)
+        self.blkAB = bufs[0][1:, :, lag(0) - n:lag(0) + m]   # [A_i | B_i] of step i (row k = i + 1)
+        self.blkA = self.blkAB[:, :, :n]
+        self.blkB = self.blkAB[:, :, n:]
+        self.e0 = bufs[0][0, :, lag(0)]                 # Bb_0 = [x0 | 0]
+        self.levels = []
+        Lp = 0
+        for q, L in enumerate(Ls):
+            a, d = bufs[q % 2], bufs[(q + 1) % 2]
             hi = min(2 * L, N1)
-            T = buf[L:, :, lag(L - 1) - n:lag(L - 1)]                     # T_L[k], k >= L
+            T = a[L:, :, lag(L - 1) - n:lag(L - 1)]                       # T_L[k], k >= L
             t0 = n if hi < N1 else 0                                      # carry T_2L along
-            src = buf[:N1 - L, :, lag(hi - L - 1) - t0:lag(0) + m]        # [T_L |] lags hi-L-1 .. 0
-            dst = buf[L:, :, lag(hi - 1) - t0:lag(L - 1)]                 # [T_2L |] lags hi-1 .. L
-            self.levels.append((T, src, dst))
-            L = hi
+            src = a[:N1 - L, :, lag(hi - L - 1) - t0:lag(0) + m]          # [T_L |] lags hi-L-1 .. 0
+            dst = d[L:, :, lag(hi - 1) - t0:lag(L - 1)]                   # [T_2L |] lags hi-1 .. L
+            # d already holds lags 0 .. Lp-1 (it was the previous level's operand): lags
+            # Lp .. L-1, written into a by the previous level, are copied over
+            keep = (d[:, :, lag(L - 1):lag(Lp - 1)], a[:, :, lag(L - 1):lag(Lp - 1)])
+            self.levels.append((T, src, dst, keep))
+            Lp = L
+        buf = self.buf
         # the windows: win[i, r, j] = block N - k + j of row k = i + 1 = Gb[k, j] (k = 1..N)
         it = buf.itemsize
         s_k, s_r = buf.strides[0], buf.strides[1]
@@ -322,7 +338,8 @@ class Condenser:
         self._win = win
         self._Zs = Zs
         self.S = self.ZS[Nn:]
-        self.SQ3 = self.S[:Nn].reshape(N, n, C)
+        self.SQ = self.S[:Nn]                           # the state rows (contiguous: K by one syrk)
+        self.SQ3 = self.SQ.reshape(N, n, C)
         self.SN = self.S[Nn - n:Nn]                     # the x_N rows (weight P(rho_N))
         self.ZN = self.Z[Nn - n:]
         self.S0 = self.S[:Nn, 0].reshape(N, n)
@@ -332,17 +349,10 @@ class Condenser:
         self.K = np.empty((C, C))
         self.H = self.K[m:, m:]
         self.g = self.K[m:, 0]
-        # K = S'S in two products: the rows of x_1..x_h have no columns beyond u_{h-1}
-        h = N // 2 if N >= 4 else 0
-        self._c1 = (h + 1) * m
-        self._S1 = self.S[:h * n, :self._c1]
-        self._S2 = self.S[h * n:]
-        self._K1 = np.empty((self._c1, self._c1))
-        self._Ksym = np.empty((C, C))
-        self._K11 = self.K[:self._c1, :self._c1]
+        self.KR = np.zeros((C, C))                      # SR'SR: the input rows' part of K (constant)
         self.FQ = self.FP = self.Rh = None
         self.FQ2 = self.FP2 = None                      # sqrt(2) F
-        self._fq2 = None                                # sqrt(2 diag Q) per row of Z when Q is diagonal
+        self._fq2 = None                                # sqrt(2 diag Q) per entry of Z when Q is diagonal
         self.fxs = np.zeros((N, n))
         self._track = False
         self.Uaug = np.zeros(C)
@@ -372,7 +382,8 @@ class Condenser:
         qd = np.diag(Q)
         if np.array_equal(Q, np.diag(qd)) and (qd >= 0.0).all():     # diagonal: F = diag(sqrt q)
             self.FQ = np.diag(np.sqrt(qd))
-            self._fq2 = np.tile(np.sqrt(2.0) * np.sqrt(qd), N)[:, None]   # S = sqrt(2 q) Z rowwise
+            f = np.tile(np.sqrt(2.0) * np.sqrt(qd), N)[:, None]           # S = sqrt(2 q) Z rowwise
+            self._fq2 = np.ascontiguousarray(np.broadcast_to(f, self.Z.shape))   # (one contiguous product)
         else:
             self.FQ = self._sqrt_factor(Q)
             self._fq2 = None
@@ -383,6 +394,13 @@ class Condenser:
         SR[:] = 0.0
         for j in range(N):                              # once per controller, not per step
             SR[j, :, (j + 1) * m:(j + 2) * m] = np.sqrt(2.0) * self.Rh
+        self._kr()
+
+    def _kr(self):
+        """KR = SR'SR, the input rows' constant part of K (2 Rhat, the target's terms), exactly
+        symmetric."""
+        KR = self.SR.T @ self.SR
+        np.multiply(KR + KR.T, 0.5, out=self.KR)
 
     def terminal_weight(self, P):
         """Set the weight of x_N.
@@ -408,6 +426,7 @@ class Condenser:
         self._track = bool(np.any(xs) or np.any(us))
         self._fxs()
         self.SR.reshape(self.N, self.m, self.C)[:, :, 0] = -np.sqrt(2.0) * (self.Rh @ us)
+        self._kr()
 
     def _fxs(self):
         if self._track and self.FQ2 is not None:
@@ -435,24 +454,21 @@ class Condenser:
             self.blkA[:] = A
             self.blkB[:] = B
         self.e0[:] = x0
-        for T, src, dst in self.levels:
+        for T, src, dst, keep in self.levels:
             np.matmul(T, src, out=dst)
+            np.copyto(*keep)
         np.copyto(self._Zs, self._win)
         if self._fq2 is not None:
-            np.multiply(self.Z, self._fq2, out=self.S[:len(self.Z)])
+            np.multiply(self.Z, self._fq2, out=self.SQ)
         else:
             np.matmul(self.FQ2, self._Zs, out=self.SQ3)
         np.dot(self.FP2, self.ZN, out=self.SN)
         if self._track:
             self.S0 -= self.fxs
-        np.dot(self._S2.T, self._S2, out=self.K)        # syrk of the rows of x_{h+1}.. and of u
-        if self._c1:
-            np.dot(self._S1.T, self._S1, out=self._K1)  # syrk of x_1..x_h: columns up to u_{h-1}
-            self._K11 += self._K1
-        # exactly symmetric (a product of strided views may take the general GEMM, whose two
-        # triangles differ by rounding): (K + K')/2, commutative in each entry
-        np.add(self.K, self.K.T, out=self._Ksym)
-        np.multiply(self._Ksym, 0.5, out=self.K)
+        # K = SQ'SQ + SR'SR: one syrk of the state rows (numpy's syrk path mirrors the upper
+        # triangle: exactly symmetric), the constant input rows' part added
+        np.dot(self.SQ.T, self.SQ, out=self.K)
+        self.K += self.KR
         return self.K
 
     def predict(self, U):
