@@ -1248,6 +1248,8 @@ class ExactPrediction:
         ControllerError
             When ``hessian`` is unknown.
         """
+        if method not in ("auto", "secular", "regula-falsi"):
+            raise ControllerError(f"method must be 'auto', 'secular' or 'regula-falsi', got {method!r}")
         U = _f(U).reshape(-1, self.m)
         N, n, m = U.shape[0], self.n, self.m
         xs = np.zeros(n) if xs is None else _f(xs)
@@ -1281,7 +1283,7 @@ class ExactPrediction:
         elif method == "regula-falsi":
             ok, mu, nev = ns["terminal_rf"](*args)
         else:
-            raise ControllerError(f"method must be 'auto', 'secular' or 'regula-falsi', got {method!r}")
+            raise AssertionError(method)
         if info is not None:
             info.update(status=int(ok), factorizations=int(nev))
         return (dU, float(mu), what) if ok == 1 else (None, 0.0, None)
