@@ -322,8 +322,12 @@ class Condenser:
             src = a[:N1 - L, :, lag(hi - L - 1) - t0:lag(0) + m]          # [T_L |] lags hi-L-1 .. 0
             dst = d[L:, :, lag(hi - 1) - t0:lag(L - 1)]                   # [T_2L |] lags hi-1 .. L
             # d already holds lags 0 .. Lp-1 (it was the previous level's operand): lags
-            # Lp .. L-1, written into a by the previous level, are copied over
-            keep = (d[:, :, lag(L - 1):lag(Lp - 1)], a[:, :, lag(L - 1):lag(Lp - 1)])
+            # Lp .. L-1, written into a by the previous level, are copied over, for the rows
+            # read later: the next level's operand rows 0 .. N1-2L-1 and, in the last storage,
+            # the windows' rows Lp .. N (a row's window reads no lag beyond its index)
+            r1 = max(N1 - 2 * L, 0)
+            r0, r1 = (0, r1) if d is not self.buf else ((0, N1) if r1 else (Lp, N1))
+            keep = (d[r0:r1, :, lag(L - 1):lag(Lp - 1)], a[r0:r1, :, lag(L - 1):lag(Lp - 1)])
             self.levels.append((T, src, dst, keep))
             Lp = L
         buf = self.buf
