@@ -30,6 +30,20 @@ back to the condensed-QP path with the runtime's terminal-set solve only when it
 solved there), standard qLMPC with 2 iterations, and runtime_adip.IpoptMPC with the same
 ellipsoid and bounds.
 
+(b') case (b) with the terminal ellipsoid active on most timed steps (issue 12 asks for it
+"active on every step (start outside the set)"): from one start the receding horizon reaches
+the set's interior after 3-6 steps whatever the start (x0 = (0.7, 0, 0, 0): the first 3 of
+100), and a shorter horizon does not help: with N <= 28 the box and the ellipsoid do not meet
+from theta1 = 0.7 (every step handed back, the loop diverges), and theta1 = 1.0 is not
+reachable at N = 40.  So N = 40 is kept (the horizon of the targets) and the run is made of
+--episodes episodes of --episode-steps steps from x0 = (theta1, 0, 0, 0), theta1 evenly in
+[0.8, 0.95] (the ellipsoid measured active on the first 5-6 steps there), every controller
+(IPOPT included) reset between episodes: step 0 of an episode is a cold start and is not
+timed (as the first step of every other run), the others are warm-started as in (b).
+Reported: the cost summed over the episodes and its gap to IPOPT's on the same episodes,
+the median and p95 thread CPU time over the timed steps, and the count and median over the
+timed steps with the ellipsoid active.
+
 Reported: the closed-loop cost sum_k x_k'Qx_k + u_k'Ru_k over the run and its gap to IPOPT's,
 the KKT residual || U - clip(U - grad J(U)) ||_inf of the NMPC problem at every step's U
 (lpvcert.runtime.kkt, the same function for all rows, evaluated after the run), iterations, and
@@ -205,6 +219,10 @@ def main(argv=None):
     ap.add_argument("--kkt-tol", type=float, default=1e-6, help="exact qLMPC also stops at |grad J|_inf <= this")
     ap.add_argument("--plant", choices=["compiled", "python"], default="compiled")
     ap.add_argument("--no-case-b", action="store_true", help="only the unconstrained swing (a)")
+    ap.add_argument("--no-case-b-active", action="store_true", help="skip (b'), the ellipsoid active on most steps")
+    ap.add_argument("--episodes", type=int, default=20, help="(b'): episodes")
+    ap.add_argument("--episode-steps", type=int, default=5, help="(b'): steps per episode")
+    ap.add_argument("--only-case-b", action="store_true", help="only (b) and (b')")
     ap.add_argument("--no-first-step", action="store_true", help="skip the new-process first-step timing")
     ap.add_argument("--json", default=None)
     a = ap.parse_args(argv)
@@ -227,13 +245,14 @@ def main(argv=None):
         c.reset()
         return c
 
-    ctrls = [("exact compiled Newton, converged", exact(iterations=100, kkt_tol=a.kkt_tol)),
+    ctrls = [] if a.only_case_b else [("exact compiled Newton, converged", exact(iterations=100, kkt_tol=a.kkt_tol)),
              ("exact compiled GN, converged", exact(iterations=100, kkt_tol=a.kkt_tol, hessian="gauss-newton")),
              ("exact compiled Newton, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol)),
              ("exact compiled GN, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol, hessian="gauss-newton")),
              ("exact condensed (old), converged", exact(iterations=100, kkt_tol=a.kkt_tol, step="condensed"))]
-    std = standard(lambda be: Controller.uncertified(m, N, iterations=100, tol=1e-8, P=P, backend=be), x0)
-    nl = Ipopt(casadi_dynamics(m), m, N, P)
+    std = None if a.only_case_b else standard(
+        lambda be: Controller.uncertified(m, N, iterations=100, tol=1e-8, P=P, backend=be), x0)
+    nl = None if a.only_case_b else Ipopt(casadi_dynamics(m), m, N, P)
 
     def ipopt_step(x):
         u = nl(x)
@@ -242,17 +261,21 @@ def main(argv=None):
         ok, st, it = nl.stats["success"], nl.stats["return_status"], nl.stats.get("iter_count")
         return u, (lambda: {"kkt": kkt(xk, U), "it": it, "flag": "" if ok else st})
 
-    load0 = os.getloadavg()[0]
-    entries = [(name, lpv_step(c, kkt)) for name, c in ctrls]
-    entries += [("standard qLMPC, converged", lpv_step(std, kkt)), ("IPOPT", ipopt_step)]
-    rows = run_rows(entries, plant, x0, K, m.Q, m.R)
-    load1 = os.getloadavg()[0]
-    out = {"x0": x0.tolist(), "N": N, "steps": K, "plant": plant_kind, "load": [load0, load1]}
-    print_rows(f"(a) ADIP, full nonlinear plant ({plant_kind}), x0 = ({a.theta1:.4f}, 0, 0, 0), N = {N}, {K} steps, "
-               f"no constraints, P = LQR at rho = 0; load {load0:.2f} -> {load1:.2f} ({os.cpu_count()} CPUs)",
-               rows, out, "a")
+    out = {"x0": x0.tolist(), "N": N, "steps": K, "plant": plant_kind}
+    if not a.only_case_b:
+        load0 = os.getloadavg()[0]
+        entries = [(name, lpv_step(c, kkt)) for name, c in ctrls]
+        entries += [("standard qLMPC, converged", lpv_step(std, kkt)), ("IPOPT", ipopt_step)]
+        rows = run_rows(entries, plant, x0, K, m.Q, m.R)
+        load1 = os.getloadavg()[0]
+        out["load"] = [load0, load1]
+        print_rows(f"(a) ADIP, full nonlinear plant ({plant_kind}), x0 = ({a.theta1:.4f}, 0, 0, 0), N = {N}, {K} steps, "
+                   f"no constraints, P = LQR at rho = 0; load {load0:.2f} -> {load1:.2f} ({os.cpu_count()} CPUs)",
+                   rows, out, "a")
     if not a.no_case_b:
         case_b(a, out, K, N)
+    if not a.no_case_b_active:
+        case_b_active(a, out, N)
     if not a.no_first_step:
         out["first_step"] = first_step()
     if a.json:
@@ -347,14 +370,108 @@ def case_b(a, out, K, N):
         if isinstance(c, ExactController):
             r = rows[name]
             act = r["active"]
-            t_act = (f", median CPU of those {1e6 * float(np.median(r['cpu_all'][act])):.1f} us"
-                     if act.any() else "")
+            warm = r["cpu_all"][1:][act[1:]]               # step 0 (the cold start) left out, as in the table
+            t_act = (f", median CPU of those after step 0 ({warm.size}) {1e6 * float(np.median(warm)):.1f} us"
+                     if warm.size else "")
             print(f"  {name}: the terminal ellipsoid active in {int(act.sum())} of {K} steps{t_act}; "
-                  f"{c.engine.handbacks} steps handed back to the condensed-QP path")
+                  f"{c.engine.handbacks} steps handed back to the condensed-QP path, "
+                  f"{int(c.engine.wk[6])} terminal-set QPs left to the regula falsi")
             out["b"][name]["terminal_active_steps"] = int(act.sum())
+            out["b"][name]["terminal_active_median_s"] = float(np.median(warm)) if warm.size else None
             out["b"][name]["handbacks"] = c.engine.handbacks
+            out["b"][name]["secular_fallbacks"] = int(c.engine.wk[6])
     print("  (b) KKT residuals leave out the terminal set's multiplier (lpvcert.runtime.kkt); IPOPT's U is "
           "its shifted solution")
+
+
+def case_b_active(a, out, N):
+    """(b'): case (b) in episodes from starts outside the terminal set (module docstring)."""
+    from runtime_adip import CERT, IpoptMPC, casadi_dynamics, make_plant
+
+    from lpvcert.runtime import load_verified
+
+    verified = load_verified(CERT, prove=False)
+    th = np.linspace(0.8, 0.95, a.episodes)
+    x00 = np.array([th[0], 0.0, 0.0, 0.0])
+    base = standard(lambda be: Controller.from_certificate(verified, horizon=N, iterations=2, backend=be), x00)
+    m = base.model
+    plant, _ = make_plant(m, a.plant)
+    term = base.terminal.at(np.zeros(m.n_rho))
+    P, W = term["P"], term["W"]
+
+    def exact(**kw):
+        c = ExactController(m, N, certificate=verified, tol=1e-8, **kw)
+        c.step(x00)
+        c.reset()
+        return c
+
+    ctrls = [("exact compiled GN, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol, hessian="gauss-newton")),
+             ("exact compiled Newton, 2 it.", exact(iterations=2, kkt_tol=a.kkt_tol)),
+             ("standard qLMPC, 2 it.", base)]
+    ip = IpoptMPC(casadi_dynamics(m), m, N, P, W)
+
+    def run(step, reset):
+        cost, cpu, act, flags = 0.0, [], [], 0
+        for t1 in th:
+            reset()
+            x = np.array([t1, 0.0, 0.0, 0.0])
+            for k in range(a.episode_steps):
+                c0 = time.thread_time()
+                u, active, flag = step(x)
+                dt = time.thread_time() - c0
+                if k:
+                    cpu.append(dt)
+                    act.append(active)
+                flags += bool(flag)
+                u = np.asarray(u, float).reshape(-1)
+                cost += float(x @ m.Q @ x + u @ m.R @ u)
+                x = np.asarray(plant(x, u), float)
+        return {"cost": cost, "cpu": np.array(cpu), "active": np.array(act, bool), "flags": flags}
+
+    def lpv(c):
+        def step(x):
+            r = c.step(x)
+            return r.u, r.terminal_active, r.flag
+        return step
+
+    def ipopt_reset():
+        ip.w0 = ip.lam_x = ip.lam_g = None
+
+    load0 = os.getloadavg()[0]
+    rows = {}
+    h0 = {name: (c.engine.handbacks, int(c.engine.wk[6])) for name, c in ctrls if isinstance(c, ExactController)}
+    for name, c in ctrls:
+        rows[name] = run(lpv(c), c.reset)
+    rows["IPOPT"] = run(lambda x: (ip(x), True, ""), ipopt_reset)
+    load1 = os.getloadavg()[0]
+    ref = rows["IPOPT"]["cost"]
+    t_ip = float(np.median(rows["IPOPT"]["cpu"]))
+    nt = len(th) * (a.episode_steps - 1)
+    print(f"\n(b') case (b) with the ellipsoid active on most steps: {len(th)} episodes of {a.episode_steps} steps from "
+          f"x0 = (theta1, 0, 0, 0), theta1 in [{th[0]:.2f}, {th[-1]:.2f}], N = {N}, every controller reset per episode "
+          f"(step 0 not timed: {nt} timed steps); load {load0:.2f} -> {load1:.2f}")
+    print(f"{'controller':34s} {'cost (episodes)':>16s} {'gap to IPOPT':>13s} {'CPU med us':>10s} {'p95 us':>8s} "
+          f"{'x IPOPT':>8s} {'active':>7s} {'act. med us':>11s} {'act. p95':>9s} {'handb.':>6s} {'RF':>4s} {'flags':>5s}")
+    out["b_active"] = {"episodes": len(th), "episode_steps": a.episode_steps, "theta1": [float(th[0]), float(th[-1])],
+                       "N": N, "load": [load0, load1]}
+    for name, r in rows.items():
+        gap = 100.0 * (r["cost"] - ref) / ref
+        med, p95 = float(np.median(r["cpu"])), float(np.percentile(r["cpu"], 95))
+        ta = r["cpu"][r["active"]] if name != "IPOPT" else np.array([])
+        amed = float(np.median(ta)) if ta.size else float("nan")
+        ap95 = float(np.percentile(ta, 95)) if ta.size else float("nan")
+        c = dict(ctrls).get(name)
+        hb, rf = ((c.engine.handbacks - h0[name][0], int(c.engine.wk[6]) - h0[name][1])
+                  if isinstance(c, ExactController) else (None, None))
+        print(f"{name:34s} {r['cost']:16.6f} {gap:12.4f}% {1e6 * med:10.1f} {1e6 * p95:8.1f} {t_ip / med:8.1f} "
+              f"{(str(int(r['active'].sum())) if name != 'IPOPT' else '-'):>7s} {1e6 * amed:11.1f} {1e6 * ap95:9.1f} "
+              f"{('-' if hb is None else str(hb)):>6s} {('-' if rf is None else str(rf)):>4s} {r['flags']:5d}")
+        out["b_active"][name] = {"cost": r["cost"], "gap_percent": gap, "cpu_median_s": med, "cpu_p95_s": p95,
+                                 "speedup_vs_ipopt": t_ip / med, "active_steps": int(r["active"].sum()),
+                                 "active_median_s": amed, "active_p95_s": ap95, "handbacks": hb,
+                                 "secular_fallbacks": rf, "flags": r["flags"]}
+    print("  active: timed steps with the terminal ellipsoid active; handb.: steps handed back to the condensed-QP "
+          "path; RF: terminal-set QPs the secular path left to the regula falsi")
 
 
 if __name__ == "__main__":

@@ -156,3 +156,63 @@ def test_method_is_checked(adip):
     x0, U = np.array([0.5, 0.0, 0.0, 0.0]), np.zeros((4, 1))
     with pytest.raises(ControllerError, match="method must be"):
         p.terminal_direction(x0, U, adip.Q, adip.R, adip.Q, np.eye(4), 1e-6, method="bisection")
+
+
+def test_guessed_working_set_gives_the_reference(adip):
+    """The compiled step's warm start (the previous solution's working set tried first): with
+    the optimum's own working set as the guess the QP is solved by one sensitivity pass; with a
+    random guess the result is still the reference's (U and mu to 1e-8), and when the ellipsoid
+    is not active at the box QP's solution (r2 above its t) the box QP's solution is returned
+    (status 2, mu = 0), for both Hessians."""
+    p = prediction_for(adip, "qlpv", "python")
+    rng = np.random.default_rng(29)
+    n = adip.n
+    exact_guess = random_guess = inactive = 0
+    for k in range(24):
+        hess = ("gauss-newton", "exact")[k % 2]
+        N = int(rng.integers(3, 9))
+        x0, U, Q, R, P, xs, us = _instance(adip, rng, N)
+        A = rng.normal(size=(n, n))
+        W = A @ A.T + 0.5 * np.eye(n)
+        q = p.qp(x0, 0.2 * U, Q, R, P, xs, us, hessian=hess)
+        d_free = np.linalg.solve(q["H"], -(q["H"] @ (0.2 * U).ravel() + q["g"]))
+        b = float(rng.uniform(0.6, 1.0) * np.abs(0.2 * U.ravel() + d_free).max())
+        lb, ub = np.full(N, -b), np.full(N, b)
+        U = np.clip(0.2 * U, -b, b)
+        q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+        grad = q["H"] @ U.ravel() + q["g"]
+        G, cN = q["Gamma"][-n:], q["X"][-1] - xs
+        lo_b, hi_b = lb - U.ravel(), ub - U.ravel()
+        d0, _ = _reference_ellipsoid_qp(q["H"], grad, G, cN, W, np.inf, lo_b, hi_b)
+        e0 = cN + G @ d0
+        t0 = float(e0 @ W @ e0)
+        if k % 3 == 2:                                     # inactive: the box QP's x_N inside t <= 1 and r2
+            sc = 1.0 / (1.2 * t0)
+            d, mu_ref, r2 = d0, 0.0, 0.9
+        else:
+            sc = 1.0
+            r2 = float(rng.uniform(0.3, 0.8)) * t0
+            d, mu_ref = _reference_ellipsoid_qp(q["H"], grad, G, cN, W, r2, lo_b, hi_b)
+        if d is None:
+            continue
+        Ws = sc * W
+        rand = rng.integers(-1, 2, (N, 1))
+        for guess in (_active(U.ravel() + d, lb, ub).reshape(N, 1), rand):
+            info = {}
+            dU, mu, used = p.terminal_direction(x0, U, Q, R, P, Ws, r2, xs, us, hessian=hess, lb=lb, ub=ub,
+                                                method="secular", info=info, guess=guess)
+            if used != q["hessian"]:
+                continue
+            assert dU is not None, info
+            assert np.abs(dU.ravel() - d).max() <= 1e-8 * max(np.abs(d).max(), 1.0)
+            if mu_ref == 0.0:
+                assert info["status"] == 2 and mu == 0.0
+                inactive += 1
+            else:
+                assert info["status"] == 1 and mu == pytest.approx(mu_ref, rel=1e-8)
+                if guess is rand:
+                    random_guess += 1
+                else:
+                    assert info["factorizations"] == 1        # the guess was the optimum's: no box QP
+                    exact_guess += 1
+    assert exact_guess >= 8 and random_guess >= 8 and inactive >= 4

@@ -478,13 +478,15 @@ def stage_hessians(x0, X, U, lamS, Mz):
 
 
 def sqp_step(x0, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lb, ub, bounded, fix, cv, lamS, grad, Mz, Kg, kf,
-             dU, dxN, gq, rw):
+             dU, dxN, gq, rw, boxit):
     """One SQP direction at (U, X): grad J by the adjoint, the step of the QP with the Newton
     Hessian (Gauss-Newton where a Newton Q_uu is not PD) by the Riccati recursion, with the box
     by :func:`box_riccati` when ``bounded``.  Returns (status, r) with r the KKT residual
     |U - clip(U - grad J, lb, ub)|_inf (lpvcert.runtime.kkt): status 2 Newton, 1 Gauss-Newton
     (asked for or fallen back to), 3 r <= ktol (no step computed), 0 failed (not finite),
-    -1 the box QP did not settle (hand back)."""
+    -1 the box QP did not settle (hand back).  ``boxit`` the box QP's round limit; 0: no
+    active-set iteration, the recursion with the inputs of ``fix`` held at their bounds (the
+    guessed working set of :func:`terminal_secular`'s warm start)."""
     gmax = adjoint(x0, X, U, Jx, Ju, Q, R, P, xs, us, lamS, grad)
     if not (gmax < np.inf):
         return 0, gmax
@@ -502,17 +504,29 @@ def sqp_step(x0, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lb, ub, bounded, f
     for use_m in (True, False):
         if use_m and not newton:
             continue
-        if bounded:
+        if bounded and boxit > 0:
             st = box_riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq, rw,
-                             50)
+                             boxit)
             if st < 0:
                 return -1, gmax
             ok = st == 1
+        elif bounded:
+            _held(U, lb, ub, fix, cv)
+            ok = riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
         else:
             ok = riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
         if ok:
             return (2 if use_m else 1), gmax
     return 0, gmax
+
+
+def _held(U, lb, ub, fix, cv):
+    """cv: the held inputs' steps to their bounds (du = lb - u or ub - u), 0 for the free ones."""
+    N = U.shape[0]
+    for i in range(N):
+        for a in range(NU):
+            j = i * NU + a
+            cv[i, a] = (lb[j] - U[i, a]) if fix[i, a] < 0 else ((ub[j] - U[i, a]) if fix[i, a] > 0 else 0.0)
 
 
 def _tval(xN, xs, W):
@@ -906,7 +920,7 @@ def _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
 
 
 def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
-                     gq, rw, r2, maxr):
+                     gq, rw, r2, maxr, guess):
     """The iteration's QP with the terminal ellipsoid, min model(dU) s.t. the box and
     t(dU) = (x_N - xs)' W (x_N - xs) <= r2 (x_N linearized), by a secular equation per working
     set on the Riccati factorization.  On entry dU, dxN, gq, fix and the factorization in rw, Kg
@@ -923,9 +937,16 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
     QP of the Lagrangian at that mu (:func:`box_riccati`, weight P + mu W) gives the next working
     set and factorization; a bracket [lo, hi] of mu from those true box-QP solves (t > r2 at lo,
     t <= r2 at hi) keeps every trial inside (bisection when the root leaves it, tenfold growth
-    before hi is known).  Returns (status, mu, factorizations): 1 solved (dU, dxN, fix hold the
-    solution), -1 the box and the ellipsoid do not meet (t stops falling as mu grows), 0 failed
-    otherwise (not positive definite, a box QP that did not settle, maxr rounds)."""
+    before hi is known).  ``guess``: on entry fix is only a guessed working set (the previous
+    solution's, the set active there) and rw its factorization at mu = 0 (:func:`sqp_step`
+    with boxit = 0); its secular root is taken when its point satisfies the KKT conditions with
+    mu > 0 (then the box QP's x_N at mu = 0 lies outside t <= r2: the QP's solution is unique),
+    otherwise the box QP at mu = 0 is solved first and, when its x_N lies in t <= 1 (the
+    caller's test for an active set), returned as it is (status 2).  Returns (status, mu,
+    factorizations): 1 solved (dU, dxN, fix hold the solution), 2 (``guess`` only) the set
+    inactive, dU, dxN, fix the box QP's solution, -1 the box and the ellipsoid do not meet (the
+    limit of a working set, :func:`_no_meet`), 0 failed otherwise (not positive definite, a box
+    QP that did not settle, maxr rounds)."""
     N = U.shape[0]
     L = np.empty((NX, NX))
     if not _chol_lower(W, L):
@@ -986,7 +1007,7 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
             g[k] = s
         mu = secular_root(lam, g, r2, mub)
         viol = False
-        if mu < 0.0 and _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
+        if mu < 0.0 and not guess and _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
             return -1, 0.0, nev                          # the box and the ellipsoid do not meet
         if mu > 0.0:
             dl = mu - mub
@@ -1037,6 +1058,21 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
                         s += Sx[a, c] * ell[c]
                     dxN[a] = s
                 return 1, mu, nev
+        if guess:                                        # the guess is not the solution: the box QP at mu = 0
+            guess = False
+            if bounded:
+                ok = box_riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq,
+                                 rw, 50) == 1
+            else:
+                ok = riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
+            nev += 1
+            if not ok:
+                return 0, 0.0, nev
+            for a in range(NX):
+                eb[a] = X[N - 1, a] + dxN[a] - xs[a]
+            if _tval(eb, np.zeros(NX), W) <= 1.0:
+                return 2, 0.0, nev
+            continue
         if mu > lo and mu < hi:                          # the next working set: the box QP at mu
             mt = mu
         elif hi < np.inf:
@@ -1081,22 +1117,24 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
 
 
 def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
-                     gq, rw, r2):
+                     gq, rw, r2, guess):
     """The iteration's QP with the terminal ellipsoid (the box QP's solution at mu = 0 in dU,
     dxN, gq, fix, rw on entry, outside the set): :func:`terminal_secular`, and when that fails
     for another reason than the box and the set not meeting, the multiplier search of
-    :func:`terminal_rf` from the mu = 0 working set.  Returns (status, mu, factorizations):
-    status 1 solved (dU, dxN, fix hold the solution), 0 failed; the count is negative when the
-    fallback ran (its magnitude the factorizations of both)."""
+    :func:`terminal_rf` from the mu = 0 working set.  ``guess``: fix and rw a guessed working set
+    instead (:func:`terminal_secular`).  Returns (status, mu, factorizations): status 1 solved
+    (dU, dxN, fix hold the solution), 2 (``guess`` only) the set inactive (dU the box QP's
+    solution), 0 failed; the count is negative when the fallback ran (its magnitude the
+    factorizations of both)."""
     N = U.shape[0]
     fix0 = np.empty((N, NU), np.int64)
     for i in range(N):
         for a in range(NU):
             fix0[i, a] = fix[i, a]
     st, mu, nev = terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg,
-                                   kf, dU, dxN, gq, rw, r2, 30)
-    if st == 1:
-        return 1, mu, nev
+                                   kf, dU, dxN, gq, rw, r2, 30, guess)
+    if st == 1 or st == 2:
+        return st, mu, nev
     if st == -1:
         return 0, 0.0, nev
     for i in range(N):
@@ -1238,6 +1276,7 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
     use_set = iv[IV_USE_SET] != 0
     r2 = sc[SC_R2]
     # ---- START: the warm start (Remark 3.3)
+    warm = shift and iv[IV_ACTIVE] != 0          # the previous step ended with the set active
     iv[IV_IT] = 0
     iv[IV_USED] = 0
     iv[IV_ACTIVE] = 0
@@ -1284,15 +1323,19 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
     gmax = np.inf
     it = 0
     while it < iv[IV_L]:
+        # with the set active before: the recursion on the previous working set (a guess tried
+        # first by terminal_secular), else the box QP
+        guess = warm and use_set and bounded
+        boxit = 0 if guess else 50
         st, gmax = sqp_step(x, U, X, Jx, Ju, Q, R, P, xs, us, newton, ktol, lb, ub, bounded, fix, cv, lamS, grad, Mz,
-                            Kg, kf, dU, dxN, gq, rw)
+                            Kg, kf, dU, dxN, gq, rw, boxit)
         if st == 0:
             return 3
         if st == -1:
             return NEED_PY_                      # the box QP's active set did not settle
         if st == 3 and use_set and not (_tval(X[N - 1], xs, W) <= 1.0):
             st, gmax = sqp_step(x, U, X, Jx, Ju, Q, R, P, xs, us, newton, 0.0, lb, ub, bounded, fix, cv, lamS, grad,
-                                Mz, Kg, kf, dU, dxN, gq, rw)          # x_N outside the set: no KKT stop
+                                Mz, Kg, kf, dU, dxN, gq, rw, boxit)   # x_N outside the set: no KKT stop
             if st == 0:
                 return 3
             if st == -1:
@@ -1305,18 +1348,20 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
         if use_set:                              # the linearized x_N in the terminal set?
             for a in range(NX):
                 xNl[a] = X[N - 1, a] + dxN[a]
-            if not (_tval(xNl, xs, W) <= 1.0):   # no: the QP with the ellipsoid (as the condensed path)
+            if guess or not (_tval(xNl, xs, W) <= 1.0):   # no: the QP with the ellipsoid (as the condensed path)
                 ts, mu, nev = terminal_riccati(x, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded,
-                                               fix, cv, Kg, kf, dU, dxN, gq, rw, r2)
+                                               fix, cv, Kg, kf, dU, dxN, gq, rw, r2, guess)
                 if nev < 0:                      # the secular path failed, the multiplier search ran
                     wk[6] += 1.0
                     nev = -nev
                 iv[IV_TERM_ITERS] += nev
-                if ts != 1:
+                if ts != 1 and ts != 2:
                     return NEED_PY_
-                active = True
-                sc[SC_MU] = mu
+                active = ts == 1
+                if active:
+                    sc[SC_MU] = mu
         iv[IV_ACTIVE] = 1 if active else 0
+        warm = active
         slope = 0.0
         for i in range(N):
             for a in range(NU):

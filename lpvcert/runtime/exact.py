@@ -1191,12 +1191,12 @@ class ExactPrediction:
             fix.ravel()[:] = np.where(Uf <= lb, -1, np.where(Uf >= ub, 1, 0))
         st, _ = ns["sqp_step"](_f(x0), U, X, Jx, Ju, _f(Q), _f(R), _f(P), xs, us, _newton(hessian), 0.0, lb, ub,
                                bounded, fix, np.zeros((N, m)), lamS, grad, Mz, Kg, kf, dU, dxN, np.empty((N, m)),
-                               ns["_riccati_scratch"](N))
+                               ns["_riccati_scratch"](N), 50)
         what = {2: "exact", 1: "gauss-newton"}.get(int(st))
         return (dU if what else None), grad, what
 
     def terminal_direction(self, x0, U, Q, R, P, W, r2, xs=None, us=None, hessian="exact", lb=None, ub=None,
-                           method="auto", info=None):
+                           method="auto", info=None, guess=None):
         """The SQP step at U of the QP with the terminal ellipsoid on the Riccati recursion.
 
         The step of :meth:`sqp_direction` subject also to (x_N - xs)' W (x_N - xs) <= r2 at the
@@ -1231,8 +1231,13 @@ class ExactPrediction:
             (``terminal_rf``).
         info : dict, optional
             Filled with "status" (the solver's: 1 solved, 0 failed, -1 the box and the ellipsoid
-            do not meet, secular path only) and "factorizations" (Riccati factorizations and
-            sensitivity passes; negative when "auto" ran the fallback).
+            do not meet, secular path only, 2 the set inactive, ``guess`` only) and
+            "factorizations" (Riccati factorizations and sensitivity passes; negative when
+            "auto" ran the fallback).
+        guess : array_like of int, shape (N, m), optional
+            A guessed working set (-1 lower, 1 upper bound held, 0 free; with bounds), tried
+            first as the compiled step does with the previous solution's when the set was active
+            there (the box QP at mu = 0 only when it is not optimal); not with "regula-falsi".
 
         Returns
         -------
@@ -1263,29 +1268,34 @@ class ExactPrediction:
         ub = np.full(N * m, np.inf) if ub is None else _f(ub).ravel()
         bounded = bool(np.isfinite(lb).any() or np.isfinite(ub).any())
         fix = np.zeros((N, m), np.int64)
-        if bounded:
+        warm = guess is not None and bounded and method != "regula-falsi"
+        if warm:
+            fix[:] = np.asarray(guess, np.int64).reshape(N, m)
+        elif bounded:
             Uf = U.ravel()
             fix.ravel()[:] = np.where(Uf <= lb, -1, np.where(Uf >= ub, 1, 0))
         rw, cv = ns["_riccati_scratch"](N), np.zeros((N, m))
         st, _ = ns["sqp_step"](x0, U, X, Jx, Ju, Q, R, P, xs, us, _newton(hessian), 0.0, lb, ub, bounded, fix, cv,
-                               lamS, grad, Mz, Kg, kf, dU, dxN, gq, rw)
+                               lamS, grad, Mz, Kg, kf, dU, dxN, gq, rw, 0 if warm else 50)
         what = {2: "exact", 1: "gauss-newton"}.get(int(st))
         if what is None:
             return None, 0.0, None
-        if ns["_tval"](X[-1] + dxN, xs, W) <= float(r2):
+        if not warm and ns["_tval"](X[-1] + dxN, xs, W) <= float(r2):
             return dU, 0.0, what
         args = (x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN, gq, rw,
                 float(r2))
         if method == "auto":
-            ok, mu, nev = ns["terminal_riccati"](*args)
+            ok, mu, nev = ns["terminal_riccati"](*args, warm)
         elif method == "secular":
-            ok, mu, nev = ns["terminal_secular"](*args, 30)
+            ok, mu, nev = ns["terminal_secular"](*args, 30, warm)
         elif method == "regula-falsi":
             ok, mu, nev = ns["terminal_rf"](*args)
         else:
             raise AssertionError(method)
         if info is not None:
             info.update(status=int(ok), factorizations=int(nev))
+        if ok == 2:
+            return dU, 0.0, what
         return (dU, float(mu), what) if ok == 1 else (None, 0.0, None)
 
 
