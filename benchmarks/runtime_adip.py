@@ -11,9 +11,13 @@ full ADIP equations of motion, same x0, same K):
       PlainQLMPC), CasADi IPOPT NMPC (multiple shooting, primal-dual warm start) and a CasADi
       Gauss-Newton SQP (qrqp, multiple shooting, warm-started, at most 3 QPs);
   (b) x0 = [0.7, 0, 0, 0], the certified exact terminal ellipsoid (certificate loaded with
-      load_verified(..., prove=False)), 2 iterations: lpvcert numba, lpvcert numpy, IPOPT with
-      the same ellipsoid.  With N = 40 the ellipsoid is active on the first steps only; the
-      notes give the median over those steps;
+      load_verified(..., prove=False)), 2 iterations: lpvcert numba, lpvcert numpy (standard
+      qLMPC, Figure 3.1a), the exact qLMPC iterations of benchmarks/exact_adip.py (the compiled
+      Riccati step, Gauss-Newton, 2 iterations: lpvcert.runtime.exact.ExactController, the
+      certificate's terminal ingredients and set; it converges to the NMPC optimum, not to the
+      qLMPC fixed point), IPOPT with the same ellipsoid.  With N = 40 the ellipsoid is active on
+      the first steps only; the notes give the median over those steps (benchmarks/exact_adip.py
+      (b') has a variant where it is active on most steps);
   (c) examples/adip_full.toml: the ADIP's full equations of motion as an exact qLPV model with
       4 states and 4 scheduling parameters (rho = x), x0 = [1.0, 0, 0, 0] (a large swing of
       the arm), no input bounds, terminal weight the Riccati solution at rho = 0, the qLMPC
@@ -418,6 +422,8 @@ def main(argv=None):
                             float(np.median([r.time_build_s for r in log[1:]])),
                             float(np.median([r.time_qp_s + r.time_terminal_s for r in log[1:]])),
                             float(np.median([r.time_monitors_s for r in log[1:]])), None))
+        if tc and numba_available():
+            entries.append(_exact_row(verified, N, x0, opts["iterations"], plant, K))
         if not tc:
             X, U, cpu = _run(PlainQLMPC(model, N, P), plant, x0, K)
             entries.append(("plain numpy qLMPC + daqp", X, U, cpu, None, 0, None, None, None, None))
@@ -439,6 +445,30 @@ def main(argv=None):
     return rows
 
 
+def _exact_row(verified, N, x0, iterations, plant, K):
+    """The exact qLMPC row of (b): lpvcert.runtime.exact.ExactController (compiled Riccati step,
+    Gauss-Newton, ``iterations`` per step) with the certificate's terminal ingredients and set,
+    as benchmarks/exact_adip.py builds it; the step's phases are not split (build/qp columns
+    empty)."""
+    from lpvcert.runtime.exact import ExactController
+
+    ctrl = ExactController(verified.model, N, certificate=verified, tol=1e-8, iterations=iterations, kkt_tol=1e-6,
+                           hessian="gauss-newton")
+    ctrl.step(x0)                                  # compile / load the kernels outside the timed run
+    ctrl.reset()
+    log = []
+
+    def step(x):
+        r = ctrl.step(x)
+        log.append(r)
+        return r.u
+
+    X, U, cpu = _run(step, plant, x0, K)
+    act = np.array([r.terminal_active for r in log])
+    return (f"lpvcert exact GN, {iterations} it.", X, U, cpu, act, sum(bool(r.flag) for r in log), None, None, None,
+            None)
+
+
 def _rows(key, title, entries, model):
     """The table rows of one scenario (ratios and cost gaps against its IPOPT row)."""
     rows = []
@@ -457,6 +487,7 @@ def _rows(key, title, entries, model):
         if act is not None and act[1:].any():
             ta = cpu[1:][act[1:]] * 1e6
             row["active_steps"] = int(act.sum())
+            row["active_timed_steps"] = int(ta.size)
             row["active_median_us"] = float(np.median(ta))
         if its is not None and len(its) > 1:
             its = np.asarray(its[1:], float)
@@ -533,7 +564,8 @@ def _table(rows, K, N, plant_kind, up0, up1):
         if "mean_iterations" in r:
             notes.append(f"{r['mean_iterations']:.2f} it./step, {r['us_per_iteration']:.0f} us/it.")
         if "active_steps" in r:
-            notes.append(f"ellipsoid active on {r['active_steps']} steps, median {r['active_median_us']:.0f} us there")
+            notes.append(f"ellipsoid active on {r['active_steps']} steps, median {r['active_median_us']:.0f} us over "
+                         f"the {r['active_timed_steps']} after the first")
         if r["fallbacks"]:
             notes.append(f"{r['fallbacks']} fallbacks")
         print(f"{'':3s}{r['controller']:36s}{r['median_us']:10.0f}{r['p95_us']:9.0f}{ratio:>9s}{r['cost']:12.6g}"

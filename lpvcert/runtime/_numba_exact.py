@@ -933,11 +933,13 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
     dU(mu) = dU(mub) + SU ell, ell = 2 (mu - mub) W (x_N(mu) - xs), and the held inputs'
     multipliers likewise.  If that point is in the box and every held input's multiplier has
     the right sign it is the QP's KKT point (convex: the optimum, unique); otherwise the free
-    inputs outside the box are held and the held ones with a wrong multiplier freed, and the box
-    QP of the Lagrangian at that mu (:func:`box_riccati`, weight P + mu W) gives the next working
-    set and factorization; a bracket [lo, hi] of mu from those true box-QP solves (t > r2 at lo,
-    t <= r2 at hi) keeps every trial inside (bisection when the root leaves it, tenfold growth
-    before hi is known).  ``guess``: on entry fix is only a guessed working set (the previous
+    inputs outside the box are held and the held ones with a wrong multiplier freed, and (at
+    most 3 times, a primal-dual active-set step) the recursion with weight P + mu W is
+    factored on that working set and the secular equation solved again; after that the box QP
+    of the Lagrangian at mu (:func:`box_riccati`) gives the next working set and
+    factorization, with a bracket [lo, hi] of mu from those true box-QP solves (t > r2 at lo,
+    t <= r2 at hi) keeping every trial inside (bisection when the root leaves it, tenfold
+    growth before hi is known).  ``guess``: on entry fix is only a guessed working set (the previous
     solution's, the set active there) and rw its factorization at mu = 0 (:func:`sqp_step`
     with boxit = 0); its secular root is taken when its point satisfies the KKT conditions with
     mu > 0 (then the box QP's x_N at mu = 0 lies outside t <= r2: the QP's solution is unique),
@@ -975,6 +977,8 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
     hi = np.inf
     nev = 0
     ngrow = 0
+    exact = not guess                                    # rw: the box QP's solution at mub
+    pd = 0
     for rnd in range(maxr):
         if not sensitivities(Jx, Ju, Kg, fix, rw, SU, Sg, Sx, wm):
             return 0, 0.0, nev
@@ -1007,7 +1011,7 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
             g[k] = s
         mu = secular_root(lam, g, r2, mub)
         viol = False
-        if mu < 0.0 and not guess and _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
+        if mu < 0.0 and exact and _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
             return -1, 0.0, nev                          # the box and the ellipsoid do not meet
         if mu > 0.0:
             dl = mu - mub
@@ -1058,8 +1062,23 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
                         s += Sx[a, c] * ell[c]
                     dxN[a] = s
                 return 1, mu, nev
+        if viol and pd < 3 and (not exact or (mu > lo and mu < hi)):
+            pd += 1                                      # primal-dual: the violated bounds changed, the recursion at mu
+            for a in range(NX):
+                for b in range(NX):
+                    Pm[a, b] = P[a, b] + mu * W[a, b]
+            _held(U, lb, ub, fix, cv)
+            ok = riccati(x0, X, U, Jx, Ju, Q, R, Pm, xs, us, Mz, use_m, fix, cv, Kg, kf, dU, dxN, gq, rw)
+            nev += 1
+            if not ok:
+                return 0, 0.0, nev
+            mub = mu
+            exact = False
+            continue
         if guess:                                        # the guess is not the solution: the box QP at mu = 0
             guess = False
+            exact = True
+            mub = 0.0
             if bounded:
                 ok = box_riccati(x0, X, U, Jx, Ju, Q, R, P, xs, us, Mz, use_m, lb, ub, fix, cv, Kg, kf, dU, dxN, gq,
                                  rw, 50) == 1
@@ -1103,6 +1122,7 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
         if not (t == t):
             return 0, 0.0, nev
         mub = mt
+        exact = True
         if t > r2:
             if hi == np.inf and ngrow > 20:
                 return 0, 0.0, nev
