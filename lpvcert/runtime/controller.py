@@ -516,6 +516,7 @@ class Controller:
             self.engine = NumpyEngine(self.kernel, self.ws, self._terminal_into)
             self.engine.need_gamma = bool(self.constraints)      # Gamma only for state-constraint rows
             self._fast = self.engine.fast
+            self._kernel_checks_x = True             # NumpyEngine.fast returns FAIL for a state not finite
         ws = self.ws
         self._lay = _result_layout(ws)
         self._lay["kernel"] = self.kernel.name

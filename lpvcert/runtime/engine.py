@@ -262,6 +262,15 @@ class NumpyEngine:
                                          rng("rN1p", 0, nr)])
         self._symbox = None                                # lb == -ub (the box QP's test on |U|)
         self._track_now = True                             # (xs, us) nonzero this step (set by start)
+        self._tol_used = None
+        self._ones = self._bq = None
+        self._R2 = self._R2src = None
+        self._lean_step = None                             # _make_lean_step (after the first step)
+        plain = all(getattr(type(self), nm) is getattr(NumpyEngine, nm) for nm in
+                    ("fast", "run", "start", "schedule", "build", "post", "finish", "_finish_lean", "_box_qp",
+                     "_active_set", "_condenser_data"))
+        self._plain = plain and self.lean
+        self._ndict = len(self.__dict__) + 1               # the instance's attributes (+ _ndict itself)
 
     def fast(self, x):
         """A step from START at x.
@@ -278,12 +287,182 @@ class NumpyEngine:
             controller (the external QP) returns only the code (the controller takes the
             snapshot when the step is done).
         """
-        self.ws.x[:] = x
-        code = self.run(START)
+        if self._lean_step is not None and self._lean_ok():
+            code = self._lean_step(x)                    # the common step, straight-line (same numbers)
+        elif np.count_nonzero(np.isfinite(x)) != self.ws.n:
+            code = FAIL                                   # the controller applies its emergency input
+        else:
+            self.ws.x[:] = x
+            code = self.run(START)
         if code == DONE:
+            if self._lean_step is None and self._plain and self._lean_ok():
+                self._lean_step = self._make_lean_step()
             return self.ws.snapshot(code)
         self._code[0] = code
         return self._code
+
+    def _lean_ok(self):
+        """Whether this step may take the straight-line path (:meth:`_make_lean_step`): the lean
+        build with the box QP here, a varrho that selects states, constant terminal
+        ingredients, a previous solution, nothing replaced on the instance since."""
+        ws = self.ws
+        iv = ws.iv
+        return bool(self._own_qp and self.lean and not self.need_gamma and self._sidx is not None
+                    and iv[IV_HAVE_PREV] and iv[IV_CONST_TERM] and self._pb is not None
+                    and self._lbq is not None and self._lbt is not None and self._tol_used == ws.sc[SC_ACT_TOL]
+                    and len(self.__dict__) == self._ndict)
+
+    def _make_lean_step(self):
+        """The step of :meth:`run` from START for the configuration of :meth:`_lean_ok` and
+        regulation ((xs, us) = 0), as one function of local names: START, SCHED, BUILD, the box
+        QP, POST (every iteration) and FINISH with the same numpy calls and the same numbers
+        as the phase methods, without their attribute look-ups and calls; a step that needs
+        the controller returns NEED_QP in the same state as ``run``; tracking takes ``run``.
+        A state that is not finite returns FAIL (the mismatch max |x - x_1| is then not
+        finite; checked before any work)."""
+        ws, cd, kern = self.ws, self.cond, self.kernel
+        N, n, Nm = ws.N, ws.n, ws.Nm
+        iv, sc, fb = ws.iv, ws.sc, ws.fbuf
+        xw, xsv, usv, Xp0, t1, tm = ws.x, ws.xs, ws.us, ws.Xp[0], ws.t1, np.empty(ws.m)
+        X, Uflat, Ucflat, Unew = ws.X, ws.U.reshape(-1), ws.Uc.reshape(-1), ws.Unew
+        uN, uNc, xN1p, ulo, uhi, Fc, F, u = ws.uN, ws.uNc, ws.xN1p, ws.ulo, ws.uhi, ws.Fc, ws.F, ws.u
+        Q, Rw, W, lb, ub, act = ws.Q, ws.R, ws.W, ws.lb, ws.ub, ws.act
+        rho, rho0, rho1, rhoN, rhof, rhoN1 = ws.rho, ws.rho[0], ws.rho[1:], ws.rhoN, ws.rhof, ws.rhoN1
+        rhoK = ws.rho[:N]
+        H, g, free, GN = ws.H, ws.g, ws.free, ws.GN
+        cH, cg, cfree, cGN, blkAB, K, Kf = cd.H, cd.g, cd.free, cd.GN, cd.blkAB, cd.K, cd.K.reshape(-1)
+        shift_dst, shift_src, keep_dst, keep_src = self._shift_dst, self._shift_src, self._keep_dst, self._keep_src
+        iv0, sc0, sidx = self._iv0, self._sc0, self._sidx
+        b1, b2, bq, bN, dXb = self._b1, self._b2, self._bq, self._bN, self._dX
+        ubt, lbt, ubq, lbq, ones, symbox = self._ubt, self._lbt, self._ubq, self._lbq, self._ones, self._symbox
+        R = self._Rall
+        Rf, RfN, Rx, RX, Rrho = R[N + 1:2 * N + 2], R[2 * N + 1], R[N + 1], R[N + 2:2 * N + 2], R[:N + 1]
+        Rb1, Rb2, Rsize = self._Rb1, self._Rb2, R.size
+        plo, phi = self._pb
+        cdX, has_F, has_W, use_set = cd.X, bool(iv[IV_HAS_F]), bool(iv[IV_HAS_W]), bool(iv[IV_USE_SET])
+        AB_block, cbuild, ccost, cpredict, step1 = kern.AB_block, cd.build, cd.cost, cd.predict, kern.step1
+        cdata, spd_solve, nan, inf = self._condenser_data, qp.spd_solve, np.nan, np.inf
+        cnz, subtract, absolute, maximum, minimum = np.count_nonzero, np.subtract, np.abs, np.maximum, np.minimum
+        ge, le, copyto, negative, isfinite = np.greater_equal, np.less_equal, np.copyto, np.negative, np.isfinite
+        i64 = np.int64
+
+        def step(x):
+            if cnz(xsv) or cnz(usv):                      # tracking: the phase methods
+                if cnz(isfinite(x)) != n:
+                    return FAIL
+                xw[:] = x
+                return self.run(START)
+            d = subtract(x, Xp0, out=t1)
+            absolute(d, out=d)
+            mm = d.item(d.argmax())                       # max |x - x_1 predicted at k-1| (nan: nan)
+            if mm - mm != 0.0 and cnz(isfinite(x)) != n:
+                return FAIL
+            # START: the warm start (3.9), the active set it starts from, l(x_0, .)
+            xw[:] = x
+            iv[iv0] = 0
+            sc[SC_DELTA] = inf
+            sc[sc0] = 0.0
+            self._track_now = False
+            sc[SC_MISMATCH] = mm
+            fb[shift_dst] = fb[shift_src]
+            minimum(maximum(Fc.dot(xN1p) if has_F else usv, ulo, out=tm), uhi, out=uN)
+            uNc[:] = uN
+            subtract(ge(Uflat, ubt, out=b1), le(Uflat, lbt, out=b2), out=act, dtype=i64)
+            x0cost = self._x0cost = float(xw.dot(Q.dot(xw)))
+            while True:
+                # SCHED, BUILD (3.5)-(3.7)
+                t0 = perf_counter()
+                xw.take(sidx, out=rho0)
+                X.take(sidx, axis=1, out=rho1)
+                AB_block(rhoK, blkAB)
+                cdata()
+                cbuild(None, None, xw)
+                copyto(H, cH)
+                copyto(g, cg)
+                sc[SC_C] = x0cost + 0.5 * K.item(0)
+                copyto(free, cfree)
+                copyto(GN, cGN)
+                if iv[IV_IT] == 0:
+                    sc[SC_JC] = x0cost + ccost(Ucflat)
+                    iv[IV_HAS_JC] = 1
+                t1_ = perf_counter()
+                sc[SC_BUILD] += t1_ - t0
+                # the box QP: U = -H^-1 g when no bound starts active and it lies in the box
+                if cnz(act):
+                    return NEED_QP
+                ok = False
+                k = float(Kf.dot(ones))                   # nan/inf anywhere in H, g, c
+                if k - k == 0.0:
+                    y = spd_solve(H, g)
+                    if y is not None:
+                        if symbox:
+                            ok = cnz(le(absolute(y), ubq, out=bq)) == Nm
+                        else:
+                            ok = cnz(ge(y, -ubq, out=bq)) == Nm and cnz(le(y, -lbq, out=bq)) == Nm
+                if ok:
+                    Un = negative(y, out=Unew)
+                    if use_set:                           # (3.11): x_N in the terminal set
+                        dN = GN.dot(Un)
+                        dN += free[-1]
+                        ok = bool(dN.dot(W.dot(dN)) <= 1.0)
+                if not ok:
+                    sc[SC_SOLVE] += perf_counter() - t1_
+                    return NEED_QP
+                iv[IV_ACTIVE] = 0
+                sc[SC_SOLVE] += perf_counter() - t1_
+                # POST: clip (tolerance excursions), X^l, J (3.6), delta, u_N
+                maximum(Un, lb, out=Un)
+                minimum(Un, ub, out=Un)
+                sc[SC_J] = x0cost + cpredict(Un)
+                dX = subtract(cdX, X, out=dXb)
+                absolute(dX, out=dX)
+                sc[SC_DELTA] = dX.item(dX.argmax())
+                X[:] = cdX
+                Uflat[:] = Un
+                minimum(maximum(F.dot(X[-1]) if has_F else usv, ulo, out=tm), uhi, out=uN)
+                it = iv[IV_IT] + 1
+                iv[IV_IT] = it
+                iv[IV_USED] = it
+                if sc[SC_DELTA] <= sc[SC_TOL] or it >= iv[IV_L]:
+                    break
+                subtract(ge(Un, ubt, out=b1), le(Un, lbt, out=b2), out=act, dtype=i64)
+            # FINISH: the monitors, the solution kept for the next step
+            t0 = perf_counter()
+            u[:] = Uflat[:ws.m]
+            xw.take(sidx, out=Rx)
+            X.take(sidx, axis=1, out=RX)
+            rhof[:] = Rf
+            rhoN[:] = RfN
+            xN = X[-1]
+            sc[SC_TVAL] = float(xN.dot(W.dot(xN))) if has_W else nan
+            step1(rhoN, xN, uN, ws.xN1, rhoN1)
+            Rrho[:] = rho
+            R[-1] = rhoN1
+            if cnz(ge(R, plo, out=Rb1)) == Rsize and cnz(le(R, phi, out=Rb2)) == Rsize:
+                iv[IV_RHO_OUT] = 0
+                iv[IV_RHO_FIRST] = -1
+                iv[IV_IN_P] = 1
+            else:
+                rho_box(ws)
+            stage = x0cost + float(u.dot(Rw.dot(u)))
+            sc[SC_STAGE] = stage
+            J = sc[SC_J]
+            if iv[IV_HAVE_J]:
+                Jp = sc[SC_JP]
+                margin = Jp - sc[SC_STAGEP] - J
+                sc[SC_MARGIN] = margin
+                iv[IV_COST_OK] = int(margin >= -sc[SC_COST_TOL] * max(1.0, Jp))
+            else:
+                sc[SC_MARGIN] = nan
+                iv[IV_COST_OK] = -1
+            fb[keep_dst] = fb[keep_src]
+            sc[SC_JP] = J
+            sc[SC_STAGEP] = stage
+            iv[IV_HAVE_J] = 1
+            sc[SC_MON] += perf_counter() - t0
+            return DONE
+
+        return step
 
     def run(self, entry):
         """Run the step's state machine until it is done or needs the controller.
@@ -378,6 +557,7 @@ class NumpyEngine:
         tol = ws.sc[SC_ACT_TOL]
         if self._lbt is None or self._tol_used != tol:
             self._tol_used = tol
+            self._lean_step = None                        # it holds the thresholds
             self._ubt = ws.ub - tol
             # lb + tol, but below ub - tol: U <= it is "at the lower bound and not at the upper
             # one" (the upper bound wins when both hold, as in Workspace.active_set)
@@ -465,6 +645,7 @@ class NumpyEngine:
             return False
         t0 = perf_counter()
         if self._lbq is None:
+            self._lean_step = None
             self._lbq, self._ubq = ws.lb - qp.PRIMAL_TOL, ws.ub + qp.PRIMAL_TOL
             self._symbox = bool(np.array_equal(self._lbq, -self._ubq))
             self._ones = np.ones(self.cond.K.size)
@@ -624,6 +805,7 @@ class NumpyEngine:
         self.kernel.step1(ws.rhoN, xN, ws.uN, ws.xN1, ws.rhoN1)   # x_{N+1}, rho_{N+1} in Python floats
         # rho_in_P over k = 0..N+1 (as rho_box)
         if self._pb is None:
+            self._lean_step = None
             self._pb = (ws.pbox[:, 0] - 1e-9, ws.pbox[:, 1] + 1e-9)
         R[:N + 1] = ws.rho
         R[-1] = ws.rhoN1

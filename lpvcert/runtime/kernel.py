@@ -186,121 +186,6 @@ class _AugTaylor:
         return out[:, :, :n], out[:, :, n:]
 
 
-class _MonoTaylor:
-    """The order-k Taylor discretization of K stacked points straight from the monomial values
-    of the entries (:func:`_monomial_form`): E = Ts [[Ac, Bc], [0, 0]] = sum_a mu_a E_a
-    (mu_0 = 1, E_a the coefficient matrices), so E and E^2 = sum_{a,b} mu_a mu_b E_a E_b are
-    LINEAR in the products mu_a mu_b of the monomials, and so is the first Horner block of
-    :class:`_AugTaylor` (Horner's rule in E^2, p(E) = sum_j E^{2j} (a_j I + b_j E) =
-    [[A, B], [0, I]]):
-
-        Y_top = a_{J-1} I + b_{J-1} E + a_J E^2  (k = 2J),   a_J I + b_J E  (k = 2J + 1),
-        Y_j (top n rows) = [E^2 | a_j I + b_j E]_top [Y_{j+1}; I]   (j below the top .. 0).
-
-    One product of the monomials (mu_a mu_b for the pairs that occur), ONE GEMM of it with
-    the coefficients gives, per point, every [E^2 | a_j I + b_j E]_top and Y_top (its
-    constant rows and the identity preset once); then one batched matmul per remaining
-    Horner step, the last writing [A | B] (order 4: one GEMM and ONE batched matmul, instead of
-    a GEMM, two batched matmuls and a GEMM).  ``Mt`` (1 + n_mono, K) is where the caller
-    writes the monomial values (row 0 ones)."""
-
-    def __init__(self, K, n, m, order, coef):
-        q = n + m
-        nn = n * n
-        k = int(order)
-        M1 = coef.shape[0]
-        Ea = np.zeros((M1, q, q))
-        Ea[:, :n, :n] = coef[:, :nn].reshape(M1, n, n)
-        Ea[:, :n, n:] = coef[:, nn:].reshape(M1, n, m)
-        I = np.eye(q)
-        c = [1.0 / math.factorial(i) for i in range(k + 1)] + [0.0] * 4
-        a = [c[2 * j] for j in range(k // 2 + 2)]
-        b = [c[2 * j + 1] for j in range(k // 2 + 2)]
-        J = k // 2
-        if k % 2 == 0:
-            top, js = (a[J - 1], b[J - 1], a[J]), list(range(J - 2, -1, -1))
-        else:
-            top, js = (a[J], b[J], 0.0), list(range(J - 1, -1, -1))
-        # pair (a, b) -> coefficient of mu_a mu_b in alpha I + beta E + gamma E^2
-        E2 = np.einsum("aij,bjk->abik", Ea, Ea)                      # (M1, M1, q, q)
-        lin = np.zeros((M1, M1, q, q))
-        lin[:, 0] = Ea
-        one = np.zeros((M1, M1, q, q))
-        one[0, 0] = I
-
-        def comb(al, be, ga):
-            return al * one + be * lin + ga * E2
-
-        blocks = []                                                   # per point: what the GEMM writes
-        for j in js:                                                  # [E^2 | a_j I + b_j E]_top (n, 2q)
-            blocks.append(np.concatenate([E2[:, :, :n], comb(a[j], b[j], 0.0)[:, :, :n]], axis=3))
-        blocks.append(comb(*top)[:, :, :n])                           # Y_top's first n rows (n, q)
-        Cw = np.concatenate([bl.reshape(M1, M1, -1) for bl in blocks], axis=2).reshape(M1 * M1, -1)
-        Cw = Cw.copy()
-        Cw[np.abs(Cw) < 1e-300] = 0.0
-        # the symmetric pairs folded (mu_a mu_b = mu_b mu_a), the pairs that never occur left out
-        pa, pb = np.triu_indices(M1)
-        C2 = Cw.reshape(M1, M1, -1)
-        C2 = C2[pa, pb] + np.where((pa != pb)[:, None], C2[pb, pa], 0.0)
-        used = np.flatnonzero(np.abs(C2).max(axis=1) > 0.0)
-        if used.size == 0:
-            used = np.array([0])
-        self.ia, self.ib = pa[used], pb[used]
-        self.C2 = np.ascontiguousarray(C2[used])                      # (pairs, Wv)
-        self.Mt = np.ones((M1, K))
-        self.P2 = np.empty((len(used), K))
-        Wv = self.C2.shape[1]
-        W = Wv + m * q + q * q
-        self.G = np.zeros((K, W))
-        self.Gv = self.G[:, :Wv]
-        self.n, self.q, self.S = n, q, len(js)
-        # the constant rows of Y_top and the identity below it: R_top = [Y_top; I] (2q, q)
-        self.G[:, Wv:Wv + m * q] = (top[0] * I)[n:].ravel()
-        self.G[:, Wv + m * q:] = I.ravel()
-        w = 2 * n * q
-        self.L = [self.G[:, s * w:(s + 1) * w].reshape(K, n, 2 * q) for s in range(len(js))]
-        self.Rtop = self.G[:, len(js) * w:].reshape(K, 2 * q, q)
-        self.R = []                                                   # [Y_j; I] of the steps between
-        for j in js[:-1]:
-            R = np.zeros((K, 2 * q, q))
-            R[:, n:q] = (a[j] * I)[n:]
-            R[:, q:] = I
-            self.R.append(R)
-        self.Y0 = np.empty((K, n, q))
-        self.A, self.B = self.Y0[:, :, :n], self.Y0[:, :, n:]
-        if not js:
-            self.Ytop = self.Rtop[:, :n]
-
-    def __call__(self, out=None):
-        """[A | B] of the K points from the monomial values in ``Mt``.
-
-        Parameters
-        ----------
-        out : ndarray, optional
-            (K, n, n + m), where the last product writes [A | B] (else the object's own
-            buffer).
-
-        Returns
-        -------
-        (A, B)
-            Views (K, n, n) and (K, n, m) of ``out`` (or of the own buffer).
-        """
-        Mt = self.Mt
-        np.multiply(Mt[self.ia], Mt[self.ib], out=self.P2)          # mu_a mu_b of the pairs
-        np.matmul(self.P2.T, self.C2, out=self.Gv)                   # every block of every point
-        n = self.n
-        Y = self.Y0 if out is None else out
-        if not self.S:
-            np.copyto(Y, self.Ytop)
-        else:
-            Rn = self.Rtop
-            for s in range(self.S - 1):                              # over the order, not the horizon
-                np.matmul(self.L[s], Rn, out=self.R[s][:, :n])
-                Rn = self.R[s]
-            np.matmul(self.L[-1], Rn, out=Y)
-        return Y[:, :, :n], Y[:, :, n:]
-
-
 def taylor_discretize(Ac, Bc, Ts, order):
     """Horner form of the order-k Taylor discretization; Ac (K, n, n), Bc (K, n, m)."""
     n = Ac.shape[-1]
@@ -559,10 +444,7 @@ class ModelKernel:
         if buf is None:
             buf = self._lean[K] = self._lean_buffers(K)
         flat, pos, tay, A, B, Mt, Cm = buf
-        if Cm is None and Mt is not None:                   # continuous: the Taylor series from the monomials
-            np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
-            return tay(out)
-        if Mt is not None:                                  # monomials, then one GEMM: all of [A | B]
+        if Mt is not None:                                  # monomials, then one GEMM: all of [E^2 | E | I]
             np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
             np.dot(Mt.T, Cm, out=flat)
         elif self._fABv is not None:
@@ -592,9 +474,6 @@ class ModelKernel:
             self._place_all = place
             flat, A, B = tay.flat, tay.A, tay.B
         Mt = Cm = None
-        if self._fmono is not None and K > 1 and tay is not None:   # _MonoTaylor: no flat entries
-            mt = _MonoTaylor(K, n, m, self.order, self._mono_coef)
-            return flat, place[self._var], mt, mt.A, mt.B, mt.Mt, None
         if self._fmono is not None and K > 1:
             Mt = np.ones((self._mono_coef.shape[0], K))
             Cm = np.zeros((Mt.shape[0], flat.shape[1]))
