@@ -317,7 +317,8 @@ class NumpyEngine:
         regulation ((xs, us) = 0), as one function of local names: START, SCHED, BUILD, the box
         QP, POST (every iteration) and FINISH with the same numpy calls and the same numbers
         as the phase methods, without their attribute look-ups and calls; a step that needs
-        the controller returns NEED_QP in the same state as ``run``; tracking takes ``run``.
+        the controller returns NEED_QP in the same state as ``run`` (ws.free and ws.GN, which
+        only the controller's QP reads, are copied then); tracking takes ``run``.
         A state that is not finite returns FAIL (the mismatch max |x - x_1| is then not
         finite; checked before any work)."""
         ws, cd, kern = self.ws, self.cond, self.kernel
@@ -375,13 +376,12 @@ class NumpyEngine:
                 xw.take(sidx, out=rho0)
                 X.take(sidx, axis=1, out=rho1)
                 AB_block(rhoK, blkAB)
-                cdata()
+                if cd._track:                             # a target left from a tracking step: reset
+                    cdata()
                 cbuild(None, None, xw)
                 copyto(H, cH)
                 copyto(g, cg)
                 sc[SC_C] = x0cost + 0.5 * K.item(0)
-                copyto(free, cfree)
-                copyto(GN, cGN)
                 if iv[IV_IT] == 0:
                     sc[SC_JC] = x0cost + ccost(Ucflat)
                     iv[IV_HAS_JC] = 1
@@ -389,6 +389,8 @@ class NumpyEngine:
                 sc[SC_BUILD] += t1_ - t0
                 # the box QP: U = -H^-1 g when no bound starts active and it lies in the box
                 if cnz(act):
+                    copyto(free, cfree)                   # Phi x0 and G_N only for the controller's QP
+                    copyto(GN, cGN)
                     return NEED_QP
                 ok = False
                 k = float(Kf.dot(ones))                   # nan/inf anywhere in H, g, c
@@ -402,10 +404,12 @@ class NumpyEngine:
                 if ok:
                     Un = negative(y, out=Unew)
                     if use_set:                           # (3.11): x_N in the terminal set
-                        dN = GN.dot(Un)
-                        dN += free[-1]
+                        dN = cGN.dot(Un)
+                        dN += cfree[-1]
                         ok = bool(dN.dot(W.dot(dN)) <= 1.0)
                 if not ok:
+                    copyto(free, cfree)
+                    copyto(GN, cGN)
                     sc[SC_SOLVE] += perf_counter() - t1_
                     return NEED_QP
                 iv[IV_ACTIVE] = 0
