@@ -375,11 +375,11 @@ def case_b(a, out, K, N):
                      if warm.size else "")
             print(f"  {name}: the terminal ellipsoid active in {int(act.sum())} of {K} steps{t_act}; "
                   f"{c.engine.handbacks} steps handed back to the condensed-QP path, "
-                  f"{int(c.engine.wk[6])} terminal-set QPs left to the regula falsi")
+                  f"{c.engine.terminal_fallbacks} terminal-set QPs left to the regula falsi")
             out["b"][name]["terminal_active_steps"] = int(act.sum())
             out["b"][name]["terminal_active_median_s"] = float(np.median(warm)) if warm.size else None
             out["b"][name]["handbacks"] = c.engine.handbacks
-            out["b"][name]["secular_fallbacks"] = int(c.engine.wk[6])
+            out["b"][name]["secular_fallbacks"] = c.engine.terminal_fallbacks
     print("  (b) KKT residuals leave out the terminal set's multiplier (lpvcert.runtime.kkt); IPOPT's U is "
           "its shifted solution")
 
@@ -439,7 +439,7 @@ def case_b_active(a, out, N):
 
     load0 = os.getloadavg()[0]
     rows = {}
-    h0 = {name: (c.engine.handbacks, int(c.engine.wk[6])) for name, c in ctrls if isinstance(c, ExactController)}
+    h0 = {name: (c.engine.handbacks, c.engine.terminal_fallbacks) for name, c in ctrls if isinstance(c, ExactController)}
     for name, c in ctrls:
         rows[name] = run(lpv(c), c.reset)
     rows["IPOPT"] = run(lambda x: (ip(x), True, ""), ipopt_reset)
@@ -461,7 +461,7 @@ def case_b_active(a, out, N):
         amed = float(np.median(ta)) if ta.size else float("nan")
         ap95 = float(np.percentile(ta, 95)) if ta.size else float("nan")
         c = dict(ctrls).get(name)
-        hb, rf = ((c.engine.handbacks - h0[name][0], int(c.engine.wk[6]) - h0[name][1])
+        hb, rf = ((c.engine.handbacks - h0[name][0], c.engine.terminal_fallbacks - h0[name][1])
                   if isinstance(c, ExactController) else (None, None))
         print(f"{name:34s} {r['cost']:16.6f} {gap:12.4f}% {1e6 * med:10.1f} {1e6 * p95:8.1f} {t_ip / med:8.1f} "
               f"{(str(int(r['active'].sum())) if name != 'IPOPT' else '-'):>7s} {1e6 * amed:11.1f} {1e6 * ap95:9.1f} "

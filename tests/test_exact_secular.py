@@ -216,3 +216,33 @@ def test_guessed_working_set_gives_the_reference(adip):
                     assert info["factorizations"] == 1        # the guess was the optimum's: no box QP
                     exact_guess += 1
     assert exact_guess >= 8 and random_guess >= 8 and inactive >= 4
+
+
+def test_closed_loop_with_the_ellipsoid_active_uses_the_secular_path():
+    """The certified ADIP (|tau| <= 0.5), N = 40, Gauss-Newton, 2 iterations, from
+    x0 = (0.9, 0, 0, 0): the ellipsoid is active on the first four steps (working sets that
+    change along mu and between iterations, the previous one tried first); the one-call step
+    solves every terminal-set QP by the secular path (no regula falsi, no hand-back) and gives
+    the condensed path's inputs (the runtime's exact terminal-set solve on the condensed QP) to
+    1e-8, with the same multiplier."""
+    from conftest import EXAMPLES
+
+    from lpvcert.runtime import engine as E
+    from lpvcert.runtime import load_verified
+    from lpvcert.runtime.exact import ExactController
+
+    v = load_verified(EXAMPLES.parent / "certificates" / "adip.corollary-3.1.constant.json", prove=False)
+    cs = {st: ExactController(v.model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6,
+                              hessian="gauss-newton", step=st, backend="python") for st in ("riccati", "condensed")}
+    x = np.array([0.9, 0.0, 0.0, 0.0])
+    changed = 0
+    for k in range(4):
+        a, b = cs["riccati"].step(x), cs["condensed"].step(x)
+        assert not a.flag and not b.flag
+        assert a.terminal_active and b.terminal_active
+        assert np.abs(a.U - b.U).max() <= 1e-8
+        assert cs["riccati"].ws.sc[E.SC_MU] == pytest.approx(cs["condensed"].ws.sc[E.SC_MU], rel=1e-6)
+        changed += int(cs["riccati"].ws.iv[E.IV_TERM_ITERS] > 2)    # more than one pass per iteration
+        x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
+    assert cs["riccati"].engine.handbacks == 0 and cs["riccati"].engine.terminal_fallbacks == 0
+    assert changed >= 1

@@ -27,11 +27,20 @@ on the same recursion (:func:`box_riccati`: the active inputs held at their boun
 multipliers from the stage-wise gradient Q_uu du + Q_ux dx + q_u).  The terminal set: the box
 QP's solution is that of the QP with the ellipsoid when its linearized x_N lies in the ellipsoid
 (the QP is convex, the condensed path's test (x_N - xs)' W (x_N - xs) <= 1); when it does not,
-the QP with the ellipsoid is solved on the same recursion (:func:`terminal_riccati`: the box QP
-of the Lagrangian with terminal weight P + mu W, the multiplier mu > 0 by a bracketed regula
-falsi to t = r2 = (1 - soc_margin)^2, complementarity) and the step is taken in full, as the
-condensed path does.  Only when that fails (the box and the ellipsoid do not meet) or the box
-QP's active set does not settle in 50 rounds the step returns NEED_PY and the caller runs the
+the QP with the ellipsoid is solved on the same recursion (:func:`terminal_riccati`; the QP
+of the Lagrangian has terminal weight P + mu W, the multiplier mu > 0 solves t = r2 =
+(1 - soc_margin)^2, complementarity): per working set (held inputs at their bounds) x_N(mu) is
+a rational function of mu through the n x n matrix M = G_F H_FF^-1 G_F' (the sensitivity of x_N
+to a terminal linear term, n linear passes over the factorization: :func:`sensitivities`), so
+t(mu) = r2 is a secular equation in n terms solved to rounding without further QPs
+(:func:`secular_root`), its point checked against the box and the bound multipliers' signs
+(the KKT conditions of the convex QP) and the working set corrected until they hold
+(:func:`terminal_secular`); after an iteration with the set active the next one tries that
+working set first (one factorization).  The step is taken in full, as the condensed path does.
+The previous multiplier search (:func:`terminal_rf`: a bracketed regula falsi over box QPs of
+the Lagrangian) is the fallback when the secular path fails other than by a certified
+infeasibility.  Only when both fail (the box and the ellipsoid do not meet) or the box QP's
+active set does not settle in 50 rounds the step returns NEED_PY and the caller runs the
 condensed-QP iterations with the runtime's terminal-set solve (and its fallbacks) instead (the
 previous step's solution, which the warm start shifts, has not been changed then).
 

@@ -1341,8 +1341,9 @@ class ExactEngine(E.NumpyEngine):
     ``step="riccati"`` (qLPV map, constant terminal ingredients, no state constraints): a
     whole step is one compiled call (lpvcert.runtime._numba_exact.exact_step: SQP iterations
     with the Riccati recursion, box QPs by an active set on it, the active terminal ellipsoid
-    by its multiplier on it), handed back to the path below when that QP cannot be solved there
-    (``handbacks`` counts those steps).  Otherwise
+    by a secular equation per working set on it, its regula-falsi multiplier search as the
+    fallback: ``terminal_fallbacks`` counts those QPs), handed back to the path below when that
+    QP cannot be solved there (``handbacks`` counts those steps).  Otherwise
     (``step="condensed"``): SCHED rolls the model out (X^l = f-rollout of U^l, not the frozen
     LTV prediction), BUILD gives the Gauss-Newton QP in the condensed form (the box QP / exact
     terminal set are then solved by the controller as for every qLMPC step), POST takes an
@@ -1379,6 +1380,12 @@ class ExactEngine(E.NumpyEngine):
         self._args = (ws.fbuf, ws.ibuf, ws.offsets_array, self.wk)
         self._ibuild = int(ws.offsets_array[E.F_sc]) + E.SC_BUILD
         self.handbacks = 0            # steps the compiled step handed back (its QP not solved there)
+
+    @property
+    def terminal_fallbacks(self):
+        """The terminal-set QPs of the compiled steps (since construction) that the secular
+        path left to the regula falsi (lpvcert.runtime._numba_exact.terminal_riccati)."""
+        return int(self.wk[6])
 
     @property
     def kkt_tol(self):
