@@ -49,6 +49,116 @@ def _sinc_np(x, s=None):
 _MONO_MODULE = [{"lpvsinc": _sinc_np}, "numpy"]
 
 
+def _into_buffers(f, nout):
+    """``f`` (a lambdified function of arrays: assignments, then ``return [e_1, ..., e_k]``)
+    rewritten to write e_j into ``out[j]`` and every intermediate result into a buffer of
+    its own (``bufs``, allocated once by the caller): the same numpy ufuncs in the same order
+    (an operator as its ufunc, ``x**2``, ``x**-1.0``, ``x**0.5`` as numpy's own fast paths
+    square, reciprocal, sqrt), so the same numbers without an allocation per operation.
+
+    Parameters
+    ----------
+    f : function
+        The lambdified function (its source is read back with ``inspect``).
+    nout : int
+        The length of the list it returns.
+
+    Returns
+    -------
+    (g, nbuf) or None
+        ``g(*args, out, bufs)`` and the number of buffers it needs; None when the source has
+        another form.
+    """
+    import ast
+    import inspect
+
+    try:
+        tree = ast.parse(inspect.getsource(f))
+    except (OSError, TypeError, SyntaxError):
+        return None
+    fdef = tree.body[0]
+    if not isinstance(fdef, ast.FunctionDef) or not isinstance(fdef.body[-1], ast.Return):
+        return None
+    ret = fdef.body[-1].value
+    if not isinstance(ret, ast.List) or len(ret.elts) != nout:
+        return None
+    ufuncs = {ast.Add: "add", ast.Sub: "subtract", ast.Mult: "multiply", ast.Div: "true_divide"}
+    fast = {2.0: "square", -1.0: "reciprocal", 0.5: "sqrt"}
+    nbuf = [0]
+    g = f.__globals__
+
+    def is_num(node):
+        return isinstance(node, ast.Constant) and isinstance(node.value, (int, float))
+
+    def call(name, args, out):
+        return ast.Call(func=ast.Attribute(value=ast.Name(id="_np", ctx=ast.Load()), attr=name, ctx=ast.Load()),
+                        args=args, keywords=[ast.keyword(arg="out", value=out)])
+
+    def target(out):
+        if out is not None:
+            return out
+        nbuf[0] += 1
+        return ast.Subscript(value=ast.Name(id="_bufs", ctx=ast.Load()),
+                             slice=ast.Constant(nbuf[0] - 1), ctx=ast.Load())
+
+    def conv(node, out=None):
+        if isinstance(node, ast.BinOp) and type(node.op) in ufuncs and not (is_num(node.left) and is_num(node.right)):
+            return call(ufuncs[type(node.op)], [conv(node.left), conv(node.right)], target(out))
+        if isinstance(node, ast.BinOp) and isinstance(node.op, ast.Pow) and not is_num(node.left):
+            e = node.right
+            if isinstance(e, ast.UnaryOp) and isinstance(e.op, ast.USub) and is_num(e.operand):
+                ev = -float(e.operand.value)
+            elif is_num(e):
+                ev = float(e.value)
+            else:
+                raise ValueError("exponent")
+            if ev in fast:
+                return call(fast[ev], [conv(node.left)], target(out))
+            return call("power", [conv(node.left), ast.Constant(ev)], target(out))
+        if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub) and not is_num(node.operand):
+            return call("negative", [conv(node.operand)], target(out))
+        if isinstance(node, ast.Call) and isinstance(node.func, ast.Name) and not node.keywords:
+            fn = g.get(node.func.id)
+            args = [conv(a) for a in node.args]
+            if isinstance(fn, np.ufunc) and fn.nin == len(args) and fn.nout == 1:
+                return call(node.func.id if hasattr(np, node.func.id) else fn.__name__, args, target(out))
+            node = ast.Call(func=node.func, args=args, keywords=[])       # another function: as it is
+        elif isinstance(node, (ast.Name, ast.Constant)):
+            pass
+        else:
+            raise ValueError(type(node).__name__)
+        if out is None:
+            return node
+        return call("copyto", [out, node], None) if False else ast.Call(
+            func=ast.Attribute(value=ast.Name(id="_np", ctx=ast.Load()), attr="copyto", ctx=ast.Load()),
+            args=[out, node], keywords=[])
+
+    try:
+        body = []
+        for st in fdef.body[:-1]:
+            if not (isinstance(st, ast.Assign) and len(st.targets) == 1 and isinstance(st.targets[0], ast.Name)):
+                return None
+            body.append(ast.Assign(targets=st.targets, value=conv(st.value)))
+        for j, e in enumerate(ret.elts):
+            out = ast.Subscript(value=ast.Name(id="_out", ctx=ast.Load()), slice=ast.Constant(j), ctx=ast.Load())
+            body.append(ast.Expr(value=conv(e, out)))
+    except ValueError:
+        return None
+    args = fdef.args
+    args.args += [ast.arg(arg="_out"), ast.arg(arg="_bufs")]
+    fdef.body = body + [ast.Return(value=ast.Constant(None))]
+    fdef.name = "_into"
+    fdef.decorator_list = []
+    tree = ast.fix_missing_locations(tree)
+    ns = dict(g)
+    ns["_np"] = np
+    try:
+        exec(compile(tree, "<lpvcert monomials>", "exec"), ns)
+    except Exception:
+        return None
+    return ns["_into"], nbuf[0]
+
+
 def _monomial_form(exprs):
     """The expressions as a linear map of monomials: e_j = C[0, j] + sum_i C[i, j] mono_i.
 
@@ -297,8 +407,10 @@ class ModelKernel:
             self._fmono = sp.lambdify(model.rho_symbols,
                                       [e.replace(sp.sinc, lambda a: lpvsinc(a, sp.sin(a))) for e in monos],
                                       modules=_MONO_MODULE, cse=True)
+            self._fmono_into = _into_buffers(self._fmono, len(monos))   # the same calls, into buffers
         else:
             self._fmono = self._mono_coef = None
+            self._fmono_into = None
         # varrho a selection of states/inputs: rho = [x | u][:, idx] (schedule_xu: one np.take)
         sym_pos = {s: i for i, s in enumerate(xu)}
         sel = [sym_pos.get(sp.sympify(e)) for e in model.scheduling] if model.scheduling else []
@@ -443,9 +555,12 @@ class ModelKernel:
         buf = self._lean.get(K)
         if buf is None:
             buf = self._lean[K] = self._lean_buffers(K)
-        flat, pos, tay, A, B, Mt, Cm = buf
+        flat, pos, tay, A, B, Mt, Cm, into = buf
         if Mt is not None:                                  # monomials, then one GEMM: all of [E^2 | E | I]
-            np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
+            if into is not None:                            # written into the rows of Mt directly
+                into[0](*rho.T, Mt[1:], into[1])
+            else:
+                np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
             np.dot(Mt.T, Cm, out=flat)
         elif self._fABv is not None:
             vals = self._fABv(*rho.T)
@@ -479,7 +594,24 @@ class ModelKernel:
             Cm = np.zeros((Mt.shape[0], flat.shape[1]))
             Cm[0] = flat[0]                                 # the identity blocks of [E | I]
             Cm[:, place] = self._mono_coef
-        return flat, place[self._var], tay, A, B, Mt, Cm
+        into = None
+        if Mt is not None and self._fmono_into is not None:     # checked here against the lambdified form
+            g, nb = self._fmono_into
+            bufs = [np.empty(K) for _ in range(nb)]
+            rng = np.random.default_rng(1)
+            box = np.asarray(self.model.parameter_set, float).reshape(-1, 2)
+            r = np.ascontiguousarray(rng.uniform(box[:, 0], box[:, 1], size=(K, self.n_rho)))
+            r[0] = 0.0                                          # sinc's special point
+            try:
+                mine = np.empty((Mt.shape[0] - 1, K))
+                g(*r.T, mine, bufs)
+                ref = np.array([np.broadcast_to(v, (K,)) for v in self._fmono(*r.T)], float)
+                same = bool(np.array_equal(mine, ref, equal_nan=True))
+            except Exception:
+                same = False
+            if same:
+                into = (g, bufs)
+        return flat, place[self._var], tay, A, B, Mt, Cm, into
 
     def AB1(self, rho):
         """(A, B) at one point.
