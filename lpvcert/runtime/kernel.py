@@ -555,13 +555,17 @@ class ModelKernel:
         buf = self._lean.get(K)
         if buf is None:
             buf = self._lean[K] = self._lean_buffers(K)
-        flat, pos, tay, A, B, Mt, Cm, into = buf
-        if Mt is not None:                                  # monomials, then one GEMM: all of [E^2 | E | I]
+        flat, pos, tay, A, B, Mt, Cm, into, Ec = buf
+        if Mt is not None:                                  # monomials, then one GEMM
             if into is not None:                            # written into the rows of Mt directly
                 into[0](*rho.T, Mt[1:], into[1])
             else:
                 np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
-            np.dot(Mt.T, Cm, out=flat)
+            if Ec is not None:                              # continuous: the first n rows of E (the rest preset)
+                np.dot(Mt.T, Cm, out=Ec)
+                np.copyto(tay.Etop, Ec.reshape(tay.Etop.shape))
+            else:                                           # discrete: all of [A | B]
+                np.dot(Mt.T, Cm, out=flat)
         elif self._fABv is not None:
             vals = self._fABv(*rho.T)
             flat[:, pos] = np.array(vals).T if K > 1 else np.array(vals, float).reshape(1, -1)
@@ -571,7 +575,9 @@ class ModelKernel:
 
     def _lean_buffers(self, K):
         """(flat entries, positions of the non-constant entries in it, Taylor or None, A, B,
-        monomial values (1 + n_mono, K) or None, coefficients (1 + n_mono, flat width))."""
+        monomial values (1 + n_mono, K) or None, coefficients (1 + n_mono, flat width; for a
+        continuous model those of E's first n rows only), the monomials' buffered evaluation or
+        None, E's first n rows (K, n (n + m)) or None)."""
         n, m = self.n, self.m
         nn = n * n
         if not self.continuous:
@@ -588,12 +594,17 @@ class ModelKernel:
             tay.flat[:, place] = self._scale * self._const
             self._place_all = place
             flat, A, B = tay.flat, tay.A, tay.B
-        Mt = Cm = None
+        Mt = Cm = Ec = None
         if self._fmono is not None and K > 1:
             Mt = np.ones((self._mono_coef.shape[0], K))
-            Cm = np.zeros((Mt.shape[0], flat.shape[1]))
-            Cm[0] = flat[0]                                 # the identity blocks of [E | I]
-            Cm[:, place] = self._mono_coef
+            if tay is not None:                             # E's first n rows, row-major (n, n + m)
+                Cm = np.zeros((Mt.shape[0], n * (n + m)))
+                Cm[:, [r * (n + m) + c for r, c in rc]] = self._mono_coef
+                Ec = np.empty((K, n * (n + m)))
+            else:
+                Cm = np.zeros((Mt.shape[0], flat.shape[1]))
+                Cm[0] = flat[0]
+                Cm[:, place] = self._mono_coef
         into = None
         if Mt is not None and self._fmono_into is not None:     # checked here against the lambdified form
             g, nb = self._fmono_into
@@ -611,7 +622,7 @@ class ModelKernel:
                 same = False
             if same:
                 into = (g, bufs)
-        return flat, place[self._var], tay, A, B, Mt, Cm, into
+        return flat, place[self._var], tay, A, B, Mt, Cm, into, Ec
 
     def AB1(self, rho):
         """(A, B) at one point.
