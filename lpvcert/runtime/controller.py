@@ -40,6 +40,8 @@ from .kernel import ModelKernel
 from .qp import BoxQP, SOCSolver
 from .terminal import Terminal
 
+_F64 = np.dtype(np.float64)          # a state already float64 and contiguous is used as it is
+
 _empty = np.empty
 
 
@@ -803,7 +805,8 @@ class Controller:
         """
         t_start = thread_time()
         try:
-            x = np.ascontiguousarray(x, dtype=float)
+            if type(x) is not np.ndarray or x.dtype is not _F64 or not x.flags.c_contiguous:
+                x = np.ascontiguousarray(x, dtype=float)
             if x.shape != self._xshape:
                 x = x.reshape(self.n)
         except (TypeError, ValueError) as exc:

@@ -318,14 +318,15 @@ class NumpyEngine:
         QP, POST (every iteration) and FINISH with the same numpy calls and the same numbers
         as the phase methods, without their attribute look-ups and calls; a step that needs
         the controller returns NEED_QP in the same state as ``run`` (ws.free and ws.GN, which
-        only the controller's QP reads, are copied then); tracking takes ``run``.
+        only the controller's QP reads, are copied then; a QP solved here is written straight
+        into the Condenser's [1; 0; U], ws.Unew is left as it is); tracking takes ``run``.
         A state that is not finite returns FAIL (the mismatch max |x - x_1| is then not
         finite; checked before any work)."""
         ws, cd, kern = self.ws, self.cond, self.kernel
         N, n, Nm = ws.N, ws.n, ws.Nm
         iv, sc, fb = ws.iv, ws.sc, ws.fbuf
         xw, xsv, usv, Xp0, t1, tm = ws.x, ws.xs, ws.us, ws.Xp[0], ws.t1, np.empty(ws.m)
-        X, Uflat, Ucflat, Unew = ws.X, ws.U.reshape(-1), ws.Uc.reshape(-1), ws.Unew
+        X, Uflat, Ucflat = ws.X, ws.U.reshape(-1), ws.Uc.reshape(-1)
         uN, uNc, xN1p, ulo, uhi, Fc, F, u = ws.uN, ws.uNc, ws.xN1p, ws.ulo, ws.uhi, ws.Fc, ws.F, ws.u
         Q, Rw, W, lb, ub, act = ws.Q, ws.R, ws.W, ws.lb, ws.ub, ws.act
         rho, rho0, rho1, rhoN, rhof, rhoN1 = ws.rho, ws.rho[0], ws.rho[1:], ws.rhoN, ws.rhof, ws.rhoN1
@@ -341,7 +342,8 @@ class NumpyEngine:
         Rb1, Rb2, Rsize = self._Rb1, self._Rb2, R.size
         plo, phi = self._pb
         cdX, has_F, has_W, use_set = cd.X, bool(iv[IV_HAS_F]), bool(iv[IV_HAS_W]), bool(iv[IV_USE_SET])
-        AB_block, cbuild, ccost, cpredict, step1 = kern.AB_block, cd.build, cd.cost, cd.predict, kern.step1
+        ZS, Uaug, Uv, vZS, rZS, dot = cd.ZS, cd.Uaug, cd.Uv, cd.v, cd.r, np.dot
+        AB_block, cbuild, ccost, step1 = kern.AB_block, cd.build, cd.cost, kern.step1
         cdata, spd_solve, nan, inf = self._condenser_data, qp.spd_solve, np.nan, np.inf
         cnz, subtract, absolute, maximum, minimum = np.count_nonzero, np.subtract, np.abs, np.maximum, np.minimum
         ge, le, copyto, negative, isfinite = np.greater_equal, np.less_equal, np.copyto, np.negative, np.isfinite
@@ -402,7 +404,7 @@ class NumpyEngine:
                         else:
                             ok = cnz(ge(y, -ubq, out=bq)) == Nm and cnz(le(y, -lbq, out=bq)) == Nm
                 if ok:
-                    Un = negative(y, out=Unew)
+                    Un = negative(y, out=Uv)              # U straight into [1; 0; U] of the prediction
                     if use_set:                           # (3.11): x_N in the terminal set
                         dN = cGN.dot(Un)
                         dN += cfree[-1]
@@ -417,7 +419,8 @@ class NumpyEngine:
                 # POST: clip (tolerance excursions), X^l, J (3.6), delta, u_N
                 maximum(Un, lb, out=Un)
                 minimum(Un, ub, out=Un)
-                sc[SC_J] = x0cost + cpredict(Un)
+                dot(ZS, Uaug, out=vZS)                    # X^l and the weighted residual (Condenser.predict)
+                sc[SC_J] = x0cost + 0.5 * float(rZS.dot(rZS))
                 dX = subtract(cdX, X, out=dXb)
                 absolute(dX, out=dX)
                 sc[SC_DELTA] = dX.item(dX.argmax())
