@@ -1383,8 +1383,11 @@ class ExactEngine(E.NumpyEngine):
 
     @property
     def terminal_fallbacks(self):
-        """The terminal-set QPs of the compiled steps (since construction) that the secular
-        path left to the regula falsi (lpvcert.runtime._numba_exact.terminal_riccati)."""
+        """Terminal-set QPs the secular path left to the regula falsi.
+
+        Counted over the compiled steps since construction
+        (lpvcert.runtime._numba_exact.terminal_riccati).
+        """
         return int(self.wk[6])
 
     @property
