@@ -1,0 +1,555 @@
+"""Attack wave 5 on issue 12 (ce1a7e5..): the secular terminal-ellipsoid path of the exact
+iterations (lpvcert.runtime._numba_exact.terminal_secular / terminal_riccati, reached through
+ExactPrediction.terminal_direction and the one-call ExactEngine step) and the numpy engine's
+straight-line lean step (engine._make_lean_step, the ast-rewritten monomials of
+kernel.AB_block, the Condenser's two lag storages, K by one syrk).
+
+References are independent of the code under test:
+
+* the exact step's QP with the ellipsoid: the condensed QP of the same linearization
+  (ExactPrediction.qp: H, grad J, Gamma_N), solved here by a bisection on the multiplier with
+  DAQP for every box QP of the Lagrangian; feasibility (do the box and the ellipsoid meet?)
+  by the bounded least-squares minimum of t over the box (scipy lsq_linear, BVLS); where the
+  problem is ill-conditioned the working set of the reference is re-solved in mpmath (50
+  digits); a cross-check of the reference against cvxpy + Clarabel;
+* the numpy engine: the condensed QP (3.7) built here with numpy from the model layer's
+  A(rho), B(rho) at the step's own scheduling, solved by DAQP; the model layer's A(rho), B(rho)
+  one point at a time for AB_block; the compiled (numba) engine on the same closed loop.
+
+Passing tests document what held; xfail(strict=True) tests are bugs found by this attack.
+"""
+from __future__ import annotations
+
+import itertools
+import os
+import tomllib
+
+import numpy as np
+import pytest
+
+from lpvcert.model import model_from_dict
+from lpvcert.runtime import Controller
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EX = os.path.join(ROOT, "examples")
+CONST_CERT = os.path.join(ROOT, "certificates", "adip.corollary-3.1.constant.json")
+AFF_CERT = os.path.join(ROOT, "certificates", "adip.corollary-3.1.affine.json")
+
+
+def _numba():
+    from lpvcert.runtime._numba import numba_available
+    return numba_available()
+
+
+needs_numba = pytest.mark.skipif(not _numba(), reason="numba not available")
+
+
+# ----------------------------------------------------------------------------------------------
+# models
+# ----------------------------------------------------------------------------------------------
+
+def _free_adip():
+    with open(os.path.join(EX, "adip.toml"), "rb") as fh:
+        spec = tomllib.load(fh)
+    spec.pop("input_bounds")
+    return model_from_dict(spec)
+
+
+def _mimo(n, m, name, sched_u=True):
+    """A discrete qLPV model with n states and m inputs; rho1 = x1 u1 (input dependent) or x1,
+    rho2 = x2."""
+    rng = np.random.default_rng(n * 10 + m)
+    A = [[f"{v:.4f}" for v in row] for row in (np.eye(n) * 1.02 + 0.08 * rng.normal(size=(n, n)))]
+    A[0][0] = "1.02 + 0.1*rho1"
+    A[n - 1][0] = f"{A[n - 1][0]} + 0.05*rho2"
+    B = [[f"{v:.4f}" for v in row] for row in (0.3 * rng.normal(size=(n, m)))]
+    B[0][0] = "0.3 + 0.05*rho2"
+    spec = {"name": name, "type": "state-space", "time": "discrete",
+            "states": [f"x{i + 1}" for i in range(n)], "inputs": [f"u{j + 1}" for j in range(m)],
+            "parameters": ["rho1", "rho2"], "matrices": {"A": A, "B": B},
+            "scheduling": {"rho1": "x1*u1" if sched_u else "x1", "rho2": "x2"},
+            "parameter_set": {"rho1": [-1.0, 1.0], "rho2": [-1.0, 1.0]},
+            "input_bounds": {f"u{j + 1}": [-0.5 - 0.1 * j, 0.4 + 0.2 * j] for j in range(m)},
+            "cost": {"Q": np.diag(np.linspace(1.0, 2.0, n)).tolist(), "R": (0.1 * np.eye(m)).tolist()}}
+    return model_from_dict(spec)
+
+
+_CACHE = {}
+
+
+def _cached(key, make):
+    if key not in _CACHE:
+        _CACHE[key] = make()
+    return _CACHE[key]
+
+
+def _pred(name):
+    from lpvcert.runtime.exact import prediction_for
+
+    def make():
+        if name == "adip":
+            m = _free_adip()
+        else:
+            nx, nu = (int(v) for v in name[4:].split("x"))
+            m = _mimo(nx, nu, f"w5-exact-{name}")
+        return m, prediction_for(m, "qlpv", "python")
+    return _cached(("pred", name), make)
+
+
+@pytest.fixture(scope="module")
+def adip_const():
+    from lpvcert.runtime import load_verified
+    return load_verified(CONST_CERT, prove=False)
+
+
+# ----------------------------------------------------------------------------------------------
+# references for the QP with the terminal ellipsoid
+# ----------------------------------------------------------------------------------------------
+
+def _daqp_box(H, g, lo, hi):
+    """min 1/2 d'Hd + g'd s.t. lo <= d <= hi by DAQP (scaled; fixed variables eliminated)."""
+    import daqp
+    fixed = lo == hi
+    if fixed.any():
+        d = np.where(fixed, lo, 0.0)
+        F = ~fixed
+        if F.any():
+            d[F] = _daqp_box(H[np.ix_(F, F)], g[F] + H[np.ix_(F, fixed)] @ lo[fixed], lo[F], hi[F])
+        return d
+    nv = len(g)
+    s = float(np.abs(H).max())
+    x, _, flag, _ = daqp.solve(np.ascontiguousarray(H / s), np.ascontiguousarray(g / s), np.zeros((0, nv)),
+                               np.ascontiguousarray(hi, float), np.ascontiguousarray(lo, float),
+                               np.zeros(nv, np.int32))
+    assert flag == 1, flag
+    return np.asarray(x)
+
+
+def _tmin(G, cN, W, lo, hi):
+    """min over the box of (cN + G d)' W (cN + G d): bounded least squares (BVLS)."""
+    from scipy.optimize import lsq_linear
+    w, V = np.linalg.eigh(0.5 * (W + W.T))
+    Sw = (V * np.sqrt(np.maximum(w, 0.0))).T
+    fixed = lo == hi
+    c = cN + G[:, fixed] @ lo[fixed]
+    F = ~fixed
+    if not F.any():
+        return float(c @ W @ c)
+    r = lsq_linear(Sw @ G[:, F], -(Sw @ c), bounds=(lo[F], hi[F]), method="bvls", tol=1e-14)
+    e = c + G[:, F] @ r.x
+    return float(e @ W @ e)
+
+
+def _bisect(H, grad, G, cN, W, r2, lo, hi):
+    """min 1/2 d'Hd + grad'd s.t. lo <= d <= hi, (cN + G d)' W (cN + G d) <= r2 by bisection on
+    the multiplier (t(mu) is nonincreasing), every box QP of the Lagrangian by DAQP."""
+    K, kc = G.T @ W @ G, G.T @ W @ cN
+    boxed = bool(np.isfinite(lo).any() or np.isfinite(hi).any())
+
+    def solve(mu):
+        Hm, gm = H + 2.0 * mu * K, grad + 2.0 * mu * kc
+        d = _daqp_box(Hm, gm, lo, hi) if boxed else np.linalg.solve(Hm, -gm)
+        e = cN + G @ d
+        return d, float(e @ W @ e)
+
+    d, t = solve(0.0)
+    if t <= r2:
+        return d, 0.0
+    a, b = 0.0, 1.0
+    while solve(b)[1] > r2:
+        a, b = b, 10.0 * b
+        assert b < 1e18
+    for _ in range(200):
+        mid = 0.5 * (a + b)
+        if mid <= a or mid >= b:
+            break
+        if solve(mid)[1] > r2:
+            a = mid
+        else:
+            b = mid
+    return solve(b)[0], b
+
+
+def _reference(H, grad, G, cN, W, r2, lo, hi, margin=1e-6):
+    """("infeasible" | "ambiguous" | "ok", d, mu): infeasible when the box's minimum of t is
+    above r2 (1 + 1e-9), ambiguous within ``margin`` below r2 (not compared), else the
+    bisection's solution."""
+    tm = _tmin(G, cN, W, lo, hi)
+    if tm > r2 * (1 + 1e-9):
+        return "infeasible", None, None
+    if tm > r2 * (1 - margin):
+        return "ambiguous", None, None
+    d, mu = _bisect(H, grad, G, cN, W, r2, lo, hi)
+    return "ok", d, mu
+
+
+def _mp_polish(H, grad, G, cN, W, r2, lo, hi, dref, dps=50):
+    """The working set of dref (bounds held where it sits on them, to 1e-9), the QP on it with
+    t = r2 solved in mpmath with ``dps`` digits: (d, mu)."""
+    import mpmath as mp
+    mp.mp.dps = dps
+    sc = 1.0 + np.abs(dref).max()
+    Alo, Ahi = np.abs(dref - lo) <= 1e-9 * sc, np.abs(dref - hi) <= 1e-9 * sc
+    F = ~(Alo | Ahi)
+    dA = np.where(Alo, lo, np.where(Ahi, hi, 0.0))
+    Hm_, gr_, G_, c_, W_ = (mp.matrix(H.tolist()), mp.matrix(grad.tolist()), mp.matrix(G.tolist()),
+                            mp.matrix(cN.tolist()), mp.matrix(W.tolist()))
+    K, kc = G_.T * W_ * G_, G_.T * W_ * c_
+    fi = [i for i in range(len(grad)) if F[i]]
+
+    def sol(mu):
+        d = mp.matrix(dA.tolist())
+        if fi:
+            Hm = Hm_ + 2 * mu * K
+            gm = gr_ + 2 * mu * kc + Hm * d
+            A = mp.matrix(len(fi), len(fi))
+            b = mp.matrix(len(fi), 1)
+            for a, i in enumerate(fi):
+                b[a] = -gm[i]
+                for c, j in enumerate(fi):
+                    A[a, c] = Hm[i, j]
+            x = mp.lu_solve(A, b)
+            for a, i in enumerate(fi):
+                d[i] = x[a]
+        return d
+
+    def t(mu):
+        e = c_ + G_ * sol(mu)
+        return (e.T * W_ * e)[0]
+
+    r2m = mp.mpf(r2)
+    if t(0) <= r2m:
+        mu = mp.mpf(0)
+    else:
+        a, b = mp.mpf(0), mp.mpf(1)
+        while t(b) > r2m:
+            a, b = b, 10 * b
+        mu = mp.findroot(lambda v: t(v) - r2m, (a, b), solver="anderson")
+    return np.array([float(v) for v in sol(mu)]), float(mu)
+
+
+def _kkt(H, grad, G, cN, W, r2, lo, hi, d, mu):
+    """The largest violation of the KKT conditions of the QP with the ellipsoid at (d, mu)."""
+    e = cN + G @ d
+    gl = H @ d + grad + 2.0 * mu * (G.T @ (W @ e))
+    sc = 1.0 + np.abs(H @ d).max() + np.abs(grad).max() + np.abs(2.0 * mu * (G.T @ (W @ e))).max()
+    at_lo = np.isclose(d, lo, rtol=0, atol=1e-10)
+    at_hi = np.isclose(d, hi, rtol=0, atol=1e-10)
+    free = ~(at_lo | at_hi)
+    t = float(e @ W @ e)
+    return max(np.abs(gl[free]).max(initial=0.0) / sc, np.maximum(-gl[at_lo & ~at_hi], 0.0).max(initial=0.0) / sc,
+               np.maximum(gl[at_hi & ~at_lo], 0.0).max(initial=0.0) / sc, max(np.max(lo - d), np.max(d - hi), 0.0),
+               abs(t / r2 - 1.0) if mu > 0 else max(t / r2 - 1.0, 0.0))
+
+
+def _problem(name, seed, N, bfrac=0.7, hess="gauss-newton", kind=0):
+    """A random instance of the exact step's QP: x0, U (in the box), weights, target, bounds,
+    and the condensed QP of its linearization (H, grad J, G_N, c_N, the box of the step)."""
+    model, p = _pred(name)
+    n, m = model.n, model.m
+    rng = np.random.default_rng(seed)
+    scale = np.array([1.0, 1.0, 3.0, 3.0]) if name == "adip" else np.ones(n)
+    x0 = rng.uniform(-1.0, 1.0, n) * scale
+    U = rng.normal(size=(N, m)) * (0.2 if name == "adip" else 0.3)
+    Q, R, P = model.Q, model.R * rng.uniform(0.05, 1.0), model.Q * rng.uniform(1.0, 100.0)
+    xs, us = 0.1 * rng.normal(size=n), 0.02 * rng.normal(size=m)
+    q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+    d_free = np.linalg.solve(q["H"], -(q["H"] @ U.ravel() + q["g"]))
+    big = np.abs((U.ravel() + d_free).reshape(N, m)).max(axis=0)
+    frac = bfrac * rng.uniform(0.7, 1.0, m)
+    lbi, ubi = -frac * big, frac * big * rng.uniform(0.6, 1.4, m)
+    if kind == 1:
+        lbi[0] = -np.inf                                 # one-sided
+    elif kind == 2 and m > 1:
+        lbi[-1], ubi[-1] = -np.inf, np.inf               # one input unbounded
+    elif kind == 3:
+        lbi[0] = ubi[0] = 0.5 * ubi[0]                   # a zero-width box
+    lb, ub = np.tile(lbi, N), np.tile(ubi, N)
+    U = np.clip(U.ravel(), lb, ub).reshape(N, m)
+    q = p.qp(x0, U, Q, R, P, xs, us, hessian=hess)
+    A = rng.normal(size=(n, n))
+    W = A @ A.T + 0.3 * np.eye(n)
+    H = q["H"]
+    grad = H @ U.ravel() + q["g"]
+    G, cN = q["Gamma"][-n:], q["X"][-1] - xs
+    return dict(p=p, x0=x0, U=U, Q=Q, R=R, P=P, xs=xs, us=us, lb=lb, ub=ub, W=W, H=H, grad=grad, G=G, cN=cN,
+                lo=lb - U.ravel(), hi=ub - U.ravel(), hess=hess, qhess=q["hessian"], N=N)
+
+
+def _box_t(pr, W=None):
+    """t of the box QP's solution (the ellipsoid ignored)."""
+    W = pr["W"] if W is None else W
+    d0 = _daqp_box(pr["H"], pr["grad"], pr["lo"], pr["hi"])
+    e0 = pr["cN"] + pr["G"] @ d0
+    return float(e0 @ W @ e0)
+
+
+def _lib(pr, r2, W=None, method="auto", guess=None):
+    info = {}
+    W = pr["W"] if W is None else W
+    dU, mu, used = pr["p"].terminal_direction(pr["x0"], pr["U"], pr["Q"], pr["R"], pr["P"], W, r2, pr["xs"],
+                                              pr["us"], hessian=pr["hess"], lb=pr["lb"], ub=pr["ub"],
+                                              method=method, info=info, guess=guess)
+    return (None if dU is None else dU.ravel()), mu, used, info
+
+
+def _t_of(pr, d, W=None):
+    W = pr["W"] if W is None else W
+    e = pr["cN"] + pr["G"] @ d
+    return float(e @ W @ e)
+
+
+def _cond_ok(pr):
+    return np.linalg.cond(pr["H"]) < 1e8
+
+
+# ----------------------------------------------------------------------------------------------
+# 1. the secular path against the references: random instances, SISO and MIMO, mixed bounds
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["adip", "mimo3x2", "mimo2x3", "mimo4x3"])
+@pytest.mark.parametrize("method", ["auto", "secular"])
+def test_terminal_direction_equals_the_bisection_reference(name, method):
+    """36 random instances per model (N = 2..11, both Hessians, bounds at 20-100 % of the
+    unconstrained step, one-sided bounds, an unbounded input, a zero-width box, the ellipsoid
+    shrunk to 5-90 % of the box QP's t): where the box and the ellipsoid meet (by a margin of
+    1e-6 in t) the library's U and multiplier equal the bisection reference's to 1e-8; where they
+    do not meet the library reports no step (never a U); the secular path alone either solves
+    (status 1, same numbers) or reports failure."""
+    rng = np.random.default_rng(len(name) * 31 + len(method))
+    stats = {"ok": 0, "infeasible": 0, "active": 0}
+    for k in range(36):
+        N = int(rng.integers(2, 12))
+        pr = _problem(name, 1000 + k, N, bfrac=float(rng.uniform(0.2, 1.0)),
+                      hess=("gauss-newton", "exact")[k % 2], kind=k % 4)
+        if not _cond_ok(pr):
+            continue
+        t0 = _box_t(pr)
+        r2 = float(rng.uniform(0.05, 0.9)) * t0
+        st, d, mu_ref = _reference(pr["H"], pr["grad"], pr["G"], pr["cN"], pr["W"], r2, pr["lo"], pr["hi"])
+        dU, mu, used, info = _lib(pr, r2, method=method)
+        if used is not None and used != pr["qhess"]:
+            continue                                     # the box hid an indefinite direction
+        if st == "ambiguous":
+            continue
+        if st == "infeasible":
+            assert dU is None, (k, info, _t_of(pr, dU) / r2)
+            stats["infeasible"] += 1
+            continue
+        if dU is None:
+            assert method == "secular" and info["status"] == 0, (k, info)
+            continue
+        assert mu == pytest.approx(mu_ref, rel=1e-8, abs=1e-12), (k, info)
+        assert np.abs(dU - d).max() <= 1e-8 * max(1.0, np.abs(d).max()), (k, info)
+        assert _t_of(pr, dU) <= r2 * (1 + 1e-10)
+        stats["ok"] += 1
+        stats["active"] += int(np.any(np.isclose(dU, pr["lo"], atol=1e-12) | np.isclose(dU, pr["hi"], atol=1e-12)))
+    assert stats["ok"] >= 12 and stats["infeasible"] >= 1 and stats["active"] >= 6, stats
+
+
+def test_reference_agrees_with_cvxpy_clarabel():
+    """The bisection reference itself against cvxpy + Clarabel (SOC form) on 8 well-scaled
+    ADIP instances: the same U to 1e-6 (Clarabel's accuracy) -- the reference is not tuned to the
+    library."""
+    import cvxpy as cp
+    done = 0
+    for k in range(12):
+        pr = _problem("adip", 50 + k, 6, bfrac=0.8)
+        r2 = 0.5 * _box_t(pr)
+        st, d, mu = _reference(pr["H"], pr["grad"], pr["G"], pr["cN"], pr["W"], r2, pr["lo"], pr["hi"])
+        if st != "ok":
+            continue
+        Lh = np.linalg.cholesky(pr["H"])
+        w, V = np.linalg.eigh(pr["W"])
+        Sw = (V * np.sqrt(w)).T
+        x = cp.Variable(len(d))
+        cons = [cp.sum_squares(Sw @ (pr["cN"] + pr["G"] @ x)) <= r2, x >= pr["lo"], x <= pr["hi"]]
+        cp.Problem(cp.Minimize(0.5 * cp.sum_squares(Lh.T @ x) + pr["grad"] @ x), cons).solve(
+            solver="CLARABEL", tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+        assert np.abs(np.asarray(x.value) - d).max() <= 1e-6 * max(1.0, np.abs(d).max())
+        done += 1
+    assert done >= 5
+
+
+# ----------------------------------------------------------------------------------------------
+# 2. degenerate geometry
+# ----------------------------------------------------------------------------------------------
+
+def _W_of(kind, seed, n):
+    A = np.random.default_rng(seed + 100).normal(size=(n, n))
+    W = A @ A.T + 0.5 * np.eye(n)
+    Qo = np.linalg.qr(A)[0]
+    if kind == "ill":
+        return Qo @ np.diag(np.geomspace(1e-9, 1e3, n)) @ Qo.T
+    if kind == "singular":
+        return Qo @ np.diag([0.0] + list(np.geomspace(1e-3, 1e3, n - 1))) @ Qo.T
+    if kind == "nearly-singular":
+        return Qo @ np.diag([1e-15] + [1.0] * (n - 2) + [1e3]) @ Qo.T
+    if kind == "huge":
+        return 1e12 * W
+    if kind == "tiny":
+        return 1e-12 * W
+    return W
+
+
+@pytest.mark.parametrize("case", ["just-outside-1e-12", "just-outside-1e-15", "ill-W", "singular-W",
+                                  "nearly-singular-W", "huge-W", "tiny-W", "meet-by-1e-6",
+                                  "miss-by-1e-6", "miss-by-1e-9", "tiny-r2", "on-boundary"])
+def test_degenerate_geometry(case):
+    """6 ADIP instances (N = 8, bounds active) per case: the box QP's x_N just outside the
+    ellipsoid (t(0) = r2 (1 + 1e-12), 1e-15: a tiny multiplier, or one where a bound's release
+    is the root), W with condition 1e12, W singular (rank n - 1: the Cholesky of the secular
+    path fails, the fallback solves), nearly singular, scaled by 1e12 or 1e-12, the box and the
+    ellipsoid meeting by 1e-6 of t (a multiplier ~1e6), missing by 1e-6 or 1e-9 (no step may be
+    reported), r2 = 1e-14 t(0), and the linearization point's x_N on the boundary
+    (c_N' W c_N = r2).  Solved instances: U and mu to 1e-8 (mu 1e-6 for the near-miss),
+    t <= r2 (1 + 1e-12); infeasible ones: no step."""
+    n = 4
+    solved = 0
+    for seed in range(6):
+        pr = _problem("adip", seed + 7, 8, bfrac=0.7)
+        W = _W_of({"ill-W": "ill", "singular-W": "singular", "nearly-singular-W": "nearly-singular",
+                   "huge-W": "huge", "tiny-W": "tiny"}.get(case, "plain"), seed, n)
+        t0 = _box_t(pr, W)
+        tm = _tmin(pr["G"], pr["cN"], W, pr["lo"], pr["hi"])
+        r2 = {"just-outside-1e-12": t0 / (1 + 1e-12), "just-outside-1e-15": t0 / (1 + 1e-15),
+              "meet-by-1e-6": tm * (1 + 1e-6), "miss-by-1e-6": tm * (1 - 1e-6), "miss-by-1e-9": tm * (1 - 1e-9),
+              "tiny-r2": 1e-14 * t0, "on-boundary": float(pr["cN"] @ W @ pr["cN"])}.get(case, 0.5 * t0)
+        dU, mu, used, info = _lib(pr, r2, W=W)
+        if case.startswith("miss") or tm > r2 * (1 + 1e-9):      # the box and the ellipsoid do not meet
+            assert dU is None, (seed, info, _t_of(pr, dU, W) / r2)
+            continue
+        if case == "on-boundary" and t0 <= r2:
+            assert dU is not None and mu == 0.0
+            solved += 1
+            continue
+        d, mu_ref = _bisect(pr["H"], pr["grad"], pr["G"], pr["cN"], W, r2, pr["lo"], pr["hi"])
+        assert dU is not None, (seed, info)
+        assert _t_of(pr, dU, W) <= r2 * (1 + 1e-12)
+        if case == "just-outside-1e-15":                 # mu at the rounding floor of t(0) - r2
+            assert abs(mu - mu_ref) <= 1e-10 * max(1.0, mu_ref)
+        else:
+            assert mu == pytest.approx(mu_ref, rel=1e-6 if case == "meet-by-1e-6" else 1e-8, abs=1e-13)
+        assert np.abs(dU - d).max() <= 1e-8 * max(1.0, np.abs(d).max()), (seed, info)
+        solved += 1
+    if case.startswith("miss") or case == "tiny-r2":
+        assert solved == 0
+    else:
+        assert solved >= 3
+
+
+def _inst_b(seed, N=8, bfrac=0.7):
+    """An ADIP instance with the same bound on every input (the box QP saturates several)."""
+    model, p = _pred("adip")
+    n = model.n
+    rng = np.random.default_rng(seed)
+    x0 = rng.uniform(-1, 1, n) * np.array([1, 1, 3, 3.0])
+    U = rng.normal(size=(N, 1)) * 0.2
+    Q, R, P = model.Q, model.R * rng.uniform(0.01, 1), model.Q * rng.uniform(1, 100)
+    xs, us = 0.1 * rng.normal(size=n), 0.01 * rng.normal(size=1)
+    q = p.qp(x0, U, Q, R, P, xs, us)
+    b = float(bfrac * np.abs(U.ravel() + np.linalg.solve(q["H"], -(q["H"] @ U.ravel() + q["g"]))).max())
+    U = np.clip(U, -b, b)
+    q = p.qp(x0, U, Q, R, P, xs, us)
+    A = np.random.default_rng(seed + 100).normal(size=(n, n))
+    lb, ub = np.full(N, -b), np.full(N, b)
+    return dict(p=p, x0=x0, U=U, Q=Q, R=R, P=P, xs=xs, us=us, lb=lb, ub=ub, W=A @ A.T + 0.5 * np.eye(n), H=q["H"],
+                grad=q["H"] @ U.ravel() + q["g"], G=q["Gamma"][-n:], cN=q["X"][-1] - xs, lo=lb - U.ravel(),
+                hi=ub - U.ravel(), hess="gauss-newton", qhess=q["hessian"], N=N)
+
+
+@pytest.mark.xfail(strict=True, reason="secular path loses U/mu accuracy when the box and the ellipsoid barely "
+                                       "meet (mu ~ 1e7): U off by 3.8e-7 where the conditioning allows 2e-8, mu by 2e-4")
+def test_barely_meeting_box_and_ellipsoid_to_rounding():
+    """The box and the ellipsoid meeting by 1e-8 of t (r2 = t_min (1 + 1e-8), multiplier 5e4..2e7,
+    6 ADIP instances with one bound on every input): the library's U and mu against the mpmath
+    solution (50 digits) on the bisection reference's working set, with tolerances of 1e-8 plus
+    10x the change of the exact solution when r2 moves by 1e-14 relative (the problem's own
+    conditioning, ~5e-7 relative for mu); x_N in the ellipsoid to 1e-13.  Found: instance 5:
+    U off by 3.8e-7 (allowed 1.1e-8), mu by -2.0e-4 (allowed 5e-6), t = r2 (1 + 3.9e-12); at a
+    gap of 1e-10 U is off by 3e-5 and mu by 14 %.  (The bisection over DAQP box QPs agrees with
+    the mpmath solution to 1e-9.)"""
+    bad = []
+    for seed in range(6):
+        pr = _inst_b(seed)
+        W = pr["W"]
+        tm = _tmin(pr["G"], pr["cN"], W, pr["lo"], pr["hi"])
+        r2 = tm * (1 + 1e-8)
+        d, mu_ref = _bisect(pr["H"], pr["grad"], pr["G"], pr["cN"], W, r2, pr["lo"], pr["hi"])
+        dm, mum = _mp_polish(pr["H"], pr["grad"], pr["G"], pr["cN"], W, r2, pr["lo"], pr["hi"], d)
+        dm2, mum2 = _mp_polish(pr["H"], pr["grad"], pr["G"], pr["cN"], W, r2 * (1 + 1e-14), pr["lo"], pr["hi"], d)
+        assert np.abs(dm - d).max() <= 1e-8 * max(1.0, np.abs(d).max())   # the two references agree
+        dU, mu, used, info = _lib(pr, r2, W=W)
+        assert dU is not None, info
+        tol = 1e-8 * max(1.0, np.abs(dm).max()) + 10 * np.abs(dm2 - dm).max()
+        tol_mu = 1e-8 * mum + 10 * abs(mum2 - mum)
+        err = np.abs(dU - dm).max()
+        tv = _t_of(pr, dU, W) / r2 - 1.0
+        if err > tol or abs(mu - mum) > tol_mu or tv > 1e-13:
+            bad.append((seed, err, tol, mu / mum - 1.0, tol_mu / mum, tv))
+    assert not bad, bad
+
+
+# ----------------------------------------------------------------------------------------------
+# 3. guessed working sets (warm from a previous, different problem) and the status-2 exit
+# ----------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["adip", "mimo3x2"])
+def test_guess_from_a_previous_different_problem(name):
+    """The working set of one instance's solution as the guess for the next (different x0, U,
+    weights, bounds, W; N kept; r2 = (1 - 1e-7)^2, W scaled, as in the compiled step, whose
+    caller takes t <= 1 as the set inactive), as the compiled step does along a closed loop: the
+    result is still the reference's (U and mu to 1e-8, or no step when they do not meet)."""
+    rng = np.random.default_rng(77)
+    prev = None
+    compared = 0
+    for k in range(30):
+        pr = _problem(name, 3000 + k, 7, bfrac=float(rng.uniform(0.3, 1.0)), hess=("gauss-newton", "exact")[k % 2])
+        if not _cond_ok(pr):
+            continue
+        r2 = (1.0 - 1e-7) ** 2                       # the compiled step's radius, W scaled: t(0) = r2 / 0.1..0.9
+        pr["W"] = pr["W"] * (r2 / float(rng.uniform(0.1, 0.9)) / _box_t(pr))
+        st, d, mu_ref = _reference(pr["H"], pr["grad"], pr["G"], pr["cN"], pr["W"], r2, pr["lo"], pr["hi"])
+        guess = prev if prev is not None else rng.integers(-1, 2, size=pr["U"].shape)
+        dU, mu, used, info = _lib(pr, r2, guess=guess, method=("auto", "secular")[k % 2])
+        if used is not None and used != pr["qhess"]:
+            continue
+        if st == "infeasible":
+            assert dU is None, (k, info)
+        elif st == "ok" and dU is not None:
+            assert mu == pytest.approx(mu_ref, rel=1e-8, abs=1e-12), (k, info)
+            assert np.abs(dU - d).max() <= 1e-8 * max(1.0, np.abs(d).max()), (k, info)
+            compared += 1
+            Uf = pr["U"].ravel() + dU
+            prev = np.where(Uf <= pr["lb"] + 1e-12, -1, np.where(Uf >= pr["ub"] - 1e-12, 1, 0)).reshape(pr["U"].shape)
+        elif st == "ok":
+            assert k % 2 == 1 and info["status"] == 0, (k, info)
+    assert compared >= 10
+
+
+@pytest.mark.xfail(strict=True, reason="terminal_direction(guess=...) returns the box QP's step as 'set "
+                                       "inactive' (status 2, mu 0) when its t is in (r2, 1]: the ellipsoid t <= r2 is violated")
+def test_guess_status_two_respects_r2():
+    """terminal_direction with r2 = 0.5 and a guessed working set whose own LQ solution lies
+    inside t <= r2, the box QP's x_N at t = 0.8 (W scaled): the documented QP is 'subject also to
+    (x_N - xs)' W (x_N - xs) <= r2'; without a guess the library solves it (mu > 0); with the
+    guess it returns the box QP's solution with t = 0.8 > r2 (status 2, mu = 0), even where the
+    reference shows that the box and the ellipsoid do not meet at all (seeds 11, 14, 20: a U
+    reported for an infeasible QP)."""
+    bad = []
+    for seed in range(40):
+        pr = _problem("adip", seed, 8, bfrac=0.5)
+        W = pr["W"] / _box_t(pr) * 0.8
+        r2 = 0.5
+        st, d, mu_ref = _reference(pr["H"], pr["grad"], pr["G"], pr["cN"], W, r2, pr["lo"], pr["hi"])
+        if st == "ambiguous":
+            continue
+        dn, mun, _, infon = _lib(pr, r2, W=W)                 # no guess: the QP with t <= r2
+        if st == "ok":
+            assert dn is not None and np.abs(dn - d).max() <= 1e-8 * max(1.0, np.abs(d).max())
+        else:
+            assert dn is None
+        dU, mu, used, info = _lib(pr, r2, W=W, guess=np.zeros(pr["U"].shape, int))
+        if dU is not None and _t_of(pr, dU, W) > r2 * (1 + 1e-9):
+            bad.append((seed, st, info, round(_t_of(pr, dU, W), 3)))
+    assert not bad, bad
