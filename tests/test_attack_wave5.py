@@ -553,3 +553,165 @@ def test_guess_status_two_respects_r2():
         if dU is not None and _t_of(pr, dU, W) > r2 * (1 + 1e-9):
             bad.append((seed, st, info, round(_t_of(pr, dU, W), 3)))
     assert not bad, bad
+
+
+# ----------------------------------------------------------------------------------------------
+# 4. the closed loop: the one-call step (secular path) vs the condensed path and vs numba
+# ----------------------------------------------------------------------------------------------
+
+def _mimo_terminal(model, alpha):
+    """Constant terminal ingredients for the MIMO model: a weak terminal weight 0.1 Q, the LQR
+    gain at rho = 0 and the set x' (P_lqr / alpha) x <= 1 (small: active from x0 = 0.4)."""
+    from scipy.linalg import solve_discrete_are
+
+    from lpvcert.runtime.terminal import Terminal
+    A, B = model.AB(np.zeros(model.n_rho))
+    P = solve_discrete_are(A, B, model.Q, model.R)
+    F = -np.linalg.solve(model.R + B.T @ P @ B, B.T @ P @ A)
+    return Terminal.constant_ingredients(0.1 * np.asarray(model.Q), F, W=P / alpha)
+
+
+@pytest.mark.parametrize("sched_u", [True, False], ids=["rho-of-x-and-u", "rho-of-x"])
+@pytest.mark.parametrize("hess", ["gauss-newton", "exact"])
+def test_exact_mimo_closed_loop_riccati_equals_condensed(sched_u, hess):
+    """A 3-state 2-input model (scheduling on x1 u1 or x1, and x2), a small terminal set active
+    on the first steps, iterated to convergence (30 iterations, tol 1e-12): the one-call step
+    (Riccati recursion, working sets of two inputs, the secular path) and the condensed path
+    give the same inputs to 1e-7 and the same terminal activity over 8 steps; on an active step
+    the converged prediction's x_N (the model layer's rollout) lies on the ellipsoid to 1e-7; no
+    hand-back, no regula falsi."""
+    model = _cached(("mimo-cl", sched_u), lambda: _mimo(3, 2, f"w5-cl-3x2-{int(sched_u)}", sched_u=sched_u))
+    term = _mimo_terminal(model, 0.01)
+    from lpvcert.runtime.exact import ExactController
+    cs = {st: ExactController(model, 8, terminal=term, iterations=30, tol=1e-12, kkt_tol=1e-11, hessian=hess, step=st,
+                              backend="python") for st in ("riccati", "condensed")}
+    W = np.asarray(cs["riccati"].ws.W)
+    x = np.full(model.n, 0.4)
+    active = 0
+    for k in range(8):
+        a, b = cs["riccati"].step(x), cs["condensed"].step(x)
+        assert a.flag == "" and b.flag == "", (k, a.flag, b.flag)
+        assert a.terminal_active == b.terminal_active, k
+        assert np.abs(a.U - b.U).max() <= 1e-7, k
+        if a.terminal_active:
+            active += 1
+            xs = x
+            for u in np.asarray(a.U):
+                A, B = model.AB(model.schedule(xs, u))
+                xs = A @ xs + B @ u
+            assert float(xs @ W @ xs) == pytest.approx((1 - 1e-7) ** 2, abs=1e-7), k
+        A, B = model.AB(model.schedule(x, a.u))
+        x = A @ x + B @ a.u
+    assert active >= 2
+    assert cs["riccati"].engine.handbacks == 0 and cs["riccati"].engine.terminal_fallbacks == 0
+
+
+@pytest.mark.parametrize("hess", ["gauss-newton", pytest.param("exact", marks=pytest.mark.slow)])
+def test_exact_adip_closed_loop_from_several_states(adip_const, hess):
+    """The certified ADIP (N = 40, 2 iterations), from three states (the ellipsoid active on most
+    steps, changing working sets, and one start where it is inactive): the one-call step and the
+    condensed path give the same inputs to 1e-8 and the same activity over 5 steps (plant: the
+    nonlinear equations), with the same multiplier to 1e-6."""
+    from lpvcert.runtime import engine as E
+    from lpvcert.runtime.exact import ExactController
+    v = adip_const
+    for x0 in ([0.7, 0.0, 0.5, 0.0], [-0.8, 0.1, 0.0, 0.0], [0.85, -0.05, -0.3, 0.2]):
+        cs = {st: ExactController(v.model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6, hessian=hess,
+                                  step=st, backend="python") for st in ("riccati", "condensed")}
+        x = np.array(x0, float)
+        for k in range(5):
+            a, b = cs["riccati"].step(x), cs["condensed"].step(x)
+            assert a.flag == b.flag == "", (x0, k)
+            assert a.terminal_active == b.terminal_active, (x0, k)
+            assert np.abs(a.U - b.U).max() <= 1e-8, (x0, k)
+            if a.terminal_active:
+                assert cs["riccati"].ws.sc[E.SC_MU] == pytest.approx(cs["condensed"].ws.sc[E.SC_MU], rel=1e-6)
+            x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
+        assert cs["riccati"].engine.handbacks == 0
+
+
+@needs_numba
+def test_exact_adip_numba_equals_python_backend_with_the_set_active(adip_const):
+    """The compiled one-call exact step (numba) and the same generated code run as Python, on
+    the certified ADIP from x0 = (0.9, 0, 0, 0) (the ellipsoid active, 2 GN iterations, N = 40),
+    with a nan state at step 3 and a 1e300 state at step 6 (flagged, u finite in the box): the
+    same inputs to 1e-10 on every step (flagged ones included), the same flags and activity, the
+    same multiplier to 1e-9 on the active steps."""
+    from lpvcert.runtime import engine as E
+    from lpvcert.runtime.exact import ExactController
+    v = adip_const
+    cs = [ExactController(v.model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6, hessian="gauss-newton",
+                          backend=b) for b in ("numba", "python")]
+    x = np.array([0.9, 0.0, 0.0, 0.0])
+    active = 0
+    for k in range(9):
+        xin = {3: np.array([np.nan, 0.0, 0.0, 0.0]), 6: np.array([0.9, 1e300, 0.0, 0.0])}.get(k, x)
+        with np.errstate(all="ignore"):
+            a, b = cs[0].step(xin), cs[1].step(xin)
+        assert a.flag == b.flag, (k, a.flag, b.flag)
+        for r in (a, b):
+            assert np.all(np.isfinite(r.u)) and np.all(r.u >= cs[0].u_lo) and np.all(r.u <= cs[0].u_hi)
+        assert np.abs(a.u - b.u).max() <= 1e-10, k
+        if k in (3, 6):
+            assert a.flag != ""
+            continue
+        assert a.terminal_active == b.terminal_active, k
+        if a.terminal_active:
+            active += 1
+            assert np.abs(a.U - b.U).max() <= 1e-10, k
+            assert cs[0].ws.sc[E.SC_MU] == pytest.approx(cs[1].ws.sc[E.SC_MU], rel=1e-9)
+        x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
+    assert active >= 4
+
+
+@pytest.mark.xfail(strict=True, reason="after one finite wild state (theta2 = 1000) the exact controller keeps "
+                                       "failing (clarabel PrimalInfeasible) for 6 steps from a poisoned warm start; a cold one is unflagged")
+def test_exact_recovers_after_a_transient_wild_state(adip_const):
+    """A sensor glitch: x = (0.9, 1000, 0, 0) for one step in the certified ADIP loop (exact,
+    numba or python backend alike; the plain qLMPC controller of the same certificate recovers
+    on the second step after it).  From the second step after the glitch on, wherever a cold
+    exact controller is unflagged at the loop's state, the warm one must be unflagged too.
+    Found: steps 4..9 flagged 'qp failed (clarabel: PrimalInfeasible); applied the certified
+    feasible candidate' -- the candidate carries the glitch step's prediction (x_N+1 nan, then
+    (-1.3, 5.2, -17.8, 54.6)) -- while a cold controller solves steps 4..8 unflagged."""
+    from lpvcert.runtime.exact import ExactController
+
+    def mk():
+        return ExactController(adip_const.model, 40, certificate=adip_const, tol=1e-8, iterations=2, kkt_tol=1e-6,
+                               hessian="gauss-newton", backend="numba" if _numba() else "python")
+    c = mk()
+    x = np.array([0.9, 0.0, 0.0, 0.0])
+    bad = []
+    for k in range(9):
+        xin = np.array([0.9, 1000.0, 0.0, 0.0]) if k == 3 else x
+        cold = mk().step(x) if k >= 5 else None
+        with np.errstate(all="ignore"):
+            r = c.step(xin)
+        assert np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= 0.5)
+        if cold is not None and cold.flag == "" and r.flag != "":
+            bad.append((k, r.flag[:60]))
+        if k != 3:
+            x = adip_const.model.plant_step(x, r.u, substeps=10, use_nonlinear=True)
+    assert not bad, bad
+
+
+@pytest.mark.xfail(strict=True, reason="exact one-call step, warm from an active step, solves the QP with "
+                                       "t <= r2 when the box QP's t is in (r2, 1]; the cold step and the condensed path "
+                                       "take the box QP (soc_margin 0.3: inputs differ by 0.13)")
+def test_exact_soc_margin_closed_loop_riccati_equals_condensed(adip_const):
+    """soc_margin = 0.3 (the active set solved to t <= 0.49, the set taken as inactive when the
+    box QP's x_N has t <= 1): the one-call step and the condensed path on the same closed loop
+    (certified ADIP, N = 40, 2 GN iterations, from (0.9, 0, 0, 0)).  Found: at step 3 the box
+    QP's t is 0.89; the condensed path takes it (inactive, u = -0.5), the one-call step, which
+    tries the previous working set first, returns the t = 0.49 solution (u = -0.426)."""
+    from lpvcert.runtime.exact import ExactController
+    v = adip_const
+    cs = {st: ExactController(v.model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6, soc_margin=0.3,
+                              hessian="gauss-newton", step=st, backend="python") for st in ("riccati", "condensed")}
+    x = np.array([0.9, 0.0, 0.0, 0.0])
+    for k in range(4):
+        a, b = cs["riccati"].step(x), cs["condensed"].step(x)
+        assert a.flag == b.flag == ""
+        assert a.terminal_active == b.terminal_active, (k, a.terminal_value, b.terminal_value)
+        assert np.abs(a.U - b.U).max() <= 1e-8, k
+        x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
