@@ -715,3 +715,196 @@ def test_exact_soc_margin_closed_loop_riccati_equals_condensed(adip_const):
         assert a.terminal_active == b.terminal_active, (k, a.terminal_value, b.terminal_value)
         assert np.abs(a.U - b.U).max() <= 1e-8, k
         x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
+
+
+# ----------------------------------------------------------------------------------------------
+# 5. the numpy engine: AB_block of hostile models (the ast-rewritten monomials, the GEMM)
+# ----------------------------------------------------------------------------------------------
+
+def _hostile(name, A, B, params=("rho1", "rho2"), sched=None, time_="discrete", n=2, m=1, box=None):
+    spec = {"name": name, "type": "state-space", "time": time_,
+            "states": [f"x{i + 1}" for i in range(n)], "inputs": [f"u{j + 1}" for j in range(m)],
+            "parameters": list(params), "matrices": {"A": A, "B": B},
+            "scheduling": sched or {p: f"x{i + 1}" for i, p in enumerate(params)},
+            "parameter_set": box or {p: [-1.0, 1.0] for p in params},
+            "input_bounds": {f"u{j + 1}": [-1.0, 1.0] for j in range(m)},
+            "cost": {"Q": np.eye(n).tolist(), "R": (0.1 * np.eye(m)).tolist()}}
+    if time_ == "continuous":
+        spec["discretization"] = {"method": "taylor", "order": 4, "Ts": 0.05}
+    return model_from_dict(spec)
+
+
+HOSTILE_EXPR = {
+    "abs-sign": ([["1 + 0.1*abs(rho1)", "0.2*sign(rho2)"], ["0.05*abs(rho1*rho2)", "0.9 - 0.1*sign(rho1)*abs(rho2)"]],
+                 [["0.1 + 0.01*abs(rho2)"], ["1"]]),
+    "exp-log": ([["exp(0.1*rho1)", "0.1*log(2 + rho2)"], ["0.01*exp(-rho1**2)", "0.8 + 0.05*log(3 + rho1*rho2)"]],
+                [["0.1"], ["0.2*exp(rho2)"]]),
+    "powers": ([["1 + 0.1*rho1**3", "0.1*sqrt(1.5 + rho2)"], ["0.01*(2 + rho1)**(-2)", "0.8 + 0.05*(2 + rho2)**(1/3)"]],
+               [["0.1*(1.5 + rho1)**0.5"], ["0.2/(2 + rho2)"]]),
+    "fractional": ([["1 + 0.1*(2 + rho1)**(-0.5)", "0.1*(3 + rho2)**(2.5)"], ["0.01*(2 + rho1)**(-1.5)",
+                                                                           "0.8 + 0.05*rho2**4"]],
+                   [["0.1*(2.5 + rho1)**(-1)"], ["0.2"]]),
+    "nested": ([["1 + 0.1*sin(cos(exp(0.3*rho1)))", "0.1*tanh(sinh(rho2))"],
+                ["0.01*atan2(rho1, 2 + rho2)", "0.8 + 0.05*acos(0.5*rho1)*asin(0.3*rho2)"]],
+               [["0.1*cosh(rho1)*atan(rho2)"], ["0.2*tan(0.5*rho1)"]]),
+    "sinc-pi-E": ([["1 + 0.1*sinc(pi*rho1)", "0.1*E*rho2"], ["0.01*sinc(rho1)*sin(rho1)", "0.8 + pi*0.01*rho2*sinc(rho2)"]],
+                  [["0.1*sinc(rho1 + rho2)"], ["sqrt(2)*0.1"]]),
+    "negative-coefficients": ([["1 - 0.1*rho1", "-0.1*rho2*rho1"], ["-0.01*rho1**2", "0.8 - 0.05*rho2/3"]],
+                              [["-0.1*rho1"], ["-2*rho2"]]),
+    "constants-only": ([["1", "0.1"], ["0", "0.9"]], [["0.1"], ["1"]]),
+    "unused-parameter": ([["1 + 0.1*rho1", "0.1"], ["0", "0.9"]], [["0.1"], ["1"]]),
+}
+
+
+def _hostile_model(name, t):
+    def make():
+        A, B = HOSTILE_EXPR[name]
+        if name == "unused-parameter":                   # rho3 = u1 appears nowhere in A, B
+            return _hostile(f"w5-{name}-{t}", A, B, params=("rho1", "rho2", "rho3"), time_=t,
+                            sched={"rho1": "x1", "rho2": "x2", "rho3": "u1"})
+        return _hostile(f"w5-{name}-{t}", A, B, time_=t)
+    return _cached(("hostile", name, t), make)
+
+
+def _many_monomials_model(t, k=8):
+    terms = [f"0.001*rho1**{i}*rho2**{j}" for i in range(k) for j in range(k) if i + j > 0]
+    A = [["1.0 + " + " + ".join(terms[0::3]), "0.1", "0"], ["0", "0.9 + " + " + ".join(terms[1::3]), "0.1"],
+         ["0", "0", "0.8 + " + " + ".join(terms[2::3])]]
+    return _cached(("many", t), lambda: _hostile(f"w5-many-{t}", A, [["0.1"], ["0"], ["1"]], time_=t, n=3))
+
+
+def _points(model):
+    box = np.asarray(model.parameter_set, float).reshape(-1, 2)
+    lo, hi = box[:, 0], box[:, 1]
+    mid, half = (lo + hi) / 2, (hi - lo) / 2
+    pts = [np.array(c) for c in itertools.product(*box)] + [mid, mid + 1.4 * half, mid - 1.4 * half,
+                                                             mid + 0.999 * half, mid + 7.0 * half]
+    rng = np.random.default_rng(3)
+    pts += list(mid + half * rng.uniform(-1.3, 1.3, size=(9, len(mid))))
+    pts += [np.zeros(len(mid)), np.full(len(mid), -0.0), np.full(len(mid), 5e-324), np.full(len(mid), 1e-300)]
+    return np.array(pts)
+
+
+def _ab_ref(model, rho):
+    with np.errstate(all="ignore"):
+        A0, B0 = model.AB(rho)
+    return np.hstack([np.asarray(A0, float), np.asarray(B0, float)])
+
+
+HOSTILE_IDS = [(nm, t) for t in ("discrete", "continuous") for nm in HOSTILE_EXPR] + [("many", "discrete"),
+                                                                                      ("many", "continuous")]
+
+
+@pytest.mark.parametrize("name,t", HOSTILE_IDS, ids=[f"{a}-{b}" for a, b in HOSTILE_IDS])
+def test_AB_block_of_hostile_models_equals_the_model_layer(name, t):
+    """kernel.AB_block on K points (the box corners, the centre, points 1.4x and 7x outside the
+    box, random ones, 0, -0.0, the smallest denormal, 1e-300) against the model layer's
+    A(rho), B(rho) one point at a time, to 1e-12 of the row's scale, for K = all, 2 and 5, for
+    models with abs, sign, exp, log, integer, negative and fractional powers, nested functions,
+    sinc with pi and E, negative coefficients, constants only, a parameter that appears nowhere
+    (scheduled on the input), 63 monomials; points where the model's [A | B] has a non-finite
+    entry are left to the next test."""
+    from lpvcert.runtime.controller import NumpyKernel
+    model = _many_monomials_model(t) if name == "many" else _hostile_model(name, t)
+    k = NumpyKernel(model)
+    P = _points(model)
+    n, m = model.n, model.m
+    compared = 0
+    for rho in (P, P[:2], P[:5]):
+        out = np.full((len(rho), n, n + m), np.nan)
+        with np.errstate(all="ignore"):
+            k.AB_block(np.ascontiguousarray(rho), out)
+        for i, r in enumerate(rho):
+            ref = _ab_ref(model, r)
+            if not np.isfinite(ref).all():
+                continue
+            s = max(1.0, float(np.abs(ref).max()))
+            assert np.abs(out[i] - ref).max() <= 1e-12 * s, (name, t, r)
+            compared += 1
+    assert compared >= 20
+
+
+@pytest.mark.parametrize("name,t", [(a, b) for a, b in HOSTILE_IDS if a not in ("constants-only",)],
+                         ids=[f"{a}-{b}" for a, b in HOSTILE_IDS if a not in ("constants-only",)])
+def test_rewritten_monomials_equal_the_lambdified_ones_bit_for_bit_everywhere(name, t):
+    """Where the ast rewrite of the monomials was accepted (checked only at random points in the
+    box), AB_block with it and with the lambdified function (a second kernel, the rewrite
+    switched off) give the same numbers bit for bit -- nan, inf and signed zeros included -- at
+    points outside the box, at +-inf, nan, -0.0, denormals and 1e300."""
+    from lpvcert.runtime.controller import NumpyKernel
+    model = _many_monomials_model(t) if name == "many" else _hostile_model(name, t)
+    k1, k2 = NumpyKernel(model), NumpyKernel(model)
+    k2._fmono_into = None
+    P = _points(model)
+    extra = np.array([[np.inf, 0.5], [-np.inf, -0.5], [np.nan, 0.1], [1e300, -1e300], [-0.0, 0.0],
+                      [2.5e-320, -2.5e-320], [3.0, -3.0], [-2.0, -2.5]])
+    extra = np.hstack([extra, np.zeros((len(extra), model.n_rho - 2))]) if model.n_rho > 2 else extra
+    P = np.vstack([P, extra])
+    n, m = model.n, model.m
+    a = np.full((len(P), n, n + m), 7.0)
+    b = np.full((len(P), n, n + m), 7.0)
+    with np.errstate(all="ignore"):
+        k1.AB_block(np.ascontiguousarray(P), a)
+        k2.AB_block(np.ascontiguousarray(P), b)
+    buf = k1._lean.get(len(P))
+    used = buf is not None and buf[7] is not None
+    assert np.array_equal(a, b, equal_nan=True), (name, t, used)
+    assert np.array_equal(np.signbit(a), np.signbit(b)), (name, t, used)
+
+
+@pytest.mark.parametrize("expr", ["Max(r1, r2)", "Min(r1, r2)", "Piecewise((r1, r1 > 0), (r2, True))",
+                                  "Heaviside(r1)", "Abs(r1)*sign(r2)", "exp(r1)*log(r2)", "r1**(-2)",
+                                  "r1**Rational(1, 3)", "r1**Float(-0.5)", "r1**2.5", "sqrt(r1)", "1/r1",
+                                  "atan2(r1, r2)", "sinc(r1)", "r1**2*r2**-1", "sin(1)*r1", "cos(r2)**2"])
+def test_into_buffers_reproduces_or_refuses_sympy_functions(expr):
+    """kernel._into_buffers on the lambdified code of a monomial list with functions the
+    rewrite may not know (Max, Min, Piecewise, Heaviside, Abs, sign, fractional and negative
+    powers, ...): it either refuses (None) or gives the lambdified values bit for bit at 64
+    points including +-inf, nan, +-0.0, denormals, 1e300 and negative numbers (in place into
+    the given rows, twice in a row: no state kept between calls)."""
+    import sympy as sp
+
+    from lpvcert.runtime import kernel as KM
+    r1, r2 = sp.symbols("r1 r2")
+    e = sp.sympify(expr, locals={"r1": r1, "r2": r2})
+    lpvsinc = sp.Function("lpvsinc")
+    monos = [e.replace(sp.sinc, lambda a: lpvsinc(a, sp.sin(a))), r1 * r2, r2]
+    f = sp.lambdify([r1, r2], monos, modules=KM._MONO_MODULE, cse=True)
+    res = KM._into_buffers(f, len(monos))
+    if res is None:
+        return
+    g, nb = res
+    rng = np.random.default_rng(9)
+    special = np.array([np.inf, -np.inf, np.nan, 0.0, -0.0, 5e-324, -5e-324, 1e300, -1e300, 2.0, -2.0, 0.5])
+    v1 = np.concatenate([special, rng.normal(size=20), special[::-1], rng.uniform(-3, 3, 20)])
+    v2 = np.concatenate([special[::-1], rng.uniform(-3, 3, 20), special, rng.normal(size=20)])
+    K = len(v1)
+    bufs = [np.empty(K) for _ in range(nb)]
+    for _ in range(2):
+        out = np.full((len(monos), K), 3.0)
+        with np.errstate(all="ignore"):
+            g(v1, v2, out, bufs)
+            ref = np.array([np.broadcast_to(np.asarray(v, float), (K,)) for v in f(v1, v2)])
+        assert np.array_equal(out, ref, equal_nan=True), expr
+        assert np.array_equal(np.signbit(out), np.signbit(ref)), expr
+        v1, v2 = v2, v1
+
+
+@pytest.mark.xfail(strict=True, reason="AB_block (monomial GEMM, K > 1): one infinite monomial makes every entry "
+                                       "of [A | B] nan (0 * inf in the GEMM); the model layer's other entries are finite")
+def test_AB_block_one_infinite_entry_does_not_poison_the_others():
+    """A discrete model with B11 = 0.1/(2.5 + rho1): at rho1 = -2.5 (outside the box [-1, 1])
+    the model layer gives B11 = inf and finite values elsewhere; AB_block (K = 3, the GEMM of
+    monomials) must give the same finite entries.  Found: every entry of [A | B] at that point
+    is nan (the inf monomial times the zero coefficients of the other entries)."""
+    from lpvcert.runtime.controller import NumpyKernel
+    model = _hostile_model("fractional", "discrete")
+    k = NumpyKernel(model)
+    P = np.array([[0.1, 0.2], [-2.5, 0.3], [0.5, -0.5]])
+    out = np.full((3, model.n, model.n + model.m), 7.0)
+    with np.errstate(all="ignore"):
+        k.AB_block(P, out)
+    ref = _ab_ref(model, P[1])
+    assert not np.isfinite(ref).all()                    # the reference: B11 = inf, the rest finite
+    fin = np.isfinite(ref)
+    assert np.abs(out[1][fin] - ref[fin]).max() <= 1e-12 * max(1.0, float(np.abs(ref[fin]).max()))
