@@ -908,3 +908,183 @@ def test_AB_block_one_infinite_entry_does_not_poison_the_others():
     assert not np.isfinite(ref).all()                    # the reference: B11 = inf, the rest finite
     fin = np.isfinite(ref)
     assert np.abs(out[1][fin] - ref[fin]).max() <= 1e-12 * max(1.0, float(np.abs(ref[fin]).max()))
+
+
+# ----------------------------------------------------------------------------------------------
+# 6. the numpy engine's closed loop (the straight-line step) vs the compiled engine and vs an
+#    independent condensed QP at the step's own scheduling
+# ----------------------------------------------------------------------------------------------
+
+def _condensed(model, rho, x0, Q, R, P, xs, us):
+    """H, g, free response (N, n) and Gamma blocks (N, n, N m) of (3.7) from the model layer."""
+    N = rho.shape[0]
+    n, m = model.n, model.m
+    A, B = model.AB(np.atleast_2d(rho))
+    A, B = np.asarray(A).reshape(N, n, n), np.asarray(B).reshape(N, n, m)
+    Phi, G, M = np.zeros((N, n, n)), np.zeros((N, n, N * m)), np.eye(n)
+    for i in range(N):
+        M = A[i] @ M
+        Phi[i] = M
+        if i > 0:
+            G[i] = A[i] @ G[i - 1]
+        G[i][:, i * m:(i + 1) * m] = B[i]
+    free = Phi @ x0
+    Qb = [Q] * (N - 1) + [P]
+    H = 2.0 * np.kron(np.eye(N), R)
+    g = -2.0 * np.kron(np.ones(N), R @ us)
+    for i in range(N):
+        H += 2.0 * G[i].T @ Qb[i] @ G[i]
+        g += 2.0 * G[i].T @ Qb[i] @ (free[i] - xs)
+    return 0.5 * (H + H.T), g, free, G
+
+
+def _reference_step(c, r, x0, xs, us):
+    """The QP of the controller's last iteration rebuilt here at the step's own scheduling r.rho:
+    the box QP by DAQP; if its x_N leaves the terminal set (t > 1), the QP with the ellipsoid
+    t <= (1 - soc_margin)^2 by the multiplier bisection.  Returns (U, ellipsoid active)."""
+    model = c.model
+    xs = np.zeros(model.n) if xs is None else np.asarray(xs, float)
+    us = np.zeros(model.m) if us is None else np.asarray(us, float)
+    H, g, free, G = _condensed(model, np.asarray(r.rho), x0, c.Q, c.R, np.asarray(c.ws.P), xs, us)
+    d0 = _daqp_box(H, g, c.lb, c.ub)
+    if not c.use_terminal_set:
+        return d0, False
+    W = np.asarray(c.ws.W)
+    cN = free[-1] - xs
+    e = cN + G[-1] @ d0
+    if e @ W @ e <= 1.0:
+        return d0, False
+    d, _ = _bisect(H, g, G[-1], cN, W, (1 - c.soc_margin) ** 2, c.lb, c.ub)
+    return d, True
+
+
+def _target(model, a):
+    """A steady-state pair near (x1 = a, 0, ...): us by least squares on (I - A) xs = B us."""
+    xs = np.zeros(model.n)
+    xs[0] = a
+    A, B = model.AB(model.schedule(xs, np.zeros(model.m)))
+    return xs, np.linalg.lstsq(B, (np.eye(model.n) - A) @ xs, rcond=None)[0]
+
+
+def _advance(model, x, u):
+    if model.time == "continuous" and model.spec.get("nonlinear"):
+        return model.plant_step(x, u, substeps=10, use_nonlinear=True)
+    A, B = model.AB(model.schedule(x, u))                # the discrete qLPV model
+    return A @ x + B @ u
+
+
+ENGINE_CASES = [("adip.corollary-3.1.constant", None, [0.3, 0.0, 0.5, 0.0], 30),
+                ("adip.corollary-3.1.affine", None, [0.6, 0.0, -0.5, 0.0], 30),
+                ("example_3_2.corollary-3.1", None, [0.1, -0.1], 10),
+                ("example_3_2.theorem-3.2", None, [-0.1, 0.15], 10),
+                (None, "adip_full", [0.2, 0.05, 0.0, 0.1], 25),
+                (None, "example_7_4", [0.3, -0.2], 8)]
+
+
+@needs_numba
+@pytest.mark.parametrize("cert,mname,x0,N", ENGINE_CASES, ids=[c or m for c, m, _, _ in ENGINE_CASES])
+def test_numpy_engine_closed_loop_vs_numba_and_condensed_reference(cert, mname, x0, N):
+    """24 closed-loop steps per example (certified ADIP constant/affine, Example 3.2 by
+    Corollary 3.1 and Theorem 3.2, uncertified adip_full and Example 7.4): regulation, then a
+    target (xs, us), another target, regulation again (the straight-line step hands tracking to
+    run() and resets the Condenser's target after it), with iterations 2 -> 3 and tol 1e-6 ->
+    1e-9 changed in the middle.  The numpy engine equals the compiled engine (U to 1e-7, the
+    same flags) and, on every step, the QP rebuilt here at the step's own scheduling from the
+    model layer (DAQP; the ellipsoid by the bisection when active) to 1e-7."""
+    from lpvcert.model import load_model
+    from lpvcert.runtime import load_verified
+    if cert:
+        v = load_verified(os.path.join(ROOT, "certificates", cert + ".json"), prove=False)
+        model = v.model
+        cs = [Controller.from_certificate(v, horizon=N, backend=b) for b in ("numpy", "numba")]
+    else:
+        model = load_model(os.path.join(EX, mname + ".toml"))
+        cs = [Controller.uncertified(model, N, backend=b) for b in ("numpy", "numba")]
+    x = np.array(x0, float)
+    lean_steps = 0
+    for k in range(24):
+        phase = k // 6
+        xs, us = (_target(model, (0.05, -0.03)[phase - 1] * (1 if model.n == 4 else 0.4))
+                  if phase in (1, 2) else (None, None))
+        if k == 14:
+            for c in cs:
+                c.L, c.tol = 3, 1e-9
+        a, b = (c.step(x, xs=xs, us=us) for c in cs)
+        assert a.flag == b.flag, (k, a.flag, b.flag)
+        assert np.abs(np.asarray(a.U) - np.asarray(b.U)).max() <= 1e-7, k
+        if not a.flag:
+            d, _ = _reference_step(cs[0], a, x, xs, us)
+            assert np.abs(np.asarray(a.U).ravel() - d).max() <= 1e-7, k
+        lean_steps += int(cs[0].engine._lean_step is not None and xs is None)
+        x = _advance(model, x, a.u)
+    if cert != "adip.corollary-3.1.affine":              # affine W(rho): never the straight-line step
+        assert lean_steps >= 6
+
+
+HOSTILE_LOOP = [("exp-log", "discrete", True), ("fractional", "discrete", True), ("abs-sign", "discrete", True),
+                ("unused-parameter", "discrete", True), ("abs-sign", "discrete", False), ("nested", "continuous", False),
+                ("sinc-pi-E", "continuous", False), ("exp-log", "continuous", False)]
+
+
+@pytest.mark.parametrize("name,t,term", HOSTILE_LOOP, ids=[f"{a}-{b}-{'set' if c else 'noset'}" for a, b, c in HOSTILE_LOOP])
+def test_numpy_engine_hostile_models_vs_condensed_reference(name, t, term):
+    """Hostile models (rewritten monomials: exp/log, fractional and negative powers, negative
+    coefficients, abs/sign, nested functions, sinc; a parameter scheduled on the input that
+    appears nowhere: no straight-line step), N = 12, 2 iterations, 12 closed-loop steps with a
+    target in the middle, with a terminal set x' (P_lqr / 0.05) x <= 1 or without: every
+    unflagged step's U equals the QP rebuilt here at the step's own scheduling to 1e-8 (1e-7
+    with the ellipsoid active)."""
+    from scipy.linalg import solve_discrete_are
+
+    from lpvcert.runtime.terminal import Terminal
+    model = _hostile_model(name, t)
+    terminal = None
+    if term:
+        A, B = model.AB(np.zeros(model.n_rho))
+        P = solve_discrete_are(A, B, model.Q, model.R)
+        F = -np.linalg.solve(model.R + B.T @ P @ B, B.T @ P @ A)
+        terminal = Terminal.constant_ingredients(P, F, W=P / 0.05)
+    c = Controller(model, 12, terminal=terminal, iterations=2, backend="numpy")
+    x = np.array([0.3, -0.2])
+    checked = 0
+    for k in range(12):
+        xs, us = _target(model, 0.05) if 4 <= k < 8 else (None, None)
+        with np.errstate(all="ignore"):
+            r = c.step(x, xs=xs, us=us)
+        if not r.flag:
+            d, active = _reference_step(c, r, x, xs, us)
+            assert np.abs(np.asarray(r.U).ravel() - d).max() <= (1e-7 if active else 1e-8), k
+            checked += 1
+        x = _advance(model, x, r.u)
+    assert checked >= 8
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 3, 7, 8, 9, 16, 17, 31, 32, 33, 64, 65, 127])
+def test_numpy_engine_horizons_two_lag_storages(horizon):
+    """Example 3.2 (certified, terminal set) at horizons giving 1..7 doubling levels of both
+    parities (the Condenser's two lag storages, the last level writing the window storage):
+    4 closed-loop steps from two states; every unflagged step's U equals the condensed QP rebuilt
+    at its scheduling to 1e-9 (the numpy engine) -- and the compiled engine's to 1e-9."""
+    from lpvcert.runtime import load_verified
+    v = _cached("ex32cert", lambda: load_verified(os.path.join(ROOT, "certificates", "example_3_2.corollary-3.1.json"),
+                                                   prove=False))
+    backends = ["numpy"] + (["numba"] if _numba() else [])
+    cs = [Controller.from_certificate(v, horizon=horizon, backend=b) for b in backends]
+    checked = 0
+    for x0 in ([0.1, -0.1], [0.3, 0.2]):
+        for c in cs:
+            c.reset()
+        x = np.array(x0)
+        for k in range(4):
+            with np.errstate(all="ignore"):
+                rs = [c.step(x) for c in cs]
+            a = rs[0]
+            for b in rs[1:]:
+                assert a.flag == b.flag
+                assert np.abs(np.asarray(a.U) - np.asarray(b.U)).max() <= 1e-9
+            if not a.flag:
+                d, _ = _reference_step(cs[0], a, x, None, None)
+                assert np.abs(np.asarray(a.U).ravel() - d).max() <= 1e-9
+                checked += 1
+            x = _advance(v.model, x, a.u)
+    assert checked >= (2 if horizon <= 2 else 8)
