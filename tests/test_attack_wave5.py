@@ -1088,3 +1088,128 @@ def test_numpy_engine_horizons_two_lag_storages(horizon):
                 checked += 1
             x = _advance(v.model, x, a.u)
     assert checked >= (2 if horizon <= 2 else 8)
+
+
+def _daqp_general(H, g, lb, ub, Ai, bi):
+    """min 1/2 U'HU + g'U s.t. lb <= U <= ub, Ai U <= bi (DAQP, scaled)."""
+    import daqp
+    s = float(np.abs(H).max())
+    bu = np.concatenate([ub, bi])
+    bl = np.concatenate([lb, np.full(len(bi), -1e30)])
+    x, _, flag, _ = daqp.solve(np.ascontiguousarray(H / s), np.ascontiguousarray(g / s), np.ascontiguousarray(Ai), bu, bl,
+                               np.zeros(len(bu), np.int32))
+    assert flag == 1, flag
+    return np.asarray(x)
+
+
+@pytest.mark.parametrize("backend", ["numpy", pytest.param("numba", marks=needs_numba)])
+def test_state_constraints_force_the_controller_qp_path(backend):
+    """Example 3.2 (certified) with the state constraint x1 + x2 <= b on x_1..x_N, b halfway
+    between the unconstrained prediction's maximum and the smallest reachable maximum (an LP):
+    the constraint is active, the numpy engine never takes the straight-line step (need_gamma)
+    and hands every QP to the controller; U equals DAQP's solution of the condensed QP with the
+    constraint rows, built here at the step's scheduling, to 1e-9 (the terminal set inactive
+    there), and the predicted states satisfy the constraint to 1e-9."""
+    from scipy.optimize import linprog
+
+    from lpvcert.runtime import load_verified
+    from lpvcert.runtime.constraints import StateConstraint
+    v = _cached("ex32cert", lambda: load_verified(os.path.join(ROOT, "certificates", "example_3_2.corollary-3.1.json"),
+                                                   prove=False))
+    model, N = v.model, 10
+    C = np.array([[1.0, 1.0]])
+    x0 = np.array([0.02, -0.02])
+    c0 = Controller.from_certificate(v, horizon=N, backend="numpy")
+    a = c0.step(x0)
+    H, g, free, G = _condensed(model, np.asarray(a.rho), x0, c0.Q, c0.R, np.asarray(c0.ws.P), np.zeros(2), np.zeros(1))
+    hmax = float((np.asarray(a.X) @ C.T).max())
+    A_ub = np.hstack([np.vstack([C @ G[i] for i in range(N)]), -np.ones((N, 1))])
+    lp = linprog(np.r_[np.zeros(N), 1.0], A_ub=A_ub, b_ub=-np.concatenate([C @ free[i] for i in range(N)]),
+                 bounds=list(zip(c0.lb, c0.ub)) + [(None, None)])
+    b = 0.5 * (hmax + lp.fun)
+    assert lp.fun < b < hmax
+    c = Controller.from_certificate(v, horizon=N, backend=backend, state_constraints=[StateConstraint.linear(C, [b])])
+    x = x0.copy()
+    active = 0
+    for k in range(8):
+        r = c.step(x)
+        assert r.flag == "", (k, r.flag)
+        X = np.asarray(r.X)
+        assert (X @ C.T).max() <= b + 1e-9
+        H, g, free, G = _condensed(model, np.asarray(r.rho), x, c.Q, c.R, np.asarray(c.ws.P), np.zeros(2), np.zeros(1))
+        Ai = np.vstack([C @ G[i] for i in range(N)])
+        bi = np.concatenate([b - C @ free[i] for i in range(N)])
+        d = _daqp_general(H, g, c.lb, c.ub, Ai, bi)
+        eN = free[-1] + G[-1] @ d
+        if eN @ np.asarray(c.ws.W) @ eN <= 1.0:
+            assert np.abs(np.asarray(r.U).ravel() - d).max() <= 1e-9, k
+        active += int(np.any(Ai @ d >= bi - 1e-12))
+        if backend == "numpy":
+            assert c.engine._lean_step is None
+        x = _advance(model, x, r.u)
+    assert active >= 1
+
+
+HOSTILE_SEQ = [[0.2, 0, 0, 0], [0.19, 0, 0.05, 0], [np.nan, 0, 0, 0], [0.18, 0, 0.05, 0], [0.17, 0, 0, np.inf],
+               [0.17, 0, 0, 0], [1e300, 0, 0, 0], [0.16, 0, 0, 0], [5e-324, -0.0, 1e-310, 0], [0.15, 0, 0, 0],
+               [0.15, 1e154, 0, 0], [0.14, 0, 0, 0], [0.14, 0, 0, 0], [-np.inf, 0, 0, 0], [0.13, 0, 0, 0],
+               [0.13, 0, 0, 0], [0.13, -1e-300, 0, 0]]
+
+
+@needs_numba
+def test_hostile_states_through_the_straight_line_step_vs_numba(adip_const):
+    """The certified ADIP (N = 20) fed a sequence with nan, +-inf, 1e300, 1e154, denormals and
+    -0.0 between ordinary states (the straight-line step built after the first step, cold again
+    only after an emergency): the numpy engine and the compiled engine flag the same steps, and
+    apply the same inputs to 1e-9 on every step (hostile ones included), finite and in the box;
+    the ordinary steps (but the one right after a finite wild state, flagged by both) are
+    unflagged and equal the condensed QP at their scheduling to 1e-7."""
+    cs = [Controller.from_certificate(adip_const, horizon=20, backend=b) for b in ("numpy", "numba")]
+    wild_before = False
+    for k, x in enumerate(HOSTILE_SEQ):
+        x = np.array(x, float)
+        with np.errstate(all="ignore"):
+            a, b = (c.step(x) for c in cs)
+        assert bool(a.flag) == bool(b.flag), (k, a.flag, b.flag)
+        assert np.all(np.isfinite(a.u)) and np.all(np.abs(a.u) <= 0.5)
+        assert np.abs(a.u - b.u).max() <= 1e-9 + 1e-9 * np.abs(b.u).max(), k
+        finite = bool(np.isfinite(x).all())
+        if not finite:
+            assert a.flag
+        if finite and np.abs(x).max() < 1.0 and not wild_before:
+            assert a.flag == "", (k, a.flag)
+            d, _ = _reference_step(cs[0], a, x, None, None)
+            assert np.abs(np.asarray(a.U).ravel() - d).max() <= 1e-7, k
+        # the step after a finite wild state schedules on the kept prediction simulated from it
+        # (both engines flag it: 'qp data not finite'); not this attack's subject
+        wild_before = finite and np.abs(x).max() > 1e100
+    assert cs[0].engine._lean_step is not None
+
+
+def test_user_state_array_is_not_kept_or_changed(adip_const):
+    """Controller.step uses a float64 C-contiguous state as it is (no copy, 1ee7949): the caller's
+    array is not written, and changing it after the step changes neither the result nor the next
+    step (against a controller given copies), through the straight-line step and the phase path
+    (a read-only array, a strided view, a float32 array alike)."""
+    a = Controller.from_certificate(adip_const, horizon=20, backend="numpy")
+    b = Controller.from_certificate(adip_const, horizon=20, backend="numpy")
+    big = np.zeros((4, 8))
+    for k in range(8):
+        x = np.array([0.2 - 0.01 * k, 0.0, 0.05, 0.0])
+        kind = k % 4
+        if kind == 1:
+            x.flags.writeable = False
+        elif kind == 2:
+            big[:, 3] = x
+            x = big[:, 3]                                # strided
+        elif kind == 3:
+            x = x.astype(np.float32)
+        keep = np.array(x, float, copy=True)
+        ra = a.step(x)
+        ua, Ua = ra.u.copy(), np.asarray(ra.U).copy()
+        assert np.array_equal(np.asarray(x, float), keep)
+        if x.flags.writeable:
+            x[...] = 123.0                               # the caller reuses its buffer
+        rb = b.step(keep.copy() if kind != 3 else keep.astype(np.float32))
+        assert np.array_equal(ua, rb.u) and np.array_equal(Ua, np.asarray(rb.U)), k
+        assert np.array_equal(np.asarray(ra.U), Ua)
