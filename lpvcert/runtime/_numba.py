@@ -2192,7 +2192,29 @@ def kernel_module(model, cont, Ts, order):
         exec(compile(src, f"<{name}>", "exec"), mod.__dict__)
         sys.modules[name] = mod
         return mod, True
-    return mod, cold
+    cached = numba_cached(mod.run)
+    return mod, (cold if cached is None else not cached)
+
+
+def numba_cached(dispatcher):
+    """Whether numba's disk cache holds compiled code of ``dispatcher`` for its present source,
+    wherever numba keeps it (``__pycache__`` beside the file, or under $NUMBA_CACHE_DIR).
+
+    Parameters
+    ----------
+    dispatcher : numba dispatcher
+        A function decorated with ``@njit(cache=True)``.
+
+    Returns
+    -------
+    bool or None
+        True when the cache index is present and fresh (the source's stamp), False when it is
+        missing or stale, None when it cannot be told (no cache, another numba).
+    """
+    try:
+        return bool(dispatcher._cache._cache_file._load_index())
+    except Exception:                              # numba's private cache API: best effort
+        return None
 
 
 END_MARK = "_LPVCERT_END"      # the last line of a generated module: END_MARK = "<module name>"
