@@ -160,10 +160,10 @@ def test_method_is_checked(adip):
 
 def test_guessed_working_set_gives_the_reference(adip):
     """The compiled step's warm start (the previous solution's working set tried first): with
-    the optimum's own working set as the guess the QP is solved by one sensitivity pass; with a
-    random guess the result is still the reference's (U and mu to 1e-8), and when the ellipsoid
-    is not active at the box QP's solution (r2 above its t) the box QP's solution is returned
-    (status 2, mu = 0), for both Hessians."""
+    the optimum's own working set as the guess, where it is also the box QP's at mu = 0, the QP
+    is solved by one sensitivity pass; with any guess the result is the reference's (U and mu to
+    1e-8), and when the ellipsoid is not active at the box QP's solution (r2 above its t) the
+    box QP's solution is returned (status 2, mu = 0), for both Hessians."""
     p = prediction_for(adip, "qlpv", "python")
     rng = np.random.default_rng(29)
     n = adip.n
@@ -212,10 +212,10 @@ def test_guessed_working_set_gives_the_reference(adip):
                 assert info["status"] == 1 and mu == pytest.approx(mu_ref, rel=1e-8)
                 if guess is rand:
                     random_guess += 1
-                else:
-                    assert info["factorizations"] == 1        # the guess was the optimum's: no box QP
+                elif np.array_equal(guess.ravel(), _active(U.ravel() + d0, lb, ub)):
+                    assert info["factorizations"] == 1        # the optimum's and the box QP's: no box QP
                     exact_guess += 1
-    assert exact_guess >= 8 and random_guess >= 8 and inactive >= 4
+    assert exact_guess >= 4 and random_guess >= 8 and inactive >= 4
 
 
 def test_closed_loop_with_the_ellipsoid_active_uses_the_secular_path():

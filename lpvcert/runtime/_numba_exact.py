@@ -928,8 +928,32 @@ def _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
     return True
 
 
+def _box_kkt(U, dU, gq, fix, lb, ub):
+    """Is the recursion's solution (dU, the held inputs' multipliers gq) the box QP's: the free
+    inputs in the box, the held ones' multipliers of the right sign (tolerances of
+    :func:`terminal_secular`)?"""
+    N = U.shape[0]
+    gsc = 0.0
+    for i in range(N):
+        for a in range(NU):
+            if fix[i, a] != 0:
+                gsc = max(gsc, abs(gq[i, a]))
+    gtol = 1e-10 * (1.0 + gsc)
+    for i in range(N):
+        for a in range(NU):
+            j = i * NU + a
+            if fix[i, a] == 0:
+                v = U[i, a] + dU[i, a]
+                tolp = 1e-11 * (1.0 + abs(U[i, a]) + abs(dU[i, a]))
+                if v < lb[j] - tolp or v > ub[j] + tolp:
+                    return False
+            elif (fix[i, a] < 0 and gq[i, a] < -gtol) or (fix[i, a] > 0 and gq[i, a] > gtol):
+                return False
+    return True
+
+
 def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
-                     gq, rw, r2, maxr, guess):
+                     gq, rw, r2, maxr, guess, tact):
     """The iteration's QP with the terminal ellipsoid, min model(dU) s.t. the box and
     t(dU) = (x_N - xs)' W (x_N - xs) <= r2 (x_N linearized), by a secular equation per working
     set on the Riccati factorization.  On entry dU, dxN, gq, fix and the factorization in rw, Kg
@@ -950,10 +974,11 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
     t <= r2 at hi) keeping every trial inside (bisection when the root leaves it, tenfold
     growth before hi is known).  ``guess``: on entry fix is only a guessed working set (the previous
     solution's, the set active there) and rw its factorization at mu = 0 (:func:`sqp_step`
-    with boxit = 0); its secular root is taken when its point satisfies the KKT conditions with
-    mu > 0 (then the box QP's x_N at mu = 0 lies outside t <= r2: the QP's solution is unique),
-    otherwise the box QP at mu = 0 is solved first and, when its x_N lies in t <= 1 (the
-    caller's test for an active set), returned as it is (status 2).  Returns (status, mu,
+    with boxit = 0); it is used only when its point at mu = 0 is the box QP's solution (in the
+    box, the bound multipliers' signs right) with t > tact (the set active by the caller's
+    test), and then its secular root is taken when its point satisfies the KKT conditions;
+    otherwise the box QP at mu = 0 is solved first and, when its x_N has t <= tact, returned
+    as it is (status 2).  Returns (status, mu,
     factorizations): 1 solved (dU, dxN, fix hold the solution), 2 (``guess`` only) the set
     inactive, dU, dxN, fix the box QP's solution, -1 the box and the ellipsoid do not meet (the
     limit of a working set, :func:`_no_meet`), 0 failed otherwise (not positive definite, a box
@@ -1020,6 +1045,12 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
             g[k] = s
         mu = secular_root(lam, g, r2, mub)
         viol = False
+        if guess and rnd == 0:                           # the guess only where it is the box QP's solution at 0
+            t0 = 0.0
+            for k in range(NX):
+                t0 += g[k] * g[k]
+            if not (t0 > tact and _box_kkt(U, dU, gq, fix, lb, ub)):
+                mu = -1.0
         if mu < 0.0 and exact and _no_meet(U, dU, gq, fix, lb, ub, SU, Sg, L, Vq, lam, g, fv, ell):
             return -1, 0.0, nev                          # the box and the ellipsoid do not meet
         if mu > 0.0:
@@ -1098,7 +1129,7 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
                 return 0, 0.0, nev
             for a in range(NX):
                 eb[a] = X[N - 1, a] + dxN[a] - xs[a]
-            if _tval(eb, np.zeros(NX), W) <= 1.0:
+            if _tval(eb, np.zeros(NX), W) <= tact:
                 return 2, 0.0, nev
             continue
         if mu > lo and mu < hi:                          # the next working set: the box QP at mu
@@ -1146,12 +1177,12 @@ def terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
 
 
 def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN,
-                     gq, rw, r2, guess):
+                     gq, rw, r2, guess, tact):
     """The iteration's QP with the terminal ellipsoid (the box QP's solution at mu = 0 in dU,
     dxN, gq, fix, rw on entry, outside the set): :func:`terminal_secular`, and when that fails
     for another reason than the box and the set not meeting, the multiplier search of
     :func:`terminal_rf` from the mu = 0 working set.  ``guess``: fix and rw a guessed working set
-    instead (:func:`terminal_secular`).  Returns (status, mu, factorizations): status 1 solved
+    instead (:func:`terminal_secular`, ``tact`` its threshold of an active set).  Returns (status, mu, factorizations): status 1 solved
     (dU, dxN, fix hold the solution), 2 (``guess`` only) the set inactive (dU the box QP's
     solution), 0 failed; the count is negative when the fallback ran (its magnitude the
     factorizations of both)."""
@@ -1161,7 +1192,7 @@ def terminal_riccati(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bo
         for a in range(NU):
             fix0[i, a] = fix[i, a]
     st, mu, nev = terminal_secular(x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, use_m, lb, ub, bounded, fix, cv, Kg,
-                                   kf, dU, dxN, gq, rw, r2, 30, guess)
+                                   kf, dU, dxN, gq, rw, r2, 30, guess, tact)
     if st == 1 or st == 2:
         return st, mu, nev
     if st == -1:
@@ -1379,7 +1410,7 @@ def _exact_core(F, I, O, wk, newton, ktol, shift):
                 xNl[a] = X[N - 1, a] + dxN[a]
             if guess or not (_tval(xNl, xs, W) <= 1.0):   # no: the QP with the ellipsoid (as the condensed path)
                 ts, mu, nev = terminal_riccati(x, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded,
-                                               fix, cv, Kg, kf, dU, dxN, gq, rw, r2, guess)
+                                               fix, cv, Kg, kf, dU, dxN, gq, rw, r2, guess, 1.0)
                 if nev < 0:                      # the secular path failed, the multiplier search ran
                     wk[6] += 1.0
                     nev = -nev

@@ -1237,7 +1237,8 @@ class ExactPrediction:
         guess : array_like of int, shape (N, m), optional
             A guessed working set (-1 lower, 1 upper bound held, 0 free; with bounds), tried
             first as the compiled step does with the previous solution's when the set was active
-            there (the box QP at mu = 0 only when it is not optimal); not with "regula-falsi".
+            there (used only where it is the box QP's solution at mu = 0 with t > r2, else the box
+            QP at mu = 0 is solved first); not with "regula-falsi".
 
         Returns
         -------
@@ -1285,9 +1286,9 @@ class ExactPrediction:
         args = (x0, X, U, Jx, Ju, Q, R, P, W, xs, us, Mz, st == 2, lb, ub, bounded, fix, cv, Kg, kf, dU, dxN, gq, rw,
                 float(r2))
         if method == "auto":
-            ok, mu, nev = ns["terminal_riccati"](*args, warm)
+            ok, mu, nev = ns["terminal_riccati"](*args, warm, float(r2))
         elif method == "secular":
-            ok, mu, nev = ns["terminal_secular"](*args, 30, warm)
+            ok, mu, nev = ns["terminal_secular"](*args, 30, warm, float(r2))
         elif method == "regula-falsi":
             ok, mu, nev = ns["terminal_rf"](*args)
         else:
