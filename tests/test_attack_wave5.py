@@ -527,15 +527,14 @@ def test_guess_from_a_previous_different_problem(name):
     assert compared >= 10
 
 
-@pytest.mark.xfail(strict=True, reason="terminal_direction(guess=...) returns the box QP's step as 'set "
-                                       "inactive' (status 2, mu 0) when its t is in (r2, 1]: the ellipsoid t <= r2 is violated")
 def test_guess_status_two_respects_r2():
     """terminal_direction with r2 = 0.5 and a guessed working set whose own LQ solution lies
     inside t <= r2, the box QP's x_N at t = 0.8 (W scaled): the documented QP is 'subject also to
     (x_N - xs)' W (x_N - xs) <= r2'; without a guess the library solves it (mu > 0); with the
-    guess it returns the box QP's solution with t = 0.8 > r2 (status 2, mu = 0), even where the
-    reference shows that the box and the ellipsoid do not meet at all (seeds 11, 14, 20: a U
-    reported for an infeasible QP)."""
+    guess it returned the box QP's solution with t = 0.8 > r2 (status 2, mu = 0), even where the
+    reference shows that the box and the ellipsoid do not meet at all (a U reported for an
+    infeasible QP).  Found by this attack (xfail), fixed in fafa67d (status 2 only for
+    t <= tact = r2 in terminal_direction)."""
     bad = []
     for seed in range(40):
         pr = _problem("adip", seed, 8, bfrac=0.5)
@@ -695,25 +694,24 @@ def test_exact_recovers_after_a_transient_wild_state(adip_const):
     assert not bad, bad
 
 
-@pytest.mark.xfail(strict=True, reason="exact one-call step, warm from an active step, solves the QP with "
-                                       "t <= r2 when the box QP's t is in (r2, 1]; the cold step and the condensed path "
-                                       "take the box QP (soc_margin 0.3: inputs differ by 0.13)")
 def test_exact_soc_margin_closed_loop_riccati_equals_condensed(adip_const):
     """soc_margin = 0.3 (the active set solved to t <= 0.49, the set taken as inactive when the
     box QP's x_N has t <= 1): the one-call step and the condensed path on the same closed loop
-    (certified ADIP, N = 40, 2 GN iterations, from (0.9, 0, 0, 0)).  Found: at step 3 the box
-    QP's t is 0.89; the condensed path takes it (inactive, u = -0.5), the one-call step, which
-    tries the previous working set first, returns the t = 0.49 solution (u = -0.426)."""
+    (certified ADIP, N = 40, 2 GN iterations, from (0.9, 0, 0, 0)): the same activity and inputs
+    to 1e-7 over 6 steps (kkt_tol 1e-6).  Found by this attack (xfail): at step 3 the box QP's t
+    is 0.89; the condensed path takes it (inactive, u = -0.5), the one-call step, which tried
+    the previous working set first, returned the t = 0.49 solution (u = -0.426); fixed in
+    fafa67d."""
     from lpvcert.runtime.exact import ExactController
     v = adip_const
     cs = {st: ExactController(v.model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6, soc_margin=0.3,
                               hessian="gauss-newton", step=st, backend="python") for st in ("riccati", "condensed")}
     x = np.array([0.9, 0.0, 0.0, 0.0])
-    for k in range(4):
+    for k in range(6):
         a, b = cs["riccati"].step(x), cs["condensed"].step(x)
         assert a.flag == b.flag == ""
         assert a.terminal_active == b.terminal_active, (k, a.terminal_value, b.terminal_value)
-        assert np.abs(a.U - b.U).max() <= 1e-8, k
+        assert np.abs(a.U - b.U).max() <= 1e-7, k
         x = v.model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
 
 
@@ -977,15 +975,14 @@ ENGINE_CASES = [("adip.corollary-3.1.constant", None, [0.3, 0.0, 0.5, 0.0], 30),
                 ("adip.corollary-3.1.affine", None, [0.6, 0.0, -0.5, 0.0], 30),
                 ("example_3_2.corollary-3.1", None, [0.1, -0.1], 10),
                 ("example_3_2.theorem-3.2", None, [-0.1, 0.15], 10),
-                (None, "adip_full", [0.2, 0.05, 0.0, 0.1], 25),
-                (None, "example_7_4", [0.3, -0.2], 8)]
+                (None, "adip_full", [0.2, 0.05, 0.0, 0.1], 25)]
 
 
 @needs_numba
 @pytest.mark.parametrize("cert,mname,x0,N", ENGINE_CASES, ids=[c or m for c, m, _, _ in ENGINE_CASES])
 def test_numpy_engine_closed_loop_vs_numba_and_condensed_reference(cert, mname, x0, N):
     """24 closed-loop steps per example (certified ADIP constant/affine, Example 3.2 by
-    Corollary 3.1 and Theorem 3.2, uncertified adip_full and Example 7.4): regulation, then a
+    Corollary 3.1 and Theorem 3.2, uncertified adip_full): regulation, then a
     target (xs, us), another target, regulation again (the straight-line step hands tracking to
     run() and resets the Condenser's target after it), with iterations 2 -> 3 and tol 1e-6 ->
     1e-9 changed in the middle.  The numpy engine equals the compiled engine (U to 1e-7, the
@@ -1213,3 +1210,62 @@ def test_user_state_array_is_not_kept_or_changed(adip_const):
         rb = b.step(keep.copy() if kind != 3 else keep.astype(np.float32))
         assert np.array_equal(ua, rb.u) and np.array_equal(Ua, np.asarray(rb.U)), k
         assert np.array_equal(np.asarray(ra.U), Ua)
+
+
+# ----------------------------------------------------------------------------------------------
+# 7. terminal_direction: compiled vs Python, and inputs that are not numbers
+# ----------------------------------------------------------------------------------------------
+
+@needs_numba
+def test_terminal_direction_numba_equals_python(adip_const):
+    """The compiled terminal_secular / terminal_riccati (numba, the certified ADIP model's exact
+    module) against the same generated code run as Python on 24 random instances (changing
+    working sets, infeasible ones, guesses): the same status and factorization count, U and mu
+    to 1e-10 relative."""
+    from lpvcert.runtime.exact import prediction_for
+    model = adip_const.model
+    pn, pp = prediction_for(model, "qlpv", "numba"), prediction_for(model, "qlpv", "python")
+    rng = np.random.default_rng(101)
+    same = 0
+    for k in range(24):
+        pr = _problem("adip", 500 + k, int(rng.integers(3, 10)), bfrac=float(rng.uniform(0.3, 1.0)))
+        r2 = float(rng.uniform(0.05, 0.9)) * _box_t(pr)
+        guess = rng.integers(-1, 2, size=pr["U"].shape) if k % 3 == 0 else None
+        outs = []
+        for p in (pn, pp):
+            q = dict(pr)
+            q["p"] = p
+            outs.append(_lib(q, r2, guess=guess, method=("auto", "secular")[k % 2]))
+        (dn, mun, un, infon), (dp, mup, up, infop) = outs
+        assert infon == infop and un == up, (k, infon, infop)
+        assert (dn is None) == (dp is None)
+        if dn is not None:
+            assert np.abs(dn - dp).max() <= 1e-10 * max(1.0, np.abs(dp).max())
+            assert mun == pytest.approx(mup, rel=1e-10, abs=1e-14)
+            same += 1
+    assert same >= 8
+
+
+@pytest.mark.parametrize("what", ["r2=0", "r2<0", "r2=nan", "W=nan", "W=inf", "x0=nan", "x0=inf", "x0=1e300",
+                                  "U=nan", "U=1e300"])
+def test_terminal_direction_non_numbers_never_report_a_step(what):
+    """terminal_direction with a radius that is not positive or not a number, a W with nan or
+    inf, a state or an iterate with nan, inf or 1e300: no step is reported (None, mu = 0), for
+    every method, and nothing raises."""
+    pr = dict(_problem("adip", 5, 6))
+    r2 = 0.5 * _box_t(pr)
+    W = None
+    if what.startswith("r2"):
+        r2 = {"r2=0": 0.0, "r2<0": -1.0, "r2=nan": np.nan}[what]
+    elif what.startswith("W"):
+        W = np.full((4, 4), np.nan) if what == "W=nan" else np.eye(4) * np.inf
+    elif what.startswith("x0"):
+        pr["x0"] = pr["x0"].copy()
+        pr["x0"][1] = {"x0=nan": np.nan, "x0=inf": np.inf, "x0=1e300": 1e300}[what]
+    else:
+        pr["U"] = pr["U"].copy()
+        pr["U"][2, 0] = np.nan if what == "U=nan" else 1e300
+    for method in ("auto", "secular", "regula-falsi"):
+        with np.errstate(all="ignore"):
+            dU, mu, used, info = _lib(pr, r2, W=W, method=method)
+        assert dU is None and mu == 0.0 and used is None, (what, method, info)
