@@ -629,6 +629,34 @@ def test_exact_adip_closed_loop_from_several_states(adip_const, hess):
         assert cs["riccati"].engine.handbacks == 0
 
 
+def test_exact_adip_tracking_with_the_set_active_riccati_equals_condensed(adip_const):
+    """Tracking with the ellipsoid centred at the target: the certified ADIP from (0.9, 0, 0, 0),
+    regulation for 2 steps, then (xs, us) = ((0.05, 0, 0, 0), its steady input): the one-call
+    step (compiled when numba imports) and the condensed path (Python) give the same inputs to
+    1e-7 and the same activity over 7 steps (active on the first five), no hand-back."""
+    from lpvcert.runtime.exact import ExactController
+    v = adip_const
+    model = v.model
+    xs = np.array([0.05, 0.0, 0.0, 0.0])
+    A, B = model.AB(model.schedule(xs, np.zeros(1)))
+    us = np.linalg.lstsq(B, (np.eye(4) - A) @ xs, rcond=None)[0]
+    assert np.abs((np.eye(4) - A) @ xs - B @ us).max() <= 1e-12
+    cs = {st: ExactController(model, 40, certificate=v, tol=1e-8, iterations=2, kkt_tol=1e-6, hessian="gauss-newton",
+                              step=st, backend=("numba" if _numba() else "python") if st == "riccati" else "python")
+          for st in ("riccati", "condensed")}
+    x = np.array([0.9, 0.0, 0.0, 0.0])
+    active = 0
+    for k in range(7):
+        tgt = (xs, us) if k >= 2 else (None, None)
+        a, b = cs["riccati"].step(x, *tgt), cs["condensed"].step(x, *tgt)
+        assert a.flag == b.flag == "", k
+        assert a.terminal_active == b.terminal_active, k
+        assert np.abs(a.U - b.U).max() <= 1e-7, k
+        active += int(a.terminal_active)
+        x = model.plant_step(x, a.u, substeps=10, use_nonlinear=True)
+    assert active >= 4 and cs["riccati"].engine.handbacks == 0
+
+
 @needs_numba
 def test_exact_adip_numba_equals_python_backend_with_the_set_active(adip_const):
     """The compiled one-call exact step (numba) and the same generated code run as Python, on
