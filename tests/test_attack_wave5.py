@@ -799,6 +799,21 @@ def _many_monomials_model(t, k=8):
     return _cached(("many", t), lambda: _hostile(f"w5-many-{t}", A, [["0.1"], ["0"], ["1"]], time_=t, n=3))
 
 
+def _many255_model(t):
+    """255 monomials rho1^i rho2^j (i, j < 16) spread over the 16 entries of a 4 x 4 A."""
+    terms = [f"0.0001*rho1**{i}*rho2**{j}" for i in range(16) for j in range(16) if i + j > 0]
+    A = [[("1.0" if r == c else "0.05") + " + " + " + ".join(terms[(r * 4 + c)::16]) for c in range(4)] for r in range(4)]
+    return _cached(("many255", t), lambda: _hostile(f"w5-many255-{t}", A, [["0.1"], ["0"], ["0"], ["1"]], time_=t, n=4))
+
+
+def _hmodel(name, t):
+    if name == "many":
+        return _many_monomials_model(t)
+    if name == "many255":
+        return _many255_model(t)
+    return _hostile_model(name, t)
+
+
 def _points(model):
     box = np.asarray(model.parameter_set, float).reshape(-1, 2)
     lo, hi = box[:, 0], box[:, 1]
@@ -817,8 +832,8 @@ def _ab_ref(model, rho):
     return np.hstack([np.asarray(A0, float), np.asarray(B0, float)])
 
 
-HOSTILE_IDS = [(nm, t) for t in ("discrete", "continuous") for nm in HOSTILE_EXPR] + [("many", "discrete"),
-                                                                                      ("many", "continuous")]
+HOSTILE_IDS = [(nm, t) for t in ("discrete", "continuous") for nm in HOSTILE_EXPR] + [
+    ("many", "discrete"), ("many", "continuous"), ("many255", "discrete"), ("many255", "continuous")]
 
 
 @pytest.mark.parametrize("name,t", HOSTILE_IDS, ids=[f"{a}-{b}" for a, b in HOSTILE_IDS])
@@ -828,10 +843,10 @@ def test_AB_block_of_hostile_models_equals_the_model_layer(name, t):
     A(rho), B(rho) one point at a time, to 1e-12 of the row's scale, for K = all, 2 and 5, for
     models with abs, sign, exp, log, integer, negative and fractional powers, nested functions,
     sinc with pi and E, negative coefficients, constants only, a parameter that appears nowhere
-    (scheduled on the input), 63 monomials; points where the model's [A | B] has a non-finite
+    (scheduled on the input), 63 and 255 monomials; points where the model's [A | B] has a non-finite
     entry are left to the next test."""
     from lpvcert.runtime.controller import NumpyKernel
-    model = _many_monomials_model(t) if name == "many" else _hostile_model(name, t)
+    model = _hmodel(name, t)
     k = NumpyKernel(model)
     P = _points(model)
     n, m = model.n, model.m
@@ -858,7 +873,7 @@ def test_rewritten_monomials_equal_the_lambdified_ones_bit_for_bit_everywhere(na
     switched off) give the same numbers bit for bit -- nan, inf and signed zeros included -- at
     points outside the box, at +-inf, nan, -0.0, denormals and 1e300."""
     from lpvcert.runtime.controller import NumpyKernel
-    model = _many_monomials_model(t) if name == "many" else _hostile_model(name, t)
+    model = _hmodel(name, t)
     k1, k2 = NumpyKernel(model), NumpyKernel(model)
     k2._fmono_into = None
     P = _points(model)
