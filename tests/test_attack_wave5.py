@@ -494,12 +494,13 @@ def test_barely_meeting_box_and_ellipsoid_to_rounding():
 # 3. guessed working sets (warm from a previous, different problem) and the status-2 exit
 # ----------------------------------------------------------------------------------------------
 
+@pytest.mark.parametrize("radius", ["step", "raw"])
 @pytest.mark.parametrize("name", ["adip", "mimo3x2"])
-def test_guess_from_a_previous_different_problem(name):
+def test_guess_from_a_previous_different_problem(name, radius):
     """The working set of one instance's solution as the guess for the next (different x0, U,
     weights, bounds, W; N kept; r2 = (1 - 1e-7)^2, W scaled, as in the compiled step, whose
-    caller takes t <= 1 as the set inactive), as the compiled step does along a closed loop: the
-    result is still the reference's (U and mu to 1e-8, or no step when they do not meet)."""
+    caller takes t <= 1 as the set inactive, or any r2), as the compiled step does along a
+    closed loop: the result is still the reference's (U and mu to 1e-8, or no step when they do not meet)."""
     rng = np.random.default_rng(77)
     prev = None
     compared = 0
@@ -507,8 +508,11 @@ def test_guess_from_a_previous_different_problem(name):
         pr = _problem(name, 3000 + k, 7, bfrac=float(rng.uniform(0.3, 1.0)), hess=("gauss-newton", "exact")[k % 2])
         if not _cond_ok(pr):
             continue
-        r2 = (1.0 - 1e-7) ** 2                       # the compiled step's radius, W scaled: t(0) = r2 / 0.1..0.9
-        pr["W"] = pr["W"] * (r2 / float(rng.uniform(0.1, 0.9)) / _box_t(pr))
+        if radius == "step":
+            r2 = (1.0 - 1e-7) ** 2                   # the compiled step's radius, W scaled: t(0) = r2 / 0.1..0.9
+            pr["W"] = pr["W"] * (r2 / float(rng.uniform(0.1, 0.9)) / _box_t(pr))
+        else:
+            r2 = float(rng.uniform(0.1, 0.9)) * _box_t(pr)     # any radius (terminal_direction's own)
         st, d, mu_ref = _reference(pr["H"], pr["grad"], pr["G"], pr["cN"], pr["W"], r2, pr["lo"], pr["hi"])
         guess = prev if prev is not None else rng.integers(-1, 2, size=pr["U"].shape)
         dU, mu, used, info = _lib(pr, r2, guess=guess, method=("auto", "secular")[k % 2])
