@@ -785,7 +785,7 @@ def _compiled_namespace(pred):
     import importlib.util
     import os
 
-    from ._numba import cache_dir, load_generated
+    from ._numba import cache_dir, load_generated, numba_cached
 
     model = pred.model
     key = hashlib.sha256(repr((model.sha256, pred.source, bool(pred.continuous), float(pred.Ts), int(pred.order),
@@ -819,6 +819,9 @@ def _compiled_namespace(pred):
     mod = load_generated(name, path, lambda: head + body())
     if mod is None:
         return in_memory()
+    cached = numba_cached(mod.__dict__.get("exact_step"))    # wherever numba keeps its cache
+    if cached is not None:
+        cold = not cached
     if cold:
         _notice(model)
     return mod.__dict__, cold
