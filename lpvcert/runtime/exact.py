@@ -1681,6 +1681,47 @@ class ExactController(Controller):
         self._kernel_checks_x = True            # ExactEngine.fast returns FAIL for a state not finite
         self.reset()
 
+    def step(self, x, xs=None, us=None):
+        """One step at x (:meth:`lpvcert.runtime.Controller.step`), retried cold when it fell back.
+
+        The exact iterations linearize about the warm start's rollout from x.  After a wild
+        state (a sensor glitch) the shifted sequence is far from any good solution, its
+        linearized QP (with the terminal ellipsoid) can be infeasible, and the fallback applies
+        that same shifted sequence again, step after step.  So a warm step that fell back is
+        run once more from the cold start (the frozen-scheduling guess); the retry is taken only
+        when it is not flagged, otherwise the first result stands and the controller's state
+        is as that step left it.
+
+        Parameters
+        ----------
+        x : array_like, shape (n,)
+            The measured state.
+        xs, us : array_like, optional
+            The target (as :meth:`lpvcert.runtime.Controller.step`).
+
+        Returns
+        -------
+        StepResult
+            The step's result.
+        """
+        ws = self.ws
+        if not ws.iv[E.IV_HAVE_PREV]:
+            return super().step(x, xs, us)
+        saved = (ws.fbuf.copy(), ws.ibuf.copy(), self.engine.wk.copy())
+        r = super().step(x, xs, us)
+        if not r.flag:
+            return r
+        after = (ws.fbuf.copy(), ws.ibuf.copy(), self.engine.wk.copy())
+        ws.fbuf[:], ws.ibuf[:], self.engine.wk[:] = saved
+        have_j = int(ws.iv[E.IV_HAVE_J])
+        ws.iv[E.IV_HAVE_PREV] = 0                     # the cold start (the cost monitor kept)
+        ws.iv[E.IV_HAVE_J] = have_j
+        r2 = super().step(x, xs, us)
+        if not r2.flag:
+            return r2
+        ws.fbuf[:], ws.ibuf[:], self.engine.wk[:] = after
+        return r
+
     @classmethod
     def uncertified(cls, model, horizon, **options):
         """Terminal-constraint-free exact qLMPC (Section 3.5.2); always uncertified.
