@@ -695,14 +695,13 @@ def test_exact_adip_numba_equals_python_backend_with_the_set_active(adip_const):
     assert active >= 4
 
 
-@pytest.mark.xfail(strict=True, reason="after one finite wild state (theta2 = 1000) the exact controller keeps "
-                                       "failing (clarabel PrimalInfeasible) for 6 steps from a poisoned warm start; a cold one is unflagged")
 def test_exact_recovers_after_a_transient_wild_state(adip_const):
     """A sensor glitch: x = (0.9, 1000, 0, 0) for one step in the certified ADIP loop (exact,
     numba or python backend alike; the plain qLMPC controller of the same certificate recovers
     on the second step after it).  From the second step after the glitch on, wherever a cold
     exact controller is unflagged at the loop's state, the warm one must be unflagged too.
-    Found: steps 4..9 flagged 'qp failed (clarabel: PrimalInfeasible); applied the certified
+    Found by this attack (xfail), fixed in d7df1d1 (a warm step that fell back is retried from
+    the cold start): steps 4..9 were flagged 'qp failed (clarabel: PrimalInfeasible); applied the certified
     feasible candidate' -- the candidate carries the glitch step's prediction (x_N+1 nan, then
     (-1.3, 5.2, -17.8, 54.6)) -- while a cold controller solves steps 4..8 unflagged."""
     from lpvcert.runtime.exact import ExactController
