@@ -701,9 +701,10 @@ def test_exact_recovers_after_a_transient_wild_state(adip_const):
     on the second step after it).  From the second step after the glitch on, wherever a cold
     exact controller is unflagged at the loop's state, the warm one must be unflagged too.
     Found by this attack (xfail), fixed in d7df1d1 (a warm step that fell back is retried from
-    the cold start): steps 4..9 were flagged 'qp failed (clarabel: PrimalInfeasible); applied the certified
-    feasible candidate' -- the candidate carries the glitch step's prediction (x_N+1 nan, then
-    (-1.3, 5.2, -17.8, 54.6)) -- while a cold controller solves steps 4..8 unflagged."""
+    the cold start): steps 4..9 were flagged 'qp failed (clarabel: PrimalInfeasible); applied
+    the certified feasible candidate' -- the candidate carried the glitch step's prediction
+    (x_N+1 nan, then (-1.3, 5.2, -17.8, 54.6)) -- while a cold controller solved steps 4..8
+    unflagged."""
     from lpvcert.runtime.exact import ExactController
 
     def mk():
