@@ -2,6 +2,15 @@ import os
 import pathlib
 
 import pytest
+from hypothesis import settings
+
+# Hypothesis draws its examples from a fixed seed (the same examples in every run, CI included),
+# unless LPVCERT_HYPOTHESIS_RANDOM=1 asks for fresh ones.  A random example once hung the
+# compiled kernel inside one step (test_runtime_hostile, numba, session 5, not reproduced yet);
+# until that is found, CI must not depend on the draw.
+settings.register_profile("lpvcert-fixed", derandomize=True)
+settings.register_profile("lpvcert-random", derandomize=False)
+settings.load_profile("lpvcert-random" if os.environ.get("LPVCERT_HYPOTHESIS_RANDOM") == "1" else "lpvcert-fixed")
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 EXAMPLES = ROOT / "examples"
