@@ -277,7 +277,7 @@ def positivity(ing, pts, rho_next, tol):
 # ------------------------------------------------------------------ the verifier
 def verify(cert, model, grid=None, tol=TOL, strict=False, closed_loop=True, closed_loop_grid=None,
            directions=None, scales=None, seed=0, rate_points=None, **options):
-    """Verify a corollary-3.1 or theorem-3.2 certificate against ``model`` (see module doc).
+    """Verify a state-space terminal certificate (Corollary 3.1 or Theorem 3.2) against ``model`` (see module doc).
 
     Options: ``grid`` verification points per axis (int or list); ``tol``; ``strict``;
     ``closed_loop`` (sampled checks on/off); ``closed_loop_grid`` points per axis for the
