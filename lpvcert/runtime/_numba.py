@@ -1053,6 +1053,8 @@ if numba is not None:
             for j in range(nv):
                 tmax = max(tmax, Gt[p, j] * Gt[p, j])
         mu0 = 1e-6 * max(hmax, 1e-300) / max(tmax, 1e-300)
+        if not (mu0 > 0.0 and mu0 < np.inf):         # H or G_N not finite (a hostile state): no
+            return -1, 0.0, its                      # path to follow (and no end to the doubling)
         # the solution path u(mu) of the box QP of the Lagrangian, one working set (piece) at a
         # time: valid on [mua, breakpoint], t(u(mu)) non-increasing; stop at t = r2
         mua = 0.0
@@ -1064,10 +1066,12 @@ if numba is not None:
                 return 1, mr, its
             hiv = mr if mr > mua else np.inf         # the piece leaves the path before its root
             if hiv == np.inf:
-                hiv = max(2.0 * mua, mu0)
-                while _on_path(hiv, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub) < 0:
+                hiv = max(2.0 * mua, mu0)            # > 0 and finite
+                for _ in range(1100):                # 8^1100 > 1e300 / 5e-324: bounded by construction
+                    if _on_path(hiv, nf, idx, jdx, act, y0, Yt, V, lam, f, e, z, Za, ga0, lb, ub) >= 0:
+                        break
                     hiv *= 8.0
-                    if hiv > 1e300:
+                    if not (hiv <= 1e300):
                         return -1, mua, its          # this piece never reaches the set: none does
             lov = mua
             for b in range(200):                     # the breakpoint, bracketed to 1e-10
