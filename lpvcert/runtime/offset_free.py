@@ -447,9 +447,27 @@ class OffsetFreeController:
         OffsetFreeStep
             The applied input, estimates, target and checks; ``flag`` joins every flag of the step.
         """
-        model, n = self.model, self.n
         y = np.asarray(y, float).reshape(-1)
         r = np.asarray(r, float).reshape(-1)
+        try:
+            return self._step(y, r)
+        except Exception as exc:        # noqa: BLE001 - flagged, never raised
+            # the estimator (a singular innovation covariance after a huge measurement:
+            # LinAlgError), the target selector's SVD or the offset check can fail on hostile
+            # numbers; the step then applies the inner controller's emergency input (shifted
+            # previous input or the clipped steady input) and restarts the estimator
+            why = f"step failed ({type(exc).__name__}: {' '.join(str(exc).split())[:120]})"
+            with np.errstate(all="ignore"):
+                res = self.ctrl.step(np.full(self.n + self.nd, np.nan))
+            self.reset()
+            nan_n, nan_d = np.full(self.n, np.nan), np.full(self.nd, np.nan)
+            return OffsetFreeStep(u=res.u, x_hat=nan_n, d_hat=nan_d, x_s=nan_n.copy(), u_s=np.full(self.m, np.nan),
+                                  rho_s=np.full(self.model.n_rho, np.nan), target=None, inner=res,
+                                  flag=f"{why}: estimator restarted; {res.flag}")
+
+    def _step(self, y, r):
+        """:meth:`step` (raises on a numerical failure; the caller flags it)."""
+        model, n = self.model, self.n
         kf = self.kf
         flags = []
         if self._u_prev is not None:

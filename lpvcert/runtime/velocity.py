@@ -416,6 +416,11 @@ class VelocityController:
             raise VelocityControllerError(f"step: x must be {self.model.nx} numbers and u_prev "
                                           f"{self.model.m} ({exc})") from None
         if y_sp is not None:
+            y = np.asarray(y_sp, float).reshape(-1)
+            if y.shape == (self.model.l,) and not np.all(np.isfinite(y)):
+                # a set point that is not finite is a hostile number, not a bad shape: the step
+                # holds (flagged) and keeps the previous set point, as for a state not finite
+                return self._hold(u_prev, "set point not finite (kept the previous one)", t0)
             self.set_point(y_sp)
         with np.errstate(all="ignore"):
             given = [x, u_prev] + [np.asarray(v, float) for v in (xi, x_prev) if v is not None]
@@ -428,6 +433,15 @@ class VelocityController:
                 return self._hold(u_prev, f"step failed ({type(exc).__name__}: {msg})", t0)
             if not (np.isfinite(r.u).all() and np.isfinite(r.DU).all()):
                 return self._hold(u_prev, "the solution is not finite", t0)
+            # a failed QP applies the Step I candidate u_prev + Du_k, inside the bounds only when
+            # u_prev is the input the previous step applied: a u_prev outside the bounds (or any
+            # other one) can put it outside (u_prev = 1e300 gave u = 1e300), so the step holds
+            lo, hi = self.model.input_bounds[:, 0], self.model.input_bounds[:, 1]
+            if not (np.all(r.u >= lo) and np.all(r.u <= hi)):
+                tol = 1e-8 * np.maximum(1.0, np.maximum(np.abs(np.nan_to_num(lo)), np.abs(np.nan_to_num(hi))))
+                if r.flag or np.any(r.u < lo - tol) or np.any(r.u > hi + tol):
+                    return self._hold(u_prev, f"the input is outside its bounds ({r.flag or 'qp solution'})", t0)
+                r.u = np.clip(r.u, lo, hi)          # the QP's feasibility tolerance (rows of unit norm)
         return r
 
     def _hold(self, u_prev, why, t0):
