@@ -125,3 +125,48 @@ def test_offset_free_singular_innovation_is_flagged_not_raised():
         r = c.step(np.array([0.001]), np.array([0.0]))
         assert within(r.u, lo, hi)
     assert r.flag == "", r.flag
+
+
+# ============================================================== read-only state arrays
+def _readonly(a):
+    a = np.array(a, float)
+    a.setflags(write=False)
+    return a
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_read_only_state_array_runs_the_normal_step(backend):
+    """Found: a read-only float64 state (np.frombuffer, a shared or memory-mapped buffer) is
+    another numba type; the compiled step had no signature for it, so EVERY step failed
+    ("step failed (TypeError: No matching definition ...)", the flagged fallback), also through
+    the Theorem 7.1 controller.  Controller.step now copies such an array."""
+    from lpvcert.runtime import Controller
+    v = verified(ADIP_AFFINE)
+    c = Controller(v.model, 10, certificate=v, backend=backend)
+    ref = Controller(v.model, 10, certificate=v, backend=backend)
+    for x in ([0.05, 0.0, 0.0, 0.0], [0.04, 0.01, -0.02, 0.0]):
+        xr = _readonly(x)
+        r, r0 = c.step(xr), ref.step(np.array(x))
+        assert r.flag == "" and np.array_equal(r.u, r0.u), r.flag
+    xb = np.frombuffer(np.array([0.03, 0.0, 0.01, 0.0]).tobytes())
+    r = c.step(xb, _readonly([0.01, 0, 0, 0]), _readonly([0.0]))
+    assert r.flag == "", r.flag
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_velocity_huge_set_point_never_gives_an_unflagged_step_with_infinite_cost(backend):
+    """Found: a finite set point like -1e300 is accepted, and every following step was unflagged
+    with cost = inf (the QP gradient overflowed; DAQP and the compiled solve still returned a
+    finite DU).  Now such a step holds u_prev, flagged; a sane set point recovers."""
+    c = velocity(backend, horizon=2, iterations=5)
+    lo, hi = c.model.input_bounds[:, 0], c.model.input_bounds[:, 1]
+    x = np.array([-0.005344832742396383, 0.004909596249640016, -0.0011970851078606979, 0.0028355732323478338])
+    for ysp in ([-1e300, -0.0086], [0.018, 1e300], [1e200, 1e200]):
+        for _ in range(3):
+            r = c.step(x, np.zeros(2), y_sp=ysp)
+            assert within(r.u, lo, hi)
+            assert r.flag or np.isfinite(r.cost), (ysp, r.cost)
+    c.set_point([0.0, 0.0])
+    for _ in range(3):
+        r = c.step(x, np.zeros(2))
+    assert np.isfinite(r.cost) and "not finite" not in r.flag, r.flag

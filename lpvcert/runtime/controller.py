@@ -805,8 +805,12 @@ class Controller:
         """
         t_start = thread_time()
         try:
-            if type(x) is not np.ndarray or x.dtype is not _F64 or not x.flags.c_contiguous:
-                x = np.ascontiguousarray(x, dtype=float)
+            # a read-only array (np.frombuffer, a shared or memory-mapped buffer) is another numba
+            # type: the compiled step has no signature for it and every step failed (TypeError,
+            # flagged fallback), so it is copied like any array that is not float64 and contiguous
+            if (type(x) is not np.ndarray or x.dtype is not _F64 or not x.flags.c_contiguous
+                    or not x.flags.writeable):
+                x = np.array(x, dtype=float, order="C")
             if x.shape != self._xshape:
                 x = x.reshape(self.n)
         except (TypeError, ValueError) as exc:

@@ -433,6 +433,11 @@ class VelocityController:
                 return self._hold(u_prev, f"step failed ({type(exc).__name__}: {msg})", t0)
             if not (np.isfinite(r.u).all() and np.isfinite(r.DU).all()):
                 return self._hold(u_prev, "the solution is not finite", t0)
+            # a set point like 1e300 (finite, so accepted) overflows the QP's gradient and cost:
+            # DAQP and the compiled solve still return a finite DU, which is no solution of
+            # anything; an unflagged step must have a finite cost (both paths report it)
+            if not r.flag and not np.isfinite(r.cost):
+                return self._hold(u_prev, "the QP data are not finite (set point or state too large)", t0)
             # a failed QP applies the Step I candidate u_prev + Du_k, inside the bounds only when
             # u_prev is the input the previous step applied: a u_prev outside the bounds (or any
             # other one) can put it outside (u_prev = 1e300 gave u = 1e300), so the step holds
