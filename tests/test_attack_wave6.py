@@ -170,3 +170,58 @@ def test_velocity_huge_set_point_never_gives_an_unflagged_step_with_infinite_cos
     for _ in range(3):
         r = c.step(x, np.zeros(2))
     assert np.isfinite(r.cost) and "not finite" not in r.flag, r.flag
+
+
+# ============================================================== the caller's target arrays
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_target_written_in_place_is_a_new_target(backend):
+    """Found: the controller kept the caller's xs array itself (a view) as the current target;
+    a caller that writes its next target into the same array changed the kept one too, the new
+    target was taken for the old one, and the cost monitor reported a false decrease failure
+    (cost_decrease_ok False instead of a restart).  The target is now copied."""
+    from lpvcert.runtime import Controller, ControllerError
+    v = verified(ADIP_CONST)
+    c = Controller(v.model, 10, certificate=v, backend=backend)
+    x = np.array([0.02, 0.0, 0.0, 0.0])
+    xs, us = np.array([0.02, 0.0, 0.0, 0.0]), np.zeros(1)
+    for _ in range(3):
+        c.step(x, xs, us)
+    xs[:] = [-0.05, 0.0, 0.0, 0.0]                        # the next target, written in place
+    r = c.step(x, xs, us)
+    assert r.cost_decrease_ok is None and r.flag == "", (r.cost_decrease_ok, r.flag)
+    assert np.array_equal(xs, [-0.05, 0.0, 0.0, 0.0])
+    with pytest.raises(ControllerError):                  # a target of the wrong size: one clear error
+        c.step(x, [1.0, 2.0])
+
+
+def test_velocity_set_point_is_copied():
+    c = velocity("numpy")
+    ysp = np.array([0.0, 0.5])
+    c.set_point(ysp)
+    ysp[:] = 7.0
+    assert np.array_equal(c.y_sp, [0.0, 0.5])
+
+
+# ============================================================== hostile constructor arguments
+@pytest.mark.parametrize("soc_margin", [np.nan, np.inf, -1.0, 1.0, 2.0, "x"])
+def test_soc_margin_outside_zero_one_is_refused(soc_margin):
+    """Found: soc_margin was taken as it came; -1 solved the active terminal set to the radius 2
+    (outside the certified set: every such step fell back), 1 to the radius 0 (numba: a
+    ZeroDivisionError in the conic fallback, flagged), NaN to nothing.  Now ControllerError."""
+    from lpvcert.runtime import Controller, ControllerError, IOController
+    v = verified(ADIP_CONST)
+    with pytest.raises(ControllerError, match="soc_margin"):
+        Controller(v.model, 10, certificate=v, backend="numpy", soc_margin=soc_margin)
+    with pytest.raises(ControllerError, match="soc_margin"):
+        IOController.from_certificate(os.path.join(CERTS, "robot_io.theorem-5.1.json"), horizon=5, prove=False,
+                                      soc_margin=soc_margin)
+
+
+@pytest.mark.parametrize("cost_tol", [np.nan, -1e-6])
+def test_cost_tol_nan_or_negative_is_refused(cost_tol):
+    from lpvcert.runtime import Controller, ControllerError
+    v = verified(ADIP_CONST)
+    with pytest.raises(ControllerError, match="cost_tol"):
+        Controller(v.model, 10, certificate=v, backend="numpy", cost_tol=cost_tol)
+    for ok in (0.0, 0.5, np.inf):
+        Controller(v.model, 10, certificate=v, backend="numpy", cost_tol=ok, soc_margin=0.0)

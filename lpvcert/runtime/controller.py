@@ -483,8 +483,7 @@ class Controller:
         self.use_terminal_set = bool(terminal_constraint and terminal is not None and terminal.has_set)
         # what the run files record of the certificate: {path, sha256, method, status, verification} or None
         self.certificate = None if self.verified is None else certificate_info(self.verified)
-        self.soc_margin = float(soc_margin)
-        self.cost_tol = float(cost_tol)
+        self.soc_margin, self.cost_tol = _margin_and_tol(soc_margin, cost_tol)
         ib = np.asarray(model.input_bounds, float)
         self.u_lo, self.u_hi = ib[:, 0].copy(), ib[:, 1].copy()
         self.lb = np.tile(self.u_lo, self.N)
@@ -864,8 +863,15 @@ class Controller:
             ws.xs[:] = 0.0
             ws.us[:] = 0.0
             return
-        xs = None if xs is None else np.asarray(xs, float).reshape(self.n)
-        us = None if us is None else np.asarray(us, float).reshape(self.m)
+        # copies, never views of the caller's arrays: a caller that writes its next target into
+        # the same array would otherwise change the kept reference too, and the new target was
+        # taken for the old one (the cost monitor did not restart and reported a false decrease
+        # failure)
+        try:
+            xs = None if xs is None else np.array(xs, float).reshape(self.n)
+            us = None if us is None else np.array(us, float).reshape(self.m)
+        except (TypeError, ValueError) as exc:
+            raise ControllerError(f"step: the target must be xs of {self.n} and us of {self.m} numbers ({exc})") from None
         ref = (xs, us)
         if self._ref is not None and not _same_ref(ref, self._ref):
             ws.iv[E.IV_HAVE_J] = 0                   # a new target: the cost monitor restarts
@@ -1092,6 +1098,24 @@ def _result_layout(ws):
         lay[name] = (o, o + a.size, None if a.ndim == 1 else a.shape)
     lay["n_result"] = ws.n_result
     return lay
+
+
+def _margin_and_tol(soc_margin, cost_tol):
+    """(soc_margin, cost_tol) as floats, or ControllerError.  The active terminal set is solved
+    to the radius (1 - soc_margin): a margin outside [0, 1) (NaN, negative, >= 1) solved it to a
+    radius outside the certified set or to 0 (every such step fell back, 1.0 through a
+    ZeroDivisionError in the conic fallback); a cost tolerance that is NaN or negative makes
+    the cost monitor meaningless."""
+    try:
+        sm, ct = float(soc_margin), float(cost_tol)
+    except (TypeError, ValueError):
+        raise ControllerError(f"soc_margin and cost_tol must be numbers, got {soc_margin!r}, {cost_tol!r}") from None
+    if not 0.0 <= sm < 1.0:
+        raise ControllerError(f"soc_margin must be in [0, 1) (the terminal set is solved to the radius 1 - "
+                              f"soc_margin), got {soc_margin!r}")
+    if not ct >= 0.0:
+        raise ControllerError(f"cost_tol must be >= 0, got {cost_tol!r}")
+    return sm, ct
 
 
 def _one_line(exc):

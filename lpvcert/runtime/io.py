@@ -75,8 +75,8 @@ from time import perf_counter, thread_time  # noqa: F401 (thread CPU time: the r
 
 import numpy as np
 
-from .controller import (CertificateRefused, ControllerError, _require_verified, certificate_info,
-                         derive_options, load_verified)
+from .controller import (CertificateRefused, ControllerError, _margin_and_tol, _require_verified,
+                         certificate_info, derive_options, load_verified)
 from .qp import BoxQP, SOCSolver
 
 IO_MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok", "terminal_value",
@@ -517,7 +517,7 @@ class IOController:
         self.Py = np.asarray(Py, float).reshape(self.l, self.l)
         # what the run files record of the certificate: {path, sha256, method, status, verification} or None
         self.certificate = None if self.verified is None else certificate_info(self.verified)
-        self.soc_margin, self.cost_tol = float(soc_margin), float(cost_tol)
+        self.soc_margin, self.cost_tol = _margin_and_tol(soc_margin, cost_tol)   # ControllerError outside
         self.intermediate = int(intermediate)
         ib = np.asarray(model.input_bounds, float)
         self.u_lo, self.u_hi = ib[:, 0].copy(), ib[:, 1].copy()

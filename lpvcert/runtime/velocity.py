@@ -264,7 +264,9 @@ class VelocityController:
         VelocityControllerError
             When it is not l finite numbers.
         """
-        y = np.ascontiguousarray(np.asarray(y_sp, float).reshape(-1))
+        # a copy: a view would alias the caller's array (its later writes would move the set
+        # point; a read-only one is another numba type for the compiled step)
+        y = np.array(y_sp, float).reshape(-1)
         if y.shape != (self.model.l,) or not np.all(np.isfinite(y)):
             raise VelocityControllerError(f"the set point needs {self.model.l} finite numbers")
         self.y_sp = y
