@@ -291,13 +291,102 @@ def _adip(**opts):
     return Controller.from_certificate(v, horizon=40, backend="numpy", **opts)
 
 
+EPS = np.finfo(float).eps
+
+
+def _qp_optimum(ctrl, cost=False):
+    """The optimum of the box QP (3.7) that ``ctrl`` solved last, computed independently in
+    extended precision, and the bound its solution must meet.
+
+    The QP is rebuilt from the step's own data (the kernel's A(rho_i), B(rho_i) at the last
+    QP's scheduling ws.rho, x, Q, R, P, xs, us): Phi, Gamma block by block and H, g in
+    np.longdouble; the active set is the engine's (U on a bound within 1e-9), the free
+    components solve H_FF U_F = -(g_F + H_FA U_A) by iterative refinement (double solves,
+    residuals in longdouble), and the fixed ones must have multipliers of the right sign.
+    A backward-stable solver of this QP has a forward error below c * cond(H_FF) * eps *
+    |U|_2 with c of the order of the dimension; the bound returned is that with c = N m.
+
+    Returns
+    -------
+    (U_ref, bound, cond)
+        U_ref (N m,) in double, the bound on |U - U_ref|_inf, cond_2(H_FF); with ``cost``
+        (J, bound): the cost of the engine's own U in extended precision and N m eps times
+        the sum of the magnitudes of its terms 1/2 U'HU, g'U, c.
+    """
+    ws, ld = ctrl.ws, np.longdouble
+    N, n, m = ws.N, ws.n, ws.m
+    A, B = ctrl.kernel.AB(ws.rho[:N])
+    A, B = A.astype(ld), B.astype(ld)
+    x0 = ws.x.astype(ld)
+    Q, R, P = ws.Q.astype(ld), ws.R.astype(ld), ws.P.astype(ld)
+    xs, us = ws.xs.astype(ld), ws.us.astype(ld)
+    Gam = np.zeros((N * n, N * m), ld)
+    free = np.zeros((N, n), ld)
+    Phi = np.eye(n, dtype=ld)
+    for i in range(N):
+        Phi = A[i] @ Phi
+        free[i] = Phi @ x0
+        T = np.eye(n, dtype=ld)
+        for j in range(i, -1, -1):
+            Gam[i * n:(i + 1) * n, j * m:(j + 1) * m] = T @ B[j]
+            T = T @ A[j]
+    Qh = np.zeros((N * n, N * n), ld)
+    Rh = np.zeros((N * m, N * m), ld)
+    for i in range(N):
+        Qh[i * n:(i + 1) * n, i * n:(i + 1) * n] = Q if i < N - 1 else P
+        Rh[i * m:(i + 1) * m, i * m:(i + 1) * m] = R
+    H = 2 * (Gam.T @ Qh @ Gam + Rh)
+    g = 2 * (Gam.T @ Qh @ (free - xs).reshape(-1) - Rh @ np.tile(us, N))
+    U = ws.U.reshape(-1)
+    lo, hi = U <= ws.lb + 1e-9, U >= ws.ub - 1e-9
+    F = ~(lo | hi)
+    Uref = np.where(lo, ws.lb, np.where(hi, ws.ub, 0.0)).astype(ld)
+    rhs = -(g[F] + H[np.ix_(F, ~F)] @ Uref[~F])
+    HF = H[np.ix_(F, F)]
+    HF64 = HF.astype(float)
+    uf = np.linalg.solve(HF64, rhs.astype(float)).astype(ld)
+    for _ in range(4):
+        uf = uf + np.linalg.solve(HF64, (rhs - HF @ uf).astype(float)).astype(ld)
+    Uref[F] = uf
+    grad = (H @ Uref + g).astype(float)                  # KKT: the bounds hold the optimum
+    gs = float(np.abs(g).max())
+    assert (grad[lo] >= -1e-9 * gs).all() and (grad[hi] <= 1e-9 * gs).all()
+    cond = float(np.linalg.cond(HF64)) if F.any() else 1.0
+    Uref = Uref.astype(float)
+    if not cost:
+        return Uref, N * m * cond * EPS * max(float(np.linalg.norm(Uref)), EPS), cond
+    # the cost (3.6) of the engine's own U in extended precision, and the rounding scale of its
+    # terms 1/2 U'HU, g'U, c (the condensed formula cancels them; a sum of squares does not)
+    dev = (free - xs).reshape(-1)
+    x0d = x0 - xs
+    c = x0d @ Q @ x0d + dev @ Qh @ dev + N * (us @ R @ us)
+    Ul = U.astype(ld)
+    terms = (Ul @ H @ Ul / 2, g @ Ul, c)
+    J = float(sum(terms))
+    return J, N * m * EPS * float(sum(abs(t) for t in terms))
+
+
+def _sync(src, dst):
+    """Start the next step of ``dst`` from ``src``'s state (its whole workspace), so that both
+    solve the same QP (the same warm start, hence the same scheduling)."""
+    dst.ws.fbuf[:] = src.ws.fbuf
+    dst.ws.ibuf[:] = src.ws.ibuf
+
+
 @pytest.mark.parametrize("terminal_constraint", [False, True])
 def test_box_qp_in_the_engine_equals_the_controller_path(terminal_constraint):
-    """The box QP solved in the engine (one Cholesky solve, accepted in the box and the
-    terminal set; run() returns DONE) gives the steps of the controller's path (BoxQP:
-    unconstrained first, DAQP, the exact terminal QP) on the ADIP closed loop with the
-    ellipsoid active at first: inputs to 1e-9, costs to 1e-9 (relative), the same monitors;
-    in-engine steps are DONE from engine.fast, and their U is DAQP's optimum of the same QP."""
+    """The box QP solved in the engine (the banded solve of prediction.BandedLQ, accepted in
+    the box and the terminal set; run() returns DONE) gives the steps of the controller's path
+    (BoxQP: unconstrained first, DAQP, the exact terminal QP) on the ADIP closed loop with the
+    ellipsoid active at first.  Both start every step from the same state (so they solve the
+    same QP); where the terminal set is inactive, each U is within N m cond(H_FF) eps |U|_2 of
+    the QP's optimum computed in extended precision (:func:`_qp_optimum`; cond ~ 1e8 here,
+    so the two condensations' roundings alone differ by up to ~1e-9 and an unsynchronized
+    closed loop amplifies that through the scheduling), costs agree to 1e-9 (relative), the
+    monitors are the same.  In-engine steps are DONE from engine.fast (the condensed H, g are
+    not formed then), and their U is DAQP's optimum of the same QP, condensed here by the
+    reference path (prediction.condense + qp_matrices at the step's scheduling), to the
+    same bound."""
     daqp = pytest.importorskip("daqp")
     from lpvcert.runtime import engine as E
     a = _adip(iterations=1, terminal_constraint=terminal_constraint)
@@ -305,15 +394,21 @@ def test_box_qp_in_the_engine_equals_the_controller_path(terminal_constraint):
     b.engine._own_qp = False                               # every QP through the controller
     model = a.model
     x = np.array([0.7, 0.0, 0.0, 0.0])
-    done = external = 0
+    done = external = checked = 0
     for k in range(60):
+        _sync(a, b)
         ra, rb = a.step(x), b.step(x)
         assert not ra.flag and not rb.flag
-        assert np.abs(ra.u - rb.u).max() <= 1e-9 and np.abs(ra.U - rb.U).max() <= 1e-8
+        if not ra.terminal_active:
+            for c in (a, b):
+                Uref, bound, _ = _qp_optimum(c)
+                assert np.abs(c.ws.U.reshape(-1) - Uref).max() <= bound, k
+            checked += 1
         assert abs(ra.cost - rb.cost) <= 1e-9 * max(1.0, rb.cost)
         for key in ("terminal_active", "rho_in_P", "cost_decrease_ok", "candidate_ok", "iterations"):
             assert getattr(ra, key) == getattr(rb, key), (k, key)
         x = model.plant_step(x, ra.u)
+    assert checked >= 50
     # the engine's own solve, step by step: DONE exactly when the QP's optimum is interior
     c = _adip(iterations=1, terminal_constraint=terminal_constraint)
     x = np.array([0.7, 0.0, 0.0, 0.0])
@@ -324,9 +419,13 @@ def test_box_qp_in_the_engine_equals_the_controller_path(terminal_constraint):
         ws = c.ws
         if code == 0:
             done += 1
-            U0, _, flag, _ = daqp.solve(ws.H.copy(), ws.g.copy(), np.zeros((0, nv)), ws.ub.copy(),
-                                        ws.lb.copy(), np.zeros(nv, np.int32))
-            assert flag == 1 and np.abs(ws.U.ravel() - U0).max() <= 1e-8
+            A, B = c.kernel.AB(ws.rho[:c.N])
+            Phi, Gam = pred.condense(A, B)
+            H, g, _, _ = pred.qp_matrices(Phi, Gam, ws.x, ws.Q, ws.R, ws.P)
+            U0, _, flag, _ = daqp.solve(H, g, np.zeros((0, nv)), ws.ub.copy(), ws.lb.copy(), np.zeros(nv, np.int32))
+            Uref, bound, _ = _qp_optimum(c)
+            assert flag == 1 and np.abs(ws.U.ravel() - Uref).max() <= bound
+            assert np.abs(U0 - Uref).max() <= bound
             assert ws.iv[E.IV_ACTIVE] == 0                 # the terminal set inactive
         else:
             external += 1
@@ -337,8 +436,16 @@ def test_box_qp_in_the_engine_equals_the_controller_path(terminal_constraint):
 
 def test_lean_engine_tracking_equals_the_reference_path():
     """With a target (xs, us) (3.20) the lean engine (the target in S, no regulation
-    shortcuts) and the reference path (condense + qp_matrices) give the same steps: inputs to
-    1e-7, costs to 1e-7 (relative), and switching back to regulation restores the shortcuts."""
+    shortcuts; the banded solve again once the target is gone) and the reference path
+    (condense + qp_matrices) give the same steps.  Both start every step from the same state;
+    each one's U is within N m cond(H_FF) eps |U|_2 of the optimum of its own last QP (the
+    second iteration's, whose scheduling comes from its own first iterate) computed in
+    extended precision (:func:`_qp_optimum`), and each one's cost within N m eps (|U'HU|/2 +
+    |g'U| + |c|) of the cost of its U in extended precision (the reference's 1/2 U'HU + g'U + c
+    cancels terms ~1e6 here; the lean sum of squares does not); the inputs agree to the sum of
+    the two bounds plus the distance of the two optima, the monitors are the same.  (An ad-hoc
+    1e-7 on an unsynchronized closed loop stood here: cond(H) ~ 1e8 turns rounding into input
+    differences of ~1e-8 per step, and the scheduling feeds them back.)"""
     a = _adip(iterations=2, terminal_constraint=False)
     b = _adip(iterations=2, terminal_constraint=False)
     b.engine.lean = False
@@ -347,11 +454,18 @@ def test_lean_engine_tracking_equals_the_reference_path():
     xs, us = np.array([0.0, 0.05, 0.0, 0.0]), np.array([0.01])
     for k in range(30):
         t = (xs, us) if k < 20 else (None, None)
+        _sync(a, b)
         ra, rb = a.step(x, *t), b.step(x, *t)
         assert not ra.flag and not rb.flag
-        assert np.abs(ra.u - rb.u).max() <= 1e-7, k
-        assert abs(ra.cost - rb.cost) <= 1e-7 * max(1.0, abs(rb.cost)), k
-        assert abs(ra.stage_cost - rb.stage_cost) <= 1e-7 * max(1.0, rb.stage_cost), k
+        opt = []
+        for c, r in ((a, ra), (b, rb)):
+            Uref, bound, _ = _qp_optimum(c)
+            assert np.abs(c.ws.U.reshape(-1) - Uref).max() <= bound, k
+            J, Jb = _qp_optimum(c, cost=True)
+            assert abs(r.cost - J) <= Jb, k
+            opt.append((Uref, bound))
+        gap = np.abs(opt[0][0] - opt[1][0]).max()
+        assert np.abs(ra.U - rb.U).max() <= opt[0][1] + opt[1][1] + gap, k
         assert ra.cost_decrease_ok == rb.cost_decrease_ok and ra.candidate_ok == rb.candidate_ok
         x = model.plant_step(x, ra.u)
 

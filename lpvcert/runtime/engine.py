@@ -34,6 +34,20 @@ import numpy as np
 from . import prediction as pred
 from . import qp
 
+
+def _c_count_nonzero():
+    """numpy's C count_nonzero (np.count_nonzero adds a Python-level dispatch of about 1 us)."""
+    try:
+        from numpy._core.multiarray import count_nonzero as f
+        if f(np.array([0.0, 1.0, 2.0])) == 2:
+            return f
+    except Exception:                                   # pragma: no cover - another numpy
+        pass
+    return np.count_nonzero
+
+
+_cnz = _c_count_nonzero()
+
 # entries
 START, SCHED, BUILD, POST, FINISH, FINISH2 = 0, 1, 2, 3, 4, 5
 # codes returned by run()
@@ -222,6 +236,12 @@ class NumpyEngine:
         self.lean = bool(getattr(kernel, "lean_ok", False))
         self.need_gamma = True                  # ws.Gam for state-constraint rows (the controller says)
         self.cond = pred.Condenser(N, n, m) if self.lean else None
+        # the box QP's unconstrained optimum without condensing (regulation, diagonal Q, R)
+        self.band = pred.BandedLQ(N, n, m, self.cond.blkAB) if self.lean else None
+        self._band_try = False                  # this iteration's QP to be tried by the band
+        self._banded = False                    # ... and solved by it (POST reads it)
+        self._Jb = np.nan                       # its cost
+        self._Un = None                         # the last POST's iterate (the next warm start's active set)
         # the box QP here: the lean path of this class's own build and post (not a subclass's)
         self._own_post = type(self).post is NumpyEngine.post
         self._own_qp = self.lean and type(self).build is NumpyEngine.build and self._own_post
@@ -289,7 +309,7 @@ class NumpyEngine:
         """
         if self._lean_step is not None and self._lean_ok():
             code = self._lean_step(x)                    # the common step, straight-line (same numbers)
-        elif np.count_nonzero(np.isfinite(x)) != self.ws.n:
+        elif _cnz(np.isfinite(x)) != self.ws.n:
             code = FAIL                                   # the controller applies its emergency input
         else:
             self.ws.x[:] = x
@@ -345,9 +365,24 @@ class NumpyEngine:
         ZS, Uaug, Uv, vZS, rZS, dot = cd.ZS, cd.Uaug, cd.Uv, cd.v, cd.r, np.dot
         AB_block, cbuild, ccost, step1 = kern.AB_block, cd.build, cd.cost, kern.step1
         cdata, spd_solve, nan, inf = self._condenser_data, qp.spd_solve, np.nan, np.inf
-        cnz, subtract, absolute, maximum, minimum = np.count_nonzero, np.subtract, np.abs, np.maximum, np.minimum
+        cnz, subtract, absolute, maximum, minimum = _cnz, np.subtract, np.abs, np.maximum, np.minimum
         ge, le, copyto, negative, isfinite = np.greater_equal, np.less_equal, np.copyto, np.negative, np.isfinite
         i64 = np.int64
+        bl = self.band
+        band_ok = bool(bl.ok)
+        bsolve, brollout, bX, bxN = bl.solve, bl.rollout, bl.X, bl.X[-1]
+
+        def dense(x0cost):
+            # the condensed QP (3.7) (as _build_dense): H, g, c, the candidate's cost
+            if cd._track:                                 # a target left from a tracking step: reset
+                cdata()
+            cbuild(None, None, xw)
+            copyto(H, cH)
+            copyto(g, cg)
+            sc[SC_C] = x0cost + 0.5 * K.item(0)
+            if iv[IV_IT] == 0:
+                sc[SC_JC] = x0cost + ccost(Ucflat)
+                iv[IV_HAS_JC] = 1
 
         def step(x):
             if cnz(xsv) or cnz(usv):                      # tracking: the phase methods
@@ -375,56 +410,86 @@ class NumpyEngine:
             while True:
                 # SCHED, BUILD (3.5)-(3.7)
                 t0 = perf_counter()
-                xw.take(sidx, out=rho0)
-                X.take(sidx, axis=1, out=rho1)
+                xw.take(sidx, out=rho0, mode="clip")
+                X.take(sidx, axis=1, out=rho1, mode="clip")
                 AB_block(rhoK, blkAB)
-                if cd._track:                             # a target left from a tracking step: reset
-                    cdata()
-                cbuild(None, None, xw)
-                copyto(H, cH)
-                copyto(g, cg)
-                sc[SC_C] = x0cost + 0.5 * K.item(0)
-                if iv[IV_IT] == 0:
-                    sc[SC_JC] = x0cost + ccost(Ucflat)
-                    iv[IV_HAS_JC] = 1
-                t1_ = perf_counter()
-                sc[SC_BUILD] += t1_ - t0
-                # the box QP: U = -H^-1 g when no bound starts active and it lies in the box
-                if cnz(act):
-                    copyto(free, cfree)                   # Phi x0 and G_N only for the controller's QP
-                    copyto(GN, cGN)
-                    return NEED_QP
-                ok = False
-                k = float(Kf.dot(ones))                   # nan/inf anywhere in H, g, c
-                if k - k == 0.0:
-                    y = spd_solve(H, g)
-                    if y is not None:
+                if band_ok and not cnz(act):
+                    # the box QP by the band (BandedLQ: no H), accepted in the box, then clipped
+                    t1_ = perf_counter()
+                    sc[SC_BUILD] += t1_ - t0
+                    Un = bsolve(xw)
+                    ok = False
+                    if Un is not None:
                         if symbox:
-                            ok = cnz(le(absolute(y), ubq, out=bq)) == Nm
+                            ok = cnz(le(absolute(Un), ubq, out=bq)) == Nm
                         else:
-                            ok = cnz(ge(y, -ubq, out=bq)) == Nm and cnz(le(y, -lbq, out=bq)) == Nm
-                if ok:
-                    Un = negative(y, out=Uv)              # U straight into [1; 0; U] of the prediction
-                    if use_set:                           # (3.11): x_N in the terminal set
-                        dN = cGN.dot(Un)
-                        dN += cfree[-1]
-                        ok = bool(dN.dot(W.dot(dN)) <= 1.0)
-                if not ok:
-                    copyto(free, cfree)
-                    copyto(GN, cGN)
+                            ok = cnz(ge(Un, lbq, out=bq)) == Nm and cnz(le(Un, ubq, out=bq)) == Nm
+                    t0 = perf_counter()
+                    sc[SC_SOLVE] += t0 - t1_
+                    if ok:
+                        maximum(Un, lb, out=Un)
+                        minimum(Un, ub, out=Un)
+                        first = iv[IV_IT] == 0
+                        J, Jc, c = brollout(Ucflat if first else None, x0cost)
+                        ok = J - J == 0.0
+                        if ok and use_set:                # (3.11): x_N in the terminal set
+                            ok = bool(bxN.dot(W.dot(bxN)) <= 1.0)
+                    if not ok:
+                        dense(x0cost)
+                        copyto(free, cfree)
+                        copyto(GN, cGN)
+                        sc[SC_BUILD] += perf_counter() - t0
+                        return NEED_QP
+                    sc[SC_C] = c
+                    if first:
+                        sc[SC_JC] = Jc
+                        iv[IV_HAS_JC] = 1
+                    iv[IV_ACTIVE] = 0
+                    sc[SC_BUILD] += perf_counter() - t0
+                    # POST: X^l, J (3.6), delta, u_N
+                    sc[SC_J] = J
+                    Xn = bX
+                else:
+                    dense(x0cost)
+                    t1_ = perf_counter()
+                    sc[SC_BUILD] += t1_ - t0
+                    # the box QP: U = -H^-1 g when no bound starts active and it lies in the box
+                    if cnz(act):
+                        copyto(free, cfree)               # Phi x0 and G_N only for the controller's QP
+                        copyto(GN, cGN)
+                        return NEED_QP
+                    ok = False
+                    k = float(Kf.dot(ones))               # nan/inf anywhere in H, g, c
+                    if k - k == 0.0:
+                        y = spd_solve(H, g)
+                        if y is not None:
+                            if symbox:
+                                ok = cnz(le(absolute(y), ubq, out=bq)) == Nm
+                            else:
+                                ok = cnz(ge(y, -ubq, out=bq)) == Nm and cnz(le(y, -lbq, out=bq)) == Nm
+                    if ok:
+                        Un = negative(y, out=Uv)          # U straight into [1; 0; U] of the prediction
+                        if use_set:                       # (3.11): x_N in the terminal set
+                            dN = cGN.dot(Un)
+                            dN += cfree[-1]
+                            ok = bool(dN.dot(W.dot(dN)) <= 1.0)
+                    if not ok:
+                        copyto(free, cfree)
+                        copyto(GN, cGN)
+                        sc[SC_SOLVE] += perf_counter() - t1_
+                        return NEED_QP
+                    iv[IV_ACTIVE] = 0
                     sc[SC_SOLVE] += perf_counter() - t1_
-                    return NEED_QP
-                iv[IV_ACTIVE] = 0
-                sc[SC_SOLVE] += perf_counter() - t1_
-                # POST: clip (tolerance excursions), X^l, J (3.6), delta, u_N
-                maximum(Un, lb, out=Un)
-                minimum(Un, ub, out=Un)
-                dot(ZS, Uaug, out=vZS)                    # X^l and the weighted residual (Condenser.predict)
-                sc[SC_J] = x0cost + 0.5 * float(rZS.dot(rZS))
-                dX = subtract(cdX, X, out=dXb)
+                    # POST: clip (tolerance excursions), X^l, J (3.6), delta, u_N
+                    maximum(Un, lb, out=Un)
+                    minimum(Un, ub, out=Un)
+                    ZS.dot(Uaug, out=vZS)                 # X^l and the weighted residual (Condenser.predict)
+                    sc[SC_J] = x0cost + 0.5 * float(rZS.dot(rZS))
+                    Xn = cdX
+                dX = subtract(Xn, X, out=dXb)
                 absolute(dX, out=dX)
                 sc[SC_DELTA] = dX.item(dX.argmax())
-                X[:] = cdX
+                X[:] = Xn
                 Uflat[:] = Un
                 minimum(maximum(F.dot(X[-1]) if has_F else usv, ulo, out=tm), uhi, out=uN)
                 it = iv[IV_IT] + 1
@@ -436,8 +501,8 @@ class NumpyEngine:
             # FINISH: the monitors, the solution kept for the next step
             t0 = perf_counter()
             u[:] = Uflat[:ws.m]
-            xw.take(sidx, out=Rx)
-            X.take(sidx, axis=1, out=RX)
+            xw.take(sidx, out=Rx, mode="clip")
+            X.take(sidx, axis=1, out=RX, mode="clip")
             rhof[:] = Rf
             rhoN[:] = RfN
             xN = X[-1]
@@ -507,7 +572,7 @@ class NumpyEngine:
                     entry = FINISH
                 else:
                     if self._own_post:
-                        self._active_set(ws.Unew)         # the next QP's warm start (post left it)
+                        self._active_set(self._Un)        # the next QP's warm start (post left it)
                     entry = SCHED
                     continue
             if entry in (FINISH, FINISH2):
@@ -522,7 +587,7 @@ class NumpyEngine:
         iv[self._iv0] = 0
         sc[SC_DELTA] = np.inf
         sc[self._sc0] = 0.0
-        cnz = np.count_nonzero
+        cnz = _cnz
         track = self._track_now = bool(cnz(ws.xs) or cnz(ws.us))   # else the regulation shortcuts
         if iv[IV_HAVE_PREV]:
             d = np.subtract(ws.x, ws.Xp[0], out=ws.t1)
@@ -578,8 +643,8 @@ class NumpyEngine:
         ws = self.ws
         t0 = perf_counter()
         if self._sidx is not None:                        # varrho selects states: two takes
-            ws.x.take(self._sidx, out=ws.rho[0])
-            ws.X.take(self._sidx, axis=1, out=ws.rho[1:])
+            ws.x.take(self._sidx, out=ws.rho[0], mode="clip")
+            ws.X.take(self._sidx, axis=1, out=ws.rho[1:], mode="clip")
             ws.sc[SC_BUILD] += perf_counter() - t0
             return
         self._Xall[0] = ws.x
@@ -599,9 +664,11 @@ class NumpyEngine:
         ws, cd = self.ws, self.cond
         if self._wkey is None:
             cd.weights(ws.Q, ws.P, ws.R)
+            self.band.weights(ws.Q, ws.P, ws.R)
             self._wkey = ws.P.copy()
         elif not ws.iv[IV_CONST_TERM] and not np.array_equal(self._wkey, ws.P):
             cd.terminal_weight(ws.P)
+            self.band.weights(ws.Q, ws.P, ws.R)
             self._wkey = ws.P.copy()
         if self._tkey is None or cd._track or self._track_now:
             if self._tkey is None or not (np.array_equal(self._tkey[0], ws.xs) and np.array_equal(self._tkey[1], ws.us)):
@@ -621,11 +688,25 @@ class NumpyEngine:
         if not self.lean:
             return self._build_reference()
         ws = self.ws
-        iv, sc = ws.iv, ws.sc
         t0 = perf_counter()
         cd = self.cond
         self.kernel.AB_block(ws.rho[:ws.N], cd.blkAB)      # [A_i | B_i] into the lag storage
         self._condenser_data()
+        # the box QP here by the band (BandedLQ, no H) when no bound starts active, on warm steps
+        # (the first step of a controller forms the condensed QP: ws.H, ws.g of the cold start)
+        self._banded = False
+        self._band_try = bool(self._own_qp and not self.need_gamma and self.band.ok and not self._track_now
+                              and ws.iv[IV_HAVE_PREV] and not _cnz(ws.act))
+        if not self._band_try:
+            self._build_dense()
+        ws.sc[SC_BUILD] += perf_counter() - t0
+
+    def _build_dense(self):
+        """The condensed QP (3.7) of the [A_i | B_i] in the Condenser's lag storage: ws.H, ws.g,
+        SC_C, ws.free, ws.GN (ws.Gam for state constraints), at iteration 0 SC_JC."""
+        ws, cd = self.ws, self.cond
+        iv, sc = ws.iv, ws.sc
+        self._band_try = self._banded = False
         K = cd.build(None, None, ws.x)
         np.copyto(ws.H, cd.H)
         np.copyto(ws.g, cd.g)
@@ -637,7 +718,6 @@ class NumpyEngine:
         if iv[IV_IT] == 0 and iv[IV_HAVE_PREV]:                # the candidate's cost, along its prediction
             sc[SC_JC] = self._x0cost + cd.cost(ws.Uc.ravel())
             iv[IV_HAS_JC] = 1
-        sc[SC_BUILD] += perf_counter() - t0
 
     def _box_qp(self):
         """The box QP of the last build, here: U = -H^-1 g (one Cholesky solve) when the
@@ -647,7 +727,7 @@ class NumpyEngine:
         solve the QP (a bound or the terminal set active, H not positive definite, data not
         finite)."""
         ws = self.ws
-        cnz = np.count_nonzero
+        cnz = _cnz
         if cnz(ws.act):
             return False
         t0 = perf_counter()
@@ -657,6 +737,8 @@ class NumpyEngine:
             self._symbox = bool(np.array_equal(self._lbq, -self._ubq))
             self._ones = np.ones(self.cond.K.size)
             self._bq = np.zeros(ws.Nm, bool)
+        if self._band_try:
+            return self._box_qp_banded(t0)
         Kf = self.cond.K.reshape(-1)
         k = float(Kf.dot(self._ones))                     # nan/inf anywhere in H, g, c
         ok = False
@@ -680,6 +762,48 @@ class NumpyEngine:
             ws.iv[IV_ACTIVE] = 0
         ws.sc[SC_SOLVE] += perf_counter() - t0
         return ok
+
+    def _box_qp_banded(self, t0):
+        """:meth:`_box_qp` by the band (``pred.BandedLQ``): U = -H^-1 g without H, accepted
+        when it lies in the box; then clipped (POST's clip), predicted with the candidate and
+        U = 0 (J, SC_JC, SC_C), and with the terminal set x_N in it.  Otherwise the condensed QP
+        is built for the controller (False)."""
+        ws, bl = self.ws, self.band
+        iv, sc = ws.iv, ws.sc
+        cnz = _cnz
+        U = bl.solve(ws.x)
+        ok = False
+        if U is not None:
+            bq, nv = self._bq, ws.Nm
+            if self._symbox:                              # |U| <= ub + tol (nan fails)
+                ok = cnz(np.less_equal(np.abs(U), self._ubq, out=bq)) == nv
+            else:
+                ok = (cnz(np.greater_equal(U, self._lbq, out=bq)) == nv
+                      and cnz(np.less_equal(U, self._ubq, out=bq)) == nv)
+        t1 = perf_counter()
+        sc[SC_SOLVE] += t1 - t0
+        if ok:
+            np.maximum(U, ws.lb, out=U)                   # solver-tolerance excursions only
+            np.minimum(U, ws.ub, out=U)
+            first = bool(iv[IV_IT] == 0 and iv[IV_HAVE_PREV])
+            J, Jc, c = bl.rollout(ws.Uc.ravel() if first else None, self._x0cost)
+            ok = J - J == 0.0                             # the prediction finite
+            if ok and iv[IV_USE_SET]:                     # (3.11): x_N in the terminal set
+                xN = bl.X[-1]
+                ok = bool(xN.dot(ws.W.dot(xN)) <= 1.0)
+        if not ok:
+            self._build_dense()
+            sc[SC_BUILD] += perf_counter() - t1
+            return False
+        sc[SC_C] = c
+        if first:
+            sc[SC_JC] = Jc
+            iv[IV_HAS_JC] = 1
+        self._Jb = J
+        self._banded = True
+        iv[IV_ACTIVE] = 0
+        sc[SC_BUILD] += perf_counter() - t1
+        return True
 
     def _build_reference(self):
         ws = self.ws
@@ -721,12 +845,21 @@ class NumpyEngine:
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N, n = ws.N, ws.n
-        Un = ws.Unew
-        if np.count_nonzero(np.isfinite(Un, out=self._bN)) != ws.Nm:   # nan or inf somewhere
-            return False
-        np.maximum(Un, ws.lb, out=Un)                      # solver-tolerance excursions only
-        np.minimum(Un, ws.ub, out=Un)
-        if self.lean:
+        if self._banded:                                  # the band's U (finite, clipped), X, J
+            Un = self.band.U
+            Xn = self.band.X
+            sc[SC_J] = self._Jb
+            self._band_try = self._banded = False
+        else:
+            Un, Xn = ws.Unew, None
+            if _cnz(np.isfinite(Un, out=self._bN)) != ws.Nm:   # nan or inf somewhere
+                return False
+            np.maximum(Un, ws.lb, out=Un)                  # solver-tolerance excursions only
+            np.minimum(Un, ws.ub, out=Un)
+        self._Un = Un
+        if Xn is not None:
+            pass
+        elif self.lean:
             sc[SC_J] = self._x0cost + self.cond.predict(Un)   # (3.6) from the weighted residual
             Xn = self.cond.X
         else:
@@ -777,7 +910,7 @@ class NumpyEngine:
         ws = self.ws
         iv, sc = ws.iv, ws.sc
         N = ws.N
-        cnz = np.count_nonzero
+        cnz = _cnz
         u = ws.u
         if self._own_post:                                # POST checked U finite and clipped it into the box
             u[:] = ws.U[0]
@@ -791,8 +924,8 @@ class NumpyEngine:
         R = self._Rall
         Rf = R[N + 1:2 * N + 2]
         if self._sidx is not None:                        # varrho selects states: two takes
-            ws.x.take(self._sidx, out=R[N + 1])
-            ws.X.take(self._sidx, axis=1, out=R[N + 2:2 * N + 2])
+            ws.x.take(self._sidx, out=R[N + 1], mode="clip")
+            ws.X.take(self._sidx, axis=1, out=R[N + 2:2 * N + 2], mode="clip")
         else:
             self._Xall[0] = ws.x
             self._Xall[1:] = ws.X

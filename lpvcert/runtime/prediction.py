@@ -527,3 +527,261 @@ class Condenser:
         """
         np.copyto(out, self.Z[:, self.m:])
         return out
+
+
+_BAND_LAPACK = None
+
+
+def _band_lapack():
+    """scipy's LAPACK dpbsv (banded Cholesky factor and solve) and dtbtrs (banded triangular
+    solve), imported on first use."""
+    global _BAND_LAPACK
+    if _BAND_LAPACK is None:
+        from scipy.linalg import lapack
+        _BAND_LAPACK = (lapack.dpbsv, lapack.dtbtrs)
+    return _BAND_LAPACK
+
+
+class BandedLQ:
+    """The unconstrained optimum U = -H^-1 g of the regulation QP (3.7) without condensing.
+
+    One banded Cholesky solve in the multipliers of the dynamics, then the predictions by one
+    banded triangular solve; no Gamma, no H (O(N) work and memory instead of O(N^2)).  For
+    diagonal positive Q, R and a positive definite P (Qb_j = 2Q for j < N, 2P for j = N,
+    Rb = 2R) the stationarity of the Lagrangian of J with multipliers lambda_j of
+    x_j = A_{j-1} x_{j-1} + B_{j-1} u_{j-1} (j = 1..N) gives
+
+        u_k = Rb^-1 B_k' lambda_{k+1},     x_j = -Qb_j^-1 (lambda_j - A_j' lambda_{j+1}),
+
+    and the dynamics then read S lambda = e with S = C Hw^-1 C' (C the dynamics, Hw the stage
+    weights) block tridiagonal and positive definite:
+
+        S_jj = Qb_j^-1 + A_{j-1} Qb^-1 A_{j-1}' [j >= 2] + B_{j-1} Rb^-1 B_{j-1}',
+        S_{j+1,j} = -A_j Qb^-1,     e_1 = -A_0 x0,  e_j = 0 (j >= 2).
+
+    In the variables (-1)^j lambda_j the off-diagonal blocks change sign (the products
+    A_j Qb^-1 themselves) and e_1 = A_0 x0.  One step: M = [A_k | B_k] * [Qb^-1 | Rb^-1]
+    (A_0's part zero), the diagonal blocks M_k [A_k | B_k]' + Qb_j^-1 (one batched matmul),
+    S and the dynamics' band (unit lower triangular, -A_j below the diagonal, and -FP x_N
+    rows with FP'FP = P) gathered into LAPACK band storage by ONE ``np.take``, ``dpbsv``
+    (bandwidth 2n - 1), U from the multipliers.  ``rollout`` then predicts U, the warm-start
+    candidate Uc and U = 0 by one ``dtbtrs`` of the dynamics with three right-hand sides and
+    their costs J = x0'Qx0 + sum q x^2 + |FP x_N|^2 + sum r u^2 as sums of squares (one
+    product): the prediction X = Phi x0 + Gamma U of (3.5), J, the candidate's cost and c.
+
+    Parameters
+    ----------
+    N, n, m : int
+        Horizon, number of states, number of inputs.
+    AB : ndarray
+        (N, n, n + m) view of [A_i | B_i] (e.g. ``Condenser.blkAB``, read before the
+        Condenser's build overwrites it).
+    """
+
+    def __init__(self, N, n, m, AB):
+        self.N, self.n, self.m = N, n, m
+        q = n + m
+        Nn, kd = N * n, 2 * n - 1
+        self.AB, self.ABT = AB, AB.transpose(0, 2, 1)
+        self.A0, self.B = AB[0, :, :n], AB[:, :, n:]
+        nD, nM = N * n * n, N * n * q
+        oM, oN, oF, oE = nD, nD + nM, nD + 2 * nM, nD + 2 * nM + n * n
+        oZ = oE + n                                     # a zero, then a one
+        src = self._src = np.zeros(oZ + 2)
+        src[oZ + 1] = 1.0
+        self.D = src[:oM].reshape(N, n, n)              # the diagonal blocks of S
+        self.M = src[oM:oN].reshape(N, n, q)            # [A_k Qb^-1 | B_k Rb^-1]
+        self.nAB = src[oN:oF].reshape(N, n, q)          # -[A_k | B_k]
+        self.nFP = src[oF:oE].reshape(n, n)             # -FP
+        self.e0 = src[oE:oZ]                            # A_0 x0
+        self.w = np.zeros((N, 1, q))
+        self.Qst = np.zeros((N, n, n))
+        # destination: S (lower band, dpbsv), the dynamics' band (dtbtrs), the right-hand side e
+        nS, nL = Nn * (kd + 1), (Nn + n) * 2 * n
+        self._dst = np.empty(nS + nL + Nn)
+        self.abS = self._dst[:nS].reshape(Nn, kd + 1)   # .T is LAPACK's (kd + 1, Nn) storage
+        self.abL = self._dst[nS:nS + nL].reshape(Nn + n, 2 * n)
+        self.lam = self._dst[nS + nL:]
+        self.lam2 = self.lam.reshape(Nn, 1)
+        self.lam3 = self.lam.reshape(N, n, 1)
+        idx = []
+        for j in range(Nn):                             # S[j + t, j], t = 0..kd
+            bj, c = divmod(j, n)
+            for t in range(kd + 1):
+                i = j + t
+                bi, r = divmod(i, n)
+                if i >= Nn or bi > bj + 1:
+                    idx.append(oZ)
+                elif bi == bj:
+                    idx.append(bi * n * n + r * n + c)
+                else:                                   # S_{bi, bi-1} = A_bi Qb^-1 (signs flipped)
+                    idx.append(oM + bi * n * q + r * q + c)
+        for j in range(Nn + n):                         # L[j + t, j], t = 0..2n-1
+            bj, c = divmod(j, n)
+            for t in range(2 * n):
+                i = j + t
+                bi, r = divmod(i, n)
+                if t == 0:
+                    idx.append(oZ + 1)                  # the unit diagonal (not read)
+                elif i >= Nn + n or bi != bj + 1:
+                    idx.append(oZ)
+                elif bi < N:
+                    idx.append(oN + bi * n * q + r * q + c)      # -A_bi
+                else:
+                    idx.append(oF + r * n + c)                   # -FP, the rows y = FP x_N
+        idx += list(range(oE, oZ)) + [oZ] * (Nn - n)    # e = [A_0 x0; 0]
+        self._idx = np.array(idx, np.int64)
+        self._tmpU = np.empty((N, n, m))
+        self.UU = np.zeros((3, N, m))                   # U, the candidate Uc, 0
+        self.U2 = self.UU[0]
+        self.U = self.U2.reshape(-1)
+        self.Uc = self.UU[1].reshape(-1)
+        self.riS = np.zeros((N, m))
+        self.Rt = np.empty((3, Nn + n))                 # .T: the three right-hand sides / predictions
+        self._RtX = self.Rt[:, :Nn].reshape(3, N, n)
+        self._RtY = self.Rt[:, Nn:]
+        self._RtX0 = self._RtX[:, 0]
+        self._tmpR = None if m == 1 else np.empty((3, N, n, m))
+        self.X = self.Rt[0, :Nn].reshape(N, n)          # the prediction of U
+        self.wv = np.zeros(Nn + n)
+        self.sr = np.zeros(N * m)
+        self.Jw = np.empty((3, Nn + n + N * m))
+        self._JwX, self._JwU = self.Jw[:, :Nn + n], self.Jw[:, Nn + n:]
+        self.UUf = self.UU.reshape(3, N * m)
+        self.J3 = np.empty(3)
+        self._B1 = self.B[:, :, 0] if m == 1 else None  # (N, n) B_k for one input
+        self._lamN = self.lam.reshape(N, n)
+        self._riSf = self.riS.reshape(-1)
+        self._abST, self._abLT, self._RtT, self._ldS = self.abS.T, self.abL.T, self.Rt.T, kd + 1
+        self._pbsv, self._tbtrs = _band_lapack()
+        self.ok = False
+
+    def weights(self, Q, P, R):
+        """Set the weights.
+
+        ``ok`` (and the return value) says whether they have the form the banded solve needs
+        (Q, R diagonal and positive, P positive definite).
+
+        Parameters
+        ----------
+        Q, P, R : ndarray
+            Stage weight (n, n), terminal weight (n, n), input weight (m, m).
+
+        Returns
+        -------
+        bool
+            ``ok``.
+        """
+        N, n = self.N, self.n
+        Q, R = np.asarray(Q, float), np.atleast_2d(np.asarray(R, float))
+        qd, rd = np.diag(Q).copy(), np.diag(R).copy()
+        self.ok = bool(np.array_equal(Q, np.diag(qd)) and np.array_equal(R, np.diag(rd))
+                       and (qd > 0.0).all() and (rd > 0.0).all() and np.isfinite(qd).all() and np.isfinite(rd).all())
+        if not self.ok:
+            return False
+        qi, ri = 1.0 / (2.0 * qd), 1.0 / (2.0 * rd)
+        self.w[1:, 0, :n] = qi                          # A_0 x0 is data: no A_0 term in S_11
+        self.w[0, 0, :n] = 0.0
+        self.w[:, 0, n:] = ri
+        self.Qst[:-1] = np.diag(qi)
+        sign = np.where(np.arange(N) % 2 == 0, -1.0, 1.0)      # (-1)^(k+1) of lambda_{k+1}
+        self.riS[:] = sign[:, None] * ri[None, :]
+        self.wv[:] = 0.0
+        self.wv[:(N - 1) * n] = np.tile(np.sqrt(qd), N - 1)
+        self.wv[N * n:] = 1.0
+        self.sr[:] = np.tile(np.sqrt(rd), N)
+        return self.terminal_weight(P)
+
+    def terminal_weight(self, P):
+        """Set the weight of x_N (P(rho_N)); ``ok`` False when it is not positive definite.
+
+        Parameters
+        ----------
+        P : ndarray
+            (n, n), symmetric.
+
+        Returns
+        -------
+        bool
+            ``ok``.
+        """
+        P = 0.5 * (np.asarray(P, float) + np.asarray(P, float).T)
+        try:
+            Lp = np.linalg.cholesky(2.0 * P)
+        except np.linalg.LinAlgError:
+            self.ok = False
+            return False
+        if not np.isfinite(Lp).all():
+            self.ok = False
+            return False
+        Li = np.linalg.inv(Lp)
+        Pi = Li.T @ Li                                  # (2P)^-1
+        self.Qst[-1] = 0.5 * (Pi + Pi.T)
+        self.nFP[:] = -Condenser._sqrt_factor(P)
+        return self.ok
+
+    def solve(self, x0):
+        """U = -H^-1 g of (3.7) for [A_i | B_i] in ``AB`` now and the state x0.
+
+        Parameters
+        ----------
+        x0 : ndarray
+            The measured state (n,).
+
+        Returns
+        -------
+        ndarray or None
+            ``self.U`` (N m,), None when S is not numerically positive definite (then U is
+            not written).
+        """
+        np.multiply(self.AB, self.w, out=self.M)                 # [A_k Qb^-1 | B_k Rb^-1]
+        D = np.matmul(self.M, self.ABT, out=self.D)              # A_k Qb^-1 A_k' + B_k Rb^-1 B_k'
+        D += self.Qst                                            # + Qb_j^-1
+        np.negative(self.AB, out=self.nAB)                       # the dynamics' -A_k
+        self.A0.dot(x0, out=self.e0)
+        self._src.take(self._idx, out=self._dst, mode="clip")    # S, the dynamics, e: band storage
+        info = self._pbsv(self._abST, self.lam2, 1, self._ldS, 1, 1)[2]
+        if info != 0:
+            return None
+        if self._B1 is not None:                                 # u_k = Rb^-1 B_k' lambda_{k+1}
+            np.vecdot(self._B1, self._lamN, out=self.U)
+        else:
+            np.multiply(self.B, self.lam3, out=self._tmpU)
+            np.add.reduce(self._tmpU, axis=1, out=self.U2)
+        np.multiply(self.U, self._riSf, out=self.U)
+        return self.U
+
+    def rollout(self, Uc, x0cost):
+        """The predictions of U, of the candidate Uc and of U = 0, and their costs.
+
+        U is ``self.U`` as the caller left it (e.g. clipped), the dynamics and x0 those of the
+        last :meth:`solve`.
+
+        Parameters
+        ----------
+        Uc : ndarray or None
+            The warm-start candidate (N m,); None: its cost is not needed (the row of the last
+            call is used and its cost ignored).
+        x0cost : float
+            x0' Q x0.
+
+        Returns
+        -------
+        (J, Jc, c)
+            The costs (3.6) of U, Uc and U = 0 (the constant c of (3.7)); the prediction of U
+            is ``self.X`` (N, n).
+        """
+        if Uc is not None:
+            self.Uc[:] = Uc
+        if self._B1 is not None:
+            np.multiply(self._B1, self.UU, out=self._RtX)                   # B_k u_k
+        else:
+            np.multiply(self.B[None], self.UU[:, :, None, :], out=self._tmpR)
+            np.add.reduce(self._tmpR, axis=3, out=self._RtX)
+        self._RtY[...] = 0.0
+        np.add(self._RtX0, self.e0, out=self._RtX0)                         # + A_0 x0
+        self._tbtrs(self._abLT, self._RtT, "L", "N", "U", 1)
+        np.multiply(self.Rt, self.wv, out=self._JwX)                        # sqrt(q) x_j, FP x_N
+        np.multiply(self.UUf, self.sr, out=self._JwU)                       # sqrt(r) u_k
+        J3 = np.vecdot(self.Jw, self.Jw, out=self.J3)                      # sums of squares
+        return x0cost + J3.item(0), x0cost + J3.item(1), x0cost + J3.item(2)
