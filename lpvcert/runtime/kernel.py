@@ -141,7 +141,11 @@ def _into_buffers(f, nout):
             body.append(ast.Assign(targets=st.targets, value=conv(st.value)))
         for j, e in enumerate(ret.elts):
             out = ast.Subscript(value=ast.Name(id="_out", ctx=ast.Load()), slice=ast.Constant(j), ctx=ast.Load())
-            body.append(ast.Expr(value=conv(e, out)))
+            if isinstance(e, (ast.Name, ast.Constant)):        # out[j][...] = e (np.copyto's values)
+                body.append(ast.Assign(targets=[ast.Subscript(value=out, slice=ast.Constant(Ellipsis), ctx=ast.Store())],
+                                       value=e))
+            else:
+                body.append(ast.Expr(value=conv(e, out)))
     except ValueError:
         return None
     args = fdef.args
@@ -258,6 +262,7 @@ class _AugTaylor:
         self.E2top, self.E, self.Erows = EE[:, :n, :q], EE[:, :, q:2 * q], EE[:, :n, :]
         self.Etop = EE[:, :n, q:2 * q]
         self.A, self.B = self.Ytop[:, :n, :n], self.Ytop[:, :n, n:]
+        self.S0top = self.S[0][:, :q] if self.S else None
         if self.S:
             self.Y0 = np.zeros((K, n, q))
             self.A, self.B = self.Y0[:, :, :n], self.Y0[:, :, n:]
@@ -278,15 +283,15 @@ class _AugTaylor:
         """
         if self.need_E2:
             np.matmul(self.Etop, self.E, out=self.E2top)             # E^2 (its last m rows stay 0)
-        np.dot(self.EE2d, self.Cst, out=self.Ytop2d)                 # the first Horner block, one GEMM
+        self.EE2d.dot(self.Cst, out=self.Ytop2d)                     # the first Horner block, one GEMM
         n = self.n
         S = self.S
         if not S:                                                   # order 1 or 2: Y_0 itself
             if out is None:
                 return self.A, self.B
-            np.copyto(out, self.Ytop[:, :n])
+            out[...] = self.Ytop[:, :n]
         else:
-            np.copyto(S[0][:, :self.q], self.Ytop)
+            self.S0top[...] = self.Ytop
             for j in range(len(S) - 1):                             # over the order, not the horizon
                 np.matmul(self.Erows, S[j], out=S[j + 1][:, :n])
             if out is None:
@@ -309,7 +314,8 @@ def taylor_discretize(Ac, Bc, Ts, order):
 
 
 def _next_state_source(n, m, order, nonzero, continuous):
-    """Python source of ``f(v, z)``: x+ = A x + B u of one point in Python floats.
+    """Python source of ``f(v, z, out)``: x+ = A x + B u of one point in Python floats, written
+    into ``out`` (n,) and returned as a list.
 
     ``v`` the entries of [A | B] as :meth:`ModelKernel.AB1` evaluates them (row-major A,
     then row-major B; Ts-scaled for a continuous model), ``z`` the list [x; u].  Only the
@@ -324,7 +330,7 @@ def _next_state_source(n, m, order, nonzero, continuous):
         return (j // n, j % n) if j < nn else ((j - nn) // m, n + (j - nn) % m)
 
     rows = [[(j, col(j)[1]) for j in nonzero if col(j)[0] == r] for r in range(n)]
-    src = ["def _next(v, z):"]
+    src = ["def _next(v, z, out):"]
     src += [f"    z{i} = z[{i}]" for i in range(q)]
     src += [f"    e{j} = v[{j}]" for j in nonzero]
     if not continuous:
@@ -339,6 +345,7 @@ def _next_state_source(n, m, order, nonzero, continuous):
                 src.append(f"    t{r} = " + " + ".join([f"e{j} * y{c}" for j, c in rows[r]] + [f"{ci!r} * z{r}"]))
             src += [f"    y{r} = t{r}" for r in range(n)]
             src += [f"    y{i2} = {ci!r} * z{i2}" for i2 in range(n, q)]
+    src += [f"    out[{r}] = y{r}" for r in range(n)]
     src.append("    return [" + ", ".join(f"y{r}" for r in range(n)) + "]")
     return "\n".join(src) + "\n"
 
@@ -562,10 +569,10 @@ class ModelKernel:
             else:
                 np.concatenate(self._fmono(*rho.T), out=Mt[1:].reshape(-1))
             if Ec is not None:                              # continuous: the first n rows of E (the rest preset)
-                np.dot(Mt.T, Cm, out=Ec)
-                np.copyto(tay.Etop, Ec.reshape(tay.Etop.shape))
+                Mt.T.dot(Cm, out=Ec)
+                tay.Etop[...] = tay.Ec3
             else:                                           # discrete: all of [A | B]
-                np.dot(Mt.T, Cm, out=flat)
+                Mt.T.dot(Cm, out=flat)
         elif self._fABv is not None:
             vals = self._fABv(*rho.T)
             flat[:, pos] = np.array(vals).T if K > 1 else np.array(vals, float).reshape(1, -1)
@@ -601,6 +608,7 @@ class ModelKernel:
                 Cm = np.zeros((Mt.shape[0], n * (n + m)))
                 Cm[:, [r * (n + m) + c for r, c in rc]] = self._mono_coef
                 Ec = np.empty((K, n * (n + m)))
+                tay.Ec3 = Ec.reshape(tay.Etop.shape)
             else:
                 Cm = np.zeros((Mt.shape[0], flat.shape[1]))
                 Cm[0] = flat[0]
@@ -706,8 +714,7 @@ class ModelKernel:
             ``xout``.
         """
         ul = u.tolist()
-        y = self._fnext1(self._fAB1(*rho.tolist()), x.tolist() + ul)
-        xout[:] = y
+        y = self._fnext1(self._fAB1(*rho.tolist()), x.tolist() + ul, xout)
         if self._fsched1 is not None:
             rout[:] = self._fsched1(*y, *ul)
         return xout
