@@ -225,3 +225,211 @@ def test_cost_tol_nan_or_negative_is_refused(cost_tol):
         Controller(v.model, 10, certificate=v, backend="numpy", cost_tol=cost_tol)
     for ok in (0.0, 0.5, np.inf):
         Controller(v.model, 10, certificate=v, backend="numpy", cost_tol=ok, soc_margin=0.0)
+
+
+# ============================================================== properties (bounded hypothesis runs)
+class watchdog:
+    """Kill the test process with a traceback of every thread when a step hangs (a hang inside
+    compiled code cannot be interrupted; this way CI fails loudly instead of waiting forever)."""
+
+    def __init__(self, seconds=120):
+        self.seconds = seconds
+
+    def __enter__(self):
+        import faulthandler
+        faulthandler.dump_traceback_later(self.seconds, exit=True)
+
+    def __exit__(self, *exc):
+        import faulthandler
+        faulthandler.cancel_dump_traceback_later()
+
+
+SPECIAL = [0.0, -0.0, 5e-324, -5e-324, 2.2e-308, 1e-300, -1e-300, 1e300, -1e300, 1.7976931348623157e308,
+           np.nan, np.inf, -np.inf, 1e3, -1e3, 1e6, 1e10, 1e-162, 3.6e-6]
+wild_value = st.one_of(st.sampled_from(SPECIAL), st.floats(allow_nan=True, allow_infinity=True),
+                       st.floats(-1.0, 1.0))
+
+
+def hostile_states(n, base, max_size=6):
+    """States near ``base`` (terminal set active there) with some entries wild, or all wild."""
+    def near(b):
+        return st.tuples(st.floats(0.6, 1.1), st.lists(st.one_of(st.none(), wild_value), min_size=n, max_size=n)).map(
+            lambda t: np.array([t[0] * b[i] if w is None else w for i, w in enumerate(t[1])], float))
+    one = st.one_of(st.lists(wild_value, min_size=n, max_size=n).map(lambda v: np.array(v, float)),
+                    *[near(np.asarray(b, float)) for b in base])
+    return st.lists(one, min_size=1, max_size=max_size)
+
+
+def _check(lo, hi, x, r, cost=True):
+    u = np.asarray(r.u, float)
+    assert u.shape == lo.shape and within(u, lo, hi), (x, u, r.flag)
+    if not np.all(np.isfinite(x)):
+        assert r.flag, x
+    if cost and not r.flag:
+        assert np.isfinite(r.cost) and np.all(np.isfinite(np.asarray(r.U, float))), (x, r.cost)
+
+
+@functools.lru_cache(maxsize=None)
+def _ss(backend, cert, N):
+    from lpvcert.runtime import Controller
+    v = verified(cert)
+    return Controller(v.model, N, certificate=v, backend=backend)
+
+
+ADIP_ACTIVE = ([0.85, 0.0, 0.0, 0.0], [0.9, 0.0, 0.1, -0.2], [-0.8, 0.01, 0.0, 0.0])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_state_space_hostile_sequences_with_the_terminal_set_active(backend, data):
+    """Hostile states and targets around states where the ellipsoid is active (N = 40), the
+    caller's arrays untouched, and back to unflagged certified steps after the wild states."""
+    c = _ss(backend, ADIP_CONST, 40)
+    lo, hi = c.u_lo, c.u_hi
+    if data.draw(st.booleans()):
+        c.reset()
+    with watchdog():
+        for x in data.draw(hostile_states(4, ADIP_ACTIVE)):
+            ext = ()
+            if data.draw(st.integers(0, 4)) == 0:
+                ext = (np.array(data.draw(st.lists(wild_value, min_size=4, max_size=4)), float),
+                       np.array([data.draw(wild_value)], float))
+            keep = [x.copy()] + [e.copy() for e in ext]
+            r = c.step(x, *ext)
+            for a, b in zip(keep, (x,) + ext):
+                assert np.array_equal(a, b, equal_nan=True)        # the caller's arrays are not written
+            _check(lo, hi, x, r)
+        flags = [c.step(np.array([0.05, 0.0, 0.0, 0.0])).flag for _ in range(3)]
+    assert flags[-1] == "", flags                                   # recovered within three steps
+
+
+@pytest.mark.parametrize("hessian", ["gauss-newton", "exact"])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_exact_hostile_sequences_with_the_terminal_set_active(hessian, data):
+    from lpvcert.runtime.exact import ExactController
+    key = ("exact", hessian)
+    if key not in _EXACT:
+        v = verified(ADIP_CONST)
+        _EXACT[key] = ExactController(v.model, 40, certificate=v, hessian=hessian,
+                                      backend="numba" if numba_available() else "python")
+    c = _EXACT[key]
+    lo, hi = c.u_lo, c.u_hi
+    with watchdog():
+        for x in data.draw(hostile_states(4, ADIP_ACTIVE, max_size=4)):
+            _check(lo, hi, x, c.step(x))
+        flags = [c.step(np.array([0.05, 0.0, 0.0, 0.0])).flag for _ in range(3)]
+    assert flags[-1] == "", flags
+
+
+_EXACT = {}
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_velocity_hostile_states_inputs_and_set_points(backend, data):
+    c = _VEL.get(backend) or _VEL.setdefault(backend, velocity(backend, horizon=10))
+    lo, hi = c.model.input_bounds[:, 0], c.model.input_bounds[:, 1]
+    vec = lambda k: st.lists(wild_value, min_size=k, max_size=k).map(lambda v: np.array(v, float))  # noqa: E731
+    with watchdog():
+        for _ in range(data.draw(st.integers(1, 4))):
+            x, up = data.draw(vec(4)), data.draw(st.one_of(vec(2), st.just(np.zeros(2))))
+            kw = {"y_sp": data.draw(vec(2))} if data.draw(st.integers(0, 3)) == 0 else {}
+            keep = (x.copy(), up.copy())
+            r = c.step(x, up, **kw)
+            assert np.array_equal(keep[0], x, equal_nan=True) and np.array_equal(keep[1], up, equal_nan=True)
+            _check(lo, hi, x, r)
+            if not (np.all(np.isfinite(up)) and np.all(np.isfinite(x))):
+                assert r.flag
+    c.set_point(c.model.simulation["y_sp"])
+
+
+_VEL = {}
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seq=st.lists(st.tuples(wild_value, wild_value), min_size=1, max_size=6))
+def test_offset_free_hostile_measurements_and_set_points(seq):
+    c = _OF.get("c") or _OF.setdefault("c", offset_free("numpy", horizon=5))
+    with watchdog():
+        for y, ref in seq:
+            r = c.step(np.array([y]), np.array([ref]))
+            assert within(r.u, c.u_lo, c.u_hi), (y, ref, r.u, r.flag)
+            if not (np.isfinite(y) and np.isfinite(ref)):
+                assert r.flag, (y, ref)
+    c.reset()
+
+
+_OF = {}
+
+
+# ============================================================== memory over 10^4 steps
+MEMORY_SCRIPT = r"""
+import gc, sys, warnings
+import numpy as np
+warnings.simplefilter("ignore")
+from lpvcert.runtime import Controller, load_verified
+from lpvcert.runtime.exact import ExactController
+v = load_verified("certificates/adip.corollary-3.1.affine.json", prove=False)
+vc = load_verified("certificates/adip.corollary-3.1.constant.json", prove=False)
+kind, be = sys.argv[1], sys.argv[2]
+c = (Controller(v.model, 40, certificate=v, backend=be) if kind == "ss"
+     else ExactController(vc.model, 20, certificate=vc, backend=be))
+rng = np.random.default_rng(7)
+SPECIAL = np.array([0.0, 5e-324, 1e-300, 1e300, -1e300, np.nan, np.inf, -np.inf, 1e3, 1e6])
+def rss():
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * 4096 / 2**20
+def step(k):
+    x = rng.choice(SPECIAL, size=4) if k % 3 == 0 else rng.normal(size=4) * 0.02
+    ext = (rng.normal(size=4) * 0.002, np.zeros(1)) if (kind == "ss" and k % 7 == 0) else ()
+    c.step(x, *ext)
+for k in range(2000):          # warm-up: lazy imports, caches
+    step(k)
+gc.collect()
+r0 = rss()
+for k in range(10000):
+    step(k)
+gc.collect()
+print("growth", rss() - r0)
+print("returned")
+"""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind, backend", [("ss", b) for b in BACKENDS] + [("exact", "numba" if numba_available()
+                                                                             else "python")])
+def test_memory_does_not_grow_over_ten_thousand_hostile_steps(kind, backend):
+    p = subprocess.run([sys.executable, "-c", MEMORY_SCRIPT, kind, backend], cwd=ROOT, capture_output=True, text=True,
+                       timeout=900)
+    assert p.returncode == 0 and "returned" in p.stdout, p.stderr[-2000:]
+    growth = float(p.stdout.split("growth")[1].split()[0])
+    assert growth < 4.0, f"RSS grew by {growth:.1f} MiB over 10^4 steps"
+
+
+@pytest.mark.parametrize("kind", ["numpy", "numba", "exact"])
+def test_switching_between_regulation_and_a_target_restarts_the_cost_monitor(kind):
+    """Found: the cost monitor restarted only between two targets; from regulation (no target)
+    to a target it compared the new problem's cost with the old one's (cost_decrease_ok False:
+    a false alarm), and back to regulation as well.  Both are new targets now."""
+    from lpvcert.runtime import Controller
+    from lpvcert.runtime.exact import ExactController
+    if kind == "numba" and not numba_available():
+        pytest.skip("numba not installed")
+    v = verified(ADIP_CONST)
+    make = (lambda: ExactController(v.model, 10, certificate=v, backend="numba" if numba_available() else "python")
+            ) if kind == "exact" else (lambda: Controller(v.model, 10, certificate=v, backend=kind))
+    x, xs, us = np.array([0.02, 0.0, 0.0, 0.0]), np.array([0.05, 0.0, 0.0, 0.0]), np.zeros(1)
+    c = make()
+    for _ in range(3):
+        c.step(x)
+    r = c.step(x, xs, us)                                  # regulation -> target
+    assert r.cost_decrease_ok is None and r.flag == "", (r.cost_decrease_ok, r.flag)
+    for _ in range(2):
+        r = c.step(x, xs, us)
+    assert r.cost_decrease_ok is not None                  # same target: monitored
+    r = c.step(x)                                          # target -> regulation
+    assert r.cost_decrease_ok is None and r.flag == "", (r.cost_decrease_ok, r.flag)
+    assert c.step(x).cost_decrease_ok is not None

@@ -814,6 +814,7 @@ class Controller:
                 x = x.reshape(self.n)
         except (TypeError, ValueError) as exc:
             raise ControllerError(f"step: the state must be {self.n} numbers ({exc})") from None
+        self._new_target = False
         if xs is not None or us is not None or self._ref is not None:
             self._reference(xs, us)
         self._term_note = ""
@@ -859,6 +860,9 @@ class Controller:
         ws = self.ws
         self._kref = None
         if xs is None and us is None:
+            if self._ref is not None:                # back to regulation: a new target too
+                ws.iv[E.IV_HAVE_J] = 0
+                self._new_target = True
             self._ref = None
             ws.xs[:] = 0.0
             ws.us[:] = 0.0
@@ -873,8 +877,11 @@ class Controller:
         except (TypeError, ValueError) as exc:
             raise ControllerError(f"step: the target must be xs of {self.n} and us of {self.m} numbers ({exc})") from None
         ref = (xs, us)
-        if self._ref is not None and not _same_ref(ref, self._ref):
+        # a new target (regulation, i.e. no reference, to a target included: the previous cost
+        # was of another problem, and comparing them gave a false decrease failure)
+        if self._ref is None or not _same_ref(ref, self._ref):
             ws.iv[E.IV_HAVE_J] = 0                   # a new target: the cost monitor restarts
+            self._new_target = True
         self._ref = ref
         ws.xs[:] = 0.0 if xs is None else xs
         ws.us[:] = 0.0 if us is None else us

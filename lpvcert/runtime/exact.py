@@ -1712,10 +1712,14 @@ class ExactController(Controller):
         if not r.flag:
             return r
         after = (ws.fbuf.copy(), ws.ibuf.copy(), self.engine.wk.copy())
+        new_target = self._new_target                 # set by the first attempt's _reference
         ws.fbuf[:], ws.ibuf[:], self.engine.wk[:] = saved
         have_j = int(ws.iv[E.IV_HAVE_J])
         ws.iv[E.IV_HAVE_PREV] = 0                     # the cold start (the cost monitor kept)
-        ws.iv[E.IV_HAVE_J] = have_j
+        # ... unless the target is new: restoring the saved state undid the first attempt's
+        # restart of the monitor, and the retry (same target: no restart) compared its cost
+        # with the previous target's
+        ws.iv[E.IV_HAVE_J] = 0 if new_target else have_j
         r2 = super().step(x, xs, us)
         if not r2.flag:
             return r2
