@@ -9,7 +9,9 @@ the controller (lpvcert.runtime.controller) then does that and resumes it:
              the plant/model mismatch max |x - x_1 predicted at k-1|
     SCHED    P^l = varrho([x; X[:-1]], U), rho_N = varrho(x_N, u_N)
     BUILD    A(rho_i), B(rho_i), the condensed QP (3.5)-(3.7): H, g, c, free = Phi x0, the terminal
-             rows G_N of Gamma; the cost of the candidate (iteration 0)
+             rows G_N of Gamma; the cost of the candidate (iteration 0) (numpy engine, warm
+             regulation steps with no bound active: the box QP by the band first, without H;
+             the condensed QP only when the controller needs it)
     (QP)     the box QP; if its x_N leaves the terminal set, the exact SOC QP (in Python)
     POST     clip, X^l, delta = max |X^l - X^{l-1}|, u_N = F(rho_N) x_N, J; next iteration or
     FINISH   monitors: the whole predicted scheduling in P (rho_in_P): for k = 0..N-1 both the
@@ -19,7 +21,7 @@ the controller (lpvcert.runtime.controller) then does that and resumes it:
              x_N' W(rho_N) x_N <= 1, stage cost, cost decrease; the solution kept for k+1
 
 Engines: :class:`NumpyEngine` here (lean vectorized numpy; the box QP itself when its optimum
-is interior, one Cholesky solve, else external: DAQP), and the compiled one of
+is interior, one banded solve or one Cholesky solve, else external: DAQP), and the compiled one of
 lpvcert.runtime._numba (everything above in one call per step, with its own
 warm-started box-QP solver; the external QP only when that fails or state constraints exist).
 Both read and write the same workspace, so the Python parts (external QP, SOC, safety
@@ -202,10 +204,14 @@ class NumpyEngine:
     matmul per level), H, g and c from one product K = S'S, the prediction and its cost from
     one product [Z; S] [1; U], the scheduling as one ``np.take`` when varrho selects states
     and inputs (``kernel.schedule_xu``).  The box QP is solved here when the controller has
-    no state constraints and the warm-start active set is empty: U = -H^-1 g by one LAPACK
-    Cholesky solve (:func:`lpvcert.runtime.qp.unconstrained_in_box`), accepted when it lies in
-    the box (then it is the optimum) and, with the terminal set, x_N in it; otherwise ``run``
-    returns NEED_QP and the controller solves it (DAQP, the exact terminal QP).  A step that
+    no state constraints and the warm-start active set is empty: U = -H^-1 g, accepted when it
+    lies in the box (then it is the optimum) and, with the terminal set, x_N in it; on warm
+    regulation steps with diagonal positive Q, R (and P positive definite) without condensing
+    (:class:`lpvcert.runtime.prediction.BandedLQ`: one banded Cholesky solve in the
+    multipliers of the dynamics, the predictions of U, the candidate and U = 0 by one banded
+    triangular solve; H, g, ws.free, ws.GN are then formed only when the controller needs
+    them), else by one LAPACK Cholesky solve of the condensed H; otherwise ``run`` returns
+    NEED_QP and the controller solves it (DAQP, the exact terminal QP).  A step that
     needs nothing from the controller returns DONE.  The phases are timed by
     ``time.perf_counter`` (a thread-CPU read is a system call; the controller scales the
     phases down when they sum to more than the step's thread CPU time).  A kernel whose lean
@@ -338,8 +344,9 @@ class NumpyEngine:
         QP, POST (every iteration) and FINISH with the same numpy calls and the same numbers
         as the phase methods, without their attribute look-ups and calls; a step that needs
         the controller returns NEED_QP in the same state as ``run`` (ws.free and ws.GN, which
-        only the controller's QP reads, are copied then; a QP solved here is written straight
-        into the Condenser's [1; 0; U], ws.Unew is left as it is); tracking takes ``run``.
+        only the controller's QP reads, are copied then; a QP solved here by the band is
+        ``band.U``, by the condensed H written straight into the Condenser's [1; 0; U], ws.Unew
+        is left as it is); tracking takes ``run``.
         A state that is not finite returns FAIL (the mismatch max |x - x_1| is then not
         finite; checked before any work)."""
         ws, cd, kern = self.ws, self.cond, self.kernel
@@ -679,7 +686,10 @@ class NumpyEngine:
         """BUILD: A(rho_i), B(rho_i) and the condensed QP (3.5)-(3.7).
 
         Writes ws.H, ws.g, SC_C, ws.free, ws.GN (ws.Gam for state constraints) and, at
-        iteration 0, the warm-start candidate's cost SC_JC.
+        iteration 0, the warm-start candidate's cost SC_JC -- except on warm regulation steps
+        where the box QP is tried by the band (``pred.BandedLQ``, no bound active at the warm
+        start, no state constraints, diagonal positive Q, R): :meth:`_box_qp` solves it and
+        builds the condensed QP only when the controller needs it.
 
         Returns
         -------
@@ -720,8 +730,8 @@ class NumpyEngine:
             iv[IV_HAS_JC] = 1
 
     def _box_qp(self):
-        """The box QP of the last build, here: U = -H^-1 g (one Cholesky solve) when the
-        warm-start active set is empty, accepted when it lies in the box (to the box QP's
+        """The box QP of the last build, here: U = -H^-1 g (the band's solve, or one Cholesky
+        solve of the condensed H) when the warm-start active set is empty, accepted when it lies in the box (to the box QP's
         primal tolerance; then the KKT conditions hold with all multipliers zero) and, with
         the terminal set, x_N lies in it.  Writes ws.Unew; False when the controller must
         solve the QP (a bound or the terminal set active, H not positive definite, data not
@@ -946,7 +956,9 @@ class NumpyEngine:
         # rho_in_P over k = 0..N+1 (as rho_box)
         if self._pb is None:
             self._lean_step = None
-            self._pb = (ws.pbox[:, 0] - 1e-9, ws.pbox[:, 1] + 1e-9)
+            shape = self._Rall.shape                        # full arrays: no broadcasting in the test
+            self._pb = (np.ascontiguousarray(np.broadcast_to(ws.pbox[:, 0] - 1e-9, shape)),
+                        np.ascontiguousarray(np.broadcast_to(ws.pbox[:, 1] + 1e-9, shape)))
         R[:N + 1] = ws.rho
         R[-1] = ws.rhoN1
         if (cnz(np.greater_equal(R, self._pb[0], out=self._Rb1)) == R.size

@@ -594,7 +594,7 @@ class BandedLQ:
         self.nAB = src[oN:oF].reshape(N, n, q)          # -[A_k | B_k]
         self.nFP = src[oF:oE].reshape(n, n)             # -FP
         self.e0 = src[oE:oZ]                            # A_0 x0
-        self.w = np.zeros((N, 1, q))
+        self.w = np.zeros((N, n, q))                    # [Qb^-1 | Rb^-1] per row (no broadcasting)
         self.Qst = np.zeros((N, n, n))
         # destination: S (lower band, dpbsv), the dynamics' band (dtbtrs), the right-hand side e
         nS, nL = Nn * (kd + 1), (Nn + n) * 2 * n
@@ -680,9 +680,9 @@ class BandedLQ:
         if not self.ok:
             return False
         qi, ri = 1.0 / (2.0 * qd), 1.0 / (2.0 * rd)
-        self.w[1:, 0, :n] = qi                          # A_0 x0 is data: no A_0 term in S_11
-        self.w[0, 0, :n] = 0.0
-        self.w[:, 0, n:] = ri
+        self.w[1:, :, :n] = qi                          # A_0 x0 is data: no A_0 term in S_11
+        self.w[0, :, :n] = 0.0
+        self.w[:, :, n:] = ri
         self.Qst[:-1] = np.diag(qi)
         sign = np.where(np.arange(N) % 2 == 0, -1.0, 1.0)      # (-1)^(k+1) of lambda_{k+1}
         self.riS[:] = sign[:, None] * ri[None, :]
