@@ -10,7 +10,10 @@ references:
 * the Condenser (levels alternating between two storages, K = SQ'SQ + KR by one syrk) against
   the dense condensed QP written out block by block, for horizons up to 64 (six and seven
   doubling levels, both parities), H exactly symmetric, and no level's product overlapping its
-  operands in memory (numpy would copy them first).
+  operands in memory (numpy would copy them first);
+* prediction.BandedLQ (the box QP's unconstrained optimum of warm regulation steps without
+  condensing: one banded Cholesky solve of the dual, one banded triangular solve for the
+  predictions) against the same dense definition, horizons 1..40, one and two inputs.
 """
 from __future__ import annotations
 
@@ -197,3 +200,42 @@ def test_level_count_parities():
     storage orders are exercised): ceil(log2(N + 1))."""
     counts = {N: len(pred.Condenser(N, 2, 1).levels) for N in (31, 32, 63, 64, 40)}
     assert counts == {31: 5, 32: 6, 63: 6, 64: 7, 40: 6}
+
+
+@pytest.mark.parametrize("N,n,m", [(1, 1, 1), (2, 3, 1), (7, 2, 2), (40, 4, 1), (33, 3, 2)])
+def test_banded_solve_equals_the_dense_definition(N, n, m):
+    """prediction.BandedLQ (the dual banded solve of the regulation QP, then one banded
+    triangular solve for the predictions) against the dense condensed QP written out block by
+    block: U = -H^-1 g, the prediction X = Phi x0 + Gamma U, the costs of U, of a candidate Uc
+    and of U = 0 by prediction.cost, for horizons 1..40, one and two inputs; A(rho_i), B(rho_i)
+    read through strided views of a larger array (as the Condenser's lag storage holds them).
+    Errors relative to cond(H) eps (the dense solve's own accuracy) and the cost's scale."""
+    rng = np.random.default_rng(100 * N + 10 * n + m)
+    big = rng.normal(size=(N, n, n + m + 9))
+    AB = big[:, :, 3:3 + n + m]                             # strided, as in the lag storage
+    AB[:, :, :n] = np.eye(n) + (0.4 / n) * rng.normal(size=(N, n, n))
+    A, B = AB[:, :, :n].copy(), AB[:, :, n:].copy()
+    Q = np.diag(rng.uniform(0.1, 3.0, n))
+    R = np.diag(rng.uniform(0.5, 2.0, m))
+    Mp = rng.normal(size=(n, n))
+    P = Mp @ Mp.T + np.eye(n)
+    x0 = rng.normal(size=n)
+    bl = pred.BandedLQ(N, n, m, AB)
+    assert bl.weights(Q, P, R)
+    U = bl.solve(x0).copy()
+    free, Gam, H, g = _dense(A, B, x0, Q, R, P, np.zeros(n), np.zeros(m))
+    Ud = -np.linalg.solve(H, g)
+    tol = 100 * N * m * np.linalg.cond(H) * np.finfo(float).eps * max(1.0, np.abs(Ud).max())
+    assert np.abs(U - Ud).max() <= tol
+    Uc = rng.normal(size=N * m)
+    x0cost = float(x0 @ Q @ x0)
+    J, Jc, c = bl.rollout(Uc, x0cost)
+    X = (free.ravel() + Gam @ U).reshape(N, n)
+    assert np.abs(bl.X - X).max() <= 1e-10 * max(1.0, np.abs(X).max())
+    for val, u in ((J, U), (Jc, Uc), (c, np.zeros(N * m))):
+        Xu = (free.ravel() + Gam @ u).reshape(N, n)
+        ref = pred.cost(x0, Xu, u.reshape(N, m), Q, R, P)
+        assert abs(val - ref) <= 1e-10 * max(1.0, ref)
+    # weights the band does not take: the engine then condenses
+    assert not bl.weights(Q + 0.1 * (np.ones((n, n)) - np.eye(n)) if n > 1 else -Q, P, R)
+    assert not pred.BandedLQ(N, n, m, AB).weights(Q, -P, R)
