@@ -433,3 +433,22 @@ def test_switching_between_regulation_and_a_target_restarts_the_cost_monitor(kin
     r = c.step(x)                                          # target -> regulation
     assert r.cost_decrease_ok is None and r.flag == "", (r.cost_decrease_ok, r.flag)
     assert c.step(x).cost_decrease_ok is not None
+
+
+# ============================================================== bounded memory: the Theorem 7.1 log
+def test_theorem_7_1_monitor_log_is_bounded():
+    """Found: DissipativeController.step appended one tuple of monitors to a list per step,
+    forever (~190 bytes a step: 1.8 MiB per 10^4 steps in a loop that never stops).  It is a
+    bounded deque now; simulate_theorem_7_1 keeps the whole run's monitors."""
+    from lpvcert.runtime import DissipativeController
+    from lpvcert.runtime import dissipative as D
+    c = DissipativeController.from_certificate(os.path.join(CERTS, "example_7_4.theorem-7.1.json"), backend="numpy",
+                                               prove=False)
+    c.log = D.collections.deque(maxlen=50)        # the same code path with a small bound
+    for k in range(120):
+        c.step(np.array([0.01, -0.01]) if k % 2 else np.array([np.nan, 0.0]))
+    assert len(c.log) == 50
+    c.reset()
+    assert c.log.maxlen == D.LOG_STEPS <= 10 ** 6 and len(c.log) == 0
+    run = D.simulate_theorem_7_1(None, [0.05, -0.05], 12, controller=c)
+    assert len(run["monitors"]["applied"]) == 12 and None not in run["monitors"]["applied"]

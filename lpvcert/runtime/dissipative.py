@@ -64,6 +64,7 @@ that exclude 0 ("b-negative"), state constraints ("state-constraints"), set-poin
 """
 from __future__ import annotations
 
+import collections
 import os
 
 import numpy as np
@@ -72,6 +73,7 @@ from . import engine as E
 from .controller import CertificateRefused, Controller, ControllerError
 
 V_REL_TOL = 1e-9            # relative tolerance of the V monitors (rounding of V and the plant step)
+LOG_STEPS = 100_000         # steps of monitors kept for annotate_run (bounded memory in a control loop)
 CONVERGED = 1e-6            # steps_to_converge: V(x_j) <= CONVERGED * V(x_0) for all later j
 
 
@@ -560,7 +562,9 @@ class DissipativeController:
         self.inner.reset()
         self._prev = None               # (V, |x|^2) of the previous step
         self._replaced = False
-        self.log = []
+        # the per-step monitors read back by annotate_run: a bounded deque (a list grew by one
+        # tuple per step forever, ~190 bytes a step in a control loop that never stops)
+        self.log = collections.deque(maxlen=getattr(self, "log_steps", LOG_STEPS))
 
     # ---- one step
     def V(self, x):
@@ -803,6 +807,8 @@ def simulate_theorem_7_1(cert_path, x0, steps, horizon=None, iterations=1, *, to
     if require_region and inside is False:
         _refuse("region", f"x0 = {x0.tolist()} is outside the certified region: x0'Px0 = {V0:.6g} > "
                           f"c = {ct.region['level']:.6g}")
+    ctrl.log_steps = max(LOG_STEPS, int(steps))          # the whole run's monitors (simulate resets)
+    ctrl.log = collections.deque(ctrl.log, maxlen=ctrl.log_steps)
     run = simulate(ctrl, x0, int(steps), substeps=substeps, keep_predictions=keep_predictions, plant=plant)
     return annotate_run(run, ctrl, x0, inside)
 
@@ -814,7 +820,9 @@ def annotate_run(run, ctrl, x0, inside):
     X = np.asarray(run["x"], float).reshape(-1, ctrl.model.n)[:K + 1]
     Vt = np.einsum("ki,ij,kj->k", X, ct.P, X)
     xx = np.einsum("ki,ki->k", X, X)
-    log = ctrl.log[-K:] if K else []
+    log = list(ctrl.log)[-K:] if K else []
+    if len(log) < K:                     # a run longer than the kept log: its first steps unknown
+        log = [(None,) * 7] * (K - len(log)) + log
     mon = run["monitors"]
     t = ct.margin
     Vn = [float(Vt[k + 1]) if k + 1 < len(Vt) else None for k in range(K)]
