@@ -452,3 +452,47 @@ def test_theorem_7_1_monitor_log_is_bounded():
     assert c.log.maxlen == D.LOG_STEPS <= 10 ** 6 and len(c.log) == 0
     run = D.simulate_theorem_7_1(None, [0.05, -0.05], 12, controller=c)
     assert len(run["monitors"]["applied"]) == 12 and None not in run["monitors"]["applied"]
+
+
+# ============================================================== IO: previews
+ROBOT_TRACK = os.path.join(CERTS, "robot_io.theorem-5.1-tracking.json")
+
+
+def test_io_huge_preview_never_gives_an_unflagged_step_with_infinite_cost():
+    """Found: without the terminal set, a preview r(k..k+N) with an entry -1e300 (finite, so
+    taken) gave an unflagged step with cost = inf (the QP's cost and gradient overflowed, the
+    QP still returned a finite U).  Now such a solve counts as failed: the flagged fallback."""
+    from lpvcert.runtime import IOController
+    c = IOController.from_certificate(verified(ROBOT_TRACK), horizon=1, iterations=4, terminal_constraint=False)
+    y = np.array([-0.015476262054987646, -0.008189413417789875])
+    r = c.step(y, np.array([[-1e300, 0.09], [0.06, -0.03]]), np.array([[-0.03, -0.05], [0.03, 0.098]]))
+    assert "qp data not finite" in r.flag and within(r.u, c.u_lo, c.u_hi), (r.flag, r.u)
+    r = c.step(y, np.zeros((2, 2)))
+    assert r.flag == "" and np.isfinite(r.cost)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_io_hostile_outputs_set_points_and_previews(data):
+    from lpvcert.runtime import IOController
+    term = data.draw(st.booleans())
+    key = ("io", term)
+    if key not in _IO:
+        _IO[key] = IOController.from_certificate(verified(ROBOT_TRACK), horizon=5, terminal_constraint=term)
+    c = _IO[key]
+    vec = lambda k: st.lists(wild_value, min_size=k, max_size=k).map(lambda v: np.array(v, float))  # noqa: E731
+    with watchdog():
+        for _ in range(data.draw(st.integers(1, 4))):
+            y = data.draw(vec(2))
+            q = data.draw(st.integers(0, 3))
+            ext = () if q == 0 else (data.draw(vec(2)),) if q == 1 else \
+                (np.array(data.draw(st.lists(vec(2), min_size=1, max_size=8))),)
+            r = c.step(y, *ext)
+            assert within(r.u, c.u_lo, c.u_hi), (y, ext, r.u, r.flag)
+            if not np.all(np.isfinite(y)):
+                assert r.flag
+            if not r.flag:
+                assert np.isfinite(r.cost), (y, ext)
+
+
+_IO = {}

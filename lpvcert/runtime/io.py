@@ -1062,6 +1062,10 @@ class IOController:
         why, fell_back = "", False
         for tgt in targets:
             sol, why_t = self._solve(tgt, yk, uk, cand, info)
+            if sol is not None and not np.isfinite(sol["J"]):
+                # a finite but huge set point or preview (r = -1e300) overflows the QP's cost and
+                # gradient, and the QP still returned a finite U: no solution, so not unflagged
+                sol, why_t = None, "qp data not finite (set point, preview or output too large)"
             if sol is not None:
                 break
             why = why or why_t
