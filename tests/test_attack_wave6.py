@@ -496,3 +496,48 @@ def test_io_hostile_outputs_set_points_and_previews(data):
 
 
 _IO = {}
+
+
+# ============================================================== numbers beyond the float range
+@pytest.mark.parametrize("kind", ["ss", "exact", "theorem-7.1", "io", "velocity", "offset-free"])
+def test_a_python_int_beyond_the_float_range_is_an_infinite_state_not_an_overflow_error(kind):
+    """Found: a state with a Python int like 10**400 (an upstream integer overflow, a JSON
+    number) raised OverflowError out of every controller's step (np.asarray(x, float)); it is
+    +-inf now, as Decimal('1e400') already was: a flagged step.  What is no number at all
+    (complex, a 0-d value for a vector) is one ControllerError, also for Theorem 7.1."""
+    from lpvcert.runtime import Controller, ControllerError, DissipativeController, IOController
+    from lpvcert.runtime.exact import ExactController
+    v = verified(ADIP_CONST)
+    if kind == "ss":
+        c, n, call = Controller(v.model, 10, certificate=v, backend="numpy"), 4, None
+    elif kind == "exact":
+        c, n, call = ExactController(v.model, 10, certificate=v, backend="numba" if numba_available() else "python"), 4, None
+    elif kind == "theorem-7.1":
+        c, n, call = DissipativeController.from_certificate(os.path.join(CERTS, "example_7_4.theorem-7.1.json"),
+                                                           backend="numpy", prove=False), 2, None
+    elif kind == "io":
+        c, n, call = IOController.from_certificate(verified(ROBOT_TRACK), horizon=5), 2, None
+    elif kind == "velocity":
+        c, n = velocity("numpy"), 4
+        call = lambda x: c.step(x, [0, 0])                 # noqa: E731
+    else:
+        c, n = offset_free("numpy"), 1
+        call = lambda x: c.step(x, [0.0])                  # noqa: E731
+    call = call or c.step
+    lo, hi = np.asarray(c.model.input_bounds, float).T
+    for big in (10 ** 400, -10 ** 400):
+        for x in ([big] + [0] * (n - 1), np.array([big] + [0] * (n - 1), dtype=object)):
+            r = call(x)
+            assert r.flag and within(r.u, lo, hi), (kind, r.flag, r.u)
+    if kind == "velocity":
+        r = c.step(np.zeros(4), [10 ** 400, 0])
+        assert r.flag and within(r.u, lo, hi)
+        r = c.step(np.zeros(4), [0, 0], y_sp=[10 ** 400, 0])
+        assert "set point not finite" in r.flag
+    if kind in ("ss", "exact"):
+        r = c.step(np.zeros(4), [10 ** 400, 0, 0, 0], [0])
+        assert within(r.u, lo, hi)
+    if kind not in ("velocity", "offset-free"):
+        for bad in ([1j] + [0] * (n - 1), np.float64(0.1), []):
+            with pytest.raises(ControllerError):
+                c.step(bad)

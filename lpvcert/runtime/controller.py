@@ -809,7 +809,7 @@ class Controller:
             # flagged fallback), so it is copied like any array that is not float64 and contiguous
             if (type(x) is not np.ndarray or x.dtype is not _F64 or not x.flags.c_contiguous
                     or not x.flags.writeable):
-                x = np.array(x, dtype=float, order="C")
+                x = np.array(_floats(x), dtype=float, order="C")
             if x.shape != self._xshape:
                 x = x.reshape(self.n)
         except (TypeError, ValueError) as exc:
@@ -872,8 +872,8 @@ class Controller:
         # taken for the old one (the cost monitor did not restart and reported a false decrease
         # failure)
         try:
-            xs = None if xs is None else np.array(xs, float).reshape(self.n)
-            us = None if us is None else np.array(us, float).reshape(self.m)
+            xs = None if xs is None else np.array(_floats(xs)).reshape(self.n)
+            us = None if us is None else np.array(_floats(us)).reshape(self.m)
         except (TypeError, ValueError) as exc:
             raise ControllerError(f"step: the target must be xs of {self.n} and us of {self.m} numbers ({exc})") from None
         ref = (xs, us)
@@ -1105,6 +1105,25 @@ def _result_layout(ws):
         lay[name] = (o, o + a.size, None if a.ndim == 1 else a.shape)
     lay["n_result"] = ws.n_result
     return lay
+
+
+def _floats(x):
+    """``np.asarray(x, float)``, except that a number beyond the float range is +-inf (as
+    float('1e400') is): np.asarray raises OverflowError on a Python int like 10**400, which
+    every controller's step let through (a step never raises on a number; the state is then not
+    finite and the step falls back, flagged).  Anything that is no number still raises
+    TypeError or ValueError."""
+    try:
+        return np.asarray(x, dtype=float)
+    except OverflowError:
+        obj = np.asarray(x, dtype=object)
+        out = np.empty(obj.shape)
+        for i, v in enumerate(obj.flat):
+            try:
+                out.flat[i] = float(v)
+            except OverflowError:
+                out.flat[i] = np.inf if v > 0 else -np.inf
+        return out
 
 
 def _margin_and_tol(soc_margin, cost_tol):

@@ -70,7 +70,7 @@ import os
 import numpy as np
 
 from . import engine as E
-from .controller import CertificateRefused, Controller, ControllerError
+from .controller import CertificateRefused, Controller, ControllerError, _floats
 
 V_REL_TOL = 1e-9            # relative tolerance of the V monitors (rounding of V and the plant step)
 LOG_STEPS = 100_000         # steps of monitors kept for annotate_run (bounded memory in a control loop)
@@ -610,7 +610,10 @@ class DissipativeController:
         if xs is not None or us is not None:
             _refuse("tracking", "a Theorem 7.1 certificate covers regulation to the origin; a steady-state "
                                 "target (xs, us) is not certified")
-        x = np.asarray(x, float).reshape(self.model.n)
+        try:
+            x = _floats(x).reshape(self.model.n)
+        except (TypeError, ValueError) as exc:      # one clear error, as Controller.step
+            raise ControllerError(f"step: the state must be {self.model.n} numbers ({exc})") from None
         r = self.inner.step(x)                  # never raises (Controller.step)
         try:
             with np.errstate(all="ignore"):

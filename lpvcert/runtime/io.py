@@ -75,7 +75,7 @@ from time import perf_counter, thread_time  # noqa: F401 (thread CPU time: the r
 
 import numpy as np
 
-from .controller import (CertificateRefused, ControllerError, _margin_and_tol, _require_verified,
+from .controller import (CertificateRefused, ControllerError, _floats, _margin_and_tol, _require_verified,
                          certificate_info, derive_options, load_verified)
 from .qp import BoxQP, SOCSolver
 
@@ -982,7 +982,7 @@ class IOController:
             Only if ``y`` cannot be read as l numbers.
         """
         try:
-            y = np.asarray(y, float).reshape(self.l)
+            y = _floats(y).reshape(self.l)               # 10**400 is inf (no OverflowError)
         except (TypeError, ValueError) as exc:
             raise ControllerError(f"step: the output must be {self.l} numbers ({exc})") from None
         t_start = thread_time()

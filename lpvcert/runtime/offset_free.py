@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .controller import Controller, ControllerError, certificate_info, _require_verified  # noqa: F401
+from .controller import Controller, ControllerError, certificate_info, _floats, _require_verified  # noqa: F401
 from .observer import QLPVKalmanFilter
 from .terminal import Terminal
 
@@ -447,8 +447,11 @@ class OffsetFreeController:
         OffsetFreeStep
             The applied input, estimates, target and checks; ``flag`` joins every flag of the step.
         """
-        y = np.asarray(y, float).reshape(-1)
-        r = np.asarray(r, float).reshape(-1)
+        try:
+            y = _floats(y).reshape(-1)                     # 10**400 is inf (no OverflowError)
+            r = _floats(r).reshape(-1)
+        except (TypeError, ValueError) as exc:
+            raise OffsetFreeError(f"step: y and r must be numbers ({exc})") from None
         try:
             return self._step(y, r)
         except Exception as exc:        # noqa: BLE001 - flagged, never raised

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .controller import ControllerError
+from .controller import ControllerError, _floats
 from .qp import _daqp
 
 
@@ -266,7 +266,7 @@ class VelocityController:
         """
         # a copy: a view would alias the caller's array (its later writes would move the set
         # point; a read-only one is another numba type for the compiled step)
-        y = np.array(y_sp, float).reshape(-1)
+        y = np.array(_floats(y_sp)).reshape(-1)
         if y.shape != (self.model.l,) or not np.all(np.isfinite(y)):
             raise VelocityControllerError(f"the set point needs {self.model.l} finite numbers")
         self.y_sp = y
@@ -412,20 +412,20 @@ class VelocityController:
         """
         t0 = time.thread_time()
         try:
-            x = np.asarray(x, float).reshape(self.model.nx)
-            u_prev = np.asarray(u_prev, float).reshape(self.model.m)
+            x = _floats(x).reshape(self.model.nx)          # 10**400 is inf (no OverflowError)
+            u_prev = _floats(u_prev).reshape(self.model.m)
         except (TypeError, ValueError) as exc:
             raise VelocityControllerError(f"step: x must be {self.model.nx} numbers and u_prev "
                                           f"{self.model.m} ({exc})") from None
         if y_sp is not None:
-            y = np.asarray(y_sp, float).reshape(-1)
+            y = _floats(y_sp).reshape(-1)
             if y.shape == (self.model.l,) and not np.all(np.isfinite(y)):
                 # a set point that is not finite is a hostile number, not a bad shape: the step
                 # holds (flagged) and keeps the previous set point, as for a state not finite
                 return self._hold(u_prev, "set point not finite (kept the previous one)", t0)
             self.set_point(y_sp)
         with np.errstate(all="ignore"):
-            given = [x, u_prev] + [np.asarray(v, float) for v in (xi, x_prev) if v is not None]
+            given = [x, u_prev] + [_floats(v) for v in (xi, x_prev) if v is not None]
             if not all(np.isfinite(v).all() for v in given):
                 return self._hold(u_prev, "state not finite", t0)
             try:
