@@ -541,3 +541,16 @@ def test_a_python_int_beyond_the_float_range_is_an_infinite_state_not_an_overflo
         for bad in ([1j] + [0] * (n - 1), np.float64(0.1), []):
             with pytest.raises(ControllerError):
                 c.step(bad)
+
+
+@pytest.mark.parametrize("cert", ["robot_io.theorem-5.1.json", "robot_io.theorem-5.1-tracking.json"])
+def test_io_non_finite_set_point_is_refused_not_kept_for_ever(cert):
+    """Found: a set point with a NaN (r = (-1000, nan)) is kept for the following steps (r=None
+    reuses it), and every later QP was non-finite: 40 steps later still 'qp failed (non-finite
+    solution)', never recovered.  It is refused now (flagged, the previous set point kept)."""
+    from lpvcert.runtime import IOController
+    c = IOController.from_certificate(verified(os.path.join(CERTS, cert)), horizon=30, iterations=1)
+    r = c.step(np.array([-1.8629995066394499e-218, -1.096405432939486e-193]), np.array([-1000.0, np.nan]))
+    assert "set point not finite" in r.flag and within(r.u, c.u_lo, c.u_hi)
+    flags = [c.step(np.zeros(2)).flag for _ in range(3)]
+    assert flags[-1] == "", flags

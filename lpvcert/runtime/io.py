@@ -1036,6 +1036,11 @@ class IOController:
         if r is None:
             r = self._cur.r if (self._cur is not None and not self._cur.preview) else np.zeros(self.l)
         r = np.asarray(r, float)
+        if not np.all(np.isfinite(r)):
+            # a set point is kept for the following steps (r=None): a NaN in it made every later
+            # QP non-finite, and the controller never recovered; it is refused, flagged
+            flags.append("set point not finite: kept the previous one")
+            r = self._cur.r if (self._cur is not None and not self._cur.preview) else np.zeros(self.l)
         preview = (not self.use_terminal_set) and r.ndim == 2
         if preview:
             req = self._preview(r, u_s)
