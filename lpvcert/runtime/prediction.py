@@ -569,6 +569,18 @@ class BandedLQ:
     their costs J = x0'Qx0 + sum q x^2 + |FP x_N|^2 + sum r u^2 as sums of squares (one
     product): the prediction X = Phi x0 + Gamma U of (3.5), J, the candidate's cost and c.
 
+    Accuracy.  S mixes the inverse weights 1/(2q_i), 1/(2r_i), (2P)^-1: its rounding is eps
+    times the largest, while U may live in the directions of the smallest, so the dual adds an
+    error of about eps cond(Hw) |U| to the condensed solve's cond(H) eps |U| (measured on 262
+    random sequences, N 10..128, spectral radius up to 1.1, weights spread over up to 10^12:
+    within N m (cond(H) + kappa) eps |U|_2 of the optimum in extended precision, 1.5e-8
+    relative at most).  A spread of 1e13 made U wrong by 1e-4 (ADIP, q = 1e-9 beside
+    P ~ 1e6) up to 100% (random, cond(H) ~ 10) where the condensed solve was exact to 1e-16:
+    :meth:`weights` therefore refuses weights whose ``kappa`` = max(2q, 2r, trace 2P)
+    max(1/(2q), 1/(2r), trace (2P)^-1) >= cond(Hw) exceeds ``KAPPA_MAX`` (the ADIP's:
+    1.6e7), once per weight setting.  Ill-conditioning from the dynamics (unstable A, long
+    horizons) needs no guard: the band is then as accurate as the condensed H or more.
+
     Parameters
     ----------
     N, n, m : int
@@ -577,6 +589,9 @@ class BandedLQ:
         (N, n, n + m) view of [A_i | B_i] (e.g. ``Condenser.blkAB``, read before the
         Condenser's build overwrites it).
     """
+
+    KAPPA_MAX = 1e8
+    """The largest spread of the weights (``kappa``) the banded solve takes (class docstring)."""
 
     def __init__(self, N, n, m, AB):
         self.N, self.n, self.m = N, n, m
@@ -654,13 +669,16 @@ class BandedLQ:
         self._riSf = self.riS.reshape(-1)
         self._abST, self._abLT, self._RtT, self._ldS = self.abS.T, self.abL.T, self.Rt.T, kd + 1
         self._pbsv, self._tbtrs = _band_lapack()
-        self.ok = False
+        self.ok = self._qr_ok = False
+        self.kappa = np.inf
 
     def weights(self, Q, P, R):
         """Set the weights.
 
         ``ok`` (and the return value) says whether they have the form the banded solve needs
-        (Q, R diagonal and positive, P positive definite).
+        (Q, R diagonal and positive, P positive definite) and a spread the dual can resolve:
+        ``kappa``, an upper bound on cond(Hw) = max/min of the stage weights 2q_i, 2r_i and
+        the eigenvalues of 2P, at most ``KAPPA_MAX`` (see the class docstring).
 
         Parameters
         ----------
@@ -675,10 +693,14 @@ class BandedLQ:
         N, n = self.N, self.n
         Q, R = np.asarray(Q, float), np.atleast_2d(np.asarray(R, float))
         qd, rd = np.diag(Q).copy(), np.diag(R).copy()
-        self.ok = bool(np.array_equal(Q, np.diag(qd)) and np.array_equal(R, np.diag(rd))
-                       and (qd > 0.0).all() and (rd > 0.0).all() and np.isfinite(qd).all() and np.isfinite(rd).all())
+        self._qr_ok = self.ok = bool(np.array_equal(Q, np.diag(qd)) and np.array_equal(R, np.diag(rd))
+                                     and (qd > 0.0).all() and (rd > 0.0).all() and np.isfinite(qd).all()
+                                     and np.isfinite(rd).all())
         if not self.ok:
+            self.kappa = np.inf
             return False
+        qr = 2.0 * np.concatenate((qd, rd))
+        self._qr_ext = (float(qr.max()), float((1.0 / qr).max()))    # max 2w, max 1/(2w)
         qi, ri = 1.0 / (2.0 * qd), 1.0 / (2.0 * rd)
         self.w[1:, :, :n] = qi                          # A_0 x0 is data: no A_0 term in S_11
         self.w[0, :, :n] = 0.0
@@ -693,7 +715,10 @@ class BandedLQ:
         return self.terminal_weight(P)
 
     def terminal_weight(self, P):
-        """Set the weight of x_N (P(rho_N)); ``ok`` False when it is not positive definite.
+        """Set the weight of x_N (P(rho_N)).
+
+        ``ok`` False when it is not positive definite or the weights' spread ``kappa`` exceeds
+        ``KAPPA_MAX`` (Q, R as set by :meth:`weights`).
 
         Parameters
         ----------
@@ -705,20 +730,30 @@ class BandedLQ:
         bool
             ``ok``.
         """
+        self.ok = False
+        self.kappa = np.inf
+        if not getattr(self, "_qr_ok", False):
+            return False
         P = 0.5 * (np.asarray(P, float) + np.asarray(P, float).T)
         try:
             Lp = np.linalg.cholesky(2.0 * P)
         except np.linalg.LinAlgError:
-            self.ok = False
             return False
         if not np.isfinite(Lp).all():
-            self.ok = False
             return False
         Li = np.linalg.inv(Lp)
         Pi = Li.T @ Li                                  # (2P)^-1
+        # cond(Hw) <= max(2q, 2r, trace 2P) * max(1/(2q), 1/(2r), trace (2P)^-1)
+        hi, lo = self._qr_ext
+        kappa = max(hi, float((Lp * Lp).sum())) * max(lo, float((Li * Li).sum()))
+        if not kappa <= self.KAPPA_MAX:                 # nan too
+            self.kappa = kappa
+            return False
         self.Qst[-1] = 0.5 * (Pi + Pi.T)
         self.nFP[:] = -Condenser._sqrt_factor(P)
-        return self.ok
+        self.kappa = kappa
+        self.ok = True
+        return True
 
     def solve(self, x0):
         """U = -H^-1 g of (3.7) for [A_i | B_i] in ``AB`` now and the state x0.
