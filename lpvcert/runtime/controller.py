@@ -443,8 +443,10 @@ class Controller:
     Raises
     ------
     ControllerError
-        On a non-state-space model, bad horizon, iterations or qp, a certificate that is not
-        a VerifiedCertificate of this model, or both ``terminal`` and ``certificate``.
+        On a non-state-space model, bad horizon (also one whose workspace would exceed
+        MAX_WORKSPACE_BYTES), iterations or qp, ``soc_margin`` outside [0, 1), a ``cost_tol``
+        that is NaN or negative, a certificate that is not a VerifiedCertificate of this model,
+        or both ``terminal`` and ``certificate``.
     CertificateRefused
         If the certificate's terminal ingredients are unusable.
     BackendUnavailable
@@ -460,6 +462,7 @@ class Controller:
             raise ControllerError(f"horizon must be a positive integer, got {horizon!r}")
         if not (isinstance(iterations, (int, np.integer)) and iterations >= 1):
             raise ControllerError(f"iterations must be a positive integer, got {iterations!r}")
+        _check_size(int(horizon), model.n, model.m)
         if qp not in ("auto", "daqp"):
             raise ControllerError(f"qp must be 'auto' or 'daqp', got {qp!r}")
         self.verified = _require_verified(certificate, model)
@@ -1124,6 +1127,23 @@ def _floats(x):
             except OverflowError:
                 out.flat[i] = np.inf if v > 0 else -np.inf
         return out
+
+
+MAX_WORKSPACE_BYTES = 2 << 30
+"""The largest per-controller workspace the runtime allocates (bounded memory by construction:
+a horizon that needs more is refused before anything is allocated)."""
+
+
+def _check_size(N, n, m, what="horizon", error=None):
+    """Refuse (``error``, ControllerError by default) a horizon whose workspace would exceed
+    MAX_WORKSPACE_BYTES: the condensed QP (3.7) holds about four (N m) x (N m) matrices (H, its
+    factor, the QP's and the monitors' copies) and Gamma, (N n) x (N m), in float64."""
+    Nm = N * m
+    need = 8.0 * (4.0 * Nm * Nm + float(N) * n * Nm + 64.0 * N * (n + m) * (n + m))
+    if need > MAX_WORKSPACE_BYTES:
+        raise (error or ControllerError)(
+            f"{what} {N} needs a workspace of about {need / 2**30:.1f} GiB (N m = {Nm} inputs in the "
+            f"condensed QP); the runtime allocates at most {MAX_WORKSPACE_BYTES / 2**30:.0f} GiB per controller")
 
 
 def _margin_and_tol(soc_margin, cost_tol):

@@ -75,8 +75,8 @@ from time import perf_counter, thread_time  # noqa: F401 (thread CPU time: the r
 
 import numpy as np
 
-from .controller import (CertificateRefused, ControllerError, _floats, _margin_and_tol, _require_verified,
-                         certificate_info, derive_options, load_verified)
+from .controller import (CertificateRefused, ControllerError, _check_size, _floats, _margin_and_tol,
+                         _require_verified, certificate_info, derive_options, load_verified)
 from .qp import BoxQP, SOCSolver
 
 IO_MONITORS = ("cost", "stage_cost", "cost_decrease_ok", "cost_decrease_margin", "terminal_ok", "terminal_value",
@@ -496,6 +496,7 @@ class IOController:
             raise ControllerError(f"horizon must be a positive integer, got {horizon!r}")
         if not (isinstance(iterations, (int, np.integer)) and iterations >= 1):
             raise ControllerError(f"iterations must be a positive integer, got {iterations!r}")
+        _check_size(int(horizon), model.n, model.m)
         if not (isinstance(intermediate, (int, np.integer)) and 0 <= intermediate <= len(LAMBDAS)):
             raise ControllerError(f"intermediate must be an integer from 0 to {len(LAMBDAS)}")
         self.verified = _require_verified(certificate, model)

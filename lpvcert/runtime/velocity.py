@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .controller import ControllerError, _floats
+from .controller import ControllerError, _check_size, _floats
 from .qp import _daqp
 
 
@@ -132,6 +132,7 @@ class VelocityController:
             raise VelocityControllerError(f"horizon must be a positive integer, got {horizon!r}")
         if not isinstance(iterations, int) or iterations < 1:
             raise VelocityControllerError(f"iterations must be a positive integer, got {iterations!r}")
+        _check_size(horizon, model.nx + model.l, model.m, error=VelocityControllerError)
         if not _daqp():
             raise VelocityControllerError("the velocity-form controller needs the QP solver daqp")
         self.model, self.N, self.L, self.tol = model, horizon, iterations, float(tol)
