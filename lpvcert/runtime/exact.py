@@ -873,11 +873,26 @@ class ExactPrediction:
         self.cold = False
         if backend == "numba":
             self._ns, self.cold = _compiled_namespace(self)
+            self._warm_up()
         else:
             body = module_body(model, source, self.point_source, self.continuous, self.Ts, self.order)
             ns = {"__name__": "lpvcert_exact_python"}
             exec(compile(_HEADER_PYTHON + body, f"<lpvcert.exact {model.name}>", "exec"), ns)
             self._ns = ns
+
+    def _warm_up(self):
+        """Compile (or load from numba's disk cache) every kernel a step can call, here and not
+        inside the first step that needs one: the rollout with and without Jacobians, the Newton
+        term of the condensed path and the unconstrained loop (``exact_step``: by
+        :class:`ExactEngine`).  numba compiles a function at its first call: with a cold cache the condensed
+        path's first step took 27 s (attack wave 6).  The calls have the argument types of the
+        runtime's own (float64 C-contiguous arrays, Python bool, int and float)."""
+        n, m = self.n, self.m
+        x0, U, Iq, Ir = np.zeros(n), np.zeros((1, m)), np.eye(n), np.eye(m)
+        with np.errstate(all="ignore"):
+            self.rollout(x0, U)
+            self.qp(x0, U, Iq, Ir, Iq, hessian="exact")
+            self.solve(x0, U, Iq, Ir, Iq, maxit=1)
 
     @property
     def point_source(self):
@@ -1382,6 +1397,11 @@ class ExactEngine(E.NumpyEngine):
         self._exact_step = prediction._ns["exact_step"]
         self._snap = np.empty(ws.n_result + E.IV_SIZE + 1)    # the compiled step's snapshot
         self._args = (ws.fbuf, ws.ibuf, ws.offsets_array, self.wk)
+        if self.riccati and hasattr(self._exact_step, "compile"):
+            # compiled (or loaded from numba's disk cache) now, for the step's argument types,
+            # without running it: not inside the first step
+            import numba
+            self._exact_step.compile(tuple(numba.typeof(a) for a in self._args + (np.zeros(ws.n), self._snap)))
         self._ibuild = int(ws.offsets_array[E.F_sc]) + E.SC_BUILD
         self.handbacks = 0            # steps the compiled step handed back (its QP not solved there)
 
